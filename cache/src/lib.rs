@@ -1,0 +1,380 @@
+//! The content-addressed store: objects named by the blake3 hash of their bytes, action records
+//! that map a stage key to its outputs, append-only capture records for source stages, and the
+//! last run of every pipeline file. Every write is atomic, so a crash leaves the old state or the
+//! complete new one.
+//!
+//! Layout under the store root:
+//! ```text
+//! objects/ab/cdef…        blobs and trees, by blake3 of their bytes
+//! actions/ab/cdef….json   action records, by stage key
+//! captures/<key>/<seq>.json  capture records of source stages (pinned roots)
+//! runs/<id>.json          last run of each pipeline file (roots)
+//! locks/                  per-key lock files
+//! quarantine/             corrupt objects moved aside, for inspection
+//! filecache.json          (path, size, mtime, inode) -> hash, so unchanged inputs are not rehashed
+//! store.lock              shared by runs, exclusive for gc
+//! ```
+
+mod atomic;
+mod filecache;
+mod maintenance;
+mod records;
+
+pub use atomic::{is_temp_name, write_atomic};
+pub use filecache::{FileCache, FileStamp};
+pub use maintenance::{FsckProblem, FsckReport, GcReport};
+pub use records::*;
+
+use std::fs::{self, File};
+use std::io;
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    #[error("store I/O error at {path}: {source}")]
+    Io { path: PathBuf, source: io::Error },
+    #[error("object {hash} is missing from the store")]
+    Missing { hash: String },
+    #[error("object {hash} is corrupt ({detail}); it was moved to {quarantined}")]
+    Corrupt { hash: String, detail: String, quarantined: PathBuf },
+    #[error("record {path} is unreadable: {detail}")]
+    BadRecord { path: PathBuf, detail: String },
+}
+
+pub type Result<T> = std::result::Result<T, StoreError>;
+
+fn io_err(path: &Path) -> impl FnOnce(io::Error) -> StoreError + '_ {
+    move |source| StoreError::Io { path: path.to_path_buf(), source }
+}
+
+/// Hex blake3 of `bytes`.
+pub fn hash_bytes(bytes: &[u8]) -> String {
+    blake3::hash(bytes).to_hex().to_string()
+}
+
+#[derive(Clone, Debug)]
+pub struct Store {
+    root: PathBuf,
+}
+
+/// Held for the duration of a lock; the lock is released when dropped (or when the process dies).
+pub struct LockGuard {
+    _file: File,
+}
+
+impl Store {
+    /// Opens the store at `root`, creating its directories if needed.
+    pub fn open(root: impl Into<PathBuf>) -> Result<Store> {
+        let root = root.into();
+        for dir in ["objects", "actions", "captures", "runs", "locks", "quarantine"] {
+            let path = root.join(dir);
+            fs::create_dir_all(&path).map_err(io_err(&path))?;
+        }
+        Ok(Store { root })
+    }
+
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    pub fn object_path(&self, hash: &str) -> PathBuf {
+        self.root.join("objects").join(&hash[..2]).join(&hash[2..])
+    }
+
+    fn action_path(&self, key: &str) -> PathBuf {
+        self.root.join("actions").join(&key[..2]).join(format!("{}.json", &key[2..]))
+    }
+
+    /// Stores `bytes` and returns its reference; an object already present is not rewritten.
+    pub fn put_blob(&self, bytes: &[u8]) -> Result<ObjectRef> {
+        let hash = hash_bytes(bytes);
+        let reference = ObjectRef { hash, bytes: bytes.len() as u64 };
+        if self.blob_present(&reference) {
+            return Ok(reference);
+        }
+        let path = self.object_path(&reference.hash);
+        let dir = path.parent().unwrap();
+        fs::create_dir_all(dir).map_err(io_err(dir))?;
+        write_atomic(&path, bytes).map_err(io_err(&path))?;
+        Ok(reference)
+    }
+
+    /// True when the object exists with the recorded size (a cheap check; reads rehash).
+    pub fn blob_present(&self, reference: &ObjectRef) -> bool {
+        fs::metadata(self.object_path(&reference.hash))
+            .map(|m| m.len() == reference.bytes)
+            .unwrap_or(false)
+    }
+
+    /// Reads an object and checks its size and hash. A corrupt object is moved to quarantine so
+    /// that it is never used again and the producing stage can be recomputed.
+    pub fn get_blob(&self, reference: &ObjectRef) -> Result<Vec<u8>> {
+        let path = self.object_path(&reference.hash);
+        let bytes = match fs::read(&path) {
+            Ok(bytes) => bytes,
+            Err(e) if e.kind() == io::ErrorKind::NotFound => {
+                return Err(StoreError::Missing { hash: reference.hash.clone() })
+            }
+            Err(e) => return Err(io_err(&path)(e)),
+        };
+        if bytes.len() as u64 != reference.bytes {
+            let detail = format!("{} bytes, expected {}", bytes.len(), reference.bytes);
+            return Err(self.quarantine(&reference.hash, detail));
+        }
+        let actual = hash_bytes(&bytes);
+        if actual != reference.hash {
+            return Err(self.quarantine(&reference.hash, format!("content hashes to {actual}")));
+        }
+        Ok(bytes)
+    }
+
+    /// Moves a corrupt object aside and returns the error that reports it.
+    pub fn quarantine(&self, hash: &str, detail: String) -> StoreError {
+        let from = self.object_path(hash);
+        let to = self.root.join("quarantine").join(hash);
+        let _ = fs::rename(&from, &to);
+        StoreError::Corrupt { hash: hash.to_string(), detail, quarantined: to }
+    }
+
+    /// Stores the files of one artifact and the tree that names them.
+    pub fn put_tree(&self, artifact_type: &str, files: &[(String, Vec<u8>)]) -> Result<ObjectRef> {
+        let mut tree = Tree { artifact_type: artifact_type.to_string(), files: Default::default() };
+        for (name, bytes) in files {
+            tree.files.insert(name.clone(), self.put_blob(bytes)?);
+        }
+        self.put_blob(&tree_bytes(&tree))
+    }
+
+    pub fn get_tree(&self, reference: &ObjectRef) -> Result<Tree> {
+        let bytes = self.get_blob(reference)?;
+        serde_json::from_slice(&bytes).map_err(|e| StoreError::BadRecord {
+            path: self.object_path(&reference.hash),
+            detail: format!("not a tree: {e}"),
+        })
+    }
+
+    /// True when a tree and every file it names are present with their recorded sizes.
+    pub fn tree_present(&self, reference: &ObjectRef) -> bool {
+        if !self.blob_present(reference) {
+            return false;
+        }
+        match fs::read(self.object_path(&reference.hash)) {
+            Ok(bytes) => match serde_json::from_slice::<Tree>(&bytes) {
+                Ok(tree) => tree.files.values().all(|f| self.blob_present(f)),
+                Err(_) => false,
+            },
+            Err(_) => false,
+        }
+    }
+
+    pub fn put_action(&self, record: &ActionRecord) -> Result<()> {
+        let path = self.action_path(&record.key);
+        write_json(&path, record)
+    }
+
+    pub fn get_action(&self, key: &str) -> Result<Option<ActionRecord>> {
+        read_json_opt(&self.action_path(key))
+    }
+
+    fn capture_dir(&self, key: &str) -> PathBuf {
+        self.root.join("captures").join(key)
+    }
+
+    /// Appends a capture of a source stage; earlier captures are kept.
+    pub fn add_capture(&self, action: ActionRecord) -> Result<CaptureRecord> {
+        let dir = self.capture_dir(&action.key);
+        fs::create_dir_all(&dir).map_err(io_err(&dir))?;
+        let sequence = self.capture_sequences(&action.key)?.last().map_or(0, |s| s + 1);
+        let record = CaptureRecord { sequence, action };
+        write_json(&dir.join(format!("{sequence:06}.json")), &record)?;
+        Ok(record)
+    }
+
+    fn capture_sequences(&self, key: &str) -> Result<Vec<u64>> {
+        let dir = self.capture_dir(key);
+        let mut sequences: Vec<u64> = match fs::read_dir(&dir) {
+            Ok(entries) => entries
+                .filter_map(|e| e.ok())
+                .filter_map(|e| e.file_name().to_str()?.strip_suffix(".json")?.parse().ok())
+                .collect(),
+            Err(e) if e.kind() == io::ErrorKind::NotFound => vec![],
+            Err(e) => return Err(io_err(&dir)(e)),
+        };
+        sequences.sort_unstable();
+        Ok(sequences)
+    }
+
+    /// The most recent capture for a source key.
+    pub fn latest_capture(&self, key: &str) -> Result<Option<CaptureRecord>> {
+        match self.capture_sequences(key)?.last() {
+            Some(seq) => read_json_opt(&self.capture_dir(key).join(format!("{seq:06}.json"))),
+            None => Ok(None),
+        }
+    }
+
+    /// Every capture of every source stage.
+    pub fn all_captures(&self) -> Result<Vec<CaptureRecord>> {
+        let mut out = vec![];
+        for key in list_dir_names(&self.root.join("captures"))? {
+            for seq in self.capture_sequences(&key)? {
+                if let Some(r) = read_json_opt(&self.capture_dir(&key).join(format!("{seq:06}.json")))? {
+                    out.push(r);
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    /// Removes every capture of a source key from the roots (objects go at the next gc).
+    pub fn unpin_captures(&self, key: &str) -> Result<usize> {
+        let sequences = self.capture_sequences(key)?;
+        let dir = self.capture_dir(key);
+        fs::remove_dir_all(&dir).map_err(io_err(&dir))?;
+        Ok(sequences.len())
+    }
+
+    fn run_path(&self, run_id: &str) -> PathBuf {
+        self.root.join("runs").join(format!("{run_id}.json"))
+    }
+
+    pub fn put_run(&self, run_id: &str, record: &RunRecord) -> Result<()> {
+        write_json(&self.run_path(run_id), record)
+    }
+
+    pub fn get_run(&self, run_id: &str) -> Result<Option<RunRecord>> {
+        read_json_opt(&self.run_path(run_id))
+    }
+
+    pub fn all_runs(&self) -> Result<Vec<RunRecord>> {
+        let mut out = vec![];
+        for name in list_dir_names(&self.root.join("runs"))? {
+            if let Some(id) = name.strip_suffix(".json") {
+                out.extend(self.get_run(id)?);
+            }
+        }
+        Ok(out)
+    }
+
+    /// Blocks until this process holds the lock of `key`, so a stage is never computed twice at
+    /// the same time, by threads or by processes.
+    pub fn lock_key(&self, key: &str) -> Result<LockGuard> {
+        self.lock_file(&self.root.join("locks").join(key), true)
+    }
+
+    /// Held (shared) by every run; gc takes it exclusively, so gc never races a run.
+    pub fn lock_store(&self, exclusive: bool) -> Result<LockGuard> {
+        self.lock_file(&self.root.join("store.lock"), exclusive)
+    }
+
+    fn lock_file(&self, path: &Path, exclusive: bool) -> Result<LockGuard> {
+        let file = fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(path)
+            .map_err(io_err(path))?;
+        if exclusive { file.lock() } else { file.lock_shared() }.map_err(io_err(path))?;
+        Ok(LockGuard { _file: file })
+    }
+
+    pub fn file_cache(&self) -> FileCache {
+        FileCache::load(self.root.join("filecache.json"))
+    }
+}
+
+/// The canonical bytes of a tree (serde_json writes struct fields in declaration order and
+/// BTreeMap keys sorted, so equal trees give equal bytes).
+pub fn tree_bytes(tree: &Tree) -> Vec<u8> {
+    serde_json::to_vec(tree).expect("trees always serialize")
+}
+
+fn write_json<T: serde::Serialize>(path: &Path, value: &T) -> Result<()> {
+    let dir = path.parent().unwrap();
+    fs::create_dir_all(dir).map_err(io_err(dir))?;
+    let bytes = serde_json::to_vec_pretty(value).expect("records always serialize");
+    write_atomic(path, &bytes).map_err(io_err(path))
+}
+
+fn read_json_opt<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Option<T>> {
+    match fs::read(path) {
+        Ok(bytes) => serde_json::from_slice(&bytes)
+            .map(Some)
+            .map_err(|e| StoreError::BadRecord { path: path.to_path_buf(), detail: e.to_string() }),
+        Err(e) if e.kind() == io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(io_err(path)(e)),
+    }
+}
+
+fn list_dir_names(dir: &Path) -> Result<Vec<String>> {
+    match fs::read_dir(dir) {
+        Ok(entries) => {
+            let mut names: Vec<String> = entries
+                .filter_map(|e| e.ok())
+                .filter_map(|e| e.file_name().into_string().ok())
+                .filter(|n| !is_temp_name(n))
+                .collect();
+            names.sort();
+            Ok(names)
+        }
+        Err(e) if e.kind() == io::ErrorKind::NotFound => Ok(vec![]),
+        Err(e) => Err(io_err(dir)(e)),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn blob_roundtrip_and_corruption_is_quarantined() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path()).unwrap();
+        let r = store.put_blob(b"hello").unwrap();
+        assert_eq!(r.hash, blake3::hash(b"hello").to_hex().to_string());
+        assert_eq!(store.get_blob(&r).unwrap(), b"hello");
+        fs::write(store.object_path(&r.hash), b"jello").unwrap();
+        match store.get_blob(&r) {
+            Err(StoreError::Corrupt { .. }) => {}
+            other => panic!("expected corrupt, got {other:?}"),
+        }
+        assert!(!store.blob_present(&r), "a corrupt object must leave the object directory");
+        assert!(matches!(store.get_blob(&r), Err(StoreError::Missing { .. })));
+    }
+
+    #[test]
+    fn captures_are_appended_not_replaced() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path()).unwrap();
+        let mut action = sample_action("k".repeat(64));
+        store.add_capture(action.clone()).unwrap();
+        action.stage = "second".into();
+        let second = store.add_capture(action).unwrap();
+        assert_eq!(second.sequence, 1);
+        assert_eq!(store.all_captures().unwrap().len(), 2);
+        assert_eq!(store.latest_capture(&"k".repeat(64)).unwrap().unwrap().action.stage, "second");
+    }
+
+    pub(crate) fn sample_action(key: String) -> ActionRecord {
+        ActionRecord {
+            key,
+            stage: "s".into(),
+            kind: "k".into(),
+            kind_version: 1,
+            params: serde_json::json!({}),
+            inputs: vec![],
+            outputs: Default::default(),
+            output_bytes: Default::default(),
+            metrics: Default::default(),
+            provenance: Provenance {
+                pipeline_file: "p.toml".into(),
+                pipeline_hash: "0".into(),
+                tool_version: "0".into(),
+                start_unix: 0.0,
+                end_unix: 0.0,
+                wall_seconds: 0.0,
+                cpu_seconds: 0.0,
+                host: "h".into(),
+            },
+        }
+    }
+}

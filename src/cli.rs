@@ -1,0 +1,403 @@
+//! The `pipeline` command line.
+
+use crate::config::{self, Override, Pipeline};
+use crate::diagnostics::ConfigError;
+use crate::executor::{Dag, Executor, NodeResult, RunContext, RunOptions, Status};
+use crate::plan::{self, Verdict};
+use crate::report::{Reporter, Summary};
+use crate::sweep;
+use crate::{commands, keys};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use pipeline_cache::{RunRecord, Store};
+use stage_api::Registry;
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+#[derive(Parser)]
+#[command(name = "pipeline", version, about = "Run content-hashed pipelines of bispectral BRRDF stages", long_about = None)]
+pub struct Cli {
+    /// More log detail (-v info, -vv debug); RUST_LOG overrides.
+    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
+    verbose: u8,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Args, Clone)]
+pub struct Target {
+    /// The pipeline file (TOML).
+    pub file: PathBuf,
+    /// Override a parameter: STAGE.PARAM=VALUE, VALUE a TOML value (repeatable).
+    #[arg(long = "set", value_name = "STAGE.PARAM=VALUE")]
+    pub set: Vec<String>,
+    /// Store directory [default: the pipeline's `store`, else ./.pipeline].
+    #[arg(long, env = "PIPELINE_STORE")]
+    pub store: Option<PathBuf>,
+}
+
+#[derive(Args, Clone)]
+pub struct Execution {
+    /// Stages run at once [default: all cores].
+    #[arg(short, long)]
+    pub jobs: Option<usize>,
+    /// After a failure, still run every stage that does not depend on it.
+    #[arg(long)]
+    pub keep_going: bool,
+    /// Capture this source stage again even if a capture exists (repeatable). Old captures are kept.
+    #[arg(long, value_name = "STAGE")]
+    pub recapture: Vec<String>,
+    /// One JSON object per finished stage on stdout, then a summary line.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Clone, Copy, ValueEnum, PartialEq)]
+pub enum TableFormat {
+    Markdown,
+    Csv,
+    Json,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run a pipeline, reusing every cached stage.
+    Run {
+        #[command(flatten)]
+        target: Target,
+        #[command(flatten)]
+        execution: Execution,
+    },
+    /// Show every stage, whether it is cached or will run, and why.
+    Plan {
+        #[command(flatten)]
+        target: Target,
+        /// Stages whose recapture to assume.
+        #[arg(long, value_name = "STAGE")]
+        recapture: Vec<String>,
+    },
+    /// Print the DAG as Graphviz DOT, stages coloured by cached / will run.
+    Graph {
+        #[command(flatten)]
+        target: Target,
+    },
+    /// Run the cartesian product of swept values as one merged DAG and tabulate metrics.
+    Sweep {
+        #[command(flatten)]
+        target: Target,
+        #[command(flatten)]
+        execution: Execution,
+        /// Columns: STAGE.METRIC or METRIC, comma separated [default: every metric].
+        #[arg(long, value_delimiter = ',')]
+        metrics: Vec<String>,
+        /// Table format [default: markdown].
+        #[arg(long, value_enum)]
+        format: Option<TableFormat>,
+    },
+    /// Show one stage: key, status, metrics, provenance, where its outputs are.
+    Show {
+        #[command(flatten)]
+        target: Target,
+        /// The stage name.
+        stage: String,
+    },
+    /// Write a computed stage's outputs as ordinary files into DIR.
+    Export {
+        #[command(flatten)]
+        target: Target,
+        /// The stage name.
+        stage: String,
+        /// Destination directory (created if needed).
+        dir: PathBuf,
+    },
+    /// Remove objects that no root reaches (the last run of every pipeline, every capture).
+    Gc {
+        /// Store directory [default: ./.pipeline].
+        #[arg(long, env = "PIPELINE_STORE")]
+        store: Option<PathBuf>,
+        /// Also drop the captures of this source key (see `pipeline show`), which are otherwise pinned.
+        #[arg(long, value_name = "KEY")]
+        unpin: Vec<String>,
+    },
+    /// Rehash every object and check that every record's objects exist.
+    Fsck {
+        /// Store directory [default: ./.pipeline].
+        #[arg(long, env = "PIPELINE_STORE")]
+        store: Option<PathBuf>,
+    },
+    /// List stage kinds, or describe one: ports, parameters and defaults.
+    Kinds {
+        /// A kind to describe.
+        kind: Option<String>,
+    },
+}
+
+/// What went wrong, with the exit code it maps to.
+pub enum Failure {
+    Config(ConfigError),
+    Runtime(String),
+}
+
+impl From<ConfigError> for Failure {
+    fn from(e: ConfigError) -> Self {
+        Failure::Config(e)
+    }
+}
+
+impl From<pipeline_cache::StoreError> for Failure {
+    fn from(e: pipeline_cache::StoreError) -> Self {
+        Failure::Runtime(e.to_string())
+    }
+}
+
+/// Entry point of a `pipeline` binary with the given stage kinds.
+pub fn main_with(domain: Registry, args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode {
+    let cli = match Cli::try_parse_from(args) {
+        Ok(cli) => cli,
+        Err(e) => {
+            let _ = e.print();
+            return if e.use_stderr() { ExitCode::from(2) } else { ExitCode::SUCCESS };
+        }
+    };
+    init_tracing(cli.verbose);
+    let registry = crate::engine_registry(domain);
+    match dispatch(cli.command, &registry) {
+        Ok(code) => code,
+        Err(Failure::Config(e)) => {
+            if std::io::IsTerminal::is_terminal(&std::io::stderr()) {
+                eprintln!("{:?}", miette::Report::new(e));
+            } else {
+                eprint!("{}", crate::diagnostics::render_plain(&e));
+            }
+            ExitCode::from(2)
+        }
+        Err(Failure::Runtime(message)) => {
+            eprintln!("error: {message}");
+            ExitCode::from(1)
+        }
+    }
+}
+
+fn init_tracing(verbose: u8) {
+    let default = match verbose {
+        0 => "warn",
+        1 => "info",
+        _ => "debug",
+    };
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
+    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).try_init();
+}
+
+fn dispatch(command: Command, registry: &Registry) -> Result<ExitCode, Failure> {
+    match command {
+        Command::Run { target, execution } => run(&target, &execution, registry),
+        Command::Plan { target, recapture } => commands::plan(&target, &recapture, registry),
+        Command::Graph { target } => commands::graph(&target, registry),
+        Command::Sweep { target, execution, metrics, format } => sweep_command(&target, &execution, &metrics, format, registry),
+        Command::Show { target, stage } => commands::show(&target, &stage, registry),
+        Command::Export { target, stage, dir } => commands::export(&target, &stage, &dir, registry),
+        Command::Gc { store, unpin } => commands::gc(&store_dir(store.as_deref(), None), &unpin),
+        Command::Fsck { store } => commands::fsck(&store_dir(store.as_deref(), None)),
+        Command::Kinds { kind } => commands::kinds(kind.as_deref(), registry),
+    }
+}
+
+pub fn overrides(target: &Target) -> Result<Vec<Override>, ConfigError> {
+    target.set.iter().map(|s| Override::parse(s)).collect()
+}
+
+pub fn load(target: &Target, registry: &Registry) -> Result<Pipeline, ConfigError> {
+    config::load(&target.file, &overrides(target)?, registry)
+}
+
+/// `--store`/`PIPELINE_STORE`, else the pipeline's `store` (relative to its file), else ./.pipeline.
+pub fn store_dir(flag: Option<&Path>, pipeline: Option<&Pipeline>) -> PathBuf {
+    if let Some(dir) = flag {
+        return dir.to_path_buf();
+    }
+    if let Some(p) = pipeline {
+        if let Some(store) = &p.store {
+            return if store.is_absolute() { store.clone() } else { p.dir.join(store) };
+        }
+    }
+    PathBuf::from(".pipeline")
+}
+
+pub fn open_store(target: &Target, pipeline: &Pipeline) -> Result<Store, Failure> {
+    Ok(Store::open(store_dir(target.store.as_deref(), Some(pipeline)))?)
+}
+
+fn check_stage_names(pipeline: &Pipeline, names: &[String], flag: &str) -> Result<(), Failure> {
+    for name in names {
+        if pipeline.stage_index(name).is_none() {
+            let known: Vec<&str> = pipeline.stages.iter().map(|s| s.name.as_str()).collect();
+            return Err(Failure::Config(ConfigError::plain(
+                format!("{flag} {name}: the pipeline {} has no stage `{name}`", pipeline.path.display()),
+                crate::diagnostics::suggestion("stages", name, known),
+            )));
+        }
+    }
+    Ok(())
+}
+
+fn cancel_flag() -> Arc<AtomicBool> {
+    let flag = Arc::new(AtomicBool::new(false));
+    let handler_flag = flag.clone();
+    let _ = ctrlc::set_handler(move || {
+        if handler_flag.swap(true, Ordering::SeqCst) {
+            eprintln!("\ninterrupted twice: exiting now (the store stays consistent: every write is atomic)");
+            std::process::exit(130);
+        }
+        eprintln!("\ninterrupt: finishing running stages, starting no new ones (Ctrl-C again to exit at once)");
+    });
+    flag
+}
+
+fn run_options(execution: &Execution) -> RunOptions {
+    let jobs = execution.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    RunOptions {
+        jobs,
+        keep_going: execution.keep_going,
+        recapture: execution.recapture.iter().cloned().collect::<BTreeSet<_>>(),
+        cancel: cancel_flag(),
+    }
+}
+
+fn kinds_of(dag: &Dag) -> Vec<String> {
+    dag.nodes.iter().map(|n| n.stage().kind.kind().to_string()).collect()
+}
+
+fn execute(store: &Store, dag: &Dag, pipeline: &Pipeline, options: &RunOptions, reporter: &Reporter) -> Vec<NodeResult> {
+    let context = RunContext {
+        pipeline_file: pipeline.path.display().to_string(),
+        pipeline_hash: pipeline.file_hash.clone(),
+    };
+    let executor = Executor { store, dag, options, observer: reporter, context: &context };
+    let results = executor.run();
+    reporter.finish();
+    results.into_iter().map(|r| r.expect("every node has a result")).collect()
+}
+
+fn exit_code(summary: &Summary, options: &RunOptions) -> ExitCode {
+    if options.cancel.load(Ordering::SeqCst) {
+        ExitCode::from(130)
+    } else if summary.failed > 0 || summary.skipped > 0 {
+        ExitCode::from(1)
+    } else {
+        ExitCode::SUCCESS
+    }
+}
+
+fn print_failures(dag: &Dag, results: &[NodeResult], reporter: &Reporter) {
+    for (node, result) in dag.nodes.iter().zip(results) {
+        if result.status == Status::Failed {
+            reporter.println(&format!("FAILED {}: {}", node.label, result.message.as_deref().unwrap_or("")));
+        }
+    }
+}
+
+/// Records the last run of a file (merged with the previous record for stages that did not
+/// finish this time), so gc keeps its outputs and `plan` can explain changes.
+fn save_run_record(store: &Store, run_id: &str, pipeline_file: &Path, entries: Vec<(String, &crate::executor::Node, &NodeResult)>) -> Result<(), Failure> {
+    let mut record = store.get_run(run_id)?.unwrap_or_default();
+    record.pipeline_file = pipeline_file.display().to_string();
+    for (name, node, result) in entries {
+        if let Some(action) = &result.record {
+            if matches!(result.status, Status::Ran | Status::Cached) {
+                record.stages.insert(name, plan::run_stage(node, action));
+            }
+        }
+    }
+    store.put_run(run_id, &record)?;
+    Ok(())
+}
+
+fn run(target: &Target, execution: &Execution, registry: &Registry) -> Result<ExitCode, Failure> {
+    let pipeline = Arc::new(load(target, registry)?);
+    check_stage_names(&pipeline, &execution.recapture, "--recapture")?;
+    let store = open_store(target, &pipeline)?;
+    let _store_lock = store.lock_store(false)?;
+    let dag = Dag::from_pipeline(pipeline.clone());
+    let options = run_options(execution);
+    let reporter = Reporter::new(execution.json, kinds_of(&dag));
+    let results = execute(&store, &dag, &pipeline, &options, &reporter);
+    let entries = dag.nodes.iter().zip(&results).map(|(n, r)| (n.label.clone(), n, r)).collect();
+    save_run_record(&store, &keys::run_id(&pipeline.path, ""), &pipeline.path, entries)?;
+    let summary = Summary::of(&results);
+    let seconds = reporter.elapsed();
+    if execution.json {
+        println!("{}", summary.json(seconds));
+    }
+    print_failures(&dag, &results, &reporter);
+    eprintln!(
+        "{}: {} ran, {} cached, {} failed, {} skipped in {:.2} s",
+        pipeline.name, summary.ran, summary.cached, summary.failed, summary.skipped, seconds
+    );
+    Ok(exit_code(&summary, &options))
+}
+
+fn sweep_command(
+    target: &Target,
+    execution: &Execution,
+    metrics: &[String],
+    format: Option<TableFormat>,
+    registry: &Registry,
+) -> Result<ExitCode, Failure> {
+    let axes: Vec<sweep::Axis> = target.set.iter().map(|s| sweep::Axis::parse(s)).collect::<Result<_, _>>()?;
+    let (swept, fixed): (Vec<sweep::Axis>, Vec<sweep::Axis>) = axes.into_iter().partition(|a| a.values.len() > 1);
+    let fixed: Vec<Override> = fixed
+        .into_iter()
+        .map(|a| Override { stage: a.stage, param: a.param, value: a.values[0].clone() })
+        .collect();
+    let sweep = sweep::build(&target.file, &fixed, swept, registry)?;
+    let first = sweep.points[0].pipeline.clone();
+    let store = open_store(target, &first)?;
+    let _store_lock = store.lock_store(false)?;
+    let options = run_options(execution);
+    let reporter = Reporter::new(execution.json, kinds_of(&sweep.dag));
+    let results = execute(&store, &sweep.dag, &first, &options, &reporter);
+    let mut entries = vec![];
+    for (i, point) in sweep.points.iter().enumerate() {
+        for (s, &n) in point.nodes.iter().enumerate() {
+            entries.push((format!("point{i}/{}", point.pipeline.stages[s].name), &sweep.dag.nodes[n], &results[n]));
+        }
+    }
+    save_run_record(&store, &keys::run_id(&target.file, "#sweep"), &target.file, entries)?;
+    let summary = Summary::of(&results);
+    let seconds = reporter.elapsed();
+    let optional: Vec<Option<NodeResult>> = results.iter().cloned().map(Some).collect();
+    let table = commands::sweep_table(&sweep, &optional, metrics);
+    let format = format.unwrap_or(if execution.json { TableFormat::Json } else { TableFormat::Markdown });
+    print!("{}", commands::render_table(&table, format));
+    if execution.json {
+        println!("{}", summary.json(seconds));
+    }
+    print_failures(&sweep.dag, &results, &reporter);
+    eprintln!(
+        "sweep of {} points: {} distinct stage runs for {} stage instances ({} ran, {} cached, {} failed, {} skipped) in {:.2} s",
+        sweep.points.len(),
+        sweep.dag.nodes.len(),
+        sweep.naive_stage_count,
+        summary.ran,
+        summary.cached,
+        summary.failed,
+        summary.skipped,
+        seconds
+    );
+    Ok(exit_code(&summary, &options))
+}
+
+pub fn last_run(store: &Store, pipeline: &Pipeline) -> Result<Option<RunRecord>, Failure> {
+    Ok(store.get_run(&keys::run_id(&pipeline.path, ""))?)
+}
+
+pub fn verdict_color(verdict: &Verdict) -> &'static str {
+    match verdict {
+        Verdict::Cached => "palegreen",
+        Verdict::WillRun => "orange",
+        Verdict::Depends => "khaki",
+        Verdict::Error => "tomato",
+    }
+}

@@ -1,0 +1,442 @@
+//! Pipeline files: TOML with a `[pipeline]` table and one `[stage.NAME]` table per stage.
+//! Loading resolves kinds, parameters (with defaults, `--set` overrides and range checks) and
+//! inputs, and checks the graph; every mistake becomes a [`ConfigError`] with a source span.
+
+use crate::diagnostics::{suggestion, ConfigError, SourceText};
+use stage_api::{DynKind, ParsedParams, Port, Registry, Role};
+use std::collections::BTreeMap;
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use toml::de::{DeTable, DeValue};
+use toml::Spanned;
+
+/// Keys of a stage table that are not parameters.
+const RESERVED_STAGE_KEYS: [&str; 2] = ["kind", "inputs"];
+/// Where `--set` overrides are appended to the text, so their errors get spans too.
+const OVERRIDE_TABLE: &str = "__set__";
+
+/// `--set STAGE.PARAM=VALUE`, VALUE a TOML value.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Override {
+    pub stage: String,
+    pub param: String,
+    pub value: String,
+}
+
+impl Override {
+    pub fn parse(arg: &str) -> Result<Override, ConfigError> {
+        let bad = || {
+            ConfigError::plain(
+                format!("`--set {arg}` is not of the form STAGE.PARAM=VALUE"),
+                "write e.g. `--set resample.bins=64` or `--set capture.material=\"dull_red\"`",
+            )
+        };
+        let (target, value) = arg.split_once('=').ok_or_else(bad)?;
+        let (stage, param) = target.trim().split_once('.').ok_or_else(bad)?;
+        if stage.is_empty() || param.is_empty() {
+            return Err(bad());
+        }
+        Ok(Override { stage: stage.into(), param: param.into(), value: value.trim().into() })
+    }
+}
+
+/// An input connection: this stage's `port` reads `from`'s output `from_port`.
+#[derive(Debug, Clone)]
+pub struct Edge {
+    pub port: String,
+    pub from: usize,
+    pub from_port: String,
+}
+
+pub struct Stage {
+    pub name: String,
+    pub kind: Arc<dyn DynKind>,
+    pub params: Arc<ParsedParams>,
+    /// Parameters with defaults applied.
+    pub params_json: serde_json::Value,
+    /// Connected inputs, in the kind's port order.
+    pub inputs: Vec<Edge>,
+    pub role: Role,
+    pub resources: Vec<String>,
+    pub span: Range<usize>,
+}
+
+pub struct Pipeline {
+    pub path: PathBuf,
+    pub dir: PathBuf,
+    pub name: String,
+    /// Store location from the `[pipeline]` table, relative to the file's directory.
+    pub store: Option<PathBuf>,
+    /// blake3 of the file's bytes (provenance).
+    pub file_hash: String,
+    pub source: SourceText,
+    pub stages: Vec<Stage>,
+    /// Stage indices in dependency order.
+    pub order: Vec<usize>,
+}
+
+impl Pipeline {
+    pub fn stage_index(&self, name: &str) -> Option<usize> {
+        self.stages.iter().position(|s| s.name == name)
+    }
+}
+
+pub fn load(path: &Path, overrides: &[Override], registry: &Registry) -> Result<Pipeline, ConfigError> {
+    let text = std::fs::read_to_string(path).map_err(|e| {
+        ConfigError::plain(
+            format!("cannot read pipeline file {}: {e}", path.display()),
+            "check the path; pipelines live in `pipelines/`, e.g. `pipeline run pipelines/capture.toml`",
+        )
+    })?;
+    let file_source = SourceText { name: path.display().to_string(), text: Arc::new(text.clone()) };
+    DeTable::parse(&text).map_err(|e| syntax_error(&file_source, &e))?;
+    let combined = with_overrides(&text, overrides);
+    let source = SourceText { name: file_source.name.clone(), text: Arc::new(combined) };
+    let root = DeTable::parse(&source.text).map_err(|e| syntax_error(&source, &e))?;
+    let dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
+    let dir = if dir.as_os_str().is_empty() { PathBuf::from(".") } else { dir };
+    let mut loader = Loader { source: &source, registry, overrides: BTreeMap::new() };
+    let root = root.get_ref();
+    loader.check_top_level(root)?;
+    let (name, store) = loader.pipeline_table(root, path)?;
+    loader.collect_overrides(root)?;
+    let stages = loader.stages(root)?;
+    let order = crate::graph::check_acyclic(&source, &stages)?;
+    Ok(Pipeline {
+        path: path.to_path_buf(),
+        dir,
+        name,
+        store,
+        file_hash: pipeline_cache::hash_bytes(text.as_bytes()),
+        source,
+        stages,
+        order,
+    })
+}
+
+fn with_overrides(text: &str, overrides: &[Override]) -> String {
+    if overrides.is_empty() {
+        return text.to_string();
+    }
+    let mut combined = format!("{text}\n\n# --set on the command line\n[{OVERRIDE_TABLE}]\n");
+    for o in overrides {
+        combined.push_str(&format!("\"{}.{}\" = {}\n", o.stage, o.param, o.value));
+    }
+    combined
+}
+
+/// serde speaks Rust; users read TOML.
+fn plain_types(message: &str) -> String {
+    let mut out = message.to_string();
+    for (rust, toml) in [
+        ("expected f64", "expected a number"),
+        ("expected f32", "expected a number"),
+        ("expected u64", "expected a whole number ≥ 0"),
+        ("expected u32", "expected a whole number ≥ 0"),
+        ("expected usize", "expected a whole number ≥ 0"),
+        ("expected i64", "expected a whole number"),
+        ("expected a boolean", "expected true or false"),
+    ] {
+        out = out.replace(rust, toml);
+    }
+    out
+}
+
+fn syntax_error(source: &SourceText, e: &toml::de::Error) -> ConfigError {
+    let span = e.span().unwrap_or(0..0);
+    let message = e.message().trim().to_string();
+    if message.contains("duplicate") {
+        let name = source.text.get(span.clone()).unwrap_or("").trim().to_string();
+        return ConfigError::at(source, span, format!("`{name}` is defined twice"), "defined again here")
+            .help("every stage (and every key) needs its own name: rename or remove one of the two");
+    }
+    ConfigError::at(source, span, format!("invalid TOML: {message}"), "here")
+        .help("fix the TOML syntax at the marked place (strings need quotes, tables are `[stage.NAME]`)")
+}
+
+type Table<'i> = DeTable<'i>;
+
+struct Loader<'a> {
+    source: &'a SourceText,
+    registry: &'a Registry,
+    /// "STAGE.PARAM" -> (value span, value)
+    overrides: BTreeMap<String, (Range<usize>, Spanned<DeValue<'a>>)>,
+}
+
+fn entries<'t, 'i>(table: &'t Table<'i>) -> Vec<(&'t Spanned<toml::de::DeString<'i>>, &'t Spanned<DeValue<'i>>)> {
+    let mut v: Vec<_> = table.iter().collect();
+    v.sort_by_key(|(k, _)| k.span().start);
+    v
+}
+
+impl<'a> Loader<'a> {
+    fn err(&self, span: Range<usize>, message: impl Into<String>, label: impl Into<String>) -> ConfigError {
+        ConfigError::at(self.source, span, message, label)
+    }
+
+    fn check_top_level(&self, root: &Table) -> Result<(), ConfigError> {
+        for (key, _) in entries(root) {
+            if !["pipeline", "stage", OVERRIDE_TABLE].contains(&key.get_ref().as_ref()) {
+                return Err(self
+                    .err(key.span(), format!("unknown top-level table `{}`", key.get_ref()), "not part of a pipeline file")
+                    .help(suggestion("tables", key.get_ref(), vec!["pipeline", "stage"])));
+            }
+        }
+        if root.get("stage").is_none() {
+            return Err(self
+                .err(0..0, "the pipeline has no stages", "expected `[stage.NAME]` tables")
+                .help("add a stage, e.g.\n[stage.capture]\nkind = \"capture\""));
+        }
+        Ok(())
+    }
+
+    fn pipeline_table(&self, root: &Table, path: &Path) -> Result<(String, Option<PathBuf>), ConfigError> {
+        let default_name = path.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
+        let Some(table) = root.get("pipeline") else { return Ok((default_name, None)) };
+        let table = self.as_table(table, "`[pipeline]` must be a table")?;
+        let mut name = default_name;
+        let mut store = None;
+        for (key, value) in entries(table) {
+            match key.get_ref().as_ref() {
+                "name" => name = self.as_str(value, "`name`")?.to_string(),
+                "store" => store = Some(PathBuf::from(self.as_str(value, "`store`")?)),
+                "description" => {
+                    self.as_str(value, "`description`")?;
+                }
+                other => {
+                    return Err(self
+                        .err(key.span(), format!("unknown key `{other}` in `[pipeline]`"), "unknown key")
+                        .help(suggestion("keys", other, vec!["name", "store", "description"])))
+                }
+            }
+        }
+        Ok((name, store))
+    }
+
+    fn collect_overrides(&mut self, root: &'a Table<'a>) -> Result<(), ConfigError> {
+        let Some(table) = root.get(OVERRIDE_TABLE) else { return Ok(()) };
+        let table = self.as_table(table, "internal override table")?;
+        for (key, value) in entries(table) {
+            self.overrides.insert(key.get_ref().to_string(), (key.span(), value.clone()));
+        }
+        Ok(())
+    }
+
+    fn as_table<'t, 'i>(&self, value: &'t Spanned<DeValue<'i>>, what: &str) -> Result<&'t Table<'i>, ConfigError> {
+        value.get_ref().as_table().ok_or_else(|| {
+            self.err(value.span(), what.to_string(), format!("this is a {}", value.get_ref().type_str()))
+        })
+    }
+
+    fn as_str<'t>(&self, value: &'t Spanned<DeValue>, what: &str) -> Result<&'t str, ConfigError> {
+        value.get_ref().as_str().ok_or_else(|| {
+            self.err(value.span(), format!("{what} must be a string"), format!("this is a {}", value.get_ref().type_str()))
+                .help("put the value in double quotes")
+        })
+    }
+
+    fn stages(&self, root: &Table<'a>) -> Result<Vec<Stage>, ConfigError> {
+        let table = self.as_table(&root["stage"], "`stage` must hold `[stage.NAME]` tables")?;
+        let declared: Vec<(&Spanned<toml::de::DeString>, &Spanned<DeValue>)> = entries(table);
+        self.check_override_targets(&declared)?;
+        let mut stages = vec![];
+        let mut pending_inputs = vec![];
+        for (name, value) in &declared {
+            let body = self.as_table(value, &format!("stage `{}` must be a table", name.get_ref()))?;
+            let (stage, inputs) = self.stage(name, body)?;
+            stages.push(stage);
+            pending_inputs.push(inputs);
+        }
+        for (index, inputs) in pending_inputs.into_iter().enumerate() {
+            let edges = self.resolve_inputs(&stages, index, inputs)?;
+            stages[index].inputs = edges;
+        }
+        Ok(stages)
+    }
+
+    fn check_override_targets(&self, declared: &[(&Spanned<toml::de::DeString>, &Spanned<DeValue>)]) -> Result<(), ConfigError> {
+        let names: Vec<&str> = declared.iter().map(|(k, _)| k.get_ref().as_ref()).collect();
+        for (target, (span, _)) in &self.overrides {
+            let stage = target.split_once('.').map_or(target.as_str(), |(s, _)| s);
+            if !names.contains(&stage) {
+                return Err(self
+                    .err(span.clone(), format!("`--set {target}=…` names no stage of this pipeline"), "no stage by this name")
+                    .help(suggestion("stages", stage, names.clone())));
+            }
+        }
+        Ok(())
+    }
+
+    fn stage<'t>(
+        &self,
+        name: &Spanned<toml::de::DeString>,
+        body: &'t Table<'a>,
+    ) -> Result<(Stage, Option<&'t Spanned<DeValue<'a>>>), ConfigError> {
+        let stage_name = name.get_ref().to_string();
+        let kind_value = body.get("kind").ok_or_else(|| {
+            self.err(name.span(), format!("stage `{stage_name}` has no `kind`"), "this stage")
+                .help(format!("add e.g. `kind = \"file\"`; known kinds: {}", self.known_kinds()))
+        })?;
+        let kind_name = self.as_str(kind_value, "`kind`")?;
+        let kind = self.registry.get(kind_name).cloned().ok_or_else(|| {
+            self.err(kind_value.span(), format!("unknown stage kind `{kind_name}` in stage `{stage_name}`"), "unknown kind")
+                .help(suggestion("kinds", kind_name, self.registry.names().collect()))
+        })?;
+        let mut params = Table::new();
+        let mut table_span = name.span();
+        for (key, value) in entries(body) {
+            table_span.end = table_span.end.max(value.span().end);
+            if !RESERVED_STAGE_KEYS.contains(&key.get_ref().as_ref()) {
+                params.insert(key.clone(), value.clone());
+            }
+        }
+        for (target, (span, value)) in &self.overrides {
+            if let Some(param) = target.strip_prefix(&format!("{stage_name}.")) {
+                let key = Spanned::new(span.clone(), toml::de::DeString::from(param.to_string()));
+                params.insert(key, value.clone());
+            }
+        }
+        let parsed = self.parse_params(&stage_name, kind.as_ref(), params, table_span)?;
+        let params_json = kind.params_json(&parsed);
+        let role = kind.role(&parsed);
+        let resources = kind.exclusive_resources(&parsed);
+        let stage = Stage {
+            name: stage_name,
+            kind,
+            params: Arc::new(parsed),
+            params_json,
+            inputs: vec![],
+            role,
+            resources,
+            span: name.span(),
+        };
+        Ok((stage, body.get("inputs")))
+    }
+
+    fn known_kinds(&self) -> String {
+        self.registry.names().map(|n| format!("`{n}`")).collect::<Vec<_>>().join(", ")
+    }
+
+    fn parse_params(
+        &self,
+        stage: &str,
+        kind: &dyn DynKind,
+        params: Table<'a>,
+        table_span: Range<usize>,
+    ) -> Result<ParsedParams, ConfigError> {
+        let defaults = kind.default_params();
+        let known: Vec<&str> = defaults.as_object().map(|o| o.keys().map(String::as_str).collect()).unwrap_or_default();
+        for key in params.keys() {
+            if !known.contains(&key.get_ref().as_ref()) {
+                return Err(self
+                    .err(
+                        key.span(),
+                        format!("unknown parameter `{}` for stage `{stage}` (kind `{}`)", key.get_ref(), kind.kind()),
+                        "unknown parameter",
+                    )
+                    .help(suggestion("parameters", key.get_ref(), known.clone())));
+            }
+        }
+        let value_spans: BTreeMap<String, Range<usize>> =
+            params.iter().map(|(k, v)| (k.get_ref().to_string(), v.span())).collect();
+        let deserializer = toml::de::ValueDeserializer::from(Spanned::new(table_span.clone(), DeValue::Table(params)));
+        let parsed = kind.parse_params(deserializer).map_err(|e| {
+            let span = e.span().unwrap_or(table_span.clone());
+            let message = plain_types(e.message().trim());
+            self.err(span, format!("bad parameter for stage `{stage}` (kind `{}`): {message}", kind.kind()), "here")
+                .help(format!("`pipeline kinds {}` lists its parameters, their types and defaults", kind.kind()))
+        })?;
+        kind.validate(&parsed).map_err(|e| {
+            let span = value_spans.get(&e.param).cloned().unwrap_or(table_span);
+            self.err(span, format!("parameter `{}` of stage `{stage}` is out of range", e.param), e.message.clone())
+                .help(format!("change `{}`: {}", e.param, e.message))
+        })?;
+        Ok(parsed)
+    }
+
+    fn resolve_inputs(
+        &self,
+        stages: &[Stage],
+        index: usize,
+        inputs: Option<&Spanned<DeValue>>,
+    ) -> Result<Vec<Edge>, ConfigError> {
+        let stage = &stages[index];
+        let ports = stage.kind.inputs();
+        let mut connected: BTreeMap<String, (Edge, Range<usize>)> = BTreeMap::new();
+        if let Some(inputs) = inputs {
+            let table = self.as_table(inputs, "`inputs` must be a table: `inputs = { PORT = \"STAGE\" }`")?;
+            for (port, reference) in entries(table) {
+                let port_name = port.get_ref().to_string();
+                let Some(spec) = ports.iter().find(|p| p.name == port_name) else {
+                    return Err(self
+                        .err(port.span(), format!("stage `{}` (kind `{}`) has no input `{port_name}`", stage.name, stage.kind.kind()), "no such input")
+                        .help(suggestion("inputs", &port_name, ports.iter().map(|p| p.name).collect())));
+                };
+                let text = self.as_str(reference, "an input")?;
+                let edge = self.resolve_reference(stages, index, spec, text, reference.span())?;
+                connected.insert(port_name, (edge, reference.span()));
+            }
+        }
+        let mut edges = vec![];
+        for port in &ports {
+            match connected.remove(port.name) {
+                Some((edge, _)) => edges.push(edge),
+                None if port.optional => {}
+                None => {
+                    return Err(self
+                        .err(stage.span.clone(), format!("stage `{}` needs its input `{}` connected", stage.name, port.name), "this stage")
+                        .help(format!("add `inputs = {{ {} = \"STAGE\" }}` naming a stage that makes `{}` ({})", port.name, port.artifact_type, port.doc)))
+                }
+            }
+        }
+        Ok(edges)
+    }
+
+    fn resolve_reference(
+        &self,
+        stages: &[Stage],
+        index: usize,
+        port: &Port,
+        reference: &str,
+        span: Range<usize>,
+    ) -> Result<Edge, ConfigError> {
+        let (from_name, from_port) = match reference.split_once('.') {
+            Some((s, p)) => (s, Some(p)),
+            None => (reference, None),
+        };
+        let names: Vec<&str> = stages.iter().map(|s| s.name.as_str()).collect();
+        let Some(from) = stages.iter().position(|s| s.name == from_name) else {
+            return Err(self
+                .err(span, format!("input `{}` of stage `{}` names no stage `{from_name}`", port.name, stages[index].name), "no such stage")
+                .help(suggestion("stages", from_name, names)));
+        };
+        let outputs = stages[from].kind.outputs();
+        let output = match from_port {
+            Some(p) => outputs.iter().find(|o| o.name == p).ok_or_else(|| {
+                self.err(span.clone(), format!("stage `{from_name}` has no output `{p}`"), "no such output")
+                    .help(suggestion("outputs", p, outputs.iter().map(|o| o.name).collect()))
+            })?,
+            None if outputs.len() == 1 => &outputs[0],
+            None => {
+                let choices: Vec<String> = outputs.iter().map(|o| format!("`{from_name}.{}`", o.name)).collect();
+                return Err(self
+                    .err(span, format!("stage `{from_name}` has several outputs; say which one"), "ambiguous")
+                    .help(format!("write one of {}", choices.join(", "))));
+            }
+        };
+        if output.artifact_type != port.artifact_type && port.artifact_type != "any" {
+            return Err(self
+                .err(
+                    span,
+                    format!(
+                        "input `{}` of stage `{}` takes `{}`, but `{from_name}.{}` makes `{}`",
+                        port.name, stages[index].name, port.artifact_type, output.name, output.artifact_type
+                    ),
+                    "wrong artifact type",
+                )
+                .help(format!("connect a stage whose output is of type `{}`", port.artifact_type)));
+        }
+        Ok(Edge { port: port.name.to_string(), from, from_port: output.name.to_string() })
+    }
+}

@@ -1,0 +1,587 @@
+//! The incremental parallel executor. A stage runs when its inputs are done; its key is computed
+//! from their content hashes, so an upstream stage that reran but produced the same bytes leaves
+//! its descendants cached (early cutoff). Results never depend on `--jobs`: the engine adds no
+//! nondeterminism, and stages must not either.
+
+use crate::config::Pipeline;
+use crate::file_source;
+use crate::keys::{stage_key, KeyInputs};
+use pipeline_cache::{ActionRecord, FileCache, MetricValue, Metrics, ObjectRef, Provenance, Store, StoreError};
+use stage_api::{Artifact, Context, Inputs, Role, StageError};
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{mpsc, Arc, Mutex};
+use std::time::Instant;
+
+/// One stage instance to run. In a sweep, points that share a stage share its node.
+pub struct Node {
+    pub label: String,
+    pub pipeline: Arc<Pipeline>,
+    pub stage: usize,
+    /// (input port, producing node, its output port), in the kind's port order.
+    pub deps: Vec<(String, usize, String)>,
+}
+
+impl Node {
+    pub fn stage(&self) -> &crate::config::Stage {
+        &self.pipeline.stages[self.stage]
+    }
+}
+
+pub struct Dag {
+    pub nodes: Vec<Node>,
+    /// Node indices in dependency order.
+    pub order: Vec<usize>,
+}
+
+impl Dag {
+    pub fn from_pipeline(pipeline: Arc<Pipeline>) -> Dag {
+        let nodes = (0..pipeline.stages.len())
+            .map(|i| Node {
+                label: pipeline.stages[i].name.clone(),
+                pipeline: pipeline.clone(),
+                stage: i,
+                deps: pipeline.stages[i].inputs.iter().map(|e| (e.port.clone(), e.from, e.from_port.clone())).collect(),
+            })
+            .collect();
+        Dag { nodes, order: pipeline.order.clone() }
+    }
+
+    /// Every node that depends on `node`, transitively.
+    pub fn descendants(&self, node: usize) -> BTreeSet<usize> {
+        let mut found = BTreeSet::new();
+        for &n in &self.order {
+            if self.nodes[n].deps.iter().any(|(_, d, _)| *d == node || found.contains(d)) {
+                found.insert(n);
+            }
+        }
+        found
+    }
+}
+
+pub struct RunOptions {
+    pub jobs: usize,
+    pub keep_going: bool,
+    /// Source stages (by label) to capture anew even if a capture exists.
+    pub recapture: BTreeSet<String>,
+    pub cancel: Arc<AtomicBool>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Status {
+    Ran,
+    Cached,
+    Failed,
+    Skipped,
+}
+
+impl Status {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Status::Ran => "ran",
+            Status::Cached => "cached",
+            Status::Failed => "failed",
+            Status::Skipped => "skipped",
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct NodeResult {
+    pub status: Status,
+    pub key: Option<String>,
+    pub outputs: BTreeMap<String, ObjectRef>,
+    /// Output port -> total bytes of the artifact's files.
+    pub output_bytes: BTreeMap<String, u64>,
+    pub metrics: Metrics,
+    pub seconds: f64,
+    pub message: Option<String>,
+    pub record: Option<ActionRecord>,
+}
+
+impl NodeResult {
+    fn without_output(status: Status, key: Option<String>, message: String) -> NodeResult {
+        NodeResult {
+            status,
+            key,
+            outputs: BTreeMap::new(),
+            output_bytes: BTreeMap::new(),
+            metrics: Metrics::new(),
+            seconds: 0.0,
+            message: Some(message),
+            record: None,
+        }
+    }
+}
+
+/// Live reporting of a run (terminal display, log lines, JSON events).
+pub trait Observer: Sync {
+    fn started(&self, node: usize, label: &str);
+    fn progress(&self, node: usize, done: u64, total: u64);
+    fn finished(&self, node: usize, label: &str, result: &NodeResult);
+}
+
+/// What the provenance of new action records says.
+pub struct RunContext {
+    pub pipeline_file: String,
+    pub pipeline_hash: String,
+}
+
+enum Lookup {
+    Hit(ActionRecord),
+    Miss,
+    Lost(String),
+}
+
+enum WorkerOutcome {
+    Done(NodeResult),
+    CorruptInput { port: String, error: String },
+}
+
+pub struct Executor<'a> {
+    pub store: &'a Store,
+    pub dag: &'a Dag,
+    pub options: &'a RunOptions,
+    pub observer: &'a dyn Observer,
+    pub context: &'a RunContext,
+}
+
+#[derive(Clone, Copy, PartialEq)]
+enum State {
+    Waiting,
+    Running,
+    Finished,
+}
+
+impl Executor<'_> {
+    pub fn run(&self) -> Vec<Option<NodeResult>> {
+        let count = self.dag.nodes.len();
+        let mut results: Vec<Option<NodeResult>> = vec![None; count];
+        let mut state = vec![State::Waiting; count];
+        let mut repairs = vec![0u32; count];
+        let mut held: BTreeSet<String> = BTreeSet::new();
+        let mut recaptured: BTreeSet<usize> = BTreeSet::new();
+        let mut file_cache = self.store.file_cache();
+        let mut stop_scheduling = false;
+        let mut running = 0usize;
+        let (sender, receiver) = mpsc::channel::<(usize, WorkerOutcome)>();
+        std::thread::scope(|scope| loop {
+            if self.options.cancel.load(Ordering::SeqCst) {
+                stop_scheduling = true;
+            }
+            let mut progressed = true;
+            while progressed && !stop_scheduling {
+                progressed = false;
+                for &n in &self.dag.order {
+                    if state[n] != State::Waiting || !self.inputs_done(n, &results) {
+                        continue;
+                    }
+                    if self.blocked_by_failure(n, &results) {
+                        continue;
+                    }
+                    let resources = &self.dag.nodes[n].stage().resources;
+                    if running >= self.options.jobs.max(1) || resources.iter().any(|r| held.contains(r)) {
+                        continue;
+                    }
+                    let inputs = self.input_refs(n, &results);
+                    let key = match self.key_of(n, &inputs, &mut file_cache) {
+                        Ok(key) => key,
+                        Err(message) => {
+                            self.finish(n, &mut state, &mut results, NodeResult::without_output(Status::Failed, None, message));
+                            stop_scheduling |= !self.options.keep_going;
+                            progressed = true;
+                            continue;
+                        }
+                    };
+                    let recapture = self.options.recapture.contains(&self.dag.nodes[n].label) && !recaptured.contains(&n);
+                    match self.lookup(n, &key, recapture) {
+                        Lookup::Hit(record) => {
+                            let result = cached_result(record);
+                            self.finish(n, &mut state, &mut results, result);
+                            progressed = true;
+                            continue;
+                        }
+                        Lookup::Lost(message) => {
+                            self.finish(n, &mut state, &mut results, NodeResult::without_output(Status::Failed, Some(key), message));
+                            stop_scheduling |= !self.options.keep_going;
+                            progressed = true;
+                            continue;
+                        }
+                        Lookup::Miss => {}
+                    }
+                    if recapture {
+                        recaptured.insert(n);
+                    }
+                    held.extend(resources.iter().cloned());
+                    state[n] = State::Running;
+                    running += 1;
+                    self.observer.started(n, &self.dag.nodes[n].label);
+                    let sender = sender.clone();
+                    scope.spawn(move || {
+                        let outcome = self.work(n, key, inputs, recapture);
+                        let _ = sender.send((n, outcome));
+                    });
+                    progressed = true;
+                }
+                if stop_scheduling {
+                    break;
+                }
+            }
+            if running == 0 {
+                break;
+            }
+            let Ok((n, outcome)) = receiver.recv() else { break };
+            running -= 1;
+            for r in &self.dag.nodes[n].stage().resources {
+                held.remove(r);
+            }
+            match outcome {
+                WorkerOutcome::Done(result) => {
+                    let failed = result.status == Status::Failed;
+                    self.finish(n, &mut state, &mut results, result);
+                    stop_scheduling |= failed && !self.options.keep_going;
+                }
+                WorkerOutcome::CorruptInput { port, error } => {
+                    let repaired = self.repair(n, &port, error, &mut state, &mut results, &mut repairs);
+                    stop_scheduling |= !repaired && !self.options.keep_going;
+                }
+            }
+        });
+        let _ = file_cache.save();
+        self.skip_unfinished(&mut results);
+        results
+    }
+
+    fn finish(&self, n: usize, state: &mut [State], results: &mut [Option<NodeResult>], result: NodeResult) {
+        state[n] = State::Finished;
+        self.observer.finished(n, &self.dag.nodes[n].label, &result);
+        results[n] = Some(result);
+    }
+
+    /// A corrupt input was quarantined: recompute its producer, then this stage. A source's
+    /// capture cannot be recomputed, so that is reported as lost.
+    fn repair(
+        &self,
+        n: usize,
+        port: &str,
+        error: String,
+        state: &mut [State],
+        results: &mut [Option<NodeResult>],
+        repairs: &mut [u32],
+    ) -> bool {
+        let node = &self.dag.nodes[n];
+        let producer = node.deps.iter().find(|(p, _, _)| p == port).map(|(_, d, _)| *d).expect("port of a dep");
+        let producer_label = self.dag.nodes[producer].label.clone();
+        tracing::warn!("stage `{}`: input `{port}` from `{producer_label}` is corrupt: {error}", node.label);
+        let is_source = matches!(self.dag.nodes[producer].stage().role, Role::Source { .. });
+        repairs[n] += 1;
+        if is_source || repairs[n] > 2 {
+            let message = if is_source {
+                format!(
+                    "input `{port}` comes from capture stage `{producer_label}`, whose stored capture is corrupt ({error}). \
+                     A capture cannot be recomputed: it is lost. Capture again with `--recapture {producer_label}`, \
+                     or restore the object from a backup of the store"
+                )
+            } else {
+                format!("input `{port}` from `{producer_label}` stayed corrupt after recomputing it: {error}; check the disk")
+            };
+            self.finish(n, state, results, NodeResult::without_output(Status::Failed, None, message));
+            return false;
+        }
+        state[producer] = State::Waiting;
+        results[producer] = None;
+        state[n] = State::Waiting;
+        true
+    }
+
+    fn inputs_done(&self, n: usize, results: &[Option<NodeResult>]) -> bool {
+        self.dag.nodes[n].deps.iter().all(|(_, d, _)| {
+            matches!(results[*d].as_ref().map(|r| r.status), Some(Status::Ran) | Some(Status::Cached))
+        })
+    }
+
+    fn blocked_by_failure(&self, n: usize, results: &[Option<NodeResult>]) -> bool {
+        self.dag.nodes[n].deps.iter().any(|(_, d, _)| {
+            matches!(results[*d].as_ref().map(|r| r.status), Some(Status::Failed) | Some(Status::Skipped))
+        })
+    }
+
+    fn input_refs(&self, n: usize, results: &[Option<NodeResult>]) -> Vec<(String, ObjectRef)> {
+        self.dag.nodes[n]
+            .deps
+            .iter()
+            .map(|(port, d, from_port)| {
+                let output = results[*d].as_ref().and_then(|r| r.outputs.get(from_port)).expect("inputs done");
+                (port.clone(), output.clone())
+            })
+            .collect()
+    }
+
+    fn key_of(&self, n: usize, inputs: &[(String, ObjectRef)], file_cache: &mut FileCache) -> Result<String, String> {
+        node_key(&self.dag.nodes[n], inputs, file_cache)
+    }
+
+    fn lookup(&self, n: usize, key: &str, recapture: bool) -> Lookup {
+        lookup(self.store, &self.dag.nodes[n], key, recapture)
+    }
+
+    fn work(&self, n: usize, key: String, inputs: Vec<(String, ObjectRef)>, recapture: bool) -> WorkerOutcome {
+        let node = &self.dag.nodes[n];
+        let _lock = match self.store.lock_key(&key) {
+            Ok(lock) => lock,
+            Err(e) => return WorkerOutcome::Done(NodeResult::without_output(Status::Failed, Some(key), e.to_string())),
+        };
+        let _resource_locks = match lock_resources(self.store, &node.stage().resources) {
+            Ok(locks) => locks,
+            Err(e) => return WorkerOutcome::Done(NodeResult::without_output(Status::Failed, Some(key), e.to_string())),
+        };
+        // Another process may have finished this key while we waited for the lock.
+        if !recapture {
+            if let Lookup::Hit(record) = self.lookup(n, &key, false) {
+                return WorkerOutcome::Done(cached_result(record));
+            }
+        }
+        let mut artifacts = BTreeMap::new();
+        for (port, reference) in &inputs {
+            match load_artifact(self.store, reference) {
+                Ok(artifact) => {
+                    artifacts.insert(port.clone(), artifact);
+                }
+                Err(e @ (StoreError::Corrupt { .. } | StoreError::Missing { .. })) => {
+                    return WorkerOutcome::CorruptInput { port: port.clone(), error: e.to_string() };
+                }
+                Err(e) => return WorkerOutcome::Done(NodeResult::without_output(Status::Failed, Some(key), e.to_string())),
+            }
+        }
+        let ctx = StageContext { node: n, observer: self.observer, cancel: &self.options.cancel, dir: &node.pipeline.dir };
+        WorkerOutcome::Done(self.compute(node, key, &inputs, Inputs { artifacts }, &ctx))
+    }
+
+    fn compute(&self, node: &Node, key: String, input_refs: &[(String, ObjectRef)], inputs: Inputs, ctx: &StageContext) -> NodeResult {
+        let stage = node.stage();
+        let start_unix = unix_now();
+        let started = Instant::now();
+        let cpu_before = process_cpu_seconds();
+        let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| stage.kind.run(&stage.params, &inputs, ctx)));
+        let wall_seconds = started.elapsed().as_secs_f64();
+        let cpu_seconds = process_cpu_seconds() - cpu_before;
+        let outputs = match outcome {
+            Ok(Ok(outputs)) => outputs,
+            Ok(Err(StageError::Cancelled)) => {
+                return NodeResult::without_output(Status::Skipped, Some(key), "cancelled".into());
+            }
+            Ok(Err(e)) => return NodeResult::without_output(Status::Failed, Some(key), e.to_string()),
+            Err(panic) => {
+                let text = panic
+                    .downcast_ref::<String>()
+                    .cloned()
+                    .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+                    .unwrap_or_default();
+                return NodeResult::without_output(Status::Failed, Some(key), format!("stage panicked: {text}"));
+            }
+        };
+        let mut stored = BTreeMap::new();
+        for port in stage.kind.outputs() {
+            let Some(artifact) = outputs.artifacts.get(port.name) else {
+                let message = format!("stage kind `{}` returned no output `{}` (a bug in the kind)", stage.kind.kind(), port.name);
+                return NodeResult::without_output(Status::Failed, Some(key), message);
+            };
+            let files: Vec<(String, Vec<u8>)> = artifact.files.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+            match self.store.put_tree(port.artifact_type, &files) {
+                Ok(reference) => stored.insert(port.name.to_string(), reference),
+                Err(e) => return NodeResult::without_output(Status::Failed, Some(key), e.to_string()),
+            };
+        }
+        let output_bytes: BTreeMap<String, u64> = outputs
+            .artifacts
+            .iter()
+            .map(|(port, a)| (port.clone(), a.files.values().map(|f| f.len() as u64).sum()))
+            .collect();
+        let record = ActionRecord {
+            key: key.clone(),
+            stage: node.label.clone(),
+            kind: stage.kind.kind().to_string(),
+            kind_version: stage.kind.version(),
+            params: stage.params_json.clone(),
+            inputs: input_refs.iter().map(|(p, r)| (p.clone(), r.hash.clone())).collect(),
+            outputs: stored,
+            output_bytes: output_bytes.clone(),
+            metrics: outputs.metrics.iter().map(|(k, v)| (k.clone(), MetricValue(*v))).collect(),
+            provenance: Provenance {
+                pipeline_file: self.context.pipeline_file.clone(),
+                pipeline_hash: self.context.pipeline_hash.clone(),
+                tool_version: env!("CARGO_PKG_VERSION").to_string(),
+                start_unix,
+                end_unix: unix_now(),
+                wall_seconds,
+                cpu_seconds,
+                host: host_name(),
+            },
+        };
+        let saved = match stage.role {
+            Role::Source { .. } => self.store.add_capture(record.clone()).map(|_| ()),
+            Role::Pure => self.store.put_action(&record),
+        };
+        if let Err(e) = saved {
+            return NodeResult::without_output(Status::Failed, Some(key), e.to_string());
+        }
+        NodeResult {
+            status: Status::Ran,
+            key: Some(key),
+            outputs: record.outputs.clone(),
+            output_bytes,
+            metrics: record.metrics.clone(),
+            seconds: wall_seconds,
+            message: None,
+            record: Some(record),
+        }
+    }
+
+    fn skip_unfinished(&self, results: &mut [Option<NodeResult>]) {
+        let cancelled = self.options.cancel.load(Ordering::SeqCst);
+        for &n in &self.dag.order {
+            if results[n].is_some() {
+                continue;
+            }
+            let failed_input = self.dag.nodes[n].deps.iter().find(|(_, d, _)| {
+                matches!(results[*d].as_ref().map(|r| r.status), Some(Status::Failed) | Some(Status::Skipped))
+            });
+            let message = match failed_input {
+                Some((port, d, _)) => format!("input `{port}` from `{}` was not produced", self.dag.nodes[*d].label),
+                None if cancelled => "cancelled (Ctrl-C)".to_string(),
+                None => "not started: the run stopped at the first failure (pass --keep-going to run independent stages)".to_string(),
+            };
+            let result = NodeResult::without_output(Status::Skipped, None, message);
+            self.observer.finished(n, &self.dag.nodes[n].label, &result);
+            results[n] = Some(result);
+        }
+    }
+}
+
+/// The key of a node given its inputs' content.
+pub fn node_key(node: &Node, inputs: &[(String, ObjectRef)], file_cache: &mut FileCache) -> Result<String, String> {
+    let stage = node.stage();
+    let content = if stage.kind.kind() == file_source::KIND {
+        let path = stage.params_json["path"].as_str().unwrap_or_default();
+        let hash = file_source::fingerprint(&node.pipeline.dir, path, file_cache)
+            .map_err(|e| format!("{e}; check `path` of stage `{}`", node.label))?;
+        Some(hash)
+    } else {
+        None
+    };
+    let device = match &stage.role {
+        Role::Source { device } => Some(device.as_str()),
+        Role::Pure => None,
+    };
+    let inputs: Vec<(String, String)> = inputs.iter().map(|(p, r)| (p.clone(), r.hash.clone())).collect();
+    Ok(stage_key(&KeyInputs {
+        kind: stage.kind.kind(),
+        version: stage.kind.version(),
+        params: &stage.params_json,
+        inputs: &inputs,
+        device,
+        content: content.as_deref(),
+    }))
+}
+
+fn lookup(store: &Store, node: &Node, key: &str, recapture: bool) -> Lookup {
+    match node.stage().role {
+        Role::Pure => match store.get_action(key) {
+            Ok(Some(record)) if record.outputs.values().all(|o| store.tree_present(o)) => Lookup::Hit(record),
+            _ => Lookup::Miss,
+        },
+        Role::Source { .. } if recapture => Lookup::Miss,
+        Role::Source { .. } => match store.latest_capture(key) {
+            Ok(Some(capture)) if capture.action.outputs.values().all(|o| store.tree_present(o)) => Lookup::Hit(capture.action),
+            Ok(Some(capture)) => Lookup::Lost(format!(
+                "capture {} of stage `{}` is incomplete in the store (objects missing or corrupt, see `pipeline fsck`). \
+                 A capture cannot be recomputed: capture again with `--recapture {}`, or restore the store from a backup",
+                capture.sequence, node.label, node.label
+            )),
+            Ok(None) => Lookup::Miss,
+            Err(e) => Lookup::Lost(e.to_string()),
+        },
+    }
+}
+
+/// Classifies a node without running anything (for `plan` and `graph`).
+pub fn is_cached(store: &Store, node: &Node, key: &str, recapture: bool) -> Option<ActionRecord> {
+    match lookup(store, node, key, recapture) {
+        Lookup::Hit(record) => Some(record),
+        _ => None,
+    }
+}
+
+fn cached_result(record: ActionRecord) -> NodeResult {
+    NodeResult {
+        status: Status::Cached,
+        key: Some(record.key.clone()),
+        outputs: record.outputs.clone(),
+        output_bytes: record.output_bytes.clone(),
+        metrics: record.metrics.clone(),
+        seconds: 0.0,
+        message: None,
+        record: Some(record),
+    }
+}
+
+pub fn load_artifact(store: &Store, reference: &ObjectRef) -> Result<Artifact, StoreError> {
+    let tree = store.get_tree(reference)?;
+    let mut artifact = Artifact::new(&tree.artifact_type);
+    for (name, file) in &tree.files {
+        artifact.files.insert(name.clone(), store.get_blob(file)?);
+    }
+    Ok(artifact)
+}
+
+fn lock_resources(store: &Store, resources: &[String]) -> Result<Vec<pipeline_cache::LockGuard>, StoreError> {
+    let mut sorted: Vec<&String> = resources.iter().collect();
+    sorted.sort();
+    sorted.into_iter().map(|r| store.lock_key(&format!("resource-{r}"))).collect()
+}
+
+struct StageContext<'a> {
+    node: usize,
+    observer: &'a dyn Observer,
+    cancel: &'a AtomicBool,
+    dir: &'a Path,
+}
+
+impl Context for StageContext<'_> {
+    fn progress(&self, done: u64, total: u64) {
+        self.observer.progress(self.node, done, total);
+    }
+    fn cancelled(&self) -> bool {
+        self.cancel.load(Ordering::Relaxed)
+    }
+    fn pipeline_dir(&self) -> &Path {
+        self.dir
+    }
+}
+
+pub fn unix_now() -> f64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0)
+}
+
+fn process_cpu_seconds() -> f64 {
+    // SAFETY: getrusage only writes into the struct we pass.
+    let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
+    unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut usage) };
+    let seconds = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
+    seconds(usage.ru_utime) + seconds(usage.ru_stime)
+}
+
+pub fn host_name() -> String {
+    static HOST: Mutex<Option<String>> = Mutex::new(None);
+    let mut cached = HOST.lock().unwrap();
+    cached
+        .get_or_insert_with(|| {
+            let mut buffer = [0u8; 256];
+            // SAFETY: the buffer outlives the call and its length is passed.
+            let ok = unsafe { libc::gethostname(buffer.as_mut_ptr().cast(), buffer.len()) } == 0;
+            let end = buffer.iter().position(|&b| b == 0).unwrap_or(buffer.len());
+            if ok { String::from_utf8_lossy(&buffer[..end]).to_string() } else { "unknown".into() }
+        })
+        .clone()
+}

@@ -1,0 +1,21 @@
+//! The pipeline engine: loads TOML pipelines of content-hashed stages, plans and runs them
+//! incrementally over the content-addressed store. It knows no domain: stage kinds come from a
+//! [`stage_api::Registry`] the binary passes in.
+
+pub mod cli;
+mod commands;
+pub mod config;
+pub mod diagnostics;
+pub mod executor;
+pub mod file_source;
+pub mod graph;
+pub mod keys;
+pub mod plan;
+pub mod report;
+pub mod sweep;
+
+/// The domain kinds plus the engine's built-in `file` source.
+pub fn engine_registry(mut domain: stage_api::Registry) -> stage_api::Registry {
+    domain.add::<file_source::FileSource>();
+    domain
+}

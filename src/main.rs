@@ -1,0 +1,3 @@
+fn main() -> std::process::ExitCode {
+    pipeline::cli::main_with(fluoro_stages::registry(), std::env::args_os())
+}

@@ -1,0 +1,171 @@
+//! The stage API: what a stage kind sees and returns. It knows nothing of scheduling, keys or
+//! storage; the engine adapts every kind through [`Registry`].
+//!
+//! A stage kind is one type implementing [`StageKind`]: typed parameters with defaults (serde),
+//! declared input and output ports with artifact types, and a `run` from inputs to outputs and
+//! metrics. Adding one is one file plus `registry.add::<MyKind>()`.
+
+mod artifact;
+pub mod npy;
+mod registry;
+
+pub use artifact::{Artifact, ArtifactError};
+pub use registry::{DynKind, ParsedParams, Registry};
+
+use std::collections::BTreeMap;
+
+/// Typed parameters of a stage kind. `Default` gives the documented defaults; the engine rejects
+/// unknown parameters before deserializing, so implementors only add range checks.
+pub trait Params: serde::Serialize + serde::de::DeserializeOwned + Default + Send + Sync + 'static {
+    /// Checks values that types cannot express (ranges, consistency between parameters).
+    fn validate(&self) -> Result<(), ParamError> {
+        Ok(())
+    }
+}
+
+/// A parameter value the stage kind cannot accept.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("parameter `{param}`: {message}")]
+pub struct ParamError {
+    pub param: String,
+    pub message: String,
+}
+
+impl ParamError {
+    pub fn new(param: &str, message: impl Into<String>) -> ParamError {
+        ParamError { param: param.to_string(), message: message.into() }
+    }
+}
+
+/// An input or output of a stage kind. `artifact_type` is checked when a pipeline is loaded:
+/// an input only accepts an upstream output of the same type.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Port {
+    pub name: &'static str,
+    pub artifact_type: &'static str,
+    /// An optional input may be left unconnected.
+    pub optional: bool,
+    pub doc: &'static str,
+}
+
+impl Port {
+    pub const fn new(name: &'static str, artifact_type: &'static str, doc: &'static str) -> Port {
+        Port { name, artifact_type, optional: false, doc }
+    }
+    pub const fn optional(self) -> Port {
+        Port { optional: true, ..self }
+    }
+}
+
+/// How a stage relates to the world.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Role {
+    /// Output is a pure function of kind, version, parameters and inputs.
+    Pure,
+    /// Reads the world (a camera, a turntable, a dataset): the output is recorded once and reused
+    /// until the parameters change or a recapture is asked for. `device` identifies the hardware
+    /// (it enters the key, so two devices never share captures).
+    Source { device: String },
+}
+
+/// Cluster resources a stage asks for, when run as a batch job.
+#[derive(Debug, Clone, PartialEq)]
+pub struct JobResources {
+    pub cpus: u32,
+    pub memory_mb: u64,
+    pub time_limit_minutes: u64,
+}
+
+impl Default for JobResources {
+    fn default() -> Self {
+        JobResources { cpus: 1, memory_mb: 1024, time_limit_minutes: 60 }
+    }
+}
+
+/// The connected inputs of one run, by port name.
+#[derive(Debug, Default)]
+pub struct Inputs {
+    pub artifacts: BTreeMap<String, Artifact>,
+}
+
+impl Inputs {
+    pub fn get(&self, port: &str) -> Result<&Artifact, StageError> {
+        self.artifacts
+            .get(port)
+            .ok_or_else(|| StageError::Input { port: port.to_string(), message: "not connected".into() })
+    }
+    pub fn optional(&self, port: &str) -> Option<&Artifact> {
+        self.artifacts.get(port)
+    }
+}
+
+/// What a run returns: one artifact per output port, and numeric metrics.
+#[derive(Debug, Default)]
+pub struct Outputs {
+    pub artifacts: BTreeMap<String, Artifact>,
+    pub metrics: BTreeMap<String, f64>,
+}
+
+impl Outputs {
+    pub fn with(mut self, port: &str, artifact: Artifact) -> Outputs {
+        self.artifacts.insert(port.to_string(), artifact);
+        self
+    }
+    pub fn metric(mut self, name: &str, value: f64) -> Outputs {
+        self.metrics.insert(name.to_string(), value);
+        self
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum StageError {
+    #[error("input `{port}`: {message}")]
+    Input { port: String, message: String },
+    #[error("{0}")]
+    Failed(String),
+    #[error("device `{device}` failed: {message}")]
+    Device { device: String, message: String },
+    #[error("cancelled")]
+    Cancelled,
+}
+
+impl From<ArtifactError> for StageError {
+    fn from(e: ArtifactError) -> Self {
+        StageError::Failed(e.to_string())
+    }
+}
+
+/// What the engine offers a running stage.
+pub trait Context: Send + Sync {
+    /// Reports progress of long work (frames captured, samples rendered).
+    fn progress(&self, done: u64, total: u64);
+    /// True once the user asked to stop; long stages should return `StageError::Cancelled`.
+    fn cancelled(&self) -> bool;
+    /// Where the stage's pipeline file lives, for resolving relative paths in parameters.
+    fn pipeline_dir(&self) -> &std::path::Path;
+}
+
+/// A stage kind: the unit a pipeline file names with `kind = "..."`.
+pub trait StageKind: Send + Sync + 'static {
+    const KIND: &'static str;
+    /// Bump whenever the code's output for the same inputs changes: it invalidates old results.
+    const VERSION: u32;
+    const DESCRIPTION: &'static str;
+    type Params: Params;
+
+    fn inputs() -> Vec<Port>;
+    fn outputs() -> Vec<Port>;
+
+    fn role(_params: &Self::Params) -> Role {
+        Role::Pure
+    }
+    /// Named resources held exclusively while running (e.g. `turntable`).
+    fn exclusive_resources(_params: &Self::Params) -> Vec<String> {
+        vec![]
+    }
+    fn job_resources(_params: &Self::Params) -> JobResources {
+        JobResources::default()
+    }
+
+    fn run(params: &Self::Params, inputs: &Inputs, ctx: &dyn Context) -> Result<Outputs, StageError>;
+}

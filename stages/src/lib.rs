@@ -1,0 +1,10 @@
+//! The domain stages of bispectral BRRDF acquisition, processing and rendering. Each stage kind
+//! is one module; `registry` lists them, one line each.
+
+use stage_api::Registry;
+
+/// Every domain stage kind. To add one: write its module, then add its line here.
+pub fn registry() -> Registry {
+    let registry = Registry::new();
+    registry
+}

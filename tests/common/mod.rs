@@ -1,0 +1,89 @@
+//! Helpers for tests that drive the `pipeline-testkit` binary in a scratch directory.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+pub fn testkit() -> &'static str {
+    env!("CARGO_BIN_EXE_pipeline-testkit")
+}
+
+pub struct Workspace {
+    pub dir: tempfile::TempDir,
+}
+
+impl Workspace {
+    pub fn new() -> Workspace {
+        Workspace { dir: tempfile::tempdir().expect("temp dir") }
+    }
+
+    pub fn path(&self) -> &Path {
+        self.dir.path()
+    }
+
+    pub fn store(&self) -> PathBuf {
+        self.path().join(".pipeline")
+    }
+
+    pub fn write(&self, name: &str, text: &str) -> PathBuf {
+        let path = self.path().join(name);
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        std::fs::write(&path, text).unwrap();
+        path
+    }
+
+    pub fn command(&self, args: &[&str]) -> Command {
+        let mut command = Command::new(testkit());
+        command
+            .args(args)
+            .current_dir(self.path())
+            .env("PIPELINE_TESTKIT_LOG", self.path().join("runs.log"))
+            .env_remove("PIPELINE_STORE")
+            .env_remove("RUST_LOG");
+        command
+    }
+
+    pub fn run(&self, args: &[&str]) -> Output {
+        self.command(args).output().expect("testkit runs")
+    }
+
+    /// Runs and asserts the exit code, returning stdout.
+    pub fn ok(&self, args: &[&str]) -> String {
+        let out = self.run(args);
+        assert!(out.status.success(), "{args:?} failed: {}\n{}", stderr(&out), String::from_utf8_lossy(&out.stdout));
+        String::from_utf8(out.stdout).unwrap()
+    }
+
+    /// Tags logged by stages that computed, in order.
+    pub fn log(&self) -> Vec<String> {
+        std::fs::read_to_string(self.path().join("runs.log"))
+            .unwrap_or_default()
+            .lines()
+            .map(str::to_string)
+            .collect()
+    }
+
+    pub fn clear_log(&self) {
+        let _ = std::fs::remove_file(self.path().join("runs.log"));
+    }
+}
+
+pub fn stderr(out: &Output) -> String {
+    String::from_utf8_lossy(&out.stderr).to_string()
+}
+
+/// The JSON events of a `--json` run, by stage name (the summary under "summary").
+pub fn events(stdout: &str) -> std::collections::BTreeMap<String, serde_json::Value> {
+    stdout
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .map(|v| {
+            let name = if v["event"] == "summary" { "summary".to_string() } else { v["stage"].as_str().unwrap_or("").to_string() };
+            (name, v)
+        })
+        .collect()
+}
+
+pub fn status_of(events: &std::collections::BTreeMap<String, serde_json::Value>, stage: &str) -> String {
+    events[stage]["status"].as_str().unwrap().to_string()
+}

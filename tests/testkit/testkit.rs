@@ -1,0 +1,11 @@
+//! `pipeline` with engine-test stage kinds instead of the domain stages. Every computation
+//! appends a line `TAG` to the file named by `PIPELINE_TESTKIT_LOG`, so tests can see exactly
+//! which stages ran.
+
+mod kinds;
+
+fn main() -> std::process::ExitCode {
+    let mut registry = stage_api::Registry::new();
+    registry.add::<kinds::Number>().add::<kinds::Add>().add::<kinds::Round>().add::<kinds::Fail>().add::<kinds::Probe>();
+    pipeline::cli::main_with(registry, std::env::args_os())
+}
