@@ -187,7 +187,7 @@ fn init_tracing(verbose: u8) {
         _ => "debug",
     };
     let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
-    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).try_init();
+    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr())).with_target(false).try_init();
 }
 
 fn dispatch(command: Command, registry: &Registry) -> Result<ExitCode, Failure> {
@@ -301,7 +301,8 @@ fn print_failures(dag: &Dag, results: &[NodeResult], reporter: &Reporter) {
 /// Records the last run of a file (merged with the previous record for stages that did not
 /// finish this time), so gc keeps its outputs and `plan` can explain changes.
 fn save_run_record(store: &Store, run_id: &str, pipeline_file: &Path, entries: Vec<(String, &crate::executor::Node, &NodeResult)>) -> Result<(), Failure> {
-    let mut record = store.get_run(run_id)?.unwrap_or_default();
+    let previous = store.get_run(run_id)?;
+    let mut record = previous.clone().unwrap_or_default();
     record.pipeline_file = pipeline_file.display().to_string();
     for (name, node, result) in entries {
         if let Some(action) = &result.record {
@@ -310,12 +311,16 @@ fn save_run_record(store: &Store, run_id: &str, pipeline_file: &Path, entries: V
             }
         }
     }
-    store.put_run(run_id, &record)?;
+    if previous.as_ref() != Some(&record) {
+        store.put_run(run_id, &record)?;
+    }
     Ok(())
 }
 
 fn run(target: &Target, execution: &Execution, registry: &Registry) -> Result<ExitCode, Failure> {
+    let started = std::time::Instant::now();
     let pipeline = Arc::new(load(target, registry)?);
+    tracing::debug!("loaded {} stages in {:.1} ms", pipeline.stages.len(), started.elapsed().as_secs_f64() * 1e3);
     check_stage_names(&pipeline, &execution.recapture, "--recapture")?;
     let store = open_store(target, &pipeline)?;
     let _store_lock = store.lock_store(false)?;
@@ -323,8 +328,10 @@ fn run(target: &Target, execution: &Execution, registry: &Registry) -> Result<Ex
     let options = run_options(execution);
     let reporter = Reporter::new(execution.json, kinds_of(&dag));
     let results = execute(&store, &dag, &pipeline, &options, &reporter);
+    tracing::debug!("executed at {:.1} ms", started.elapsed().as_secs_f64() * 1e3);
     let entries = dag.nodes.iter().zip(&results).map(|(n, r)| (n.label.clone(), n, r)).collect();
     save_run_record(&store, &keys::run_id(&pipeline.path, ""), &pipeline.path, entries)?;
+    tracing::debug!("recorded the run at {:.1} ms", started.elapsed().as_secs_f64() * 1e3);
     let summary = Summary::of(&results);
     let seconds = reporter.elapsed();
     if execution.json {

@@ -96,6 +96,8 @@ pub fn load(path: &Path, overrides: &[Override], registry: &Registry) -> Result<
     let root = DeTable::parse(&source.text).map_err(|e| syntax_error(&source, &e))?;
     let dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
     let dir = if dir.as_os_str().is_empty() { PathBuf::from(".") } else { dir };
+    // Absolute, so that file-cache entries and provenance do not depend on the working directory.
+    let dir = std::fs::canonicalize(&dir).unwrap_or(dir);
     let mut loader = Loader { source: &source, registry, overrides: BTreeMap::new() };
     let root = root.get_ref();
     loader.check_top_level(root)?;
@@ -248,8 +250,10 @@ impl<'a> Loader<'a> {
             stages.push(stage);
             pending_inputs.push(inputs);
         }
+        let by_name: std::collections::HashMap<String, usize> =
+            stages.iter().enumerate().map(|(i, s)| (s.name.clone(), i)).collect();
         for (index, inputs) in pending_inputs.into_iter().enumerate() {
-            let edges = self.resolve_inputs(&stages, index, inputs)?;
+            let edges = self.resolve_inputs(&stages, &by_name, index, inputs)?;
             stages[index].inputs = edges;
         }
         Ok(stages)
@@ -358,6 +362,7 @@ impl<'a> Loader<'a> {
     fn resolve_inputs(
         &self,
         stages: &[Stage],
+        by_name: &std::collections::HashMap<String, usize>,
         index: usize,
         inputs: Option<&Spanned<DeValue>>,
     ) -> Result<Vec<Edge>, ConfigError> {
@@ -374,7 +379,7 @@ impl<'a> Loader<'a> {
                         .help(suggestion("inputs", &port_name, ports.iter().map(|p| p.name).collect())));
                 };
                 let text = self.as_str(reference, "an input")?;
-                let edge = self.resolve_reference(stages, index, spec, text, reference.span())?;
+                let edge = self.resolve_reference(stages, by_name, index, spec, text, reference.span())?;
                 connected.insert(port_name, (edge, reference.span()));
             }
         }
@@ -396,6 +401,7 @@ impl<'a> Loader<'a> {
     fn resolve_reference(
         &self,
         stages: &[Stage],
+        by_name: &std::collections::HashMap<String, usize>,
         index: usize,
         port: &Port,
         reference: &str,
@@ -405,8 +411,8 @@ impl<'a> Loader<'a> {
             Some((s, p)) => (s, Some(p)),
             None => (reference, None),
         };
-        let names: Vec<&str> = stages.iter().map(|s| s.name.as_str()).collect();
-        let Some(from) = stages.iter().position(|s| s.name == from_name) else {
+        let Some(&from) = by_name.get(from_name) else {
+            let names: Vec<&str> = stages.iter().map(|s| s.name.as_str()).collect();
             return Err(self
                 .err(span, format!("input `{}` of stage `{}` names no stage `{from_name}`", port.name, stages[index].name), "no such stage")
                 .help(suggestion("stages", from_name, names)));

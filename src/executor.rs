@@ -147,19 +147,100 @@ pub struct Executor<'a> {
     pub context: &'a RunContext,
 }
 
-#[derive(Clone, Copy, PartialEq)]
+#[derive(Clone, PartialEq)]
 enum State {
     Waiting,
+    /// Key known, not cached: waiting for a job slot or an exclusive resource.
+    Checked(String),
     Running,
     Finished,
 }
 
+/// Scheduling state. Readiness is tracked incrementally (a count of unfinished inputs per
+/// stage), so a long chain costs O(stages), not O(stages²).
+struct Schedule {
+    state: Vec<State>,
+    results: Vec<Option<NodeResult>>,
+    unfinished_inputs: Vec<usize>,
+    dependents: Vec<Vec<usize>>,
+    /// Position of each node in dependency order, so ready sets iterate in file order.
+    position: Vec<usize>,
+    ready: BTreeSet<(usize, usize)>,
+    checked: BTreeSet<(usize, usize)>,
+}
+
+impl Schedule {
+    fn new(dag: &Dag) -> Schedule {
+        let count = dag.nodes.len();
+        let mut dependents = vec![vec![]; count];
+        for (n, node) in dag.nodes.iter().enumerate() {
+            for (_, d, _) in &node.deps {
+                dependents[*d].push(n);
+            }
+        }
+        let mut position = vec![0; count];
+        for (i, &n) in dag.order.iter().enumerate() {
+            position[n] = i;
+        }
+        let mut schedule = Schedule {
+            state: vec![State::Waiting; count],
+            results: vec![None; count],
+            unfinished_inputs: vec![0; count],
+            dependents,
+            position,
+            ready: BTreeSet::new(),
+            checked: BTreeSet::new(),
+        };
+        schedule.recount(dag);
+        schedule
+    }
+
+    fn succeeded(&self, n: usize) -> bool {
+        matches!(self.results[n].as_ref().map(|r| r.status), Some(Status::Ran) | Some(Status::Cached))
+    }
+
+    /// Rebuilds the counts and the ready set from the states (at start and after a repair).
+    fn recount(&mut self, dag: &Dag) {
+        self.ready.clear();
+        for (n, node) in dag.nodes.iter().enumerate() {
+            self.unfinished_inputs[n] = node.deps.iter().filter(|(_, d, _)| !self.succeeded(*d)).count();
+            if self.unfinished_inputs[n] == 0 && self.state[n] == State::Waiting {
+                self.ready.insert((self.position[n], n));
+            }
+        }
+    }
+
+    fn finish(&mut self, n: usize, result: NodeResult) {
+        let success = matches!(result.status, Status::Ran | Status::Cached);
+        self.state[n] = State::Finished;
+        self.checked.remove(&(self.position[n], n));
+        self.results[n] = Some(result);
+        if success {
+            for i in 0..self.dependents[n].len() {
+                let d = self.dependents[n][i];
+                self.unfinished_inputs[d] -= 1;
+                if self.unfinished_inputs[d] == 0 && self.state[d] == State::Waiting {
+                    self.ready.insert((self.position[d], d));
+                }
+            }
+        }
+    }
+
+    fn mark_checked(&mut self, n: usize, key: String) {
+        self.state[n] = State::Checked(key);
+        self.checked.insert((self.position[n], n));
+    }
+
+    fn mark_running(&mut self, n: usize) {
+        self.state[n] = State::Running;
+        self.checked.remove(&(self.position[n], n));
+    }
+}
+
 impl Executor<'_> {
     pub fn run(&self) -> Vec<Option<NodeResult>> {
-        let count = self.dag.nodes.len();
-        let mut results: Vec<Option<NodeResult>> = vec![None; count];
-        let mut state = vec![State::Waiting; count];
-        let mut repairs = vec![0u32; count];
+        let mut schedule = Schedule::new(self.dag);
+        let mut repairs = vec![0u32; self.dag.nodes.len()];
         let mut held: BTreeSet<String> = BTreeSet::new();
         let mut recaptured: BTreeSet<usize> = BTreeSet::new();
         let mut file_cache = self.store.file_cache();
@@ -167,69 +248,37 @@ impl Executor<'_> {
         let mut running = 0usize;
         let (sender, receiver) = mpsc::channel::<(usize, WorkerOutcome)>();
         std::thread::scope(|scope| loop {
-            if self.options.cancel.load(Ordering::SeqCst) {
-                stop_scheduling = true;
+            stop_scheduling |= self.options.cancel.load(Ordering::SeqCst);
+            if !stop_scheduling {
+                stop_scheduling |= self.check_ready(&mut schedule, &mut file_cache, &recaptured);
             }
-            let mut progressed = true;
-            while progressed && !stop_scheduling {
-                progressed = false;
-                for &n in &self.dag.order {
-                    if state[n] != State::Waiting || !self.inputs_done(n, &results) {
-                        continue;
-                    }
-                    if self.blocked_by_failure(n, &results) {
-                        continue;
-                    }
-                    let resources = &self.dag.nodes[n].stage().resources;
-                    if running >= self.options.jobs.max(1) || resources.iter().any(|r| held.contains(r)) {
-                        continue;
-                    }
-                    let inputs = self.input_refs(n, &results);
-                    let key = match self.key_of(n, &inputs, &mut file_cache) {
-                        Ok(key) => key,
-                        Err(message) => {
-                            self.finish(n, &mut state, &mut results, NodeResult::without_output(Status::Failed, None, message));
-                            stop_scheduling |= !self.options.keep_going;
-                            progressed = true;
-                            continue;
-                        }
-                    };
-                    let recapture = self.options.recapture.contains(&self.dag.nodes[n].label) && !recaptured.contains(&n);
-                    match self.lookup(n, &key, recapture) {
-                        Lookup::Hit(record) => {
-                            let result = cached_result(record);
-                            self.finish(n, &mut state, &mut results, result);
-                            progressed = true;
-                            continue;
-                        }
-                        Lookup::Lost(message) => {
-                            self.finish(n, &mut state, &mut results, NodeResult::without_output(Status::Failed, Some(key), message));
-                            stop_scheduling |= !self.options.keep_going;
-                            progressed = true;
-                            continue;
-                        }
-                        Lookup::Miss => {}
-                    }
-                    if recapture {
-                        recaptured.insert(n);
-                    }
-                    held.extend(resources.iter().cloned());
-                    state[n] = State::Running;
-                    running += 1;
-                    self.observer.started(n, &self.dag.nodes[n].label);
-                    let sender = sender.clone();
-                    scope.spawn(move || {
-                        let outcome = self.work(n, key, inputs, recapture);
-                        let _ = sender.send((n, outcome));
-                    });
-                    progressed = true;
+            let candidates: Vec<usize> = schedule.checked.iter().map(|&(_, n)| n).collect();
+            for n in candidates {
+                let resources = &self.dag.nodes[n].stage().resources;
+                if stop_scheduling || running >= self.options.jobs.max(1) || resources.iter().any(|r| held.contains(r)) {
+                    continue;
                 }
-                if stop_scheduling {
-                    break;
+                let State::Checked(key) = schedule.state[n].clone() else { unreachable!("checked set holds checked nodes") };
+                let recapture = self.recapture_asked(n, &recaptured);
+                if recapture {
+                    recaptured.insert(n);
                 }
+                held.extend(resources.iter().cloned());
+                schedule.mark_running(n);
+                running += 1;
+                self.observer.started(n, &self.dag.nodes[n].label);
+                let inputs = self.input_refs(n, &schedule.results);
+                let sender = sender.clone();
+                scope.spawn(move || {
+                    let outcome = self.work(n, key, inputs, recapture);
+                    let _ = sender.send((n, outcome));
+                });
             }
             if running == 0 {
-                break;
+                if stop_scheduling || schedule.ready.is_empty() {
+                    break;
+                }
+                continue;
             }
             let Ok((n, outcome)) = receiver.recv() else { break };
             running -= 1;
@@ -239,37 +288,77 @@ impl Executor<'_> {
             match outcome {
                 WorkerOutcome::Done(result) => {
                     let failed = result.status == Status::Failed;
-                    self.finish(n, &mut state, &mut results, result);
+                    self.finish(&mut schedule, n, result);
                     stop_scheduling |= failed && !self.options.keep_going;
                 }
                 WorkerOutcome::CorruptInput { port, error } => {
-                    let repaired = self.repair(n, &port, error, &mut state, &mut results, &mut repairs);
+                    let repaired = self.repair(&mut schedule, n, &port, error, &mut repairs);
                     stop_scheduling |= !repaired && !self.options.keep_going;
                 }
             }
         });
         let _ = file_cache.save();
+        let mut results = schedule.results;
         self.skip_unfinished(&mut results);
         results
     }
 
-    fn finish(&self, n: usize, state: &mut [State], results: &mut [Option<NodeResult>], result: NodeResult) {
-        state[n] = State::Finished;
+    fn recapture_asked(&self, n: usize, recaptured: &BTreeSet<usize>) -> bool {
+        self.options.recapture.contains(&self.dag.nodes[n].label) && !recaptured.contains(&n)
+    }
+
+    /// Computes keys and looks up the cache for every ready stage, in parallel (the up-to-date
+    /// check is mostly syscalls), repeating while cache hits make more stages ready. Returns true
+    /// if a failure should stop scheduling.
+    fn check_ready(&self, schedule: &mut Schedule, file_cache: &mut FileCache, recaptured: &BTreeSet<usize>) -> bool {
+        use rayon::prelude::*;
+        let mut stop = false;
+        while !stop && !schedule.ready.is_empty() {
+            let ready: Vec<usize> = std::mem::take(&mut schedule.ready).into_iter().map(|(_, n)| n).collect();
+            let shared_cache: &FileCache = file_cache;
+            let results = &schedule.results;
+            let checks: Vec<(usize, Result<(String, Vec<CacheEntry>), String>, Option<Lookup>)> = ready
+                .par_iter()
+                .map(|&n| {
+                    let inputs = self.input_refs(n, results);
+                    let keyed = node_key_with(&self.dag.nodes[n], &inputs, shared_cache);
+                    let lookup = keyed.as_ref().ok().map(|(key, _)| self.lookup(n, key, self.recapture_asked(n, recaptured)));
+                    (n, keyed, lookup)
+                })
+                .collect();
+            for (n, keyed, lookup) in checks {
+                let (key, new_entries) = match keyed {
+                    Ok(k) => k,
+                    Err(message) => {
+                        self.finish(schedule, n, NodeResult::without_output(Status::Failed, None, message));
+                        stop |= !self.options.keep_going;
+                        continue;
+                    }
+                };
+                for (path, stamp, hash) in new_entries {
+                    file_cache.insert(&path, stamp, hash);
+                }
+                match lookup.expect("looked up when keyed") {
+                    Lookup::Hit(record) => self.finish(schedule, n, cached_result(record)),
+                    Lookup::Lost(message) => {
+                        self.finish(schedule, n, NodeResult::without_output(Status::Failed, Some(key), message));
+                        stop |= !self.options.keep_going;
+                    }
+                    Lookup::Miss => schedule.mark_checked(n, key),
+                }
+            }
+        }
+        stop
+    }
+
+    fn finish(&self, schedule: &mut Schedule, n: usize, result: NodeResult) {
         self.observer.finished(n, &self.dag.nodes[n].label, &result);
-        results[n] = Some(result);
+        schedule.finish(n, result);
     }
 
     /// A corrupt input was quarantined: recompute its producer, then this stage. A source's
     /// capture cannot be recomputed, so that is reported as lost.
-    fn repair(
-        &self,
-        n: usize,
-        port: &str,
-        error: String,
-        state: &mut [State],
-        results: &mut [Option<NodeResult>],
-        repairs: &mut [u32],
-    ) -> bool {
+    fn repair(&self, schedule: &mut Schedule, n: usize, port: &str, error: String, repairs: &mut [u32]) -> bool {
         let node = &self.dag.nodes[n];
         let producer = node.deps.iter().find(|(p, _, _)| p == port).map(|(_, d, _)| *d).expect("port of a dep");
         let producer_label = self.dag.nodes[producer].label.clone();
@@ -286,25 +375,14 @@ impl Executor<'_> {
             } else {
                 format!("input `{port}` from `{producer_label}` stayed corrupt after recomputing it: {error}; check the disk")
             };
-            self.finish(n, state, results, NodeResult::without_output(Status::Failed, None, message));
+            self.finish(schedule, n, NodeResult::without_output(Status::Failed, None, message));
             return false;
         }
-        state[producer] = State::Waiting;
-        results[producer] = None;
-        state[n] = State::Waiting;
+        schedule.state[producer] = State::Waiting;
+        schedule.results[producer] = None;
+        schedule.state[n] = State::Waiting;
+        schedule.recount(self.dag);
         true
-    }
-
-    fn inputs_done(&self, n: usize, results: &[Option<NodeResult>]) -> bool {
-        self.dag.nodes[n].deps.iter().all(|(_, d, _)| {
-            matches!(results[*d].as_ref().map(|r| r.status), Some(Status::Ran) | Some(Status::Cached))
-        })
-    }
-
-    fn blocked_by_failure(&self, n: usize, results: &[Option<NodeResult>]) -> bool {
-        self.dag.nodes[n].deps.iter().any(|(_, d, _)| {
-            matches!(results[*d].as_ref().map(|r| r.status), Some(Status::Failed) | Some(Status::Skipped))
-        })
     }
 
     fn input_refs(&self, n: usize, results: &[Option<NodeResult>]) -> Vec<(String, ObjectRef)> {
@@ -316,10 +394,6 @@ impl Executor<'_> {
                 (port.clone(), output.clone())
             })
             .collect()
-    }
-
-    fn key_of(&self, n: usize, inputs: &[(String, ObjectRef)], file_cache: &mut FileCache) -> Result<String, String> {
-        node_key(&self.dag.nodes[n], inputs, file_cache)
     }
 
     fn lookup(&self, n: usize, key: &str, recapture: bool) -> Lookup {
@@ -382,6 +456,7 @@ impl Executor<'_> {
             }
         };
         let mut stored = BTreeMap::new();
+        let mut output_files = BTreeMap::new();
         for port in stage.kind.outputs() {
             let Some(artifact) = outputs.artifacts.get(port.name) else {
                 let message = format!("stage kind `{}` returned no output `{}` (a bug in the kind)", stage.kind.kind(), port.name);
@@ -389,7 +464,10 @@ impl Executor<'_> {
             };
             let files: Vec<(String, Vec<u8>)> = artifact.files.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
             match self.store.put_tree(port.artifact_type, &files) {
-                Ok(reference) => stored.insert(port.name.to_string(), reference),
+                Ok((reference, tree)) => {
+                    stored.insert(port.name.to_string(), reference);
+                    output_files.insert(port.name.to_string(), tree.files);
+                }
                 Err(e) => return NodeResult::without_output(Status::Failed, Some(key), e.to_string()),
             };
         }
@@ -407,6 +485,7 @@ impl Executor<'_> {
             inputs: input_refs.iter().map(|(p, r)| (p.clone(), r.hash.clone())).collect(),
             outputs: stored,
             output_bytes: output_bytes.clone(),
+            output_files,
             metrics: outputs.metrics.iter().map(|(k, v)| (k.clone(), MetricValue(*v))).collect(),
             provenance: Provenance {
                 pipeline_file: self.context.pipeline_file.clone(),
@@ -459,13 +538,27 @@ impl Executor<'_> {
     }
 }
 
+/// A file hash learned while computing a key, for the file cache.
+pub type CacheEntry = (std::path::PathBuf, pipeline_cache::FileStamp, String);
+
 /// The key of a node given its inputs' content.
 pub fn node_key(node: &Node, inputs: &[(String, ObjectRef)], file_cache: &mut FileCache) -> Result<String, String> {
+    let (key, entries) = node_key_with(node, inputs, file_cache)?;
+    for (path, stamp, hash) in entries {
+        file_cache.insert(&path, stamp, hash);
+    }
+    Ok(key)
+}
+
+/// The key of a node, reading the file cache without changing it; returns the new entries.
+pub fn node_key_with(node: &Node, inputs: &[(String, ObjectRef)], file_cache: &FileCache) -> Result<(String, Vec<CacheEntry>), String> {
     let stage = node.stage();
+    let mut entries = vec![];
     let content = if stage.kind.kind() == file_source::KIND {
         let path = stage.params_json["path"].as_str().unwrap_or_default();
-        let hash = file_source::fingerprint(&node.pipeline.dir, path, file_cache)
+        let (hash, new) = file_source::fingerprint(&node.pipeline.dir, path, file_cache)
             .map_err(|e| format!("{e}; check `path` of stage `{}`", node.label))?;
+        entries = new;
         Some(hash)
     } else {
         None
@@ -475,25 +568,26 @@ pub fn node_key(node: &Node, inputs: &[(String, ObjectRef)], file_cache: &mut Fi
         Role::Pure => None,
     };
     let inputs: Vec<(String, String)> = inputs.iter().map(|(p, r)| (p.clone(), r.hash.clone())).collect();
-    Ok(stage_key(&KeyInputs {
+    let key = stage_key(&KeyInputs {
         kind: stage.kind.kind(),
         version: stage.kind.version(),
         params: &stage.params_json,
         inputs: &inputs,
         device,
         content: content.as_deref(),
-    }))
+    });
+    Ok((key, entries))
 }
 
 fn lookup(store: &Store, node: &Node, key: &str, recapture: bool) -> Lookup {
     match node.stage().role {
         Role::Pure => match store.get_action(key) {
-            Ok(Some(record)) if record.outputs.values().all(|o| store.tree_present(o)) => Lookup::Hit(record),
+            Ok(Some(record)) if store.outputs_present(&record) => Lookup::Hit(record),
             _ => Lookup::Miss,
         },
         Role::Source { .. } if recapture => Lookup::Miss,
         Role::Source { .. } => match store.latest_capture(key) {
-            Ok(Some(capture)) if capture.action.outputs.values().all(|o| store.tree_present(o)) => Lookup::Hit(capture.action),
+            Ok(Some(capture)) if store.outputs_present(&capture.action) => Lookup::Hit(capture.action),
             Ok(Some(capture)) => Lookup::Lost(format!(
                 "capture {} of stage `{}` is incomplete in the store (objects missing or corrupt, see `pipeline fsck`). \
                  A capture cannot be recomputed: capture again with `--recapture {}`, or restore the store from a backup",

@@ -42,7 +42,7 @@ impl StageKind for FileSource {
     fn run(params: &FileParams, _inputs: &Inputs, ctx: &dyn Context) -> Result<Outputs, StageError> {
         let root = resolve(ctx.pipeline_dir(), &params.path);
         let mut artifact = Artifact::new("file");
-        for (relative, path) in list_files(&root).map_err(StageError::Failed)? {
+        for (relative, path, _) in list_files(&root).map_err(StageError::Failed)? {
             let bytes = std::fs::read(&path).map_err(|e| StageError::Failed(format!("cannot read {}: {e}", path.display())))?;
             artifact = artifact.with_file(&relative, bytes);
         }
@@ -55,50 +55,47 @@ pub fn resolve(pipeline_dir: &Path, path: &str) -> PathBuf {
     if path.is_absolute() { path.to_path_buf() } else { pipeline_dir.join(path) }
 }
 
-/// (name in the artifact, path on disk), sorted by name. A file is named by its file name.
-fn list_files(root: &Path) -> Result<Vec<(String, PathBuf)>, String> {
-    let metadata = std::fs::metadata(root).map_err(|e| format!("cannot read {}: {e}", root.display()))?;
+/// (name in the artifact, path on disk, metadata), sorted by name. A file is named by its file name.
+fn list_files(root: &Path) -> Result<Vec<(String, PathBuf, std::fs::Metadata)>, String> {
+    let cannot = |path: &Path, e: std::io::Error| format!("cannot read {}: {e}", path.display());
+    let metadata = std::fs::metadata(root).map_err(|e| cannot(root, e))?;
     if metadata.is_file() {
         let name = root.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
-        return Ok(vec![(name, root.to_path_buf())]);
+        return Ok(vec![(name, root.to_path_buf(), metadata)]);
     }
     let mut files = vec![];
     let mut dirs = vec![root.to_path_buf()];
     while let Some(dir) = dirs.pop() {
-        let entries = std::fs::read_dir(&dir).map_err(|e| format!("cannot list {}: {e}", dir.display()))?;
-        for entry in entries {
-            let entry = entry.map_err(|e| format!("cannot list {}: {e}", dir.display()))?;
+        for entry in std::fs::read_dir(&dir).map_err(|e| cannot(&dir, e))? {
+            let entry = entry.map_err(|e| cannot(&dir, e))?;
             let path = entry.path();
-            if path.is_dir() {
+            let metadata = std::fs::metadata(&path).map_err(|e| cannot(&path, e))?;
+            if metadata.is_dir() {
                 dirs.push(path);
             } else {
                 let relative = path.strip_prefix(root).expect("listed under root").to_string_lossy().to_string();
-                files.push((relative, path));
+                files.push((relative, path, metadata));
             }
         }
     }
-    files.sort();
+    files.sort_by(|a, b| a.0.cmp(&b.0));
     Ok(files)
 }
 
 /// The content hash of what a `file` stage would read, using (size, mtime, inode) stamps to skip
-/// rehashing unchanged files.
-pub fn fingerprint(pipeline_dir: &Path, path: &str, cache: &mut FileCache) -> Result<String, String> {
+/// rehashing unchanged files. `pipeline_dir` should be absolute, so cache entries are too.
+pub fn fingerprint(pipeline_dir: &Path, path: &str, cache: &FileCache) -> Result<(String, Vec<(PathBuf, FileStamp, String)>), String> {
     let root = resolve(pipeline_dir, path);
-    let files = list_files(&root)?;
-    let absolute_root = std::fs::canonicalize(&root).unwrap_or(root.clone());
-    let single_file = absolute_root.is_file();
     let mut combined = blake3::Hasher::new();
-    for (relative, path) in files {
-        let metadata = std::fs::metadata(&path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+    let mut learned = vec![];
+    for (relative, path, metadata) in list_files(&root)? {
         let stamp = FileStamp::of(&metadata);
-        let absolute = if single_file { absolute_root.clone() } else { absolute_root.join(&relative) };
-        let hash = match cache.lookup(&absolute, stamp) {
+        let hash = match cache.lookup(&path, stamp) {
             Some(hash) => hash.to_string(),
             None => {
                 let bytes = std::fs::read(&path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
                 let hash = pipeline_cache::hash_bytes(&bytes);
-                cache.insert(&absolute, stamp, hash.clone());
+                learned.push((path.clone(), stamp, hash.clone()));
                 hash
             }
         };
@@ -107,5 +104,5 @@ pub fn fingerprint(pipeline_dir: &Path, path: &str, cache: &mut FileCache) -> Re
         combined.update(hash.as_bytes());
         combined.update(&[0]);
     }
-    Ok(combined.finalize().to_hex().to_string())
+    Ok((combined.finalize().to_hex().to_string(), learned))
 }

@@ -3,7 +3,7 @@
 //! where `device` appears only for source stages and `content` only for `file` stages. Canonical
 //! JSON: object keys sorted bytewise, no whitespace, numbers as serde_json prints them (integers
 //! exactly, floats in shortest round-trip form), so key order, comments, `1.0` versus `1.00` and
-//! spelling out a default never change a key.
+//! spelling out a default never change a key, and -0.0 is written as 0.0.
 
 use serde_json::Value;
 
@@ -34,7 +34,8 @@ pub fn stage_key(k: &KeyInputs) -> String {
     blake3::hash(canonical_json(&Value::Object(object)).as_bytes()).to_hex().to_string()
 }
 
-/// JSON with object keys sorted at every level and no insignificant whitespace.
+/// JSON with object keys sorted at every level, no insignificant whitespace, and -0.0 written
+/// as 0.0.
 pub fn canonical_json(value: &Value) -> String {
     let mut out = String::new();
     write_canonical(value, &mut out);
@@ -67,6 +68,8 @@ fn write_canonical(value: &Value, out: &mut String) {
             }
             out.push(']');
         }
+        // -0.0 equals 0.0 as a parameter value; only the sign bit differs.
+        Value::Number(n) if n.as_f64() == Some(0.0) && n.is_f64() => out.push_str("0.0"),
         scalar => out.push_str(&scalar.to_string()),
     }
 }

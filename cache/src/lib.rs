@@ -137,12 +137,21 @@ impl Store {
     }
 
     /// Stores the files of one artifact and the tree that names them.
-    pub fn put_tree(&self, artifact_type: &str, files: &[(String, Vec<u8>)]) -> Result<ObjectRef> {
+    pub fn put_tree(&self, artifact_type: &str, files: &[(String, Vec<u8>)]) -> Result<(ObjectRef, Tree)> {
         let mut tree = Tree { artifact_type: artifact_type.to_string(), files: Default::default() };
         for (name, bytes) in files {
             tree.files.insert(name.clone(), self.put_blob(bytes)?);
         }
-        self.put_blob(&tree_bytes(&tree))
+        Ok((self.put_blob(&tree_bytes(&tree))?, tree))
+    }
+
+    /// True when an action's outputs, trees and files, are all present with their recorded sizes
+    /// (stats only). Records from before `output_files` existed fall back to reading the trees.
+    pub fn outputs_present(&self, record: &ActionRecord) -> bool {
+        record.outputs.iter().all(|(port, tree)| match record.output_files.get(port) {
+            Some(files) => self.blob_present(tree) && files.values().all(|f| self.blob_present(f)),
+            None => self.tree_present(tree),
+        })
     }
 
     pub fn get_tree(&self, reference: &ObjectRef) -> Result<Tree> {
@@ -291,7 +300,7 @@ pub fn tree_bytes(tree: &Tree) -> Vec<u8> {
 fn write_json<T: serde::Serialize>(path: &Path, value: &T) -> Result<()> {
     let dir = path.parent().unwrap();
     fs::create_dir_all(dir).map_err(io_err(dir))?;
-    let bytes = serde_json::to_vec_pretty(value).expect("records always serialize");
+    let bytes = serde_json::to_vec(value).expect("records always serialize");
     write_atomic(path, &bytes).map_err(io_err(path))
 }
 
@@ -364,6 +373,7 @@ mod tests {
             inputs: vec![],
             outputs: Default::default(),
             output_bytes: Default::default(),
+            output_files: Default::default(),
             metrics: Default::default(),
             provenance: Provenance {
                 pipeline_file: "p.toml".into(),

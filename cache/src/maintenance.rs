@@ -205,8 +205,8 @@ mod tests {
     fn gc_keeps_roots_and_removes_the_rest() {
         let dir = tempfile::tempdir().unwrap();
         let store = Store::open(dir.path()).unwrap();
-        let kept = store.put_tree("t", &[("a.bin".into(), b"kept".to_vec())]).unwrap();
-        let captured = store.put_tree("t", &[("c.bin".into(), b"captured".to_vec())]).unwrap();
+        let kept = store.put_tree("t", &[("a.bin".into(), b"kept".to_vec())]).unwrap().0;
+        let captured = store.put_tree("t", &[("c.bin".into(), b"captured".to_vec())]).unwrap().0;
         let garbage = store.put_blob(b"garbage").unwrap();
         let mut run = RunRecord { pipeline_file: "p.toml".into(), ..Default::default() };
         run.stages.insert(
@@ -241,7 +241,7 @@ mod tests {
     fn fsck_finds_corrupt_and_missing_objects() {
         let dir = tempfile::tempdir().unwrap();
         let store = Store::open(dir.path()).unwrap();
-        let tree = store.put_tree("t", &[("a".into(), b"aaaa".to_vec()), ("b".into(), b"bbbb".to_vec())]).unwrap();
+        let tree = store.put_tree("t", &[("a".into(), b"aaaa".to_vec()), ("b".into(), b"bbbb".to_vec())]).unwrap().0;
         let mut action = sample_action("2".repeat(64));
         action.outputs.insert("out".into(), tree.clone());
         store.put_action(&action).unwrap();

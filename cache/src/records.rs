@@ -75,6 +75,9 @@ pub struct ActionRecord {
     /// Output port -> total bytes of the artifact's files.
     #[serde(default)]
     pub output_bytes: BTreeMap<String, u64>,
+    /// Output port -> the files of its tree, so that checking a cached result needs no reads.
+    #[serde(default)]
+    pub output_files: BTreeMap<String, BTreeMap<String, ObjectRef>>,
     pub metrics: Metrics,
     pub provenance: Provenance,
 }

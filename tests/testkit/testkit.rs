@@ -4,6 +4,9 @@
 
 mod kinds;
 
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 fn main() -> std::process::ExitCode {
     let mut registry = stage_api::Registry::new();
     registry.add::<kinds::Number>().add::<kinds::Add>().add::<kinds::Round>().add::<kinds::Fail>().add::<kinds::Probe>();
