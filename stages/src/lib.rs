@@ -1,10 +1,15 @@
 //! The domain stages of bispectral BRRDF acquisition, processing and rendering. Each stage kind
 //! is one module; `registry` lists them, one line each.
 
+pub mod bfc;
+pub mod heatmap;
+pub mod import_reradiation;
+
 use stage_api::Registry;
 
 /// Every domain stage kind. To add one: write its module, then add its line here.
 pub fn registry() -> Registry {
-    let registry = Registry::new();
+    let mut registry = Registry::new();
+    registry.add::<import_reradiation::ImportReradiation>();
     registry
 }

@@ -1,0 +1,47 @@
+//! The README's main job runs from a clean store, and its arrays open in numpy unchanged.
+
+mod common;
+use std::process::Command;
+
+fn pipeline_binary() -> &'static str {
+    env!("CARGO_BIN_EXE_pipeline")
+}
+
+#[test]
+fn reradiation_pipeline_runs_and_exports_numpy_arrays() {
+    let ws = common::Workspace::new();
+    let repo = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let file = repo.join("pipelines/reradiation.toml");
+    let store = ws.path().join("store");
+    let run = Command::new(pipeline_binary())
+        .args(["run", file.to_str().unwrap(), "--json", "--store", store.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(run.status.success(), "{}", common::stderr(&run));
+    let events = common::events(&String::from_utf8_lossy(&run.stdout));
+    assert_eq!(events["summary"]["ran"], 6);
+    // TEXTYELL: its 380 nm reflectance is 0.133, and it fluoresces strongly.
+    let yellow = &events["textile_yellow"]["metrics"];
+    assert!(yellow["fluorescence_ratio"].as_f64().unwrap() > 0.2, "{yellow}");
+    assert!(yellow["negative_entries"].as_f64().unwrap() > 0.0, "the measurement's noise is counted, not hidden");
+    let out = ws.path().join("yellow");
+    let export = Command::new(pipeline_binary())
+        .args(["export", file.to_str().unwrap(), "textile_yellow", out.to_str().unwrap(), "--store", store.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(export.status.success(), "{}", common::stderr(&export));
+    let check = "import numpy as np, sys\n\
+        m = np.load(sys.argv[1] + '/matrix.npy'); e = np.load(sys.argv[1] + '/emission_nm.npy'); x = np.load(sys.argv[1] + '/excitation_nm.npy')\n\
+        assert m.shape == (41, 49) and m.dtype == np.float64, m.shape\n\
+        assert e[0] == 380 and x[0] == 300 and abs(m[0, 8] - 0.133453) < 1e-12\n\
+        assert (m >= 0).all(), 'negatives are clamped by default'\n\
+        print('numpy ok')";
+    match Command::new("python3").args(["-c", check, out.to_str().unwrap()]).output() {
+        Ok(o) if String::from_utf8_lossy(&o.stderr).contains("No module named 'numpy'") => {
+            eprintln!("numpy not installed here: the numpy check is skipped (CI installs numpy and runs it)");
+            assert!(std::env::var_os("CI").is_none(), "CI must have numpy");
+        }
+        Ok(o) => assert!(o.status.success(), "numpy could not read the export: {}", String::from_utf8_lossy(&o.stderr)),
+        Err(e) => assert!(std::env::var_os("CI").is_none(), "python3 is needed in CI: {e}"),
+    }
+}
