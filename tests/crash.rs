@@ -96,3 +96,29 @@ fn two_processes_on_one_store() {
     assert_eq!(unique.len(), 12);
     assert!(ws.run(&["fsck"]).status.success());
 }
+
+#[test]
+fn ctrl_c_stops_cleanly_and_the_rerun_finishes() {
+    let ws = Workspace::new();
+    ws.write(
+        "p.toml",
+        "[stage.quick]\nkind = \"number\"\nvalue = 1\ntag = \"quick\"\n\n[stage.slow]\nkind = \"number\"\nvalue = 2\ndelay_ms = 20000\ntag = \"slow\"\n\n[stage.after]\nkind = \"add\"\ninputs = { a = \"slow\" }\ntag = \"after\"\n",
+    );
+    let child = ws.command(&["run", "p.toml", "--json", "--jobs", "2"]).stdout(std::process::Stdio::piped()).spawn().unwrap();
+    std::thread::sleep(Duration::from_millis(400));
+    // SAFETY: sending a signal to our own child process.
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let started = std::time::Instant::now();
+    let out = child.wait_with_output().unwrap();
+    assert!(started.elapsed() < Duration::from_secs(5), "the slow stage must notice the interrupt");
+    assert_eq!(out.status.code(), Some(130));
+    let ev = events(&String::from_utf8_lossy(&out.stdout));
+    assert_eq!(ev["quick"]["status"], "ran");
+    assert_eq!(ev["slow"]["status"], "skipped");
+    assert_eq!(ev["after"]["status"], "skipped");
+    assert!(ws.run(&["fsck"]).status.success());
+    ws.write("p.toml", &std::fs::read_to_string(ws.path().join("p.toml")).unwrap().replace("delay_ms = 20000", "delay_ms = 50"));
+    let rerun = events(&ws.ok(&["run", "p.toml", "--json"]));
+    assert_eq!(rerun["quick"]["status"], "cached");
+    assert_eq!(rerun["after"]["status"], "ran");
+}
