@@ -4,6 +4,8 @@
 pub mod bfc;
 pub mod heatmap;
 pub mod import_reradiation;
+pub mod materials;
+pub mod spectra;
 
 use stage_api::Registry;
 
