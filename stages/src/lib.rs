@@ -4,7 +4,11 @@
 pub mod bfc;
 pub mod heatmap;
 pub mod import_reradiation;
+pub mod devices;
+pub mod geometry;
 pub mod materials;
+pub mod sensor;
+pub mod virtual_rig;
 pub mod spectra;
 
 use stage_api::Registry;
