@@ -154,6 +154,9 @@ impl From<pipeline_cache::StoreError> for Failure {
 
 /// Entry point of a `pipeline` binary with the given stage kinds.
 pub fn main_with(domain: Registry, args: impl IntoIterator<Item = std::ffi::OsString>) -> ExitCode {
+    // Like other Unix tools, end quietly when the reader of stdout goes away (`| head`).
+    // SAFETY: restoring the default disposition of SIGPIPE before any thread starts.
+    unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
     let cli = match Cli::try_parse_from(args) {
         Ok(cli) => cli,
         Err(e) => {

@@ -94,6 +94,13 @@ pub enum ExposurePolicy {
     /// scale, at most 16 s), in steps of 4×, from the ladder 1 ms · 2^k and 16 s.
     Auto,
     Explicit(Vec<f64>),
+    /// The series a recorded dataset holds, by [`series_key`].
+    Recorded(std::collections::BTreeMap<String, Vec<f64>>),
+}
+
+/// Identifies the exposure series of one pair at one angle.
+pub fn series_key(angle_deg: f64, pair: &Pair) -> String {
+    format!("{angle_deg}|{:?}|{}", pair.excitation, pair.emission)
 }
 
 /// Exposure times an operator can set: 1 ms to 8.192 s in doublings, then 16 s.
@@ -119,7 +126,7 @@ pub fn auto_exposures(meter: MeterReading, usable_dn: f64) -> Vec<f64> {
     series
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum FrameKind {
     Light,
@@ -162,14 +169,15 @@ pub struct Clock {
 }
 
 /// Runs a session, handing every frame to `record` as soon as it is taken (so a failure later
-/// loses nothing already measured). `progress(done, total)` counts pair-angles.
+/// loses nothing already measured). `progress(done, total)` counts pair-angles and returns
+/// false to stop the session (a user interrupt).
 pub fn run_session(
     rig: &mut Rig,
     plan: &SessionPlan,
     overheads: &Overheads,
     usable_dn: f64,
     record: &mut dyn FnMut(FrameRecord, RawFrame),
-    progress: &mut dyn FnMut(u64, u64),
+    progress: &mut dyn FnMut(u64, u64) -> bool,
 ) -> Result<Clock, SessionFailure> {
     let mut session = Session { clock: Clock::default(), frames: 0, overheads, max_retries: plan.max_retries };
     let total = (plan.angles_deg.len() * plan.pairs.len()) as u64;
@@ -191,6 +199,13 @@ pub fn run_session(
             let exposures = match &plan.exposure {
                 ExposurePolicy::Explicit(times) => times.clone(),
                 ExposurePolicy::Auto => auto_exposures(session.retry(|| rig.camera.meter())?, usable_dn),
+                ExposurePolicy::Recorded(series) => series.get(&series_key(angle, pair)).cloned().ok_or_else(|| SessionFailure {
+                    error: DeviceError::Failed {
+                        device: "dataset".into(),
+                        message: format!("no frames for {pair:?} at {angle}°: a dataset must hold every pair at every angle"),
+                    },
+                    frames_kept: session.frames,
+                })?,
             };
             for &t in &exposures {
                 session.frame(rig, FrameKind::Light, angle, Some(pair.excitation), pair.emission, t, record)?;
@@ -199,7 +214,10 @@ pub fn run_session(
                 }
             }
             done += 1;
-            progress(done, total);
+            if !progress(done, total) {
+                let error = DeviceError::Failed { device: "session".into(), message: "stopped by the user".into() };
+                return Err(SessionFailure { error, frames_kept: session.frames });
+            }
         }
         session.retry(|| rig.excitation.off())?;
         last_excitation = None;

@@ -2,11 +2,14 @@
 //! is one module; `registry` lists them, one line each.
 
 pub mod bfc;
+pub mod capture;
+pub mod dataset;
 pub mod heatmap;
 pub mod import_reradiation;
 pub mod devices;
 pub mod geometry;
 pub mod materials;
+pub mod replay;
 pub mod sensor;
 pub mod virtual_rig;
 pub mod spectra;
@@ -16,6 +19,7 @@ use stage_api::Registry;
 /// Every domain stage kind. To add one: write its module, then add its line here.
 pub fn registry() -> Registry {
     let mut registry = Registry::new();
+    registry.add::<capture::Capture>();
     registry.add::<import_reradiation::ImportReradiation>();
     registry
 }

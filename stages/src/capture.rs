@@ -1,0 +1,396 @@
+//! `capture`: the acquisition source stage. Drives the virtual gonioreflectometer (or replays a
+//! recorded dataset) through the device traits, and outputs the raw frames with their metadata
+//! as a dataset (see `dataset.rs`), plus, for the virtual device, the ground truth.
+
+use crate::dataset::{self, Acquisition, Devices, FrameEntry, Manifest, SpectralData, Truth, TruthSetting};
+use crate::devices::{self, Camera, EmissionFilter, ExcitationSource, ExposurePolicy, FrameKind, FrameRecord, Overheads, RawFrame, Rig, SessionPlan, Turntable};
+use crate::geometry::Setup;
+use crate::materials;
+use crate::replay::ReplayRig;
+use crate::sensor::SensorModel;
+use crate::spectra::{self, Excitation, Pair};
+use crate::virtual_rig::{Faults, Simulator, VirtualRig};
+use serde::{Deserialize, Serialize};
+use stage_api::npy::Array;
+use stage_api::{Artifact, Context, Inputs, JobResources, ParamError, Params, Port, Role, StageError, StageKind, Outputs};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Device {
+    #[default]
+    Virtual,
+    Replay,
+}
+
+/// `"all"` (the 170 pairs), or an explicit list of `[λ_i, λ_o]` in nm.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum PairsParam {
+    Named(String),
+    List(Vec<[f64; 2]>),
+}
+
+/// `"auto"`, or an explicit exposure series in seconds used for every pair.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum ExposureParam {
+    Named(String),
+    Series(Vec<f64>),
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CaptureParams {
+    pub device: Device,
+    /// A material of the library (`pipeline kinds capture` lists them); virtual device only.
+    pub material: String,
+    /// Turntable angles: the angle between light and camera, degrees.
+    pub angles_deg: Vec<f64>,
+    pub pairs: PairsParam,
+    /// Near-UV LEDs (370–420 nm) to excite with, each measured at every emission band above it.
+    pub leds_nm: Vec<f64>,
+    pub exposure: ExposureParam,
+    pub width: usize,
+    pub height: usize,
+    pub seed: u64,
+    /// Replay: the dataset directory, relative to the pipeline file.
+    pub dataset: String,
+    pub sensor: SensorModel,
+    pub overheads: Overheads,
+    pub max_retries: u32,
+    /// Virtual device fault injection: every n-th exposure times out once (0: never).
+    pub fault_timeout_every: u64,
+    /// Virtual device fault injection: the camera dies after n frames (0: never).
+    pub fault_fail_after_frames: u64,
+    /// Write the ground truth (virtual device): `truth/rates.npy`.
+    pub truth: bool,
+}
+
+impl Default for CaptureParams {
+    fn default() -> Self {
+        CaptureParams {
+            device: Device::Virtual,
+            material: "fluorescent_yellow".into(),
+            angles_deg: vec![20.0, 75.0, 130.0],
+            pairs: PairsParam::Named("all".into()),
+            leds_nm: vec![],
+            exposure: ExposureParam::Named("auto".into()),
+            width: 128,
+            height: 128,
+            seed: 1,
+            dataset: String::new(),
+            sensor: SensorModel::default(),
+            overheads: Overheads::default(),
+            max_retries: 3,
+            fault_timeout_every: 0,
+            fault_fail_after_frames: 0,
+            truth: true,
+        }
+    }
+}
+
+impl Params for CaptureParams {
+    fn validate(&self) -> Result<(), ParamError> {
+        if self.device == Device::Virtual && materials::by_name(&self.material).is_none() {
+            return Err(ParamError::new("material", format!("unknown material; choose one of: {}", materials::LIBRARY.join(", "))));
+        }
+        if self.device == Device::Replay && self.dataset.trim().is_empty() {
+            return Err(ParamError::new("dataset", "replay needs `dataset = \"DIR\"`, a recorded dataset directory"));
+        }
+        if self.angles_deg.is_empty() || self.angles_deg.iter().any(|a| !(0.0..=180.0).contains(a)) {
+            return Err(ParamError::new("angles_deg", "give one or more turntable angles between 0 and 180 degrees"));
+        }
+        if !(8..=4096).contains(&self.width) || !(8..=4096).contains(&self.height) {
+            return Err(ParamError::new("width", "image width and height must be between 8 and 4096 pixels"));
+        }
+        match &self.pairs {
+            PairsParam::Named(name) if name != "all" => return Err(ParamError::new("pairs", "write \"all\" or a list of [excitation_nm, emission_nm]")),
+            PairsParam::List(list) => {
+                for [excitation, emission] in list {
+                    let valid = spectra::excitation_bands().contains(excitation) && spectra::emission_bands().contains(emission);
+                    if !valid || emission < excitation {
+                        return Err(ParamError::new(
+                            "pairs",
+                            format!("[{excitation}, {emission}] is not a measurable pair: λ_i in 380..720, λ_o in 400..720 (20 nm steps), λ_o ≥ λ_i"),
+                        ));
+                    }
+                }
+            }
+            _ => {}
+        }
+        if let Some(bad) = self.leds_nm.iter().find(|nm| !spectra::led_wavelengths().contains(nm)) {
+            return Err(ParamError::new("leds_nm", format!("no LED at {bad} nm; the wheel has 370, 380, 390, 400, 410, 420")));
+        }
+        match &self.exposure {
+            ExposureParam::Named(name) if name != "auto" => return Err(ParamError::new("exposure", "write \"auto\" or a list of seconds")),
+            ExposureParam::Series(times) if times.is_empty() || times.iter().any(|t| !(t.is_finite() && (1e-4..=60.0).contains(t))) => {
+                return Err(ParamError::new("exposure", "exposure times must be between 0.0001 and 60 seconds"))
+            }
+            _ => {}
+        }
+        if !(1..=16).contains(&self.sensor.bits) || self.sensor.gain_e_per_dn <= 0.0 || self.sensor.full_well_e <= 0.0 {
+            return Err(ParamError::new("sensor", "bits must be 1–16, gain and full well positive"));
+        }
+        Ok(())
+    }
+}
+
+impl CaptureParams {
+    fn plan_pairs(&self, inputs: &Inputs) -> Result<Vec<Pair>, StageError> {
+        let mut pairs = match inputs.optional("pairs") {
+            Some(artifact) => {
+                let list: PairList = artifact.json("pairs.json")?;
+                list.pairs
+            }
+            None => match &self.pairs {
+                PairsParam::List(list) => list.iter().map(|&[e, o]| Pair { excitation: Excitation::Band(e), emission: o }).collect(),
+                PairsParam::Named(_) => spectra::all_pairs(),
+            },
+        };
+        for &led in &self.leds_nm {
+            for emission in spectra::emission_bands().into_iter().filter(|&o| o >= led) {
+                pairs.push(Pair { excitation: Excitation::Led(led), emission });
+            }
+        }
+        if pairs.is_empty() {
+            return Err(StageError::Input { port: "pairs".into(), message: "no wavelength pairs to measure".into() });
+        }
+        Ok(pairs)
+    }
+}
+
+/// The artifact a selection stage hands to a sparse capture: `pairs.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PairList {
+    pub pairs: Vec<Pair>,
+}
+
+pub struct Capture;
+
+impl StageKind for Capture {
+    const KIND: &'static str = "capture";
+    const VERSION: u32 = 1;
+    const DESCRIPTION: &'static str = "Acquires raw HDR frame series of a sphere sample (virtual gonioreflectometer, or replay of a dataset).";
+    type Params = CaptureParams;
+
+    fn inputs() -> Vec<Port> {
+        vec![Port::new("pairs", "pairs", "wavelength pairs to measure (e.g. from select_pairs); overrides `pairs`").optional()]
+    }
+    fn outputs() -> Vec<Port> {
+        vec![Port::new("capture", "capture", "a recorded dataset: dataset.json, frames/*.png (16-bit raw), truth/rates.npy")]
+    }
+    fn role(params: &CaptureParams) -> Role {
+        Role::Source {
+            device: match params.device {
+                Device::Virtual => "virtual-gonioreflectometer-1".into(),
+                Device::Replay => "replay".into(),
+            },
+        }
+    }
+    fn exclusive_resources(params: &CaptureParams) -> Vec<String> {
+        match params.device {
+            Device::Virtual => vec!["turntable".into()],
+            Device::Replay => vec![],
+        }
+    }
+    fn job_resources(_: &CaptureParams) -> JobResources {
+        JobResources { cpus: 2, memory_mb: 4096, time_limit_minutes: 120 }
+    }
+
+    fn run(params: &CaptureParams, inputs: &Inputs, ctx: &dyn Context) -> Result<Outputs, StageError> {
+        match params.device {
+            Device::Virtual => capture_virtual(params, inputs, ctx),
+            Device::Replay => replay(params, ctx),
+        }
+    }
+}
+
+/// Collects frames as the session delivers them.
+struct Recorder {
+    files: Vec<(String, Vec<u8>)>,
+    entries: Vec<FrameEntry>,
+    /// Per exposure series: (shortest exposure, saturated pixels in it, pixels).
+    shortest: std::collections::BTreeMap<String, (f64, u64, u64)>,
+    saturation_dn: u16,
+}
+
+impl Recorder {
+    fn new(sensor: &SensorModel) -> Recorder {
+        let level = (sensor.bias_dn + sensor.full_well_e / sensor.gain_e_per_dn).min(sensor.max_dn() as f64);
+        // Within two read-noise sigmas of the clip level counts as saturated.
+        let margin = 2.0 * sensor.read_noise_e / sensor.gain_e_per_dn;
+        Recorder { files: vec![], entries: vec![], shortest: Default::default(), saturation_dn: (level - margin).max(0.0) as u16 }
+    }
+
+    /// Pixels saturated even in the shortest exposure of their series: lost to HDR merging.
+    fn saturated_fraction(&self) -> f64 {
+        let (saturated, pixels) = self.shortest.values().fold((0, 0), |(s, p), e| (s + e.1, p + e.2));
+        if pixels > 0 { saturated as f64 / pixels as f64 } else { 0.0 }
+    }
+
+    fn record(&mut self, record: FrameRecord, frame: RawFrame) {
+        if let (FrameKind::Light, Some(excitation)) = (record.kind, record.excitation) {
+            let series = devices::series_key(record.angle_deg, &Pair { excitation, emission: record.emission_nm });
+            let entry = self.shortest.entry(series).or_insert((f64::INFINITY, 0, 0));
+            if record.exposure_s < entry.0 {
+                let saturated = frame.pixels.iter().filter(|&&v| v >= self.saturation_dn).count() as u64;
+                *entry = (record.exposure_s, saturated, frame.pixels.len() as u64);
+            }
+        }
+        let file = dataset::frame_file(record.index);
+        self.files.push((file.clone(), dataset::encode_frame(frame.width, frame.height, &frame.pixels)));
+        self.entries.push(FrameEntry { file, record });
+    }
+}
+
+struct SessionResult {
+    recorder: Recorder,
+    clock: devices::Clock,
+}
+
+fn run_rig(
+    rig: &mut Rig,
+    plan: &SessionPlan,
+    params_overheads: &Overheads,
+    sensor: &SensorModel,
+    ctx: &dyn Context,
+    on_failure: &dyn Fn(&Recorder) -> String,
+) -> Result<SessionResult, StageError> {
+    let mut recorder = Recorder::new(sensor);
+    let outcome = devices::run_session(
+        rig,
+        plan,
+        params_overheads,
+        sensor.usable_dn(),
+        &mut |record, frame| recorder.record(record, frame),
+        &mut |done, total| {
+            ctx.progress(done, total);
+            !ctx.cancelled()
+        },
+    );
+    match outcome {
+        Ok(clock) => Ok(SessionResult { recorder, clock }),
+        Err(_) if ctx.cancelled() => Err(StageError::Cancelled),
+        Err(failure) => {
+            let kept = on_failure(&recorder);
+            Err(StageError::Device { device: failure.error.to_string(), message: format!("{} frames were taken before the failure; {kept}", failure.frames_kept) })
+        }
+    }
+}
+
+fn capture_virtual(params: &CaptureParams, inputs: &Inputs, ctx: &dyn Context) -> Result<Outputs, StageError> {
+    let material = materials::by_name(&params.material).expect("validated");
+    let setup = Setup::new(params.width, params.height);
+    let faults = Faults { timeout_every: params.fault_timeout_every, fail_after_frames: params.fault_fail_after_frames };
+    let rig = VirtualRig::new(Simulator::new(material, setup, params.sensor, params.seed), faults);
+    let (mut camera, mut excitation, mut emission, mut turntable) = rig.devices();
+    let devices = Devices { camera: camera.id(), excitation: excitation.id(), emission: emission.id(), turntable: turntable.id() };
+    let pairs = params.plan_pairs(inputs)?;
+    let exposure = match &params.exposure {
+        ExposureParam::Series(times) => ExposurePolicy::Explicit(times.clone()),
+        ExposureParam::Named(_) => ExposurePolicy::Auto,
+    };
+    let plan = SessionPlan { angles_deg: params.angles_deg.clone(), pairs: pairs.clone(), exposure, max_retries: params.max_retries };
+    let mut rig_handles = Rig { camera: &mut camera, excitation: &mut excitation, emission: &mut emission, turntable: &mut turntable };
+    let base_manifest = |recorder: &Recorder, clock: devices::Clock| Manifest {
+        format: dataset::FORMAT.into(),
+        version: dataset::VERSION,
+        devices: devices.clone(),
+        setup,
+        sensor: params.sensor,
+        spectra: SpectralData::of_virtual_rig(),
+        acquisition: Acquisition { hours: clock.seconds / 3600.0, exposure_hours: clock.exposure_seconds / 3600.0, overheads: params.overheads },
+        frames: recorder.entries.clone(),
+        truth: None,
+    };
+    let rescue = |recorder: &Recorder| rescue_partial(ctx, &params.material, base_manifest(recorder, devices::Clock::default()), &recorder.files);
+    let session = run_rig(&mut rig_handles, &plan, &params.overheads, &params.sensor, ctx, &rescue)?;
+    let mut manifest = base_manifest(&session.recorder, session.clock);
+    let mut files = session.recorder.files.clone();
+    if params.truth {
+        let (truth, rates) = truth_rates(&rig.simulator, &params.angles_deg, &pairs, &params.material);
+        files.push((truth.rates_file.clone(), stage_api::npy::encode(&rates)));
+        manifest.truth = Some(truth);
+    }
+    Ok(finish(manifest, files, &session.recorder, pairs.len(), params.angles_deg.len()))
+}
+
+fn truth_rates(simulator: &Simulator, angles: &[f64], pairs: &[Pair], material: &str) -> (Truth, Array<f32>) {
+    let mut settings = vec![];
+    let mut data = Vec::with_capacity(angles.len() * pairs.len() * simulator.setup.width * simulator.setup.height);
+    for &angle in angles {
+        for pair in pairs {
+            settings.push(TruthSetting { angle_deg: angle, excitation: pair.excitation, emission_nm: pair.emission });
+            data.extend(simulator.rates(angle, Some(pair.excitation), pair.emission));
+        }
+    }
+    let shape = vec![settings.len(), simulator.setup.height, simulator.setup.width];
+    (Truth { material: material.into(), rates_file: "truth/rates.npy".into(), settings }, Array::new(shape, data))
+}
+
+fn finish(manifest: Manifest, mut files: Vec<(String, Vec<u8>)>, recorder: &Recorder, pairs: usize, angles: usize) -> Outputs {
+    let frames = manifest.frames.len();
+    let dark = manifest.frames.iter().filter(|f| f.record.kind == FrameKind::Dark).count();
+    let hours = manifest.acquisition.hours;
+    let exposure_hours = manifest.acquisition.exposure_hours;
+    files.push((dataset::MANIFEST.into(), serde_json::to_vec_pretty(&manifest).expect("manifest serializes")));
+    let mut artifact = Artifact::new("capture");
+    for (name, bytes) in files {
+        artifact = artifact.with_file(&name, bytes);
+    }
+    let saturated_fraction = recorder.saturated_fraction();
+    Outputs::default()
+        .with("capture", artifact)
+        .metric("frames", frames as f64)
+        .metric("dark_frames", dark as f64)
+        .metric("acquisition_hours", hours)
+        .metric("exposure_hours", exposure_hours)
+        .metric("saturated_fraction", saturated_fraction)
+        .metric("pairs", pairs as f64)
+        .metric("angles", angles as f64)
+        .metric("exposures_per_pair", (frames - dark) as f64 / (pairs * angles).max(1) as f64)
+}
+
+/// Writes the frames of a failed session as a dataset beside the pipeline, so nothing measured
+/// is lost, and says where.
+fn rescue_partial(ctx: &dyn Context, label: &str, manifest: Manifest, files: &[(String, Vec<u8>)]) -> String {
+    let stamp = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
+    let dir = ctx.pipeline_dir().join("partial-captures").join(format!("{label}-{stamp}"));
+    let write = || -> std::io::Result<()> {
+        std::fs::create_dir_all(dir.join("frames"))?;
+        for (name, bytes) in files {
+            std::fs::write(dir.join(name), bytes)?;
+        }
+        std::fs::write(dir.join(dataset::MANIFEST), serde_json::to_vec_pretty(&manifest).expect("manifest serializes"))
+    };
+    match write() {
+        Ok(()) => format!("they are kept as a dataset in {} (replay it with device = \"replay\")", dir.display()),
+        Err(e) => format!("saving them to {} failed too: {e}", dir.display()),
+    }
+}
+
+fn replay(params: &CaptureParams, ctx: &dyn Context) -> Result<Outputs, StageError> {
+    let dir = ctx.pipeline_dir().join(&params.dataset);
+    let loaded = dataset::load(&dir).map_err(|e| StageError::Input { port: "dataset".into(), message: e.to_string() })?;
+    let rig = ReplayRig::new(&loaded);
+    let (angles, pairs, series) = ReplayRig::plan(&loaded);
+    let (mut camera, mut excitation, mut emission, mut turntable) = rig.devices();
+    let mut handles = Rig { camera: &mut camera, excitation: &mut excitation, emission: &mut emission, turntable: &mut turntable };
+    let plan = SessionPlan { angles_deg: angles.clone(), pairs: pairs.clone(), exposure: ExposurePolicy::Recorded(series), max_retries: 0 };
+    let recorded = &loaded.manifest;
+    let session = run_rig(&mut handles, &plan, &recorded.acquisition.overheads, &recorded.sensor, ctx, &|_| "the dataset on disk is unchanged".into())?;
+    let manifest = Manifest {
+        acquisition: Acquisition {
+            hours: session.clock.seconds / 3600.0,
+            exposure_hours: session.clock.exposure_seconds / 3600.0,
+            overheads: recorded.acquisition.overheads,
+        },
+        frames: session.recorder.entries.clone(),
+        ..recorded.clone()
+    };
+    let mut files = session.recorder.files.clone();
+    if let Some(truth) = &recorded.truth {
+        files.push((truth.rates_file.clone(), loaded.files[&truth.rates_file].clone()));
+    }
+    Ok(finish(manifest, files, &session.recorder, pairs.len(), angles.len()))
+}

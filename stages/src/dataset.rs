@@ -1,0 +1,252 @@
+//! The on-disk format of a recorded capture, written by every capture and read back by replay.
+//! Documented for labs in README ("Recorded datasets"); this module is its reference.
+
+use crate::devices::{FrameKind, FrameRecord, Overheads};
+use crate::geometry::Setup;
+use crate::sensor::SensorModel;
+use crate::spectra::{self, Excitation};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Component, Path};
+
+pub const FORMAT: &str = "bispectral-capture";
+pub const VERSION: u32 = 1;
+pub const MANIFEST: &str = "dataset.json";
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Devices {
+    pub camera: String,
+    pub excitation: String,
+    pub emission: String,
+    pub turntable: String,
+}
+
+/// Spectral data of the setup, sampled on `grid_start_nm + k · grid_step_nm`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SpectralData {
+    pub grid_start_nm: f64,
+    pub grid_step_nm: f64,
+    /// Relative spectral power of the lamp at the sample.
+    pub lamp: Vec<f64>,
+    /// Electrons per photon.
+    pub camera_quantum_efficiency: Vec<f64>,
+    pub filter_fwhm_nm: f64,
+    /// Peak-relative leak into each neighbouring band.
+    pub filter_crosstalk: f64,
+    pub filter_peak_transmission: f64,
+    pub leds_nm: Vec<f64>,
+}
+
+impl SpectralData {
+    pub fn of_virtual_rig() -> SpectralData {
+        SpectralData {
+            grid_start_nm: spectra::GRID_START,
+            grid_step_nm: spectra::GRID_STEP,
+            lamp: spectra::xenon_lamp().0,
+            camera_quantum_efficiency: spectra::camera_quantum_efficiency().0,
+            filter_fwhm_nm: spectra::FILTER_FWHM,
+            filter_crosstalk: spectra::FILTER_CROSSTALK,
+            filter_peak_transmission: 0.6,
+            leds_nm: spectra::led_wavelengths(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Acquisition {
+    pub hours: f64,
+    pub exposure_hours: f64,
+    pub overheads: Overheads,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FrameEntry {
+    /// Path relative to the dataset directory: a 16-bit grayscale PNG of raw ADC values.
+    pub file: String,
+    #[serde(flatten)]
+    pub record: FrameRecord,
+}
+
+/// Ground truth of a virtual capture: the noise-free signal rate of every pixel for every
+/// (angle, excitation, emission) measured, as `truth/rates.npy` (float32, settings × H × W).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Truth {
+    pub material: String,
+    pub rates_file: String,
+    pub settings: Vec<TruthSetting>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TruthSetting {
+    pub angle_deg: f64,
+    pub excitation: Excitation,
+    pub emission_nm: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    pub format: String,
+    pub version: u32,
+    pub devices: Devices,
+    /// Geometry: see `geometry.rs` and README for the frame conventions.
+    pub setup: Setup,
+    pub sensor: SensorModel,
+    pub spectra: SpectralData,
+    pub acquisition: Acquisition,
+    pub frames: Vec<FrameEntry>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub truth: Option<Truth>,
+}
+
+pub fn frame_file(index: usize) -> String {
+    format!("frames/{index:06}.png")
+}
+
+/// A 16-bit grayscale PNG of raw values.
+pub fn encode_frame(width: usize, height: usize, pixels: &[u16]) -> Vec<u8> {
+    let mut out = Vec::new();
+    let mut encoder = png::Encoder::new(&mut out, width as u32, height as u32);
+    encoder.set_color(png::ColorType::Grayscale);
+    encoder.set_depth(png::BitDepth::Sixteen);
+    encoder.set_compression(png::Compression::Fast);
+    let mut writer = encoder.write_header().expect("PNG header into memory");
+    let bytes: Vec<u8> = pixels.iter().flat_map(|v| v.to_be_bytes()).collect();
+    writer.write_image_data(&bytes).expect("PNG data into memory");
+    writer.finish().expect("PNG into memory");
+    out
+}
+
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("dataset {dataset}: {place}: {message}")]
+pub struct DatasetError {
+    pub dataset: String,
+    /// `dataset.json`, or `frames[N] (FILE)`.
+    pub place: String,
+    pub message: String,
+}
+
+/// A dataset read from disk and validated.
+pub struct LoadedDataset {
+    pub manifest: Manifest,
+    /// Decoded frames, in manifest order.
+    pub frames: Vec<Vec<u16>>,
+    /// Every file of the dataset that the manifest names (frames, truth), by relative path.
+    pub files: BTreeMap<String, Vec<u8>>,
+}
+
+/// Reads and validates a dataset directory. Every problem names the file and entry.
+pub fn load(dir: &Path) -> Result<LoadedDataset, DatasetError> {
+    let dataset = dir.display().to_string();
+    let err = |place: &str, message: String| DatasetError { dataset: dataset.clone(), place: place.to_string(), message };
+    let manifest_path = dir.join(MANIFEST);
+    let text = std::fs::read_to_string(&manifest_path).map_err(|e| err(MANIFEST, format!("cannot read: {e}")))?;
+    let manifest: Manifest = serde_json::from_str(&text)
+        .map_err(|e| err(MANIFEST, format!("line {}, column {}: {e}", e.line(), e.column())))?;
+    if manifest.format != FORMAT || manifest.version != VERSION {
+        return Err(err(MANIFEST, format!("format `{}` version {}; this tool reads `{FORMAT}` version {VERSION}", manifest.format, manifest.version)));
+    }
+    let (width, height) = (manifest.setup.width, manifest.setup.height);
+    let mut files = BTreeMap::new();
+    let mut frames = Vec::with_capacity(manifest.frames.len());
+    let mut seen: BTreeMap<String, usize> = BTreeMap::new();
+    for (n, entry) in manifest.frames.iter().enumerate() {
+        let place = format!("frames[{n}] ({})", entry.file);
+        check_relative(&entry.file).map_err(|m| err(&place, m))?;
+        let identity = series_identity(&entry.record);
+        if let Some(first) = seen.insert(identity, n) {
+            return Err(err(&place, format!("duplicates frames[{first}] (same kind, angle, wavelengths and exposure)")));
+        }
+        let bytes = std::fs::read(dir.join(&entry.file)).map_err(|e| err(&place, format!("cannot read the frame: {e}")))?;
+        let pixels = decode_frame(&bytes, width, height).map_err(|m| err(&place, m))?;
+        files.insert(entry.file.clone(), bytes);
+        frames.push(pixels);
+    }
+    check_dark_frames(&manifest).map_err(|(n, m)| err(&format!("frames[{n}] ({})", manifest.frames[n].file), m))?;
+    if let Some(truth) = &manifest.truth {
+        check_relative(&truth.rates_file).map_err(|m| err("truth", m))?;
+        let bytes = std::fs::read(dir.join(&truth.rates_file)).map_err(|e| err(&truth.rates_file, format!("cannot read: {e}")))?;
+        let array = stage_api::npy::decode::<f32>(&bytes).map_err(|e| err(&truth.rates_file, e.to_string()))?;
+        if array.shape != [truth.settings.len(), height, width] {
+            return Err(err(&truth.rates_file, format!("shape {:?}, expected [{}, {height}, {width}]", array.shape, truth.settings.len())));
+        }
+        if array.data.iter().any(|v| !v.is_finite()) {
+            return Err(err(&truth.rates_file, "holds NaN or infinite values".into()));
+        }
+        files.insert(truth.rates_file.clone(), bytes);
+    }
+    Ok(LoadedDataset { manifest, frames, files })
+}
+
+fn series_identity(r: &FrameRecord) -> String {
+    format!("{:?}|{}|{:?}|{}|{}", r.kind, r.angle_deg, r.excitation, r.emission_nm, r.exposure_s)
+}
+
+/// Paths must stay inside the dataset directory.
+fn check_relative(file: &str) -> Result<(), String> {
+    let path = Path::new(file);
+    if file.is_empty() || path.components().any(|c| !matches!(c, Component::Normal(_))) {
+        return Err(format!("path `{file}` leaves the dataset directory: use a relative path without `..`"));
+    }
+    Ok(())
+}
+
+/// Every light exposure at an angle needs a dark frame of the same exposure at that angle.
+fn check_dark_frames(manifest: &Manifest) -> Result<(), (usize, String)> {
+    let darks: Vec<(f64, f64)> = manifest
+        .frames
+        .iter()
+        .filter(|f| f.record.kind == FrameKind::Dark)
+        .map(|f| (f.record.angle_deg, f.record.exposure_s))
+        .collect();
+    for (n, f) in manifest.frames.iter().enumerate() {
+        let r = &f.record;
+        if r.kind == FrameKind::Light && !darks.contains(&(r.angle_deg, r.exposure_s)) {
+            return Err((n, format!("no dark frame with exposure {} s at angle {}°: add one (the light series needs it for dark subtraction)", r.exposure_s, r.angle_deg)));
+        }
+        if r.kind == FrameKind::Light && r.excitation.is_none() {
+            return Err((n, "a light frame needs an `excitation`".into()));
+        }
+        if !(r.exposure_s.is_finite() && r.exposure_s > 0.0) {
+            return Err((n, format!("exposure {} s is not a positive time", r.exposure_s)));
+        }
+    }
+    Ok(())
+}
+
+fn decode_frame(bytes: &[u8], width: usize, height: usize) -> Result<Vec<u16>, String> {
+    let decoder = png::Decoder::new(std::io::Cursor::new(bytes));
+    let mut reader = decoder.read_info().map_err(|e| format!("not a readable PNG: {e}"))?;
+    let info = reader.info();
+    if info.color_type != png::ColorType::Grayscale || info.bit_depth != png::BitDepth::Sixteen {
+        return Err(format!("a {:?} {:?}-bit PNG; frames must be 16-bit grayscale", info.color_type, info.bit_depth as u8));
+    }
+    if (info.width as usize, info.height as usize) != (width, height) {
+        return Err(format!("{}×{} pixels; the setup says {width}×{height}", info.width, info.height));
+    }
+    let mut buffer = vec![0u8; reader.output_buffer_size().ok_or("PNG too large")?];
+    reader.next_frame(&mut buffer).map_err(|e| format!("corrupt PNG data: {e}"))?;
+    Ok(buffer.chunks_exact(2).take(width * height).map(|c| u16::from_be_bytes([c[0], c[1]])).collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frames_roundtrip_through_png() {
+        let pixels: Vec<u16> = (0..12).map(|i| i * 1000 + 7).collect();
+        let bytes = encode_frame(4, 3, &pixels);
+        assert_eq!(decode_frame(&bytes, 4, 3).unwrap(), pixels);
+        assert!(decode_frame(&bytes, 3, 4).unwrap_err().contains("4×3 pixels"));
+        let eight_bit = crate::heatmap::encode_rgb_png(&[0; 12], 2, 2);
+        assert!(decode_frame(&eight_bit, 2, 2).unwrap_err().contains("16-bit grayscale"));
+    }
+
+    #[test]
+    fn paths_must_stay_inside() {
+        assert!(check_relative("frames/1.png").is_ok());
+        assert!(check_relative("../secret.png").is_err());
+        assert!(check_relative("/etc/passwd").is_err());
+        assert!(check_relative("frames/../../x.png").is_err());
+    }
+}

@@ -1,0 +1,134 @@
+//! Replay of a recorded dataset through the same device traits as the hardware: the turntable
+//! and filters remember what was asked, the camera returns the recorded frame for it.
+
+use crate::dataset::LoadedDataset;
+use crate::devices::{series_key, Camera, DeviceError, EmissionFilter, ExcitationSource, FrameKind, MeterReading, RawFrame, Turntable};
+use crate::spectra::{Excitation, Pair};
+use std::collections::{BTreeMap, HashMap};
+use std::sync::{Arc, Mutex};
+
+#[derive(Default)]
+struct Settings {
+    angle_deg: f64,
+    excitation: Option<Excitation>,
+    emission_nm: f64,
+}
+
+type FrameKey = (FrameKind, u64, Option<(bool, u64)>, u64, u64);
+
+fn frame_key(kind: FrameKind, angle: f64, excitation: Option<Excitation>, emission: f64, exposure: f64) -> FrameKey {
+    let excitation = excitation.map(|e| (matches!(e, Excitation::Led(_)), e.wavelength().to_bits()));
+    (kind, angle.to_bits(), excitation, emission.to_bits(), exposure.to_bits())
+}
+
+pub struct ReplayRig {
+    frames: Arc<HashMap<FrameKey, RawFrame>>,
+    settings: Arc<Mutex<Settings>>,
+    camera_id: String,
+}
+
+impl ReplayRig {
+    pub fn new(dataset: &LoadedDataset) -> ReplayRig {
+        let (width, height) = (dataset.manifest.setup.width, dataset.manifest.setup.height);
+        let frames = dataset
+            .manifest
+            .frames
+            .iter()
+            .zip(&dataset.frames)
+            .map(|(entry, pixels)| {
+                let r = &entry.record;
+                let key = frame_key(r.kind, r.angle_deg, r.excitation, r.emission_nm, r.exposure_s);
+                (key, RawFrame { width, height, pixels: pixels.clone(), timestamp_s: Some(r.timestamp_s) })
+            })
+            .collect();
+        ReplayRig { frames: Arc::new(frames), settings: Arc::default(), camera_id: dataset.manifest.devices.camera.clone() }
+    }
+
+    /// The angles, pairs and exposure series the dataset holds, in recorded order.
+    pub fn plan(dataset: &LoadedDataset) -> (Vec<f64>, Vec<Pair>, BTreeMap<String, Vec<f64>>) {
+        let (mut angles, mut pairs, mut series) = (vec![], vec![], BTreeMap::<String, Vec<f64>>::new());
+        for entry in &dataset.manifest.frames {
+            let r = &entry.record;
+            if !angles.contains(&r.angle_deg) {
+                angles.push(r.angle_deg);
+            }
+            let Some(excitation) = r.excitation.filter(|_| r.kind == FrameKind::Light) else { continue };
+            let pair = Pair { excitation, emission: r.emission_nm };
+            if !pairs.contains(&pair) {
+                pairs.push(pair);
+            }
+            series.entry(series_key(r.angle_deg, &pair)).or_default().push(r.exposure_s);
+        }
+        (angles, pairs, series)
+    }
+
+    pub fn devices(&self) -> (ReplayCamera, ReplaySettings, ReplaySettings, ReplaySettings) {
+        let settings = || ReplaySettings { settings: self.settings.clone() };
+        (ReplayCamera { frames: self.frames.clone(), settings: self.settings.clone(), id: self.camera_id.clone() }, settings(), settings(), settings())
+    }
+}
+
+pub struct ReplayCamera {
+    frames: Arc<HashMap<FrameKey, RawFrame>>,
+    settings: Arc<Mutex<Settings>>,
+    id: String,
+}
+
+/// The excitation, emission and turntable sides of a replay: they only remember settings.
+pub struct ReplaySettings {
+    settings: Arc<Mutex<Settings>>,
+}
+
+impl Camera for ReplayCamera {
+    fn id(&self) -> String {
+        self.id.clone()
+    }
+    fn expose(&mut self, exposure_s: f64) -> Result<RawFrame, DeviceError> {
+        let s = self.settings.lock().unwrap();
+        let (kind, emission) = match s.excitation {
+            Some(_) => (FrameKind::Light, s.emission_nm),
+            None => (FrameKind::Dark, 0.0),
+        };
+        self.frames.get(&frame_key(kind, s.angle_deg, s.excitation, emission, exposure_s)).cloned().ok_or_else(|| DeviceError::Failed {
+            device: "replay".into(),
+            message: format!("the dataset has no {kind:?} frame at {}° for {:?} → {emission} nm, {exposure_s} s", s.angle_deg, s.excitation),
+        })
+    }
+    fn meter(&mut self) -> Result<MeterReading, DeviceError> {
+        Err(DeviceError::Failed { device: "replay".into(), message: "a replay has no light meter: exposures come from the dataset".into() })
+    }
+}
+
+impl ExcitationSource for ReplaySettings {
+    fn id(&self) -> String {
+        "replay".into()
+    }
+    fn select(&mut self, excitation: Excitation) -> Result<(), DeviceError> {
+        self.settings.lock().unwrap().excitation = Some(excitation);
+        Ok(())
+    }
+    fn off(&mut self) -> Result<(), DeviceError> {
+        self.settings.lock().unwrap().excitation = None;
+        Ok(())
+    }
+}
+
+impl EmissionFilter for ReplaySettings {
+    fn id(&self) -> String {
+        "replay".into()
+    }
+    fn tune(&mut self, emission_nm: f64) -> Result<(), DeviceError> {
+        self.settings.lock().unwrap().emission_nm = emission_nm;
+        Ok(())
+    }
+}
+
+impl Turntable for ReplaySettings {
+    fn id(&self) -> String {
+        "replay".into()
+    }
+    fn rotate_to(&mut self, angle_deg: f64) -> Result<(), DeviceError> {
+        self.settings.lock().unwrap().angle_deg = angle_deg;
+        Ok(())
+    }
+}

@@ -1,0 +1,183 @@
+//! The `capture` source stage end to end through the `pipeline` binary: export to a dataset and
+//! replay it, bad datasets, device time-outs and failures, thread-count independence.
+
+mod common;
+use common::{events, stderr, Workspace};
+use std::process::{Command, Output};
+
+fn pipeline(ws: &Workspace, args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_pipeline")).args(args).current_dir(ws.path()).env_remove("PIPELINE_STORE").output().unwrap()
+}
+
+fn ok(ws: &Workspace, args: &[&str]) -> String {
+    let out = pipeline(ws, args);
+    assert!(out.status.success(), "{args:?}: {}", stderr(&out));
+    String::from_utf8(out.stdout).unwrap()
+}
+
+const SMALL: &str = r#"
+[stage.dense]
+kind = "capture"
+material = "fluorescent_pink"
+angles_deg = [30.0, 100.0]
+pairs = [[440.0, 440.0], [440.0, 580.0], [520.0, 600.0]]
+width = 32
+height = 24
+"#;
+
+fn replay_pipeline(dir: &str) -> String {
+    format!("[stage.dense]\nkind = \"capture\"\ndevice = \"replay\"\ndataset = \"{dir}\"\n")
+}
+
+#[test]
+fn an_exported_capture_replays_to_the_same_output() {
+    let ws = Workspace::new();
+    ws.write("capture.toml", SMALL);
+    let captured = events(&ok(&ws, &["run", "capture.toml", "--json"]));
+    let metrics = &captured["dense"]["metrics"];
+    assert_eq!(metrics["pairs"], 3.0);
+    let frames = metrics["frames"].as_f64().unwrap();
+    assert!(frames >= 2.0 * 3.0 + 2.0, "series plus dark frames: {metrics}");
+    assert!(metrics["acquisition_hours"].as_f64().unwrap() > metrics["exposure_hours"].as_f64().unwrap());
+    ok(&ws, &["export", "capture.toml", "dense", "recorded"]);
+    assert!(ws.path().join("recorded/dataset.json").exists() && ws.path().join("recorded/frames/000000.png").exists());
+    ws.write("replay.toml", &replay_pipeline("recorded"));
+    let replayed = events(&ok(&ws, &["run", "replay.toml", "--json"]));
+    assert_eq!(replayed["dense"]["outputs"], captured["dense"]["outputs"], "replay must reproduce the capture byte for byte");
+    assert_eq!(replayed["dense"]["metrics"], captured["dense"]["metrics"]);
+}
+
+#[test]
+fn captures_do_not_depend_on_thread_count() {
+    let hash = |threads: &str| {
+        let ws = Workspace::new();
+        ws.write("capture.toml", SMALL);
+        let out = Command::new(env!("CARGO_BIN_EXE_pipeline"))
+            .args(["run", "capture.toml", "--json"])
+            .current_dir(ws.path())
+            .env("RAYON_NUM_THREADS", threads)
+            .output()
+            .unwrap();
+        events(&String::from_utf8(out.stdout).unwrap())["dense"]["outputs"].clone()
+    };
+    assert_eq!(hash("1"), hash("3"));
+}
+
+fn exported_dataset(ws: &Workspace) -> std::path::PathBuf {
+    ws.write("capture.toml", SMALL);
+    ok(ws, &["run", "capture.toml"]);
+    ok(ws, &["export", "capture.toml", "dense", "recorded"]);
+    ws.path().join("recorded")
+}
+
+fn edit_manifest(dir: &std::path::Path, edit: impl FnOnce(&mut serde_json::Value)) {
+    let path = dir.join("dataset.json");
+    let mut manifest: serde_json::Value = serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+    edit(&mut manifest);
+    std::fs::write(path, serde_json::to_vec_pretty(&manifest).unwrap()).unwrap();
+}
+
+/// Replays the damaged dataset and returns the failure message; asserts nothing was stored.
+fn replay_failure(ws: &Workspace) -> String {
+    ws.write("replay.toml", &replay_pipeline("recorded"));
+    let store = ws.path().join("replay-store");
+    let out = pipeline(ws, &["run", "replay.toml", "--json", "--store", store.to_str().unwrap()]);
+    assert_eq!(out.status.code(), Some(1), "{}", stderr(&out));
+    let captures = store.join("captures");
+    assert!(!captures.exists() || std::fs::read_dir(&captures).unwrap().count() == 0, "a failed validation must store nothing");
+    events(&String::from_utf8(out.stdout).unwrap())["dense"]["message"].as_str().unwrap().to_string()
+}
+
+#[test]
+fn a_missing_frame_is_named() {
+    let ws = Workspace::new();
+    let dir = exported_dataset(&ws);
+    std::fs::remove_file(dir.join("frames/000003.png")).unwrap();
+    let message = replay_failure(&ws);
+    assert!(message.contains("frames[3] (frames/000003.png)") && message.contains("cannot read"), "{message}");
+}
+
+#[test]
+fn a_frame_of_the_wrong_size_or_depth_is_named() {
+    let ws = Workspace::new();
+    let dir = exported_dataset(&ws);
+    let wrong_size = fluoro_stages::dataset::encode_frame(10, 10, &[0u16; 100]);
+    std::fs::write(dir.join("frames/000001.png"), wrong_size).unwrap();
+    let message = replay_failure(&ws);
+    assert!(message.contains("frames[1]") && message.contains("10×10 pixels; the setup says 32×24"), "{message}");
+    let eight_bit = fluoro_stages::heatmap::encode_rgb_png(&vec![0u8; 32 * 24 * 3], 32, 24);
+    std::fs::write(dir.join("frames/000001.png"), eight_bit).unwrap();
+    let message = replay_failure(&ws);
+    assert!(message.contains("16-bit grayscale"), "{message}");
+}
+
+#[test]
+fn duplicate_missing_dark_and_escaping_paths_are_named() {
+    let ws = Workspace::new();
+    let dir = exported_dataset(&ws);
+    edit_manifest(&dir, |m| {
+        let copy = m["frames"][0].clone();
+        m["frames"].as_array_mut().unwrap().push(copy);
+    });
+    let message = replay_failure(&ws);
+    assert!(message.contains("duplicates frames[0]"), "{message}");
+
+    let ws = Workspace::new();
+    let dir = exported_dataset(&ws);
+    edit_manifest(&dir, |m| {
+        let frames = m["frames"].as_array_mut().unwrap();
+        frames.retain(|f| f["kind"] != "dark");
+    });
+    assert!(replay_failure(&ws).contains("no dark frame"));
+
+    let ws = Workspace::new();
+    let dir = exported_dataset(&ws);
+    edit_manifest(&dir, |m| m["frames"][2]["file"] = serde_json::json!("../../etc/passwd"));
+    let message = replay_failure(&ws);
+    assert!(message.contains("frames[2]") && message.contains("leaves the dataset directory"), "{message}");
+}
+
+#[test]
+fn non_finite_truth_and_bad_json_are_named() {
+    let ws = Workspace::new();
+    let dir = exported_dataset(&ws);
+    let path = dir.join("truth/rates.npy");
+    let mut rates = stage_api::npy::decode::<f32>(&std::fs::read(&path).unwrap()).unwrap();
+    rates.data[5] = f32::NAN;
+    std::fs::write(&path, stage_api::npy::encode(&rates)).unwrap();
+    assert!(replay_failure(&ws).contains("NaN"));
+    std::fs::write(dir.join("dataset.json"), "{ \"format\": ").unwrap();
+    let message = replay_failure(&ws);
+    assert!(message.contains("dataset.json") && message.contains("line 1"), "{message}");
+}
+
+#[test]
+fn timeouts_are_retried_and_a_dead_camera_keeps_its_frames() {
+    let ws = Workspace::new();
+    ws.write("capture.toml", SMALL);
+    let clean = events(&ok(&ws, &["run", "capture.toml", "--json"]));
+    let flaky = events(&ok(&ws, &["run", "capture.toml", "--json", "--set", "dense.fault_timeout_every=4"]));
+    assert_eq!(flaky["dense"]["metrics"]["frames"], clean["dense"]["metrics"]["frames"], "every frame is still taken");
+    let extra = flaky["dense"]["metrics"]["acquisition_hours"].as_f64().unwrap() - clean["dense"]["metrics"]["acquisition_hours"].as_f64().unwrap();
+    assert!(extra > 0.0, "time-outs cost time");
+
+    let out = pipeline(&ws, &["run", "capture.toml", "--json", "--set", "dense.fault_fail_after_frames=5"]);
+    assert_eq!(out.status.code(), Some(1));
+    let message = events(&String::from_utf8(out.stdout).unwrap())["dense"]["message"].as_str().unwrap().to_string();
+    assert!(message.contains("5 frames were taken before the failure") && message.contains("partial-captures"), "{message}");
+    let partial = std::fs::read_dir(ws.path().join("partial-captures")).unwrap().next().unwrap().unwrap().path();
+    assert_eq!(std::fs::read_dir(partial.join("frames")).unwrap().count(), 5);
+}
+
+#[test]
+fn bad_capture_parameters_are_configuration_errors() {
+    let ws = Workspace::new();
+    ws.write("capture.toml", &SMALL.replace("fluorescent_pink", "fluorescent_purple"));
+    let out = pipeline(&ws, &["run", "capture.toml"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("unknown material; choose one of: fluorescent_yellow"), "{}", stderr(&out));
+    ws.write("capture.toml", &SMALL.replace("[520.0, 600.0]", "[600.0, 520.0]"));
+    let out = pipeline(&ws, &["run", "capture.toml"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("not a measurable pair"), "{}", stderr(&out));
+}
