@@ -181,3 +181,21 @@ fn bad_capture_parameters_are_configuration_errors() {
     assert_eq!(out.status.code(), Some(2));
     assert!(stderr(&out).contains("not a measurable pair"), "{}", stderr(&out));
 }
+
+#[test]
+fn float_exr_frames_replay_and_nan_is_named() {
+    let ws = Workspace::new();
+    let dir = exported_dataset(&ws);
+    // Raw DN as floats, as some camera SDKs write them.
+    let values: Vec<f32> = (0..32 * 24).map(|i| 200.0 + i as f32 * 0.5).collect();
+    std::fs::write(dir.join("frames/000000.exr"), fluoro_stages::dataset::encode_exr_frame(32, 24, &values)).unwrap();
+    edit_manifest(&dir, |m| m["frames"][0]["file"] = serde_json::json!("frames/000000.exr"));
+    ws.write("replay.toml", &replay_pipeline("recorded"));
+    let replayed = events(&ok(&ws, &["run", "replay.toml", "--json"]));
+    assert_eq!(replayed["dense"]["status"], "ran");
+    let mut bad = values.clone();
+    bad[40] = f32::NAN;
+    std::fs::write(dir.join("frames/000000.exr"), fluoro_stages::dataset::encode_exr_frame(32, 24, &bad)).unwrap();
+    let message = replay_failure(&ws);
+    assert!(message.contains("frames[0] (frames/000000.exr)") && message.contains("pixel (8, 1) is NaN"), "{message}");
+}

@@ -45,3 +45,26 @@ fn reradiation_pipeline_runs_and_exports_numpy_arrays() {
         Err(e) => assert!(std::env::var_os("CI").is_none(), "python3 is needed in CI: {e}"),
     }
 }
+
+#[test]
+fn capture_pipeline_runs_as_the_readme_says() {
+    let ws = common::Workspace::new();
+    let file = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/capture.toml");
+    let store = ws.path().join("store");
+    let run = |extra: &[&str]| {
+        let mut args = vec!["run", file.to_str().unwrap(), "--json", "--store", store.to_str().unwrap()];
+        args.extend_from_slice(extra);
+        let out = Command::new(pipeline_binary()).args(&args).output().unwrap();
+        assert!(out.status.success(), "{}", common::stderr(&out));
+        common::events(&String::from_utf8_lossy(&out.stdout))
+    };
+    let first = run(&[]);
+    let metrics = &first["dense"]["metrics"];
+    assert_eq!(metrics["pairs"], 170.0);
+    assert_eq!(metrics["angles"], 3.0);
+    let hours = metrics["acquisition_hours"].as_f64().unwrap();
+    assert!((1.0..10.0).contains(&hours), "three dense angles take hours, not minutes or days: {hours}");
+    assert!(metrics["saturated_fraction"].as_f64().unwrap() < 1e-3, "auto exposure keeps the highlight: {metrics}");
+    let second = run(&[]);
+    assert_eq!(second["dense"]["status"], "cached");
+}

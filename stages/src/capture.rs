@@ -177,7 +177,7 @@ impl StageKind for Capture {
         vec![Port::new("pairs", "pairs", "wavelength pairs to measure (e.g. from select_pairs); overrides `pairs`").optional()]
     }
     fn outputs() -> Vec<Port> {
-        vec![Port::new("capture", "capture", "a recorded dataset: dataset.json, frames/*.png (16-bit raw), truth/rates.npy")]
+        vec![Port::new("capture", "capture", "a recorded dataset: dataset.json, frames/*.png (16-bit raw), truth/rates.npy, preview.png")]
     }
     fn role(params: &CaptureParams) -> Role {
         Role::Source {
@@ -211,6 +211,10 @@ struct Recorder {
     entries: Vec<FrameEntry>,
     /// Per exposure series: (shortest exposure, saturated pixels in it, pixels).
     shortest: std::collections::BTreeMap<String, (f64, u64, u64)>,
+    /// Per (angle, pair), in recorded order: the shortest exposure's signal in DN/s, for the preview.
+    thumbnails: Vec<(String, f64, Vec<f32>)>,
+    width: usize,
+    bias_dn: f64,
     saturation_dn: u16,
 }
 
@@ -219,13 +223,48 @@ impl Recorder {
         let level = (sensor.bias_dn + sensor.full_well_e / sensor.gain_e_per_dn).min(sensor.max_dn() as f64);
         // Within two read-noise sigmas of the clip level counts as saturated.
         let margin = 2.0 * sensor.read_noise_e / sensor.gain_e_per_dn;
-        Recorder { files: vec![], entries: vec![], shortest: Default::default(), saturation_dn: (level - margin).max(0.0) as u16 }
+        Recorder {
+            files: vec![],
+            entries: vec![],
+            shortest: Default::default(),
+            thumbnails: vec![],
+            width: 0,
+            bias_dn: sensor.bias_dn,
+            saturation_dn: (level - margin).max(0.0) as u16,
+        }
     }
 
     /// Pixels saturated even in the shortest exposure of their series: lost to HDR merging.
     fn saturated_fraction(&self) -> f64 {
         let (saturated, pixels) = self.shortest.values().fold((0, 0), |(s, p), e| (s + e.1, p + e.2));
         if pixels > 0 { saturated as f64 / pixels as f64 } else { 0.0 }
+    }
+
+    /// A contact sheet: one row per angle, up to 12 pairs across, log-scaled signal (DN/s) of the
+    /// shortest exposure of each series.
+    fn preview(&self, angles: usize) -> Option<Vec<u8>> {
+        let per_angle = self.thumbnails.len() / angles.max(1);
+        if per_angle == 0 || self.width == 0 {
+            return None;
+        }
+        let columns = per_angle.min(12);
+        let (w, h) = (self.width, self.thumbnails[0].2.len() / self.width);
+        let max = self.thumbnails.iter().flat_map(|t| t.2.iter()).fold(0.0f32, |m, &v| m.max(v)) as f64;
+        let mut pixels = vec![0u8; columns * w * angles * h * 3];
+        for a in 0..angles {
+            for c in 0..columns {
+                let thumb = &self.thumbnails[a * per_angle + c * per_angle / columns].2;
+                for y in 0..h {
+                    for x in 0..w {
+                        let v = thumb[y * w + x] as f64;
+                        let level = if v > 0.0 && max > 0.0 { (1.0 + (v / max).log10() / 5.0).clamp(0.0, 1.0) } else { 0.0 };
+                        let offset = (((a * h + y) * columns * w) + c * w + x) * 3;
+                        pixels[offset..offset + 3].fill((level * 255.0).round() as u8);
+                    }
+                }
+            }
+        }
+        Some(crate::heatmap::encode_rgb_png(&pixels, columns * w, angles * h))
     }
 
     fn record(&mut self, record: FrameRecord, frame: RawFrame) {
@@ -235,6 +274,13 @@ impl Recorder {
             if record.exposure_s < entry.0 {
                 let saturated = frame.pixels.iter().filter(|&&v| v >= self.saturation_dn).count() as u64;
                 *entry = (record.exposure_s, saturated, frame.pixels.len() as u64);
+                let signal = frame.pixels.iter().map(|&v| ((v as f64 - self.bias_dn).max(0.0) / record.exposure_s) as f32).collect();
+                let key = devices::series_key(record.angle_deg, &Pair { excitation, emission: record.emission_nm });
+                self.width = frame.width;
+                match self.thumbnails.iter_mut().find(|t| t.0 == key) {
+                    Some(t) => *t = (key, record.exposure_s, signal),
+                    None => self.thumbnails.push((key, record.exposure_s, signal)),
+                }
             }
         }
         let file = dataset::frame_file(record.index);
@@ -334,6 +380,9 @@ fn finish(manifest: Manifest, mut files: Vec<(String, Vec<u8>)>, recorder: &Reco
     let hours = manifest.acquisition.hours;
     let exposure_hours = manifest.acquisition.exposure_hours;
     files.push((dataset::MANIFEST.into(), serde_json::to_vec_pretty(&manifest).expect("manifest serializes")));
+    if let Some(preview) = recorder.preview(angles) {
+        files.push(("preview.png".into(), preview));
+    }
     let mut artifact = Artifact::new("capture");
     for (name, bytes) in files {
         artifact = artifact.with_file(&name, bytes);
@@ -393,4 +442,42 @@ fn replay(params: &CaptureParams, ctx: &dyn Context) -> Result<Outputs, StageErr
         files.push((truth.rates_file.clone(), loaded.files[&truth.rates_file].clone()));
     }
     Ok(finish(manifest, files, &session.recorder, pairs.len(), angles.len()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    struct Quiet;
+    impl Context for Quiet {
+        fn progress(&self, _: u64, _: u64) {}
+        fn cancelled(&self) -> bool {
+            false
+        }
+        fn pipeline_dir(&self) -> &std::path::Path {
+            std::path::Path::new(".")
+        }
+    }
+
+    #[test]
+    fn pairs_from_an_input_override_the_parameter() {
+        let params = CaptureParams { width: 16, height: 16, angles_deg: vec![45.0], ..Default::default() };
+        let chosen = PairList { pairs: vec![Pair { excitation: Excitation::Band(440.0), emission: 540.0 }] };
+        let mut inputs = Inputs::default();
+        inputs.artifacts.insert("pairs".into(), Artifact::new("pairs").with_json("pairs.json", &chosen));
+        let outputs = Capture::run(&params, &inputs, &Quiet).unwrap();
+        assert_eq!(outputs.metrics["pairs"], 1.0);
+        let manifest: Manifest = outputs.artifacts["capture"].json(dataset::MANIFEST).unwrap();
+        assert!(manifest.frames.iter().filter(|f| f.record.kind == FrameKind::Light).all(|f| f.record.emission_nm == 540.0));
+        assert_eq!(manifest.truth.unwrap().settings.len(), 1);
+    }
+
+    #[test]
+    fn leds_add_their_pairs() {
+        let params = CaptureParams { pairs: PairsParam::List(vec![[500.0, 520.0]]), leds_nm: vec![400.0], ..Default::default() };
+        let pairs = params.plan_pairs(&Inputs::default()).unwrap();
+        // 400 nm LED → every emission band from 400 to 720 nm.
+        assert_eq!(pairs.len(), 1 + 17);
+        assert!(pairs.iter().any(|p| p.excitation == Excitation::Led(400.0) && p.emission == 400.0));
+    }
 }

@@ -157,7 +157,12 @@ pub fn load(dir: &Path) -> Result<LoadedDataset, DatasetError> {
             return Err(err(&place, format!("duplicates frames[{first}] (same kind, angle, wavelengths and exposure)")));
         }
         let bytes = std::fs::read(dir.join(&entry.file)).map_err(|e| err(&place, format!("cannot read the frame: {e}")))?;
-        let pixels = decode_frame(&bytes, width, height).map_err(|m| err(&place, m))?;
+        let pixels = if entry.file.to_ascii_lowercase().ends_with(".exr") {
+            decode_exr_frame(&bytes, width, height, manifest.sensor.max_dn())
+        } else {
+            decode_frame(&bytes, width, height)
+        }
+        .map_err(|m| err(&place, m))?;
         files.insert(entry.file.clone(), bytes);
         frames.push(pixels);
     }
@@ -228,9 +233,67 @@ fn decode_frame(bytes: &[u8], width: usize, height: usize) -> Result<Vec<u16>, S
     Ok(buffer.chunks_exact(2).take(width * height).map(|c| u16::from_be_bytes([c[0], c[1]])).collect())
 }
 
+/// A single-channel float EXR of raw values in DN (as some camera SDKs write them): every value
+/// must be finite and within the ADC range; values are rounded to whole DN.
+fn decode_exr_frame(bytes: &[u8], width: usize, height: usize, max_dn: u16) -> Result<Vec<u16>, String> {
+    use exr::prelude::*;
+    let image = read()
+        .no_deep_data()
+        .largest_resolution_level()
+        .all_channels()
+        .first_valid_layer()
+        .all_attributes()
+        .from_buffered(std::io::Cursor::new(bytes))
+        .map_err(|e| format!("not a readable EXR: {e}"))?;
+    let layer = &image.layer_data;
+    if (layer.size.0, layer.size.1) != (width, height) {
+        return Err(format!("{}×{} pixels; the setup says {width}×{height}", layer.size.0, layer.size.1));
+    }
+    let channels = &layer.channel_data.list;
+    if channels.len() != 1 {
+        return Err(format!("{} channels; a raw frame has one (e.g. `Y`)", channels.len()));
+    }
+    let mut pixels = Vec::with_capacity(width * height);
+    for (i, value) in channels[0].sample_data.values_as_f32().enumerate() {
+        if !value.is_finite() {
+            return Err(format!("pixel ({}, {}) is {value}: frames must hold finite values", i % width, i / width));
+        }
+        if value < 0.0 || value > max_dn as f32 {
+            return Err(format!("pixel ({}, {}) is {value}, outside the ADC range 0..={max_dn}", i % width, i / width));
+        }
+        pixels.push(value.round() as u16);
+    }
+    Ok(pixels)
+}
+
+/// Writes a single-channel (`Y`) float EXR frame, the float alternative to 16-bit PNG.
+pub fn encode_exr_frame(width: usize, height: usize, values: &[f32]) -> Vec<u8> {
+    use exr::prelude::*;
+    let channel = AnyChannel::new("Y", FlatSamples::F32(values.to_vec()));
+    let layer = Layer::new((width, height), LayerAttributes::default(), Encoding::FAST_LOSSLESS, AnyChannels::sort(SmallVec::from_vec(vec![channel])));
+    let mut out = std::io::Cursor::new(Vec::new());
+    Image::from_layer(layer).write().to_buffered(&mut out).expect("EXR into memory");
+    out.into_inner()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn exr_frames_are_read_and_non_finite_values_named() {
+        let values: Vec<f32> = (0..12).map(|i| i as f32 * 100.4).collect();
+        let bytes = encode_exr_frame(4, 3, &values);
+        let decoded = decode_exr_frame(&bytes, 4, 3, 16383).unwrap();
+        assert_eq!(decoded[1], 100);
+        assert_eq!(decoded[11], 1104);
+        let mut bad = values.clone();
+        bad[6] = f32::NAN;
+        let message = decode_exr_frame(&encode_exr_frame(4, 3, &bad), 4, 3, 16383).unwrap_err();
+        assert!(message.contains("pixel (2, 1) is NaN"), "{message}");
+        bad[6] = f32::INFINITY;
+        assert!(decode_exr_frame(&encode_exr_frame(4, 3, &bad), 4, 3, 16383).unwrap_err().contains("inf"));
+    }
 
     #[test]
     fn frames_roundtrip_through_png() {
