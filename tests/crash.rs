@@ -42,8 +42,16 @@ fn sigkill_at_random_instants_then_resume() {
     for round in 0..10 {
         // Each round changes the padding, so every round has work to interrupt.
         let set = format!("n{}.padding_bytes={}", round % 4, 3_000_000 + round);
+        let logged_before = ws.log().len();
         let mut child = ws.command(&["run", "p.toml", "--jobs", "2", "--set", &set]).spawn().unwrap();
-        std::thread::sleep(Duration::from_millis(random.next_below(250)));
+        // Kill after a random number of stages have computed, plus a random delay, so kills land
+        // mid-run (inside computations and writes) however fast or loaded the machine is.
+        let wanted = logged_before + 1 + random.next_below(10) as usize;
+        let deadline = std::time::Instant::now() + Duration::from_secs(20);
+        while ws.log().len() < wanted && std::time::Instant::now() < deadline && child.try_wait().unwrap().is_none() {
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        std::thread::sleep(Duration::from_millis(random.next_below(40)));
         let _ = child.kill(); // SIGKILL on Unix
         let _ = child.wait();
         let finished_before = cached_in_plan_with(&ws, &set);
@@ -105,7 +113,12 @@ fn ctrl_c_stops_cleanly_and_the_rerun_finishes() {
         "[stage.quick]\nkind = \"number\"\nvalue = 1\ntag = \"quick\"\n\n[stage.slow]\nkind = \"number\"\nvalue = 2\ndelay_ms = 20000\ntag = \"slow\"\n\n[stage.after]\nkind = \"add\"\ninputs = { a = \"slow\" }\ntag = \"after\"\n",
     );
     let child = ws.command(&["run", "p.toml", "--json", "--jobs", "2"]).stdout(std::process::Stdio::piped()).spawn().unwrap();
-    std::thread::sleep(Duration::from_millis(400));
+    // Once `quick` has computed, the run is under way (and its interrupt handler installed).
+    let deadline = std::time::Instant::now() + Duration::from_secs(20);
+    while !ws.log().contains(&"quick".to_string()) && std::time::Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    std::thread::sleep(Duration::from_millis(100));
     // SAFETY: sending a signal to our own child process.
     unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
     let started = std::time::Instant::now();
