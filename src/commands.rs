@@ -249,7 +249,7 @@ pub fn sweep_table(sweep: &Sweep, results: &[Option<NodeResult>], metrics: &[Str
         .map(|point| {
             let mut row: Vec<String> = point.settings.iter().map(|(_, v)| v.clone()).collect();
             for m in &metric_names {
-                row.push(sweep::metric_value(point, results, m).map_or("".into(), |v| format!("{v}")));
+                row.push(sweep::metric_value(point, results, m).map_or("".into(), format_metric));
             }
             row
         })
@@ -291,5 +291,20 @@ pub fn render_table(table: &Table, format: TableFormat) -> String {
                 .collect();
             format!("{}\n", serde_json::json!({"event": "sweep", "points": points}))
         }
+    }
+}
+
+/// Six significant digits, in plain or scientific notation, whichever is shorter to read.
+fn format_metric(value: f64) -> String {
+    if value == 0.0 || !value.is_finite() {
+        return format!("{value}");
+    }
+    let magnitude = value.abs().log10().floor() as i32;
+    if (-3..6).contains(&magnitude) {
+        let decimals = (5 - magnitude).max(0) as usize;
+        let text = format!("{value:.decimals$}");
+        if text.contains('.') { text.trim_end_matches('0').trim_end_matches('.').to_string() } else { text }
+    } else {
+        format!("{value:.5e}")
     }
 }

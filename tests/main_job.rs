@@ -65,6 +65,11 @@ fn capture_pipeline_runs_as_the_readme_says() {
     let hours = metrics["acquisition_hours"].as_f64().unwrap();
     assert!((1.0..10.0).contains(&hours), "three dense angles take hours, not minutes or days: {hours}");
     assert!(metrics["saturated_fraction"].as_f64().unwrap() < 1e-3, "auto exposure keeps the highlight: {metrics}");
+    let merged = &first["merged"]["metrics"];
+    let ratio = merged["variance_to_crlb"].as_f64().unwrap();
+    assert!((0.9..1.2).contains(&ratio), "the noise-aware merge is near the Cramér–Rao bound: {merged}");
+    assert!(merged["rel_rmse"].as_f64().unwrap() < 0.02, "{merged}");
     let second = run(&[]);
     assert_eq!(second["dense"]["status"], "cached");
+    assert_eq!(second["merged"]["status"], "cached");
 }

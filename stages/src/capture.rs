@@ -248,23 +248,12 @@ impl Recorder {
             return None;
         }
         let columns = per_angle.min(12);
-        let (w, h) = (self.width, self.thumbnails[0].2.len() / self.width);
-        let max = self.thumbnails.iter().flat_map(|t| t.2.iter()).fold(0.0f32, |m, &v| m.max(v)) as f64;
-        let mut pixels = vec![0u8; columns * w * angles * h * 3];
-        for a in 0..angles {
-            for c in 0..columns {
-                let thumb = &self.thumbnails[a * per_angle + c * per_angle / columns].2;
-                for y in 0..h {
-                    for x in 0..w {
-                        let v = thumb[y * w + x] as f64;
-                        let level = if v > 0.0 && max > 0.0 { (1.0 + (v / max).log10() / 5.0).clamp(0.0, 1.0) } else { 0.0 };
-                        let offset = (((a * h + y) * columns * w) + c * w + x) * 3;
-                        pixels[offset..offset + 3].fill((level * 255.0).round() as u8);
-                    }
-                }
-            }
-        }
-        Some(crate::heatmap::encode_rgb_png(&pixels, columns * w, angles * h))
+        let images: Vec<&[f32]> = (0..angles)
+            .flat_map(|a| (0..columns).map(move |c| a * per_angle + c * per_angle / columns))
+            .map(|i| self.thumbnails[i].2.as_slice())
+            .collect();
+        let height = self.thumbnails[0].2.len() / self.width;
+        Some(crate::heatmap::log_contact_sheet(&images, self.width, height, columns, 5.0))
     }
 
     fn record(&mut self, record: FrameRecord, frame: RawFrame) {

@@ -157,12 +157,7 @@ pub fn load(dir: &Path) -> Result<LoadedDataset, DatasetError> {
             return Err(err(&place, format!("duplicates frames[{first}] (same kind, angle, wavelengths and exposure)")));
         }
         let bytes = std::fs::read(dir.join(&entry.file)).map_err(|e| err(&place, format!("cannot read the frame: {e}")))?;
-        let pixels = if entry.file.to_ascii_lowercase().ends_with(".exr") {
-            decode_exr_frame(&bytes, width, height, manifest.sensor.max_dn())
-        } else {
-            decode_frame(&bytes, width, height)
-        }
-        .map_err(|m| err(&place, m))?;
+        let pixels = decode_frame_file(&entry.file, &bytes, width, height, manifest.sensor.max_dn()).map_err(|m| err(&place, m))?;
         files.insert(entry.file.clone(), bytes);
         frames.push(pixels);
     }
@@ -216,6 +211,15 @@ fn check_dark_frames(manifest: &Manifest) -> Result<(), (usize, String)> {
         }
     }
     Ok(())
+}
+
+/// Decodes a frame file of a dataset (16-bit PNG, or float EXR by its extension).
+pub fn decode_frame_file(name: &str, bytes: &[u8], width: usize, height: usize, max_dn: u16) -> Result<Vec<u16>, String> {
+    if name.to_ascii_lowercase().ends_with(".exr") {
+        decode_exr_frame(bytes, width, height, max_dn)
+    } else {
+        decode_frame(bytes, width, height)
+    }
 }
 
 fn decode_frame(bytes: &[u8], width: usize, height: usize) -> Result<Vec<u16>, String> {

@@ -47,6 +47,27 @@ pub fn log_heatmap_png(values: &[f64], rows: usize, columns: usize, cell: usize,
     encode_rgb_png(&pixels, width, height)
 }
 
+/// A grid of images (`rows` × `columns`, each `width` × `height`, row-major values), drawn in
+/// grey on a log scale over `decades` below the largest value; ≤ 0 and non-finite are black.
+pub fn log_contact_sheet(images: &[&[f32]], width: usize, height: usize, columns: usize, decades: f64) -> Vec<u8> {
+    let rows = images.len().div_ceil(columns.max(1));
+    let max = images.iter().flat_map(|i| i.iter()).filter(|v| v.is_finite()).fold(0.0f32, |m, &v| m.max(v)) as f64;
+    let sheet_width = columns * width;
+    let mut pixels = vec![0u8; sheet_width * rows * height * 3];
+    for (n, image) in images.iter().enumerate() {
+        let (r, c) = (n / columns, n % columns);
+        for y in 0..height {
+            for x in 0..width {
+                let v = image[y * width + x] as f64;
+                let level = if v > 0.0 && v.is_finite() && max > 0.0 { (1.0 + (v / max).log10() / decades).clamp(0.0, 1.0) } else { 0.0 };
+                let offset = ((r * height + y) * sheet_width + c * width + x) * 3;
+                pixels[offset..offset + 3].fill((level * 255.0).round() as u8);
+            }
+        }
+    }
+    encode_rgb_png(&pixels, sheet_width, rows * height)
+}
+
 /// 8-bit sRGB PNG from packed RGB bytes.
 pub fn encode_rgb_png(pixels: &[u8], width: usize, height: usize) -> Vec<u8> {
     let mut out = Vec::new();

@@ -4,6 +4,7 @@
 pub mod bfc;
 pub mod capture;
 pub mod dataset;
+pub mod hdr_merge;
 pub mod heatmap;
 pub mod import_reradiation;
 pub mod devices;
@@ -20,6 +21,7 @@ use stage_api::Registry;
 pub fn registry() -> Registry {
     let mut registry = Registry::new();
     registry.add::<capture::Capture>();
+    registry.add::<hdr_merge::HdrMerge>();
     registry.add::<import_reradiation::ImportReradiation>();
     registry
 }

@@ -26,7 +26,9 @@ pub struct SensorModel {
 
 impl Default for SensorModel {
     fn default() -> Self {
-        SensorModel { bits: 14, gain_e_per_dn: 3.0, bias_dn: 200.0, read_noise_e: 8.0, dark_current_e_per_s: 5.0, full_well_e: 45_000.0 }
+        // The gain puts the ADC's clip (16383 DN) just below full well, as camera makers do, so
+        // a saturated pixel reads exactly 16383 instead of full well plus read noise.
+        SensorModel { bits: 14, gain_e_per_dn: 2.75, bias_dn: 200.0, read_noise_e: 8.0, dark_current_e_per_s: 5.0, full_well_e: 45_000.0 }
     }
 }
 
@@ -102,8 +104,7 @@ mod tests {
         let sensor = SensorModel::default();
         let rates = vec![1e9f32; 64 * 8];
         let frame = sensor.expose(&rates, 64, 1.0, 1, 3);
-        let saturated = (sensor.bias_dn + sensor.full_well_e / sensor.gain_e_per_dn) as u16;
-        assert!(frame.iter().all(|&v| v.abs_diff(saturated) <= 10), "{:?}", &frame[..4]);
+        assert!(frame.iter().all(|&v| v == sensor.max_dn()), "{:?}", &frame[..4]);
         let rates: Vec<f32> = (0..64 * 64).map(|i| i as f32).collect();
         let single = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(|| sensor.expose(&rates, 64, 0.5, 9, 2));
         let many = rayon::ThreadPoolBuilder::new().num_threads(4).build().unwrap().install(|| sensor.expose(&rates, 64, 0.5, 9, 2));

@@ -1,0 +1,488 @@
+//! `hdr_merge`: per-pixel signal rate (electrons/s) from each exposure series of a capture.
+//!
+//! The default estimator is noise-aware: each unsaturated exposure k gives s_k = g·(d_k − dark_k)
+//! electrons, an unbiased estimate s_k/t_k of the rate r with variance
+//! v_k(r) = r·t_k + D·t_k + σ_r² + g²/12 (+ the dark frame's own D·t_k + σ_r² + g²/12 when a
+//! single dark frame is subtracted), and the estimates are combined with weights t_k²/v_k(r),
+//! iterating r from the pooled estimate Σs/Σt (Granados et al. 2010, "Optimal HDR reconstruction
+//! with linear digital cameras"). The reported variance is 1/Σ t_k²/v_k. The Cramér–Rao bound of
+//! a series, for a dark level known exactly, is 1/Σ t_k²/(r t_k + D t_k + σ_r² + g²/12) over its
+//! unsaturated exposures. The Debevec–Malik hat-weighted merge is kept as `method = "hat"`.
+
+use crate::dataset::{self, Manifest, TruthSetting};
+use crate::devices::FrameKind;
+use crate::sensor::SensorModel;
+use crate::spectra::Excitation;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use stage_api::npy::Array;
+use stage_api::{Artifact, Context, Inputs, JobResources, ParamError, Params, Port, StageError, StageKind, Outputs};
+use std::collections::BTreeMap;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Method {
+    /// Inverse-variance weights from the sensor's noise model.
+    #[default]
+    NoiseOptimal,
+    /// Debevec & Malik 1997: a hat over the DN range (the baseline).
+    Hat,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DarkModel {
+    /// Subtract the dark frame of the same exposure, pixel by pixel (keeps hot pixels and fixed
+    /// pattern out; adds the dark frame's noise).
+    #[default]
+    Frame,
+    /// Subtract the dark frame's mean (no added noise; assumes no fixed pattern).
+    Mean,
+    /// Subtract bias + dark current · t from the sensor model (no dark frames needed).
+    Model,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MergeParams {
+    pub method: Method,
+    pub dark: DarkModel,
+    /// DN below the clip level that already count as saturated, in read-noise sigmas.
+    pub saturation_margin_sigma: f64,
+}
+
+impl Default for MergeParams {
+    fn default() -> Self {
+        MergeParams { method: Method::NoiseOptimal, dark: DarkModel::Frame, saturation_margin_sigma: 2.0 }
+    }
+}
+
+impl Params for MergeParams {
+    fn validate(&self) -> Result<(), ParamError> {
+        if !(self.saturation_margin_sigma.is_finite() && (0.0..=100.0).contains(&self.saturation_margin_sigma)) {
+            return Err(ParamError::new("saturation_margin_sigma", "must be between 0 and 100"));
+        }
+        Ok(())
+    }
+}
+
+/// One measured setting: an exposure series of one pair at one angle.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Setting {
+    pub angle_deg: f64,
+    pub excitation: Excitation,
+    pub emission_nm: f64,
+}
+
+/// What `merge.json` says about the merged arrays.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MergeInfo {
+    pub units: String,
+    pub settings: Vec<Setting>,
+    pub setup: crate::geometry::Setup,
+    pub sensor: SensorModel,
+    pub material: Option<String>,
+}
+
+pub struct HdrMerge;
+
+impl StageKind for HdrMerge {
+    const KIND: &'static str = "hdr_merge";
+    const VERSION: u32 = 1;
+    const DESCRIPTION: &'static str = "Merges exposure series into per-pixel signal rates with variances and a validity mask.";
+    type Params = MergeParams;
+
+    fn inputs() -> Vec<Port> {
+        vec![Port::new("capture", "capture", "a capture (dataset with frames and dark frames)")]
+    }
+    fn outputs() -> Vec<Port> {
+        vec![Port::new(
+            "radiance",
+            "radiance",
+            "radiance.npy, variance.npy (float32, settings × H × W, e⁻/s), valid.npy (uint8), merge.json, preview.png",
+        )]
+    }
+    fn job_resources(_: &MergeParams) -> JobResources {
+        JobResources { cpus: 4, memory_mb: 8192, time_limit_minutes: 60 }
+    }
+
+    fn run(params: &MergeParams, inputs: &Inputs, ctx: &dyn Context) -> Result<Outputs, StageError> {
+        let capture = inputs.get("capture")?;
+        let manifest: Manifest = capture.json(dataset::MANIFEST)?;
+        let frames = decode_all(capture, &manifest)?;
+        let series = group_series(&manifest);
+        let darks = dark_frames(&manifest);
+        let (width, height) = (manifest.setup.width, manifest.setup.height);
+        let pixels = width * height;
+        let mut merged = Merged::with_capacity(series.len() * pixels);
+        for (done, s) in series.iter().enumerate() {
+            if ctx.cancelled() {
+                return Err(StageError::Cancelled);
+            }
+            let exposures = s
+                .frames
+                .iter()
+                .map(|&f| {
+                    let record = &manifest.frames[f].record;
+                    let dark = darks.get(&(record.angle_deg.to_bits(), record.exposure_s.to_bits())).map(|&d| frames[d].as_slice());
+                    Exposure { exposure_s: record.exposure_s, light: &frames[f], dark }
+                })
+                .collect::<Vec<_>>();
+            merged.append(&merge_series(&exposures, &manifest.sensor, params, pixels)?);
+            ctx.progress(done as u64 + 1, series.len() as u64);
+        }
+        let settings: Vec<Setting> = series.iter().map(|s| s.setting.clone()).collect();
+        let truth = truth_for(capture, &manifest, &settings)?;
+        let metrics = accuracy(&merged, truth.as_deref(), &manifest.sensor, &series, &manifest, pixels);
+        let info = MergeInfo {
+            units: "electrons per second of signal (dark current and bias removed)".into(),
+            settings: settings.clone(),
+            setup: manifest.setup,
+            sensor: manifest.sensor,
+            material: manifest.truth.as_ref().map(|t| t.material.clone()),
+        };
+        let shape = vec![settings.len(), height, width];
+        let preview_images: Vec<&[f32]> = merged.radiance.chunks(pixels).take(12).collect();
+        let artifact = Artifact::new("radiance")
+            .with_npy("radiance.npy", &Array::new(shape.clone(), merged.radiance.clone()))
+            .with_npy("variance.npy", &Array::new(shape.clone(), merged.variance.clone()))
+            .with_npy("valid.npy", &Array::new(shape, merged.valid.clone()))
+            .with_json("merge.json", &info)
+            .with_file("preview.png", crate::heatmap::log_contact_sheet(&preview_images, width, height, 6, 5.0));
+        let mut outputs = Outputs::default().with("radiance", artifact);
+        for (name, value) in metrics {
+            outputs = outputs.metric(name, value);
+        }
+        Ok(outputs)
+    }
+}
+
+fn decode_all(capture: &Artifact, manifest: &Manifest) -> Result<Vec<Vec<u16>>, StageError> {
+    let (width, height, max_dn) = (manifest.setup.width, manifest.setup.height, manifest.sensor.max_dn());
+    manifest
+        .frames
+        .par_iter()
+        .map(|entry| {
+            let bytes = capture.file(&entry.file)?;
+            dataset::decode_frame_file(&entry.file, bytes, width, height, max_dn)
+                .map_err(|m| StageError::Input { port: "capture".into(), message: format!("{}: {m}", entry.file) })
+        })
+        .collect()
+}
+
+struct Series {
+    setting: Setting,
+    /// Indices of its light frames in the manifest.
+    frames: Vec<usize>,
+}
+
+/// Light frames grouped by (angle, pair), in the order the settings were first measured.
+fn group_series(manifest: &Manifest) -> Vec<Series> {
+    let mut series: Vec<Series> = vec![];
+    for (i, entry) in manifest.frames.iter().enumerate() {
+        let r = &entry.record;
+        let Some(excitation) = r.excitation.filter(|_| r.kind == FrameKind::Light) else { continue };
+        let setting = Setting { angle_deg: r.angle_deg, excitation, emission_nm: r.emission_nm };
+        match series.iter_mut().find(|s| s.setting == setting) {
+            Some(s) => s.frames.push(i),
+            None => series.push(Series { setting, frames: vec![i] }),
+        }
+    }
+    series
+}
+
+/// (angle, exposure) → dark frame index.
+fn dark_frames(manifest: &Manifest) -> BTreeMap<(u64, u64), usize> {
+    manifest
+        .frames
+        .iter()
+        .enumerate()
+        .filter(|(_, e)| e.record.kind == FrameKind::Dark)
+        .map(|(i, e)| ((e.record.angle_deg.to_bits(), e.record.exposure_s.to_bits()), i))
+        .collect()
+}
+
+pub struct Exposure<'a> {
+    pub exposure_s: f64,
+    pub light: &'a [u16],
+    pub dark: Option<&'a [u16]>,
+}
+
+/// Merged arrays, settings × pixels, concatenated.
+#[derive(Debug, Default, Clone, PartialEq)]
+pub struct Merged {
+    pub radiance: Vec<f32>,
+    pub variance: Vec<f32>,
+    pub valid: Vec<u8>,
+}
+
+impl Merged {
+    fn with_capacity(n: usize) -> Merged {
+        Merged { radiance: Vec::with_capacity(n), variance: Vec::with_capacity(n), valid: Vec::with_capacity(n) }
+    }
+    fn append(&mut self, other: &Merged) {
+        self.radiance.extend_from_slice(&other.radiance);
+        self.variance.extend_from_slice(&other.variance);
+        self.valid.extend_from_slice(&other.valid);
+    }
+}
+
+/// The DN from which a sample counts as saturated.
+pub fn saturation_dn(sensor: &SensorModel, margin_sigma: f64) -> f64 {
+    let clip = (sensor.bias_dn + sensor.full_well_e / sensor.gain_e_per_dn).min(sensor.max_dn() as f64);
+    clip - margin_sigma * sensor.read_noise_e / sensor.gain_e_per_dn
+}
+
+/// Merges one exposure series (any order) pixel by pixel.
+pub fn merge_series(exposures: &[Exposure], sensor: &SensorModel, params: &MergeParams, pixels: usize) -> Result<Merged, StageError> {
+    if exposures.is_empty() {
+        return Err(StageError::Failed("an exposure series without frames".into()));
+    }
+    if params.dark != DarkModel::Model {
+        if let Some(missing) = exposures.iter().find(|e| e.dark.is_none()) {
+            return Err(StageError::Input {
+                port: "capture".into(),
+                message: format!("no dark frame for exposure {} s; capture one, or set `dark = \"model\"`", missing.exposure_s),
+            });
+        }
+    }
+    let dark_levels: Vec<Vec<f64>> = exposures.iter().map(|e| dark_level(e, sensor, params.dark, pixels)).collect();
+    let saturated = saturation_dn(sensor, params.saturation_margin_sigma);
+    let results: Vec<(f32, f32, u8)> = (0..pixels)
+        .into_par_iter()
+        .map(|p| {
+            let samples: Vec<Sample> = exposures
+                .iter()
+                .zip(&dark_levels)
+                .filter(|(e, _)| (e.light[p] as f64) < saturated)
+                .map(|(e, dark)| Sample { exposure_s: e.exposure_s, dn: e.light[p] as f64, electrons: (e.light[p] as f64 - dark[p]) * sensor.gain_e_per_dn })
+                .collect();
+            merge_pixel(&samples, exposures, sensor, params, saturated)
+        })
+        .collect();
+    Ok(Merged {
+        radiance: results.iter().map(|r| r.0).collect(),
+        variance: results.iter().map(|r| r.1).collect(),
+        valid: results.iter().map(|r| r.2).collect(),
+    })
+}
+
+fn dark_level(exposure: &Exposure, sensor: &SensorModel, model: DarkModel, pixels: usize) -> Vec<f64> {
+    let modelled = sensor.bias_dn + sensor.dark_current_e_per_s * exposure.exposure_s / sensor.gain_e_per_dn;
+    match (model, exposure.dark) {
+        (DarkModel::Frame, Some(dark)) => dark.iter().map(|&d| d as f64).collect(),
+        (DarkModel::Mean, Some(dark)) => vec![dark.iter().map(|&d| d as f64).sum::<f64>() / dark.len() as f64; pixels],
+        _ => vec![modelled; pixels],
+    }
+}
+
+struct Sample {
+    exposure_s: f64,
+    dn: f64,
+    electrons: f64,
+}
+
+/// (rate, variance, valid) of one pixel. With no unsaturated sample the pixel is invalid: its
+/// rate is the lower bound the shortest exposure gives and its variance infinite.
+fn merge_pixel(samples: &[Sample], exposures: &[Exposure], sensor: &SensorModel, params: &MergeParams, saturated: f64) -> (f32, f32, u8) {
+    if samples.is_empty() {
+        let shortest = exposures.iter().map(|e| e.exposure_s).fold(f64::INFINITY, f64::min);
+        let bound = (saturated - sensor.bias_dn) * sensor.gain_e_per_dn / shortest;
+        return (bound as f32, f32::INFINITY, 0);
+    }
+    let extra_dark = if params.dark == DarkModel::Frame { 1.0 } else { 0.0 };
+    let variance_of = |rate: f64, t: f64| {
+        let read = sensor.read_noise_e * sensor.read_noise_e + sensor.gain_e_per_dn * sensor.gain_e_per_dn / 12.0;
+        rate.max(0.0) * t + sensor.dark_current_e_per_s * t + read + extra_dark * (sensor.dark_current_e_per_s * t + read)
+    };
+    match params.method {
+        Method::NoiseOptimal => {
+            let total_time: f64 = samples.iter().map(|s| s.exposure_s).sum();
+            let mut rate = samples.iter().map(|s| s.electrons).sum::<f64>() / total_time;
+            let mut information = 0.0;
+            for _ in 0..3 {
+                let (mut numerator, mut denominator) = (0.0, 0.0);
+                for s in samples {
+                    let w = s.exposure_s * s.exposure_s / variance_of(rate, s.exposure_s);
+                    numerator += w * s.electrons / s.exposure_s;
+                    denominator += w;
+                }
+                rate = numerator / denominator;
+                information = denominator;
+            }
+            (rate as f32, (1.0 / information) as f32, 1)
+        }
+        Method::Hat => {
+            let (low, high) = (sensor.bias_dn, saturated);
+            let middle = 0.5 * (low + high);
+            let (mut numerator, mut denominator, mut variance) = (0.0, 0.0, 0.0);
+            for s in samples {
+                let w = if s.dn <= middle { s.dn - low } else { high - s.dn }.max(1e-3);
+                numerator += w * s.electrons / s.exposure_s;
+                denominator += w;
+                variance += w * w * variance_of(s.electrons.max(0.0) / s.exposure_s, s.exposure_s) / (s.exposure_s * s.exposure_s);
+            }
+            ((numerator / denominator) as f32, (variance / (denominator * denominator)) as f32, 1)
+        }
+    }
+}
+
+/// The truth rates in the order of `settings`, if the capture carries them.
+fn truth_for(capture: &Artifact, manifest: &Manifest, settings: &[Setting]) -> Result<Option<Vec<f32>>, StageError> {
+    let Some(truth) = &manifest.truth else { return Ok(None) };
+    let rates = capture.npy::<f32>(&truth.rates_file)?;
+    let pixels = manifest.setup.width * manifest.setup.height;
+    let position = |s: &Setting| {
+        truth.settings.iter().position(|t: &TruthSetting| t.angle_deg == s.angle_deg && t.excitation == s.excitation && t.emission_nm == s.emission_nm)
+    };
+    let mut ordered = Vec::with_capacity(settings.len() * pixels);
+    for s in settings {
+        let Some(i) = position(s) else { return Ok(None) };
+        ordered.extend_from_slice(&rates.data[i * pixels..(i + 1) * pixels]);
+    }
+    Ok(Some(ordered))
+}
+
+/// The Cramér–Rao bound of a pixel's series for the true rate (dark level known exactly).
+pub fn crlb(rate: f64, exposures: &[(f64, bool)], sensor: &SensorModel) -> f64 {
+    let read = sensor.read_noise_e * sensor.read_noise_e + sensor.gain_e_per_dn * sensor.gain_e_per_dn / 12.0;
+    let information: f64 = exposures
+        .iter()
+        .filter(|(_, saturated)| !saturated)
+        .map(|&(t, _)| t * t / (rate.max(0.0) * t + sensor.dark_current_e_per_s * t + read))
+        .sum();
+    1.0 / information
+}
+
+fn accuracy(merged: &Merged, truth: Option<&[f32]>, sensor: &SensorModel, series: &[Series], manifest: &Manifest, pixels: usize) -> Vec<(&'static str, f64)> {
+    let Some(truth) = truth else {
+        let invalid = merged.valid.iter().filter(|&&v| v == 0).count() as f64 / merged.valid.len().max(1) as f64;
+        return vec![("invalid_fraction", invalid)];
+    };
+    let (mut error2, mut truth2, mut bound, mut lit, mut invalid) = (0.0f64, 0.0f64, 0.0f64, 0usize, 0usize);
+    for (s, serie) in series.iter().enumerate() {
+        let exposures: Vec<f64> = serie.frames.iter().map(|&f| manifest.frames[f].record.exposure_s).collect();
+        for p in 0..pixels {
+            let i = s * pixels + p;
+            let true_rate = truth[i] as f64;
+            if true_rate <= 0.0 {
+                continue;
+            }
+            lit += 1;
+            if merged.valid[i] == 0 {
+                invalid += 1;
+                continue;
+            }
+            let e = merged.radiance[i] as f64 - true_rate;
+            error2 += e * e;
+            truth2 += true_rate * true_rate;
+            let unsaturated: Vec<(f64, bool)> =
+                exposures.iter().map(|&t| (t, sensor.mean_dn(true_rate, t) >= saturation_dn(sensor, 2.0))).collect();
+            bound += crlb(true_rate, &unsaturated, sensor);
+        }
+    }
+    let rel_rmse = if truth2 > 0.0 { (error2 / truth2).sqrt() } else { 0.0 };
+    vec![
+        ("rel_rmse", rel_rmse),
+        ("snr_db", if error2 > 0.0 { 10.0 * (truth2 / error2).log10() } else { f64::INFINITY }),
+        ("variance_to_crlb", if bound > 0.0 { error2 / bound } else { f64::NAN }),
+        ("invalid_fraction", if lit > 0 { invalid as f64 / lit as f64 } else { 0.0 }),
+    ]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn series_for(rates: &[f32], times: &[f64], sensor: &SensorModel, seed: u64) -> (Vec<Vec<u16>>, Vec<Vec<u16>>) {
+        let zeros = vec![0.0f32; rates.len()];
+        let lights = times.iter().enumerate().map(|(k, &t)| sensor.expose(rates, rates.len(), t, seed, k as u64)).collect();
+        let darks = times.iter().enumerate().map(|(k, &t)| sensor.expose(&zeros, rates.len(), t, seed, 100 + k as u64)).collect();
+        (lights, darks)
+    }
+
+    fn merge(rates: &[f32], times: &[f64], params: &MergeParams) -> Merged {
+        let sensor = SensorModel::default();
+        let (lights, darks) = series_for(rates, times, &sensor, 5);
+        let exposures: Vec<Exposure> = times
+            .iter()
+            .zip(lights.iter().zip(&darks))
+            .map(|(&t, (l, d))| Exposure { exposure_s: t, light: l, dark: Some(d) })
+            .collect();
+        merge_series(&exposures, &sensor, params, rates.len()).unwrap()
+    }
+
+    const SERIES: [f64; 5] = [0.001, 0.004, 0.016, 0.064, 0.256];
+
+    #[test]
+    fn noise_optimal_merge_reaches_the_cramer_rao_bound() {
+        let sensor = SensorModel::default();
+        let rate = 50_000.0f32;
+        let rates = vec![rate; 20_000];
+        let params = MergeParams { dark: DarkModel::Model, ..Default::default() };
+        let merged = merge(&rates, &SERIES, &params);
+        let n = rates.len() as f64;
+        let mean = merged.radiance.iter().map(|&r| r as f64).sum::<f64>() / n;
+        let mse = merged.radiance.iter().map(|&r| (r as f64 - rate as f64).powi(2)).sum::<f64>() / n;
+        let exposures: Vec<(f64, bool)> = SERIES.iter().map(|&t| (t, sensor.mean_dn(rate as f64, t) >= saturation_dn(&sensor, 2.0))).collect();
+        let bound = crlb(rate as f64, &exposures, &sensor);
+        assert!((mean / rate as f64 - 1.0).abs() < 1e-3, "unbiased: {mean}");
+        assert!((mse / bound - 1.0).abs() < 0.1, "variance {mse} vs bound {bound}");
+        let reported = merged.variance.iter().map(|&v| v as f64).sum::<f64>() / n;
+        assert!((reported / mse - 1.0).abs() < 0.1, "the reported variance is honest: {reported} vs {mse}");
+        // Where the best sample lies above mid-range, the hat down-weights it; the optimum does not.
+        let bright = vec![150_000.0f32; 20_000];
+        let mse_of = |m: &Merged| m.radiance.iter().map(|&r| (r as f64 - 150_000.0).powi(2)).sum::<f64>() / n;
+        let optimal = mse_of(&merge(&bright, &SERIES, &params));
+        let hat = mse_of(&merge(&bright, &SERIES, &MergeParams { method: Method::Hat, dark: DarkModel::Model, ..Default::default() }));
+        assert!(hat > 1.2 * optimal, "the hat baseline is worse: {hat} vs {optimal}");
+    }
+
+    #[test]
+    fn every_exposure_saturated_is_flagged_not_guessed() {
+        let merged = merge(&vec![1e9f32; 64], &SERIES, &MergeParams::default());
+        assert!(merged.valid.iter().all(|&v| v == 0));
+        assert!(merged.variance.iter().all(|v| v.is_infinite()));
+        assert!(merged.radiance.iter().all(|&r| r > 1e7), "the lower bound the shortest exposure allows");
+    }
+
+    #[test]
+    fn every_exposure_dark_gives_an_unbiased_zero() {
+        let merged = merge(&vec![0.0f32; 20_000], &SERIES, &MergeParams::default());
+        assert!(merged.valid.iter().all(|&v| v == 1));
+        let mean = merged.radiance.iter().map(|&r| r as f64).sum::<f64>() / 20_000.0;
+        let sigma = (merged.variance.iter().map(|&v| v as f64).sum::<f64>() / 20_000.0).sqrt();
+        assert!(mean.abs() < 4.0 * sigma / (20_000f64).sqrt(), "mean {mean}, σ {sigma}");
+    }
+
+    #[test]
+    fn single_exposure_out_of_order_and_a_million_to_one_highlight() {
+        let single = merge(&vec![2e5f32; 1000], &[0.05], &MergeParams::default());
+        let mean = single.radiance.iter().map(|&r| r as f64).sum::<f64>() / 1000.0;
+        assert!((mean / 2e5 - 1.0).abs() < 0.01, "{mean}");
+        let rates: Vec<f32> = (0..2000).map(|i| if i % 2 == 0 { 1e7 } else { 10.0 }).collect();
+        let ladder = [0.001, 0.004, 0.016, 0.064, 0.256, 1.024, 4.096, 16.0];
+        let mut shuffled = ladder;
+        shuffled.reverse();
+        let forward = merge(&rates, &ladder, &MergeParams::default());
+        let backward = merge(&rates, &shuffled, &MergeParams::default());
+        let mean = |m: &Merged, parity: usize| {
+            m.radiance.iter().skip(parity).step_by(2).map(|&r| r as f64).sum::<f64>() / 1000.0
+        };
+        assert!((mean(&forward, 0) / 1e7 - 1.0).abs() < 0.01, "highlight {}", mean(&forward, 0));
+        assert!((mean(&forward, 1) / 10.0 - 1.0).abs() < 0.1, "diffuse {}", mean(&forward, 1));
+        assert!(forward.valid.iter().all(|&v| v == 1));
+        // Order changes only the noise draws (frames are seeded by position), not the estimate's quality.
+        assert!((mean(&backward, 0) / 1e7 - 1.0).abs() < 0.01);
+    }
+
+    #[test]
+    fn a_missing_dark_frame_is_a_clear_error() {
+        let sensor = SensorModel::default();
+        let light = vec![300u16; 4];
+        let exposures = [Exposure { exposure_s: 0.1, light: &light, dark: None }];
+        let error = merge_series(&exposures, &sensor, &MergeParams::default(), 4).unwrap_err().to_string();
+        assert!(error.contains("no dark frame for exposure 0.1 s") && error.contains("dark = \"model\""), "{error}");
+        assert!(merge_series(&exposures, &sensor, &MergeParams { dark: DarkModel::Model, ..Default::default() }, 4).is_ok());
+    }
+}
