@@ -10,7 +10,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 fn main() {
     let size = 256 << 20;
-    let data: Vec<u8> = (0..size).map(|i| (i * 2654435761usize >> 13) as u8).collect();
+    let data: Vec<u8> = (0..size).map(|i| ((i * 2654435761usize) >> 13) as u8).collect();
     let hash_only = median((0..5).map(|_| {
         let start = Instant::now();
         std::hint::black_box(blake3::hash(&data));

@@ -12,13 +12,24 @@ pub struct SourceText {
     pub text: Arc<String>,
 }
 
+/// Boxed, so that `Result<_, ConfigError>` stays small on the happy path.
 #[derive(Debug, thiserror::Error)]
-#[error("{message}")]
-pub struct ConfigError {
+#[error("{}", .0.message)]
+pub struct ConfigError(Box<Details>);
+
+#[derive(Debug)]
+pub struct Details {
     pub message: String,
     pub src: Option<NamedSource<Arc<String>>>,
     pub labels: Vec<LabeledSpan>,
     pub help: Option<String>,
+}
+
+impl std::ops::Deref for ConfigError {
+    type Target = Details;
+    fn deref(&self) -> &Details {
+        &self.0
+    }
 }
 
 impl Diagnostic for ConfigError {
@@ -39,25 +50,25 @@ impl Diagnostic for ConfigError {
 impl ConfigError {
     /// An error without a place in a file (e.g. the file cannot be read).
     pub fn plain(message: impl Into<String>, help: impl Into<String>) -> ConfigError {
-        ConfigError { message: message.into(), src: None, labels: vec![], help: Some(help.into()) }
+        ConfigError(Box::new(Details { message: message.into(), src: None, labels: vec![], help: Some(help.into()) }))
     }
 
     pub fn at(source: &SourceText, span: Range<usize>, message: impl Into<String>, label: impl Into<String>) -> ConfigError {
-        ConfigError {
+        ConfigError(Box::new(Details {
             message: message.into(),
             src: Some(NamedSource::new(source.name.clone(), source.text.clone()).with_language("toml")),
             labels: vec![LabeledSpan::new_primary_with_span(Some(label.into()), span)],
             help: None,
-        }
+        }))
     }
 
     pub fn help(mut self, help: impl Into<String>) -> ConfigError {
-        self.help = Some(help.into());
+        self.0.help = Some(help.into());
         self
     }
 
     pub fn also(mut self, span: Range<usize>, label: impl Into<String>) -> ConfigError {
-        self.labels.push(LabeledSpan::new_with_span(Some(label.into()), span));
+        self.0.labels.push(LabeledSpan::new_with_span(Some(label.into()), span));
         self
     }
 }
@@ -73,7 +84,7 @@ pub fn closest<'a>(wanted: &str, known: impl IntoIterator<Item = &'a str>) -> Op
 }
 
 /// "did you mean `x`?" or the list of every valid name.
-pub fn suggestion<'a>(what: &str, wanted: &str, known: Vec<&'a str>) -> String {
+pub fn suggestion(what: &str, wanted: &str, known: Vec<&str>) -> String {
     match closest(wanted, known.iter().copied()) {
         Some(best) => format!("did you mean `{best}`? Valid {what}: {}", list(&known)),
         None if known.is_empty() => format!("this stage kind has no {what}"),

@@ -129,13 +129,13 @@ pub struct RunContext {
 }
 
 enum Lookup {
-    Hit(ActionRecord),
+    Hit(Box<ActionRecord>),
     Miss,
     Lost(String),
 }
 
 enum WorkerOutcome {
-    Done(NodeResult),
+    Done(Box<NodeResult>),
     CorruptInput { port: String, error: String },
 }
 
@@ -288,7 +288,7 @@ impl Executor<'_> {
             match outcome {
                 WorkerOutcome::Done(result) => {
                     let failed = result.status == Status::Failed;
-                    self.finish(&mut schedule, n, result);
+                    self.finish(&mut schedule, n, *result);
                     stop_scheduling |= failed && !self.options.keep_going;
                 }
                 WorkerOutcome::CorruptInput { port, error } => {
@@ -317,7 +317,7 @@ impl Executor<'_> {
             let ready: Vec<usize> = std::mem::take(&mut schedule.ready).into_iter().map(|(_, n)| n).collect();
             let shared_cache: &FileCache = file_cache;
             let results = &schedule.results;
-            let checks: Vec<(usize, Result<(String, Vec<CacheEntry>), String>, Option<Lookup>)> = ready
+            let checks: Vec<(usize, Result<KeyedNode, String>, Option<Lookup>)> = ready
                 .par_iter()
                 .map(|&n| {
                     let inputs = self.input_refs(n, results);
@@ -339,7 +339,7 @@ impl Executor<'_> {
                     file_cache.insert(&path, stamp, hash);
                 }
                 match lookup.expect("looked up when keyed") {
-                    Lookup::Hit(record) => self.finish(schedule, n, cached_result(record)),
+                    Lookup::Hit(record) => self.finish(schedule, n, cached_result(*record)),
                     Lookup::Lost(message) => {
                         self.finish(schedule, n, NodeResult::without_output(Status::Failed, Some(key), message));
                         stop |= !self.options.keep_going;
@@ -404,16 +404,16 @@ impl Executor<'_> {
         let node = &self.dag.nodes[n];
         let _lock = match self.store.lock_key(&key) {
             Ok(lock) => lock,
-            Err(e) => return WorkerOutcome::Done(NodeResult::without_output(Status::Failed, Some(key), e.to_string())),
+            Err(e) => return WorkerOutcome::Done(Box::new(NodeResult::without_output(Status::Failed, Some(key), e.to_string()))),
         };
         let _resource_locks = match lock_resources(self.store, &node.stage().resources) {
             Ok(locks) => locks,
-            Err(e) => return WorkerOutcome::Done(NodeResult::without_output(Status::Failed, Some(key), e.to_string())),
+            Err(e) => return WorkerOutcome::Done(Box::new(NodeResult::without_output(Status::Failed, Some(key), e.to_string()))),
         };
         // Another process may have finished this key while we waited for the lock.
         if !recapture {
             if let Lookup::Hit(record) = self.lookup(n, &key, false) {
-                return WorkerOutcome::Done(cached_result(record));
+                return WorkerOutcome::Done(Box::new(cached_result(*record)));
             }
         }
         let mut artifacts = BTreeMap::new();
@@ -425,11 +425,11 @@ impl Executor<'_> {
                 Err(e @ (StoreError::Corrupt { .. } | StoreError::Missing { .. })) => {
                     return WorkerOutcome::CorruptInput { port: port.clone(), error: e.to_string() };
                 }
-                Err(e) => return WorkerOutcome::Done(NodeResult::without_output(Status::Failed, Some(key), e.to_string())),
+                Err(e) => return WorkerOutcome::Done(Box::new(NodeResult::without_output(Status::Failed, Some(key), e.to_string()))),
             }
         }
         let ctx = StageContext { node: n, observer: self.observer, cancel: &self.options.cancel, dir: &node.pipeline.dir };
-        WorkerOutcome::Done(self.compute(node, key, &inputs, Inputs { artifacts }, &ctx))
+        WorkerOutcome::Done(Box::new(self.compute(node, key, &inputs, Inputs { artifacts }, &ctx)))
     }
 
     fn compute(&self, node: &Node, key: String, input_refs: &[(String, ObjectRef)], inputs: Inputs, ctx: &StageContext) -> NodeResult {
@@ -540,6 +540,8 @@ impl Executor<'_> {
 
 /// A file hash learned while computing a key, for the file cache.
 pub type CacheEntry = (std::path::PathBuf, pipeline_cache::FileStamp, String);
+/// A key and the file-cache entries learned computing it.
+pub type KeyedNode = (String, Vec<CacheEntry>);
 
 /// The key of a node given its inputs' content.
 pub fn node_key(node: &Node, inputs: &[(String, ObjectRef)], file_cache: &mut FileCache) -> Result<String, String> {
@@ -551,7 +553,7 @@ pub fn node_key(node: &Node, inputs: &[(String, ObjectRef)], file_cache: &mut Fi
 }
 
 /// The key of a node, reading the file cache without changing it; returns the new entries.
-pub fn node_key_with(node: &Node, inputs: &[(String, ObjectRef)], file_cache: &FileCache) -> Result<(String, Vec<CacheEntry>), String> {
+pub fn node_key_with(node: &Node, inputs: &[(String, ObjectRef)], file_cache: &FileCache) -> Result<KeyedNode, String> {
     let stage = node.stage();
     let mut entries = vec![];
     let content = if stage.kind.kind() == file_source::KIND {
@@ -582,12 +584,12 @@ pub fn node_key_with(node: &Node, inputs: &[(String, ObjectRef)], file_cache: &F
 fn lookup(store: &Store, node: &Node, key: &str, recapture: bool) -> Lookup {
     match node.stage().role {
         Role::Pure => match store.get_action(key) {
-            Ok(Some(record)) if store.outputs_present(&record) => Lookup::Hit(record),
+            Ok(Some(record)) if store.outputs_present(&record) => Lookup::Hit(Box::new(record)),
             _ => Lookup::Miss,
         },
         Role::Source { .. } if recapture => Lookup::Miss,
         Role::Source { .. } => match store.latest_capture(key) {
-            Ok(Some(capture)) if store.outputs_present(&capture.action) => Lookup::Hit(capture.action),
+            Ok(Some(capture)) if store.outputs_present(&capture.action) => Lookup::Hit(Box::new(capture.action)),
             Ok(Some(capture)) => Lookup::Lost(format!(
                 "capture {} of stage `{}` is incomplete in the store (objects missing or corrupt, see `pipeline fsck`). \
                  A capture cannot be recomputed: capture again with `--recapture {}`, or restore the store from a backup",
@@ -602,7 +604,7 @@ fn lookup(store: &Store, node: &Node, key: &str, recapture: bool) -> Lookup {
 /// Classifies a node without running anything (for `plan` and `graph`).
 pub fn is_cached(store: &Store, node: &Node, key: &str, recapture: bool) -> Option<ActionRecord> {
     match lookup(store, node, key, recapture) {
-        Lookup::Hit(record) => Some(record),
+        Lookup::Hit(record) => Some(*record),
         _ => None,
     }
 }

@@ -82,9 +82,12 @@ fn list_files(root: &Path) -> Result<Vec<(String, PathBuf, std::fs::Metadata)>, 
     Ok(files)
 }
 
+/// A file hash computed because the cache did not know it: (path, stamp, hash).
+pub type LearnedHash = (PathBuf, FileStamp, String);
+
 /// The content hash of what a `file` stage would read, using (size, mtime, inode) stamps to skip
 /// rehashing unchanged files. `pipeline_dir` should be absolute, so cache entries are too.
-pub fn fingerprint(pipeline_dir: &Path, path: &str, cache: &FileCache) -> Result<(String, Vec<(PathBuf, FileStamp, String)>), String> {
+pub fn fingerprint(pipeline_dir: &Path, path: &str, cache: &FileCache) -> Result<(String, Vec<LearnedHash>), String> {
     let root = resolve(pipeline_dir, path);
     let mut combined = blake3::Hasher::new();
     let mut learned = vec![];

@@ -24,8 +24,8 @@ pub struct Setup {
 impl Setup {
     /// The default rig: a 25 mm sphere 600 mm from the camera, filling 90 % of the image width.
     pub fn new(width: usize, height: usize) -> Setup {
-        let (radius, distance) = (25.0, 600.0);
-        let half_angle = (radius / distance as f64).asin();
+        let (radius, distance): (f64, f64) = (25.0, 600.0);
+        let half_angle = (radius / distance).asin();
         let focal_px = 0.45 * width.min(height) as f64 / half_angle.tan();
         Setup { width, height, focal_px, cx: width as f64 / 2.0, cy: height as f64 / 2.0, camera_distance_mm: distance, sphere_radius_mm: radius }
     }

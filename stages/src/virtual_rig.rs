@@ -211,7 +211,7 @@ impl Camera for VirtualCamera {
         if self.faults.fail_after_frames > 0 && state.frames >= self.faults.fail_after_frames {
             return Err(DeviceError::Failed { device: self.id(), message: "no response from the camera (simulated failure)".into() });
         }
-        if self.faults.timeout_every > 0 && state.exposures % self.faults.timeout_every == 0 {
+        if self.faults.timeout_every > 0 && state.exposures.is_multiple_of(self.faults.timeout_every) {
             return Err(DeviceError::Timeout { device: self.id(), message: "readout timed out (simulated)".into() });
         }
         let rates = self.rig.rates(state.angle_deg, state.excitation, state.emission_nm);
