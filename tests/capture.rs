@@ -23,10 +23,14 @@ angles_deg = [30.0, 100.0]
 pairs = [[440.0, 440.0], [440.0, 580.0], [520.0, 600.0]]
 width = 32
 height = 24
+
+[stage.merged]
+kind = "hdr_merge"
+inputs = { capture = "dense" }
 "#;
 
 fn replay_pipeline(dir: &str) -> String {
-    format!("[stage.dense]\nkind = \"capture\"\ndevice = \"replay\"\ndataset = \"{dir}\"\n")
+    format!("[stage.dense]\nkind = \"capture\"\ndevice = \"replay\"\ndataset = \"{dir}\"\n\n[stage.merged]\nkind = \"hdr_merge\"\ninputs = {{ capture = \"dense\" }}\n")
 }
 
 #[test]
@@ -45,6 +49,10 @@ fn an_exported_capture_replays_to_the_same_output() {
     let replayed = events(&ok(&ws, &["run", "replay.toml", "--json"]));
     assert_eq!(replayed["dense"]["outputs"], captured["dense"]["outputs"], "replay must reproduce the capture byte for byte");
     assert_eq!(replayed["dense"]["metrics"], captured["dense"]["metrics"]);
+    // Identical bytes give identical keys downstream: the merge of the replay is the original's.
+    assert_eq!(replayed["merged"]["status"], "cached");
+    assert_eq!(replayed["merged"]["outputs"], captured["merged"]["outputs"]);
+    assert!(captured["merged"]["metrics"]["rel_rmse"].as_f64().unwrap() < 0.05);
 }
 
 #[test]
