@@ -207,3 +207,59 @@ fn float_exr_frames_replay_and_nan_is_named() {
     let message = replay_failure(&ws);
     assert!(message.contains("frames[0] (frames/000000.exr)") && message.contains("pixel (8, 1) is NaN"), "{message}");
 }
+
+const CALIBRATION: &str = r#"
+[stage.sample]
+kind = "capture"
+material = "fluorescent_orange"
+angles_deg = [40.0]
+width = 48
+height = 48
+
+[stage.reference]
+kind = "capture"
+material = "spectralon"
+angles_deg = [10.0]
+width = 48
+height = 48
+
+[stage.sample_merged]
+kind = "hdr_merge"
+inputs = { capture = "sample" }
+
+[stage.reference_merged]
+kind = "hdr_merge"
+inputs = { capture = "reference" }
+
+[stage.calibrated]
+kind = "calibrate"
+inputs = { radiance = "sample_merged", reference = "reference_merged" }
+"#;
+
+#[test]
+fn calibration_removes_crosstalk_and_matches_the_truth() {
+    let ws = Workspace::new();
+    ws.write("p.toml", CALIBRATION);
+    let corrected = events(&ok(&ws, &["run", "p.toml", "--json"]))["calibrated"]["metrics"].clone();
+    let raw = events(&ok(&ws, &["run", "p.toml", "--json", "--set", "calibrated.crosstalk_correction=false"]))["calibrated"]["metrics"].clone();
+    let metric = |m: &serde_json::Value, name: &str| m[name].as_f64().unwrap();
+    assert!(metric(&corrected, "crosstalk_residual") < metric(&raw, "crosstalk_residual") / 3.0, "{corrected} vs {raw}");
+    assert!(metric(&corrected, "rel_rmse_diagonal") < 0.02, "{corrected}");
+    assert!(metric(&corrected, "rel_rmse_fluorescence_far") < 0.05, "{corrected}");
+    assert!(metric(&corrected, "reciprocity_residual") < 0.05, "{corrected}");
+    ok(&ws, &["export", "p.toml", "calibrated", "samples"]);
+    let calibration: serde_json::Value = serde_json::from_slice(&std::fs::read(ws.path().join("samples/calibration.json")).unwrap()).unwrap();
+    assert_eq!(calibration["settings"].as_array().unwrap().len(), 170);
+    let wi = stage_api::npy::decode::<f32>(&std::fs::read(ws.path().join("samples/wi.npy")).unwrap()).unwrap();
+    assert_eq!(wi.shape, vec![1, 48, 48, 3]);
+}
+
+#[test]
+fn calibration_without_a_diagonal_reference_says_what_to_capture() {
+    let ws = Workspace::new();
+    ws.write("p.toml", &CALIBRATION.replace("material = \"spectralon\"", "material = \"spectralon\"\npairs = [[440.0, 460.0]]"));
+    let out = pipeline(&ws, &["run", "p.toml", "--json"]);
+    assert_eq!(out.status.code(), Some(1));
+    let message = events(&String::from_utf8(out.stdout).unwrap())["calibrated"]["message"].as_str().unwrap().to_string();
+    assert!(message.contains("holds no diagonal pair") && message.contains("pairs = \"all\""), "{message}");
+}

@@ -69,7 +69,12 @@ fn capture_pipeline_runs_as_the_readme_says() {
     let ratio = merged["variance_to_crlb"].as_f64().unwrap();
     assert!((0.9..1.2).contains(&ratio), "the noise-aware merge is near the Cramér–Rao bound: {merged}");
     assert!(merged["rel_rmse"].as_f64().unwrap() < 0.02, "{merged}");
+    let calibrated = &first["calibrated"]["metrics"];
+    let value = |name: &str| calibrated[name].as_f64().unwrap();
+    assert!(value("crosstalk_residual") < 0.02 && value("rel_rmse_diagonal") < 0.02, "{calibrated}");
+    assert!(value("rel_rmse_fluorescence_far") < 0.05 && value("reciprocity_residual") < 0.05, "{calibrated}");
     let second = run(&[]);
-    assert_eq!(second["dense"]["status"], "cached");
-    assert_eq!(second["merged"]["status"], "cached");
+    for stage in ["dense", "spectralon", "merged", "spectralon_merged", "calibrated"] {
+        assert_eq!(second[stage]["status"], "cached", "{stage}");
+    }
 }

@@ -81,6 +81,7 @@ pub struct MergeInfo {
     pub settings: Vec<Setting>,
     pub setup: crate::geometry::Setup,
     pub sensor: SensorModel,
+    pub spectra: dataset::SpectralData,
     pub material: Option<String>,
 }
 
@@ -88,7 +89,7 @@ pub struct HdrMerge;
 
 impl StageKind for HdrMerge {
     const KIND: &'static str = "hdr_merge";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const DESCRIPTION: &'static str = "Merges exposure series into per-pixel signal rates with variances and a validity mask.";
     type Params = MergeParams;
 
@@ -139,6 +140,7 @@ impl StageKind for HdrMerge {
             settings: settings.clone(),
             setup: manifest.setup,
             sensor: manifest.sensor,
+            spectra: manifest.spectra.clone(),
             material: manifest.truth.as_ref().map(|t| t.material.clone()),
         };
         let shape = vec![settings.len(), height, width];

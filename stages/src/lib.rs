@@ -2,6 +2,7 @@
 //! is one module; `registry` lists them, one line each.
 
 pub mod bfc;
+pub mod calibrate;
 pub mod capture;
 pub mod dataset;
 pub mod hdr_merge;
@@ -20,6 +21,7 @@ use stage_api::Registry;
 /// Every domain stage kind. To add one: write its module, then add its line here.
 pub fn registry() -> Registry {
     let mut registry = Registry::new();
+    registry.add::<calibrate::Calibrate>();
     registry.add::<capture::Capture>();
     registry.add::<hdr_merge::HdrMerge>();
     registry.add::<import_reradiation::ImportReradiation>();

@@ -129,10 +129,19 @@ pub const FILTER_FWHM: f64 = 15.0;
 /// A liquid-crystal tunable filter tuned to `centre`: a 15 nm FWHM passband with 60 % peak
 /// transmission and 1 % crosstalk into the neighbouring 20 nm bands on each side.
 pub fn tunable_filter(centre: f64) -> Spectrum {
+    filter_shape(centre, FILTER_FWHM, FILTER_CROSSTALK, 0.6)
+}
+
+/// The tunable-filter model with explicit parameters (as a dataset records them).
+pub fn filter_shape(centre: f64, fwhm: f64, crosstalk: f64, peak: f64) -> Spectrum {
     Spectrum::from_fn(|nm| {
-        0.6 * (gaussian(nm, centre, FILTER_FWHM)
-            + FILTER_CROSSTALK * (gaussian(nm, centre - BAND_WIDTH, FILTER_FWHM) + gaussian(nm, centre + BAND_WIDTH, FILTER_FWHM)))
+        peak * (gaussian(nm, centre, fwhm) + crosstalk * (gaussian(nm, centre - BAND_WIDTH, fwhm) + gaussian(nm, centre + BAND_WIDTH, fwhm)))
     })
+}
+
+/// Camera response through the emission filter, in photons: filter × QE × λ/560 nm.
+pub fn photon_response(filter: &Spectrum, quantum_efficiency: &Spectrum) -> Spectrum {
+    Spectrum((0..GRID_LEN).map(|i| filter.0[i] * quantum_efficiency.0[i] * grid_wavelength(i) / 560.0).collect())
 }
 
 /// Quantum efficiency of the monochrome CCD (electrons per photon): a broad curve peaking at

@@ -59,8 +59,7 @@ pub struct Simulator {
 }
 
 fn photon_response(emission_nm: f64) -> Spectrum {
-    let r = spectra::emission_response(emission_nm);
-    Spectrum((0..GRID_LEN).map(|i| r.0[i] * spectra::grid_wavelength(i) / 560.0).collect())
+    spectra::photon_response(&spectra::tunable_filter(emission_nm), &spectra::camera_quantum_efficiency())
 }
 
 fn layer_integrals(layer: &Layer, excitation: &Spectrum, response: &Spectrum) -> LayerIntegrals {

@@ -1,0 +1,552 @@
+//! `calibrate`: from merged signal rates to calibrated bispectral samples, each with its
+//! directions, ready for binning.
+//!
+//! Geometric: every pixel's normal and (ω_i, ω_o) from the camera intrinsics and the sphere
+//! (see `geometry.rs`), validated by reciprocity: with the light and camera swapped by the mirror
+//! across their bisecting plane, a pixel with normal n and its mirror pixel M·n see the same
+//! reflection with ω_i and ω_o exchanged, so f̂(n) = f̂(M·n) on the diagonal pairs of any sample
+//! (fluorescence is not reciprocal and is left out of the check).
+//!
+//! Spectral: a capture of the Spectralon (99 % Lambertian) fixes, for every pair, the scale that
+//! turns signal into the per-band reradiation matrix R[o][i] (sr⁻¹, as `materials::band_matrix`
+//! defines it): on the diagonal m/(cosθ_i · a_ii) with a_ii = Spectralon/(0.99/π), so every
+//! Spectralon row sums to 0.99 (as radiance factor π·R); off the diagonal the filters' crosstalk
+//! leaks reflection into the measurement, m_io − (ref_io/ref_ii)·m_ii removes it, and the rest
+//! is fluorescence, normalised by ∫R_o·∫E_i/w from the dataset's spectral data.
+
+use crate::dataset::SpectralData;
+use crate::geometry::{PixelSample, Setup};
+use crate::hdr_merge::{MergeInfo, Setting};
+use crate::materials::{self, dot, normalize, Vec3};
+use crate::spectra::{self, Excitation, Spectrum};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use stage_api::npy::Array;
+use stage_api::{Artifact, Context, Inputs, ParamError, Params, Port, StageError, StageKind, Outputs};
+use std::collections::BTreeMap;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CalibrateParams {
+    /// Correct the reflection that filter crosstalk leaks into off-diagonal pairs.
+    pub crosstalk_correction: bool,
+    /// Reflectivity of the reference target.
+    pub reference_reflectance: f64,
+    /// Samples at more grazing light or view (cosθ below this) are dropped: tiny cosines
+    /// amplify noise and the edge pixels mix sphere and background.
+    pub min_cosine: f64,
+    /// Pixels per angle at which the truth is evaluated for the error metrics.
+    pub truth_pixels: usize,
+}
+
+impl Default for CalibrateParams {
+    fn default() -> Self {
+        CalibrateParams { crosstalk_correction: true, reference_reflectance: 0.99, min_cosine: 0.1, truth_pixels: 400 }
+    }
+}
+
+impl Params for CalibrateParams {
+    fn validate(&self) -> Result<(), ParamError> {
+        if !(self.reference_reflectance > 0.0 && self.reference_reflectance <= 1.0) {
+            return Err(ParamError::new("reference_reflectance", "must be in (0, 1]"));
+        }
+        if !(0.0..0.99).contains(&self.min_cosine) {
+            return Err(ParamError::new("min_cosine", "must be in [0, 0.99)"));
+        }
+        Ok(())
+    }
+}
+
+/// What `calibration.json` records.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CalibrationInfo {
+    pub units: String,
+    pub settings: Vec<Setting>,
+    /// Index into `angles_deg` of each setting.
+    pub angle_index: Vec<usize>,
+    pub angles_deg: Vec<f64>,
+    pub setup: Setup,
+    pub material: Option<String>,
+    /// Per setting: the scale a (signal per unit R per unit cosθ_i) and the crosstalk ratio used.
+    pub scale: Vec<f64>,
+    pub crosstalk_ratio: Vec<f64>,
+}
+
+pub struct Calibrate;
+
+impl StageKind for Calibrate {
+    const KIND: &'static str = "calibrate";
+    const VERSION: u32 = 1;
+    const DESCRIPTION: &'static str = "Turns merged signal into calibrated bispectral samples with directions (Spectralon reference, crosstalk correction, reciprocity check).";
+    type Params = CalibrateParams;
+
+    fn inputs() -> Vec<Port> {
+        vec![
+            Port::new("radiance", "radiance", "the merged capture of the sample"),
+            Port::new("reference", "radiance", "the merged capture of the Spectralon target, with every diagonal pair"),
+        ]
+    }
+    fn outputs() -> Vec<Port> {
+        vec![Port::new(
+            "samples",
+            "samples",
+            "value.npy, variance.npy (float32, settings × H × W, sr⁻¹), valid.npy, wi.npy, wo.npy (angles × H × W × 3, local frame), calibration.json",
+        )]
+    }
+
+    fn run(params: &CalibrateParams, inputs: &Inputs, ctx: &dyn Context) -> Result<Outputs, StageError> {
+        let sample = Merged::read(inputs.get("radiance")?, "radiance")?;
+        let reference = Merged::read(inputs.get("reference")?, "reference")?;
+        let model = SpectralModel::new(&sample.info.spectra);
+        let angles = distinct_angles(&sample.info.settings);
+        let geometry: Vec<Vec<Option<PixelSample>>> = angles.iter().map(|&a| sample.info.setup.pixels(a)).collect();
+        let references = reference.pair_levels(params.min_cosine)?;
+        let mut calibrated = Calibrated::new(&sample, &angles);
+        for (s, setting) in sample.info.settings.iter().enumerate() {
+            if ctx.cancelled() {
+                return Err(StageError::Cancelled);
+            }
+            calibrated.setting(s, setting, &sample, &geometry, &references, &model, params)?;
+            ctx.progress(s as u64 + 1, sample.info.settings.len() as u64);
+        }
+        let reciprocity = reciprocity_residual(&calibrated, &sample, &geometry, &angles);
+        let mut outputs = Outputs::default().metric("reciprocity_residual", reciprocity);
+        if let Some(material) = sample.info.material.as_deref().and_then(materials::by_name) {
+            for (name, value) in truth_errors(&calibrated, &sample, &geometry, &material, params.truth_pixels) {
+                outputs = outputs.metric(name, value);
+            }
+        }
+        Ok(outputs.with("samples", calibrated.artifact(&sample, &geometry, &angles)))
+    }
+}
+
+/// A merged capture read back.
+struct Merged {
+    info: MergeInfo,
+    radiance: Vec<f32>,
+    variance: Vec<f32>,
+    valid: Vec<u8>,
+    pixels: usize,
+}
+
+impl Merged {
+    fn read(artifact: &Artifact, port: &str) -> Result<Merged, StageError> {
+        let info: MergeInfo = artifact.json("merge.json")?;
+        let pixels = info.setup.width * info.setup.height;
+        let radiance = artifact.npy::<f32>("radiance.npy")?.data;
+        let variance = artifact.npy::<f32>("variance.npy")?.data;
+        let valid = artifact.npy::<u8>("valid.npy")?.data;
+        if radiance.len() != info.settings.len() * pixels {
+            return Err(StageError::Input { port: port.into(), message: "radiance.npy does not match merge.json".into() });
+        }
+        Ok(Merged { info, radiance, variance, valid, pixels })
+    }
+
+    /// Per (excitation, emission): the Lambertian level m/cosθ_i (median over well-lit pixels),
+    /// the reference's signal per unit cosθ_i.
+    fn pair_levels(&self, min_cosine: f64) -> Result<BTreeMap<PairKey, f64>, StageError> {
+        let mut levels = BTreeMap::new();
+        for (s, setting) in self.info.settings.iter().enumerate() {
+            let geometry = self.info.setup.pixels(setting.angle_deg);
+            let mut ratios: Vec<f64> = geometry
+                .iter()
+                .enumerate()
+                .filter_map(|(p, g)| {
+                    let g = g.as_ref()?;
+                    let i = s * self.pixels + p;
+                    (self.valid[i] == 1 && g.wi[2] > min_cosine.max(0.3) && g.wo[2] > 0.3).then(|| self.radiance[i] as f64 / g.wi[2])
+                })
+                .collect();
+            if ratios.is_empty() {
+                continue;
+            }
+            ratios.sort_by(f64::total_cmp);
+            levels.entry(pair_key(setting)).or_insert(ratios[ratios.len() / 2]);
+        }
+        Ok(levels)
+    }
+}
+
+type PairKey = (u64, u64, bool);
+
+fn pair_key(s: &Setting) -> PairKey {
+    (s.excitation.wavelength().to_bits(), s.emission_nm.to_bits(), matches!(s.excitation, Excitation::Led(_)))
+}
+
+fn distinct_angles(settings: &[Setting]) -> Vec<f64> {
+    let mut angles = vec![];
+    for s in settings {
+        if !angles.contains(&s.angle_deg) {
+            angles.push(s.angle_deg);
+        }
+    }
+    angles
+}
+
+/// Model spectra of the setup, from the dataset's spectral data.
+struct SpectralModel {
+    lamp: Spectrum,
+    quantum_efficiency: Spectrum,
+    data: SpectralData,
+}
+
+impl SpectralModel {
+    fn new(data: &SpectralData) -> SpectralModel {
+        let resample = |values: &[f64]| {
+            Spectrum::from_fn(|nm| {
+                let x = (nm - data.grid_start_nm) / data.grid_step_nm;
+                let i = x.floor();
+                if i < 0.0 || i as usize + 1 >= values.len() {
+                    return 0.0;
+                }
+                let f = x - i;
+                values[i as usize] * (1.0 - f) + values[i as usize + 1] * f
+            })
+        };
+        SpectralModel { lamp: resample(&data.lamp), quantum_efficiency: resample(&data.camera_quantum_efficiency), data: data.clone() }
+    }
+
+    fn filter(&self, nm: f64) -> Spectrum {
+        spectra::filter_shape(nm, self.data.filter_fwhm_nm, self.data.filter_crosstalk, self.data.filter_peak_transmission)
+    }
+
+    fn excitation(&self, e: Excitation) -> Spectrum {
+        match e {
+            Excitation::Band(nm) => self.lamp.times(&self.filter(nm)),
+            Excitation::Led(nm) => spectra::led(nm),
+        }
+    }
+
+    fn response(&self, emission: f64) -> Spectrum {
+        spectra::photon_response(&self.filter(emission), &self.quantum_efficiency)
+    }
+
+    /// ∫R_o E_i (reflection through both filters) and ∫R_o·∫E_i/w (fluorescence), per pair.
+    fn integrals(&self, e: Excitation, emission: f64) -> (f64, f64) {
+        let (excitation, response) = (self.excitation(e), self.response(emission));
+        (excitation.times(&response).integral(), excitation.integral() * response.integral() / spectra::BAND_WIDTH)
+    }
+}
+
+struct Calibrated {
+    value: Vec<f32>,
+    variance: Vec<f32>,
+    valid: Vec<u8>,
+    angle_index: Vec<usize>,
+    scale: Vec<f64>,
+    crosstalk: Vec<f64>,
+}
+
+impl Calibrated {
+    fn new(sample: &Merged, angles: &[f64]) -> Calibrated {
+        let n = sample.radiance.len();
+        let angle_index = sample.info.settings.iter().map(|s| angles.iter().position(|&a| a == s.angle_deg).unwrap()).collect();
+        Calibrated { value: vec![0.0; n], variance: vec![f32::INFINITY; n], valid: vec![0; n], angle_index, scale: vec![], crosstalk: vec![] }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn setting(
+        &mut self,
+        s: usize,
+        setting: &Setting,
+        sample: &Merged,
+        geometry: &[Vec<Option<PixelSample>>],
+        references: &BTreeMap<PairKey, f64>,
+        model: &SpectralModel,
+        params: &CalibrateParams,
+    ) -> Result<(), StageError> {
+        let diagonal = Setting { emission_nm: setting.excitation.wavelength(), ..setting.clone() };
+        let (reflect_model, fluoresce_model) = model.integrals(setting.excitation, setting.emission_nm);
+        let (diagonal_model, _) = model.integrals(setting.excitation, diagonal.emission_nm);
+        let reference_diagonal = references.get(&pair_key(&diagonal)).copied();
+        // Signal per unit R and unit cosθ_i for this excitation band, from the Spectralon; bands
+        // without a diagonal pair (λ_i below the lowest emission band) take the median over bands.
+        let per_unit = match reference_diagonal {
+            Some(level) => level / (params.reference_reflectance / std::f64::consts::PI) / diagonal_model,
+            None => median_per_unit(references, model, params)?,
+        };
+        let is_diagonal = setting.emission_nm == diagonal.emission_nm;
+        let scale = per_unit * if is_diagonal { reflect_model } else { fluoresce_model };
+        let diagonal_index = sample.info.settings.iter().position(|x| *x == diagonal);
+        // Reflection leaked through crosstalk can only be removed where the diagonal was measured.
+        let ratio = match (is_diagonal || !params.crosstalk_correction, diagonal_index, reference_diagonal) {
+            (false, Some(_), Some(level)) => references.get(&pair_key(setting)).map_or(reflect_model / diagonal_model, |r| r / level),
+            (false, Some(_), None) => reflect_model / diagonal_model,
+            _ => 0.0,
+        };
+        let angle = self.angle_index[s];
+        let p_count = sample.pixels;
+        let results: Vec<(f32, f32, u8)> = (0..p_count)
+            .into_par_iter()
+            .map(|p| {
+                let Some(g) = &geometry[angle][p] else { return (0.0, f32::INFINITY, 0) };
+                let i = s * p_count + p;
+                if sample.valid[i] == 0 || g.wi[2] < params.min_cosine || g.wo[2] < params.min_cosine {
+                    return (0.0, f32::INFINITY, 0);
+                }
+                let (mut m, mut v) = (sample.radiance[i] as f64, sample.variance[i] as f64);
+                if let (true, Some(d)) = (ratio > 1e-6, diagonal_index) {
+                    let j = d * p_count + p;
+                    if sample.valid[j] == 0 {
+                        return (0.0, f32::INFINITY, 0);
+                    }
+                    m -= ratio * sample.radiance[j] as f64;
+                    v += ratio * ratio * sample.variance[j] as f64;
+                }
+                let divisor = g.wi[2] * scale;
+                ((m / divisor) as f32, (v / (divisor * divisor)) as f32, 1)
+            })
+            .collect();
+        for (p, (value, variance, valid)) in results.into_iter().enumerate() {
+            let i = s * p_count + p;
+            (self.value[i], self.variance[i], self.valid[i]) = (value, variance, valid);
+        }
+        self.scale.push(scale);
+        self.crosstalk.push(ratio);
+        Ok(())
+    }
+
+    fn artifact(&self, sample: &Merged, geometry: &[Vec<Option<PixelSample>>], angles: &[f64]) -> Artifact {
+        let (w, h) = (sample.info.setup.width, sample.info.setup.height);
+        let shape = vec![sample.info.settings.len(), h, w];
+        let directions = |pick: fn(&PixelSample) -> Vec3| -> Array<f32> {
+            let data = geometry.iter().flat_map(|g| g.iter().flat_map(|s| s.as_ref().map_or([f32::NAN; 3], |s| pick(s).map(|c| c as f32)))).collect();
+            Array::new(vec![angles.len(), h, w, 3], data)
+        };
+        let info = CalibrationInfo {
+            units: "per-band reradiation matrix entries R[o][i], sr⁻¹ (radiance in band o per irradiance in band i)".into(),
+            settings: sample.info.settings.clone(),
+            angle_index: self.angle_index.clone(),
+            angles_deg: angles.to_vec(),
+            setup: sample.info.setup,
+            material: sample.info.material.clone(),
+            scale: self.scale.clone(),
+            crosstalk_ratio: self.crosstalk.clone(),
+        };
+        Artifact::new("samples")
+            .with_npy("value.npy", &Array::new(shape.clone(), self.value.clone()))
+            .with_npy("variance.npy", &Array::new(shape.clone(), self.variance.clone()))
+            .with_npy("valid.npy", &Array::new(shape, self.valid.clone()))
+            .with_npy("wi.npy", &directions(|s| s.wi))
+            .with_npy("wo.npy", &directions(|s| s.wo))
+            .with_json("calibration.json", &info)
+    }
+}
+
+/// The median over excitation bands of the reference's signal per unit R (for bands that have
+/// no diagonal pair).
+fn median_per_unit(references: &BTreeMap<PairKey, f64>, model: &SpectralModel, params: &CalibrateParams) -> Result<f64, StageError> {
+    let mut values: Vec<f64> = references
+        .iter()
+        .filter(|((excitation, emission, led), _)| excitation == emission && !led)
+        .map(|((excitation, _, _), level)| {
+            let nm = f64::from_bits(*excitation);
+            level / (params.reference_reflectance / std::f64::consts::PI) / model.integrals(Excitation::Band(nm), nm).0
+        })
+        .collect();
+    if values.is_empty() {
+        return Err(StageError::Input {
+            port: "reference".into(),
+            message: "the reference holds no diagonal pair (λ_o = λ_i): capture the Spectralon with `pairs = \"all\"`".into(),
+        });
+    }
+    values.sort_by(f64::total_cmp);
+    Ok(values[values.len() / 2])
+}
+
+/// Mirror across the plane bisecting the directions to light and camera: swaps them.
+fn mirror(v: Vec3, light: Vec3, camera: Vec3) -> Vec3 {
+    let axis = normalize([light[0] - camera[0], light[1] - camera[1], light[2] - camera[2]]);
+    let d = 2.0 * dot(v, axis);
+    [v[0] - d * axis[0], v[1] - d * axis[1], v[2] - d * axis[2]]
+}
+
+/// RMS relative difference between f̂(n) and f̂(M·n) over the diagonal pairs.
+fn reciprocity_residual(c: &Calibrated, sample: &Merged, geometry: &[Vec<Option<PixelSample>>], angles: &[f64]) -> f64 {
+    let setup = &sample.info.setup;
+    let (mut sum, mut count) = (0.0, 0usize);
+    for (s, setting) in sample.info.settings.iter().enumerate() {
+        if setting.emission_nm != setting.excitation.wavelength() {
+            continue;
+        }
+        let angle = angles[c.angle_index[s]];
+        let light = Setup::light_direction(angle);
+        for (p, g) in geometry[c.angle_index[s]].iter().enumerate() {
+            let Some(g) = g else { continue };
+            // Within 15° of the mirror direction a highlight changes faster than a pixel can
+            // resolve; the check uses the rest of the sphere.
+            let half = normalize([light[0] + g.wo_world[0], light[1] + g.wo_world[1], light[2] + g.wo_world[2]]);
+            if dot(half, g.normal) > 15f64.to_radians().cos() {
+                continue;
+            }
+            let i = s * sample.pixels + p;
+            if c.valid[i] == 0 {
+                continue;
+            }
+            let target = mirror(g.normal, light, g.wo_world);
+            let Some(b) = interpolate_at_normal(setup, target, &c.value[s * sample.pixels..(s + 1) * sample.pixels], &c.valid[s * sample.pixels..(s + 1) * sample.pixels]) else {
+                continue;
+            };
+            let a = c.value[i] as f64;
+            if a + b > 0.0 {
+                sum += ((a - b) / (0.5 * (a + b))).powi(2);
+                count += 1;
+            }
+        }
+    }
+    if count > 0 { (sum / count as f64).sqrt() } else { f64::NAN }
+}
+
+/// The calibrated value where the sphere point with normal `n` projects, bilinearly
+/// interpolated between the four nearest pixel centres (None unless all four are valid).
+fn interpolate_at_normal(setup: &Setup, n: Vec3, values: &[f32], valid: &[u8]) -> Option<f64> {
+    if n[2] <= 0.0 {
+        return None;
+    }
+    let p = [n[0] * setup.sphere_radius_mm, n[1] * setup.sphere_radius_mm, n[2] * setup.sphere_radius_mm];
+    let depth = setup.camera_distance_mm - p[2];
+    // Continuous pixel coordinates with pixel centres at integers.
+    let u = setup.cx + setup.focal_px * p[0] / depth - 0.5;
+    let v = setup.cy - setup.focal_px * p[1] / depth - 0.5;
+    let (u0, v0) = (u.floor(), v.floor());
+    if u0 < 0.0 || v0 < 0.0 || u0 as usize + 1 >= setup.width || v0 as usize + 1 >= setup.height {
+        return None;
+    }
+    let (fu, fv) = (u - u0, v - v0);
+    let (u0, v0) = (u0 as usize, v0 as usize);
+    let mut total = 0.0;
+    for (du, dv, weight) in [(0, 0, (1.0 - fu) * (1.0 - fv)), (1, 0, fu * (1.0 - fv)), (0, 1, (1.0 - fu) * fv), (1, 1, fu * fv)] {
+        let index = (v0 + dv) * setup.width + u0 + du;
+        if valid[index] == 0 {
+            return None;
+        }
+        total += weight * values[index] as f64;
+    }
+    Some(total)
+}
+
+/// Errors against `band_matrix` of the true material at a deterministic subset of pixels.
+fn truth_errors(c: &Calibrated, sample: &Merged, geometry: &[Vec<Option<PixelSample>>], material: &materials::Material, per_angle: usize) -> Vec<(&'static str, f64)> {
+    let emission = spectra::emission_bands();
+    let excitation = spectra::excitation_bands();
+    let (mut e_diag, mut t_diag, mut e_off, mut t_off, mut e_cross, mut t_cross) = (0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0f64);
+    let (mut e_far, mut t_far) = (0.0f64, 0.0f64);
+    for (a, pixels) in geometry.iter().enumerate() {
+        let lit: Vec<usize> = (0..pixels.len()).filter(|&p| pixels[p].is_some_and(|g| g.wi[2] > 0.1 && g.wo[2] > 0.1)).collect();
+        let stride = (lit.len() / per_angle.max(1)).max(1);
+        let chosen: Vec<usize> = lit.iter().copied().step_by(stride).collect();
+        let truths: Vec<Vec<Vec<f64>>> = chosen.par_iter().map(|&p| {
+            let g = pixels[p].unwrap();
+            material.band_matrix(g.wi, g.wo)
+        }).collect();
+        for (s, setting) in sample.info.settings.iter().enumerate() {
+            let (Excitation::Band(li), true) = (setting.excitation, c.angle_index[s] == a) else { continue };
+            let (Some(o), Some(i)) = (emission.iter().position(|&x| x == setting.emission_nm), excitation.iter().position(|&x| x == li)) else { continue };
+            for (k, &p) in chosen.iter().enumerate() {
+                let idx = s * sample.pixels + p;
+                if c.valid[idx] == 0 {
+                    continue;
+                }
+                let truth = truths[k][o][i];
+                let error = (c.value[idx] as f64 - truth).powi(2);
+                if setting.emission_nm == li {
+                    (e_diag, t_diag) = (e_diag + error, t_diag + truth * truth);
+                } else {
+                    (e_off, t_off) = (e_off + error, t_off + truth * truth);
+                    if setting.emission_nm - li > 2.0 * spectra::BAND_WIDTH {
+                        (e_far, t_far) = (e_far + error, t_far + truth * truth);
+                    }
+                    let diagonal_row = emission.iter().position(|&x| x == li);
+                    if let (true, Some(d)) = (setting.emission_nm - li <= spectra::BAND_WIDTH, diagonal_row) {
+                        let leak = truths[k][d][i];
+                        (e_cross, t_cross) = (e_cross + error, t_cross + leak * leak);
+                    }
+                }
+            }
+        }
+    }
+    let ratio = |e: f64, t: f64| if t > 0.0 { (e / t).sqrt() } else { f64::NAN };
+    vec![
+        ("rel_rmse", ratio(e_diag + e_off, t_diag + t_off)),
+        ("rel_rmse_diagonal", ratio(e_diag, t_diag)),
+        ("rel_rmse_fluorescence", ratio(e_off, t_off)),
+        // Stokes shifts above 40 nm: away from where the filters' passbands overlap the diagonal.
+        ("rel_rmse_fluorescence_far", ratio(e_far, t_far)),
+        // Error left in the pairs next to the diagonal, relative to the reflection that leaks
+        // into them: what crosstalk correction has not removed.
+        ("crosstalk_residual", ratio(e_cross, t_cross)),
+    ]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sensor::SensorModel;
+    use crate::virtual_rig::Simulator;
+
+    /// Noise-free merged diagonal pairs of a matte sample at one angle.
+    fn merged(material: &str, setup: Setup) -> Merged {
+        let sim = Simulator::new(materials::by_name(material).unwrap(), setup, SensorModel::default(), 1);
+        let settings: Vec<Setting> =
+            [480.0, 560.0, 640.0].iter().map(|&nm| Setting { angle_deg: 60.0, excitation: Excitation::Band(nm), emission_nm: nm }).collect();
+        let radiance: Vec<f32> = settings.iter().flat_map(|s| sim.rates(s.angle_deg, Some(s.excitation), s.emission_nm)).collect();
+        let n = radiance.len();
+        let info = MergeInfo {
+            units: String::new(),
+            settings,
+            setup,
+            sensor: SensorModel::default(),
+            spectra: crate::dataset::SpectralData::of_virtual_rig(),
+            material: Some(material.into()),
+        };
+        Merged { info, valid: radiance.iter().map(|&r| u8::from(r > 0.0)).collect(), variance: vec![1.0; n], radiance, pixels: setup.width * setup.height }
+    }
+
+    fn residual(sample: &Merged, assumed: Setup) -> f64 {
+        let reference = merged("spectralon", sample.info.setup);
+        let mut sample = clone(sample);
+        sample.info.setup = assumed;
+        let angles = distinct_angles(&sample.info.settings);
+        let geometry: Vec<Vec<Option<PixelSample>>> = angles.iter().map(|&a| assumed.pixels(a)).collect();
+        let references = reference.pair_levels(0.1).unwrap();
+        let model = SpectralModel::new(&sample.info.spectra);
+        let mut c = Calibrated::new(&sample, &angles);
+        for (s, setting) in sample.info.settings.clone().iter().enumerate() {
+            c.setting(s, setting, &sample, &geometry, &references, &model, &CalibrateParams::default()).unwrap();
+        }
+        reciprocity_residual(&c, &sample, &geometry, &angles)
+    }
+
+    fn clone(m: &Merged) -> Merged {
+        Merged { info: m.info.clone(), radiance: m.radiance.clone(), variance: m.variance.clone(), valid: m.valid.clone(), pixels: m.pixels }
+    }
+
+    #[test]
+    fn reciprocity_validates_the_geometry() {
+        let setup = Setup::new(96, 96);
+        let sample = merged("dull_red", setup);
+        let right = residual(&sample, setup);
+        let wrong = residual(&sample, Setup { focal_px: setup.focal_px * 1.1, ..setup });
+        assert!(right < 0.03, "the true geometry is reciprocal: {right}");
+        assert!(wrong > 2.0 * right, "a 10 % focal-length error shows: {wrong} vs {right}");
+    }
+
+    #[test]
+    fn spectralon_rows_sum_to_its_reflectivity() {
+        let setup = Setup::new(64, 64);
+        let reference = merged("spectralon", setup);
+        let references = reference.pair_levels(0.1).unwrap();
+        let model = SpectralModel::new(&reference.info.spectra);
+        let angles = distinct_angles(&reference.info.settings);
+        let geometry: Vec<Vec<Option<PixelSample>>> = angles.iter().map(|&a| setup.pixels(a)).collect();
+        let mut c = Calibrated::new(&reference, &angles);
+        for (s, setting) in reference.info.settings.iter().enumerate() {
+            c.setting(s, setting, &reference, &geometry, &references, &model, &CalibrateParams::default()).unwrap();
+        }
+        // Calibrated Spectralon: R = 0.99/π on every diagonal pair, at every lit pixel.
+        let expected = 0.99 / std::f64::consts::PI;
+        let values: Vec<f64> = c.value.iter().zip(&c.valid).filter(|(_, &v)| v == 1).map(|(&x, _)| x as f64).collect();
+        assert!(!values.is_empty());
+        assert!(values.iter().all(|v| (v / expected - 1.0).abs() < 1e-3), "{:?}", &values[..3]);
+    }
+}
