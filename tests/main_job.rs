@@ -73,8 +73,13 @@ fn capture_pipeline_runs_as_the_readme_says() {
     let value = |name: &str| calibrated[name].as_f64().unwrap();
     assert!(value("crosstalk_residual") < 0.02 && value("rel_rmse_diagonal") < 0.02, "{calibrated}");
     assert!(value("rel_rmse_fluorescence_far") < 0.05 && value("reciprocity_residual") < 0.05, "{calibrated}");
+    let binned = &first["binned"]["metrics"];
+    let metric = |name: &str| binned[name].as_f64().unwrap();
+    assert!(metric("filled_fraction") > 0.5 && metric("filled_fraction") < 1.0, "three angles leave most bins empty: {binned}");
+    assert!(metric("solver_residual") <= 1e-6, "the fill converged: {binned}");
+    assert!(metric("rel_rmse_measured") < metric("rel_rmse_filled"), "measured bins beat filled ones: {binned}");
     let second = run(&[]);
-    for stage in ["dense", "spectralon", "merged", "spectralon_merged", "calibrated"] {
+    for stage in ["dense", "spectralon", "merged", "spectralon_merged", "calibrated", "binned"] {
         assert_eq!(second[stage]["status"], "cached", "{stage}");
     }
 }

@@ -2,6 +2,7 @@
 //! is one module; `registry` lists them, one line each.
 
 pub mod bfc;
+pub mod binning;
 pub mod calibrate;
 pub mod capture;
 pub mod dataset;
@@ -9,9 +10,11 @@ pub mod hdr_merge;
 pub mod heatmap;
 pub mod import_reradiation;
 pub mod devices;
+pub mod diffusion;
 pub mod geometry;
 pub mod materials;
 pub mod replay;
+pub mod resample;
 pub mod sensor;
 pub mod virtual_rig;
 pub mod spectra;
@@ -25,5 +28,6 @@ pub fn registry() -> Registry {
     registry.add::<capture::Capture>();
     registry.add::<hdr_merge::HdrMerge>();
     registry.add::<import_reradiation::ImportReradiation>();
+    registry.add::<resample::Resample>();
     registry
 }

@@ -224,6 +224,21 @@ impl Material {
         self.layers().iter().any(|(l, _)| l.fluorescence.is_some())
     }
 
+    /// The diagonal entry R[i][i] from reflection alone (no in-band fluorescence): the box-band
+    /// average of f_r over the area-averaged layers.
+    pub fn band_matrix_entry_reflective(&self, wi: Vec3, wo: Vec3, band_nm: f64) -> f64 {
+        let samples = 20;
+        self.layers()
+            .iter()
+            .map(|(layer, share)| {
+                let sum: f64 = (0..samples)
+                    .map(|k| self.reflective(layer, wi, wo, band_nm - 10.0 + 20.0 * (k as f64 + 0.5) / samples as f64))
+                    .sum();
+                share * sum / samples as f64
+            })
+            .sum()
+    }
+
     /// The per-band reradiation matrix R[o][i] (sr⁻¹) of the area-averaged material for box
     /// bands of 20 nm around the band centres: radiance in band o per irradiance in band i,
     /// R = δ_oi (1/w)∫_band f_r dλ + (1/w)∫_o∫_i f_f dλ_i dλ_o. Rows: emission bands, columns:

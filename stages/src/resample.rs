@@ -1,0 +1,318 @@
+//! `resample`: bins calibrated samples of every wavelength pair into an n×n×n angular grid with
+//! variance-weighted averaging, and fills the bins no sample reached by diffusion.
+
+use crate::binning::{self, Parameterization};
+use crate::calibrate::CalibrationInfo;
+use crate::diffusion;
+use crate::materials::{self, Vec3};
+use crate::spectra::{self, Excitation, Pair};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use stage_api::npy::Array;
+use stage_api::{Artifact, Context, Inputs, JobResources, ParamError, Params, Port, StageError, StageKind, Outputs};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ResampleParams {
+    /// Bins per angular dimension (32; 64 for strongly specular materials).
+    pub bins: usize,
+    pub parameterization: Parameterization,
+    /// Relative residual at which the diffusion solve stops.
+    pub tolerance: f64,
+    pub max_iterations: usize,
+    /// Bins at which the truth is evaluated for the error metrics.
+    pub truth_bins: usize,
+}
+
+impl Default for ResampleParams {
+    fn default() -> Self {
+        ResampleParams { bins: 32, parameterization: Parameterization::Rusinkiewicz, tolerance: 1e-6, max_iterations: 20_000, truth_bins: 1500 }
+    }
+}
+
+impl Params for ResampleParams {
+    fn validate(&self) -> Result<(), ParamError> {
+        if !(2..=128).contains(&self.bins) {
+            return Err(ParamError::new("bins", "must be between 2 and 128"));
+        }
+        if !(self.tolerance > 0.0 && self.tolerance < 1.0) {
+            return Err(ParamError::new("tolerance", "must be in (0, 1)"));
+        }
+        Ok(())
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ResampleInfo {
+    pub units: String,
+    pub layout: String,
+    pub parameterization: Parameterization,
+    pub bins: usize,
+    /// λ_i, λ_o of each row of the tensor (the 170 pairs).
+    pub pairs: Vec<Pair>,
+    pub material: Option<String>,
+    pub solver_iterations_max: usize,
+    pub solver_residual_max: f64,
+}
+
+pub struct Resample;
+
+impl StageKind for Resample {
+    const KIND: &'static str = "resample";
+    const VERSION: u32 = 2;
+    const DESCRIPTION: &'static str = "Bins calibrated samples into an n³ grid per wavelength pair and fills empty bins by diffusion.";
+    type Params = ResampleParams;
+
+    fn inputs() -> Vec<Port> {
+        vec![Port::new("samples", "samples", "calibrated samples (from calibrate)")]
+    }
+    fn outputs() -> Vec<Port> {
+        vec![Port::new("brrdf", "brrdf", "brrdf.npy (float32, 170 × n × n × n, sr⁻¹), mask.npy (uint8: 1 measured), resample.json")]
+    }
+    fn job_resources(params: &ResampleParams) -> JobResources {
+        let bytes = 170 * params.bins.pow(3) * 24;
+        JobResources { cpus: 4, memory_mb: (bytes / 1_000_000) as u64 + 1024, time_limit_minutes: 60 }
+    }
+
+    fn run(params: &ResampleParams, inputs: &Inputs, ctx: &dyn Context) -> Result<Outputs, StageError> {
+        let samples = inputs.get("samples")?;
+        let info: CalibrationInfo = samples.json("calibration.json")?;
+        let value = samples.npy::<f32>("value.npy")?;
+        let variance = samples.npy::<f32>("variance.npy")?.data;
+        let valid = samples.npy::<u8>("valid.npy")?.data;
+        let wi = samples.npy::<f32>("wi.npy")?.data;
+        let wo = samples.npy::<f32>("wo.npy")?.data;
+        let pairs = spectra::all_pairs();
+        let cells = params.bins.pow(3);
+        let pixels = info.setup.width * info.setup.height;
+        let direction = |data: &[f32], a: usize, p: usize| -> Vec3 {
+            let k = (a * pixels + p) * 3;
+            [data[k] as f64, data[k + 1] as f64, data[k + 2] as f64]
+        };
+        // Per pair: Σ v/σ², Σ 1/σ² per bin.
+        let mut sums = vec![(0.0f64, 0.0f64); pairs.len() * cells];
+        for (s, setting) in info.settings.iter().enumerate() {
+            let Excitation::Band(li) = setting.excitation else { continue };
+            let Some(pair) = pairs.iter().position(|p| p.excitation == Excitation::Band(li) && p.emission == setting.emission_nm) else { continue };
+            let a = info.angle_index[s];
+            for p in 0..pixels {
+                let i = s * pixels + p;
+                if valid[i] == 0 {
+                    continue;
+                }
+                let (v, var) = (value.data[i] as f64, variance[i] as f64);
+                if !(v.is_finite() && var.is_finite()) {
+                    continue;
+                }
+                let coordinates = params.parameterization.coordinates(direction(&wi, a, p), direction(&wo, a, p));
+                let Some(bin) = binning::bin_of(coordinates, params.bins) else { continue };
+                // A floor on σ² keeps a nearly noise-free sample from taking a bin alone.
+                let weight = 1.0 / var.max(1e-12).max((1e-4 * v).powi(2));
+                let cell = &mut sums[pair * cells + bin];
+                cell.0 += weight * v;
+                cell.1 += weight;
+            }
+        }
+        let mask: Vec<u8> = sums.iter().map(|&(_, w)| u8::from(w > 0.0)).collect();
+        let mut tensor: Vec<f64> = sums.iter().map(|&(s, w)| if w > 0.0 { s / w } else { 0.0 }).collect();
+        let reports: Vec<diffusion::SolveReport> = tensor
+            .par_chunks_mut(cells)
+            .zip(mask.par_chunks(cells))
+            .map(|(grid, known)| {
+                let known: Vec<bool> = known.iter().map(|&m| m == 1).collect();
+                diffusion::fill(grid, &known, params.bins, params.tolerance, params.max_iterations)
+            })
+            .collect();
+        ctx.progress(1, 2);
+        let iterations = reports.iter().map(|r| r.iterations).max().unwrap_or(0);
+        let residual = reports.iter().map(|r| r.relative_residual).fold(0.0, f64::max);
+        let tensor: Vec<f32> = tensor.iter().map(|&v| v as f32).collect();
+        let measured = mask.iter().filter(|&&m| m == 1).count();
+        let empty_pairs = mask.chunks(cells).filter(|c| c.iter().all(|&m| m == 0)).count();
+        let mut outputs = Outputs::default()
+            .metric("filled_fraction", 1.0 - measured as f64 / mask.len() as f64)
+            .metric("solver_iterations", iterations as f64)
+            .metric("solver_residual", residual)
+            .metric("pairs_without_data", empty_pairs as f64);
+        if let Some(material) = info.material.as_deref().and_then(materials::by_name) {
+            for (name, v) in truth_errors(&tensor, &mask, &pairs, &material, params) {
+                outputs = outputs.metric(name, v);
+            }
+        }
+        let n = params.bins;
+        let meta = ResampleInfo {
+            units: "per-band reradiation matrix entries R[o][i], sr⁻¹".into(),
+            layout: format!("brrdf[pair, a, b, c]: pair as in `pairs`; (a, b, c) the bins of {:?} coordinates", params.parameterization),
+            parameterization: params.parameterization,
+            bins: n,
+            pairs: pairs.clone(),
+            material: info.material.clone(),
+            solver_iterations_max: iterations,
+            solver_residual_max: residual,
+        };
+        let shape = vec![pairs.len(), n, n, n];
+        let artifact = Artifact::new("brrdf")
+            .with_npy("brrdf.npy", &Array::new(shape.clone(), tensor))
+            .with_npy("mask.npy", &Array::new(shape, mask))
+            .with_json("resample.json", &meta);
+        Ok(outputs.with("brrdf", artifact))
+    }
+}
+
+/// The binned BRRDF as the renderer will use it: multilinear lookup per pair.
+pub struct BinnedBrrdf {
+    pub info: ResampleInfo,
+    pub tensor: Vec<f32>,
+}
+
+impl BinnedBrrdf {
+    pub fn read(artifact: &Artifact) -> Result<BinnedBrrdf, StageError> {
+        Ok(BinnedBrrdf { info: artifact.json("resample.json")?, tensor: artifact.npy::<f32>("brrdf.npy")?.data })
+    }
+
+    /// R[o][i] of pair `pair` at directions (ω_i, ω_o) in the local frame, trilinear in the bins.
+    pub fn lookup(&self, pair: usize, wi: Vec3, wo: Vec3) -> f64 {
+        if wi[2] <= 0.0 || wo[2] <= 0.0 {
+            return 0.0;
+        }
+        let cells = self.info.bins.pow(3);
+        let coordinates = self.info.parameterization.coordinates(wi, wo);
+        binning::trilinear(&self.tensor[pair * cells..(pair + 1) * cells], self.info.bins, coordinates)
+    }
+}
+
+/// Errors against the true per-band matrix at bin centres, for measured and for filled bins,
+/// inside the highlight (θ_h < 10°) and outside it, weighted by (cosθ_i cosθ_o)².
+fn truth_errors(tensor: &[f32], mask: &[u8], pairs: &[Pair], material: &materials::Material, params: &ResampleParams) -> Vec<(&'static str, f64)> {
+    let cells = params.bins.pow(3);
+    let stride = (cells / params.truth_bins.max(1)).max(1);
+    let chosen: Vec<usize> = (0..cells).step_by(stride).collect();
+    let emission = spectra::emission_bands();
+    let excitation = spectra::excitation_bands();
+    // Pairs that were never measured are reported by `pairs_without_data`, not as error.
+    let measured_pairs: Vec<bool> = mask.chunks(cells).map(|c| c.contains(&1)).collect();
+    let rows: Vec<[f64; 8]> = chosen
+        .par_iter()
+        .map(|&bin| {
+            let (wi, wo) = params.parameterization.directions(binning::bin_centre(bin, params.bins));
+            let mut acc = [0.0; 8];
+            if wi[2] <= 0.0 || wo[2] <= 0.0 {
+                return acc;
+            }
+            let h = materials::normalize([wi[0] + wo[0], wi[1] + wo[1], wi[2] + wo[2]]);
+            let highlight = h[2] > 10f64.to_radians().cos();
+            let truth = material.band_matrix(wi, wo);
+            // Cosine-weighted, as light reaches the camera: grazing bins, where f grows without
+            // bound but contributes nothing, do not swamp the error.
+            let weight = (wi[2] * wo[2]).powi(2);
+            for (k, pair) in pairs.iter().enumerate().filter(|(k, _)| measured_pairs[*k]) {
+                let o = emission.iter().position(|&e| e == pair.emission).unwrap();
+                let i = excitation.iter().position(|&e| e == pair.excitation.wavelength()).unwrap();
+                let (estimate, t) = (tensor[k * cells + bin] as f64, truth[o][i]);
+                let slot = if mask[k * cells + bin] == 1 { 0 } else { 2 } + if highlight { 4 } else { 0 };
+                acc[slot] += weight * (estimate - t).powi(2);
+                acc[slot + 1] += weight * t * t;
+            }
+            acc
+        })
+        .collect();
+    let mut total = [0.0; 8];
+    for row in rows {
+        for k in 0..8 {
+            total[k] += row[k];
+        }
+    }
+    let ratio = |e: f64, t: f64| if t > 0.0 { (e / t).sqrt() } else { f64::NAN };
+    vec![
+        ("rel_rmse_measured", ratio(total[0] + total[4], total[1] + total[5])),
+        ("rel_rmse_filled", ratio(total[2] + total[6], total[3] + total[7])),
+        ("rel_rmse_highlight", ratio(total[4] + total[6], total[5] + total[7])),
+        ("rel_rmse_nonhighlight", ratio(total[0] + total[2], total[1] + total[3])),
+    ]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::calibrate::CalibrationInfo;
+    use crate::geometry::Setup;
+    use crate::hdr_merge::Setting;
+    use rand::{Rng, SeedableRng};
+
+    struct Quiet;
+    impl Context for Quiet {
+        fn progress(&self, _: u64, _: u64) {}
+        fn cancelled(&self) -> bool {
+            false
+        }
+        fn pipeline_dir(&self) -> &std::path::Path {
+            std::path::Path::new(".")
+        }
+    }
+
+    fn hemisphere(rng: &mut impl Rng) -> Vec3 {
+        let (u, v): (f64, f64) = (rng.random(), rng.random());
+        let s = (1.0 - u * u).sqrt();
+        [s * (2.0 * std::f64::consts::PI * v).cos(), s * (2.0 * std::f64::consts::PI * v).sin(), u]
+    }
+
+    /// Samples of a material's diagonal pairs at random direction pairs, as `calibrate` writes them.
+    fn samples(material: &str, count: usize, bands: &[f64]) -> Artifact {
+        let m = materials::by_name(material).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+        let directions: Vec<(Vec3, Vec3)> = (0..count).map(|_| (hemisphere(&mut rng), hemisphere(&mut rng))).collect();
+        let settings: Vec<Setting> = bands.iter().map(|&nm| Setting { angle_deg: 0.0, excitation: Excitation::Band(nm), emission_nm: nm }).collect();
+        let value: Vec<f32> = settings
+            .iter()
+            .flat_map(|s| {
+                let m = &m;
+                directions.iter().map(move |&(wi, wo)| m.band_matrix_entry_reflective(wi, wo, s.emission_nm) as f32)
+            })
+            .collect();
+        let flat = |pick: fn(&(Vec3, Vec3)) -> Vec3| -> Vec<f32> { directions.iter().flat_map(|d| pick(d).map(|c| c as f32)).collect() };
+        let info = CalibrationInfo {
+            units: String::new(),
+            settings: settings.clone(),
+            angle_index: vec![0; settings.len()],
+            angles_deg: vec![0.0],
+            setup: Setup::new(count, 1),
+            material: Some(material.into()),
+            scale: vec![],
+            crosstalk_ratio: vec![],
+        };
+        let n = value.len();
+        Artifact::new("samples")
+            .with_npy("value.npy", &Array::new(vec![settings.len(), 1, count], value))
+            .with_npy("variance.npy", &Array::new(vec![settings.len(), 1, count], vec![1e-6f32; n]))
+            .with_npy("valid.npy", &Array::new(vec![settings.len(), 1, count], vec![1u8; n]))
+            .with_npy("wi.npy", &Array::new(vec![1, 1, count, 3], flat(|d| d.0)))
+            .with_npy("wo.npy", &Array::new(vec![1, 1, count, 3], flat(|d| d.1)))
+            .with_json("calibration.json", &info)
+    }
+
+    fn run(artifact: Artifact, params: ResampleParams) -> Outputs {
+        let mut inputs = Inputs::default();
+        inputs.artifacts.insert("samples".into(), artifact);
+        Resample::run(&params, &inputs, &Quiet).unwrap()
+    }
+
+    #[test]
+    fn a_lambertian_material_bins_and_fills_exactly() {
+        let outputs = run(samples("spectralon", 20_000, &[560.0, 640.0]), ResampleParams { bins: 16, ..Default::default() });
+        assert!(outputs.metrics["rel_rmse_measured"] < 1e-5, "{:?}", outputs.metrics);
+        assert!(outputs.metrics["rel_rmse_filled"] < 1e-5, "{:?}", outputs.metrics);
+        assert_eq!(outputs.metrics["pairs_without_data"], 168.0);
+        let brrdf = BinnedBrrdf::read(&outputs.artifacts["brrdf"]).unwrap();
+        let pair = brrdf.info.pairs.iter().position(|p| p.emission == 640.0 && p.excitation == Excitation::Band(640.0)).unwrap();
+        let rho = materials::by_name("spectralon").unwrap().base.diffuse.at(640.0);
+        let looked_up = brrdf.lookup(pair, [0.3, 0.1, 0.95], [-0.5, 0.2, 0.84]);
+        assert!((looked_up / (rho / std::f64::consts::PI) - 1.0).abs() < 0.01, "{looked_up}");
+    }
+
+    #[test]
+    fn a_glossy_material_is_accurate_away_from_the_highlight_when_densely_sampled() {
+        let outputs = run(samples("glossy_blue", 200_000, &[460.0]), ResampleParams { bins: 32, ..Default::default() });
+        assert!(outputs.metrics["rel_rmse_nonhighlight"] < 0.05, "{:?}", outputs.metrics);
+        assert!(outputs.metrics["filled_fraction"] < 0.9995, "{:?}", outputs.metrics);
+    }
+}
