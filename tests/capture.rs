@@ -263,3 +263,20 @@ fn calibration_without_a_diagonal_reference_says_what_to_capture() {
     let message = events(&String::from_utf8(out.stdout).unwrap())["calibrated"]["message"].as_str().unwrap().to_string();
     assert!(message.contains("holds no diagonal pair") && message.contains("pairs = \"all\""), "{message}");
 }
+
+#[test]
+fn resampled_brrdf_exports_as_a_merl_file() {
+    let ws = Workspace::new();
+    ws.write("p.toml", &format!("{CALIBRATION}\n[stage.binned]\nkind = \"resample\"\ninputs = {{ samples = \"calibrated\" }}\nbins = 8\nmerl = true\n"));
+    let run = events(&ok(&ws, &["run", "p.toml", "--json"]));
+    assert!(run["binned"]["metrics"]["solver_residual"].as_f64().unwrap() <= 1e-6);
+    ok(&ws, &["export", "p.toml", "binned", "brdf"]);
+    let bytes = std::fs::read(ws.path().join("brdf/merl.binary")).unwrap();
+    assert_eq!(bytes.len(), 12 + 3 * 1_458_000 * 8);
+    assert_eq!(&bytes[..12], &[90, 0, 0, 0, 90, 0, 0, 0, 180, 0, 0, 0]);
+    let red_at = |index: usize| f64::from_le_bytes(bytes[12 + 8 * index..20 + 8 * index].try_into().unwrap()) / 1500.0;
+    let value = red_at(45 + 180 * 30 + 180 * 90 * 20);
+    assert!(value > 0.05 && value < 1.0, "an orange paint reflects red light: {value} sr⁻¹");
+    let tensor = stage_api::npy::decode::<f32>(&std::fs::read(ws.path().join("brdf/brrdf.npy")).unwrap()).unwrap();
+    assert_eq!(tensor.shape, vec![170, 8, 8, 8]);
+}

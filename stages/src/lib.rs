@@ -13,6 +13,7 @@ pub mod devices;
 pub mod diffusion;
 pub mod geometry;
 pub mod materials;
+pub mod merl;
 pub mod replay;
 pub mod resample;
 pub mod sensor;

@@ -22,11 +22,14 @@ pub struct ResampleParams {
     pub max_iterations: usize,
     /// Bins at which the truth is evaluated for the error metrics.
     pub truth_bins: usize,
+    /// Also write `merl.binary`: the wavelength-preserving part in linear sRGB, MERL layout
+    /// (35 MB; for BRDF viewers).
+    pub merl: bool,
 }
 
 impl Default for ResampleParams {
     fn default() -> Self {
-        ResampleParams { bins: 32, parameterization: Parameterization::Rusinkiewicz, tolerance: 1e-6, max_iterations: 20_000, truth_bins: 1500 }
+        ResampleParams { bins: 32, parameterization: Parameterization::Rusinkiewicz, tolerance: 1e-6, max_iterations: 20_000, truth_bins: 1500, merl: false }
     }
 }
 
@@ -151,10 +154,14 @@ impl StageKind for Resample {
             solver_residual_max: residual,
         };
         let shape = vec![pairs.len(), n, n, n];
-        let artifact = Artifact::new("brrdf")
-            .with_npy("brrdf.npy", &Array::new(shape.clone(), tensor))
-            .with_npy("mask.npy", &Array::new(shape, mask))
-            .with_json("resample.json", &meta);
+        let binned = BinnedBrrdf { info: meta, tensor };
+        let mut artifact = Artifact::new("brrdf")
+            .with_npy("mask.npy", &Array::new(shape.clone(), mask))
+            .with_json("resample.json", &binned.info);
+        if params.merl {
+            artifact = artifact.with_file("merl.binary", binned.merl());
+        }
+        let artifact = artifact.with_npy("brrdf.npy", &Array::new(shape, binned.tensor));
         Ok(outputs.with("brrdf", artifact))
     }
 }
@@ -178,6 +185,40 @@ impl BinnedBrrdf {
         let cells = self.info.bins.pow(3);
         let coordinates = self.info.parameterization.coordinates(wi, wo);
         binning::trilinear(&self.tensor[pair * cells..(pair + 1) * cells], self.info.bins, coordinates)
+    }
+}
+
+impl BinnedBrrdf {
+    /// The wavelength-preserving part (the diagonal pairs) in linear sRGB, as a MERL file.
+    pub fn merl(&self) -> Vec<u8> {
+        let diagonal: Vec<(usize, f64)> = self
+            .info
+            .pairs
+            .iter()
+            .enumerate()
+            .filter(|(_, p)| p.excitation == Excitation::Band(p.emission))
+            .map(|(k, p)| (k, p.emission))
+            .collect();
+        let weights = crate::merl::band_rgb_weights(&diagonal.iter().map(|d| d.1).collect::<Vec<_>>());
+        let rgb: Vec<[f64; 3]> = (0..90 * 90 * 180)
+            .into_par_iter()
+            .map(|index| {
+                let (h, d, p) = (index / (90 * 180), (index / 180) % 90, index % 180);
+                let (wi, wo) = Parameterization::Rusinkiewicz.directions(crate::merl::bin_coordinates(h, d, p));
+                if !crate::merl::above_surface(wi, wo) {
+                    return [0.0; 3];
+                }
+                let mut value = [0.0; 3];
+                for ((pair, _), w) in diagonal.iter().zip(&weights) {
+                    let r = self.lookup(*pair, wi, wo);
+                    for c in 0..3 {
+                        value[c] += w[c] * r;
+                    }
+                }
+                value
+            })
+            .collect();
+        crate::merl::encode(|h, d, p| rgb[p + 180 * d + 180 * 90 * h])
     }
 }
 
@@ -314,5 +355,52 @@ mod tests {
         let outputs = run(samples("glossy_blue", 200_000, &[460.0]), ResampleParams { bins: 32, ..Default::default() });
         assert!(outputs.metrics["rel_rmse_nonhighlight"] < 0.05, "{:?}", outputs.metrics);
         assert!(outputs.metrics["filled_fraction"] < 0.9995, "{:?}", outputs.metrics);
+    }
+}
+
+#[cfg(test)]
+mod merl_tests {
+    use super::*;
+
+    /// Reads a MERL file the way the reference reader does, written here from the format's
+    /// description rather than with this crate's encoder.
+    fn read_merl(bytes: &[u8]) -> ([i32; 3], Vec<f64>) {
+        let dims = [0, 1, 2].map(|k| i32::from_le_bytes(bytes[4 * k..4 * k + 4].try_into().unwrap()));
+        let values = bytes[12..].chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect();
+        (dims, values)
+    }
+
+    #[test]
+    fn a_constant_white_brrdf_reads_back_as_white_at_every_visible_bin() {
+        let pairs = spectra::all_pairs();
+        let n = 8;
+        let mut tensor = vec![0.0f32; pairs.len() * n * n * n];
+        for (k, p) in pairs.iter().enumerate() {
+            if p.excitation == Excitation::Band(p.emission) {
+                tensor[k * n * n * n..(k + 1) * n * n * n].fill((0.99 / std::f64::consts::PI) as f32);
+            }
+        }
+        let info = ResampleInfo {
+            units: String::new(),
+            layout: String::new(),
+            parameterization: Parameterization::Rusinkiewicz,
+            bins: n,
+            pairs,
+            material: None,
+            solver_iterations_max: 0,
+            solver_residual_max: 0.0,
+        };
+        let bytes = BinnedBrrdf { info, tensor }.merl();
+        let (dims, values) = read_merl(&bytes);
+        assert_eq!(dims, [90, 90, 180]);
+        assert_eq!(values.len(), 3 * 1_458_000);
+        let count = 1_458_000;
+        // θ_h bin 20, θ_d bin 30, φ_d bin 45: both directions above the surface.
+        let index = 45 + 180 * 30 + 180 * 90 * 20;
+        let expected = 0.99 / std::f64::consts::PI;
+        for (c, scale) in [1.0 / 1500.0, 1.15 / 1500.0, 1.66 / 1500.0].iter().enumerate() {
+            let read = values[c * count + index] * scale;
+            assert!((read / expected - 1.0).abs() < 1e-5, "channel {c}: {read} vs {expected}");
+        }
     }
 }
