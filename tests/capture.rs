@@ -280,3 +280,33 @@ fn resampled_brrdf_exports_as_a_merl_file() {
     let tensor = stage_api::npy::decode::<f32>(&std::fs::read(ws.path().join("brdf/brrdf.npy")).unwrap()).unwrap();
     assert_eq!(tensor.shape, vec![170, 8, 8, 8]);
 }
+
+#[test]
+fn pca_of_calibrated_samples_and_its_hard_cases() {
+    let ws = Workspace::new();
+    let with_pca = format!("{CALIBRATION}\n[stage.basis]\nkind = \"pca\"\ninputs = {{ samples = \"calibrated\" }}\n");
+    ws.write("p.toml", &with_pca);
+    let run = events(&ok(&ws, &["run", "p.toml", "--json"]));
+    let m = &run["basis"]["metrics"];
+    assert!(m["components_01pct"].as_f64().unwrap() >= m["components_1pct"].as_f64().unwrap());
+    assert!(m["residual_energy"].as_f64().unwrap() < 1e-3, "auto picks enough components: {m}");
+    ok(&ws, &["export", "p.toml", "basis", "basis"]);
+    let basis = stage_api::npy::decode::<f64>(&std::fs::read(ws.path().join("basis/basis.npy")).unwrap()).unwrap();
+    assert_eq!(basis.shape, vec![170, m["components"].as_f64().unwrap() as usize]);
+    // Columns of the basis are orthonormal.
+    let k = basis.shape[1];
+    for a in 0..k {
+        for b in 0..k {
+            let dot: f64 = (0..170).map(|p| basis.data[p * k + a] * basis.data[p * k + b]).sum();
+            assert!((dot - if a == b { 1.0 } else { 0.0 }).abs() < 1e-9);
+        }
+    }
+    // A non-fluorescent sample: every off-diagonal column is (nearly) zero, the matrix rank-deficient.
+    let plain = events(&ok(&ws, &["run", "p.toml", "--json", "--set", "sample.material=\"glossy_blue\""]));
+    assert_eq!(plain["basis"]["status"], "ran", "{}", plain["basis"]);
+    // Pairs missing at a dense angle: a clear error.
+    let out = pipeline(&ws, &["run", "p.toml", "--json", "--set", "sample.pairs=[[440.0, 440.0]]"]);
+    assert_eq!(out.status.code(), Some(1));
+    let message = events(&String::from_utf8(out.stdout).unwrap())["basis"]["message"].as_str().unwrap().to_string();
+    assert!(message.contains("PCA needs every pair"), "{message}");
+}

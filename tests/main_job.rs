@@ -78,8 +78,10 @@ fn capture_pipeline_runs_as_the_readme_says() {
     assert!(metric("filled_fraction") > 0.5 && metric("filled_fraction") < 1.0, "three angles leave most bins empty: {binned}");
     assert!(metric("solver_residual") <= 1e-6, "the fill converged: {binned}");
     assert!(metric("rel_rmse_measured") < metric("rel_rmse_filled"), "measured bins beat filled ones: {binned}");
+    let basis = &first["basis"]["metrics"];
+    assert!(basis["residual_energy"].as_f64().unwrap() < 1e-3, "{basis}");
     let second = run(&[]);
-    for stage in ["dense", "spectralon", "merged", "spectralon_merged", "calibrated", "binned"] {
+    for stage in ["dense", "spectralon", "merged", "spectralon_merged", "calibrated", "binned", "basis"] {
         assert_eq!(second[stage]["status"], "cached", "{stage}");
     }
 }

@@ -14,6 +14,7 @@ pub mod diffusion;
 pub mod geometry;
 pub mod materials;
 pub mod merl;
+pub mod pca;
 pub mod replay;
 pub mod resample;
 pub mod sensor;
@@ -29,6 +30,7 @@ pub fn registry() -> Registry {
     registry.add::<capture::Capture>();
     registry.add::<hdr_merge::HdrMerge>();
     registry.add::<import_reradiation::ImportReradiation>();
+    registry.add::<pca::Pca>();
     registry.add::<resample::Resample>();
     registry
 }

@@ -1,0 +1,243 @@
+//! `pca`: the principal components of bispectral samples (Hullin et al. 2010, Section 5): one row
+//! per angular sample, one column per wavelength pair, mean subtracted, decomposed by a thin SVD
+//! (faer). Saturated PCA (Section 5.1) applies sat(x) = sign(x)(√(1 + 4|x|) − 1)/2, the inverse
+//! of X ↦ sign(X)(X² + |X|), before the decomposition, so that the specular highlight no longer
+//! dominates the first components.
+
+use crate::calibrate::CalibrationInfo;
+use crate::spectra::{self, Excitation, Pair};
+use serde::{Deserialize, Serialize};
+use stage_api::npy::Array;
+use stage_api::{Artifact, Context, Inputs, JobResources, ParamError, Params, Port, StageError, StageKind, Outputs};
+
+/// sat(x): slope 1 at zero, O(√x) for large values.
+pub fn saturate(x: f64) -> f64 {
+    x.signum() * ((1.0 + 4.0 * x.abs()).sqrt() - 1.0) / 2.0
+}
+
+/// The inverse of `saturate`: X ↦ sign(X)(X² + |X|).
+pub fn desaturate(y: f64) -> f64 {
+    y.signum() * (y * y + y.abs())
+}
+
+/// A number of components, or `"auto"`: the fewest that bring the residual energy under
+/// `residual_target`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum Components {
+    Count(usize),
+    Named(String),
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PcaParams {
+    pub components: Components,
+    pub residual_target: f64,
+    pub saturated: bool,
+}
+
+impl Default for PcaParams {
+    fn default() -> Self {
+        // Standard PCA projects the main job's samples with less error than saturated PCA
+        // (0.65 % against 0.82 %, README); revisit when reconstruction from few pairs lands.
+        PcaParams { components: Components::Named("auto".into()), residual_target: 1e-3, saturated: false }
+    }
+}
+
+impl Params for PcaParams {
+    fn validate(&self) -> Result<(), ParamError> {
+        match &self.components {
+            Components::Named(n) if n != "auto" => return Err(ParamError::new("components", "a number of components, or \"auto\"")),
+            Components::Count(0) => return Err(ParamError::new("components", "at least 1")),
+            Components::Count(k) if *k > 170 => return Err(ParamError::new("components", "at most 170 (the number of pairs)")),
+            _ => {}
+        }
+        if !(self.residual_target > 0.0 && self.residual_target < 1.0) {
+            return Err(ParamError::new("residual_target", "a fraction of the energy in (0, 1), e.g. 0.001"));
+        }
+        Ok(())
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PcaInfo {
+    /// The wavelength pair of each column (and of each row of `basis.npy`).
+    pub pairs: Vec<Pair>,
+    pub saturated: bool,
+    pub components: usize,
+    pub rows: usize,
+    pub material: Option<String>,
+}
+
+pub struct Pca;
+
+impl StageKind for Pca {
+    const KIND: &'static str = "pca";
+    const VERSION: u32 = 1;
+    const DESCRIPTION: &'static str = "Principal components of bispectral samples over wavelength pairs (standard or saturated).";
+    type Params = PcaParams;
+
+    fn inputs() -> Vec<Port> {
+        vec![Port::new("samples", "samples", "calibrated samples measured with every pair (the dense angles)")]
+    }
+    fn outputs() -> Vec<Port> {
+        vec![Port::new(
+            "basis",
+            "basis",
+            "mean.npy (pairs), basis.npy (pairs × k), singular_values.npy, residual_energy.npy (after k = 0..pairs), pca.json",
+        )]
+    }
+    fn job_resources(_: &PcaParams) -> JobResources {
+        JobResources { cpus: 2, memory_mb: 4096, time_limit_minutes: 30 }
+    }
+
+    fn run(params: &PcaParams, inputs: &Inputs, _ctx: &dyn Context) -> Result<Outputs, StageError> {
+        let samples = inputs.get("samples")?;
+        let info: CalibrationInfo = samples.json("calibration.json")?;
+        let value = samples.npy::<f32>("value.npy")?.data;
+        let valid = samples.npy::<u8>("valid.npy")?.data;
+        let (pairs, rows) = sample_matrix(&info, &value, &valid)?;
+        let transform = |x: f64| if params.saturated { saturate(x) } else { x };
+        let columns = pairs.len();
+        let mean: Vec<f64> = (0..columns).map(|c| rows.iter().map(|r| transform(r[c])).sum::<f64>() / rows.len() as f64).collect();
+        let matrix = faer::Mat::<f64>::from_fn(rows.len(), columns, |i, j| transform(rows[i][j]) - mean[j]);
+        let svd = matrix.thin_svd().map_err(|e| StageError::Failed(format!("the SVD did not converge: {e:?}")))?;
+        let singular: Vec<f64> = (0..columns).map(|k| svd.S().column_vector()[k]).collect();
+        let residual = residual_energies(&singular);
+        let chosen = match &params.components {
+            Components::Count(k) => (*k).min(columns),
+            Components::Named(_) => components_for(&residual, params.residual_target),
+        };
+        let v = svd.V();
+        let basis: Vec<f64> = (0..columns).flat_map(|p| (0..chosen).map(move |k| v[(p, k)])).collect();
+        let projection_error = projection_error(&rows, &mean, &basis, chosen, params.saturated);
+        let artifact = Artifact::new("basis")
+            .with_npy("mean.npy", &Array::new(vec![columns], mean.clone()))
+            .with_npy("basis.npy", &Array::new(vec![columns, chosen], basis))
+            .with_npy("singular_values.npy", &Array::new(vec![columns], singular))
+            .with_npy("residual_energy.npy", &Array::new(vec![columns + 1], residual.clone()))
+            .with_json("pca.json", &PcaInfo { pairs, saturated: params.saturated, components: chosen, rows: rows.len(), material: info.material.clone() });
+        Ok(Outputs::default()
+            .with("basis", artifact)
+            .metric("components", chosen as f64)
+            .metric("components_1pct", components_for(&residual, 0.01) as f64)
+            .metric("components_01pct", components_for(&residual, 0.001) as f64)
+            .metric("residual_energy", residual[chosen])
+            .metric("rows", rows.len() as f64)
+            .metric("rel_rmse_projection", projection_error))
+    }
+}
+
+/// Rows: every (angle, pixel) valid in every measured 170-grid pair at that angle; columns: the
+/// pairs, in `spectra::all_pairs` order. Every pair must be measured.
+fn sample_matrix(info: &CalibrationInfo, value: &[f32], valid: &[u8]) -> Result<(Vec<Pair>, Vec<Vec<f64>>), StageError> {
+    let pixels = info.setup.width * info.setup.height;
+    let all = spectra::all_pairs();
+    let mut columns: Vec<Vec<Option<usize>>> = vec![vec![None; all.len()]; info.angles_deg.len()];
+    for (s, setting) in info.settings.iter().enumerate() {
+        let Excitation::Band(_) = setting.excitation else { continue };
+        if let Some(p) = all.iter().position(|p| p.excitation == setting.excitation && p.emission == setting.emission_nm) {
+            columns[info.angle_index[s]][p] = Some(s);
+        }
+    }
+    let mut rows = vec![];
+    for (angle, settings) in columns.iter().enumerate() {
+        if let Some(missing) = settings.iter().position(Option::is_none) {
+            return Err(StageError::Input {
+                port: "samples".into(),
+                message: format!(
+                    "angle {}° lacks the pair {:?}: PCA needs every pair at its angles (capture them with pairs = \"all\")",
+                    info.angles_deg[angle], all[missing]
+                ),
+            });
+        }
+        for p in 0..pixels {
+            let row: Option<Vec<f64>> = settings
+                .iter()
+                .map(|s| {
+                    let i = s.unwrap() * pixels + p;
+                    let v = value[i] as f64;
+                    (valid[i] == 1 && v.is_finite()).then_some(v)
+                })
+                .collect();
+            rows.extend(row);
+        }
+    }
+    if rows.len() < 2 {
+        return Err(StageError::Input { port: "samples".into(), message: format!("only {} valid samples: PCA needs at least 2", rows.len()) });
+    }
+    Ok((all, rows))
+}
+
+/// residual[k] = Σ_{j ≥ k} σ_j² / Σ σ_j²: the energy the first k components leave.
+pub fn residual_energies(singular: &[f64]) -> Vec<f64> {
+    let total: f64 = singular.iter().map(|s| s * s).sum();
+    let mut residual = vec![0.0; singular.len() + 1];
+    let mut tail = 0.0;
+    for k in (0..singular.len()).rev() {
+        tail += singular[k] * singular[k];
+        residual[k] = if total > 0.0 { tail / total } else { 0.0 };
+    }
+    residual
+}
+
+/// The fewest components whose residual energy is below `target`.
+pub fn components_for(residual: &[f64], target: f64) -> usize {
+    residual.iter().position(|&r| r < target).unwrap_or(residual.len() - 1).max(1)
+}
+
+/// Relative RMSE of the rows projected onto the basis and mapped back to the original units.
+fn projection_error(rows: &[Vec<f64>], mean: &[f64], basis: &[f64], k: usize, saturated: bool) -> f64 {
+    let (mut error, mut total) = (0.0, 0.0);
+    let columns = mean.len();
+    for row in rows {
+        let centred: Vec<f64> = (0..columns).map(|c| if saturated { saturate(row[c]) } else { row[c] } - mean[c]).collect();
+        let weights: Vec<f64> = (0..k).map(|j| (0..columns).map(|c| basis[c * k + j] * centred[c]).sum()).collect();
+        for c in 0..columns {
+            let y = mean[c] + (0..k).map(|j| basis[c * k + j] * weights[j]).sum::<f64>();
+            let x = if saturated { desaturate(y) } else { y };
+            error += (x - row[c]).powi(2);
+            total += row[c] * row[c];
+        }
+    }
+    if total > 0.0 { (error / total).sqrt() } else { 0.0 }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn saturation_is_inverted_exactly() {
+        for x in [-50.0, -1.0, -1e-6, 0.0, 1e-6, 0.3, 2.0, 1e4] {
+            assert!((desaturate(saturate(x)) - x).abs() <= 1e-9 * x.abs().max(1.0), "{x}");
+        }
+        // Slope 1 at zero, √ growth for large values.
+        assert!((saturate(1e-8) / 1e-8 - 1.0).abs() < 1e-6);
+        assert!((saturate(1e6) / 1e3 - 1.0).abs() < 1e-3);
+    }
+
+    #[test]
+    fn residual_energy_counts_components_against_a_known_spectrum() {
+        let residual = residual_energies(&[10.0, 3.0, 1.0, 0.1]);
+        let total = 100.0 + 9.0 + 1.0 + 0.01;
+        assert!((residual[1] - 10.01 / total).abs() < 1e-12);
+        assert_eq!(components_for(&residual, 0.01), 2);
+        assert_eq!(components_for(&residual, 1e-3), 3);
+        assert_eq!(residual[4], 0.0);
+    }
+
+    #[test]
+    fn svd_recovers_a_rank_two_matrix() {
+        // Rows a·u + b·v for random a, b: two components hold all the energy (independent check
+        // of faer through the residual, not through its own factors).
+        let (u, v): (Vec<f64>, Vec<f64>) = ((0..6).map(|i| (i as f64).sin()).collect(), (0..6).map(|i| (i as f64 * 0.7).cos()).collect());
+        let m = faer::Mat::<f64>::from_fn(50, 6, |r, c| (r as f64 * 0.37).sin() * u[c] + (r as f64 * 1.3).cos() * v[c]);
+        let svd = m.thin_svd().unwrap();
+        let s: Vec<f64> = (0..6).map(|k| svd.S().column_vector()[k]).collect();
+        let residual = residual_energies(&s);
+        assert!(residual[2] < 1e-20, "{residual:?}");
+        assert!(residual[1] > 1e-3);
+    }
+}
