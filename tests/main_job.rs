@@ -80,8 +80,10 @@ fn capture_pipeline_runs_as_the_readme_says() {
     assert!(metric("rel_rmse_measured") < metric("rel_rmse_filled"), "measured bins beat filled ones: {binned}");
     let basis = &first["basis"]["metrics"];
     assert!(basis["residual_energy"].as_f64().unwrap() < 1e-3, "{basis}");
+    assert_eq!(first["select"]["metrics"]["cond_p"].as_f64().map(|c| c < 10.0), Some(true), "{}", first["select"]);
+    assert_eq!(first["sparse"]["metrics"]["pairs"], 5.0, "the sparse capture measures the selected pairs");
     let second = run(&[]);
-    for stage in ["dense", "spectralon", "merged", "spectralon_merged", "calibrated", "binned", "basis"] {
+    for stage in ["dense", "spectralon", "merged", "spectralon_merged", "calibrated", "binned", "basis", "select", "sparse", "sparse_merged"] {
         assert_eq!(second[stage]["status"], "cached", "{stage}");
     }
 }

@@ -110,7 +110,9 @@ impl StageKind for Calibrate {
             ctx.progress(s as u64 + 1, sample.info.settings.len() as u64);
         }
         let reciprocity = reciprocity_residual(&calibrated, &sample, &geometry, &angles);
-        let mut outputs = Outputs::default().metric("reciprocity_residual", reciprocity);
+        let mut outputs = Outputs::default()
+            .metric("reciprocity_residual", reciprocity)
+            .metric("uncorrected_crosstalk_settings", calibrated.uncorrected as f64);
         if let Some(material) = sample.info.material.as_deref().and_then(materials::by_name) {
             for (name, value) in truth_errors(&calibrated, &sample, &geometry, &material, params.truth_pixels) {
                 outputs = outputs.metric(name, value);
@@ -235,13 +237,15 @@ struct Calibrated {
     angle_index: Vec<usize>,
     scale: Vec<f64>,
     crosstalk: Vec<f64>,
+    /// Settings whose crosstalk leak could not be removed (no diagonal pair at their angle).
+    uncorrected: usize,
 }
 
 impl Calibrated {
     fn new(sample: &Merged, angles: &[f64]) -> Calibrated {
         let n = sample.radiance.len();
         let angle_index = sample.info.settings.iter().map(|s| angles.iter().position(|&a| a == s.angle_deg).unwrap()).collect();
-        Calibrated { value: vec![0.0; n], variance: vec![f32::INFINITY; n], valid: vec![0; n], angle_index, scale: vec![], crosstalk: vec![] }
+        Calibrated { value: vec![0.0; n], variance: vec![f32::INFINITY; n], valid: vec![0; n], angle_index, scale: vec![], crosstalk: vec![], uncorrected: 0 }
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -269,6 +273,10 @@ impl Calibrated {
         let scale = per_unit * if is_diagonal { reflect_model } else { fluoresce_model };
         let diagonal_index = sample.info.settings.iter().position(|x| *x == diagonal);
         // Reflection leaked through crosstalk can only be removed where the diagonal was measured.
+        let leaks = !is_diagonal && reflect_model / diagonal_model > 1e-3;
+        if leaks && params.crosstalk_correction && diagonal_index.is_none() {
+            self.uncorrected += 1;
+        }
         let ratio = match (is_diagonal || !params.crosstalk_correction, diagonal_index, reference_diagonal) {
             (false, Some(_), Some(level)) => references.get(&pair_key(setting)).map_or(reflect_model / diagonal_model, |r| r / level),
             (false, Some(_), None) => reflect_model / diagonal_model,

@@ -17,6 +17,7 @@ pub mod merl;
 pub mod pca;
 pub mod replay;
 pub mod resample;
+pub mod select_pairs;
 pub mod sensor;
 pub mod virtual_rig;
 pub mod spectra;
@@ -32,5 +33,6 @@ pub fn registry() -> Registry {
     registry.add::<import_reradiation::ImportReradiation>();
     registry.add::<pca::Pca>();
     registry.add::<resample::Resample>();
+    registry.add::<select_pairs::SelectPairs>();
     registry
 }
