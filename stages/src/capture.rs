@@ -437,16 +437,6 @@ fn replay(params: &CaptureParams, ctx: &dyn Context) -> Result<Outputs, StageErr
 mod tests {
     use super::*;
 
-    struct Quiet;
-    impl Context for Quiet {
-        fn progress(&self, _: u64, _: u64) {}
-        fn cancelled(&self) -> bool {
-            false
-        }
-        fn pipeline_dir(&self) -> &std::path::Path {
-            std::path::Path::new(".")
-        }
-    }
 
     #[test]
     fn pairs_from_an_input_override_the_parameter() {
@@ -454,7 +444,7 @@ mod tests {
         let chosen = PairList { pairs: vec![Pair { excitation: Excitation::Band(440.0), emission: 540.0 }] };
         let mut inputs = Inputs::default();
         inputs.artifacts.insert("pairs".into(), Artifact::new("pairs").with_json("pairs.json", &chosen));
-        let outputs = Capture::run(&params, &inputs, &Quiet).unwrap();
+        let outputs = Capture::run(&params, &inputs, &stage_api::TestContext).unwrap();
         assert_eq!(outputs.metrics["pairs"], 1.0);
         let manifest: Manifest = outputs.artifacts["capture"].json(dataset::MANIFEST).unwrap();
         assert!(manifest.frames.iter().filter(|f| f.record.kind == FrameKind::Light).all(|f| f.record.emission_nm == 540.0));

@@ -280,16 +280,6 @@ mod tests {
     use crate::hdr_merge::Setting;
     use rand::{Rng, SeedableRng};
 
-    struct Quiet;
-    impl Context for Quiet {
-        fn progress(&self, _: u64, _: u64) {}
-        fn cancelled(&self) -> bool {
-            false
-        }
-        fn pipeline_dir(&self) -> &std::path::Path {
-            std::path::Path::new(".")
-        }
-    }
 
     fn hemisphere(rng: &mut impl Rng) -> Vec3 {
         let (u, v): (f64, f64) = (rng.random(), rng.random());
@@ -334,7 +324,7 @@ mod tests {
     fn run(artifact: Artifact, params: ResampleParams) -> Outputs {
         let mut inputs = Inputs::default();
         inputs.artifacts.insert("samples".into(), artifact);
-        Resample::run(&params, &inputs, &Quiet).unwrap()
+        Resample::run(&params, &inputs, &stage_api::TestContext).unwrap()
     }
 
     #[test]

@@ -169,3 +169,17 @@ pub trait StageKind: Send + Sync + 'static {
 
     fn run(params: &Self::Params, inputs: &Inputs, ctx: &dyn Context) -> Result<Outputs, StageError>;
 }
+
+/// A context for unit tests of stage kinds: progress is dropped, nothing is cancelled, and the
+/// pipeline directory is the working directory.
+pub struct TestContext;
+
+impl Context for TestContext {
+    fn progress(&self, _done: u64, _total: u64) {}
+    fn cancelled(&self) -> bool {
+        false
+    }
+    fn pipeline_dir(&self) -> &std::path::Path {
+        std::path::Path::new(".")
+    }
+}
