@@ -20,7 +20,12 @@ fn median(mut v: Vec<f64>) -> f64 {
 fn seconds_per_frame(size: usize, frames: usize, threads: usize) -> (f64, f64) {
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
     pool.install(|| {
-        let sim = Simulator::new(materials::by_name("fluorescent_yellow").unwrap(), Setup::new(size, size), SensorModel::default(), 1);
+        let sim = Simulator::new(
+            materials::by_name("fluorescent_yellow").unwrap(),
+            Setup::new(size, size),
+            SensorModel::default(),
+            1,
+        );
         let rig = VirtualRig::new(sim, Faults::default());
         let (mut camera, mut excitation, mut emission, mut turntable) = rig.devices();
         turntable.rotate_to(45.0).unwrap();

@@ -15,14 +15,20 @@ fn main() {
     let sensor = SensorModel::default();
     let sim = Simulator::new(materials::by_name("fluorescent_yellow").unwrap(), Setup::new(size, size), sensor, 3);
     let times = [0.001, 0.004, 0.016, 0.064, 0.256, 1.024, 4.096];
-    let settings = [(Excitation::Band(540.0), 540.0), (Excitation::Band(440.0), 540.0), (Excitation::Band(380.0), 460.0)];
+    let settings =
+        [(Excitation::Band(540.0), 540.0), (Excitation::Band(440.0), 540.0), (Excitation::Band(380.0), 460.0)];
     println!("| setting | method | ms per series (7 × 512²) | rel. RMSE |");
     println!("|---|---|---:|---:|");
     for (s, &(excitation, emission)) in settings.iter().enumerate() {
         let truth = sim.rates(60.0, Some(excitation), emission);
         let zeros = vec![0.0f32; truth.len()];
-        let lights: Vec<Vec<u16>> = times.iter().enumerate().map(|(k, &t)| sensor.expose(&truth, size, t, 1, (s * 100 + k) as u64)).collect();
-        let darks: Vec<Vec<u16>> = times.iter().enumerate().map(|(k, &t)| sensor.expose(&zeros, size, t, 1, (s * 100 + 50 + k) as u64)).collect();
+        let lights: Vec<Vec<u16>> =
+            times.iter().enumerate().map(|(k, &t)| sensor.expose(&truth, size, t, 1, (s * 100 + k) as u64)).collect();
+        let darks: Vec<Vec<u16>> = times
+            .iter()
+            .enumerate()
+            .map(|(k, &t)| sensor.expose(&zeros, size, t, 1, (s * 100 + 50 + k) as u64))
+            .collect();
         let exposures: Vec<Exposure> = times
             .iter()
             .zip(lights.iter().zip(&darks))
@@ -46,7 +52,11 @@ fn main() {
                     t2 += (t as f64).powi(2);
                 }
             }
-            println!("| {excitation:?} → {emission} nm | {method:?} | {:.1} | {:.5} |", runs[2] * 1e3, (e2 / t2).sqrt());
+            println!(
+                "| {excitation:?} → {emission} nm | {method:?} | {:.1} | {:.5} |",
+                runs[2] * 1e3,
+                (e2 / t2).sqrt()
+            );
         }
     }
 }

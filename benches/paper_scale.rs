@@ -6,7 +6,8 @@
 use std::process::Command;
 
 fn main() {
-    let angles: usize = std::env::args().find_map(|a| a.strip_prefix("angles=").and_then(|v| v.parse().ok())).unwrap_or(1);
+    let angles: usize =
+        std::env::args().find_map(|a| a.strip_prefix("angles=").and_then(|v| v.parse().ok())).unwrap_or(1);
     let list: Vec<String> = (0..angles).map(|k| format!("{:.1}", 30.0 + 40.0 * k as f64)).collect();
     let dir = tempfile::tempdir().unwrap();
     let pipeline = format!(
@@ -70,7 +71,13 @@ bins = 64
             "calibrate" => format!("rel_rmse_diagonal {:.4}", e["metrics"]["rel_rmse_diagonal"].as_f64().unwrap()),
             _ => format!("{} CG iterations", e["metrics"]["solver_iterations"]),
         };
-        println!("| {} | {} | {:.1} | {:.0} | {metric} |", e["stage"].as_str().unwrap(), e["kind"].as_str().unwrap(), e["seconds"].as_f64().unwrap(), bytes as f64 / 1e6);
+        println!(
+            "| {} | {} | {:.1} | {:.0} | {metric} |",
+            e["stage"].as_str().unwrap(),
+            e["kind"].as_str().unwrap(),
+            e["seconds"].as_f64().unwrap(),
+            bytes as f64 / 1e6
+        );
     }
     // SAFETY: getrusage writes into the struct we pass.
     let mut usage: libc::rusage = unsafe { std::mem::zeroed() };

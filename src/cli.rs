@@ -189,8 +189,14 @@ fn init_tracing(verbose: u8) {
         1 => "info",
         _ => "debug",
     };
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
-    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr())).with_target(false).try_init();
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .with_target(false)
+        .try_init();
 }
 
 fn dispatch(command: Command, registry: &Registry) -> Result<ExitCode, Failure> {
@@ -198,7 +204,9 @@ fn dispatch(command: Command, registry: &Registry) -> Result<ExitCode, Failure> 
         Command::Run { target, execution } => run(&target, &execution, registry),
         Command::Plan { target, recapture } => commands::plan(&target, &recapture, registry),
         Command::Graph { target } => commands::graph(&target, registry),
-        Command::Sweep { target, execution, metrics, format } => sweep_command(&target, &execution, &metrics, format, registry),
+        Command::Sweep { target, execution, metrics, format } => {
+            sweep_command(&target, &execution, &metrics, format, registry)
+        }
         Command::Show { target, stage } => commands::show(&target, &stage, registry),
         Command::Export { target, stage, dir } => commands::export(&target, &stage, &dir, registry),
         Command::Gc { store, unpin } => commands::gc(&store_dir(store.as_deref(), None), &unpin),
@@ -272,11 +280,15 @@ fn kinds_of(dag: &Dag) -> Vec<String> {
     dag.nodes.iter().map(|n| n.stage().kind.kind().to_string()).collect()
 }
 
-fn execute(store: &Store, dag: &Dag, pipeline: &Pipeline, options: &RunOptions, reporter: &Reporter) -> Vec<NodeResult> {
-    let context = RunContext {
-        pipeline_file: pipeline.path.display().to_string(),
-        pipeline_hash: pipeline.file_hash.clone(),
-    };
+fn execute(
+    store: &Store,
+    dag: &Dag,
+    pipeline: &Pipeline,
+    options: &RunOptions,
+    reporter: &Reporter,
+) -> Vec<NodeResult> {
+    let context =
+        RunContext { pipeline_file: pipeline.path.display().to_string(), pipeline_hash: pipeline.file_hash.clone() };
     let executor = Executor { store, dag, options, observer: reporter, context: &context };
     let results = executor.run();
     reporter.finish();
@@ -303,7 +315,12 @@ fn print_failures(dag: &Dag, results: &[NodeResult], reporter: &Reporter) {
 
 /// Records the last run of a file (merged with the previous record for stages that did not
 /// finish this time), so gc keeps its outputs and `plan` can explain changes.
-fn save_run_record(store: &Store, run_id: &str, pipeline_file: &Path, entries: Vec<(String, &crate::executor::Node, &NodeResult)>) -> Result<(), Failure> {
+fn save_run_record(
+    store: &Store,
+    run_id: &str,
+    pipeline_file: &Path,
+    entries: Vec<(String, &crate::executor::Node, &NodeResult)>,
+) -> Result<(), Failure> {
     let previous = store.get_run(run_id)?;
     let mut record = previous.clone().unwrap_or_default();
     record.pipeline_file = pipeline_file.display().to_string();
@@ -357,10 +374,8 @@ fn sweep_command(
 ) -> Result<ExitCode, Failure> {
     let axes: Vec<sweep::Axis> = target.set.iter().map(|s| sweep::Axis::parse(s)).collect::<Result<_, _>>()?;
     let (swept, fixed): (Vec<sweep::Axis>, Vec<sweep::Axis>) = axes.into_iter().partition(|a| a.values.len() > 1);
-    let fixed: Vec<Override> = fixed
-        .into_iter()
-        .map(|a| Override { stage: a.stage, param: a.param, value: a.values[0].clone() })
-        .collect();
+    let fixed: Vec<Override> =
+        fixed.into_iter().map(|a| Override { stage: a.stage, param: a.param, value: a.values[0].clone() }).collect();
     let sweep = sweep::build(&target.file, &fixed, swept, registry)?;
     let first = sweep.points[0].pipeline.clone();
     let store = open_store(target, &first)?;

@@ -11,7 +11,11 @@ use std::path::{Component, Path};
 use std::process::ExitCode;
 use std::sync::Arc;
 
-fn evaluated(target: &Target, recapture: &[String], registry: &Registry) -> Result<(Dag, Vec<Evaluation>, Store), Failure> {
+fn evaluated(
+    target: &Target,
+    recapture: &[String],
+    registry: &Registry,
+) -> Result<(Dag, Vec<Evaluation>, Store), Failure> {
     let pipeline = Arc::new(load(target, registry)?);
     let store = open_store(target, &pipeline)?;
     let previous = last_run(&store, &pipeline)?;
@@ -96,7 +100,11 @@ pub fn show(target: &Target, stage: &str, registry: &Registry) -> Result<ExitCod
     println!("kind:     {} (version {})", node.stage().kind.kind(), node.stage().kind.version());
     println!("params:   {}", crate::keys::canonical_json(&node.stage().params_json));
     println!("key:      {}", e.key.as_deref().unwrap_or("(not known until its inputs are computed)"));
-    println!("status:   {}{}", e.verdict.as_str(), if e.reasons.is_empty() { String::new() } else { format!(" ({})", e.reasons.join("; ")) });
+    println!(
+        "status:   {}{}",
+        e.verdict.as_str(),
+        if e.reasons.is_empty() { String::new() } else { format!(" ({})", e.reasons.join("; ")) }
+    );
     let Some(record) = &e.record else { return Ok(ExitCode::SUCCESS) };
     println!("metrics:");
     for (name, value) in &record.metrics {
@@ -105,7 +113,10 @@ pub fn show(target: &Target, stage: &str, registry: &Registry) -> Result<ExitCod
     let p = &record.provenance;
     println!("provenance:");
     println!("  pipeline {} (blake3 {})", p.pipeline_file, &p.pipeline_hash[..16.min(p.pipeline_hash.len())]);
-    println!("  tool {} on {}, {:.3} s wall, {:.3} s CPU, started at unix {:.0}", p.tool_version, p.host, p.wall_seconds, p.cpu_seconds, p.start_unix);
+    println!(
+        "  tool {} on {}, {:.3} s wall, {:.3} s CPU, started at unix {:.0}",
+        p.tool_version, p.host, p.wall_seconds, p.cpu_seconds, p.start_unix
+    );
     println!("outputs:");
     for (port, reference) in &record.outputs {
         println!("  {port}: tree {}", store.object_path(&reference.hash).display());
@@ -139,7 +150,8 @@ pub fn export(target: &Target, stage: &str, dir: &Path, registry: &Registry) -> 
                 return Err(Failure::Runtime(format!("refusing to export `{name}`: it leaves the export directory")));
             }
             let path = base.join(relative);
-            std::fs::create_dir_all(path.parent().unwrap()).map_err(|e| Failure::Runtime(format!("{}: {e}", path.display())))?;
+            std::fs::create_dir_all(path.parent().unwrap())
+                .map_err(|e| Failure::Runtime(format!("{}: {e}", path.display())))?;
             std::fs::write(&path, bytes).map_err(|e| Failure::Runtime(format!("{}: {e}", path.display())))?;
             written += 1;
         }
@@ -185,7 +197,9 @@ pub fn fsck(store_dir: &Path) -> Result<ExitCode, Failure> {
         report.problems.len()
     );
     if !report.problems.is_empty() {
-        println!("a later `pipeline run` recomputes corrupt or missing results; lost captures need `--recapture STAGE`");
+        println!(
+            "a later `pipeline run` recomputes corrupt or missing results; lost captures need `--recapture STAGE`"
+        );
     }
     Ok(if report.problems.is_empty() { ExitCode::SUCCESS } else { ExitCode::from(1) })
 }
@@ -268,7 +282,8 @@ pub fn render_table(table: &Table, format: TableFormat) -> String {
             out
         }
         TableFormat::Csv => {
-            let quote = |s: &String| if s.contains([',', '"']) { format!("\"{}\"", s.replace('"', "\"\"")) } else { s.clone() };
+            let quote =
+                |s: &String| if s.contains([',', '"']) { format!("\"{}\"", s.replace('"', "\"\"")) } else { s.clone() };
             let mut out = table.columns.iter().map(quote).collect::<Vec<_>>().join(",") + "\n";
             for row in &table.rows {
                 out.push_str(&(row.iter().map(quote).collect::<Vec<_>>().join(",") + "\n"));
@@ -284,7 +299,15 @@ pub fn render_table(table: &Table, format: TableFormat) -> String {
                         .columns
                         .iter()
                         .zip(row)
-                        .map(|(c, v)| (c.clone(), v.parse::<f64>().ok().and_then(serde_json::Number::from_f64).map_or(serde_json::Value::String(v.clone()), serde_json::Value::Number)))
+                        .map(|(c, v)| {
+                            (
+                                c.clone(),
+                                v.parse::<f64>()
+                                    .ok()
+                                    .and_then(serde_json::Number::from_f64)
+                                    .map_or(serde_json::Value::String(v.clone()), serde_json::Value::Number),
+                            )
+                        })
                         .collect();
                     serde_json::Value::Object(object)
                 })
@@ -303,7 +326,11 @@ fn format_metric(value: f64) -> String {
     if (-3..6).contains(&magnitude) {
         let decimals = (5 - magnitude).max(0) as usize;
         let text = format!("{value:.decimals$}");
-        if text.contains('.') { text.trim_end_matches('0').trim_end_matches('.').to_string() } else { text }
+        if text.contains('.') {
+            text.trim_end_matches('0').trim_end_matches('.').to_string()
+        } else {
+            text
+        }
     } else {
         format!("{value:.5e}")
     }

@@ -181,7 +181,11 @@ impl<'a> Loader<'a> {
         for (key, _) in entries(root) {
             if !["pipeline", "stage", OVERRIDE_TABLE].contains(&key.get_ref().as_ref()) {
                 return Err(self
-                    .err(key.span(), format!("unknown top-level table `{}`", key.get_ref()), "not part of a pipeline file")
+                    .err(
+                        key.span(),
+                        format!("unknown top-level table `{}`", key.get_ref()),
+                        "not part of a pipeline file",
+                    )
                     .help(suggestion("tables", key.get_ref(), vec!["pipeline", "stage"])));
             }
         }
@@ -233,8 +237,12 @@ impl<'a> Loader<'a> {
 
     fn as_str<'t>(&self, value: &'t Spanned<DeValue>, what: &str) -> Result<&'t str, ConfigError> {
         value.get_ref().as_str().ok_or_else(|| {
-            self.err(value.span(), format!("{what} must be a string"), format!("this is a {}", value.get_ref().type_str()))
-                .help("put the value in double quotes")
+            self.err(
+                value.span(),
+                format!("{what} must be a string"),
+                format!("this is a {}", value.get_ref().type_str()),
+            )
+            .help("put the value in double quotes")
         })
     }
 
@@ -259,13 +267,20 @@ impl<'a> Loader<'a> {
         Ok(stages)
     }
 
-    fn check_override_targets(&self, declared: &[(&Spanned<toml::de::DeString>, &Spanned<DeValue>)]) -> Result<(), ConfigError> {
+    fn check_override_targets(
+        &self,
+        declared: &[(&Spanned<toml::de::DeString>, &Spanned<DeValue>)],
+    ) -> Result<(), ConfigError> {
         let names: Vec<&str> = declared.iter().map(|(k, _)| k.get_ref().as_ref()).collect();
         for (target, (span, _)) in &self.overrides {
             let stage = target.split_once('.').map_or(target.as_str(), |(s, _)| s);
             if !names.contains(&stage) {
                 return Err(self
-                    .err(span.clone(), format!("`--set {target}=…` names no stage of this pipeline"), "no stage by this name")
+                    .err(
+                        span.clone(),
+                        format!("`--set {target}=…` names no stage of this pipeline"),
+                        "no stage by this name",
+                    )
                     .help(suggestion("stages", stage, names.clone())));
             }
         }
@@ -284,8 +299,12 @@ impl<'a> Loader<'a> {
         })?;
         let kind_name = self.as_str(kind_value, "`kind`")?;
         let kind = self.registry.get(kind_name).cloned().ok_or_else(|| {
-            self.err(kind_value.span(), format!("unknown stage kind `{kind_name}` in stage `{stage_name}`"), "unknown kind")
-                .help(suggestion("kinds", kind_name, self.registry.names().collect()))
+            self.err(
+                kind_value.span(),
+                format!("unknown stage kind `{kind_name}` in stage `{stage_name}`"),
+                "unknown kind",
+            )
+            .help(suggestion("kinds", kind_name, self.registry.names().collect()))
         })?;
         let mut params = Table::new();
         let mut table_span = name.span();
@@ -375,7 +394,11 @@ impl<'a> Loader<'a> {
                 let port_name = port.get_ref().to_string();
                 let Some(spec) = ports.iter().find(|p| p.name == port_name) else {
                     return Err(self
-                        .err(port.span(), format!("stage `{}` (kind `{}`) has no input `{port_name}`", stage.name, stage.kind.kind()), "no such input")
+                        .err(
+                            port.span(),
+                            format!("stage `{}` (kind `{}`) has no input `{port_name}`", stage.name, stage.kind.kind()),
+                            "no such input",
+                        )
                         .help(suggestion("inputs", &port_name, ports.iter().map(|p| p.name).collect())));
                 };
                 let text = self.as_str(reference, "an input")?;
@@ -390,8 +413,15 @@ impl<'a> Loader<'a> {
                 None if port.optional => {}
                 None => {
                     return Err(self
-                        .err(stage.span.clone(), format!("stage `{}` needs its input `{}` connected", stage.name, port.name), "this stage")
-                        .help(format!("add `inputs = {{ {} = \"STAGE\" }}` naming a stage that makes `{}` ({})", port.name, port.artifact_type, port.doc)))
+                        .err(
+                            stage.span.clone(),
+                            format!("stage `{}` needs its input `{}` connected", stage.name, port.name),
+                            "this stage",
+                        )
+                        .help(format!(
+                            "add `inputs = {{ {} = \"STAGE\" }}` naming a stage that makes `{}` ({})",
+                            port.name, port.artifact_type, port.doc
+                        )))
                 }
             }
         }
@@ -414,7 +444,11 @@ impl<'a> Loader<'a> {
         let Some(&from) = by_name.get(from_name) else {
             let names: Vec<&str> = stages.iter().map(|s| s.name.as_str()).collect();
             return Err(self
-                .err(span, format!("input `{}` of stage `{}` names no stage `{from_name}`", port.name, stages[index].name), "no such stage")
+                .err(
+                    span,
+                    format!("input `{}` of stage `{}` names no stage `{from_name}`", port.name, stages[index].name),
+                    "no such stage",
+                )
                 .help(suggestion("stages", from_name, names)));
         };
         let outputs = stages[from].kind.outputs();

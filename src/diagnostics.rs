@@ -53,7 +53,12 @@ impl ConfigError {
         ConfigError(Box::new(Details { message: message.into(), src: None, labels: vec![], help: Some(help.into()) }))
     }
 
-    pub fn at(source: &SourceText, span: Range<usize>, message: impl Into<String>, label: impl Into<String>) -> ConfigError {
+    pub fn at(
+        source: &SourceText,
+        span: Range<usize>,
+        message: impl Into<String>,
+        label: impl Into<String>,
+    ) -> ConfigError {
         ConfigError(Box::new(Details {
             message: message.into(),
             src: Some(NamedSource::new(source.name.clone(), source.text.clone()).with_language("toml")),

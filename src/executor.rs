@@ -255,10 +255,13 @@ impl Executor<'_> {
             let candidates: Vec<usize> = schedule.checked.iter().map(|&(_, n)| n).collect();
             for n in candidates {
                 let resources = &self.dag.nodes[n].stage().resources;
-                if stop_scheduling || running >= self.options.jobs.max(1) || resources.iter().any(|r| held.contains(r)) {
+                if stop_scheduling || running >= self.options.jobs.max(1) || resources.iter().any(|r| held.contains(r))
+                {
                     continue;
                 }
-                let State::Checked(key) = schedule.state[n].clone() else { unreachable!("checked set holds checked nodes") };
+                let State::Checked(key) = schedule.state[n].clone() else {
+                    unreachable!("checked set holds checked nodes")
+                };
                 let recapture = self.recapture_asked(n, &recaptured);
                 if recapture {
                     recaptured.insert(n);
@@ -322,7 +325,8 @@ impl Executor<'_> {
                 .map(|&n| {
                     let inputs = self.input_refs(n, results);
                     let keyed = node_key_with(&self.dag.nodes[n], &inputs, shared_cache);
-                    let lookup = keyed.as_ref().ok().map(|(key, _)| self.lookup(n, key, self.recapture_asked(n, recaptured)));
+                    let lookup =
+                        keyed.as_ref().ok().map(|(key, _)| self.lookup(n, key, self.recapture_asked(n, recaptured)));
                     (n, keyed, lookup)
                 })
                 .collect();
@@ -404,11 +408,23 @@ impl Executor<'_> {
         let node = &self.dag.nodes[n];
         let _lock = match self.store.lock_key(&key) {
             Ok(lock) => lock,
-            Err(e) => return WorkerOutcome::Done(Box::new(NodeResult::without_output(Status::Failed, Some(key), e.to_string()))),
+            Err(e) => {
+                return WorkerOutcome::Done(Box::new(NodeResult::without_output(
+                    Status::Failed,
+                    Some(key),
+                    e.to_string(),
+                )))
+            }
         };
         let _resource_locks = match lock_resources(self.store, &node.stage().resources) {
             Ok(locks) => locks,
-            Err(e) => return WorkerOutcome::Done(Box::new(NodeResult::without_output(Status::Failed, Some(key), e.to_string()))),
+            Err(e) => {
+                return WorkerOutcome::Done(Box::new(NodeResult::without_output(
+                    Status::Failed,
+                    Some(key),
+                    e.to_string(),
+                )))
+            }
         };
         // Another process may have finished this key while we waited for the lock.
         if !recapture {
@@ -425,19 +441,34 @@ impl Executor<'_> {
                 Err(e @ (StoreError::Corrupt { .. } | StoreError::Missing { .. })) => {
                     return WorkerOutcome::CorruptInput { port: port.clone(), error: e.to_string() };
                 }
-                Err(e) => return WorkerOutcome::Done(Box::new(NodeResult::without_output(Status::Failed, Some(key), e.to_string()))),
+                Err(e) => {
+                    return WorkerOutcome::Done(Box::new(NodeResult::without_output(
+                        Status::Failed,
+                        Some(key),
+                        e.to_string(),
+                    )))
+                }
             }
         }
-        let ctx = StageContext { node: n, observer: self.observer, cancel: &self.options.cancel, dir: &node.pipeline.dir };
+        let ctx =
+            StageContext { node: n, observer: self.observer, cancel: &self.options.cancel, dir: &node.pipeline.dir };
         WorkerOutcome::Done(Box::new(self.compute(node, key, &inputs, Inputs { artifacts }, &ctx)))
     }
 
-    fn compute(&self, node: &Node, key: String, input_refs: &[(String, ObjectRef)], inputs: Inputs, ctx: &StageContext) -> NodeResult {
+    fn compute(
+        &self,
+        node: &Node,
+        key: String,
+        input_refs: &[(String, ObjectRef)],
+        inputs: Inputs,
+        ctx: &StageContext,
+    ) -> NodeResult {
         let stage = node.stage();
         let start_unix = unix_now();
         let started = Instant::now();
         let cpu_before = process_cpu_seconds();
-        let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| stage.kind.run(&stage.params, &inputs, ctx)));
+        let outcome =
+            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| stage.kind.run(&stage.params, &inputs, ctx)));
         let wall_seconds = started.elapsed().as_secs_f64();
         let cpu_seconds = process_cpu_seconds() - cpu_before;
         let outputs = match outcome {
@@ -459,7 +490,11 @@ impl Executor<'_> {
         let mut output_files = BTreeMap::new();
         for port in stage.kind.outputs() {
             let Some(artifact) = outputs.artifacts.get(port.name) else {
-                let message = format!("stage kind `{}` returned no output `{}` (a bug in the kind)", stage.kind.kind(), port.name);
+                let message = format!(
+                    "stage kind `{}` returned no output `{}` (a bug in the kind)",
+                    stage.kind.kind(),
+                    port.name
+                );
                 return NodeResult::without_output(Status::Failed, Some(key), message);
             };
             let files: Vec<(String, Vec<u8>)> = artifact.files.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
@@ -529,7 +564,10 @@ impl Executor<'_> {
             let message = match failed_input {
                 Some((port, d, _)) => format!("input `{port}` from `{}` was not produced", self.dag.nodes[*d].label),
                 None if cancelled => "cancelled (Ctrl-C)".to_string(),
-                None => "not started: the run stopped at the first failure (pass --keep-going to run independent stages)".to_string(),
+                None => {
+                    "not started: the run stopped at the first failure (pass --keep-going to run independent stages)"
+                        .to_string()
+                }
             };
             let result = NodeResult::without_output(Status::Skipped, None, message);
             self.observer.finished(n, &self.dag.nodes[n].label, &result);
@@ -677,7 +715,11 @@ pub fn host_name() -> String {
             // SAFETY: the buffer outlives the call and its length is passed.
             let ok = unsafe { libc::gethostname(buffer.as_mut_ptr().cast(), buffer.len()) } == 0;
             let end = buffer.iter().position(|&b| b == 0).unwrap_or(buffer.len());
-            if ok { String::from_utf8_lossy(&buffer[..end]).to_string() } else { "unknown".into() }
+            if ok {
+                String::from_utf8_lossy(&buffer[..end]).to_string()
+            } else {
+                "unknown".into()
+            }
         })
         .clone()
 }

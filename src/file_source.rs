@@ -4,7 +4,7 @@
 
 use pipeline_cache::{FileCache, FileStamp};
 use serde::{Deserialize, Serialize};
-use stage_api::{Artifact, Context, Inputs, ParamError, Params, Port, StageError, StageKind, Outputs};
+use stage_api::{Artifact, Context, Inputs, Outputs, ParamError, Params, Port, StageError, StageKind};
 use std::path::{Path, PathBuf};
 
 pub const KIND: &str = "file";
@@ -19,7 +19,10 @@ pub struct FileParams {
 impl Params for FileParams {
     fn validate(&self) -> Result<(), ParamError> {
         if self.path.trim().is_empty() {
-            return Err(ParamError::new("path", "give the file or directory to read, e.g. `path = \"data/sample.BFC\"`"));
+            return Err(ParamError::new(
+                "path",
+                "give the file or directory to read, e.g. `path = \"data/sample.BFC\"`",
+            ));
         }
         Ok(())
     }
@@ -43,7 +46,8 @@ impl StageKind for FileSource {
         let root = resolve(ctx.pipeline_dir(), &params.path);
         let mut artifact = Artifact::new("file");
         for (relative, path, _) in list_files(&root).map_err(StageError::Failed)? {
-            let bytes = std::fs::read(&path).map_err(|e| StageError::Failed(format!("cannot read {}: {e}", path.display())))?;
+            let bytes =
+                std::fs::read(&path).map_err(|e| StageError::Failed(format!("cannot read {}: {e}", path.display())))?;
             artifact = artifact.with_file(&relative, bytes);
         }
         Ok(Outputs::default().with("file", artifact))
@@ -52,7 +56,11 @@ impl StageKind for FileSource {
 
 pub fn resolve(pipeline_dir: &Path, path: &str) -> PathBuf {
     let path = Path::new(path);
-    if path.is_absolute() { path.to_path_buf() } else { pipeline_dir.join(path) }
+    if path.is_absolute() {
+        path.to_path_buf()
+    } else {
+        pipeline_dir.join(path)
+    }
 }
 
 /// (name in the artifact, path on disk, metadata), sorted by name. A file is named by its file name.

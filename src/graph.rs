@@ -3,9 +3,9 @@
 use crate::config::Stage;
 use crate::diagnostics::{ConfigError, SourceText};
 use petgraph::algo::tarjan_scc;
+use petgraph::graph::DiGraph;
 use std::cmp::Reverse;
 use std::collections::BinaryHeap;
-use petgraph::graph::DiGraph;
 
 /// Returns the stages in dependency order, or an error naming every stage on a cycle.
 pub fn check_acyclic(source: &SourceText, stages: &[Stage]) -> Result<Vec<usize>, ConfigError> {

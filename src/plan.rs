@@ -33,7 +33,12 @@ pub struct Evaluation {
     pub reasons: Vec<String>,
 }
 
-pub fn evaluate(store: &Store, dag: &Dag, last_run: Option<&RunRecord>, recapture: &BTreeSet<String>) -> Vec<Evaluation> {
+pub fn evaluate(
+    store: &Store,
+    dag: &Dag,
+    last_run: Option<&RunRecord>,
+    recapture: &BTreeSet<String>,
+) -> Vec<Evaluation> {
     let mut file_cache = store.file_cache();
     let mut evaluations: Vec<Option<Evaluation>> = (0..dag.nodes.len()).map(|_| None).collect();
     for &n in &dag.order {
@@ -60,7 +65,12 @@ pub fn evaluate(store: &Store, dag: &Dag, last_run: Option<&RunRecord>, recaptur
                 Ok(key) => {
                     let recapture_asked = recapture.contains(&node.label);
                     match is_cached(store, node, &key, recapture_asked) {
-                        Some(record) => Evaluation { verdict: Verdict::Cached, key: Some(key), record: Some(record), reasons: vec![] },
+                        Some(record) => Evaluation {
+                            verdict: Verdict::Cached,
+                            key: Some(key),
+                            record: Some(record),
+                            reasons: vec![],
+                        },
                         None => {
                             if recapture_asked {
                                 reasons.insert(0, "recapture asked (--recapture)".into());
@@ -101,7 +111,13 @@ fn changes_since(node: &crate::executor::Node, previous: Option<&RunStage>) -> V
     reasons
 }
 
-fn explain_miss(reasons: &mut Vec<String>, node: &crate::executor::Node, previous: Option<&RunStage>, inputs: &[(String, ObjectRef)], key: &str) {
+fn explain_miss(
+    reasons: &mut Vec<String>,
+    node: &crate::executor::Node,
+    previous: Option<&RunStage>,
+    inputs: &[(String, ObjectRef)],
+    key: &str,
+) {
     let Some(previous) = previous else {
         if reasons.is_empty() {
             reasons.push("never run".into());

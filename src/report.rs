@@ -63,7 +63,8 @@ impl Observer for Reporter {
             Some(live) => {
                 let bar = live.multi.add(ProgressBar::new(0));
                 bar.set_style(
-                    ProgressStyle::with_template("  {prefix:20} {bar:25} {pos}/{len} {elapsed}").expect("valid template"),
+                    ProgressStyle::with_template("  {prefix:20} {bar:25} {pos}/{len} {elapsed}")
+                        .expect("valid template"),
                 );
                 bar.set_prefix(label.to_string());
                 live.running.lock().unwrap().insert(node, bar);

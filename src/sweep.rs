@@ -104,10 +104,18 @@ pub fn build(path: &Path, fixed: &[Override], axes: Vec<Axis>, registry: &Regist
             let stage = &pipeline.stages[s];
             let deps: Vec<(String, usize, String)> =
                 stage.inputs.iter().map(|e| (e.port.clone(), point_nodes[e.from], e.from_port.clone())).collect();
-            let upstream: Vec<String> = stage.inputs.iter().map(|e| format!("{}:{}:{}", e.port, identities[e.from], e.from_port)).collect();
+            let upstream: Vec<String> =
+                stage.inputs.iter().map(|e| format!("{}:{}:{}", e.port, identities[e.from], e.from_port)).collect();
             let identity = blake3::hash(
-                format!("{}\0{}\0{}\0{}\0{}", stage.name, stage.kind.kind(), stage.kind.version(), canonical_json(&stage.params_json), upstream.join("\0"))
-                    .as_bytes(),
+                format!(
+                    "{}\0{}\0{}\0{}\0{}",
+                    stage.name,
+                    stage.kind.kind(),
+                    stage.kind.version(),
+                    canonical_json(&stage.params_json),
+                    upstream.join("\0")
+                )
+                .as_bytes(),
             )
             .to_hex()
             .to_string();

@@ -6,7 +6,12 @@ use common::{events, stderr, Workspace};
 use std::process::{Command, Output};
 
 fn pipeline(ws: &Workspace, args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_pipeline")).args(args).current_dir(ws.path()).env_remove("PIPELINE_STORE").output().unwrap()
+    Command::new(env!("CARGO_BIN_EXE_pipeline"))
+        .args(args)
+        .current_dir(ws.path())
+        .env_remove("PIPELINE_STORE")
+        .output()
+        .unwrap()
 }
 
 fn ok(ws: &Workspace, args: &[&str]) -> String {
@@ -47,7 +52,10 @@ fn an_exported_capture_replays_to_the_same_output() {
     assert!(ws.path().join("recorded/dataset.json").exists() && ws.path().join("recorded/frames/000000.png").exists());
     ws.write("replay.toml", &replay_pipeline("recorded"));
     let replayed = events(&ok(&ws, &["run", "replay.toml", "--json"]));
-    assert_eq!(replayed["dense"]["outputs"], captured["dense"]["outputs"], "replay must reproduce the capture byte for byte");
+    assert_eq!(
+        replayed["dense"]["outputs"], captured["dense"]["outputs"],
+        "replay must reproduce the capture byte for byte"
+    );
     assert_eq!(replayed["dense"]["metrics"], captured["dense"]["metrics"]);
     // Identical bytes give identical keys downstream: the merge of the replay is the original's.
     assert_eq!(replayed["merged"]["status"], "cached");
@@ -92,7 +100,10 @@ fn replay_failure(ws: &Workspace) -> String {
     let out = pipeline(ws, &["run", "replay.toml", "--json", "--store", store.to_str().unwrap()]);
     assert_eq!(out.status.code(), Some(1), "{}", stderr(&out));
     let captures = store.join("captures");
-    assert!(!captures.exists() || std::fs::read_dir(&captures).unwrap().count() == 0, "a failed validation must store nothing");
+    assert!(
+        !captures.exists() || std::fs::read_dir(&captures).unwrap().count() == 0,
+        "a failed validation must store nothing"
+    );
     events(&String::from_utf8(out.stdout).unwrap())["dense"]["message"].as_str().unwrap().to_string()
 }
 
@@ -166,13 +177,17 @@ fn timeouts_are_retried_and_a_dead_camera_keeps_its_frames() {
     let clean = events(&ok(&ws, &["run", "capture.toml", "--json"]));
     let flaky = events(&ok(&ws, &["run", "capture.toml", "--json", "--set", "dense.fault_timeout_every=4"]));
     assert_eq!(flaky["dense"]["metrics"]["frames"], clean["dense"]["metrics"]["frames"], "every frame is still taken");
-    let extra = flaky["dense"]["metrics"]["acquisition_hours"].as_f64().unwrap() - clean["dense"]["metrics"]["acquisition_hours"].as_f64().unwrap();
+    let extra = flaky["dense"]["metrics"]["acquisition_hours"].as_f64().unwrap()
+        - clean["dense"]["metrics"]["acquisition_hours"].as_f64().unwrap();
     assert!(extra > 0.0, "time-outs cost time");
 
     let out = pipeline(&ws, &["run", "capture.toml", "--json", "--set", "dense.fault_fail_after_frames=5"]);
     assert_eq!(out.status.code(), Some(1));
     let message = events(&String::from_utf8(out.stdout).unwrap())["dense"]["message"].as_str().unwrap().to_string();
-    assert!(message.contains("5 frames were taken before the failure") && message.contains("partial-captures"), "{message}");
+    assert!(
+        message.contains("5 frames were taken before the failure") && message.contains("partial-captures"),
+        "{message}"
+    );
     let partial = std::fs::read_dir(ws.path().join("partial-captures")).unwrap().next().unwrap().unwrap().path();
     assert_eq!(std::fs::read_dir(partial.join("frames")).unwrap().count(), 5);
 }
@@ -241,14 +256,20 @@ fn calibration_removes_crosstalk_and_matches_the_truth() {
     let ws = Workspace::new();
     ws.write("p.toml", CALIBRATION);
     let corrected = events(&ok(&ws, &["run", "p.toml", "--json"]))["calibrated"]["metrics"].clone();
-    let raw = events(&ok(&ws, &["run", "p.toml", "--json", "--set", "calibrated.crosstalk_correction=false"]))["calibrated"]["metrics"].clone();
+    let raw = events(&ok(&ws, &["run", "p.toml", "--json", "--set", "calibrated.crosstalk_correction=false"]))
+        ["calibrated"]["metrics"]
+        .clone();
     let metric = |m: &serde_json::Value, name: &str| m[name].as_f64().unwrap();
-    assert!(metric(&corrected, "crosstalk_residual") < metric(&raw, "crosstalk_residual") / 3.0, "{corrected} vs {raw}");
+    assert!(
+        metric(&corrected, "crosstalk_residual") < metric(&raw, "crosstalk_residual") / 3.0,
+        "{corrected} vs {raw}"
+    );
     assert!(metric(&corrected, "rel_rmse_diagonal") < 0.02, "{corrected}");
     assert!(metric(&corrected, "rel_rmse_fluorescence_far") < 0.05, "{corrected}");
     assert!(metric(&corrected, "reciprocity_residual") < 0.05, "{corrected}");
     ok(&ws, &["export", "p.toml", "calibrated", "samples"]);
-    let calibration: serde_json::Value = serde_json::from_slice(&std::fs::read(ws.path().join("samples/calibration.json")).unwrap()).unwrap();
+    let calibration: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(ws.path().join("samples/calibration.json")).unwrap()).unwrap();
     assert_eq!(calibration["settings"].as_array().unwrap().len(), 170);
     let wi = stage_api::npy::decode::<f32>(&std::fs::read(ws.path().join("samples/wi.npy")).unwrap()).unwrap();
     assert_eq!(wi.shape, vec![1, 48, 48, 3]);
@@ -257,10 +278,14 @@ fn calibration_removes_crosstalk_and_matches_the_truth() {
 #[test]
 fn calibration_without_a_diagonal_reference_says_what_to_capture() {
     let ws = Workspace::new();
-    ws.write("p.toml", &CALIBRATION.replace("material = \"spectralon\"", "material = \"spectralon\"\npairs = [[440.0, 460.0]]"));
+    ws.write(
+        "p.toml",
+        &CALIBRATION.replace("material = \"spectralon\"", "material = \"spectralon\"\npairs = [[440.0, 460.0]]"),
+    );
     let out = pipeline(&ws, &["run", "p.toml", "--json"]);
     assert_eq!(out.status.code(), Some(1));
-    let message = events(&String::from_utf8(out.stdout).unwrap())["calibrated"]["message"].as_str().unwrap().to_string();
+    let message =
+        events(&String::from_utf8(out.stdout).unwrap())["calibrated"]["message"].as_str().unwrap().to_string();
     assert!(message.contains("holds no diagonal pair") && message.contains("pairs = \"all\""), "{message}");
 }
 

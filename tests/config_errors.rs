@@ -35,7 +35,8 @@ fn check(name: &str, pipeline: &str, extra_args: &[&str]) {
     if std::env::var_os("UPDATE_GOLDEN").is_some() {
         std::fs::write(&golden, &rendered).unwrap();
     }
-    let expected = std::fs::read_to_string(&golden).unwrap_or_else(|_| panic!("no golden file {}; run with UPDATE_GOLDEN=1", golden.display()));
+    let expected = std::fs::read_to_string(&golden)
+        .unwrap_or_else(|_| panic!("no golden file {}; run with UPDATE_GOLDEN=1", golden.display()));
     assert_eq!(rendered, expected, "{name}: error text changed");
 }
 

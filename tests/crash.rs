@@ -11,13 +11,22 @@ use std::time::Duration;
 fn layered_pipeline() -> String {
     let mut text = String::from("[pipeline]\nname = \"crash\"\n");
     for i in 0..4 {
-        text += &format!("\n[stage.n{i}]\nkind = \"number\"\nvalue = {i}\ndelay_ms = {}\npadding_bytes = 3000000\ntag = \"n{i}\"\n", 20 + 10 * i);
+        text += &format!(
+            "\n[stage.n{i}]\nkind = \"number\"\nvalue = {i}\ndelay_ms = {}\npadding_bytes = 3000000\ntag = \"n{i}\"\n",
+            20 + 10 * i
+        );
     }
     for i in 0..4 {
-        text += &format!("\n[stage.a{i}]\nkind = \"add\"\ninputs = {{ a = \"n{i}\", b = \"n{}\" }}\ndelay_ms = 30\ntag = \"a{i}\"\n", (i + 1) % 4);
+        text += &format!(
+            "\n[stage.a{i}]\nkind = \"add\"\ninputs = {{ a = \"n{i}\", b = \"n{}\" }}\ndelay_ms = 30\ntag = \"a{i}\"\n",
+            (i + 1) % 4
+        );
     }
     for i in 0..4 {
-        text += &format!("\n[stage.b{i}]\nkind = \"add\"\ninputs = {{ a = \"a{i}\", b = \"a{}\" }}\ndelay_ms = 20\ntag = \"b{i}\"\n", (i + 2) % 4);
+        text += &format!(
+            "\n[stage.b{i}]\nkind = \"add\"\ninputs = {{ a = \"a{i}\", b = \"a{}\" }}\ndelay_ms = 20\ntag = \"b{i}\"\n",
+            (i + 2) % 4
+        );
     }
     text
 }
@@ -59,7 +68,8 @@ fn sigkill_at_random_instants_then_resume() {
             interrupted_midway += 1;
         }
         let out = events(&ws.ok(&["run", "p.toml", "--json", "--jobs", "2", "--set", &set]));
-        let cached: BTreeSet<String> = out.iter().filter(|(_, e)| e["status"] == "cached").map(|(k, _)| k.clone()).collect();
+        let cached: BTreeSet<String> =
+            out.iter().filter(|(_, e)| e["status"] == "cached").map(|(k, _)| k.clone()).collect();
         let ran: BTreeSet<String> = out.iter().filter(|(_, e)| e["status"] == "ran").map(|(k, _)| k.clone()).collect();
         assert_eq!(cached.len() + ran.len(), 12, "round {round}: every stage finishes: {out:?}");
         assert!(finished_before.is_subset(&cached), "round {round}: a stage finished before the kill was recomputed");
@@ -84,8 +94,10 @@ fn cached_in_plan_with(ws: &Workspace, set: &str) -> BTreeSet<String> {
 fn two_processes_on_one_store() {
     let ws = Workspace::new();
     ws.write("p.toml", &layered_pipeline().replace("padding_bytes = 3000000", "padding_bytes = 1000"));
-    let first = ws.command(&["run", "p.toml", "--json", "--jobs", "2"]).stdout(std::process::Stdio::piped()).spawn().unwrap();
-    let second = ws.command(&["run", "p.toml", "--json", "--jobs", "3"]).stdout(std::process::Stdio::piped()).spawn().unwrap();
+    let first =
+        ws.command(&["run", "p.toml", "--json", "--jobs", "2"]).stdout(std::process::Stdio::piped()).spawn().unwrap();
+    let second =
+        ws.command(&["run", "p.toml", "--json", "--jobs", "3"]).stdout(std::process::Stdio::piped()).spawn().unwrap();
     let first = first.wait_with_output().unwrap();
     let second = second.wait_with_output().unwrap();
     assert!(first.status.success() && second.status.success());
@@ -112,7 +124,8 @@ fn ctrl_c_stops_cleanly_and_the_rerun_finishes() {
         "p.toml",
         "[stage.quick]\nkind = \"number\"\nvalue = 1\ntag = \"quick\"\n\n[stage.slow]\nkind = \"number\"\nvalue = 2\ndelay_ms = 20000\ntag = \"slow\"\n\n[stage.after]\nkind = \"add\"\ninputs = { a = \"slow\" }\ntag = \"after\"\n",
     );
-    let child = ws.command(&["run", "p.toml", "--json", "--jobs", "2"]).stdout(std::process::Stdio::piped()).spawn().unwrap();
+    let child =
+        ws.command(&["run", "p.toml", "--json", "--jobs", "2"]).stdout(std::process::Stdio::piped()).spawn().unwrap();
     // Once `quick` has computed, the run is under way (and its interrupt handler installed).
     let deadline = std::time::Instant::now() + Duration::from_secs(20);
     while !ws.log().contains(&"quick".to_string()) && std::time::Instant::now() < deadline {
@@ -130,7 +143,10 @@ fn ctrl_c_stops_cleanly_and_the_rerun_finishes() {
     assert_eq!(ev["slow"]["status"], "skipped");
     assert_eq!(ev["after"]["status"], "skipped");
     assert!(ws.run(&["fsck"]).status.success());
-    ws.write("p.toml", &std::fs::read_to_string(ws.path().join("p.toml")).unwrap().replace("delay_ms = 20000", "delay_ms = 50"));
+    ws.write(
+        "p.toml",
+        &std::fs::read_to_string(ws.path().join("p.toml")).unwrap().replace("delay_ms = 20000", "delay_ms = 50"),
+    );
     let rerun = events(&ws.ok(&["run", "p.toml", "--json"]));
     assert_eq!(rerun["quick"]["status"], "cached");
     assert_eq!(rerun["after"]["status"], "ran");

@@ -214,7 +214,8 @@ tag = "b"
     let mut spans = vec![];
     for dir in std::fs::read_dir(ws.store().join("captures")).unwrap() {
         for file in std::fs::read_dir(dir.unwrap().path()).unwrap() {
-            let record: serde_json::Value = serde_json::from_slice(&std::fs::read(file.unwrap().path()).unwrap()).unwrap();
+            let record: serde_json::Value =
+                serde_json::from_slice(&std::fs::read(file.unwrap().path()).unwrap()).unwrap();
             let p = &record["action"]["provenance"];
             spans.push((p["start_unix"].as_f64().unwrap(), p["end_unix"].as_f64().unwrap()));
         }
@@ -342,7 +343,10 @@ fn plan_reports_a_kind_version_bump() {
     }
     assert!(removed);
     let plan = ws.ok(&["plan", "p.toml"]);
-    assert!(plan.lines().find(|l| l.starts_with("total")).unwrap().contains("kind version bumped from 0 to 1"), "{plan}");
+    assert!(
+        plan.lines().find(|l| l.starts_with("total")).unwrap().contains("kind version bumped from 0 to 1"),
+        "{plan}"
+    );
 }
 
 #[test]
@@ -371,7 +375,18 @@ fn graph_is_dot_coloured_by_status() {
 fn sweep_runs_shared_prefixes_once() {
     let ws = Workspace::new();
     ws.write("p.toml", CHAIN);
-    let out = ws.run(&["sweep", "p.toml", "--set", "total.offset=1,2,3", "--set", "side.offset=0,5", "--metrics", "total.sum,side.sum", "--format", "csv"]);
+    let out = ws.run(&[
+        "sweep",
+        "p.toml",
+        "--set",
+        "total.offset=1,2,3",
+        "--set",
+        "side.offset=0,5",
+        "--metrics",
+        "total.sum,side.sum",
+        "--format",
+        "csv",
+    ]);
     assert!(out.status.success(), "{}", common::stderr(&out));
     let table = String::from_utf8(out.stdout.clone()).unwrap();
     let mut lines = table.lines();
@@ -416,7 +431,10 @@ fn every_command_has_help() {
 #[test]
 fn store_location_follows_flag_then_env_then_file() {
     let ws = Workspace::new();
-    ws.write("p.toml", &format!("[pipeline]\nstore = \"from-file\"\n{CHAIN}").replace("[pipeline]\nname = \"chain\"\n", ""));
+    ws.write(
+        "p.toml",
+        &format!("[pipeline]\nstore = \"from-file\"\n{CHAIN}").replace("[pipeline]\nname = \"chain\"\n", ""),
+    );
     ws.ok(&["run", "p.toml"]);
     assert!(ws.path().join("from-file/actions").exists());
     let out = ws.command(&["run", "p.toml"]).env("PIPELINE_STORE", ws.path().join("from-env")).output().unwrap();

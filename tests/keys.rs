@@ -59,10 +59,8 @@ fn render(w: &Written) -> String {
     if w.reversed {
         lines.reverse();
     }
-    let body: Vec<String> = lines
-        .into_iter()
-        .map(|l| if w.comments { format!("# a comment\n{l}   # trailing") } else { l })
-        .collect();
+    let body: Vec<String> =
+        lines.into_iter().map(|l| if w.comments { format!("# a comment\n{l}   # trailing") } else { l }).collect();
     format!("[pipeline]\nname = \"k\"\n\n[stage.n]\nkind = \"number\"\n{}\n", body.join("\n"))
 }
 

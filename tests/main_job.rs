@@ -26,7 +26,14 @@ fn reradiation_pipeline_runs_and_exports_numpy_arrays() {
     assert!(yellow["negative_entries"].as_f64().unwrap() > 0.0, "the measurement's noise is counted, not hidden");
     let out = ws.path().join("yellow");
     let export = Command::new(pipeline_binary())
-        .args(["export", file.to_str().unwrap(), "textile_yellow", out.to_str().unwrap(), "--store", store.to_str().unwrap()])
+        .args([
+            "export",
+            file.to_str().unwrap(),
+            "textile_yellow",
+            out.to_str().unwrap(),
+            "--store",
+            store.to_str().unwrap(),
+        ])
         .output()
         .unwrap();
     assert!(export.status.success(), "{}", common::stderr(&export));
@@ -75,7 +82,10 @@ fn capture_pipeline_runs_as_the_readme_says() {
     assert!(value("rel_rmse_fluorescence_far") < 0.05 && value("reciprocity_residual") < 0.05, "{calibrated}");
     let binned = &first["binned"]["metrics"];
     let metric = |name: &str| binned[name].as_f64().unwrap();
-    assert!(metric("filled_fraction") > 0.5 && metric("filled_fraction") < 1.0, "three angles leave most bins empty: {binned}");
+    assert!(
+        metric("filled_fraction") > 0.5 && metric("filled_fraction") < 1.0,
+        "three angles leave most bins empty: {binned}"
+    );
     assert!(metric("solver_residual") <= 1e-6, "the fill converged: {binned}");
     assert!(metric("rel_rmse_measured") < metric("rel_rmse_filled"), "measured bins beat filled ones: {binned}");
     let basis = &first["basis"]["metrics"];
@@ -83,7 +93,18 @@ fn capture_pipeline_runs_as_the_readme_says() {
     assert_eq!(first["select"]["metrics"]["cond_p"].as_f64().map(|c| c < 10.0), Some(true), "{}", first["select"]);
     assert_eq!(first["sparse"]["metrics"]["pairs"], 5.0, "the sparse capture measures the selected pairs");
     let second = run(&[]);
-    for stage in ["dense", "spectralon", "merged", "spectralon_merged", "calibrated", "binned", "basis", "select", "sparse", "sparse_merged"] {
+    for stage in [
+        "dense",
+        "spectralon",
+        "merged",
+        "spectralon_merged",
+        "calibrated",
+        "binned",
+        "basis",
+        "select",
+        "sparse",
+        "sparse_merged",
+    ] {
         assert_eq!(second[stage]["status"], "cached", "{stage}");
     }
 }

@@ -39,10 +39,7 @@ pub struct FileCache {
 impl FileCache {
     /// Loads the cache; an unreadable cache is treated as empty (it only saves work).
     pub fn load(path: PathBuf) -> FileCache {
-        let entries = std::fs::read(&path)
-            .ok()
-            .and_then(|b| serde_json::from_slice(&b).ok())
-            .unwrap_or_default();
+        let entries = std::fs::read(&path).ok().and_then(|b| serde_json::from_slice(&b).ok()).unwrap_or_default();
         FileCache { path, entries, dirty: false }
     }
 

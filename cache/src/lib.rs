@@ -101,9 +101,7 @@ impl Store {
 
     /// True when the object exists with the recorded size (a cheap check; reads rehash).
     pub fn blob_present(&self, reference: &ObjectRef) -> bool {
-        fs::metadata(self.object_path(&reference.hash))
-            .map(|m| m.len() == reference.bytes)
-            .unwrap_or(false)
+        fs::metadata(self.object_path(&reference.hash)).map(|m| m.len() == reference.bytes).unwrap_or(false)
     }
 
     /// Reads an object and checks its size and hash. A corrupt object is moved to quarantine so
@@ -276,12 +274,7 @@ impl Store {
     }
 
     fn lock_file(&self, path: &Path, exclusive: bool) -> Result<LockGuard> {
-        let file = fs::OpenOptions::new()
-            .create(true)
-            .truncate(false)
-            .write(true)
-            .open(path)
-            .map_err(io_err(path))?;
+        let file = fs::OpenOptions::new().create(true).truncate(false).write(true).open(path).map_err(io_err(path))?;
         if exclusive { file.lock() } else { file.lock_shared() }.map_err(io_err(path))?;
         Ok(LockGuard { _file: file })
     }

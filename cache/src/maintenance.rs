@@ -91,10 +91,7 @@ impl Store {
     }
 
     /// (description, outputs) for every action, capture and run record.
-    fn referenced_outputs(
-        &self,
-        problems: &mut Vec<FsckProblem>,
-    ) -> Result<Vec<(String, Vec<ObjectRef>)>> {
+    fn referenced_outputs(&self, problems: &mut Vec<FsckProblem>) -> Result<Vec<(String, Vec<ObjectRef>)>> {
         let mut out = vec![];
         for path in self.action_files()? {
             match fs::read(&path).ok().and_then(|b| serde_json::from_slice::<crate::ActionRecord>(&b).ok()) {
@@ -103,11 +100,17 @@ impl Store {
             }
         }
         for c in self.all_captures()? {
-            out.push((format!("capture {} of stage '{}'", c.sequence, c.action.stage), c.action.outputs.into_values().collect()));
+            out.push((
+                format!("capture {} of stage '{}'", c.sequence, c.action.stage),
+                c.action.outputs.into_values().collect(),
+            ));
         }
         for r in self.all_runs()? {
             for (name, s) in r.stages {
-                out.push((format!("last run of {} stage '{name}'", r.pipeline_file), s.outputs.into_values().collect()));
+                out.push((
+                    format!("last run of {} stage '{name}'", r.pipeline_file),
+                    s.outputs.into_values().collect(),
+                ));
             }
         }
         Ok(out)

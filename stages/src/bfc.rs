@@ -33,7 +33,10 @@ pub fn parse(file: &str, text: &str) -> Result<DonaldsonMatrix, BfcError> {
     let mut rest = lines.iter().filter(|(_, l)| !l.is_empty());
     let (n, first) = rest.next().ok_or_else(|| err(1, "the file is empty".into()))?;
     if !first.starts_with("VEC_") {
-        return Err(err(*n, format!("expected the BFC-450 signature `VEC_01 …`, found `{first}`: is this a BFC-450 matrix file?")));
+        return Err(err(
+            *n,
+            format!("expected the BFC-450 signature `VEC_01 …`, found `{first}`: is this a BFC-450 matrix file?"),
+        ));
     }
     let mut comments = vec![];
     let mut header = None;
@@ -45,10 +48,17 @@ pub fn parse(file: &str, text: &str) -> Result<DonaldsonMatrix, BfcError> {
             break;
         }
     }
-    let (header_line, header) = header.ok_or_else(|| err(lines.len(), "no header line `380 780 10 49 300 10` found".into()))?;
+    let (header_line, header) =
+        header.ok_or_else(|| err(lines.len(), "no header line `380 780 10 49 300 10` found".into()))?;
     let numbers = parse_numbers(header).map_err(|m| err(header_line, m))?;
     let [e_start, e_end, e_step, columns, x_start, x_step] = numbers[..] else {
-        return Err(err(header_line, format!("the header needs 6 numbers (emission start, end, step; columns; excitation start, step), found {}", numbers.len())));
+        return Err(err(
+            header_line,
+            format!(
+                "the header needs 6 numbers (emission start, end, step; columns; excitation start, step), found {}",
+                numbers.len()
+            ),
+        ));
     };
     if e_step <= 0.0 || x_step <= 0.0 || columns < 1.0 || e_end < e_start {
         return Err(err(header_line, "the header describes an empty or decreasing wavelength range".into()));
@@ -60,14 +70,24 @@ pub fn parse(file: &str, text: &str) -> Result<DonaldsonMatrix, BfcError> {
     let (label_line, label) = rest.next().ok_or_else(|| err(header_line, "the file ends after the header".into()))?;
     let listed = parse_numbers(label.trim_start_matches("r:c:")).map_err(|m| err(*label_line, m))?;
     if !label.starts_with("r:c:") || listed != excitation_nm {
-        return Err(err(*label_line, format!("expected `r:c:` and the {columns} excitation wavelengths the header describes")));
+        return Err(err(
+            *label_line,
+            format!("expected `r:c:` and the {columns} excitation wavelengths the header describes"),
+        ));
     }
     let mut values = Vec::with_capacity(rows * columns);
     for (row, expected_nm) in emission_nm.iter().enumerate() {
-        let (n, line) = rest.next().ok_or_else(|| err(lines.len(), format!("the file ends after {row} of {rows} matrix rows")))?;
+        let (n, line) =
+            rest.next().ok_or_else(|| err(lines.len(), format!("the file ends after {row} of {rows} matrix rows")))?;
         let numbers = parse_numbers(line).map_err(|m| err(*n, m))?;
         if numbers.len() != columns + 1 {
-            return Err(err(*n, format!("matrix row has {} values, expected the emission wavelength and {columns} values", numbers.len())));
+            return Err(err(
+                *n,
+                format!(
+                    "matrix row has {} values, expected the emission wavelength and {columns} values",
+                    numbers.len()
+                ),
+            ));
         }
         if (numbers[0] - expected_nm).abs() > 1e-9 {
             return Err(err(*n, format!("row for {} nm where {expected_nm} nm was expected", numbers[0])));

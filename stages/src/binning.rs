@@ -131,7 +131,9 @@ mod tests {
     #[test]
     fn rusinkiewicz_round_trip_and_reciprocity_fold() {
         let p = Parameterization::Rusinkiewicz;
-        for (wi, wo) in [(direction(30.0, 10.0), direction(50.0, 200.0)), (direction(70.0, 90.0), direction(10.0, 300.0))] {
+        for (wi, wo) in
+            [(direction(30.0, 10.0), direction(50.0, 200.0)), (direction(70.0, 90.0), direction(10.0, 300.0))]
+        {
             let c = p.coordinates(wi, wo);
             let (wi2, wo2) = p.directions(c);
             // Isotropy: the pair is recovered up to a rotation about the normal, so compare
@@ -143,7 +145,11 @@ mod tests {
             assert!((dot(wi, wo) - dot(wi2, wo2)).abs() < 1e-9);
             // Reciprocity: swapping ω_i and ω_o lands in the same bin after the φ_d fold.
             let swapped = p.coordinates(wo, wi);
-            assert!((swapped[0] - c[0]).abs() < 1e-9 && (swapped[1] - c[1]).abs() < 1e-9 && (swapped[2] - c[2]).abs() < 1e-9);
+            assert!(
+                (swapped[0] - c[0]).abs() < 1e-9
+                    && (swapped[1] - c[1]).abs() < 1e-9
+                    && (swapped[2] - c[2]).abs() < 1e-9
+            );
         }
     }
 
@@ -158,7 +164,12 @@ mod tests {
     #[test]
     fn trilinear_reproduces_a_linear_field() {
         let n = 8;
-        let grid: Vec<f32> = (0..n * n * n).map(|i| { let c = bin_centre(i, n); (2.0 * c[0] + 3.0 * c[1] - c[2]) as f32 }).collect();
+        let grid: Vec<f32> = (0..n * n * n)
+            .map(|i| {
+                let c = bin_centre(i, n);
+                (2.0 * c[0] + 3.0 * c[1] - c[2]) as f32
+            })
+            .collect();
         let at = [0.37, 0.52, 0.81];
         assert!((trilinear(&grid, n, at) - (2.0 * 0.37 + 3.0 * 0.52 - 0.81)).abs() < 1e-5);
         assert_eq!(bin_of([0.0, 0.5, 0.999], 4), Some(2 * 4 + 3));

@@ -22,7 +22,7 @@ use crate::spectra::{self, Excitation, Spectrum};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use stage_api::npy::Array;
-use stage_api::{Artifact, Context, Inputs, ParamError, Params, Port, StageError, StageKind, Outputs};
+use stage_api::{Artifact, Context, Inputs, Outputs, ParamError, Params, Port, StageError, StageKind};
 use std::collections::BTreeMap;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -139,7 +139,10 @@ impl Merged {
         let variance = artifact.npy::<f32>("variance.npy")?.data;
         let valid = artifact.npy::<u8>("valid.npy")?.data;
         if radiance.len() != info.settings.len() * pixels {
-            return Err(StageError::Input { port: port.into(), message: "radiance.npy does not match merge.json".into() });
+            return Err(StageError::Input {
+                port: port.into(),
+                message: "radiance.npy does not match merge.json".into(),
+            });
         }
         Ok(Merged { info, radiance, variance, valid, pixels })
     }
@@ -156,7 +159,8 @@ impl Merged {
                 .filter_map(|(p, g)| {
                     let g = g.as_ref()?;
                     let i = s * self.pixels + p;
-                    (self.valid[i] == 1 && g.wi[2] > min_cosine.max(0.3) && g.wo[2] > 0.3).then(|| self.radiance[i] as f64 / g.wi[2])
+                    (self.valid[i] == 1 && g.wi[2] > min_cosine.max(0.3) && g.wo[2] > 0.3)
+                        .then(|| self.radiance[i] as f64 / g.wi[2])
                 })
                 .collect();
             if ratios.is_empty() {
@@ -205,11 +209,20 @@ impl SpectralModel {
                 values[i as usize] * (1.0 - f) + values[i as usize + 1] * f
             })
         };
-        SpectralModel { lamp: resample(&data.lamp), quantum_efficiency: resample(&data.camera_quantum_efficiency), data: data.clone() }
+        SpectralModel {
+            lamp: resample(&data.lamp),
+            quantum_efficiency: resample(&data.camera_quantum_efficiency),
+            data: data.clone(),
+        }
     }
 
     fn filter(&self, nm: f64) -> Spectrum {
-        spectra::filter_shape(nm, self.data.filter_fwhm_nm, self.data.filter_crosstalk, self.data.filter_peak_transmission)
+        spectra::filter_shape(
+            nm,
+            self.data.filter_fwhm_nm,
+            self.data.filter_crosstalk,
+            self.data.filter_peak_transmission,
+        )
     }
 
     fn excitation(&self, e: Excitation) -> Spectrum {
@@ -244,8 +257,17 @@ struct Calibrated {
 impl Calibrated {
     fn new(sample: &Merged, angles: &[f64]) -> Calibrated {
         let n = sample.radiance.len();
-        let angle_index = sample.info.settings.iter().map(|s| angles.iter().position(|&a| a == s.angle_deg).unwrap()).collect();
-        Calibrated { value: vec![0.0; n], variance: vec![f32::INFINITY; n], valid: vec![0; n], angle_index, scale: vec![], crosstalk: vec![], uncorrected: 0 }
+        let angle_index =
+            sample.info.settings.iter().map(|s| angles.iter().position(|&a| a == s.angle_deg).unwrap()).collect();
+        Calibrated {
+            value: vec![0.0; n],
+            variance: vec![f32::INFINITY; n],
+            valid: vec![0; n],
+            angle_index,
+            scale: vec![],
+            crosstalk: vec![],
+            uncorrected: 0,
+        }
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -278,7 +300,9 @@ impl Calibrated {
             self.uncorrected += 1;
         }
         let ratio = match (is_diagonal || !params.crosstalk_correction, diagonal_index, reference_diagonal) {
-            (false, Some(_), Some(level)) => references.get(&pair_key(setting)).map_or(reflect_model / diagonal_model, |r| r / level),
+            (false, Some(_), Some(level)) => {
+                references.get(&pair_key(setting)).map_or(reflect_model / diagonal_model, |r| r / level)
+            }
             (false, Some(_), None) => reflect_model / diagonal_model,
             _ => 0.0,
         };
@@ -318,11 +342,15 @@ impl Calibrated {
         let (w, h) = (sample.info.setup.width, sample.info.setup.height);
         let shape = vec![sample.info.settings.len(), h, w];
         let directions = |pick: fn(&PixelSample) -> Vec3| -> Array<f32> {
-            let data = geometry.iter().flat_map(|g| g.iter().flat_map(|s| s.as_ref().map_or([f32::NAN; 3], |s| pick(s).map(|c| c as f32)))).collect();
+            let data = geometry
+                .iter()
+                .flat_map(|g| g.iter().flat_map(|s| s.as_ref().map_or([f32::NAN; 3], |s| pick(s).map(|c| c as f32))))
+                .collect();
             Array::new(vec![angles.len(), h, w, 3], data)
         };
         let info = CalibrationInfo {
-            units: "per-band reradiation matrix entries R[o][i], sr⁻¹ (radiance in band o per irradiance in band i)".into(),
+            units: "per-band reradiation matrix entries R[o][i], sr⁻¹ (radiance in band o per irradiance in band i)"
+                .into(),
             settings: sample.info.settings.clone(),
             angle_index: self.angle_index.clone(),
             angles_deg: angles.to_vec(),
@@ -343,7 +371,11 @@ impl Calibrated {
 
 /// The median over excitation bands of the reference's signal per unit R (for bands that have
 /// no diagonal pair).
-fn median_per_unit(references: &BTreeMap<PairKey, f64>, model: &SpectralModel, params: &CalibrateParams) -> Result<f64, StageError> {
+fn median_per_unit(
+    references: &BTreeMap<PairKey, f64>,
+    model: &SpectralModel,
+    params: &CalibrateParams,
+) -> Result<f64, StageError> {
     let mut values: Vec<f64> = references
         .iter()
         .filter(|((excitation, emission, led), _)| excitation == emission && !led)
@@ -355,7 +387,8 @@ fn median_per_unit(references: &BTreeMap<PairKey, f64>, model: &SpectralModel, p
     if values.is_empty() {
         return Err(StageError::Input {
             port: "reference".into(),
-            message: "the reference holds no diagonal pair (λ_o = λ_i): capture the Spectralon with `pairs = \"all\"`".into(),
+            message: "the reference holds no diagonal pair (λ_o = λ_i): capture the Spectralon with `pairs = \"all\"`"
+                .into(),
         });
     }
     values.sort_by(f64::total_cmp);
@@ -392,7 +425,12 @@ fn reciprocity_residual(c: &Calibrated, sample: &Merged, geometry: &[Vec<Option<
                 continue;
             }
             let target = mirror(g.normal, light, g.wo_world);
-            let Some(b) = interpolate_at_normal(setup, target, &c.value[s * sample.pixels..(s + 1) * sample.pixels], &c.valid[s * sample.pixels..(s + 1) * sample.pixels]) else {
+            let Some(b) = interpolate_at_normal(
+                setup,
+                target,
+                &c.value[s * sample.pixels..(s + 1) * sample.pixels],
+                &c.valid[s * sample.pixels..(s + 1) * sample.pixels],
+            ) else {
                 continue;
             };
             let a = c.value[i] as f64;
@@ -402,7 +440,11 @@ fn reciprocity_residual(c: &Calibrated, sample: &Merged, geometry: &[Vec<Option<
             }
         }
     }
-    if count > 0 { (sum / count as f64).sqrt() } else { f64::NAN }
+    if count > 0 {
+        (sum / count as f64).sqrt()
+    } else {
+        f64::NAN
+    }
 }
 
 /// The calibrated value where the sphere point with normal `n` projects, bilinearly
@@ -423,7 +465,9 @@ fn interpolate_at_normal(setup: &Setup, n: Vec3, values: &[f32], valid: &[u8]) -
     let (fu, fv) = (u - u0, v - v0);
     let (u0, v0) = (u0 as usize, v0 as usize);
     let mut total = 0.0;
-    for (du, dv, weight) in [(0, 0, (1.0 - fu) * (1.0 - fv)), (1, 0, fu * (1.0 - fv)), (0, 1, (1.0 - fu) * fv), (1, 1, fu * fv)] {
+    for (du, dv, weight) in
+        [(0, 0, (1.0 - fu) * (1.0 - fv)), (1, 0, fu * (1.0 - fv)), (0, 1, (1.0 - fu) * fv), (1, 1, fu * fv)]
+    {
         let index = (v0 + dv) * setup.width + u0 + du;
         if valid[index] == 0 {
             return None;
@@ -434,22 +478,37 @@ fn interpolate_at_normal(setup: &Setup, n: Vec3, values: &[f32], valid: &[u8]) -
 }
 
 /// Errors against `band_matrix` of the true material at a deterministic subset of pixels.
-fn truth_errors(c: &Calibrated, sample: &Merged, geometry: &[Vec<Option<PixelSample>>], material: &materials::Material, per_angle: usize) -> Vec<(&'static str, f64)> {
+fn truth_errors(
+    c: &Calibrated,
+    sample: &Merged,
+    geometry: &[Vec<Option<PixelSample>>],
+    material: &materials::Material,
+    per_angle: usize,
+) -> Vec<(&'static str, f64)> {
     let emission = spectra::emission_bands();
     let excitation = spectra::excitation_bands();
-    let (mut e_diag, mut t_diag, mut e_off, mut t_off, mut e_cross, mut t_cross) = (0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0f64);
+    let (mut e_diag, mut t_diag, mut e_off, mut t_off, mut e_cross, mut t_cross) =
+        (0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0f64);
     let (mut e_far, mut t_far) = (0.0f64, 0.0f64);
     for (a, pixels) in geometry.iter().enumerate() {
-        let lit: Vec<usize> = (0..pixels.len()).filter(|&p| pixels[p].is_some_and(|g| g.wi[2] > 0.1 && g.wo[2] > 0.1)).collect();
+        let lit: Vec<usize> =
+            (0..pixels.len()).filter(|&p| pixels[p].is_some_and(|g| g.wi[2] > 0.1 && g.wo[2] > 0.1)).collect();
         let stride = (lit.len() / per_angle.max(1)).max(1);
         let chosen: Vec<usize> = lit.iter().copied().step_by(stride).collect();
-        let truths: Vec<Vec<Vec<f64>>> = chosen.par_iter().map(|&p| {
-            let g = pixels[p].unwrap();
-            material.band_matrix(g.wi, g.wo)
-        }).collect();
+        let truths: Vec<Vec<Vec<f64>>> = chosen
+            .par_iter()
+            .map(|&p| {
+                let g = pixels[p].unwrap();
+                material.band_matrix(g.wi, g.wo)
+            })
+            .collect();
         for (s, setting) in sample.info.settings.iter().enumerate() {
             let (Excitation::Band(li), true) = (setting.excitation, c.angle_index[s] == a) else { continue };
-            let (Some(o), Some(i)) = (emission.iter().position(|&x| x == setting.emission_nm), excitation.iter().position(|&x| x == li)) else { continue };
+            let (Some(o), Some(i)) =
+                (emission.iter().position(|&x| x == setting.emission_nm), excitation.iter().position(|&x| x == li))
+            else {
+                continue;
+            };
             for (k, &p) in chosen.iter().enumerate() {
                 let idx = s * sample.pixels + p;
                 if c.valid[idx] == 0 {
@@ -495,9 +554,12 @@ mod tests {
     /// Noise-free merged diagonal pairs of a matte sample at one angle.
     fn merged(material: &str, setup: Setup) -> Merged {
         let sim = Simulator::new(materials::by_name(material).unwrap(), setup, SensorModel::default(), 1);
-        let settings: Vec<Setting> =
-            [480.0, 560.0, 640.0].iter().map(|&nm| Setting { angle_deg: 60.0, excitation: Excitation::Band(nm), emission_nm: nm }).collect();
-        let radiance: Vec<f32> = settings.iter().flat_map(|s| sim.rates(s.angle_deg, Some(s.excitation), s.emission_nm)).collect();
+        let settings: Vec<Setting> = [480.0, 560.0, 640.0]
+            .iter()
+            .map(|&nm| Setting { angle_deg: 60.0, excitation: Excitation::Band(nm), emission_nm: nm })
+            .collect();
+        let radiance: Vec<f32> =
+            settings.iter().flat_map(|s| sim.rates(s.angle_deg, Some(s.excitation), s.emission_nm)).collect();
         let n = radiance.len();
         let info = MergeInfo {
             units: String::new(),
@@ -507,7 +569,13 @@ mod tests {
             spectra: crate::dataset::SpectralData::of_virtual_rig(),
             material: Some(material.into()),
         };
-        Merged { info, valid: radiance.iter().map(|&r| u8::from(r > 0.0)).collect(), variance: vec![1.0; n], radiance, pixels: setup.width * setup.height }
+        Merged {
+            info,
+            valid: radiance.iter().map(|&r| u8::from(r > 0.0)).collect(),
+            variance: vec![1.0; n],
+            radiance,
+            pixels: setup.width * setup.height,
+        }
     }
 
     fn residual(sample: &Merged, assumed: Setup) -> f64 {
@@ -526,7 +594,13 @@ mod tests {
     }
 
     fn clone(m: &Merged) -> Merged {
-        Merged { info: m.info.clone(), radiance: m.radiance.clone(), variance: m.variance.clone(), valid: m.valid.clone(), pixels: m.pixels }
+        Merged {
+            info: m.info.clone(),
+            radiance: m.radiance.clone(),
+            variance: m.variance.clone(),
+            valid: m.valid.clone(),
+            pixels: m.pixels,
+        }
     }
 
     #[test]

@@ -3,7 +3,10 @@
 //! as a dataset (see `dataset.rs`), plus, for the virtual device, the ground truth.
 
 use crate::dataset::{self, Acquisition, Devices, FrameEntry, Manifest, SpectralData, Truth, TruthSetting};
-use crate::devices::{self, Camera, EmissionFilter, ExcitationSource, ExposurePolicy, FrameKind, FrameRecord, Overheads, RawFrame, Rig, SessionPlan, Turntable};
+use crate::devices::{
+    self, Camera, EmissionFilter, ExcitationSource, ExposurePolicy, FrameKind, FrameRecord, Overheads, RawFrame, Rig,
+    SessionPlan, Turntable,
+};
 use crate::geometry::Setup;
 use crate::materials;
 use crate::replay::ReplayRig;
@@ -12,7 +15,9 @@ use crate::spectra::{self, Excitation, Pair};
 use crate::virtual_rig::{Faults, Simulator, VirtualRig};
 use serde::{Deserialize, Serialize};
 use stage_api::npy::Array;
-use stage_api::{Artifact, Context, Inputs, JobResources, ParamError, Params, Port, Role, StageError, StageKind, Outputs};
+use stage_api::{
+    Artifact, Context, Inputs, JobResources, Outputs, ParamError, Params, Port, Role, StageError, StageKind,
+};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -92,7 +97,10 @@ impl Default for CaptureParams {
 impl Params for CaptureParams {
     fn validate(&self) -> Result<(), ParamError> {
         if self.device == Device::Virtual && materials::by_name(&self.material).is_none() {
-            return Err(ParamError::new("material", format!("unknown material; choose one of: {}", materials::LIBRARY.join(", "))));
+            return Err(ParamError::new(
+                "material",
+                format!("unknown material; choose one of: {}", materials::LIBRARY.join(", ")),
+            ));
         }
         if self.device == Device::Replay && self.dataset.trim().is_empty() {
             return Err(ParamError::new("dataset", "replay needs `dataset = \"DIR\"`, a recorded dataset directory"));
@@ -104,10 +112,13 @@ impl Params for CaptureParams {
             return Err(ParamError::new("width", "image width and height must be between 8 and 4096 pixels"));
         }
         match &self.pairs {
-            PairsParam::Named(name) if name != "all" => return Err(ParamError::new("pairs", "write \"all\" or a list of [excitation_nm, emission_nm]")),
+            PairsParam::Named(name) if name != "all" => {
+                return Err(ParamError::new("pairs", "write \"all\" or a list of [excitation_nm, emission_nm]"))
+            }
             PairsParam::List(list) => {
                 for [excitation, emission] in list {
-                    let valid = spectra::excitation_bands().contains(excitation) && spectra::emission_bands().contains(emission);
+                    let valid = spectra::excitation_bands().contains(excitation)
+                        && spectra::emission_bands().contains(emission);
                     if !valid || emission < excitation {
                         return Err(ParamError::new(
                             "pairs",
@@ -119,11 +130,18 @@ impl Params for CaptureParams {
             _ => {}
         }
         if let Some(bad) = self.leds_nm.iter().find(|nm| !spectra::led_wavelengths().contains(nm)) {
-            return Err(ParamError::new("leds_nm", format!("no LED at {bad} nm; the wheel has 370, 380, 390, 400, 410, 420")));
+            return Err(ParamError::new(
+                "leds_nm",
+                format!("no LED at {bad} nm; the wheel has 370, 380, 390, 400, 410, 420"),
+            ));
         }
         match &self.exposure {
-            ExposureParam::Named(name) if name != "auto" => return Err(ParamError::new("exposure", "write \"auto\" or a list of seconds")),
-            ExposureParam::Series(times) if times.is_empty() || times.iter().any(|t| !(t.is_finite() && (1e-4..=60.0).contains(t))) => {
+            ExposureParam::Named(name) if name != "auto" => {
+                return Err(ParamError::new("exposure", "write \"auto\" or a list of seconds"))
+            }
+            ExposureParam::Series(times)
+                if times.is_empty() || times.iter().any(|t| !(t.is_finite() && (1e-4..=60.0).contains(t))) =>
+            {
                 return Err(ParamError::new("exposure", "exposure times must be between 0.0001 and 60 seconds"))
             }
             _ => {}
@@ -143,7 +161,9 @@ impl CaptureParams {
                 list.pairs
             }
             None => match &self.pairs {
-                PairsParam::List(list) => list.iter().map(|&[e, o]| Pair { excitation: Excitation::Band(e), emission: o }).collect(),
+                PairsParam::List(list) => {
+                    list.iter().map(|&[e, o]| Pair { excitation: Excitation::Band(e), emission: o }).collect()
+                }
                 PairsParam::Named(_) => spectra::all_pairs(),
             },
         };
@@ -170,14 +190,20 @@ pub struct Capture;
 impl StageKind for Capture {
     const KIND: &'static str = "capture";
     const VERSION: u32 = 1;
-    const DESCRIPTION: &'static str = "Acquires raw HDR frame series of a sphere sample (virtual gonioreflectometer, or replay of a dataset).";
+    const DESCRIPTION: &'static str =
+        "Acquires raw HDR frame series of a sphere sample (virtual gonioreflectometer, or replay of a dataset).";
     type Params = CaptureParams;
 
     fn inputs() -> Vec<Port> {
-        vec![Port::new("pairs", "pairs", "wavelength pairs to measure (e.g. from select_pairs); overrides `pairs`").optional()]
+        vec![Port::new("pairs", "pairs", "wavelength pairs to measure (e.g. from select_pairs); overrides `pairs`")
+            .optional()]
     }
     fn outputs() -> Vec<Port> {
-        vec![Port::new("capture", "capture", "a recorded dataset: dataset.json, frames/*.png (16-bit raw), truth/rates.npy, preview.png")]
+        vec![Port::new(
+            "capture",
+            "capture",
+            "a recorded dataset: dataset.json, frames/*.png (16-bit raw), truth/rates.npy, preview.png",
+        )]
     }
     fn role(params: &CaptureParams) -> Role {
         Role::Source {
@@ -237,7 +263,11 @@ impl Recorder {
     /// Pixels saturated even in the shortest exposure of their series: lost to HDR merging.
     fn saturated_fraction(&self) -> f64 {
         let (saturated, pixels) = self.shortest.values().fold((0, 0), |(s, p), e| (s + e.1, p + e.2));
-        if pixels > 0 { saturated as f64 / pixels as f64 } else { 0.0 }
+        if pixels > 0 {
+            saturated as f64 / pixels as f64
+        } else {
+            0.0
+        }
     }
 
     /// A contact sheet: one row per angle, up to 12 pairs across, log-scaled signal (DN/s) of the
@@ -263,7 +293,11 @@ impl Recorder {
             if record.exposure_s < entry.0 {
                 let saturated = frame.pixels.iter().filter(|&&v| v >= self.saturation_dn).count() as u64;
                 *entry = (record.exposure_s, saturated, frame.pixels.len() as u64);
-                let signal = frame.pixels.iter().map(|&v| ((v as f64 - self.bias_dn).max(0.0) / record.exposure_s) as f32).collect();
+                let signal = frame
+                    .pixels
+                    .iter()
+                    .map(|&v| ((v as f64 - self.bias_dn).max(0.0) / record.exposure_s) as f32)
+                    .collect();
                 let key = devices::series_key(record.angle_deg, &Pair { excitation, emission: record.emission_nm });
                 self.width = frame.width;
                 match self.thumbnails.iter_mut().find(|t| t.0 == key) {
@@ -308,7 +342,10 @@ fn run_rig(
         Err(_) if ctx.cancelled() => Err(StageError::Cancelled),
         Err(failure) => {
             let kept = on_failure(&recorder);
-            Err(StageError::Device { device: failure.error.to_string(), message: format!("{} frames were taken before the failure; {kept}", failure.frames_kept) })
+            Err(StageError::Device {
+                device: failure.error.to_string(),
+                message: format!("{} frames were taken before the failure; {kept}", failure.frames_kept),
+            })
         }
     }
 }
@@ -316,17 +353,29 @@ fn run_rig(
 fn capture_virtual(params: &CaptureParams, inputs: &Inputs, ctx: &dyn Context) -> Result<Outputs, StageError> {
     let material = materials::by_name(&params.material).expect("validated");
     let setup = Setup::new(params.width, params.height);
-    let faults = Faults { timeout_every: params.fault_timeout_every, fail_after_frames: params.fault_fail_after_frames };
+    let faults =
+        Faults { timeout_every: params.fault_timeout_every, fail_after_frames: params.fault_fail_after_frames };
     let rig = VirtualRig::new(Simulator::new(material, setup, params.sensor, params.seed), faults);
     let (mut camera, mut excitation, mut emission, mut turntable) = rig.devices();
-    let devices = Devices { camera: camera.id(), excitation: excitation.id(), emission: emission.id(), turntable: turntable.id() };
+    let devices = Devices {
+        camera: camera.id(),
+        excitation: excitation.id(),
+        emission: emission.id(),
+        turntable: turntable.id(),
+    };
     let pairs = params.plan_pairs(inputs)?;
     let exposure = match &params.exposure {
         ExposureParam::Series(times) => ExposurePolicy::Explicit(times.clone()),
         ExposureParam::Named(_) => ExposurePolicy::Auto,
     };
-    let plan = SessionPlan { angles_deg: params.angles_deg.clone(), pairs: pairs.clone(), exposure, max_retries: params.max_retries };
-    let mut rig_handles = Rig { camera: &mut camera, excitation: &mut excitation, emission: &mut emission, turntable: &mut turntable };
+    let plan = SessionPlan {
+        angles_deg: params.angles_deg.clone(),
+        pairs: pairs.clone(),
+        exposure,
+        max_retries: params.max_retries,
+    };
+    let mut rig_handles =
+        Rig { camera: &mut camera, excitation: &mut excitation, emission: &mut emission, turntable: &mut turntable };
     let base_manifest = |recorder: &Recorder, clock: devices::Clock| Manifest {
         format: dataset::FORMAT.into(),
         version: dataset::VERSION,
@@ -334,11 +383,17 @@ fn capture_virtual(params: &CaptureParams, inputs: &Inputs, ctx: &dyn Context) -
         setup,
         sensor: params.sensor,
         spectra: SpectralData::of_virtual_rig(),
-        acquisition: Acquisition { hours: clock.seconds / 3600.0, exposure_hours: clock.exposure_seconds / 3600.0, overheads: params.overheads },
+        acquisition: Acquisition {
+            hours: clock.seconds / 3600.0,
+            exposure_hours: clock.exposure_seconds / 3600.0,
+            overheads: params.overheads,
+        },
         frames: recorder.entries.clone(),
         truth: None,
     };
-    let rescue = |recorder: &Recorder| rescue_partial(ctx, &params.material, base_manifest(recorder, devices::Clock::default()), &recorder.files);
+    let rescue = |recorder: &Recorder| {
+        rescue_partial(ctx, &params.material, base_manifest(recorder, devices::Clock::default()), &recorder.files)
+    };
     let session = run_rig(&mut rig_handles, &plan, &params.overheads, &params.sensor, ctx, &rescue)?;
     let mut manifest = base_manifest(&session.recorder, session.clock);
     let mut files = session.recorder.files.clone();
@@ -363,7 +418,13 @@ fn truth_rates(simulator: &Simulator, angles: &[f64], pairs: &[Pair], material: 
     (Truth { material: material.into(), rates_file: "truth/rates.npy".into(), settings }, Array::new(shape, data))
 }
 
-fn finish(manifest: Manifest, mut files: Vec<(String, Vec<u8>)>, recorder: &Recorder, pairs: usize, angles: usize) -> Outputs {
+fn finish(
+    manifest: Manifest,
+    mut files: Vec<(String, Vec<u8>)>,
+    recorder: &Recorder,
+    pairs: usize,
+    angles: usize,
+) -> Outputs {
     let frames = manifest.frames.len();
     let dark = manifest.frames.iter().filter(|f| f.record.kind == FrameKind::Dark).count();
     let hours = manifest.acquisition.hours;
@@ -409,14 +470,23 @@ fn rescue_partial(ctx: &dyn Context, label: &str, manifest: Manifest, files: &[(
 
 fn replay(params: &CaptureParams, ctx: &dyn Context) -> Result<Outputs, StageError> {
     let dir = ctx.pipeline_dir().join(&params.dataset);
-    let loaded = dataset::load(&dir).map_err(|e| StageError::Input { port: "dataset".into(), message: e.to_string() })?;
+    let loaded =
+        dataset::load(&dir).map_err(|e| StageError::Input { port: "dataset".into(), message: e.to_string() })?;
     let rig = ReplayRig::new(&loaded);
     let (angles, pairs, series) = ReplayRig::plan(&loaded);
     let (mut camera, mut excitation, mut emission, mut turntable) = rig.devices();
-    let mut handles = Rig { camera: &mut camera, excitation: &mut excitation, emission: &mut emission, turntable: &mut turntable };
-    let plan = SessionPlan { angles_deg: angles.clone(), pairs: pairs.clone(), exposure: ExposurePolicy::Recorded(series), max_retries: 0 };
+    let mut handles =
+        Rig { camera: &mut camera, excitation: &mut excitation, emission: &mut emission, turntable: &mut turntable };
+    let plan = SessionPlan {
+        angles_deg: angles.clone(),
+        pairs: pairs.clone(),
+        exposure: ExposurePolicy::Recorded(series),
+        max_retries: 0,
+    };
     let recorded = &loaded.manifest;
-    let session = run_rig(&mut handles, &plan, &recorded.acquisition.overheads, &recorded.sensor, ctx, &|_| "the dataset on disk is unchanged".into())?;
+    let session = run_rig(&mut handles, &plan, &recorded.acquisition.overheads, &recorded.sensor, ctx, &|_| {
+        "the dataset on disk is unchanged".into()
+    })?;
     let manifest = Manifest {
         acquisition: Acquisition {
             hours: session.clock.seconds / 3600.0,
@@ -437,7 +507,6 @@ fn replay(params: &CaptureParams, ctx: &dyn Context) -> Result<Outputs, StageErr
 mod tests {
     use super::*;
 
-
     #[test]
     fn pairs_from_an_input_override_the_parameter() {
         let params = CaptureParams { width: 16, height: 16, angles_deg: vec![45.0], ..Default::default() };
@@ -447,13 +516,18 @@ mod tests {
         let outputs = Capture::run(&params, &inputs, &stage_api::TestContext).unwrap();
         assert_eq!(outputs.metrics["pairs"], 1.0);
         let manifest: Manifest = outputs.artifacts["capture"].json(dataset::MANIFEST).unwrap();
-        assert!(manifest.frames.iter().filter(|f| f.record.kind == FrameKind::Light).all(|f| f.record.emission_nm == 540.0));
+        assert!(manifest
+            .frames
+            .iter()
+            .filter(|f| f.record.kind == FrameKind::Light)
+            .all(|f| f.record.emission_nm == 540.0));
         assert_eq!(manifest.truth.unwrap().settings.len(), 1);
     }
 
     #[test]
     fn leds_add_their_pairs() {
-        let params = CaptureParams { pairs: PairsParam::List(vec![[500.0, 520.0]]), leds_nm: vec![400.0], ..Default::default() };
+        let params =
+            CaptureParams { pairs: PairsParam::List(vec![[500.0, 520.0]]), leds_nm: vec![400.0], ..Default::default() };
         let pairs = params.plan_pairs(&Inputs::default()).unwrap();
         // 400 nm LED → every emission band from 400 to 720 nm.
         assert_eq!(pairs.len(), 1 + 17);

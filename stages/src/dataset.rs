@@ -137,13 +137,20 @@ pub struct LoadedDataset {
 /// Reads and validates a dataset directory. Every problem names the file and entry.
 pub fn load(dir: &Path) -> Result<LoadedDataset, DatasetError> {
     let dataset = dir.display().to_string();
-    let err = |place: &str, message: String| DatasetError { dataset: dataset.clone(), place: place.to_string(), message };
+    let err =
+        |place: &str, message: String| DatasetError { dataset: dataset.clone(), place: place.to_string(), message };
     let manifest_path = dir.join(MANIFEST);
     let text = std::fs::read_to_string(&manifest_path).map_err(|e| err(MANIFEST, format!("cannot read: {e}")))?;
     let manifest: Manifest = serde_json::from_str(&text)
         .map_err(|e| err(MANIFEST, format!("line {}, column {}: {e}", e.line(), e.column())))?;
     if manifest.format != FORMAT || manifest.version != VERSION {
-        return Err(err(MANIFEST, format!("format `{}` version {}; this tool reads `{FORMAT}` version {VERSION}", manifest.format, manifest.version)));
+        return Err(err(
+            MANIFEST,
+            format!(
+                "format `{}` version {}; this tool reads `{FORMAT}` version {VERSION}",
+                manifest.format, manifest.version
+            ),
+        ));
     }
     let (width, height) = (manifest.setup.width, manifest.setup.height);
     let mut files = BTreeMap::new();
@@ -154,20 +161,29 @@ pub fn load(dir: &Path) -> Result<LoadedDataset, DatasetError> {
         check_relative(&entry.file).map_err(|m| err(&place, m))?;
         let identity = series_identity(&entry.record);
         if let Some(first) = seen.insert(identity, n) {
-            return Err(err(&place, format!("duplicates frames[{first}] (same kind, angle, wavelengths and exposure)")));
+            return Err(err(
+                &place,
+                format!("duplicates frames[{first}] (same kind, angle, wavelengths and exposure)"),
+            ));
         }
-        let bytes = std::fs::read(dir.join(&entry.file)).map_err(|e| err(&place, format!("cannot read the frame: {e}")))?;
-        let pixels = decode_frame_file(&entry.file, &bytes, width, height, manifest.sensor.max_dn()).map_err(|m| err(&place, m))?;
+        let bytes =
+            std::fs::read(dir.join(&entry.file)).map_err(|e| err(&place, format!("cannot read the frame: {e}")))?;
+        let pixels = decode_frame_file(&entry.file, &bytes, width, height, manifest.sensor.max_dn())
+            .map_err(|m| err(&place, m))?;
         files.insert(entry.file.clone(), bytes);
         frames.push(pixels);
     }
     check_dark_frames(&manifest).map_err(|(n, m)| err(&format!("frames[{n}] ({})", manifest.frames[n].file), m))?;
     if let Some(truth) = &manifest.truth {
         check_relative(&truth.rates_file).map_err(|m| err("truth", m))?;
-        let bytes = std::fs::read(dir.join(&truth.rates_file)).map_err(|e| err(&truth.rates_file, format!("cannot read: {e}")))?;
+        let bytes = std::fs::read(dir.join(&truth.rates_file))
+            .map_err(|e| err(&truth.rates_file, format!("cannot read: {e}")))?;
         let array = stage_api::npy::decode::<f32>(&bytes).map_err(|e| err(&truth.rates_file, e.to_string()))?;
         if array.shape != [truth.settings.len(), height, width] {
-            return Err(err(&truth.rates_file, format!("shape {:?}, expected [{}, {height}, {width}]", array.shape, truth.settings.len())));
+            return Err(err(
+                &truth.rates_file,
+                format!("shape {:?}, expected [{}, {height}, {width}]", array.shape, truth.settings.len()),
+            ));
         }
         if array.data.iter().any(|v| !v.is_finite()) {
             return Err(err(&truth.rates_file, "holds NaN or infinite values".into()));
@@ -214,7 +230,13 @@ fn check_dark_frames(manifest: &Manifest) -> Result<(), (usize, String)> {
 }
 
 /// Decodes a frame file of a dataset (16-bit PNG, or float EXR by its extension).
-pub fn decode_frame_file(name: &str, bytes: &[u8], width: usize, height: usize, max_dn: u16) -> Result<Vec<u16>, String> {
+pub fn decode_frame_file(
+    name: &str,
+    bytes: &[u8],
+    width: usize,
+    height: usize,
+    max_dn: u16,
+) -> Result<Vec<u16>, String> {
     if name.to_ascii_lowercase().ends_with(".exr") {
         decode_exr_frame(bytes, width, height, max_dn)
     } else {
@@ -227,7 +249,10 @@ fn decode_frame(bytes: &[u8], width: usize, height: usize) -> Result<Vec<u16>, S
     let mut reader = decoder.read_info().map_err(|e| format!("not a readable PNG: {e}"))?;
     let info = reader.info();
     if info.color_type != png::ColorType::Grayscale || info.bit_depth != png::BitDepth::Sixteen {
-        return Err(format!("a {:?} {:?}-bit PNG; frames must be 16-bit grayscale", info.color_type, info.bit_depth as u8));
+        return Err(format!(
+            "a {:?} {:?}-bit PNG; frames must be 16-bit grayscale",
+            info.color_type, info.bit_depth as u8
+        ));
     }
     if (info.width as usize, info.height as usize) != (width, height) {
         return Err(format!("{}×{} pixels; the setup says {width}×{height}", info.width, info.height));
@@ -274,7 +299,12 @@ fn decode_exr_frame(bytes: &[u8], width: usize, height: usize, max_dn: u16) -> R
 pub fn encode_exr_frame(width: usize, height: usize, values: &[f32]) -> Vec<u8> {
     use exr::prelude::*;
     let channel = AnyChannel::new("Y", FlatSamples::F32(values.to_vec()));
-    let layer = Layer::new((width, height), LayerAttributes::default(), Encoding::FAST_LOSSLESS, AnyChannels::sort(SmallVec::from_vec(vec![channel])));
+    let layer = Layer::new(
+        (width, height),
+        LayerAttributes::default(),
+        Encoding::FAST_LOSSLESS,
+        AnyChannels::sort(SmallVec::from_vec(vec![channel])),
+    );
     let mut out = std::io::Cursor::new(Vec::new());
     Image::from_layer(layer).write().to_buffered(&mut out).expect("EXR into memory");
     out.into_inner()

@@ -190,7 +190,8 @@ pub fn run_session(
         for pair in &plan.pairs {
             if last_excitation != Some(pair.excitation) {
                 session.retry(|| rig.excitation.select(pair.excitation))?;
-                let led_change = matches!(pair.excitation, Excitation::Led(_)) || matches!(last_excitation, Some(Excitation::Led(_)));
+                let led_change = matches!(pair.excitation, Excitation::Led(_))
+                    || matches!(last_excitation, Some(Excitation::Led(_)));
                 session.clock.seconds += if led_change { overheads.led_switch_s } else { overheads.filter_switch_s };
                 last_excitation = Some(pair.excitation);
             }
@@ -199,13 +200,17 @@ pub fn run_session(
             let exposures = match &plan.exposure {
                 ExposurePolicy::Explicit(times) => times.clone(),
                 ExposurePolicy::Auto => auto_exposures(session.retry(|| rig.camera.meter())?, usable_dn),
-                ExposurePolicy::Recorded(series) => series.get(&series_key(angle, pair)).cloned().ok_or_else(|| SessionFailure {
-                    error: DeviceError::Failed {
-                        device: "dataset".into(),
-                        message: format!("no frames for {pair:?} at {angle}°: a dataset must hold every pair at every angle"),
-                    },
-                    frames_kept: session.frames,
-                })?,
+                ExposurePolicy::Recorded(series) => {
+                    series.get(&series_key(angle, pair)).cloned().ok_or_else(|| SessionFailure {
+                        error: DeviceError::Failed {
+                            device: "dataset".into(),
+                            message: format!(
+                                "no frames for {pair:?} at {angle}°: a dataset must hold every pair at every angle"
+                            ),
+                        },
+                        frames_kept: session.frames,
+                    })?
+                }
             };
             for &t in &exposures {
                 session.frame(rig, FrameKind::Light, angle, Some(pair.excitation), pair.emission, t, record)?;

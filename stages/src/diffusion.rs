@@ -105,9 +105,17 @@ mod tests {
         // u = x + 2y − z is harmonic (also for the discrete Laplacian on a grid) and has the
         // zero-flux property nowhere, so fix the faces of the cube and a few interior cells.
         let n = 16;
-        let exact: Vec<f64> = (0..n * n * n).map(|i| { let (a, b, c) = (i / (n * n), (i / n) % n, i % n); a as f64 + 2.0 * b as f64 - c as f64 }).collect();
+        let exact: Vec<f64> = (0..n * n * n)
+            .map(|i| {
+                let (a, b, c) = (i / (n * n), (i / n) % n, i % n);
+                a as f64 + 2.0 * b as f64 - c as f64
+            })
+            .collect();
         let known: Vec<bool> = (0..n * n * n)
-            .map(|i| { let (a, b, c) = (i / (n * n), (i / n) % n, i % n); a == 0 || b == 0 || c == 0 || a == n - 1 || b == n - 1 || c == n - 1 || i % 97 == 0 })
+            .map(|i| {
+                let (a, b, c) = (i / (n * n), (i / n) % n, i % n);
+                a == 0 || b == 0 || c == 0 || a == n - 1 || b == n - 1 || c == n - 1 || i % 97 == 0
+            })
             .collect();
         let mut values: Vec<f64> = exact.iter().zip(&known).map(|(&e, &k)| if k { e } else { 0.0 }).collect();
         let report = fill(&mut values, &known, n, 1e-10, 10_000);

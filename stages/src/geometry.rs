@@ -27,7 +27,15 @@ impl Setup {
         let (radius, distance): (f64, f64) = (25.0, 600.0);
         let half_angle = (radius / distance).asin();
         let focal_px = 0.45 * width.min(height) as f64 / half_angle.tan();
-        Setup { width, height, focal_px, cx: width as f64 / 2.0, cy: height as f64 / 2.0, camera_distance_mm: distance, sphere_radius_mm: radius }
+        Setup {
+            width,
+            height,
+            focal_px,
+            cx: width as f64 / 2.0,
+            cy: height as f64 / 2.0,
+            camera_distance_mm: distance,
+            sphere_radius_mm: radius,
+        }
     }
 
     /// Direction towards the light at turntable angle α.
@@ -38,7 +46,8 @@ impl Setup {
 
     /// The surface sample a pixel sees, if it sees the sphere.
     pub fn pixel(&self, u: usize, v: usize, angle_deg: f64) -> Option<PixelSample> {
-        let d = normalize([(u as f64 + 0.5 - self.cx) / self.focal_px, -(v as f64 + 0.5 - self.cy) / self.focal_px, -1.0]);
+        let d =
+            normalize([(u as f64 + 0.5 - self.cx) / self.focal_px, -(v as f64 + 0.5 - self.cy) / self.focal_px, -1.0]);
         let camera = [0.0, 0.0, self.camera_distance_mm];
         let b = dot(camera, d);
         let c = dot(camera, camera) - self.sphere_radius_mm * self.sphere_radius_mm;
@@ -58,7 +67,10 @@ impl Setup {
 
     /// Every pixel's sample, row-major.
     pub fn pixels(&self, angle_deg: f64) -> Vec<Option<PixelSample>> {
-        (0..self.height).flat_map(|v| (0..self.width).map(move |u| (u, v))).map(|(u, v)| self.pixel(u, v, angle_deg)).collect()
+        (0..self.height)
+            .flat_map(|v| (0..self.width).map(move |u| (u, v)))
+            .map(|(u, v)| self.pixel(u, v, angle_deg))
+            .collect()
     }
 }
 

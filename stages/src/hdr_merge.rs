@@ -16,7 +16,7 @@ use crate::spectra::Excitation;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use stage_api::npy::Array;
-use stage_api::{Artifact, Context, Inputs, JobResources, ParamError, Params, Port, StageError, StageKind, Outputs};
+use stage_api::{Artifact, Context, Inputs, JobResources, Outputs, ParamError, Params, Port, StageError, StageKind};
 use std::collections::BTreeMap;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -90,7 +90,8 @@ pub struct HdrMerge;
 impl StageKind for HdrMerge {
     const KIND: &'static str = "hdr_merge";
     const VERSION: u32 = 2;
-    const DESCRIPTION: &'static str = "Merges exposure series into per-pixel signal rates with variances and a validity mask.";
+    const DESCRIPTION: &'static str =
+        "Merges exposure series into per-pixel signal rates with variances and a validity mask.";
     type Params = MergeParams;
 
     fn inputs() -> Vec<Port> {
@@ -125,7 +126,9 @@ impl StageKind for HdrMerge {
                 .iter()
                 .map(|&f| {
                     let record = &manifest.frames[f].record;
-                    let dark = darks.get(&(record.angle_deg.to_bits(), record.exposure_s.to_bits())).map(|&d| frames[d].as_slice());
+                    let dark = darks
+                        .get(&(record.angle_deg.to_bits(), record.exposure_s.to_bits()))
+                        .map(|&d| frames[d].as_slice());
                     Exposure { exposure_s: record.exposure_s, light: &frames[f], dark }
                 })
                 .collect::<Vec<_>>();
@@ -236,7 +239,12 @@ pub fn saturation_dn(sensor: &SensorModel, margin_sigma: f64) -> f64 {
 }
 
 /// Merges one exposure series (any order) pixel by pixel.
-pub fn merge_series(exposures: &[Exposure], sensor: &SensorModel, params: &MergeParams, pixels: usize) -> Result<Merged, StageError> {
+pub fn merge_series(
+    exposures: &[Exposure],
+    sensor: &SensorModel,
+    params: &MergeParams,
+    pixels: usize,
+) -> Result<Merged, StageError> {
     if exposures.is_empty() {
         return Err(StageError::Failed("an exposure series without frames".into()));
     }
@@ -244,7 +252,10 @@ pub fn merge_series(exposures: &[Exposure], sensor: &SensorModel, params: &Merge
         if let Some(missing) = exposures.iter().find(|e| e.dark.is_none()) {
             return Err(StageError::Input {
                 port: "capture".into(),
-                message: format!("no dark frame for exposure {} s; capture one, or set `dark = \"model\"`", missing.exposure_s),
+                message: format!(
+                    "no dark frame for exposure {} s; capture one, or set `dark = \"model\"`",
+                    missing.exposure_s
+                ),
             });
         }
     }
@@ -257,7 +268,11 @@ pub fn merge_series(exposures: &[Exposure], sensor: &SensorModel, params: &Merge
                 .iter()
                 .zip(&dark_levels)
                 .filter(|(e, _)| (e.light[p] as f64) < saturated)
-                .map(|(e, dark)| Sample { exposure_s: e.exposure_s, dn: e.light[p] as f64, electrons: (e.light[p] as f64 - dark[p]) * sensor.gain_e_per_dn })
+                .map(|(e, dark)| Sample {
+                    exposure_s: e.exposure_s,
+                    dn: e.light[p] as f64,
+                    electrons: (e.light[p] as f64 - dark[p]) * sensor.gain_e_per_dn,
+                })
                 .collect();
             merge_pixel(&samples, exposures, sensor, params, saturated)
         })
@@ -286,7 +301,13 @@ struct Sample {
 
 /// (rate, variance, valid) of one pixel. With no unsaturated sample the pixel is invalid: its
 /// rate is the lower bound the shortest exposure gives and its variance infinite.
-fn merge_pixel(samples: &[Sample], exposures: &[Exposure], sensor: &SensorModel, params: &MergeParams, saturated: f64) -> (f32, f32, u8) {
+fn merge_pixel(
+    samples: &[Sample],
+    exposures: &[Exposure],
+    sensor: &SensorModel,
+    params: &MergeParams,
+    saturated: f64,
+) -> (f32, f32, u8) {
     if samples.is_empty() {
         let shortest = exposures.iter().map(|e| e.exposure_s).fold(f64::INFINITY, f64::min);
         let bound = (saturated - sensor.bias_dn) * sensor.gain_e_per_dn / shortest;
@@ -295,7 +316,10 @@ fn merge_pixel(samples: &[Sample], exposures: &[Exposure], sensor: &SensorModel,
     let extra_dark = if params.dark == DarkModel::Frame { 1.0 } else { 0.0 };
     let variance_of = |rate: f64, t: f64| {
         let read = sensor.read_noise_e * sensor.read_noise_e + sensor.gain_e_per_dn * sensor.gain_e_per_dn / 12.0;
-        rate.max(0.0) * t + sensor.dark_current_e_per_s * t + read + extra_dark * (sensor.dark_current_e_per_s * t + read)
+        rate.max(0.0) * t
+            + sensor.dark_current_e_per_s * t
+            + read
+            + extra_dark * (sensor.dark_current_e_per_s * t + read)
     };
     match params.method {
         Method::NoiseOptimal => {
@@ -322,7 +346,8 @@ fn merge_pixel(samples: &[Sample], exposures: &[Exposure], sensor: &SensorModel,
                 let w = if s.dn <= middle { s.dn - low } else { high - s.dn }.max(1e-3);
                 numerator += w * s.electrons / s.exposure_s;
                 denominator += w;
-                variance += w * w * variance_of(s.electrons.max(0.0) / s.exposure_s, s.exposure_s) / (s.exposure_s * s.exposure_s);
+                variance += w * w * variance_of(s.electrons.max(0.0) / s.exposure_s, s.exposure_s)
+                    / (s.exposure_s * s.exposure_s);
             }
             ((numerator / denominator) as f32, (variance / (denominator * denominator)) as f32, 1)
         }
@@ -335,7 +360,9 @@ fn truth_for(capture: &Artifact, manifest: &Manifest, settings: &[Setting]) -> R
     let rates = capture.npy::<f32>(&truth.rates_file)?;
     let pixels = manifest.setup.width * manifest.setup.height;
     let position = |s: &Setting| {
-        truth.settings.iter().position(|t: &TruthSetting| t.angle_deg == s.angle_deg && t.excitation == s.excitation && t.emission_nm == s.emission_nm)
+        truth.settings.iter().position(|t: &TruthSetting| {
+            t.angle_deg == s.angle_deg && t.excitation == s.excitation && t.emission_nm == s.emission_nm
+        })
     };
     let mut ordered = Vec::with_capacity(settings.len() * pixels);
     for s in settings {
@@ -356,7 +383,14 @@ pub fn crlb(rate: f64, exposures: &[(f64, bool)], sensor: &SensorModel) -> f64 {
     1.0 / information
 }
 
-fn accuracy(merged: &Merged, truth: Option<&[f32]>, sensor: &SensorModel, series: &[Series], manifest: &Manifest, pixels: usize) -> Vec<(&'static str, f64)> {
+fn accuracy(
+    merged: &Merged,
+    truth: Option<&[f32]>,
+    sensor: &SensorModel,
+    series: &[Series],
+    manifest: &Manifest,
+    pixels: usize,
+) -> Vec<(&'static str, f64)> {
     let Some(truth) = truth else {
         let invalid = merged.valid.iter().filter(|&&v| v == 0).count() as f64 / merged.valid.len().max(1) as f64;
         return vec![("invalid_fraction", invalid)];
@@ -398,8 +432,13 @@ mod tests {
 
     fn series_for(rates: &[f32], times: &[f64], sensor: &SensorModel, seed: u64) -> (Vec<Vec<u16>>, Vec<Vec<u16>>) {
         let zeros = vec![0.0f32; rates.len()];
-        let lights = times.iter().enumerate().map(|(k, &t)| sensor.expose(rates, rates.len(), t, seed, k as u64)).collect();
-        let darks = times.iter().enumerate().map(|(k, &t)| sensor.expose(&zeros, rates.len(), t, seed, 100 + k as u64)).collect();
+        let lights =
+            times.iter().enumerate().map(|(k, &t)| sensor.expose(rates, rates.len(), t, seed, k as u64)).collect();
+        let darks = times
+            .iter()
+            .enumerate()
+            .map(|(k, &t)| sensor.expose(&zeros, rates.len(), t, seed, 100 + k as u64))
+            .collect();
         (lights, darks)
     }
 
@@ -426,7 +465,8 @@ mod tests {
         let n = rates.len() as f64;
         let mean = merged.radiance.iter().map(|&r| r as f64).sum::<f64>() / n;
         let mse = merged.radiance.iter().map(|&r| (r as f64 - rate as f64).powi(2)).sum::<f64>() / n;
-        let exposures: Vec<(f64, bool)> = SERIES.iter().map(|&t| (t, sensor.mean_dn(rate as f64, t) >= saturation_dn(&sensor, 2.0))).collect();
+        let exposures: Vec<(f64, bool)> =
+            SERIES.iter().map(|&t| (t, sensor.mean_dn(rate as f64, t) >= saturation_dn(&sensor, 2.0))).collect();
         let bound = crlb(rate as f64, &exposures, &sensor);
         assert!((mean / rate as f64 - 1.0).abs() < 1e-3, "unbiased: {mean}");
         assert!((mse / bound - 1.0).abs() < 0.1, "variance {mse} vs bound {bound}");
@@ -436,7 +476,11 @@ mod tests {
         let bright = vec![150_000.0f32; 20_000];
         let mse_of = |m: &Merged| m.radiance.iter().map(|&r| (r as f64 - 150_000.0).powi(2)).sum::<f64>() / n;
         let optimal = mse_of(&merge(&bright, &SERIES, &params));
-        let hat = mse_of(&merge(&bright, &SERIES, &MergeParams { method: Method::Hat, dark: DarkModel::Model, ..Default::default() }));
+        let hat = mse_of(&merge(
+            &bright,
+            &SERIES,
+            &MergeParams { method: Method::Hat, dark: DarkModel::Model, ..Default::default() },
+        ));
         assert!(hat > 1.2 * optimal, "the hat baseline is worse: {hat} vs {optimal}");
     }
 
@@ -485,6 +529,8 @@ mod tests {
         let exposures = [Exposure { exposure_s: 0.1, light: &light, dark: None }];
         let error = merge_series(&exposures, &sensor, &MergeParams::default(), 4).unwrap_err().to_string();
         assert!(error.contains("no dark frame for exposure 0.1 s") && error.contains("dark = \"model\""), "{error}");
-        assert!(merge_series(&exposures, &sensor, &MergeParams { dark: DarkModel::Model, ..Default::default() }, 4).is_ok());
+        assert!(
+            merge_series(&exposures, &sensor, &MergeParams { dark: DarkModel::Model, ..Default::default() }, 4).is_ok()
+        );
     }
 }

@@ -59,7 +59,11 @@ pub fn log_contact_sheet(images: &[&[f32]], width: usize, height: usize, columns
         for y in 0..height {
             for x in 0..width {
                 let v = image[y * width + x] as f64;
-                let level = if v > 0.0 && v.is_finite() && max > 0.0 { (1.0 + (v / max).log10() / decades).clamp(0.0, 1.0) } else { 0.0 };
+                let level = if v > 0.0 && v.is_finite() && max > 0.0 {
+                    (1.0 + (v / max).log10() / decades).clamp(0.0, 1.0)
+                } else {
+                    0.0
+                };
                 let offset = ((r * height + y) * sheet_width + c * width + x) * 3;
                 pixels[offset..offset + 3].fill((level * 255.0).round() as u8);
             }

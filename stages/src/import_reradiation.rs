@@ -7,7 +7,7 @@ use crate::bfc;
 use crate::heatmap;
 use serde::{Deserialize, Serialize};
 use stage_api::npy::Array;
-use stage_api::{Artifact, Context, Inputs, ParamError, Params, Port, StageError, StageKind, Outputs};
+use stage_api::{Artifact, Context, Inputs, Outputs, ParamError, Params, Port, StageError, StageKind};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -74,7 +74,8 @@ impl StageKind for ImportReradiation {
             port: "source".into(),
             message: format!("{name} is not text: expected a BFC-450 matrix file"),
         })?;
-        let mut matrix = bfc::parse(&name, text).map_err(|e| StageError::Input { port: "source".into(), message: e.to_string() })?;
+        let mut matrix =
+            bfc::parse(&name, text).map_err(|e| StageError::Input { port: "source".into(), message: e.to_string() })?;
         let report = clean(&mut matrix, params)?;
         let rows = matrix.emission_nm.len();
         let columns = matrix.excitation_nm.len();
@@ -82,14 +83,17 @@ impl StageKind for ImportReradiation {
             .with_npy("matrix.npy", &Array::new(vec![rows, columns], matrix.values.clone()))
             .with_npy("emission_nm.npy", &Array::new(vec![rows], matrix.emission_nm.clone()))
             .with_npy("excitation_nm.npy", &Array::new(vec![columns], matrix.excitation_nm.clone()))
-            .with_json("meta.json", &serde_json::json!({
-                "sample": matrix.sample,
-                "source_file": name,
-                "comments": matrix.comments,
-                "layout": "matrix[row = emission λ_o, column = excitation λ_i], bispectral radiance factor",
-                "negative_policy": params.negative,
-                "anti_stokes_policy": params.anti_stokes,
-            }))
+            .with_json(
+                "meta.json",
+                &serde_json::json!({
+                    "sample": matrix.sample,
+                    "source_file": name,
+                    "comments": matrix.comments,
+                    "layout": "matrix[row = emission λ_o, column = excitation λ_i], bispectral radiance factor",
+                    "negative_policy": params.negative,
+                    "anti_stokes_policy": params.anti_stokes,
+                }),
+            )
             .with_file("matrix.png", heatmap::log_heatmap_png(&matrix.values, rows, columns, 8, 4.0));
         let mut outputs = Outputs::default().with("reradiation", artifact);
         for (metric, value) in report.metrics(&matrix) {
@@ -103,7 +107,10 @@ fn choose_member<'a>(source: &'a Artifact, member: &str) -> Result<(String, &'a 
     let fail = |message: String| StageError::Input { port: "source".into(), message };
     if !member.is_empty() {
         let bytes = source.files.get(member).ok_or_else(|| {
-            fail(format!("no file `{member}` in the input; it holds: {}", source.files.keys().cloned().collect::<Vec<_>>().join(", ")))
+            fail(format!(
+                "no file `{member}` in the input; it holds: {}",
+                source.files.keys().cloned().collect::<Vec<_>>().join(", ")
+            ))
         })?;
         return Ok((member.to_string(), bytes));
     }

@@ -6,12 +6,12 @@ pub mod binning;
 pub mod calibrate;
 pub mod capture;
 pub mod dataset;
-pub mod hdr_merge;
-pub mod heatmap;
-pub mod import_reradiation;
 pub mod devices;
 pub mod diffusion;
 pub mod geometry;
+pub mod hdr_merge;
+pub mod heatmap;
+pub mod import_reradiation;
 pub mod materials;
 pub mod merl;
 pub mod pca;
@@ -19,8 +19,8 @@ pub mod replay;
 pub mod resample;
 pub mod select_pairs;
 pub mod sensor;
-pub mod virtual_rig;
 pub mod spectra;
+pub mod virtual_rig;
 
 use stage_api::Registry;
 

@@ -248,7 +248,8 @@ impl Material {
         let excitation = spectra::excitation_bands();
         let half = spectra::BAND_WIDTH / 2.0;
         let samples = 20;
-        let nodes: Vec<f64> = (0..samples).map(|k| -half + spectra::BAND_WIDTH * (k as f64 + 0.5) / samples as f64).collect();
+        let nodes: Vec<f64> =
+            (0..samples).map(|k| -half + spectra::BAND_WIDTH * (k as f64 + 0.5) / samples as f64).collect();
         let mut matrix = vec![vec![0.0; excitation.len()]; emission.len()];
         for (o, &lo) in emission.iter().enumerate() {
             for (i, &li) in excitation.iter().enumerate() {
@@ -259,7 +260,8 @@ impl Material {
                 for (layer, share) in self.layers() {
                     let mut value = 0.0;
                     if lo == li {
-                        value += nodes.iter().map(|d| self.reflective(layer, wi, wo, lo + d)).sum::<f64>() / samples as f64;
+                        value +=
+                            nodes.iter().map(|d| self.reflective(layer, wi, wo, lo + d)).sum::<f64>() / samples as f64;
                     }
                     let mut fl = 0.0;
                     for dout in &nodes {
@@ -310,7 +312,14 @@ struct Fluorophore {
 }
 
 impl Fluorophore {
-    fn new(absorb_peak: f64, absorb_fwhm: f64, absorb_max: f64, emit_peak: f64, emit_fwhm: f64, quantum_yield: f64) -> Fluorophore {
+    fn new(
+        absorb_peak: f64,
+        absorb_fwhm: f64,
+        absorb_max: f64,
+        emit_peak: f64,
+        emit_fwhm: f64,
+        quantum_yield: f64,
+    ) -> Fluorophore {
         // Emission spectra are skewed towards long wavelengths (mirror image of absorption).
         let emission = Spectrum::from_fn(|nm| {
             let width = if nm < emit_peak { emit_fwhm * 0.8 } else { emit_fwhm * 1.2 };
@@ -330,8 +339,11 @@ impl Fluorophore {
             let lo = spectra::grid_wavelength(o);
             for i in 0..o {
                 let li = spectra::grid_wavelength(i);
-                phi[o * GRID_LEN + i] =
-                    self.absorption.0[i] * self.quantum_yield * self.emission.0[o] * (li / lo) * std::f64::consts::FRAC_1_PI;
+                phi[o * GRID_LEN + i] = self.absorption.0[i]
+                    * self.quantum_yield
+                    * self.emission.0[o]
+                    * (li / lo)
+                    * std::f64::consts::FRAC_1_PI;
             }
         }
         Arc::new(phi)
@@ -363,11 +375,19 @@ fn material(name: &str, description: &str, coat: Option<Coat>, base: Layer) -> M
 }
 
 fn yellow_layer() -> Layer {
-    fluorescent_layer(|nm| 0.03 + 0.87 * step(nm, 505.0, 10.0), Fluorophore::new(450.0, 70.0, 0.85, 530.0, 50.0, 0.85), 0.15)
+    fluorescent_layer(
+        |nm| 0.03 + 0.87 * step(nm, 505.0, 10.0),
+        Fluorophore::new(450.0, 70.0, 0.85, 530.0, 50.0, 0.85),
+        0.15,
+    )
 }
 
 fn red_layer(quantum_yield: f64) -> Layer {
-    fluorescent_layer(|nm| 0.04 + 0.86 * step(nm, 598.0, 10.0), Fluorophore::new(545.0, 80.0, 0.8, 612.0, 45.0, quantum_yield), 0.15)
+    fluorescent_layer(
+        |nm| 0.04 + 0.86 * step(nm, 598.0, 10.0),
+        Fluorophore::new(545.0, 80.0, 0.8, 612.0, 45.0, quantum_yield),
+        0.15,
+    )
 }
 
 /// The material library: names accepted by `capture`'s `material` parameter.
@@ -392,19 +412,29 @@ pub const LIBRARY: [&str; 16] = [
 
 pub fn by_name(name: &str) -> Option<Material> {
     let m = match name {
-        "fluorescent_yellow" => material(name, "fluorescent yellow paint with clear coat", Some(GLOSSY), yellow_layer()),
+        "fluorescent_yellow" => {
+            material(name, "fluorescent yellow paint with clear coat", Some(GLOSSY), yellow_layer())
+        }
         "fluorescent_red" => material(name, "fluorescent red paint with clear coat", Some(GLOSSY), red_layer(0.7)),
         "fluorescent_green" => material(
             name,
             "fluorescent green paint with clear coat",
             Some(GLOSSY),
-            fluorescent_layer(|nm| 0.04 + 0.55 * gaussian(nm, 525.0, 70.0), Fluorophore::new(445.0, 60.0, 0.8, 515.0, 40.0, 0.8), 0.15),
+            fluorescent_layer(
+                |nm| 0.04 + 0.55 * gaussian(nm, 525.0, 70.0),
+                Fluorophore::new(445.0, 60.0, 0.8, 515.0, 40.0, 0.8),
+                0.15,
+            ),
         ),
         "fluorescent_orange" => material(
             name,
             "fluorescent orange paint with clear coat",
             Some(GLOSSY),
-            fluorescent_layer(|nm| 0.04 + 0.86 * step(nm, 572.0, 10.0), Fluorophore::new(490.0, 80.0, 0.85, 588.0, 45.0, 0.75), 0.15),
+            fluorescent_layer(
+                |nm| 0.04 + 0.86 * step(nm, 572.0, 10.0),
+                Fluorophore::new(490.0, 80.0, 0.85, 588.0, 45.0, 0.75),
+                0.15,
+            ),
         ),
         "fluorescent_pink" => material(
             name,
@@ -421,13 +451,21 @@ pub fn by_name(name: &str) -> Option<Material> {
             name,
             "white paper with optical brightener (UV → blue), matte",
             None,
-            fluorescent_layer(|nm| 0.86 * step(nm, 405.0, 12.0), Fluorophore::new(360.0, 50.0, 0.6, 440.0, 45.0, 0.7), 0.05),
+            fluorescent_layer(
+                |nm| 0.86 * step(nm, 405.0, 12.0),
+                Fluorophore::new(360.0, 50.0, 0.6, 440.0, 45.0, 0.7),
+                0.05,
+            ),
         ),
         "white_cloth" => material(
             name,
             "white cloth with a weak brightener, matte",
             None,
-            fluorescent_layer(|nm| 0.78 * step(nm, 400.0, 15.0), Fluorophore::new(365.0, 50.0, 0.35, 445.0, 50.0, 0.5), 0.0),
+            fluorescent_layer(
+                |nm| 0.78 * step(nm, 400.0, 15.0),
+                Fluorophore::new(365.0, 50.0, 0.35, 445.0, 50.0, 0.5),
+                0.0,
+            ),
         ),
         "speckled" => Material {
             speckles: Some(Speckles {
@@ -435,7 +473,12 @@ pub fn by_name(name: &str) -> Option<Material> {
                 coverage: 0.25,
                 cell_deg: 3.0,
             }),
-            ..material(name, "fluorescent yellow with red speckles that fade at grazing angles", Some(GLOSSY), yellow_layer())
+            ..material(
+                name,
+                "fluorescent yellow with red speckles that fade at grazing angles",
+                Some(GLOSSY),
+                yellow_layer(),
+            )
         },
         "glossy_blue" => material(
             name,
@@ -443,7 +486,12 @@ pub fn by_name(name: &str) -> Option<Material> {
             Some(Coat { ior: 1.5, alpha: 0.05 }),
             plain_layer(|nm| 0.05 + 0.6 * gaussian(nm, 460.0, 80.0), DiffuseLobe::Lambert),
         ),
-        "spectralon" => material(name, "Spectralon calibration target: 99 % Lambertian", None, plain_layer(|_| 0.99, DiffuseLobe::Lambert)),
+        "spectralon" => material(
+            name,
+            "Spectralon calibration target: 99 % Lambertian",
+            None,
+            plain_layer(|_| 0.99, DiffuseLobe::Lambert),
+        ),
         _ => return measured(name),
     };
     Some(m)
@@ -455,8 +503,12 @@ fn measured(name: &str) -> Option<Material> {
         "measured_textile_yellow" => ("TEXTYELL.BFC", include_str!("../data/reradiation/TEXTYELL.BFC"), None),
         "measured_fluorescent_green" => ("POLGREE.BFC", include_str!("../data/reradiation/POLGREE.BFC"), Some(GLOSSY)),
         "measured_pigment_cerise" => ("HERPICER.BFC", include_str!("../data/reradiation/HERPICER.BFC"), Some(GLOSSY)),
-        "measured_brightened_plastic_ciba12" => ("CIBA12.BFC", include_str!("../data/reradiation/CIBA12.BFC"), Some(GLOSSY)),
-        "measured_brightened_plastic_ciplaw10" => ("CIPLAW10.BFC", include_str!("../data/reradiation/CIPLAW10.BFC"), Some(GLOSSY)),
+        "measured_brightened_plastic_ciba12" => {
+            ("CIBA12.BFC", include_str!("../data/reradiation/CIBA12.BFC"), Some(GLOSSY))
+        }
+        "measured_brightened_plastic_ciplaw10" => {
+            ("CIPLAW10.BFC", include_str!("../data/reradiation/CIPLAW10.BFC"), Some(GLOSSY))
+        }
         _ => return None,
     };
     let matrix = bfc::parse(file, text).expect("the shipped BFC files parse");
@@ -473,7 +525,9 @@ pub fn layer_from_donaldson(m: &bfc::DonaldsonMatrix) -> Layer {
         .emission_nm
         .iter()
         .enumerate()
-        .filter_map(|(r, &lo)| m.excitation_nm.iter().position(|&li| li == lo).map(|c| (lo, m.get(r, c).clamp(0.0, 1.0))))
+        .filter_map(|(r, &lo)| {
+            m.excitation_nm.iter().position(|&li| li == lo).map(|c| (lo, m.get(r, c).clamp(0.0, 1.0)))
+        })
         .collect();
     let diffuse = Spectrum::from_fn(|nm| interpolate(&diagonal, nm));
     let table = |lo: f64, li: f64| -> f64 {
@@ -481,9 +535,16 @@ pub fn layer_from_donaldson(m: &bfc::DonaldsonMatrix) -> Layer {
         let (c, fc) = index(&m.excitation_nm, li);
         let at = |r: usize, c: usize| {
             let v = m.get(r, c);
-            if m.emission_nm[r] > m.excitation_nm[c] { v.max(0.0) } else { 0.0 }
+            if m.emission_nm[r] > m.excitation_nm[c] {
+                v.max(0.0)
+            } else {
+                0.0
+            }
         };
-        at(r, c) * (1.0 - fr) * (1.0 - fc) + at(r + 1, c) * fr * (1.0 - fc) + at(r, c + 1) * (1.0 - fr) * fc + at(r + 1, c + 1) * fr * fc
+        at(r, c) * (1.0 - fr) * (1.0 - fc)
+            + at(r + 1, c) * fr * (1.0 - fc)
+            + at(r, c + 1) * (1.0 - fr) * fc
+            + at(r + 1, c + 1) * fr * fc
     };
     let mut phi = vec![0.0; GRID_LEN * GRID_LEN];
     for o in 0..GRID_LEN {
@@ -552,9 +613,12 @@ mod tests {
                 for (layer, _) in m.layers() {
                     // Leave the coat's highlight to its own test; here: diffuse plus fluorescence.
                     for li in [380.0, 420.0, 460.0, 500.0, 560.0, 640.0] {
-                        let reflected = hemisphere_integral(|wo| m.angular_terms(layer, wi, wo).diffuse) * layer.diffuse.at(li);
+                        let reflected =
+                            hemisphere_integral(|wo| m.angular_terms(layer, wi, wo).diffuse) * layer.diffuse.at(li);
                         let emission_angle = hemisphere_integral(|wo| m.angular_terms(layer, wi, wo).emission);
-                        let emitted: f64 = (0..GRID_LEN).map(|o| layer.kernel(spectra::grid_wavelength(o), li)).sum::<f64>() * emission_angle;
+                        let emitted: f64 =
+                            (0..GRID_LEN).map(|o| layer.kernel(spectra::grid_wavelength(o), li)).sum::<f64>()
+                                * emission_angle;
                         let specular_albedo = m.coat.map_or(0.0, |c| hemisphere_integral(|wo| c.specular(wi, wo)));
                         let total = reflected + emitted + specular_albedo;
                         assert!(total <= 1.0 + 1e-3, "{name} at θ_i {theta_i}°, λ_i {li}: returns {total}");
@@ -581,11 +645,16 @@ mod tests {
         for name in ["glossy_blue", "speckled", "fluorescent_yellow", "spectralon"] {
             let m = by_name(name).unwrap();
             for (layer, _) in m.layers() {
-                for (a, b) in [((10.0, 0.0), (50.0, 140.0)), ((70.0, 30.0), (20.0, 200.0)), ((35.0, 10.0), (36.0, 190.0))] {
+                for (a, b) in
+                    [((10.0, 0.0), (50.0, 140.0)), ((70.0, 30.0), (20.0, 200.0)), ((35.0, 10.0), (36.0, 190.0))]
+                {
                     let (wi, wo) = (direction(a.0, a.1), direction(b.0, b.1));
                     let forward = m.reflective(layer, wi, wo, 550.0);
                     let backward = m.reflective(layer, wo, wi, 550.0);
-                    assert!((forward - backward).abs() <= 1e-12 * forward.abs().max(1.0), "{name}: {forward} vs {backward}");
+                    assert!(
+                        (forward - backward).abs() <= 1e-12 * forward.abs().max(1.0),
+                        "{name}: {forward} vs {backward}"
+                    );
                 }
             }
         }
@@ -607,7 +676,8 @@ mod tests {
                 }
             }
         }
-        let fluorescent_yellow = bands[emission.iter().position(|&l| l == 540.0).unwrap()][excitation.iter().position(|&l| l == 440.0).unwrap()];
+        let fluorescent_yellow = bands[emission.iter().position(|&l| l == 540.0).unwrap()]
+            [excitation.iter().position(|&l| l == 440.0).unwrap()];
         assert!(fluorescent_yellow > 1e-3, "yellow must reradiate blue into green: {fluorescent_yellow}");
     }
 

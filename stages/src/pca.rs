@@ -8,7 +8,7 @@ use crate::calibrate::CalibrationInfo;
 use crate::spectra::{self, Excitation, Pair};
 use serde::{Deserialize, Serialize};
 use stage_api::npy::Array;
-use stage_api::{Artifact, Context, Inputs, JobResources, ParamError, Params, Port, StageError, StageKind, Outputs};
+use stage_api::{Artifact, Context, Inputs, JobResources, Outputs, ParamError, Params, Port, StageError, StageKind};
 
 /// sat(x): slope 1 at zero, O(√x) for large values.
 pub fn saturate(x: f64) -> f64 {
@@ -48,9 +48,13 @@ impl Default for PcaParams {
 impl Params for PcaParams {
     fn validate(&self) -> Result<(), ParamError> {
         match &self.components {
-            Components::Named(n) if n != "auto" => return Err(ParamError::new("components", "a number of components, or \"auto\"")),
+            Components::Named(n) if n != "auto" => {
+                return Err(ParamError::new("components", "a number of components, or \"auto\""))
+            }
             Components::Count(0) => return Err(ParamError::new("components", "at least 1")),
-            Components::Count(k) if *k > 170 => return Err(ParamError::new("components", "at most 170 (the number of pairs)")),
+            Components::Count(k) if *k > 170 => {
+                return Err(ParamError::new("components", "at most 170 (the number of pairs)"))
+            }
             _ => {}
         }
         if !(self.residual_target > 0.0 && self.residual_target < 1.0) {
@@ -75,7 +79,8 @@ pub struct Pca;
 impl StageKind for Pca {
     const KIND: &'static str = "pca";
     const VERSION: u32 = 1;
-    const DESCRIPTION: &'static str = "Principal components of bispectral samples over wavelength pairs (standard or saturated).";
+    const DESCRIPTION: &'static str =
+        "Principal components of bispectral samples over wavelength pairs (standard or saturated).";
     type Params = PcaParams;
 
     fn inputs() -> Vec<Port> {
@@ -100,7 +105,8 @@ impl StageKind for Pca {
         let (pairs, rows) = sample_matrix(&info, &value, &valid)?;
         let transform = |x: f64| if params.saturated { saturate(x) } else { x };
         let columns = pairs.len();
-        let mean: Vec<f64> = (0..columns).map(|c| rows.iter().map(|r| transform(r[c])).sum::<f64>() / rows.len() as f64).collect();
+        let mean: Vec<f64> =
+            (0..columns).map(|c| rows.iter().map(|r| transform(r[c])).sum::<f64>() / rows.len() as f64).collect();
         let matrix = faer::Mat::<f64>::from_fn(rows.len(), columns, |i, j| transform(rows[i][j]) - mean[j]);
         let svd = matrix.thin_svd().map_err(|e| StageError::Failed(format!("the SVD did not converge: {e:?}")))?;
         let singular: Vec<f64> = (0..columns).map(|k| svd.S().column_vector()[k]).collect();
@@ -117,7 +123,16 @@ impl StageKind for Pca {
             .with_npy("basis.npy", &Array::new(vec![columns, chosen], basis))
             .with_npy("singular_values.npy", &Array::new(vec![columns], singular))
             .with_npy("residual_energy.npy", &Array::new(vec![columns + 1], residual.clone()))
-            .with_json("pca.json", &PcaInfo { pairs, saturated: params.saturated, components: chosen, rows: rows.len(), material: info.material.clone() });
+            .with_json(
+                "pca.json",
+                &PcaInfo {
+                    pairs,
+                    saturated: params.saturated,
+                    components: chosen,
+                    rows: rows.len(),
+                    material: info.material.clone(),
+                },
+            );
         Ok(Outputs::default()
             .with("basis", artifact)
             .metric("components", chosen as f64)
@@ -131,13 +146,19 @@ impl StageKind for Pca {
 
 /// Rows: every (angle, pixel) valid in every measured 170-grid pair at that angle; columns: the
 /// pairs, in `spectra::all_pairs` order. Every pair must be measured.
-fn sample_matrix(info: &CalibrationInfo, value: &[f32], valid: &[u8]) -> Result<(Vec<Pair>, Vec<Vec<f64>>), StageError> {
+fn sample_matrix(
+    info: &CalibrationInfo,
+    value: &[f32],
+    valid: &[u8],
+) -> Result<(Vec<Pair>, Vec<Vec<f64>>), StageError> {
     let pixels = info.setup.width * info.setup.height;
     let all = spectra::all_pairs();
     let mut columns: Vec<Vec<Option<usize>>> = vec![vec![None; all.len()]; info.angles_deg.len()];
     for (s, setting) in info.settings.iter().enumerate() {
         let Excitation::Band(_) = setting.excitation else { continue };
-        if let Some(p) = all.iter().position(|p| p.excitation == setting.excitation && p.emission == setting.emission_nm) {
+        if let Some(p) =
+            all.iter().position(|p| p.excitation == setting.excitation && p.emission == setting.emission_nm)
+        {
             columns[info.angle_index[s]][p] = Some(s);
         }
     }
@@ -165,7 +186,10 @@ fn sample_matrix(info: &CalibrationInfo, value: &[f32], valid: &[u8]) -> Result<
         }
     }
     if rows.len() < 2 {
-        return Err(StageError::Input { port: "samples".into(), message: format!("only {} valid samples: PCA needs at least 2", rows.len()) });
+        return Err(StageError::Input {
+            port: "samples".into(),
+            message: format!("only {} valid samples: PCA needs at least 2", rows.len()),
+        });
     }
     Ok((all, rows))
 }
@@ -192,7 +216,8 @@ fn projection_error(rows: &[Vec<f64>], mean: &[f64], basis: &[f64], k: usize, sa
     let (mut error, mut total) = (0.0, 0.0);
     let columns = mean.len();
     for row in rows {
-        let centred: Vec<f64> = (0..columns).map(|c| if saturated { saturate(row[c]) } else { row[c] } - mean[c]).collect();
+        let centred: Vec<f64> =
+            (0..columns).map(|c| if saturated { saturate(row[c]) } else { row[c] } - mean[c]).collect();
         let weights: Vec<f64> = (0..k).map(|j| (0..columns).map(|c| basis[c * k + j] * centred[c]).sum()).collect();
         for c in 0..columns {
             let y = mean[c] + (0..k).map(|j| basis[c * k + j] * weights[j]).sum::<f64>();
@@ -201,7 +226,11 @@ fn projection_error(rows: &[Vec<f64>], mean: &[f64], basis: &[f64], k: usize, sa
             total += row[c] * row[c];
         }
     }
-    if total > 0.0 { (error / total).sqrt() } else { 0.0 }
+    if total > 0.0 {
+        (error / total).sqrt()
+    } else {
+        0.0
+    }
 }
 
 #[cfg(test)]
@@ -232,7 +261,8 @@ mod tests {
     fn svd_recovers_a_rank_two_matrix() {
         // Rows a·u + b·v for random a, b: two components hold all the energy (independent check
         // of faer through the residual, not through its own factors).
-        let (u, v): (Vec<f64>, Vec<f64>) = ((0..6).map(|i| (i as f64).sin()).collect(), (0..6).map(|i| (i as f64 * 0.7).cos()).collect());
+        let (u, v): (Vec<f64>, Vec<f64>) =
+            ((0..6).map(|i| (i as f64).sin()).collect(), (0..6).map(|i| (i as f64 * 0.7).cos()).collect());
         let m = faer::Mat::<f64>::from_fn(50, 6, |r, c| (r as f64 * 0.37).sin() * u[c] + (r as f64 * 1.3).cos() * v[c]);
         let svd = m.thin_svd().unwrap();
         let s: Vec<f64> = (0..6).map(|k| svd.S().column_vector()[k]).collect();

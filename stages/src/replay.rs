@@ -2,7 +2,9 @@
 //! and filters remember what was asked, the camera returns the recorded frame for it.
 
 use crate::dataset::LoadedDataset;
-use crate::devices::{series_key, Camera, DeviceError, EmissionFilter, ExcitationSource, FrameKind, MeterReading, RawFrame, Turntable};
+use crate::devices::{
+    series_key, Camera, DeviceError, EmissionFilter, ExcitationSource, FrameKind, MeterReading, RawFrame, Turntable,
+};
 use crate::spectra::{Excitation, Pair};
 use std::collections::{BTreeMap, HashMap};
 use std::sync::{Arc, Mutex};
@@ -41,7 +43,11 @@ impl ReplayRig {
                 (key, RawFrame { width, height, pixels: pixels.clone(), timestamp_s: Some(r.timestamp_s) })
             })
             .collect();
-        ReplayRig { frames: Arc::new(frames), settings: Arc::default(), camera_id: dataset.manifest.devices.camera.clone() }
+        ReplayRig {
+            frames: Arc::new(frames),
+            settings: Arc::default(),
+            camera_id: dataset.manifest.devices.camera.clone(),
+        }
     }
 
     /// The angles, pairs and exposure series the dataset holds, in recorded order.
@@ -64,7 +70,12 @@ impl ReplayRig {
 
     pub fn devices(&self) -> (ReplayCamera, ReplaySettings, ReplaySettings, ReplaySettings) {
         let settings = || ReplaySettings { settings: self.settings.clone() };
-        (ReplayCamera { frames: self.frames.clone(), settings: self.settings.clone(), id: self.camera_id.clone() }, settings(), settings(), settings())
+        (
+            ReplayCamera { frames: self.frames.clone(), settings: self.settings.clone(), id: self.camera_id.clone() },
+            settings(),
+            settings(),
+            settings(),
+        )
     }
 }
 
@@ -89,13 +100,21 @@ impl Camera for ReplayCamera {
             Some(_) => (FrameKind::Light, s.emission_nm),
             None => (FrameKind::Dark, 0.0),
         };
-        self.frames.get(&frame_key(kind, s.angle_deg, s.excitation, emission, exposure_s)).cloned().ok_or_else(|| DeviceError::Failed {
-            device: "replay".into(),
-            message: format!("the dataset has no {kind:?} frame at {}° for {:?} → {emission} nm, {exposure_s} s", s.angle_deg, s.excitation),
+        self.frames.get(&frame_key(kind, s.angle_deg, s.excitation, emission, exposure_s)).cloned().ok_or_else(|| {
+            DeviceError::Failed {
+                device: "replay".into(),
+                message: format!(
+                    "the dataset has no {kind:?} frame at {}° for {:?} → {emission} nm, {exposure_s} s",
+                    s.angle_deg, s.excitation
+                ),
+            }
         })
     }
     fn meter(&mut self) -> Result<MeterReading, DeviceError> {
-        Err(DeviceError::Failed { device: "replay".into(), message: "a replay has no light meter: exposures come from the dataset".into() })
+        Err(DeviceError::Failed {
+            device: "replay".into(),
+            message: "a replay has no light meter: exposures come from the dataset".into(),
+        })
     }
 }
 

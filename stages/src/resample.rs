@@ -9,7 +9,7 @@ use crate::spectra::{self, Excitation, Pair};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use stage_api::npy::Array;
-use stage_api::{Artifact, Context, Inputs, JobResources, ParamError, Params, Port, StageError, StageKind, Outputs};
+use stage_api::{Artifact, Context, Inputs, JobResources, Outputs, ParamError, Params, Port, StageError, StageKind};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -29,7 +29,14 @@ pub struct ResampleParams {
 
 impl Default for ResampleParams {
     fn default() -> Self {
-        ResampleParams { bins: 32, parameterization: Parameterization::Rusinkiewicz, tolerance: 1e-6, max_iterations: 20_000, truth_bins: 1500, merl: false }
+        ResampleParams {
+            bins: 32,
+            parameterization: Parameterization::Rusinkiewicz,
+            tolerance: 1e-6,
+            max_iterations: 20_000,
+            truth_bins: 1500,
+            merl: false,
+        }
     }
 }
 
@@ -63,14 +70,19 @@ pub struct Resample;
 impl StageKind for Resample {
     const KIND: &'static str = "resample";
     const VERSION: u32 = 2;
-    const DESCRIPTION: &'static str = "Bins calibrated samples into an n³ grid per wavelength pair and fills empty bins by diffusion.";
+    const DESCRIPTION: &'static str =
+        "Bins calibrated samples into an n³ grid per wavelength pair and fills empty bins by diffusion.";
     type Params = ResampleParams;
 
     fn inputs() -> Vec<Port> {
         vec![Port::new("samples", "samples", "calibrated samples (from calibrate)")]
     }
     fn outputs() -> Vec<Port> {
-        vec![Port::new("brrdf", "brrdf", "brrdf.npy (float32, 170 × n × n × n, sr⁻¹), mask.npy (uint8: 1 measured), resample.json")]
+        vec![Port::new(
+            "brrdf",
+            "brrdf",
+            "brrdf.npy (float32, 170 × n × n × n, sr⁻¹), mask.npy (uint8: 1 measured), resample.json",
+        )]
     }
     fn job_resources(params: &ResampleParams) -> JobResources {
         let bytes = 170 * params.bins.pow(3) * 24;
@@ -96,7 +108,11 @@ impl StageKind for Resample {
         let mut sums = vec![(0.0f64, 0.0f64); pairs.len() * cells];
         for (s, setting) in info.settings.iter().enumerate() {
             let Excitation::Band(li) = setting.excitation else { continue };
-            let Some(pair) = pairs.iter().position(|p| p.excitation == Excitation::Band(li) && p.emission == setting.emission_nm) else { continue };
+            let Some(pair) =
+                pairs.iter().position(|p| p.excitation == Excitation::Band(li) && p.emission == setting.emission_nm)
+            else {
+                continue;
+            };
             let a = info.angle_index[s];
             for p in 0..pixels {
                 let i = s * pixels + p;
@@ -145,7 +161,10 @@ impl StageKind for Resample {
         let n = params.bins;
         let meta = ResampleInfo {
             units: "per-band reradiation matrix entries R[o][i], sr⁻¹".into(),
-            layout: format!("brrdf[pair, a, b, c]: pair as in `pairs`; (a, b, c) the bins of {:?} coordinates", params.parameterization),
+            layout: format!(
+                "brrdf[pair, a, b, c]: pair as in `pairs`; (a, b, c) the bins of {:?} coordinates",
+                params.parameterization
+            ),
             parameterization: params.parameterization,
             bins: n,
             pairs: pairs.clone(),
@@ -224,7 +243,13 @@ impl BinnedBrrdf {
 
 /// Errors against the true per-band matrix at bin centres, for measured and for filled bins,
 /// inside the highlight (θ_h < 10°) and outside it, weighted by (cosθ_i cosθ_o)².
-fn truth_errors(tensor: &[f32], mask: &[u8], pairs: &[Pair], material: &materials::Material, params: &ResampleParams) -> Vec<(&'static str, f64)> {
+fn truth_errors(
+    tensor: &[f32],
+    mask: &[u8],
+    pairs: &[Pair],
+    material: &materials::Material,
+    params: &ResampleParams,
+) -> Vec<(&'static str, f64)> {
     let cells = params.bins.pow(3);
     let stride = (cells / params.truth_bins.max(1)).max(1);
     let chosen: Vec<usize> = (0..cells).step_by(stride).collect();
@@ -280,7 +305,6 @@ mod tests {
     use crate::hdr_merge::Setting;
     use rand::{Rng, SeedableRng};
 
-
     fn hemisphere(rng: &mut impl Rng) -> Vec3 {
         let (u, v): (f64, f64) = (rng.random(), rng.random());
         let s = (1.0 - u * u).sqrt();
@@ -292,7 +316,10 @@ mod tests {
         let m = materials::by_name(material).unwrap();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
         let directions: Vec<(Vec3, Vec3)> = (0..count).map(|_| (hemisphere(&mut rng), hemisphere(&mut rng))).collect();
-        let settings: Vec<Setting> = bands.iter().map(|&nm| Setting { angle_deg: 0.0, excitation: Excitation::Band(nm), emission_nm: nm }).collect();
+        let settings: Vec<Setting> = bands
+            .iter()
+            .map(|&nm| Setting { angle_deg: 0.0, excitation: Excitation::Band(nm), emission_nm: nm })
+            .collect();
         let value: Vec<f32> = settings
             .iter()
             .flat_map(|s| {
@@ -300,7 +327,9 @@ mod tests {
                 directions.iter().map(move |&(wi, wo)| m.band_matrix_entry_reflective(wi, wo, s.emission_nm) as f32)
             })
             .collect();
-        let flat = |pick: fn(&(Vec3, Vec3)) -> Vec3| -> Vec<f32> { directions.iter().flat_map(|d| pick(d).map(|c| c as f32)).collect() };
+        let flat = |pick: fn(&(Vec3, Vec3)) -> Vec3| -> Vec<f32> {
+            directions.iter().flat_map(|d| pick(d).map(|c| c as f32)).collect()
+        };
         let info = CalibrationInfo {
             units: String::new(),
             settings: settings.clone(),
@@ -329,12 +358,18 @@ mod tests {
 
     #[test]
     fn a_lambertian_material_bins_and_fills_exactly() {
-        let outputs = run(samples("spectralon", 20_000, &[560.0, 640.0]), ResampleParams { bins: 16, ..Default::default() });
+        let outputs =
+            run(samples("spectralon", 20_000, &[560.0, 640.0]), ResampleParams { bins: 16, ..Default::default() });
         assert!(outputs.metrics["rel_rmse_measured"] < 1e-5, "{:?}", outputs.metrics);
         assert!(outputs.metrics["rel_rmse_filled"] < 1e-5, "{:?}", outputs.metrics);
         assert_eq!(outputs.metrics["pairs_without_data"], 168.0);
         let brrdf = BinnedBrrdf::read(&outputs.artifacts["brrdf"]).unwrap();
-        let pair = brrdf.info.pairs.iter().position(|p| p.emission == 640.0 && p.excitation == Excitation::Band(640.0)).unwrap();
+        let pair = brrdf
+            .info
+            .pairs
+            .iter()
+            .position(|p| p.emission == 640.0 && p.excitation == Excitation::Band(640.0))
+            .unwrap();
         let rho = materials::by_name("spectralon").unwrap().base.diffuse.at(640.0);
         let looked_up = brrdf.lookup(pair, [0.3, 0.1, 0.95], [-0.5, 0.2, 0.84]);
         assert!((looked_up / (rho / std::f64::consts::PI) - 1.0).abs() < 0.01, "{looked_up}");

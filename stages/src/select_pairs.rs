@@ -11,7 +11,7 @@ use crate::capture::PairList;
 use crate::pca::PcaInfo;
 use crate::spectra::{Excitation, Pair};
 use serde::{Deserialize, Serialize};
-use stage_api::{Artifact, Context, Inputs, ParamError, Params, Port, StageError, StageKind, Outputs};
+use stage_api::{Artifact, Context, Inputs, Outputs, ParamError, Params, Port, StageError, StageKind};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -67,7 +67,11 @@ impl StageKind for SelectPairs {
         vec![Port::new("basis", "basis", "the PCA basis (from pca)")]
     }
     fn outputs() -> Vec<Port> {
-        vec![Port::new("pairs", "pairs", "pairs.json (the ordered pairs, the input of a sparse capture), selection.json (cond and ‖P⁺‖ per step)")]
+        vec![Port::new(
+            "pairs",
+            "pairs",
+            "pairs.json (the ordered pairs, the input of a sparse capture), selection.json (cond and ‖P⁺‖ per step)",
+        )]
     }
 
     fn run(params: &SelectParams, inputs: &Inputs, _ctx: &dyn Context) -> Result<Outputs, StageError> {
@@ -77,16 +81,27 @@ impl StageKind for SelectPairs {
         let (rows, k) = (basis.shape[0], basis.shape[1]);
         let row = |r: usize| &basis.data[r * k..(r + 1) * k];
         let candidates: Vec<usize> = (0..rows)
-            .filter(|&r| !params.unavailable.iter().any(|&[e, o]| info.pairs[r].excitation == Excitation::Band(e) && info.pairs[r].emission == o))
+            .filter(|&r| {
+                !params
+                    .unavailable
+                    .iter()
+                    .any(|&[e, o]| info.pairs[r].excitation == Excitation::Band(e) && info.pairs[r].emission == o)
+            })
             .collect();
         if candidates.len() < params.pairs {
             return Err(StageError::Input {
                 port: "basis".into(),
-                message: format!("only {} measurable pairs, {} asked for: lower `pairs` or shorten `unavailable`", candidates.len(), params.pairs),
+                message: format!(
+                    "only {} measurable pairs, {} asked for: lower `pairs` or shorten `unavailable`",
+                    candidates.len(),
+                    params.pairs
+                ),
             });
         }
         let chosen = match params.method {
-            Method::GreedyCond => greedy(&candidates, params.pairs, row, first_by_largest_entry(&candidates, row), |s| -condition(s)),
+            Method::GreedyCond => {
+                greedy(&candidates, params.pairs, row, first_by_largest_entry(&candidates, row), |s| -condition(s))
+            }
             Method::MaxSigmaMin => greedy(&candidates, params.pairs, row, vec![], |s| sigma_range(s).1),
             Method::Qdeim => qdeim(&candidates, params.pairs, row, k),
         };
@@ -100,10 +115,15 @@ impl StageKind for SelectPairs {
         let last = steps.last().expect("at least one pair");
         let (cond, pinv) = (last.cond, last.pinv_norm);
         let list = PairList { pairs: chosen.iter().map(|&r| info.pairs[r]).collect() };
-        let artifact = Artifact::new("pairs")
-            .with_json("pairs.json", &list)
-            .with_json("selection.json", &serde_json::json!({"method": params.method, "components": k, "steps": steps}));
-        Ok(Outputs::default().with("pairs", artifact).metric("cond_p", cond).metric("pinv_norm", pinv).metric("components", k as f64))
+        let artifact = Artifact::new("pairs").with_json("pairs.json", &list).with_json(
+            "selection.json",
+            &serde_json::json!({"method": params.method, "components": k, "steps": steps}),
+        );
+        Ok(Outputs::default()
+            .with("pairs", artifact)
+            .metric("cond_p", cond)
+            .metric("pinv_norm", pinv)
+            .metric("components", k as f64))
     }
 }
 
@@ -119,7 +139,11 @@ fn sigma_range(rows: &[&[f64]]) -> (f64, f64) {
 
 fn condition(rows: &[&[f64]]) -> f64 {
     let (max, min) = sigma_range(rows);
-    if min > 0.0 { max / min } else { f64::INFINITY }
+    if min > 0.0 {
+        max / min
+    } else {
+        f64::INFINITY
+    }
 }
 
 fn first_by_largest_entry<'a>(candidates: &[usize], row: impl Fn(usize) -> &'a [f64]) -> Vec<usize> {
@@ -136,7 +160,13 @@ fn first_by_largest_entry<'a>(candidates: &[usize], row: impl Fn(usize) -> &'a [
 
 /// Adds, one at a time, the candidate with the highest score until `m` are chosen; ties go to
 /// the earlier pair, so the result is deterministic.
-fn greedy<'a>(candidates: &[usize], m: usize, row: impl Fn(usize) -> &'a [f64], mut chosen: Vec<usize>, score: impl Fn(&[&[f64]]) -> f64) -> Vec<usize> {
+fn greedy<'a>(
+    candidates: &[usize],
+    m: usize,
+    row: impl Fn(usize) -> &'a [f64],
+    mut chosen: Vec<usize>,
+    score: impl Fn(&[&[f64]]) -> f64,
+) -> Vec<usize> {
     while chosen.len() < m {
         let mut best: Option<(f64, usize)> = None;
         for &c in candidates.iter().filter(|c| !chosen.contains(c)) {

@@ -28,7 +28,14 @@ impl Default for SensorModel {
     fn default() -> Self {
         // The gain puts the ADC's clip (16383 DN) just below full well, as camera makers do, so
         // a saturated pixel reads exactly 16383 instead of full well plus read noise.
-        SensorModel { bits: 14, gain_e_per_dn: 2.75, bias_dn: 200.0, read_noise_e: 8.0, dark_current_e_per_s: 5.0, full_well_e: 45_000.0 }
+        SensorModel {
+            bits: 14,
+            gain_e_per_dn: 2.75,
+            bias_dn: 200.0,
+            read_noise_e: 8.0,
+            dark_current_e_per_s: 5.0,
+            full_well_e: 45_000.0,
+        }
     }
 }
 
@@ -61,7 +68,11 @@ impl SensorModel {
                     .iter()
                     .map(|&rate| {
                         let mean = ((rate as f64).max(0.0) + self.dark_current_e_per_s) * exposure_s;
-                        let electrons = if mean > 0.0 { Poisson::new(mean).map(|p| p.sample(&mut rng)).unwrap_or(mean) } else { 0.0 };
+                        let electrons = if mean > 0.0 {
+                            Poisson::new(mean).map(|p| p.sample(&mut rng)).unwrap_or(mean)
+                        } else {
+                            0.0
+                        };
                         let electrons = electrons.min(self.full_well_e) + read.sample(&mut rng);
                         (self.bias_dn + electrons / self.gain_e_per_dn).round().clamp(0.0, max) as u16
                     })
@@ -106,8 +117,16 @@ mod tests {
         let frame = sensor.expose(&rates, 64, 1.0, 1, 3);
         assert!(frame.iter().all(|&v| v == sensor.max_dn()), "{:?}", &frame[..4]);
         let rates: Vec<f32> = (0..64 * 64).map(|i| i as f32).collect();
-        let single = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(|| sensor.expose(&rates, 64, 0.5, 9, 2));
-        let many = rayon::ThreadPoolBuilder::new().num_threads(4).build().unwrap().install(|| sensor.expose(&rates, 64, 0.5, 9, 2));
+        let single = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap()
+            .install(|| sensor.expose(&rates, 64, 0.5, 9, 2));
+        let many = rayon::ThreadPoolBuilder::new()
+            .num_threads(4)
+            .build()
+            .unwrap()
+            .install(|| sensor.expose(&rates, 64, 0.5, 9, 2));
         assert_eq!(single, many);
     }
 }

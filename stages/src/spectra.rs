@@ -135,7 +135,8 @@ pub fn tunable_filter(centre: f64) -> Spectrum {
 /// The tunable-filter model with explicit parameters (as a dataset records them).
 pub fn filter_shape(centre: f64, fwhm: f64, crosstalk: f64, peak: f64) -> Spectrum {
     Spectrum::from_fn(|nm| {
-        peak * (gaussian(nm, centre, fwhm) + crosstalk * (gaussian(nm, centre - BAND_WIDTH, fwhm) + gaussian(nm, centre + BAND_WIDTH, fwhm)))
+        peak * (gaussian(nm, centre, fwhm)
+            + crosstalk * (gaussian(nm, centre - BAND_WIDTH, fwhm) + gaussian(nm, centre + BAND_WIDTH, fwhm)))
     })
 }
 

@@ -110,7 +110,11 @@ impl Simulator {
                 let s = sample?;
                 let layer = self.material.layer_at(s.normal);
                 let index = layers.iter().position(|(l, _)| std::ptr::eq(*l, layer)).unwrap_or(0);
-                Some(PixelTerms { cos_i: s.wi[2].max(0.0), layer: index, terms: self.material.angular_terms(layer, s.wi, s.wo) })
+                Some(PixelTerms {
+                    cos_i: s.wi[2].max(0.0),
+                    layer: index,
+                    terms: self.material.angular_terms(layer, s.wi, s.wo),
+                })
             })
             .collect();
         let terms = Arc::new(terms);
@@ -145,7 +149,10 @@ impl Simulator {
                 None => 0.0,
                 Some(p) => {
                     let l = &s.layers[p.layer];
-                    (self.scale * p.cos_i * (p.terms.specular * s.flat + p.terms.diffuse * l.diffuse + p.terms.emission * l.emission)) as f32
+                    (self.scale
+                        * p.cos_i
+                        * (p.terms.specular * s.flat + p.terms.diffuse * l.diffuse + p.terms.emission * l.emission))
+                        as f32
                 }
             })
             .collect()
@@ -170,7 +177,11 @@ pub struct VirtualRig {
 
 impl VirtualRig {
     pub fn new(simulator: Simulator, faults: Faults) -> VirtualRig {
-        VirtualRig { simulator: Arc::new(simulator), faults, state: Arc::new(Mutex::new(RigState { emission_nm: 560.0, ..Default::default() })) }
+        VirtualRig {
+            simulator: Arc::new(simulator),
+            faults,
+            state: Arc::new(Mutex::new(RigState { emission_nm: 560.0, ..Default::default() })),
+        }
     }
 
     pub fn devices(&self) -> (VirtualCamera, VirtualExcitation, VirtualEmissionFilter, VirtualTurntable) {
@@ -208,7 +219,10 @@ impl Camera for VirtualCamera {
         let mut state = self.state.lock().unwrap();
         state.exposures += 1;
         if self.faults.fail_after_frames > 0 && state.frames >= self.faults.fail_after_frames {
-            return Err(DeviceError::Failed { device: self.id(), message: "no response from the camera (simulated failure)".into() });
+            return Err(DeviceError::Failed {
+                device: self.id(),
+                message: "no response from the camera (simulated failure)".into(),
+            });
         }
         if self.faults.timeout_every > 0 && state.exposures.is_multiple_of(self.faults.timeout_every) {
             return Err(DeviceError::Timeout { device: self.id(), message: "readout timed out (simulated)".into() });
@@ -228,7 +242,10 @@ impl Camera for VirtualCamera {
         }
         lit.sort_by(f32::total_cmp);
         let gain = self.rig.sensor.gain_e_per_dn;
-        Ok(MeterReading { peak_dn_per_s: *lit.last().unwrap() as f64 / gain, dim_dn_per_s: lit[lit.len() / 10] as f64 / gain })
+        Ok(MeterReading {
+            peak_dn_per_s: *lit.last().unwrap() as f64 / gain,
+            dim_dn_per_s: lit[lit.len() / 10] as f64 / gain,
+        })
     }
 }
 
@@ -260,7 +277,10 @@ impl EmissionFilter for VirtualEmissionFilter {
     }
     fn tune(&mut self, emission_nm: f64) -> Result<(), DeviceError> {
         if !(400.0..=720.0).contains(&emission_nm) {
-            return Err(DeviceError::Failed { device: self.id(), message: format!("cannot tune to {emission_nm} nm (400–720 nm)") });
+            return Err(DeviceError::Failed {
+                device: self.id(),
+                message: format!("cannot tune to {emission_nm} nm (400–720 nm)"),
+            });
         }
         self.state.lock().unwrap().emission_nm = emission_nm;
         Ok(())
@@ -273,7 +293,10 @@ impl Turntable for VirtualTurntable {
     }
     fn rotate_to(&mut self, angle_deg: f64) -> Result<(), DeviceError> {
         if !(0.0..=180.0).contains(&angle_deg) {
-            return Err(DeviceError::Failed { device: self.id(), message: format!("angle {angle_deg}° outside 0–180°") });
+            return Err(DeviceError::Failed {
+                device: self.id(),
+                message: format!("angle {angle_deg}° outside 0–180°"),
+            });
         }
         self.state.lock().unwrap().angle_deg = angle_deg;
         Ok(())
@@ -300,11 +323,13 @@ mod tests {
         setup.focal_px = 0.45 * 400.0 / (25.0f64 / 60_000.0).asin().tan();
         let sim = Simulator::new(materials::by_name("spectralon").unwrap(), setup, SensorModel::default(), 1);
         let excitation = Excitation::Band(560.0);
-        let per_radiance = sim.scale * spectra::excitation_spectrum(excitation).times(&photon_response(560.0)).integral();
+        let per_radiance =
+            sim.scale * spectra::excitation_spectrum(excitation).times(&photon_response(560.0)).integral();
         for alpha_deg in [5.0, 60.0, 120.0] {
             let rates = sim.rates(alpha_deg, Some(excitation), 560.0);
             // Σ L Ω_pixel, with Ω_pixel = 1/f² for a narrow field of view.
-            let measured: f64 = rates.iter().map(|&r| r as f64 / per_radiance).sum::<f64>() / (setup.focal_px * setup.focal_px);
+            let measured: f64 =
+                rates.iter().map(|&r| r as f64 / per_radiance).sum::<f64>() / (setup.focal_px * setup.focal_px);
             let expected = lambert_sphere_flux(0.99, 25.0, 60_000.0, alpha_deg.to_radians());
             assert!((measured / expected - 1.0).abs() < 0.01, "α {alpha_deg}°: {measured} vs {expected}");
         }
@@ -312,7 +337,8 @@ mod tests {
 
     #[test]
     fn spectralon_face_on_gives_the_reference_rate() {
-        let sim = Simulator::new(materials::by_name("spectralon").unwrap(), Setup::new(65, 65), SensorModel::default(), 1);
+        let sim =
+            Simulator::new(materials::by_name("spectralon").unwrap(), Setup::new(65, 65), SensorModel::default(), 1);
         let rates = sim.rates(0.0, Some(Excitation::Band(560.0)), 560.0);
         let centre = rates[32 * 65 + 32] as f64;
         assert!((centre / REFERENCE_RATE - 1.0).abs() < 1e-3, "{centre}");
@@ -321,9 +347,12 @@ mod tests {
     #[test]
     fn fluorescence_appears_off_the_diagonal_only_for_fluorescent_materials() {
         let setup = Setup::new(32, 32);
-        let yellow = Simulator::new(materials::by_name("fluorescent_yellow").unwrap(), setup, SensorModel::default(), 1);
+        let yellow =
+            Simulator::new(materials::by_name("fluorescent_yellow").unwrap(), setup, SensorModel::default(), 1);
         let blue = Simulator::new(materials::by_name("glossy_blue").unwrap(), setup, SensorModel::default(), 1);
-        let total = |s: &Simulator, e: f64, o: f64| s.rates(40.0, Some(Excitation::Band(e)), o).iter().map(|&r| r as f64).sum::<f64>();
+        let total = |s: &Simulator, e: f64, o: f64| {
+            s.rates(40.0, Some(Excitation::Band(e)), o).iter().map(|&r| r as f64).sum::<f64>()
+        };
         let yellow_ratio = total(&yellow, 440.0, 540.0) / total(&yellow, 540.0, 540.0);
         let blue_ratio = total(&blue, 440.0, 540.0) / total(&blue, 540.0, 540.0);
         assert!(yellow_ratio > 0.05, "yellow fluoresces: {yellow_ratio}");

@@ -56,11 +56,7 @@ impl Workspace {
 
     /// Tags logged by stages that computed, in order.
     pub fn log(&self) -> Vec<String> {
-        std::fs::read_to_string(self.path().join("runs.log"))
-            .unwrap_or_default()
-            .lines()
-            .map(str::to_string)
-            .collect()
+        std::fs::read_to_string(self.path().join("runs.log")).unwrap_or_default().lines().map(str::to_string).collect()
     }
 
     pub fn clear_log(&self) {
@@ -78,7 +74,11 @@ pub fn events(stdout: &str) -> std::collections::BTreeMap<String, serde_json::Va
         .lines()
         .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
         .map(|v| {
-            let name = if v["event"] == "summary" { "summary".to_string() } else { v["stage"].as_str().unwrap_or("").to_string() };
+            let name = if v["event"] == "summary" {
+                "summary".to_string()
+            } else {
+                v["stage"].as_str().unwrap_or("").to_string()
+            };
             (name, v)
         })
         .collect()

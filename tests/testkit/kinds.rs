@@ -2,7 +2,7 @@
 //! stage for early cutoff, a failing stage, and a source that reads "hardware" from a file.
 
 use serde::{Deserialize, Serialize};
-use stage_api::{Artifact, Context, Inputs, ParamError, Params, Port, Role, StageError, StageKind, Outputs};
+use stage_api::{Artifact, Context, Inputs, Outputs, ParamError, Params, Port, Role, StageError, StageKind};
 use std::io::Write;
 
 fn log_run(tag: &str) {
@@ -193,7 +193,10 @@ impl StageKind for Probe {
         let path = ctx.pipeline_dir().join(&p.sensor);
         let text = std::fs::read_to_string(&path)
             .map_err(|e| StageError::Device { device: "probe".into(), message: format!("{}: {e}", path.display()) })?;
-        let value: f64 = text.trim().parse().map_err(|_| StageError::Device { device: "probe".into(), message: "bad reading".into() })?;
+        let value: f64 = text
+            .trim()
+            .parse()
+            .map_err(|_| StageError::Device { device: "probe".into(), message: "bad reading".into() })?;
         Ok(Outputs::default().with("value", number(value)).metric("value", value))
     }
 }

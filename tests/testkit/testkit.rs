@@ -9,6 +9,11 @@ static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 fn main() -> std::process::ExitCode {
     let mut registry = stage_api::Registry::new();
-    registry.add::<kinds::Number>().add::<kinds::Add>().add::<kinds::Round>().add::<kinds::Fail>().add::<kinds::Probe>();
+    registry
+        .add::<kinds::Number>()
+        .add::<kinds::Add>()
+        .add::<kinds::Round>()
+        .add::<kinds::Fail>()
+        .add::<kinds::Probe>();
     pipeline::cli::main_with(registry, std::env::args_os())
 }

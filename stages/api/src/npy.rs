@@ -166,7 +166,10 @@ mod tests {
         let bytes = encode(&array);
         assert_eq!(decode::<f32>(&bytes).unwrap(), array);
         assert!(matches!(decode::<f64>(&bytes), Err(NpyError::WrongDtype { .. })));
-        assert_eq!(decode::<f32>(&bytes[..bytes.len() - 1]).unwrap_err(), NpyError::WrongLength { found: 31, expected: 32 });
+        assert_eq!(
+            decode::<f32>(&bytes[..bytes.len() - 1]).unwrap_err(),
+            NpyError::WrongLength { found: 31, expected: 32 }
+        );
         let scalar = encode(&Array::new(vec![], vec![7i64]));
         assert_eq!(decode::<i64>(&scalar).unwrap().data, vec![7]);
     }

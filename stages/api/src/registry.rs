@@ -1,6 +1,6 @@
 //! Type erasure of stage kinds, so the engine can hold every kind in one table.
 
-use crate::{Context, Inputs, JobResources, ParamError, Params, Port, Role, StageError, StageKind, Outputs};
+use crate::{Context, Inputs, JobResources, Outputs, ParamError, Params, Port, Role, StageError, StageKind};
 use std::any::Any;
 use std::collections::BTreeMap;
 use std::marker::PhantomData;
