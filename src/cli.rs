@@ -324,6 +324,9 @@ fn save_run_record(
     let previous = store.get_run(run_id)?;
     let mut record = previous.clone().unwrap_or_default();
     record.pipeline_file = pipeline_file.display().to_string();
+    // Stages no longer in the file stop being roots; unfinished ones keep their last result.
+    let current: std::collections::BTreeSet<&String> = entries.iter().map(|(name, _, _)| name).collect();
+    record.stages.retain(|name, _| current.contains(name));
     for (name, node, result) in entries {
         if let Some(action) = &result.record {
             if matches!(result.status, Status::Ran | Status::Cached) {

@@ -443,3 +443,18 @@ fn store_location_follows_flag_then_env_then_file() {
     ws.ok(&["run", "p.toml", "--store", "from-flag"]);
     assert!(ws.path().join("from-flag/actions").exists());
 }
+
+#[test]
+fn a_stage_removed_from_the_file_is_no_longer_a_root() {
+    let ws = Workspace::new();
+    ws.write("p.toml", &CHAIN.replace("value = 1.2", "value = 1.2\npadding_bytes = 50000"));
+    ws.ok(&["run", "p.toml"]);
+    let without_side = CHAIN.replace("value = 1.2", "value = 1.2\npadding_bytes = 50000");
+    let cut = without_side.find("[stage.side]").unwrap();
+    ws.write("p.toml", &without_side[..cut]);
+    ws.ok(&["run", "p.toml"]);
+    let runs = std::fs::read_dir(ws.store().join("runs")).unwrap().next().unwrap().unwrap().path();
+    let record: serde_json::Value = serde_json::from_slice(&std::fs::read(runs).unwrap()).unwrap();
+    assert!(record["stages"].get("side").is_none(), "{record}");
+    assert!(record["stages"].get("total").is_some());
+}
