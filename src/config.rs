@@ -128,6 +128,16 @@ fn with_overrides(text: &str, overrides: &[Override]) -> String {
     combined
 }
 
+/// `--set stage.table.field=…` names a field of a table parameter: say how to set it.
+fn nested_hint(stage: &str, key: &str, known: &[&str]) -> Option<String> {
+    let (table, field) = key.split_once('.')?;
+    known.contains(&table).then(|| {
+        format!(
+            "`{table}` is a table: set it whole, e.g. `--set '{stage}.{table}={{ {field} = … }}'` (fields not given take their defaults)"
+        )
+    })
+}
+
 /// serde speaks Rust; users read TOML.
 fn plain_types(message: &str) -> String {
     let mut out = message.to_string();
@@ -358,7 +368,10 @@ impl<'a> Loader<'a> {
                         format!("unknown parameter `{}` for stage `{stage}` (kind `{}`)", key.get_ref(), kind.kind()),
                         "unknown parameter",
                     )
-                    .help(suggestion("parameters", key.get_ref(), known.clone())));
+                    .help(
+                        nested_hint(stage, key.get_ref(), &known)
+                            .unwrap_or_else(|| suggestion("parameters", key.get_ref(), known.clone())),
+                    ));
             }
         }
         let value_spans: BTreeMap<String, Range<usize>> =
