@@ -28,10 +28,17 @@ fn evaluated(
 pub fn plan(target: &Target, recapture: &[String], registry: &Registry) -> Result<ExitCode, Failure> {
     let (dag, evaluations, _) = evaluated(target, recapture, registry)?;
     let width = dag.nodes.iter().map(|n| n.label.len()).max().unwrap_or(5);
+    let kind_width = dag.nodes.iter().map(|n| n.stage().kind.kind().len()).max().unwrap_or(4);
     for &n in &dag.order {
         let e = &evaluations[n];
         let kind = dag.nodes[n].stage().kind.kind();
-        println!("{:width$}  {:8}  {:<10}  {}", dag.nodes[n].label, e.verdict.as_str(), kind, e.reasons.join("; "));
+        println!(
+            "{:width$}  {:8}  {:<kind_width$}  {}",
+            dag.nodes[n].label,
+            e.verdict.as_str(),
+            kind,
+            e.reasons.join("; ")
+        );
     }
     let count = |v: Verdict| evaluations.iter().filter(|e| e.verdict == v).count();
     println!(
@@ -206,9 +213,10 @@ pub fn fsck(store_dir: &Path) -> Result<ExitCode, Failure> {
 
 pub fn kinds(kind: Option<&str>, registry: &Registry) -> Result<ExitCode, Failure> {
     let Some(name) = kind else {
+        let width = registry.names().map(str::len).max().unwrap_or(4);
         for name in registry.names() {
             let k = registry.get(name).unwrap();
-            println!("{name:16} v{}  {}", k.version(), k.description());
+            println!("{name:width$}  v{}  {}", k.version(), k.description());
         }
         return Ok(ExitCode::SUCCESS);
     };
