@@ -246,9 +246,6 @@ struct Recorder {
 
 impl Recorder {
     fn new(sensor: &SensorModel) -> Recorder {
-        let level = (sensor.bias_dn + sensor.full_well_e / sensor.gain_e_per_dn).min(sensor.max_dn() as f64);
-        // Within two read-noise sigmas of the clip level counts as saturated.
-        let margin = 2.0 * sensor.read_noise_e / sensor.gain_e_per_dn;
         Recorder {
             files: vec![],
             entries: vec![],
@@ -256,7 +253,8 @@ impl Recorder {
             thumbnails: vec![],
             width: 0,
             bias_dn: sensor.bias_dn,
-            saturation_dn: (level - margin).max(0.0) as u16,
+            // Within two read-noise sigmas of the clip level counts as saturated.
+            saturation_dn: sensor.saturation_dn(2.0).max(0.0) as u16,
         }
     }
 

@@ -137,7 +137,7 @@ impl StageKind for HdrMerge {
         }
         let settings: Vec<Setting> = series.iter().map(|s| s.setting.clone()).collect();
         let truth = truth_for(capture, &manifest, &settings)?;
-        let metrics = accuracy(&merged, truth.as_deref(), &manifest.sensor, &series, &manifest, pixels);
+        let metrics = accuracy(&merged, truth.as_deref(), &series, &manifest, params.saturation_margin_sigma);
         let info = MergeInfo {
             units: "electrons per second of signal (dark current and bias removed)".into(),
             settings: settings.clone(),
@@ -232,12 +232,6 @@ impl Merged {
     }
 }
 
-/// The DN from which a sample counts as saturated.
-pub fn saturation_dn(sensor: &SensorModel, margin_sigma: f64) -> f64 {
-    let clip = (sensor.bias_dn + sensor.full_well_e / sensor.gain_e_per_dn).min(sensor.max_dn() as f64);
-    clip - margin_sigma * sensor.read_noise_e / sensor.gain_e_per_dn
-}
-
 /// Merges one exposure series (any order) pixel by pixel.
 pub fn merge_series(
     exposures: &[Exposure],
@@ -260,7 +254,7 @@ pub fn merge_series(
         }
     }
     let dark_levels: Vec<Vec<f64>> = exposures.iter().map(|e| dark_level(e, sensor, params.dark, pixels)).collect();
-    let saturated = saturation_dn(sensor, params.saturation_margin_sigma);
+    let saturated = sensor.saturation_dn(params.saturation_margin_sigma);
     let results: Vec<(f32, f32, u8)> = (0..pixels)
         .into_par_iter()
         .map(|p| {
@@ -386,11 +380,13 @@ pub fn crlb(rate: f64, exposures: &[(f64, bool)], sensor: &SensorModel) -> f64 {
 fn accuracy(
     merged: &Merged,
     truth: Option<&[f32]>,
-    sensor: &SensorModel,
     series: &[Series],
     manifest: &Manifest,
-    pixels: usize,
+    margin_sigma: f64,
 ) -> Vec<(&'static str, f64)> {
+    let sensor = &manifest.sensor;
+    let pixels = manifest.setup.width * manifest.setup.height;
+    let saturated = sensor.saturation_dn(margin_sigma);
     let Some(truth) = truth else {
         let invalid = merged.valid.iter().filter(|&&v| v == 0).count() as f64 / merged.valid.len().max(1) as f64;
         return vec![("invalid_fraction", invalid)];
@@ -413,7 +409,7 @@ fn accuracy(
             error2 += e * e;
             truth2 += true_rate * true_rate;
             let unsaturated: Vec<(f64, bool)> =
-                exposures.iter().map(|&t| (t, sensor.mean_dn(true_rate, t) >= saturation_dn(sensor, 2.0))).collect();
+                exposures.iter().map(|&t| (t, sensor.mean_dn(true_rate, t) >= saturated)).collect();
             bound += crlb(true_rate, &unsaturated, sensor);
         }
     }
@@ -466,7 +462,7 @@ mod tests {
         let mean = merged.radiance.iter().map(|&r| r as f64).sum::<f64>() / n;
         let mse = merged.radiance.iter().map(|&r| (r as f64 - rate as f64).powi(2)).sum::<f64>() / n;
         let exposures: Vec<(f64, bool)> =
-            SERIES.iter().map(|&t| (t, sensor.mean_dn(rate as f64, t) >= saturation_dn(&sensor, 2.0))).collect();
+            SERIES.iter().map(|&t| (t, sensor.mean_dn(rate as f64, t) >= sensor.saturation_dn(2.0))).collect();
         let bound = crlb(rate as f64, &exposures, &sensor);
         assert!((mean / rate as f64 - 1.0).abs() < 1e-3, "unbiased: {mean}");
         assert!((mse / bound - 1.0).abs() < 0.1, "variance {mse} vs bound {bound}");

@@ -49,6 +49,13 @@ impl SensorModel {
         ((self.max_dn() as f64 - self.bias_dn).min(self.full_well_e / self.gain_e_per_dn)) * 0.9
     }
 
+    /// The DN from which a sample counts as saturated: the clip level (full well or ADC) less
+    /// `margin_sigma` read-noise sigmas.
+    pub fn saturation_dn(&self, margin_sigma: f64) -> f64 {
+        let clip = (self.bias_dn + self.full_well_e / self.gain_e_per_dn).min(self.max_dn() as f64);
+        clip - margin_sigma * self.read_noise_e / self.gain_e_per_dn
+    }
+
     /// Noise-free mean DN for a signal rate (electrons/s from light) and exposure.
     pub fn mean_dn(&self, rate_e_per_s: f64, exposure_s: f64) -> f64 {
         let electrons = ((rate_e_per_s + self.dark_current_e_per_s) * exposure_s).min(self.full_well_e);
