@@ -151,8 +151,10 @@ impl Merged {
     /// the reference's signal per unit cosθ_i.
     fn pair_levels(&self, min_cosine: f64) -> Result<BTreeMap<PairKey, f64>, StageError> {
         let mut levels = BTreeMap::new();
+        let angles = distinct_angles(&self.info.settings);
+        let geometries: Vec<Vec<Option<PixelSample>>> = angles.iter().map(|&a| self.info.setup.pixels(a)).collect();
         for (s, setting) in self.info.settings.iter().enumerate() {
-            let geometry = self.info.setup.pixels(setting.angle_deg);
+            let geometry = &geometries[angles.iter().position(|&a| a == setting.angle_deg).expect("angle listed")];
             let mut ratios: Vec<f64> = geometry
                 .iter()
                 .enumerate()

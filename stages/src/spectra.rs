@@ -159,11 +159,6 @@ pub fn excitation_spectrum(excitation: Excitation) -> Spectrum {
     }
 }
 
-/// The camera's response to light leaving the sample through the emission filter at `emission`.
-pub fn emission_response(emission: f64) -> Spectrum {
-    tunable_filter(emission).times(&camera_quantum_efficiency())
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
