@@ -64,6 +64,30 @@ fn an_exported_capture_replays_to_the_same_output() {
 }
 
 #[test]
+fn session_dark_frames_are_taken_once_replay_and_merge_as_well() {
+    let ws = Workspace::new();
+    ws.write("capture.toml", SMALL);
+    let per_angle = events(&ok(&ws, &["run", "capture.toml", "--json"]));
+    let once = events(&ok(&ws, &["run", "capture.toml", "--json", "--set", "dense.dark_frames=\"per_session\""]));
+    let darks = |e: &std::collections::BTreeMap<String, serde_json::Value>| {
+        e["dense"]["metrics"]["dark_frames"].as_f64().unwrap()
+    };
+    assert!(darks(&once) < darks(&per_angle), "{} vs {}", darks(&once), darks(&per_angle));
+    let hours = |e: &std::collections::BTreeMap<String, serde_json::Value>| {
+        e["dense"]["metrics"]["acquisition_hours"].as_f64().unwrap()
+    };
+    assert!(hours(&once) < hours(&per_angle));
+    let rel = |e: &std::collections::BTreeMap<String, serde_json::Value>| {
+        e["merged"]["metrics"]["rel_rmse"].as_f64().unwrap()
+    };
+    assert!(rel(&once) < 0.05 && (rel(&once) - rel(&per_angle)).abs() < 0.01, "{} vs {}", rel(&once), rel(&per_angle));
+    ok(&ws, &["export", "capture.toml", "dense", "recorded", "--set", "dense.dark_frames=\"per_session\""]);
+    ws.write("replay.toml", &replay_pipeline("recorded"));
+    let replayed = events(&ok(&ws, &["run", "replay.toml", "--json"]));
+    assert_eq!(replayed["dense"]["outputs"], once["dense"]["outputs"], "the replay keeps the session's darks");
+}
+
+#[test]
 fn captures_do_not_depend_on_thread_count() {
     let hash = |threads: &str| {
         let ws = Workspace::new();
@@ -334,4 +358,91 @@ fn pca_of_calibrated_samples_and_its_hard_cases() {
     assert_eq!(out.status.code(), Some(1));
     let message = events(&String::from_utf8(out.stdout).unwrap())["basis"]["message"].as_str().unwrap().to_string();
     assert!(message.contains("PCA needs every pair"), "{message}");
+}
+
+/// The PCA-steered loop at test scale, from a single dense angle: basis, selection (with pairs
+/// the rig cannot measure), a sparse capture, its calibration, and the reconstruction, compared
+/// with the truth and with a dense capture at the sparse angles.
+const STEERED: &str = r#"
+[stage.select]
+kind = "select_pairs"
+inputs = { basis = "basis" }
+pairs = 5
+unavailable = [[560.0, 560.0], [600.0, 600.0]]
+
+[stage.sparse]
+kind = "capture"
+inputs = { pairs = "select" }
+material = "fluorescent_orange"
+angles_deg = [70.0, 100.0]
+width = 48
+height = 48
+seed = 7
+
+[stage.sparse_merged]
+kind = "hdr_merge"
+inputs = { capture = "sparse" }
+
+[stage.sparse_calibrated]
+kind = "calibrate"
+inputs = { radiance = "sparse_merged", reference = "reference_merged" }
+
+[stage.check]
+kind = "capture"
+material = "fluorescent_orange"
+angles_deg = [70.0, 100.0]
+width = 48
+height = 48
+seed = 8
+
+[stage.check_merged]
+kind = "hdr_merge"
+inputs = { capture = "check" }
+
+[stage.check_calibrated]
+kind = "calibrate"
+inputs = { radiance = "check_merged", reference = "reference_merged" }
+
+[stage.reconstructed]
+kind = "reconstruct"
+inputs = { basis = "basis", dense = "calibrated", sparse = "sparse_calibrated", reference = "check_calibrated" }
+"#;
+
+#[test]
+fn pca_steered_reconstruction_from_one_dense_angle_matches_truth_and_a_dense_capture() {
+    let ws = Workspace::new();
+    let file =
+        format!("{CALIBRATION}\n[stage.basis]\nkind = \"pca\"\ninputs = {{ samples = \"calibrated\" }}\n{STEERED}");
+    ws.write("p.toml", &file);
+    let run = events(&ok(&ws, &["run", "p.toml", "--json"]));
+    let m = &run["reconstructed"]["metrics"];
+    let metric = |name: &str| m[name].as_f64().unwrap_or(f64::NAN);
+    assert_eq!(metric("measured_pairs"), 5.0, "{m}");
+    // (Measured: 52.6 and 56.1 dB, 2.3 % overall and 0.76 % on the diagonal.)
+    assert!(metric("psnr_nonspecular_db") > 45.0 && metric("psnr_specular_db") > 40.0, "{m}");
+    assert!(metric("rel_rmse") < 0.05 && metric("rel_rmse_diagonal") < 0.015, "{m}");
+    // Against a dense capture of the same angles (with its own noise): close, not identical.
+    assert!(metric("rel_rmse_vs_dense") < 0.03 && metric("rel_rmse_vs_dense") > 0.0, "{m}");
+    assert!(metric("acquisition_speedup") > 1.0, "{m}");
+    // The selection respected what the rig cannot measure.
+    ok(&ws, &["export", "p.toml", "select", "sel"]);
+    let chosen = std::fs::read_to_string(ws.path().join("sel/pairs.json")).unwrap();
+    let list: serde_json::Value = serde_json::from_str(&chosen).unwrap();
+    for pair in list["pairs"].as_array().unwrap() {
+        let (e, o) = (pair["excitation"]["band"].as_f64().unwrap(), pair["emission"].as_f64().unwrap());
+        assert!(!(e == o && (e == 560.0 || e == 600.0)), "{chosen}");
+    }
+    // A non-fluorescent material: the off-diagonal columns are all noise (rank-deficient); the
+    // reconstruction still matches the truth on the diagonal.
+    let set = |m: &str| ["sample", "sparse", "check"].map(|s| format!("{s}.material=\"{m}\""));
+    let mut args = vec!["run", "p.toml", "--json"];
+    let glossy = set("glossy_blue");
+    for s in &glossy {
+        args.extend(["--set", s.as_str()]);
+    }
+    let plain = events(&ok(&ws, &args));
+    let m = &plain["reconstructed"]["metrics"];
+    assert!(m["rel_rmse_diagonal"].as_f64().unwrap() < 0.015, "{m}");
+    assert!(m["psnr_nonspecular_db"].as_f64().unwrap() > 45.0, "{m}");
+    assert!(m["rel_rmse_fluorescence"].is_null(), "no fluorescence to be relative to: {m}");
 }

@@ -68,9 +68,9 @@ fn capture_pipeline_runs_as_the_readme_says() {
     let first = run(&[]);
     let metrics = &first["dense"]["metrics"];
     assert_eq!(metrics["pairs"], 170.0);
-    assert_eq!(metrics["angles"], 3.0);
+    assert_eq!(metrics["angles"], 2.0);
     let hours = metrics["acquisition_hours"].as_f64().unwrap();
-    assert!((1.0..10.0).contains(&hours), "three dense angles take hours, not minutes or days: {hours}");
+    assert!((0.5..10.0).contains(&hours), "two dense angles take hours, not minutes or days: {hours}");
     assert!(metrics["saturated_fraction"].as_f64().unwrap() < 1e-3, "auto exposure keeps the highlight: {metrics}");
     let merged = &first["merged"]["metrics"];
     let ratio = merged["variance_to_crlb"].as_f64().unwrap();
@@ -81,17 +81,31 @@ fn capture_pipeline_runs_as_the_readme_says() {
     assert!(value("crosstalk_residual") < 0.02 && value("rel_rmse_diagonal") < 0.02, "{calibrated}");
     assert!(value("rel_rmse_fluorescence_far") < 0.05 && value("reciprocity_residual") < 0.05, "{calibrated}");
     let binned = &first["binned"]["metrics"];
-    let metric = |name: &str| binned[name].as_f64().unwrap();
+    let dense_only = |name: &str| binned[name].as_f64().unwrap();
+    assert!(dense_only("filled_fraction") > 0.9, "two angles leave most bins empty: {binned}");
+    assert!(dense_only("solver_residual") <= 1e-6, "the fill converged: {binned}");
     assert!(
-        metric("filled_fraction") > 0.5 && metric("filled_fraction") < 1.0,
-        "three angles leave most bins empty: {binned}"
+        dense_only("rel_rmse_measured") < dense_only("rel_rmse_filled"),
+        "measured bins beat filled ones: {binned}"
     );
-    assert!(metric("solver_residual") <= 1e-6, "the fill converged: {binned}");
-    assert!(metric("rel_rmse_measured") < metric("rel_rmse_filled"), "measured bins beat filled ones: {binned}");
     let basis = &first["basis"]["metrics"];
     assert!(basis["residual_energy"].as_f64().unwrap() < 1e-3, "{basis}");
     assert_eq!(first["select"]["metrics"]["cond_p"].as_f64().map(|c| c < 10.0), Some(true), "{}", first["select"]);
     assert_eq!(first["sparse"]["metrics"]["pairs"], 5.0, "the sparse capture measures the selected pairs");
+    // The targets: ≥ 45 dB off the highlight and ≥ 22 dB on it at an intermediate angle
+    // from 5 pairs, at ≥ 8× less acquisition time (measured: 52.7 dB, 63.2 dB, 10.2×).
+    let reconstructed = &first["reconstructed"]["metrics"];
+    let r = |name: &str| reconstructed[name].as_f64().unwrap();
+    assert_eq!(r("measured_pairs"), 5.0);
+    assert!(r("psnr_nonspecular_db") >= 45.0 && r("psnr_specular_db") >= 22.0, "{reconstructed}");
+    assert!(r("acquisition_speedup") >= 8.0, "{reconstructed}");
+    assert!(r("rel_rmse_diagonal") < 0.01 && r("rel_rmse_fluorescence_far") < 0.08, "{reconstructed}");
+    // The sparse angles fill the grid: off the highlight the full BRRDF is far better than the
+    // dense angles alone.
+    let brrdf = &first["brrdf"]["metrics"];
+    let full = |name: &str| brrdf[name].as_f64().unwrap();
+    assert!(full("filled_fraction") < 0.6, "{brrdf}");
+    assert!(full("rel_rmse_nonhighlight") < dense_only("rel_rmse_nonhighlight") / 10.0, "{brrdf} vs {binned}");
     let second = run(&[]);
     for stage in [
         "dense",
@@ -104,6 +118,9 @@ fn capture_pipeline_runs_as_the_readme_says() {
         "select",
         "sparse",
         "sparse_merged",
+        "sparse_calibrated",
+        "reconstructed",
+        "brrdf",
     ] {
         assert_eq!(second[stage]["status"], "cached", "{stage}");
     }

@@ -70,13 +70,20 @@ pub struct CalibrationInfo {
     /// Per setting: the scale a (signal per unit R per unit cosθ_i) and the crosstalk ratio used.
     pub scale: Vec<f64>,
     pub crosstalk_ratio: Vec<f64>,
+    /// Per setting: c such that the value is R[o][i] + c·R[i][i], the crosstalk leak left in
+    /// where the diagonal pair was not measured at that angle (0 where none is left).
+    #[serde(default)]
+    pub leak_coefficient: Vec<f64>,
+    /// Hours the capture took, when the dataset says.
+    #[serde(default)]
+    pub acquisition_hours: Option<f64>,
 }
 
 pub struct Calibrate;
 
 impl StageKind for Calibrate {
     const KIND: &'static str = "calibrate";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const DESCRIPTION: &'static str = "Turns merged signal into calibrated bispectral samples with directions (Spectralon reference, crosstalk correction, reciprocity check).";
     type Params = CalibrateParams;
 
@@ -252,6 +259,7 @@ struct Calibrated {
     angle_index: Vec<usize>,
     scale: Vec<f64>,
     crosstalk: Vec<f64>,
+    leak: Vec<f64>,
     /// Settings whose crosstalk leak could not be removed (no diagonal pair at their angle).
     uncorrected: usize,
 }
@@ -268,6 +276,7 @@ impl Calibrated {
             angle_index,
             scale: vec![],
             crosstalk: vec![],
+            leak: vec![],
             uncorrected: 0,
         }
     }
@@ -301,12 +310,20 @@ impl Calibrated {
         if leaks && params.crosstalk_correction && diagonal_index.is_none() {
             self.uncorrected += 1;
         }
-        let ratio = match (is_diagonal || !params.crosstalk_correction, diagonal_index, reference_diagonal) {
-            (false, Some(_), Some(level)) => {
-                references.get(&pair_key(setting)).map_or(reflect_model / diagonal_model, |r| r / level)
-            }
-            (false, Some(_), None) => reflect_model / diagonal_model,
-            _ => 0.0,
+        // The leak, in signal units: m_io = a_io·R_io + ratio·m_ii (the Spectralon's off-diagonal
+        // signal is nothing but leak).
+        let leak_ratio = match reference_diagonal {
+            Some(level) => references.get(&pair_key(setting)).map_or(reflect_model / diagonal_model, |r| r / level),
+            None => reflect_model / diagonal_model,
+        };
+        let corrected = !is_diagonal && params.crosstalk_correction && diagonal_index.is_some();
+        let ratio = if corrected { leak_ratio } else { 0.0 };
+        // What stays in the value when the leak is not removed: c_io·R_ii with c_io in units of R,
+        // recorded so that a reconstruction can model it. Only where R_ii is a pair of the grid.
+        let leak = if !is_diagonal && !corrected && leaks && reference_diagonal.is_some() {
+            leak_ratio * per_unit * diagonal_model / scale
+        } else {
+            0.0
         };
         let angle = self.angle_index[s];
         let p_count = sample.pixels;
@@ -337,6 +354,7 @@ impl Calibrated {
         }
         self.scale.push(scale);
         self.crosstalk.push(ratio);
+        self.leak.push(leak);
         Ok(())
     }
 
@@ -360,6 +378,8 @@ impl Calibrated {
             material: sample.info.material.clone(),
             scale: self.scale.clone(),
             crosstalk_ratio: self.crosstalk.clone(),
+            leak_coefficient: self.leak.clone(),
+            acquisition_hours: sample.info.acquisition_hours,
         };
         Artifact::new("samples")
             .with_npy("value.npy", &Array::new(shape.clone(), self.value.clone()))
@@ -570,6 +590,7 @@ mod tests {
             sensor: SensorModel::default(),
             spectra: crate::dataset::SpectralData::of_virtual_rig(),
             material: Some(material.into()),
+            acquisition_hours: None,
         };
         Merged {
             info,

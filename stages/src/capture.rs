@@ -4,8 +4,8 @@
 
 use crate::dataset::{self, Acquisition, Devices, FrameEntry, Manifest, SpectralData, Truth, TruthSetting};
 use crate::devices::{
-    self, Camera, EmissionFilter, ExcitationSource, ExposurePolicy, FrameKind, FrameRecord, Overheads, RawFrame, Rig,
-    SessionPlan, Turntable,
+    self, Camera, DarkSchedule, EmissionFilter, ExcitationSource, ExposurePolicy, FrameKind, FrameRecord, Overheads,
+    RawFrame, Rig, SessionPlan, Turntable,
 };
 use crate::geometry::Setup;
 use crate::materials;
@@ -63,6 +63,9 @@ pub struct CaptureParams {
     pub sensor: SensorModel,
     pub overheads: Overheads,
     pub max_retries: u32,
+    /// Dark frames `per_angle` (every distinct exposure time at each angle) or `per_session`
+    /// (once, at the end).
+    pub dark_frames: DarkSchedule,
     /// Virtual device fault injection: every n-th exposure times out once (0: never).
     pub fault_timeout_every: u64,
     /// Virtual device fault injection: the camera dies after n frames (0: never).
@@ -87,6 +90,7 @@ impl Default for CaptureParams {
             sensor: SensorModel::default(),
             overheads: Overheads::default(),
             max_retries: 3,
+            dark_frames: DarkSchedule::PerAngle,
             fault_timeout_every: 0,
             fault_fail_after_frames: 0,
             truth: true,
@@ -371,6 +375,7 @@ fn capture_virtual(params: &CaptureParams, inputs: &Inputs, ctx: &dyn Context) -
         pairs: pairs.clone(),
         exposure,
         max_retries: params.max_retries,
+        darks: params.dark_frames,
     };
     let mut rig_handles =
         Rig { camera: &mut camera, excitation: &mut excitation, emission: &mut emission, turntable: &mut turntable };
@@ -471,7 +476,7 @@ fn replay(params: &CaptureParams, ctx: &dyn Context) -> Result<Outputs, StageErr
     let loaded =
         dataset::load(&dir).map_err(|e| StageError::Input { port: "dataset".into(), message: e.to_string() })?;
     let rig = ReplayRig::new(&loaded);
-    let (angles, pairs, series) = ReplayRig::plan(&loaded);
+    let (angles, pairs, series, darks) = ReplayRig::plan(&loaded);
     let (mut camera, mut excitation, mut emission, mut turntable) = rig.devices();
     let mut handles =
         Rig { camera: &mut camera, excitation: &mut excitation, emission: &mut emission, turntable: &mut turntable };
@@ -480,6 +485,7 @@ fn replay(params: &CaptureParams, ctx: &dyn Context) -> Result<Outputs, StageErr
         pairs: pairs.clone(),
         exposure: ExposurePolicy::Recorded(series),
         max_retries: 0,
+        darks,
     };
     let recorded = &loaded.manifest;
     let session = run_rig(&mut handles, &plan, &recorded.acquisition.overheads, &recorded.sensor, ctx, &|_| {

@@ -206,18 +206,15 @@ fn check_relative(file: &str) -> Result<(), String> {
     Ok(())
 }
 
-/// Every light exposure at an angle needs a dark frame of the same exposure at that angle.
+/// Every light exposure needs a dark frame of the same exposure: at its angle, or taken once for
+/// the session.
 fn check_dark_frames(manifest: &Manifest) -> Result<(), (usize, String)> {
-    let darks: Vec<(f64, f64)> = manifest
-        .frames
-        .iter()
-        .filter(|f| f.record.kind == FrameKind::Dark)
-        .map(|f| (f.record.angle_deg, f.record.exposure_s))
-        .collect();
+    let dark_exposures: Vec<f64> =
+        manifest.frames.iter().filter(|f| f.record.kind == FrameKind::Dark).map(|f| f.record.exposure_s).collect();
     for (n, f) in manifest.frames.iter().enumerate() {
         let r = &f.record;
-        if r.kind == FrameKind::Light && !darks.contains(&(r.angle_deg, r.exposure_s)) {
-            return Err((n, format!("no dark frame with exposure {} s at angle {}°: add one (the light series needs it for dark subtraction)", r.exposure_s, r.angle_deg)));
+        if r.kind == FrameKind::Light && !dark_exposures.contains(&r.exposure_s) {
+            return Err((n, format!("no dark frame with exposure {} s (at angle {}° or for the session): add one (the light series needs it for dark subtraction)", r.exposure_s, r.angle_deg)));
         }
         if r.kind == FrameKind::Light && r.excitation.is_none() {
             return Err((n, "a light frame needs an `excitation`".into()));

@@ -146,13 +146,25 @@ pub struct FrameRecord {
     pub timestamp_s: f64,
 }
 
+/// When dark frames are taken: one per distinct exposure time at each angle, or once for the
+/// whole session at its end (dark current depends on exposure and sensor temperature, not on the
+/// turntable; a short session on a cooled camera needs one set).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DarkSchedule {
+    #[default]
+    PerAngle,
+    PerSession,
+}
+
 /// What a session measures: every pair at every angle, each with an exposure series, and dark
-/// frames for every distinct exposure time at each angle.
+/// frames for every distinct exposure time, as `darks` schedules them.
 pub struct SessionPlan {
     pub angles_deg: Vec<f64>,
     pub pairs: Vec<Pair>,
     pub exposure: ExposurePolicy,
     pub max_retries: u32,
+    pub darks: DarkSchedule,
 }
 
 #[derive(Debug)]
@@ -183,10 +195,10 @@ pub fn run_session(
     let total = (plan.angles_deg.len() * plan.pairs.len()) as u64;
     let mut done = 0;
     let mut last_excitation: Option<Excitation> = None;
+    let mut dark_exposures: Vec<f64> = vec![];
     for &angle in &plan.angles_deg {
         session.retry(|| rig.turntable.rotate_to(angle))?;
         session.clock.seconds += overheads.turntable_move_s;
-        let mut dark_exposures: Vec<f64> = vec![];
         for pair in &plan.pairs {
             if last_excitation != Some(pair.excitation) {
                 session.retry(|| rig.excitation.select(pair.excitation))?;
@@ -224,11 +236,14 @@ pub fn run_session(
                 return Err(SessionFailure { error, frames_kept: session.frames });
             }
         }
-        session.retry(|| rig.excitation.off())?;
-        last_excitation = None;
-        dark_exposures.sort_by(f64::total_cmp);
-        for t in dark_exposures {
-            session.frame(rig, FrameKind::Dark, angle, None, 0.0, t, record)?;
+        let last_angle = Some(angle) == plan.angles_deg.last().copied();
+        if plan.darks == DarkSchedule::PerAngle || last_angle {
+            session.retry(|| rig.excitation.off())?;
+            last_excitation = None;
+            dark_exposures.sort_by(f64::total_cmp);
+            for t in std::mem::take(&mut dark_exposures) {
+                session.frame(rig, FrameKind::Dark, angle, None, 0.0, t, record)?;
+            }
         }
     }
     Ok(session.clock)

@@ -10,7 +10,7 @@
 //! unsaturated exposures. The Debevec–Malik hat-weighted merge is kept as `method = "hat"`.
 
 use crate::dataset::{self, Manifest, TruthSetting};
-use crate::devices::FrameKind;
+use crate::devices::{FrameKind, FrameRecord};
 use crate::sensor::SensorModel;
 use crate::spectra::Excitation;
 use rayon::prelude::*;
@@ -83,13 +83,16 @@ pub struct MergeInfo {
     pub sensor: SensorModel,
     pub spectra: dataset::SpectralData,
     pub material: Option<String>,
+    /// Hours the capture took (from its manifest), carried on for acquisition-time reports.
+    #[serde(default)]
+    pub acquisition_hours: Option<f64>,
 }
 
 pub struct HdrMerge;
 
 impl StageKind for HdrMerge {
     const KIND: &'static str = "hdr_merge";
-    const VERSION: u32 = 2;
+    const VERSION: u32 = 3;
     const DESCRIPTION: &'static str =
         "Merges exposure series into per-pixel signal rates with variances and a validity mask.";
     type Params = MergeParams;
@@ -126,9 +129,7 @@ impl StageKind for HdrMerge {
                 .iter()
                 .map(|&f| {
                     let record = &manifest.frames[f].record;
-                    let dark = darks
-                        .get(&(record.angle_deg.to_bits(), record.exposure_s.to_bits()))
-                        .map(|&d| frames[d].as_slice());
+                    let dark = darks.find(record.angle_deg, record.exposure_s).map(|d| frames[d].as_slice());
                     Exposure { exposure_s: record.exposure_s, light: &frames[f], dark }
                 })
                 .collect::<Vec<_>>();
@@ -145,6 +146,7 @@ impl StageKind for HdrMerge {
             sensor: manifest.sensor,
             spectra: manifest.spectra.clone(),
             material: manifest.truth.as_ref().map(|t| t.material.clone()),
+            acquisition_hours: Some(manifest.acquisition.hours),
         };
         let shape = vec![settings.len(), height, width];
         let preview_images: Vec<&[f32]> = merged.radiance.chunks(pixels).take(12).collect();
@@ -196,15 +198,34 @@ fn group_series(manifest: &Manifest) -> Vec<Series> {
     series
 }
 
-/// (angle, exposure) → dark frame index.
-fn dark_frames(manifest: &Manifest) -> BTreeMap<(u64, u64), usize> {
-    manifest
+/// The dark frames of a capture by (angle, exposure) and by exposure alone (a session's darks
+/// taken once serve every angle).
+struct DarkFrames {
+    by_angle: BTreeMap<(u64, u64), usize>,
+    by_exposure: BTreeMap<u64, usize>,
+}
+
+impl DarkFrames {
+    fn find(&self, angle_deg: f64, exposure_s: f64) -> Option<usize> {
+        self.by_angle
+            .get(&(angle_deg.to_bits(), exposure_s.to_bits()))
+            .or_else(|| self.by_exposure.get(&exposure_s.to_bits()))
+            .copied()
+    }
+}
+
+fn dark_frames(manifest: &Manifest) -> DarkFrames {
+    let darks: Vec<(usize, &FrameRecord)> = manifest
         .frames
         .iter()
         .enumerate()
         .filter(|(_, e)| e.record.kind == FrameKind::Dark)
-        .map(|(i, e)| ((e.record.angle_deg.to_bits(), e.record.exposure_s.to_bits()), i))
-        .collect()
+        .map(|(i, e)| (i, &e.record))
+        .collect();
+    DarkFrames {
+        by_angle: darks.iter().map(|(i, r)| ((r.angle_deg.to_bits(), r.exposure_s.to_bits()), *i)).collect(),
+        by_exposure: darks.iter().map(|(i, r)| (r.exposure_s.to_bits(), *i)).collect(),
+    }
 }
 
 pub struct Exposure<'a> {
@@ -391,7 +412,10 @@ fn accuracy(
         let invalid = merged.valid.iter().filter(|&&v| v == 0).count() as f64 / merged.valid.len().max(1) as f64;
         return vec![("invalid_fraction", invalid)];
     };
-    let (mut error2, mut truth2, mut bound, mut lit, mut invalid) = (0.0f64, 0.0f64, 0.0f64, 0usize, 0usize);
+    let (mut error2, mut truth2, mut lit, mut invalid) = (0.0f64, 0.0f64, 0usize, 0usize);
+    // The bound's sums leave out pixels whose mean saturates every exposure (a noise draw just
+    // under the clip made them valid; their bound is infinite).
+    let (mut bounded_error2, mut bound) = (0.0f64, 0.0f64);
     for (s, serie) in series.iter().enumerate() {
         let exposures: Vec<f64> = serie.frames.iter().map(|&f| manifest.frames[f].record.exposure_s).collect();
         for p in 0..pixels {
@@ -410,14 +434,18 @@ fn accuracy(
             truth2 += true_rate * true_rate;
             let unsaturated: Vec<(f64, bool)> =
                 exposures.iter().map(|&t| (t, sensor.mean_dn(true_rate, t) >= saturated)).collect();
-            bound += crlb(true_rate, &unsaturated, sensor);
+            let pixel_bound = crlb(true_rate, &unsaturated, sensor);
+            if pixel_bound.is_finite() {
+                bound += pixel_bound;
+                bounded_error2 += e * e;
+            }
         }
     }
     let rel_rmse = if truth2 > 0.0 { (error2 / truth2).sqrt() } else { 0.0 };
     vec![
         ("rel_rmse", rel_rmse),
         ("snr_db", if error2 > 0.0 { 10.0 * (truth2 / error2).log10() } else { f64::INFINITY }),
-        ("variance_to_crlb", if bound > 0.0 { error2 / bound } else { f64::NAN }),
+        ("variance_to_crlb", if bound > 0.0 { bounded_error2 / bound } else { f64::NAN }),
         ("invalid_fraction", if lit > 0 { invalid as f64 / lit as f64 } else { 0.0 }),
     ]
 }

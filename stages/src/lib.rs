@@ -15,6 +15,7 @@ pub mod import_reradiation;
 pub mod materials;
 pub mod merl;
 pub mod pca;
+pub mod reconstruct;
 pub mod replay;
 pub mod resample;
 pub mod select_pairs;
@@ -32,6 +33,7 @@ pub fn registry() -> Registry {
     registry.add::<hdr_merge::HdrMerge>();
     registry.add::<import_reradiation::ImportReradiation>();
     registry.add::<pca::Pca>();
+    registry.add::<reconstruct::Reconstruct>();
     registry.add::<resample::Resample>();
     registry.add::<select_pairs::SelectPairs>();
     registry

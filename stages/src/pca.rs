@@ -72,13 +72,18 @@ pub struct PcaInfo {
     pub components: usize,
     pub rows: usize,
     pub material: Option<String>,
+    /// Per pair: the crosstalk leak c left in the samples the basis was computed from (value =
+    /// R[o][i] + c·R[i][i]; 0 when calibration removed it), so a reconstruction can tell which
+    /// leak its measurements carry beyond the basis's.
+    #[serde(default)]
+    pub leak_coefficient: Vec<f64>,
 }
 
 pub struct Pca;
 
 impl StageKind for Pca {
     const KIND: &'static str = "pca";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const DESCRIPTION: &'static str =
         "Principal components of bispectral samples over wavelength pairs (standard or saturated).";
     type Params = PcaParams;
@@ -131,6 +136,7 @@ impl StageKind for Pca {
                     components: chosen,
                     rows: rows.len(),
                     material: info.material.clone(),
+                    leak_coefficient: leak_per_pair(&info),
                 },
             );
         Ok(Outputs::default()
@@ -192,6 +198,28 @@ fn sample_matrix(
         });
     }
     Ok((all, rows))
+}
+
+/// The mean leak coefficient of each pair over the angles it was measured at (a property of the
+/// filters, the same at every angle).
+fn leak_per_pair(info: &CalibrationInfo) -> Vec<f64> {
+    spectra::all_pairs()
+        .iter()
+        .map(|pair| {
+            let leaks: Vec<f64> = info
+                .settings
+                .iter()
+                .zip(&info.leak_coefficient)
+                .filter(|(s, _)| s.excitation == pair.excitation && s.emission_nm == pair.emission)
+                .map(|(_, &c)| c)
+                .collect();
+            if leaks.is_empty() {
+                0.0
+            } else {
+                leaks.iter().sum::<f64>() / leaks.len() as f64
+            }
+        })
+        .collect()
 }
 
 /// residual[k] = Σ_{j ≥ k} σ_j² / Σ σ_j²: the energy the first k components leave.

@@ -3,7 +3,8 @@
 
 use crate::dataset::LoadedDataset;
 use crate::devices::{
-    series_key, Camera, DeviceError, EmissionFilter, ExcitationSource, FrameKind, MeterReading, RawFrame, Turntable,
+    series_key, Camera, DarkSchedule, DeviceError, EmissionFilter, ExcitationSource, FrameKind, MeterReading, RawFrame,
+    Turntable,
 };
 use crate::spectra::{Excitation, Pair};
 use std::collections::{BTreeMap, HashMap};
@@ -50,8 +51,9 @@ impl ReplayRig {
         }
     }
 
-    /// The angles, pairs and exposure series the dataset holds, in recorded order.
-    pub fn plan(dataset: &LoadedDataset) -> (Vec<f64>, Vec<Pair>, BTreeMap<String, Vec<f64>>) {
+    /// The angles, pairs and exposure series the dataset holds, in recorded order, and when its
+    /// dark frames were taken.
+    pub fn plan(dataset: &LoadedDataset) -> (Vec<f64>, Vec<Pair>, BTreeMap<String, Vec<f64>>, DarkSchedule) {
         let (mut angles, mut pairs, mut series) = (vec![], vec![], BTreeMap::<String, Vec<f64>>::new());
         for entry in &dataset.manifest.frames {
             let r = &entry.record;
@@ -65,7 +67,18 @@ impl ReplayRig {
             }
             series.entry(series_key(r.angle_deg, &pair)).or_default().push(r.exposure_s);
         }
-        (angles, pairs, series)
+        let mut dark_angles: Vec<f64> = vec![];
+        for r in dataset.manifest.frames.iter().map(|e| &e.record).filter(|r| r.kind == FrameKind::Dark) {
+            if !dark_angles.contains(&r.angle_deg) {
+                dark_angles.push(r.angle_deg);
+            }
+        }
+        let darks = if angles.len() > 1 && dark_angles.len() == 1 && dark_angles.last() == angles.last() {
+            DarkSchedule::PerSession
+        } else {
+            DarkSchedule::PerAngle
+        };
+        (angles, pairs, series, darks)
     }
 
     pub fn devices(&self) -> (ReplayCamera, ReplaySettings, ReplaySettings, ReplaySettings) {

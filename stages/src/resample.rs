@@ -339,6 +339,8 @@ mod tests {
             material: Some(material.into()),
             scale: vec![],
             crosstalk_ratio: vec![],
+            leak_coefficient: vec![],
+            acquisition_hours: None,
         };
         let n = value.len();
         Artifact::new("samples")
