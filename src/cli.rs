@@ -52,6 +52,9 @@ pub struct Execution {
     /// One JSON object per finished stage on stdout, then a summary line.
     #[arg(long)]
     pub json: bool,
+    /// Run only this stage and what it depends on (repeatable).
+    #[arg(long, value_name = "STAGE")]
+    pub only: Vec<String>,
 }
 
 #[derive(Clone, Copy, ValueEnum, PartialEq)]
@@ -342,7 +345,9 @@ fn save_run_record(
 
 fn run(target: &Target, execution: &Execution, registry: &Registry) -> Result<ExitCode, Failure> {
     let started = std::time::Instant::now();
-    let pipeline = Arc::new(load(target, registry)?);
+    let full = load(target, registry)?;
+    check_stage_names(&full, &execution.only, "--only")?;
+    let pipeline = Arc::new(full.restricted_to(&execution.only));
     tracing::debug!("loaded {} stages in {:.1} ms", pipeline.stages.len(), started.elapsed().as_secs_f64() * 1e3);
     check_stage_names(&pipeline, &execution.recapture, "--recapture")?;
     let store = open_store(target, &pipeline)?;
@@ -353,7 +358,11 @@ fn run(target: &Target, execution: &Execution, registry: &Registry) -> Result<Ex
     let results = execute(&store, &dag, &pipeline, &options, &reporter);
     tracing::debug!("executed at {:.1} ms", started.elapsed().as_secs_f64() * 1e3);
     let entries = dag.nodes.iter().zip(&results).map(|(n, r)| (n.label.clone(), n, r)).collect();
-    save_run_record(&store, &keys::run_id(&pipeline.path, ""), &pipeline.path, entries)?;
+    // A partial run keeps its own record, so it neither shrinks the full run's (which `plan`
+    // compares with and `gc` keeps) nor loses what it computed.
+    let record_id =
+        if execution.only.is_empty() { String::new() } else { format!("#only:{}", execution.only.join(",")) };
+    save_run_record(&store, &keys::run_id(&pipeline.path, &record_id), &pipeline.path, entries)?;
     tracing::debug!("recorded the run at {:.1} ms", started.elapsed().as_secs_f64() * 1e3);
     let summary = Summary::of(&results);
     let seconds = reporter.elapsed();
@@ -379,7 +388,7 @@ fn sweep_command(
     let (swept, fixed): (Vec<sweep::Axis>, Vec<sweep::Axis>) = axes.into_iter().partition(|a| a.values.len() > 1);
     let fixed: Vec<Override> =
         fixed.into_iter().map(|a| Override { stage: a.stage, param: a.param, value: a.values[0].clone() }).collect();
-    let sweep = sweep::build(&target.file, &fixed, swept, registry)?;
+    let sweep = sweep::build(&target.file, &fixed, swept, &execution.only, registry)?;
     let first = sweep.points[0].pipeline.clone();
     let store = open_store(target, &first)?;
     let _store_lock = store.lock_store(false)?;
@@ -392,7 +401,11 @@ fn sweep_command(
             entries.push((format!("point{i}/{}", point.pipeline.stages[s].name), &sweep.dag.nodes[n], &results[n]));
         }
     }
-    save_run_record(&store, &keys::run_id(&target.file, "#sweep"), &target.file, entries)?;
+    let record_id = format!(
+        "#sweep{}",
+        if execution.only.is_empty() { String::new() } else { format!("#only:{}", execution.only.join(",")) }
+    );
+    save_run_record(&store, &keys::run_id(&target.file, &record_id), &target.file, entries)?;
     let summary = Summary::of(&results);
     let seconds = reporter.elapsed();
     let optional: Vec<Option<NodeResult>> = results.iter().cloned().map(Some).collect();

@@ -49,6 +49,7 @@ pub struct Edge {
     pub from_port: String,
 }
 
+#[derive(Clone)]
 pub struct Stage {
     pub name: String,
     pub kind: Arc<dyn DynKind>,
@@ -79,6 +80,34 @@ pub struct Pipeline {
 impl Pipeline {
     pub fn stage_index(&self, name: &str) -> Option<usize> {
         self.stages.iter().position(|s| s.name == name)
+    }
+
+    /// The pipeline cut down to `targets` and every stage they depend on (all of it when
+    /// `targets` is empty), for `--only`. Unknown names are reported by the caller.
+    pub fn restricted_to(self, targets: &[String]) -> Pipeline {
+        if targets.is_empty() {
+            return self;
+        }
+        let mut keep = vec![false; self.stages.len()];
+        let mut pending: Vec<usize> = targets.iter().filter_map(|t| self.stage_index(t)).collect();
+        while let Some(s) = pending.pop() {
+            if !std::mem::replace(&mut keep[s], true) {
+                pending.extend(self.stages[s].inputs.iter().map(|e| e.from));
+            }
+        }
+        let mut new_index = vec![usize::MAX; self.stages.len()];
+        let mut stages = vec![];
+        for (s, stage) in self.stages.iter().enumerate().filter(|(s, _)| keep[*s]) {
+            new_index[s] = stages.len();
+            stages.push(stage.clone());
+        }
+        for stage in &mut stages {
+            for edge in &mut stage.inputs {
+                edge.from = new_index[edge.from];
+            }
+        }
+        let order = self.order.iter().filter(|&&s| keep[s]).map(|&s| new_index[s]).collect();
+        Pipeline { stages, order, ..self }
     }
 }
 

@@ -79,7 +79,14 @@ pub struct Sweep {
     pub naive_stage_count: usize,
 }
 
-pub fn build(path: &Path, fixed: &[Override], axes: Vec<Axis>, registry: &Registry) -> Result<Sweep, ConfigError> {
+/// `only`: the stages to run (with what they depend on); empty for all.
+pub fn build(
+    path: &Path,
+    fixed: &[Override],
+    axes: Vec<Axis>,
+    only: &[String],
+    registry: &Registry,
+) -> Result<Sweep, ConfigError> {
     let mut combos: Vec<Vec<(String, String)>> = vec![vec![]];
     for axis in &axes {
         combos = combos
@@ -96,7 +103,15 @@ pub fn build(path: &Path, fixed: &[Override], axes: Vec<Axis>, registry: &Regist
         for (axis, (_, value)) in axes.iter().zip(&settings) {
             overrides.push(Override { stage: axis.stage.clone(), param: axis.param.clone(), value: value.clone() });
         }
-        let pipeline = Arc::new(config::load(path, &overrides, registry)?);
+        let full = config::load(path, &overrides, registry)?;
+        if let Some(unknown) = only.iter().find(|name| full.stage_index(name).is_none()) {
+            let known: Vec<&str> = full.stages.iter().map(|s| s.name.as_str()).collect();
+            return Err(ConfigError::plain(
+                format!("--only {unknown}: the pipeline {} has no stage `{unknown}`", path.display()),
+                crate::diagnostics::suggestion("stages", unknown, known),
+            ));
+        }
+        let pipeline = Arc::new(full.restricted_to(only));
         naive_stage_count += pipeline.stages.len();
         let mut identities: Vec<String> = vec![String::new(); pipeline.stages.len()];
         let mut point_nodes = vec![usize::MAX; pipeline.stages.len()];

@@ -67,6 +67,29 @@ fn early_cutoff_stops_at_identical_output() {
 }
 
 #[test]
+fn only_runs_the_named_stages_and_their_inputs_and_keeps_the_full_run_record() {
+    let ws = Workspace::new();
+    ws.write("p.toml", CHAIN);
+    ws.ok(&["run", "p.toml"]);
+    ws.clear_log();
+    let partial = events(&ws.ok(&["run", "p.toml", "--json", "--only", "side", "--set", "start.value=2.6"]));
+    assert_eq!(ws.log(), vec!["start", "rounded", "side"], "`total` is not needed by `side`");
+    assert_eq!(partial["summary"]["ran"], 3);
+    assert!(!partial.contains_key("total"));
+    // gc keeps the full run's outputs: the partial run did not replace its record.
+    ws.ok(&["gc"]);
+    ws.clear_log();
+    ws.ok(&["run", "p.toml"]);
+    assert!(ws.log().is_empty(), "{:?}", ws.log());
+    // A sweep restricted the same way.
+    let out = ws.ok(&["sweep", "p.toml", "--only", "total", "--set", "start.value=1.2,3.7", "--format", "csv"]);
+    assert!(out.contains("total.sum") && !out.contains("side.sum"), "{out}");
+    let error = ws.run(&["run", "p.toml", "--only", "totl"]);
+    assert_eq!(error.status.code(), Some(2));
+    assert!(common::stderr(&error).contains("did you mean `total`"), "{}", common::stderr(&error));
+}
+
+#[test]
 fn parameter_spelling_does_not_change_keys() {
     let ws = Workspace::new();
     ws.write("p.toml", CHAIN);

@@ -125,3 +125,35 @@ fn capture_pipeline_runs_as_the_readme_says() {
         assert_eq!(second[stage]["status"], "cached", "{stage}");
     }
 }
+
+/// The other example pipelines run as they are (at a smaller frame size, to keep the suite
+/// short; the README's numbers come from the full size).
+#[test]
+fn dense_and_components_pipelines_run() {
+    let ws = common::Workspace::new();
+    let repo = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let store = ws.path().join("store");
+    let run = |file: &str, extra: &[&str]| {
+        let path = repo.join(file);
+        let mut args = vec!["run", path.to_str().unwrap(), "--json", "--store", store.to_str().unwrap()];
+        args.extend_from_slice(extra);
+        let out = Command::new(pipeline_binary()).args(&args).output().unwrap();
+        assert!(out.status.success(), "{file}: {}", common::stderr(&out));
+        common::events(&String::from_utf8_lossy(&out.stdout))
+    };
+    let small = ["dense.width=32", "dense.height=32", "spectralon.width=32", "spectralon.height=32"];
+    let mut args = vec![];
+    for s in &small {
+        args.extend(["--set", s]);
+    }
+    let dense = run("pipelines/dense.toml", &args);
+    assert_eq!(dense["dense"]["metrics"]["angles"], 31.0);
+    let hours = dense["dense"]["metrics"]["acquisition_hours"].as_f64().unwrap();
+    assert!((15.0..40.0).contains(&hours), "the dense reference takes about a day: {hours}");
+    assert!(dense["calibrated"]["metrics"]["rel_rmse_diagonal"].as_f64().unwrap() < 0.03, "{}", dense["calibrated"]);
+    assert_eq!(dense["brrdf"]["status"], "ran");
+    let components = run("pipelines/components.toml", &args);
+    let standard = &components["standard"]["metrics"];
+    assert!(standard["components_01pct"].as_f64().unwrap() <= 3.0, "{standard}");
+    assert_eq!(components["saturated"]["status"], "ran");
+}

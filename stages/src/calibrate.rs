@@ -83,7 +83,7 @@ pub struct Calibrate;
 
 impl StageKind for Calibrate {
     const KIND: &'static str = "calibrate";
-    const VERSION: u32 = 2;
+    const VERSION: u32 = 4;
     const DESCRIPTION: &'static str = "Turns merged signal into calibrated bispectral samples with directions (Spectralon reference, crosstalk correction, reciprocity check).";
     type Params = CalibrateParams;
 
@@ -521,7 +521,7 @@ fn truth_errors(
             .par_iter()
             .map(|&p| {
                 let g = pixels[p].unwrap();
-                material.band_matrix(g.wi, g.wo)
+                material.band_matrix_at(g.normal, g.wi, g.wo)
             })
             .collect();
         for (s, setting) in sample.info.settings.iter().enumerate() {
@@ -536,7 +536,9 @@ fn truth_errors(
                 if c.valid[idx] == 0 {
                     continue;
                 }
-                let truth = truths[k][o][i];
+                // Where the leak was recorded rather than removed, the value is R_io + c·R_ii.
+                let leaked = emission.iter().position(|&x| x == li).map_or(0.0, |d| c.leak[s] * truths[k][d][i]);
+                let truth = truths[k][o][i] + leaked;
                 let error = (c.value[idx] as f64 - truth).powi(2);
                 if setting.emission_nm == li {
                     (e_diag, t_diag) = (e_diag + error, t_diag + truth * truth);

@@ -92,7 +92,7 @@ pub struct HdrMerge;
 
 impl StageKind for HdrMerge {
     const KIND: &'static str = "hdr_merge";
-    const VERSION: u32 = 3;
+    const VERSION: u32 = 4;
     const DESCRIPTION: &'static str =
         "Merges exposure series into per-pixel signal rates with variances and a validity mask.";
     type Params = MergeParams;

@@ -244,6 +244,16 @@ impl Material {
     /// R = δ_oi (1/w)∫_band f_r dλ + (1/w)∫_o∫_i f_f dλ_i dλ_o. Rows: emission bands, columns:
     /// excitation bands; zero where λ_o < λ_i.
     pub fn band_matrix(&self, wi: Vec3, wo: Vec3) -> Vec<Vec<f64>> {
+        self.band_matrix_of(&self.layers(), wi, wo)
+    }
+
+    /// The per-band reradiation matrix of the layer at one surface point (a speckle or the base):
+    /// the truth of one pixel, where `band_matrix` is the truth of the area average.
+    pub fn band_matrix_at(&self, surface_point: Vec3, wi: Vec3, wo: Vec3) -> Vec<Vec<f64>> {
+        self.band_matrix_of(&[(self.layer_at(surface_point), 1.0)], wi, wo)
+    }
+
+    fn band_matrix_of(&self, layers: &[(&Layer, f64)], wi: Vec3, wo: Vec3) -> Vec<Vec<f64>> {
         let emission = spectra::emission_bands();
         let excitation = spectra::excitation_bands();
         let half = spectra::BAND_WIDTH / 2.0;
@@ -257,7 +267,7 @@ impl Material {
                     continue;
                 }
                 let mut total = 0.0;
-                for (layer, share) in self.layers() {
+                for &(layer, share) in layers {
                     let mut value = 0.0;
                     if lo == li {
                         value +=

@@ -85,7 +85,7 @@ pub struct Reconstruct;
 
 impl StageKind for Reconstruct {
     const KIND: &'static str = "reconstruct";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const DESCRIPTION: &'static str =
         "Reconstructs every wavelength pair at sparse angles from a few measured ones and a PCA basis (paper Eq. 8).";
     type Params = ReconstructParams;
@@ -128,9 +128,17 @@ impl StageKind for Reconstruct {
             .evaluation_angle_deg
             .unwrap_or_else(|| intermediate_angle(&dense.info.angles_deg, &sparse.info.angles_deg));
         let material = sparse.info.material.as_deref().and_then(materials::by_name);
+        // The truth of a pixel is the layer at its surface point (speckles included).
+        let normals: Vec<Vec<Option<[f64; 3]>>> = sparse
+            .info
+            .angles_deg
+            .iter()
+            .map(|&a| sparse.info.setup.pixels(a).into_iter().map(|g| g.map(|g| g.normal)).collect())
+            .collect();
         let truth = material.map(|m| {
-            compare(&basis, &sparse, &angles, params, evaluation_angle, &|_, _, wi, wo| {
-                let matrix = m.band_matrix(wi, wo);
+            compare(&basis, &sparse, &angles, params, evaluation_angle, &|angle, p, wi, wo| {
+                let Some(normal) = normals[angle][p] else { return vec![f64::NAN; basis.pairs.len()] };
+                let matrix = m.band_matrix_at(normal, wi, wo);
                 basis.pairs.iter().map(|pair| entry(&matrix, pair)).collect()
             })
         });
@@ -395,12 +403,9 @@ impl AngleModel {
         };
         let start_mean: Vec<f64> =
             if nonlinear { measurements.iter().map(|m| basis.mean[m.row]).collect() } else { effective_mean };
-        let inverse = stabilized_pinv(&start, params.regularization, params.rcond)?;
         let b = Mat::<f64>::from_fn(basis.pairs.len(), basis.k, |r, l| basis.row(r)[l]);
-        let gain = &b * &inverse.pinv;
-        let offset = (0..basis.pairs.len())
-            .map(|r| basis.mean[r] - (0..measurements.len()).map(|j| gain[(r, j)] * start_mean[j]).sum::<f64>())
-            .collect();
+        let LinearReconstruction { gain, offset, inverse } =
+            LinearReconstruction::new(&b, &basis.mean, &start, &start_mean, params.regularization, params.rcond)?;
         Ok(AngleModel {
             measurements,
             gain,
@@ -411,6 +416,38 @@ impl AngleModel {
             truncated: inverse.truncated,
             unused_settings,
         })
+    }
+}
+
+/// Eq. 8 as one affine map from the m measurements to all n pairs: f = gain·m + offset with
+/// gain = B·P⁺ and offset = mean − gain·mean_P.
+pub struct LinearReconstruction {
+    pub gain: Mat<f64>,
+    pub offset: Vec<f64>,
+    pub inverse: Pseudoinverse,
+}
+
+impl LinearReconstruction {
+    /// `b`: the basis (n × k); `p`: what each measurement sees of it (m × k), `p_mean` its mean.
+    pub fn new(
+        b: &Mat<f64>,
+        mean: &[f64],
+        p: &Mat<f64>,
+        p_mean: &[f64],
+        regularization: Regularization,
+        rcond: f64,
+    ) -> Result<LinearReconstruction, StageError> {
+        let inverse = stabilized_pinv(p, regularization, rcond)?;
+        let gain = b * &inverse.pinv;
+        let offset =
+            (0..b.nrows()).map(|r| mean[r] - (0..p.nrows()).map(|j| gain[(r, j)] * p_mean[j]).sum::<f64>()).collect();
+        Ok(LinearReconstruction { gain, offset, inverse })
+    }
+
+    pub fn apply(&self, measured: &[f64]) -> Vec<f64> {
+        (0..self.offset.len())
+            .map(|r| self.offset[r] + measured.iter().enumerate().map(|(j, m)| self.gain[(r, j)] * m).sum::<f64>())
+            .collect()
     }
 }
 
