@@ -83,7 +83,7 @@ pub struct Calibrate;
 
 impl StageKind for Calibrate {
     const KIND: &'static str = "calibrate";
-    const VERSION: u32 = 4;
+    const VERSION: u32 = 5;
     const DESCRIPTION: &'static str = "Turns merged signal into calibrated bispectral samples with directions (Spectralon reference, crosstalk correction, reciprocity check).";
     type Params = CalibrateParams;
 
@@ -512,6 +512,7 @@ fn truth_errors(
     let (mut e_diag, mut t_diag, mut e_off, mut t_off, mut e_cross, mut t_cross) =
         (0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0f64);
     let (mut e_far, mut t_far) = (0.0f64, 0.0f64);
+    let (mut e_model, mut t_model) = (0.0f64, 0.0f64);
     for (a, pixels) in geometry.iter().enumerate() {
         let lit: Vec<usize> =
             (0..pixels.len()).filter(|&p| pixels[p].is_some_and(|g| g.wi[2] > 0.1 && g.wo[2] > 0.1)).collect();
@@ -536,10 +537,13 @@ fn truth_errors(
                 if c.valid[idx] == 0 {
                     continue;
                 }
-                // Where the leak was recorded rather than removed, the value is R_io + c·R_ii.
-                let leaked = emission.iter().position(|&x| x == li).map_or(0.0, |d| c.leak[s] * truths[k][d][i]);
-                let truth = truths[k][o][i] + leaked;
+                let truth = truths[k][o][i];
                 let error = (c.value[idx] as f64 - truth).powi(2);
+                // Where the leak was recorded rather than removed, the value models R_io + c·R_ii.
+                let leaked = emission.iter().position(|&x| x == li).map_or(0.0, |d| c.leak[s] * truths[k][d][i]);
+                let modelled = truth + leaked;
+                (e_model, t_model) =
+                    (e_model + (c.value[idx] as f64 - modelled).powi(2), t_model + modelled * modelled);
                 if setting.emission_nm == li {
                     (e_diag, t_diag) = (e_diag + error, t_diag + truth * truth);
                 } else {
@@ -566,6 +570,9 @@ fn truth_errors(
         // Error left in the pairs next to the diagonal, relative to the reflection that leaks
         // into them: what crosstalk correction has not removed.
         ("crosstalk_residual", ratio(e_cross, t_cross)),
+        // Against what the samples claim to hold: R, plus the recorded leak where it was left in
+        // (the accuracy a reconstruction that models the leak can build on).
+        ("rel_rmse_as_recorded", ratio(e_model, t_model)),
     ]
 }
 
