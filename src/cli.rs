@@ -2,9 +2,10 @@
 
 use crate::config::{self, Override, Pipeline};
 use crate::diagnostics::ConfigError;
-use crate::executor::{Dag, Executor, NodeResult, RunContext, RunOptions, Status};
+use crate::executor::{Dag, Executor, NodeResult, RemoteRunner, RunContext, RunOptions, Status};
 use crate::plan::{self, Verdict};
 use crate::report::{Reporter, Summary};
+use crate::slurm::{SlurmOptions, SlurmRunner};
 use crate::sweep;
 use crate::{commands, keys};
 use clap::{Args, Parser, Subcommand, ValueEnum};
@@ -55,6 +56,22 @@ pub struct Execution {
     /// Run only this stage and what it depends on (repeatable).
     #[arg(long, value_name = "STAGE")]
     pub only: Vec<String>,
+    /// Where pure stages run: in this process, or as Slurm batch jobs over a shared store
+    /// (source stages always run here).
+    #[arg(long, value_enum, default_value = "local")]
+    pub executor: ExecutorKind,
+    /// Slurm partition for the jobs.
+    #[arg(long)]
+    pub partition: Option<String>,
+    /// An extra `sbatch` argument, e.g. `--slurm-arg=--account=lab` (repeatable).
+    #[arg(long = "slurm-arg", value_name = "ARG", allow_hyphen_values = true)]
+    pub slurm_args: Vec<String>,
+}
+
+#[derive(Clone, Copy, ValueEnum, PartialEq, Debug)]
+pub enum ExecutorKind {
+    Local,
+    Slurm,
 }
 
 #[derive(Clone, Copy, ValueEnum, PartialEq)]
@@ -98,6 +115,17 @@ enum Command {
         /// Table format [default: markdown].
         #[arg(long, value_enum)]
         format: Option<TableFormat>,
+    },
+    /// Run one stage whose inputs are in the store (what a Slurm batch job runs on its node).
+    Exec {
+        #[command(flatten)]
+        target: Target,
+        /// The stage to run.
+        #[arg(long)]
+        stage: String,
+        /// The key it was submitted with; the run fails if its inputs or parameters changed since.
+        #[arg(long)]
+        key: Option<String>,
     },
     /// Show one stage: key, status, metrics, provenance, where its outputs are.
     Show {
@@ -210,6 +238,7 @@ fn dispatch(command: Command, registry: &Registry) -> Result<ExitCode, Failure> 
         Command::Sweep { target, execution, metrics, format } => {
             sweep_command(&target, &execution, &metrics, format, registry)
         }
+        Command::Exec { target, stage, key } => exec(&target, &stage, key, registry),
         Command::Show { target, stage } => commands::show(&target, &stage, registry),
         Command::Export { target, stage, dir } => commands::export(&target, &stage, &dir, registry),
         Command::Gc { store, unpin } => commands::gc(&store_dir(store.as_deref(), None), &unpin),
@@ -270,12 +299,15 @@ fn cancel_flag() -> Arc<AtomicBool> {
 }
 
 fn run_options(execution: &Execution) -> RunOptions {
-    let jobs = execution.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    // Under Slurm a running stage is a thread waiting on its job: the cluster decides how many run.
+    let default_jobs = match execution.executor {
+        ExecutorKind::Local => std::thread::available_parallelism().map_or(1, |n| n.get()),
+        ExecutorKind::Slurm => 512,
+    };
+    let jobs = execution.jobs.unwrap_or(default_jobs);
     RunOptions {
-        jobs,
-        keep_going: execution.keep_going,
         recapture: execution.recapture.iter().cloned().collect::<BTreeSet<_>>(),
-        cancel: cancel_flag(),
+        ..RunOptions::new(jobs, execution.keep_going, cancel_flag())
     }
 }
 
@@ -288,14 +320,59 @@ fn execute(
     dag: &Dag,
     pipeline: &Pipeline,
     options: &RunOptions,
+    execution: &Execution,
     reporter: &Reporter,
 ) -> Vec<NodeResult> {
     let context =
         RunContext { pipeline_file: pipeline.path.display().to_string(), pipeline_hash: pipeline.file_hash.clone() };
-    let executor = Executor { store, dag, options, observer: reporter, context: &context };
+    let slurm = (execution.executor == ExecutorKind::Slurm).then(|| {
+        let binary = std::env::current_exe().unwrap_or_else(|_| PathBuf::from("pipeline"));
+        let options =
+            SlurmOptions { partition: execution.partition.clone(), extra_args: execution.slurm_args.clone(), binary };
+        SlurmRunner::new(store, options)
+    });
+    let remote = slurm.as_ref().map(|s| s as &dyn RemoteRunner);
+    let executor = Executor { store, dag, options, observer: reporter, context: &context, remote };
     let results = executor.run();
     reporter.finish();
+    if let Some(slurm) = &slurm {
+        let (submitted, submit_seconds) = *slurm.submissions.lock().unwrap();
+        let (queries, query_seconds) = *slurm.status_queries.lock().unwrap();
+        tracing::info!(submitted, submit_seconds, queries, query_seconds, "slurm");
+        if execution.json {
+            println!(
+                "{}",
+                serde_json::json!({"event": "slurm", "submitted": submitted, "sbatch_seconds": submit_seconds,
+                    "status_queries": queries, "status_seconds": query_seconds})
+            );
+        }
+    }
     results.into_iter().map(|r| r.expect("every node has a result")).collect()
+}
+
+/// `pipeline exec`: one stage, its inputs found in the store by key (a batch job's work).
+fn exec(target: &Target, stage: &str, key: Option<String>, registry: &Registry) -> Result<ExitCode, Failure> {
+    let full = load(target, registry)?;
+    check_stage_names(&full, &[stage.to_string()], "--stage")?;
+    let pipeline = Arc::new(full.restricted_to(&[stage.to_string()]));
+    let store = open_store(target, &pipeline)?;
+    let _store_lock = store.lock_store(false)?;
+    let dag = Dag::from_pipeline(pipeline.clone());
+    let mut options = RunOptions::new(1, false, cancel_flag());
+    options.require_cached = pipeline.stages.iter().map(|s| s.name.clone()).filter(|n| n != stage).collect();
+    options.expected_key = key.map(|k| (stage.to_string(), k));
+    let reporter = Reporter::new(false, kinds_of(&dag));
+    let context =
+        RunContext { pipeline_file: pipeline.path.display().to_string(), pipeline_hash: pipeline.file_hash.clone() };
+    let executor =
+        Executor { store: &store, dag: &dag, options: &options, observer: &reporter, context: &context, remote: None };
+    let results: Vec<NodeResult> = executor.run().into_iter().map(|r| r.expect("every node has a result")).collect();
+    reporter.finish();
+    print_failures(&dag, &results, &reporter);
+    let target_node = dag.nodes.iter().position(|n| n.label == stage).expect("the stage is in its own DAG");
+    let result = &results[target_node];
+    eprintln!("{stage}: {} on {} in {:.2} s", result.status.as_str(), crate::executor::host_name(), result.seconds);
+    Ok(if matches!(result.status, Status::Ran | Status::Cached) { ExitCode::SUCCESS } else { ExitCode::from(1) })
 }
 
 fn exit_code(summary: &Summary, options: &RunOptions) -> ExitCode {
@@ -343,7 +420,19 @@ fn save_run_record(
     Ok(())
 }
 
+fn check_executor(execution: &Execution) -> Result<(), Failure> {
+    if execution.executor == ExecutorKind::Local && (execution.partition.is_some() || !execution.slurm_args.is_empty())
+    {
+        return Err(Failure::Config(ConfigError::plain(
+            "--partition and --slurm-arg are for Slurm jobs",
+            "add `--executor slurm`, or drop them",
+        )));
+    }
+    Ok(())
+}
+
 fn run(target: &Target, execution: &Execution, registry: &Registry) -> Result<ExitCode, Failure> {
+    check_executor(execution)?;
     let started = std::time::Instant::now();
     let full = load(target, registry)?;
     check_stage_names(&full, &execution.only, "--only")?;
@@ -355,7 +444,7 @@ fn run(target: &Target, execution: &Execution, registry: &Registry) -> Result<Ex
     let dag = Dag::from_pipeline(pipeline.clone());
     let options = run_options(execution);
     let reporter = Reporter::new(execution.json, kinds_of(&dag));
-    let results = execute(&store, &dag, &pipeline, &options, &reporter);
+    let results = execute(&store, &dag, &pipeline, &options, execution, &reporter);
     tracing::debug!("executed at {:.1} ms", started.elapsed().as_secs_f64() * 1e3);
     let entries = dag.nodes.iter().zip(&results).map(|(n, r)| (n.label.clone(), n, r)).collect();
     // A partial run keeps its own record, so it neither shrinks the full run's (which `plan`
@@ -384,6 +473,7 @@ fn sweep_command(
     format: Option<TableFormat>,
     registry: &Registry,
 ) -> Result<ExitCode, Failure> {
+    check_executor(execution)?;
     let axes: Vec<sweep::Axis> = target.set.iter().map(|s| sweep::Axis::parse(s)).collect::<Result<_, _>>()?;
     let (swept, fixed): (Vec<sweep::Axis>, Vec<sweep::Axis>) = axes.into_iter().partition(|a| a.values.len() > 1);
     let fixed: Vec<Override> =
@@ -394,7 +484,7 @@ fn sweep_command(
     let _store_lock = store.lock_store(false)?;
     let options = run_options(execution);
     let reporter = Reporter::new(execution.json, kinds_of(&sweep.dag));
-    let results = execute(&store, &sweep.dag, &first, &options, &reporter);
+    let results = execute(&store, &sweep.dag, &first, &options, execution, &reporter);
     let mut entries = vec![];
     for (i, point) in sweep.points.iter().enumerate() {
         for (s, &n) in point.nodes.iter().enumerate() {

@@ -241,6 +241,14 @@ pub fn kinds(kind: Option<&str>, registry: &Registry) -> Result<ExitCode, Failur
             println!("  {param} = {value}");
         }
     }
+    let empty = toml::de::DeValue::Table(toml::de::DeTable::new());
+    if let Ok(defaults) = k.parse_params(toml::de::ValueDeserializer::from(toml::Spanned::new(0..0, empty))) {
+        let job = k.job_resources(&defaults);
+        println!(
+            "slurm job (with default parameters; a stage's `slurm = {{ … }}` overrides): cpus = {}, memory_mb = {}, time_limit_minutes = {}",
+            job.cpus, job.memory_mb, job.time_limit_minutes
+        );
+    }
     Ok(ExitCode::SUCCESS)
 }
 

@@ -3,7 +3,7 @@
 //! inputs, and checks the graph; every mistake becomes a [`ConfigError`] with a source span.
 
 use crate::diagnostics::{suggestion, ConfigError, SourceText};
-use stage_api::{DynKind, ParsedParams, Port, Registry, Role};
+use stage_api::{DynKind, JobResources, ParsedParams, Port, Registry, Role};
 use std::collections::BTreeMap;
 use std::ops::Range;
 use std::path::{Path, PathBuf};
@@ -12,7 +12,7 @@ use toml::de::{DeTable, DeValue};
 use toml::Spanned;
 
 /// Keys of a stage table that are not parameters.
-const RESERVED_STAGE_KEYS: [&str; 2] = ["kind", "inputs"];
+const RESERVED_STAGE_KEYS: [&str; 3] = ["kind", "inputs", "slurm"];
 /// Where `--set` overrides are appended to the text, so their errors get spans too.
 const OVERRIDE_TABLE: &str = "__set__";
 
@@ -60,6 +60,9 @@ pub struct Stage {
     pub inputs: Vec<Edge>,
     pub role: Role,
     pub resources: Vec<String>,
+    /// What a batch job of this stage asks the cluster for: the kind's defaults, overridden by
+    /// the stage's `slurm = { cpus = …, memory_mb = …, time_limit_minutes = … }`.
+    pub job: JobResources,
     pub span: Range<usize>,
 }
 
@@ -75,6 +78,8 @@ pub struct Pipeline {
     pub stages: Vec<Stage>,
     /// Stage indices in dependency order.
     pub order: Vec<usize>,
+    /// The `--set` overrides it was loaded with (a batch job reloads it with the same).
+    pub overrides: Vec<Override>,
 }
 
 impl Pipeline {
@@ -143,6 +148,7 @@ pub fn load(path: &Path, overrides: &[Override], registry: &Registry) -> Result<
         source,
         stages,
         order,
+        overrides: overrides.to_vec(),
     })
 }
 
@@ -353,16 +359,25 @@ impl<'a> Loader<'a> {
                 params.insert(key.clone(), value.clone());
             }
         }
+        let mut slurm_request = body.get("slurm").cloned();
         for (target, (span, value)) in &self.overrides {
-            if let Some(param) = target.strip_prefix(&format!("{stage_name}.")) {
-                let key = Spanned::new(span.clone(), toml::de::DeString::from(param.to_string()));
-                params.insert(key, value.clone());
+            match target.strip_prefix(&format!("{stage_name}.")) {
+                Some("slurm") => slurm_request = Some(value.clone()),
+                Some(param) => {
+                    let key = Spanned::new(span.clone(), toml::de::DeString::from(param.to_string()));
+                    params.insert(key, value.clone());
+                }
+                None => {}
             }
         }
         let parsed = self.parse_params(&stage_name, kind.as_ref(), params, table_span)?;
         let params_json = kind.params_json(&parsed);
         let role = kind.role(&parsed);
         let resources = kind.exclusive_resources(&parsed);
+        let job = match &slurm_request {
+            Some(value) => self.job_resources(&stage_name, value, kind.job_resources(&parsed))?,
+            None => kind.job_resources(&parsed),
+        };
         let stage = Stage {
             name: stage_name,
             kind,
@@ -371,9 +386,46 @@ impl<'a> Loader<'a> {
             inputs: vec![],
             role,
             resources,
+            job,
             span: name.span(),
         };
         Ok((stage, body.get("inputs")))
+    }
+
+    /// `slurm = { cpus = 4, memory_mb = 8000, time_limit_minutes = 120 }` over the kind's defaults.
+    fn job_resources(
+        &self,
+        stage: &str,
+        value: &Spanned<DeValue<'a>>,
+        defaults: JobResources,
+    ) -> Result<JobResources, ConfigError> {
+        #[derive(serde::Deserialize)]
+        #[serde(deny_unknown_fields)]
+        struct Request {
+            cpus: Option<u32>,
+            memory_mb: Option<u64>,
+            time_limit_minutes: Option<u64>,
+        }
+        let request: Request = serde::Deserialize::deserialize(toml::de::ValueDeserializer::from(value.clone()))
+            .map_err(|e| {
+                self.err(
+                    e.span().unwrap_or(value.span()),
+                    format!("bad `slurm` table for stage `{stage}`: {}", plain_types(e.message().trim())),
+                    "here",
+                )
+                .help("write e.g. `slurm = { cpus = 4, memory_mb = 8000, time_limit_minutes = 120 }` (all optional)")
+            })?;
+        let job = JobResources {
+            cpus: request.cpus.unwrap_or(defaults.cpus),
+            memory_mb: request.memory_mb.unwrap_or(defaults.memory_mb),
+            time_limit_minutes: request.time_limit_minutes.unwrap_or(defaults.time_limit_minutes),
+        };
+        if job.cpus == 0 || job.memory_mb == 0 || job.time_limit_minutes == 0 {
+            return Err(self
+                .err(value.span(), format!("the `slurm` request of stage `{stage}` asks for zero CPUs, memory or time"), "here")
+                .help("cpus, memory_mb and time_limit_minutes must be at least 1"));
+        }
+        Ok(job)
     }
 
     fn known_kinds(&self) -> String {

@@ -66,6 +66,29 @@ pub struct RunOptions {
     /// Source stages (by label) to capture anew even if a capture exists.
     pub recapture: BTreeSet<String>,
     pub cancel: Arc<AtomicBool>,
+    /// Stages (by label) that must be found in the store, never computed: a batch job's inputs.
+    pub require_cached: BTreeSet<String>,
+    /// (label, key): the stage a batch job was submitted for must still have that key.
+    pub expected_key: Option<(String, String)>,
+}
+
+impl RunOptions {
+    pub fn new(jobs: usize, keep_going: bool, cancel: Arc<AtomicBool>) -> RunOptions {
+        RunOptions {
+            jobs,
+            keep_going,
+            recapture: BTreeSet::new(),
+            cancel,
+            require_cached: BTreeSet::new(),
+            expected_key: None,
+        }
+    }
+}
+
+/// Runs a pure stage somewhere else (a cluster job) and returns once its result is known. The
+/// stage's outputs and action record land in the shared store exactly as a local run writes them.
+pub trait RemoteRunner: Sync {
+    fn run(&self, node: &Node, key: &str, cancel: &AtomicBool) -> NodeResult;
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -101,6 +124,12 @@ pub struct NodeResult {
 }
 
 impl NodeResult {
+    pub fn failed(key: Option<String>, message: String) -> NodeResult {
+        NodeResult::without_output(Status::Failed, key, message)
+    }
+    pub fn skipped(key: Option<String>, message: String) -> NodeResult {
+        NodeResult::without_output(Status::Skipped, key, message)
+    }
     fn without_output(status: Status, key: Option<String>, message: String) -> NodeResult {
         NodeResult {
             status,
@@ -145,6 +174,8 @@ pub struct Executor<'a> {
     pub options: &'a RunOptions,
     pub observer: &'a dyn Observer,
     pub context: &'a RunContext,
+    /// Where pure stages run when not in this process; sources always run here.
+    pub remote: Option<&'a dyn RemoteRunner>,
 }
 
 #[derive(Clone, PartialEq)]
@@ -273,7 +304,13 @@ impl Executor<'_> {
                 let inputs = self.input_refs(n, &schedule.results);
                 let sender = sender.clone();
                 scope.spawn(move || {
-                    let outcome = self.work(n, key, inputs, recapture);
+                    let node = &self.dag.nodes[n];
+                    let outcome = match (self.remote, &node.stage().role) {
+                        (Some(remote), Role::Pure) => {
+                            WorkerOutcome::Done(Box::new(remote.run(node, &key, &self.options.cancel)))
+                        }
+                        _ => self.work(n, key, inputs, recapture),
+                    };
                     let _ = sender.send((n, outcome));
                 });
             }
@@ -342,7 +379,29 @@ impl Executor<'_> {
                 for (path, stamp, hash) in new_entries {
                     file_cache.insert(&path, stamp, hash);
                 }
-                match lookup.expect("looked up when keyed") {
+                let label = &self.dag.nodes[n].label;
+                if let Some((_, expected)) = self.options.expected_key.as_ref().filter(|(l, _)| l == label) {
+                    if *expected != key {
+                        let message = format!(
+                            "stage `{label}` now has key {key}, not the {expected} it was submitted with: \
+                             its inputs or parameters changed since; submit it again"
+                        );
+                        self.finish(schedule, n, NodeResult::without_output(Status::Failed, Some(key), message));
+                        stop = true;
+                        continue;
+                    }
+                }
+                let lookup = lookup.expect("looked up when keyed");
+                if matches!(lookup, Lookup::Miss) && self.options.require_cached.contains(label) {
+                    let message = format!(
+                        "input stage `{label}` (key {key}) is not in the store: the submit host computes a job's \
+                         inputs before submitting it; is the store shared with this node?"
+                    );
+                    self.finish(schedule, n, NodeResult::without_output(Status::Failed, Some(key), message));
+                    stop = true;
+                    continue;
+                }
+                match lookup {
                     Lookup::Hit(record) => self.finish(schedule, n, cached_result(*record)),
                     Lookup::Lost(message) => {
                         self.finish(schedule, n, NodeResult::without_output(Status::Failed, Some(key), message));
@@ -647,7 +706,7 @@ pub fn is_cached(store: &Store, node: &Node, key: &str, recapture: bool) -> Opti
     }
 }
 
-fn cached_result(record: ActionRecord) -> NodeResult {
+pub fn cached_result(record: ActionRecord) -> NodeResult {
     NodeResult {
         status: Status::Cached,
         key: Some(record.key.clone()),

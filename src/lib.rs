@@ -12,6 +12,7 @@ pub mod graph;
 pub mod keys;
 pub mod plan;
 pub mod report;
+pub mod slurm;
 pub mod sweep;
 
 /// The domain kinds plus the engine's built-in `file` source.

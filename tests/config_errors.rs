@@ -133,3 +133,9 @@ fn missing_file() {
     assert_eq!(out.status.code(), Some(2));
     assert!(common::stderr(&out).contains("cannot read pipeline file nowhere.toml"), "{}", common::stderr(&out));
 }
+
+#[test]
+fn bad_slurm_request() {
+    check("slurm_unknown_field", &BASE.replace("offset = 2", "offset = 2\nslurm = { cpu = 4 }"), &[]);
+    check("slurm_zero", BASE, &["--set", "three.slurm={ cpus = 0 }"]);
+}

@@ -68,14 +68,15 @@ pub fn stderr(out: &Output) -> String {
     String::from_utf8_lossy(&out.stderr).to_string()
 }
 
-/// The JSON events of a `--json` run, by stage name (the summary under "summary").
+/// The JSON events of a `--json` run, by stage name (the summary under "summary", Slurm's
+/// counts under "slurm").
 pub fn events(stdout: &str) -> std::collections::BTreeMap<String, serde_json::Value> {
     stdout
         .lines()
         .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
         .map(|v| {
-            let name = if v["event"] == "summary" {
-                "summary".to_string()
+            let name = if v["event"] == "summary" || v["event"] == "slurm" {
+                v["event"].as_str().unwrap().to_string()
             } else {
                 v["stage"].as_str().unwrap_or("").to_string()
             };

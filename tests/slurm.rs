@@ -1,0 +1,233 @@
+//! Pipelines and sweeps as Slurm jobs, against a real single-node cluster that `.ci/run` starts
+//! with `tests/slurm/cluster.sh` (SLURM_CONF points at it). Without one these tests say so and
+//! pass, except under CI, where a missing cluster is a failure.
+
+mod common;
+use common::{events, stderr, Workspace};
+use std::collections::BTreeMap;
+use std::process::{Command, Output};
+use std::time::{Duration, Instant};
+
+fn cluster_available() -> bool {
+    if std::env::var_os("SLURM_CONF").is_some() {
+        return true;
+    }
+    assert!(std::env::var_os("CI").is_none(), "CI must start the test cluster (.ci/run does) and set SLURM_CONF");
+    eprintln!("no Slurm cluster (SLURM_CONF unset): start one with `tests/slurm/cluster.sh start DIR`");
+    false
+}
+
+fn run(binary: &str, ws: &Workspace, args: &[&str]) -> Output {
+    Command::new(binary).args(args).current_dir(ws.path()).env_remove("PIPELINE_STORE").output().unwrap()
+}
+
+/// stage → output hashes, from `--json` events.
+fn outputs(stdout: &[u8]) -> BTreeMap<String, serde_json::Value> {
+    events(&String::from_utf8_lossy(stdout))
+        .into_iter()
+        .filter(|(_, e)| e["event"] == "stage")
+        .map(|(stage, e)| (stage, e["outputs"].clone()))
+        .collect()
+}
+
+/// The main job at 32² frames; the stages that ask for 4 CPUs cut to the test node's 2.
+fn main_job_args(store: &str) -> Vec<String> {
+    let file = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/capture.toml");
+    let mut args: Vec<String> =
+        vec!["run".into(), file.display().to_string(), "--json".into(), "--store".into(), store.into()];
+    for stage in ["dense", "spectralon", "sparse"] {
+        args.extend(["--set".into(), format!("{stage}.width=32"), "--set".into(), format!("{stage}.height=32")]);
+    }
+    for stage in ["merged", "spectralon_merged", "sparse_merged", "binned", "brrdf"] {
+        args.extend(["--set".into(), format!("{stage}.slurm={{ cpus = 2 }}")]);
+    }
+    args
+}
+
+#[test]
+fn the_main_job_under_slurm_gives_the_local_run_s_hashes() {
+    if !cluster_available() {
+        return;
+    }
+    let ws = Workspace::new();
+    let pipeline = env!("CARGO_BIN_EXE_pipeline");
+    let local_args = main_job_args("local");
+    let local = run(pipeline, &ws, &local_args.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(local.status.success(), "{}", stderr(&local));
+    let mut slurm_args = main_job_args("shared");
+    slurm_args.extend(["--executor".into(), "slurm".into()]);
+    let slurm = run(pipeline, &ws, &slurm_args.iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(slurm.status.success(), "{}", stderr(&slurm));
+    let (local, remote) = (outputs(&local.stdout), outputs(&slurm.stdout));
+    assert_eq!(local.len(), 13);
+    assert_eq!(local, remote, "every output hash must equal the local run's");
+    let summary = events(&String::from_utf8_lossy(&slurm.stdout));
+    assert_eq!(summary["slurm"]["submitted"], 10, "the 10 pure stages are jobs; the 3 captures ran here");
+    // The action records were written on the compute node by `pipeline exec`, and a rerun
+    // under Slurm submits nothing.
+    let again = run(pipeline, &ws, &slurm_args.iter().map(String::as_str).collect::<Vec<_>>());
+    let again = events(&String::from_utf8_lossy(&again.stdout));
+    assert_eq!(again["summary"]["cached"], 13);
+    assert_eq!(again["slurm"]["submitted"], 0);
+}
+
+const CHAIN: &str = r#"
+[stage.start]
+kind = "number"
+value = 1.2
+
+[stage.rounded]
+kind = "round"
+inputs = { x = "start" }
+
+[stage.total]
+kind = "add"
+inputs = { a = "rounded.rounded", b = "start" }
+offset = 10
+"#;
+
+#[test]
+fn a_sweep_under_slurm_matches_the_local_sweep() {
+    if !cluster_available() {
+        return;
+    }
+    let ws = Workspace::new();
+    ws.write("p.toml", CHAIN);
+    let testkit = common::testkit();
+    let sweep = |store: &str, extra: &[&str]| {
+        let mut args = vec!["sweep", "p.toml", "--json", "--store", store, "--set", "start.value=1.2,1.4,2.6"];
+        args.extend_from_slice(extra);
+        let out = run(testkit, &ws, &args);
+        assert!(out.status.success(), "{}", stderr(&out));
+        out
+    };
+    let local = sweep("local", &[]);
+    let remote = sweep("shared", &["--executor", "slurm"]);
+    let hashes = |out: &Output| -> Vec<String> {
+        String::from_utf8_lossy(&out.stdout)
+            .lines()
+            .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+            .filter(|e| e["event"] == "stage")
+            .map(|e| format!("{} {}", e["key"], e["outputs"]))
+            .collect::<std::collections::BTreeSet<_>>()
+            .into_iter()
+            .collect()
+    };
+    assert_eq!(hashes(&local).len(), 9, "3 points of 3 distinct stages");
+    assert_eq!(hashes(&local), hashes(&remote), "keys and output hashes equal the local sweep's");
+    let events = events(&String::from_utf8_lossy(&remote.stdout));
+    assert_eq!(events["summary"]["failed"], 0);
+}
+
+#[test]
+fn a_killed_job_is_reported_with_its_stage_and_the_rest_finishes() {
+    if !cluster_available() {
+        return;
+    }
+    let ws = Workspace::new();
+    ws.write(
+        "k.toml",
+        r#"
+[stage.victim_source]
+kind = "number"
+value = 3.0
+
+[stage.victim]
+kind = "add"
+inputs = { a = "victim_source" }
+delay_ms = 60000
+
+[stage.bystander]
+kind = "add"
+inputs = { a = "victim_source" }
+offset = 1
+"#,
+    );
+    let child = Command::new(common::testkit())
+        .args(["run", "k.toml", "--executor", "slurm", "--keep-going", "--json"])
+        .current_dir(ws.path())
+        .env_remove("PIPELINE_STORE")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let name = "pipeline:victim";
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        let queue = Command::new("squeue").args(["--noheader", "--format=%i|%j|%T"]).output().unwrap();
+        let text = String::from_utf8_lossy(&queue.stdout).to_string();
+        if let Some(line) = text.lines().find(|l| l.contains(&format!("|{name}|RUNNING"))) {
+            let id = line.split('|').next().unwrap();
+            assert!(Command::new("scancel").arg(id).status().unwrap().success());
+            break;
+        }
+        assert!(Instant::now() < deadline, "the victim job never started: {text}");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let out = child.wait_with_output().unwrap();
+    assert_eq!(out.status.code(), Some(1), "{}", stderr(&out));
+    let events = events(&String::from_utf8_lossy(&out.stdout));
+    assert_eq!(events["victim"]["status"], "failed");
+    let message = events["victim"]["message"].as_str().unwrap();
+    assert!(message.contains("stage `victim`") && message.contains("CANCELLED"), "{message}");
+    assert!(message.contains("exit status") && message.contains(".log"), "{message}");
+    assert_eq!(events["bystander"]["status"], "ran", "--keep-going finishes the rest");
+}
+
+#[test]
+fn a_request_the_cluster_cannot_meet_and_a_missing_cluster_are_clear_errors() {
+    if !cluster_available() {
+        return;
+    }
+    let ws = Workspace::new();
+    ws.write("big.toml", "[stage.huge]\nkind = \"number\"\nvalue = 1.0\nslurm = { cpus = 64 }\n");
+    let out = run(common::testkit(), &ws, &["run", "big.toml", "--executor", "slurm"]);
+    assert_eq!(out.status.code(), Some(1));
+    let text = stderr(&out);
+    assert!(text.contains("asks for 64 CPUs") && text.contains("huge.slurm"), "{text}");
+    let out = Command::new(common::testkit())
+        .args(["run", "big.toml", "--executor", "slurm", "--store", "other"])
+        .current_dir(ws.path())
+        .env("SLURM_CONF", "/nonexistent/slurm.conf")
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    assert!(stderr(&out).contains("sbatch refused stage `huge`"), "{}", stderr(&out));
+    let out = run(common::testkit(), &ws, &["run", "big.toml", "--partition", "x"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(stderr(&out).contains("--executor slurm"), "{}", stderr(&out));
+}
+
+#[test]
+fn ctrl_c_on_the_submit_host_cancels_what_it_submitted() {
+    if !cluster_available() {
+        return;
+    }
+    let ws = Workspace::new();
+    ws.write("c.toml", "[stage.interrupted]\nkind = \"number\"\nvalue = 5.0\ndelay_ms = 60000\n");
+    let child = Command::new(common::testkit())
+        .args(["run", "c.toml", "--executor", "slurm"])
+        .current_dir(ws.path())
+        .env_remove("PIPELINE_STORE")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let id = loop {
+        let queue = Command::new("squeue").args(["--noheader", "--format=%i|%j|%T"]).output().unwrap();
+        let text = String::from_utf8_lossy(&queue.stdout).to_string();
+        if let Some(line) = text.lines().find(|l| l.contains("|pipeline:interrupted|")) {
+            break line.split('|').next().unwrap().to_string();
+        }
+        assert!(Instant::now() < deadline, "the job never appeared: {text}");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    // SAFETY: signalling our own child process.
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let out = child.wait_with_output().unwrap();
+    assert_eq!(out.status.code(), Some(130), "{}", stderr(&out));
+    let state =
+        Command::new("squeue").args(["--noheader", "--states=all", "--format=%T", "--jobs", &id]).output().unwrap();
+    assert_eq!(String::from_utf8_lossy(&state.stdout).trim(), "CANCELLED");
+}
