@@ -422,7 +422,11 @@ impl<'a> Loader<'a> {
         };
         if job.cpus == 0 || job.memory_mb == 0 || job.time_limit_minutes == 0 {
             return Err(self
-                .err(value.span(), format!("the `slurm` request of stage `{stage}` asks for zero CPUs, memory or time"), "here")
+                .err(
+                    value.span(),
+                    format!("the `slurm` request of stage `{stage}` asks for zero CPUs, memory or time"),
+                    "here",
+                )
                 .help("cpus, memory_mb and time_limit_minutes must be at least 1"));
         }
         Ok(job)
