@@ -323,18 +323,13 @@ fn execute(
     execution: &Execution,
     reporter: &Reporter,
 ) -> Vec<NodeResult> {
-    let context =
-        RunContext { pipeline_file: pipeline.path.display().to_string(), pipeline_hash: pipeline.file_hash.clone() };
     let slurm = (execution.executor == ExecutorKind::Slurm).then(|| {
         let binary = std::env::current_exe().unwrap_or_else(|_| PathBuf::from("pipeline"));
         let options =
             SlurmOptions { partition: execution.partition.clone(), extra_args: execution.slurm_args.clone(), binary };
         SlurmRunner::new(store, options)
     });
-    let remote = slurm.as_ref().map(|s| s as &dyn RemoteRunner);
-    let executor = Executor { store, dag, options, observer: reporter, context: &context, remote };
-    let results = executor.run();
-    reporter.finish();
+    let results = run_dag(store, dag, pipeline, options, reporter, slurm.as_ref().map(|s| s as &dyn RemoteRunner));
     if let Some(slurm) = &slurm {
         let (submitted, submit_seconds) = *slurm.submissions.lock().unwrap();
         let (queries, query_seconds) = *slurm.status_queries.lock().unwrap();
@@ -347,6 +342,23 @@ fn execute(
             );
         }
     }
+    results
+}
+
+/// Runs the DAG (pure stages through `remote` when given) and closes the live display.
+fn run_dag(
+    store: &Store,
+    dag: &Dag,
+    pipeline: &Pipeline,
+    options: &RunOptions,
+    reporter: &Reporter,
+    remote: Option<&dyn RemoteRunner>,
+) -> Vec<NodeResult> {
+    let context =
+        RunContext { pipeline_file: pipeline.path.display().to_string(), pipeline_hash: pipeline.file_hash.clone() };
+    let executor = Executor { store, dag, options, observer: reporter, context: &context, remote };
+    let results = executor.run();
+    reporter.finish();
     results.into_iter().map(|r| r.expect("every node has a result")).collect()
 }
 
@@ -362,12 +374,7 @@ fn exec(target: &Target, stage: &str, key: Option<String>, registry: &Registry) 
     options.require_cached = pipeline.stages.iter().map(|s| s.name.clone()).filter(|n| n != stage).collect();
     options.expected_key = key.map(|k| (stage.to_string(), k));
     let reporter = Reporter::new(false, kinds_of(&dag));
-    let context =
-        RunContext { pipeline_file: pipeline.path.display().to_string(), pipeline_hash: pipeline.file_hash.clone() };
-    let executor =
-        Executor { store: &store, dag: &dag, options: &options, observer: &reporter, context: &context, remote: None };
-    let results: Vec<NodeResult> = executor.run().into_iter().map(|r| r.expect("every node has a result")).collect();
-    reporter.finish();
+    let results = run_dag(&store, &dag, &pipeline, &options, &reporter, None);
     print_failures(&dag, &results, &reporter);
     let target_node = dag.nodes.iter().position(|n| n.label == stage).expect("the stage is in its own DAG");
     let result = &results[target_node];

@@ -258,11 +258,6 @@ impl<'a> SlurmRunner<'a> {
             let _ = Command::new("scancel").args(&ids).status();
         }
     }
-
-    /// Every job submitted and not yet ended (for Ctrl-C from outside the polling threads).
-    pub fn outstanding(&self) -> usize {
-        self.jobs.lock().unwrap().values().filter(|j| j.state == JobState::Queued).count()
-    }
 }
 
 impl RemoteRunner for SlurmRunner<'_> {

@@ -44,6 +44,21 @@ fn main_job_args(store: &str) -> Vec<String> {
     args
 }
 
+/// The id of the job named `name` once `squeue` lists it (in `state`, if not empty).
+fn wait_for_job(name: &str, state: &str) -> String {
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        let queue = Command::new("squeue").args(["--noheader", "--format=%i|%j|%T"]).output().unwrap();
+        let text = String::from_utf8_lossy(&queue.stdout).to_string();
+        let found = text.lines().find(|l| l.contains(&format!("|{name}|")) && l.ends_with(state));
+        if let Some(line) = found {
+            return line.split('|').next().unwrap().to_string();
+        }
+        assert!(Instant::now() < deadline, "job {name} never reached the queue{}: {text}", state);
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
 #[test]
 fn the_main_job_under_slurm_gives_the_local_run_s_hashes() {
     if !cluster_available() {
@@ -151,19 +166,8 @@ offset = 1
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
-    let name = "pipeline:victim";
-    let deadline = Instant::now() + Duration::from_secs(60);
-    loop {
-        let queue = Command::new("squeue").args(["--noheader", "--format=%i|%j|%T"]).output().unwrap();
-        let text = String::from_utf8_lossy(&queue.stdout).to_string();
-        if let Some(line) = text.lines().find(|l| l.contains(&format!("|{name}|RUNNING"))) {
-            let id = line.split('|').next().unwrap();
-            assert!(Command::new("scancel").arg(id).status().unwrap().success());
-            break;
-        }
-        assert!(Instant::now() < deadline, "the victim job never started: {text}");
-        std::thread::sleep(Duration::from_millis(200));
-    }
+    let id = wait_for_job("pipeline:victim", "RUNNING");
+    assert!(Command::new("scancel").arg(&id).status().unwrap().success());
     let out = child.wait_with_output().unwrap();
     assert_eq!(out.status.code(), Some(1), "{}", stderr(&out));
     let events = events(&String::from_utf8_lossy(&out.stdout));
@@ -213,16 +217,7 @@ fn ctrl_c_on_the_submit_host_cancels_what_it_submitted() {
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
-    let deadline = Instant::now() + Duration::from_secs(60);
-    let id = loop {
-        let queue = Command::new("squeue").args(["--noheader", "--format=%i|%j|%T"]).output().unwrap();
-        let text = String::from_utf8_lossy(&queue.stdout).to_string();
-        if let Some(line) = text.lines().find(|l| l.contains("|pipeline:interrupted|")) {
-            break line.split('|').next().unwrap().to_string();
-        }
-        assert!(Instant::now() < deadline, "the job never appeared: {text}");
-        std::thread::sleep(Duration::from_millis(100));
-    };
+    let id = wait_for_job("pipeline:interrupted", "");
     // SAFETY: signalling our own child process.
     unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
     let out = child.wait_with_output().unwrap();
