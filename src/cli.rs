@@ -367,6 +367,15 @@ fn exec(target: &Target, stage: &str, key: Option<String>, registry: &Registry) 
     let full = load(target, registry)?;
     check_stage_names(&full, &[stage.to_string()], "--stage")?;
     let pipeline = Arc::new(full.restricted_to(&[stage.to_string()]));
+    if let Some(s) = pipeline.stages.iter().find(|s| s.name == stage && s.role != stage_api::Role::Pure) {
+        return Err(Failure::Config(ConfigError::plain(
+            format!(
+                "stage `{}` is a source (it reads hardware or a dataset): it runs on the submit host, not as a job",
+                s.name
+            ),
+            format!("run it with `pipeline run {} --only {}`", pipeline.path.display(), s.name),
+        )));
+    }
     let store = open_store(target, &pipeline)?;
     let _store_lock = store.lock_store(false)?;
     let dag = Dag::from_pipeline(pipeline.clone());

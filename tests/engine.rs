@@ -481,3 +481,34 @@ fn a_stage_removed_from_the_file_is_no_longer_a_root() {
     assert!(record["stages"].get("side").is_none(), "{record}");
     assert!(record["stages"].get("total").is_some());
 }
+
+/// `pipeline exec`, what a batch job runs: one stage from inputs already in the store.
+#[test]
+fn exec_runs_one_stage_from_stored_inputs_and_checks_its_key() {
+    let ws = Workspace::new();
+    ws.write("p.toml", CHAIN);
+    // Nothing stored yet: the inputs are missing, and exec never computes them.
+    let out = ws.run(&["exec", "p.toml", "--stage", "total"]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(common::stderr(&out).contains("is not in the store"), "{}", common::stderr(&out));
+    let first = events(&ws.ok(&["run", "p.toml", "--json", "--only", "rounded"]));
+    assert_eq!(first["summary"]["ran"], 2);
+    // The key `total` will have, from a full run elsewhere.
+    let other = Workspace::new();
+    other.write("p.toml", CHAIN);
+    let key = events(&other.ok(&["run", "p.toml", "--json"]))["total"]["key"].as_str().unwrap().to_string();
+    ws.clear_log();
+    let wrong = ws.run(&["exec", "p.toml", "--stage", "total", "--key", &key, "--set", "total.offset=3"]);
+    assert_eq!(wrong.status.code(), Some(1));
+    assert!(common::stderr(&wrong).contains("not the") && common::stderr(&wrong).contains("submit it again"));
+    assert!(ws.log().is_empty(), "a stale job computes nothing: {:?}", ws.log());
+    ws.ok(&["exec", "p.toml", "--stage", "total", "--key", &key]);
+    assert_eq!(ws.log(), vec!["total"], "only the stage itself runs");
+    let after = events(&ws.ok(&["run", "p.toml", "--json"]));
+    assert_eq!(after["total"]["status"], "cached");
+    assert_eq!(after["total"]["key"], key.as_str());
+    ws.write("s.toml", SOURCE);
+    let source = ws.run(&["exec", "s.toml", "--stage", "reading"]);
+    assert_eq!(source.status.code(), Some(2));
+    assert!(common::stderr(&source).contains("runs on the submit host"), "{}", common::stderr(&source));
+}
