@@ -74,16 +74,21 @@ impl<'a> SlurmRunner<'a> {
         }
     }
 
-    /// Scripts and logs, on the shared store (absolute: jobs may start in another directory).
+    /// The store as jobs name it: absolute, since they may start in another directory.
+    fn store_root(&self) -> PathBuf {
+        std::fs::canonicalize(self.store.root()).unwrap_or_else(|_| self.store.root().to_path_buf())
+    }
+
+    /// Scripts and logs, on the shared store.
     fn job_dir(&self) -> PathBuf {
-        std::fs::canonicalize(self.store.root()).unwrap_or_else(|_| self.store.root().to_path_buf()).join("slurm")
+        self.store_root().join("slurm")
     }
 
     /// The batch script of one stage: `pipeline exec` with the pipeline's overrides.
     fn script(&self, node: &Node, key: &str, log: &Path) -> String {
         let pipeline = &node.pipeline;
         let file = std::fs::canonicalize(&pipeline.path).unwrap_or_else(|_| pipeline.path.clone());
-        let store = std::fs::canonicalize(self.store.root()).unwrap_or_else(|_| self.store.root().to_path_buf());
+        let store = self.store_root();
         let mut command = vec![
             quote(&self.options.binary.display().to_string()),
             "exec".into(),

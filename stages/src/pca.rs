@@ -20,6 +20,16 @@ pub fn desaturate(y: f64) -> f64 {
     y.signum() * (y * y + y.abs())
 }
 
+/// d saturate(x)/dx.
+pub fn saturate_slope(x: f64) -> f64 {
+    1.0 / (1.0 + 4.0 * x.abs()).sqrt()
+}
+
+/// d desaturate(y)/dy.
+pub fn desaturate_slope(y: f64) -> f64 {
+    2.0 * y.abs() + 1.0
+}
+
 /// A number of components, or `"auto"`: the fewest that bring the residual energy under
 /// `residual_target`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -273,6 +283,14 @@ mod tests {
         // Slope 1 at zero, √ growth for large values.
         assert!((saturate(1e-8) / 1e-8 - 1.0).abs() < 1e-6);
         assert!((saturate(1e6) / 1e3 - 1.0).abs() < 1e-3);
+        // The slopes against central differences.
+        for x in [-3.0, -0.2, 0.4, 5.0] {
+            let h = 1e-6;
+            let numeric = (saturate(x + h) - saturate(x - h)) / (2.0 * h);
+            assert!((saturate_slope(x) - numeric).abs() < 1e-6, "{x}");
+            let numeric = (desaturate(x + h) - desaturate(x - h)) / (2.0 * h);
+            assert!((desaturate_slope(x) - numeric).abs() < 1e-5, "{x}");
+        }
     }
 
     #[test]

@@ -17,7 +17,7 @@ use crate::calibrate::CalibrationInfo;
 use crate::geometry::Setup;
 use crate::hdr_merge::Setting;
 use crate::materials;
-use crate::pca::{desaturate, saturate, PcaInfo};
+use crate::pca::{desaturate, desaturate_slope, saturate, saturate_slope, PcaInfo};
 use crate::spectra::{self, Excitation, Pair};
 use faer::Mat;
 use rayon::prelude::*;
@@ -190,6 +190,8 @@ struct Basis {
     pairs: Vec<Pair>,
     mean: Vec<f64>,
     rows: Vec<f64>,
+    /// The same rows as a matrix (n × k), built once for the products B·P⁺.
+    matrix: Mat<f64>,
     k: usize,
     saturated: bool,
     leak: Vec<f64>,
@@ -214,7 +216,9 @@ impl Basis {
         }
         let mut leak = info.leak_coefficient.clone();
         leak.resize(info.pairs.len(), 0.0);
-        Ok(Basis { k: basis.shape[1], pairs: info.pairs, mean, rows: basis.data, saturated: info.saturated, leak })
+        let k = basis.shape[1];
+        let matrix = Mat::<f64>::from_fn(info.pairs.len(), k, |r, l| basis.data[r * k + l]);
+        Ok(Basis { k, pairs: info.pairs, mean, rows: basis.data, matrix, saturated: info.saturated, leak })
     }
 
     fn row(&self, r: usize) -> &[f64] {
@@ -245,7 +249,7 @@ impl Basis {
     /// d inverse(y)/dy.
     fn inverse_slope(&self, y: f64) -> f64 {
         if self.saturated {
-            2.0 * y.abs() + 1.0
+            desaturate_slope(y)
         } else {
             1.0
         }
@@ -403,9 +407,14 @@ impl AngleModel {
         };
         let start_mean: Vec<f64> =
             if nonlinear { measurements.iter().map(|m| basis.mean[m.row]).collect() } else { effective_mean };
-        let b = Mat::<f64>::from_fn(basis.pairs.len(), basis.k, |r, l| basis.row(r)[l]);
-        let LinearReconstruction { gain, offset, inverse } =
-            LinearReconstruction::new(&b, &basis.mean, &start, &start_mean, params.regularization, params.rcond)?;
+        let LinearReconstruction { gain, offset, inverse } = LinearReconstruction::new(
+            &basis.matrix,
+            &basis.mean,
+            &start,
+            &start_mean,
+            params.regularization,
+            params.rcond,
+        )?;
         Ok(AngleModel {
             measurements,
             gain,
@@ -574,7 +583,7 @@ fn solve_pixel(basis: &Basis, sparse: &Samples, model: &AngleModel, p: usize) ->
     let n = basis.pairs.len();
     // d forward(m)/dm, for the variance.
     let forward_slope: Vec<f64> =
-        measured.iter().map(|&(v, _)| if basis.saturated { 1.0 / (1.0 + 4.0 * v.abs()).sqrt() } else { 1.0 }).collect();
+        measured.iter().map(|&(v, _)| if basis.saturated { saturate_slope(v) } else { 1.0 }).collect();
     let (latent, gain, iterations) =
         if model.nonlinear { gauss_newton(basis, model, &transformed) } else { (None, None, 0) };
     let mut values = vec![0.0; n];
@@ -623,7 +632,7 @@ fn gauss_newton(basis: &Basis, model: &AngleModel, transformed: &[f64]) -> (Opti
                 }
             }
             residual[j] = transformed[j] - saturate(f);
-            let slope = 1.0 / (1.0 + 4.0 * f.abs()).sqrt();
+            let slope = saturate_slope(f);
             for l in 0..k {
                 jacobian[(j, l)] = slope * df[l];
             }
@@ -639,8 +648,7 @@ fn gauss_newton(basis: &Basis, model: &AngleModel, transformed: &[f64]) -> (Opti
             break;
         }
     }
-    let b = Mat::<f64>::from_fn(basis.pairs.len(), k, |r, l| basis.row(r)[l]);
-    (Some(w), Some(&b * &jacobian_pinv), iterations)
+    (Some(w), Some(&basis.matrix * &jacobian_pinv), iterations)
 }
 
 fn dot(a: &[f64], b: &[f64]) -> f64 {
