@@ -98,6 +98,11 @@ pub fn bin_centre(index: usize, n: usize) -> [f64; 3] {
 /// Trilinear interpolation of an n³ grid (row-major) at unit-cube coordinates, clamped to the
 /// bin centres at the faces.
 pub fn trilinear(grid: &[f32], n: usize, c: [f64; 3]) -> f64 {
+    trilinear_corners(n, c).iter().map(|&(index, weight)| weight * grid[index] as f64).sum()
+}
+
+/// The eight cells and weights of a trilinear lookup (weights sum to 1).
+pub fn trilinear_corners(n: usize, c: [f64; 3]) -> [(usize, f64); 8] {
     let mut base = [0usize; 3];
     let mut frac = [0.0f64; 3];
     for k in 0..3 {
@@ -105,8 +110,7 @@ pub fn trilinear(grid: &[f32], n: usize, c: [f64; 3]) -> f64 {
         base[k] = (x.floor() as usize).min(n.saturating_sub(2));
         frac[k] = if n > 1 { x - base[k] as f64 } else { 0.0 };
     }
-    let mut total = 0.0;
-    for corner in 0..8 {
+    std::array::from_fn(|corner| {
         let mut index = 0;
         let mut weight = 1.0;
         for k in 0..3 {
@@ -114,9 +118,8 @@ pub fn trilinear(grid: &[f32], n: usize, c: [f64; 3]) -> f64 {
             index = index * n + (base[k] + bit).min(n - 1);
             weight *= if bit == 1 { frac[k] } else { 1.0 - frac[k] };
         }
-        total += weight * grid[index] as f64;
-    }
-    total
+        (index, weight)
+    })
 }
 
 #[cfg(test)]

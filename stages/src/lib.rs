@@ -16,6 +16,7 @@ pub mod materials;
 pub mod merl;
 pub mod pca;
 pub mod reconstruct;
+pub mod render;
 pub mod replay;
 pub mod resample;
 pub mod select_pairs;
@@ -34,6 +35,7 @@ pub fn registry() -> Registry {
     registry.add::<import_reradiation::ImportReradiation>();
     registry.add::<pca::Pca>();
     registry.add::<reconstruct::Reconstruct>();
+    registry.add::<render::Render>();
     registry.add::<resample::Resample>();
     registry.add::<select_pairs::SelectPairs>();
     registry

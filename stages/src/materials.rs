@@ -143,6 +143,42 @@ impl Layer {
     }
 }
 
+impl Layer {
+    /// (1/w)∫_band ρ dλ over the 20 nm box band around `centre_nm` (20-point midpoint rule, as
+    /// [`Material::band_matrix`] uses).
+    pub fn band_reflectance(&self, centre_nm: f64) -> f64 {
+        band_nodes().iter().map(|d| self.diffuse.at(centre_nm + d)).sum::<f64>() / BAND_NODES as f64
+    }
+
+    /// (1/w)∫_o∫_i φ dλ_i dλ_o over the box bands around `emission_nm` and `excitation_nm`, sr⁻¹
+    /// before the angular factor: the fluorescent part of R[o][i] is `emission_angular` × this.
+    pub fn band_kernel(&self, emission_nm: f64, excitation_nm: f64) -> f64 {
+        if self.fluorescence.is_none() {
+            return 0.0;
+        }
+        let nodes = band_nodes();
+        let mut sum = 0.0;
+        for dout in &nodes {
+            for din in &nodes {
+                sum += self.kernel(emission_nm + dout, excitation_nm + din);
+            }
+        }
+        sum / (BAND_NODES * BAND_NODES) as f64 * spectra::BAND_WIDTH
+    }
+}
+
+const BAND_NODES: usize = 20;
+
+fn band_nodes() -> Vec<f64> {
+    let half = spectra::BAND_WIDTH / 2.0;
+    (0..BAND_NODES).map(|k| -half + spectra::BAND_WIDTH * (k as f64 + 0.5) / BAND_NODES as f64).collect()
+}
+
+/// A grey Lambertian material of constant albedo (ground planes, white-furnace tests).
+pub fn grey(albedo: f64) -> Material {
+    material(&format!("grey_{albedo}"), "grey Lambertian", None, plain_layer(|_| albedo, DiffuseLobe::Lambert))
+}
+
 fn grid_position(nm: f64) -> (usize, f64) {
     let x = ((nm - spectra::GRID_START) / spectra::GRID_STEP).clamp(0.0, (GRID_LEN - 1) as f64);
     let i = (x.floor() as usize).min(GRID_LEN - 2);

@@ -1,0 +1,520 @@
+//! `render`: pictures of a bispectral BRRDF (measured or analytic) in a scene, and the paper's
+//! comparison against reduced models (Figures 1, 11–14): the same scene rendered with the full
+//! bispectral representation and with the spectral, RGB×RGB and RGB reductions, ΔE2000 of each
+//! against the bispectral picture, and — given an error budget — the cheapest representation per
+//! material that meets it.
+
+// Band and colour-channel loops index several arrays at once; indices read better there.
+#![allow(clippy::needless_range_loop)]
+
+pub mod budget;
+pub mod colour;
+pub mod environment;
+pub mod integrator;
+pub mod light_spectra;
+pub mod output;
+pub mod representation;
+pub mod sampling;
+pub mod scene;
+pub mod vector;
+
+use crate::materials::{self, Material};
+use crate::resample::BinnedBrrdf;
+use integrator::{Image, Settings};
+use representation::{Lobe, MeasuredBrrdf, Reduction, Representation};
+use scene::{CameraParams, GroundParams, LightParams, Scene, SphereParams};
+use serde::{Deserialize, Serialize};
+use stage_api::npy::Array;
+use stage_api::{Artifact, Context, Inputs, JobResources, Outputs, ParamError, Params, Port, StageError, StageKind};
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Instant;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RenderParams {
+    pub width: usize,
+    pub height: usize,
+    /// Camera samples per pixel (each with one sample per light and one material sample).
+    pub samples: usize,
+    pub seed: u64,
+    pub camera: CameraParams,
+    pub spheres: Vec<SphereParams>,
+    pub ground: GroundParams,
+    pub lights: Vec<LightParams>,
+    /// Reduced representations rendered next to the bispectral reference.
+    pub compare: Vec<String>,
+    /// If set: choose per sphere the cheapest representation whose ΔE2000 (95th percentile) stays
+    /// within this budget, and render with it.
+    pub budget_delta_e: Option<f64>,
+    /// GGX α of the importance-sampling lobe for measured materials (analytic ones use their coat).
+    pub sampling_alpha: f64,
+}
+
+impl Default for RenderParams {
+    fn default() -> Self {
+        RenderParams {
+            width: 256,
+            height: 192,
+            samples: 32,
+            seed: 1,
+            camera: CameraParams::default(),
+            spheres: scene::default_objects(),
+            ground: GroundParams::default(),
+            lights: scene::default_lights(),
+            compare: vec!["spectral".into(), "rgbxrgb".into(), "rgb".into()],
+            budget_delta_e: None,
+            sampling_alpha: 0.05,
+        }
+    }
+}
+
+impl Params for RenderParams {
+    fn validate(&self) -> Result<(), ParamError> {
+        if !(1..=8192).contains(&self.width) || !(1..=8192).contains(&self.height) {
+            return Err(ParamError::new("width", "width and height must be between 1 and 8192 pixels"));
+        }
+        if !(1..=1 << 20).contains(&self.samples) {
+            return Err(ParamError::new("samples", "must be between 1 and 1048576 per pixel"));
+        }
+        if self.spheres.is_empty() {
+            return Err(ParamError::new("spheres", "the scene needs at least one sphere"));
+        }
+        for (k, sphere) in self.spheres.iter().enumerate() {
+            if !(sphere.radius > 0.0 && sphere.radius.is_finite()) {
+                return Err(ParamError::new("spheres", format!("spheres[{k}].radius must be positive")));
+            }
+            MaterialSource::parse(&sphere.material)
+                .map_err(|m| ParamError::new("spheres", format!("spheres[{k}]: {m}")))?;
+        }
+        MaterialSource::parse(&self.ground.material).map_err(|m| ParamError::new("ground", m))?;
+        if self.ground.material == "measured" {
+            return Err(ParamError::new("ground", "the ground takes an analytic material (e.g. \"grey:0.4\")"));
+        }
+        for name in &self.compare {
+            Reduction::parse(name).map_err(|m| ParamError::new("compare", m))?;
+        }
+        if let Some(budget) = self.budget_delta_e {
+            if !(budget > 0.0 && budget.is_finite()) {
+                return Err(ParamError::new("budget_delta_e", "must be a positive ΔE2000, e.g. 1.0"));
+            }
+        }
+        if !(self.sampling_alpha > 0.0 && self.sampling_alpha <= 1.0) {
+            return Err(ParamError::new("sampling_alpha", "must be in (0, 1]"));
+        }
+        Ok(())
+    }
+}
+
+/// Where a sphere's material comes from.
+#[derive(Debug, Clone)]
+pub enum MaterialSource {
+    Measured,
+    Analytic(Material),
+}
+
+impl MaterialSource {
+    pub fn parse(name: &str) -> Result<MaterialSource, String> {
+        if name == "measured" {
+            return Ok(MaterialSource::Measured);
+        }
+        if let Some(albedo) = name.strip_prefix("grey:") {
+            return match albedo.parse::<f64>() {
+                Ok(a) if (0.0..=1.0).contains(&a) => Ok(MaterialSource::Analytic(materials::grey(a))),
+                _ => Err(format!("`{name}`: the albedo after `grey:` must be a number from 0 to 1")),
+            };
+        }
+        materials::by_name(name).map(MaterialSource::Analytic).ok_or_else(|| {
+            format!(
+                "unknown material `{name}`; use `measured` (the brrdf input), `grey:<albedo>` or one of: {}",
+                materials::LIBRARY.join(", ")
+            )
+        })
+    }
+}
+
+pub struct Render;
+
+impl StageKind for Render {
+    const KIND: &'static str = "render";
+    const VERSION: u32 = 1;
+    const DESCRIPTION: &'static str = "Renders spheres of measured or analytic bispectral materials under spectral \
+                                       lights, and compares the spectral, RGB×RGB and RGB reductions (ΔE2000).";
+    type Params = RenderParams;
+
+    fn inputs() -> Vec<Port> {
+        vec![
+            Port::new("brrdf", "brrdf", "the binned BRRDF for spheres with material = \"measured\"").optional(),
+            Port::new("environment", "file", "a latitude–longitude EXR for an environment light with map = \"input\"")
+                .optional(),
+        ]
+    }
+    fn outputs() -> Vec<Port> {
+        vec![Port::new(
+            "render",
+            "render",
+            "spectral.exr (S0.<λ>nm, Fichet et al. 2021), render.exr (linear sRGB), render.png, comparison.png, \
+             <representation>.png, bands.npy / stderr.npy (H × W × 17), render.json",
+        )]
+    }
+    fn job_resources(_params: &RenderParams) -> JobResources {
+        JobResources { cpus: 4, memory_mb: 2048, time_limit_minutes: 60 }
+    }
+
+    fn run(params: &RenderParams, inputs: &Inputs, ctx: &dyn Context) -> Result<Outputs, StageError> {
+        let job = Job::new(params, inputs)?;
+        job.run(ctx)
+    }
+}
+
+/// One render stage's work: the scene, its materials, and the renders it needs.
+pub struct Job<'a> {
+    params: &'a RenderParams,
+    pub scene: Scene,
+    sources: Vec<MaterialSource>,
+    measured: Option<MeasuredBrrdf>,
+    ground: Option<Representation>,
+    excited: [bool; colour::EXCITATION_BANDS],
+}
+
+/// A finished render of one assignment of representations.
+pub struct Rendered {
+    pub image: Image,
+    pub seconds: f64,
+    pub representations: Vec<Representation>,
+}
+
+impl<'a> Job<'a> {
+    pub fn new(params: &'a RenderParams, inputs: &Inputs) -> Result<Job<'a>, StageError> {
+        let failed = StageError::Failed;
+        let environment_file = match inputs.optional("environment") {
+            None => None,
+            Some(artifact) => {
+                if artifact.files.len() != 1 {
+                    return Err(StageError::Input {
+                        port: "environment".into(),
+                        message: format!(
+                            "holds {} files; connect a `file` stage whose path is one EXR",
+                            artifact.files.len()
+                        ),
+                    });
+                }
+                artifact.files.iter().next().map(|(n, b)| (n.as_str(), b.as_slice()))
+            }
+        };
+        let (lights, environment) = scene::build_lights(&params.lights, environment_file).map_err(failed)?;
+        let camera = scene::Camera::new(&params.camera, params.width, params.height).map_err(failed)?;
+        let spheres = params.spheres.iter().map(|s| scene::Sphere { centre: s.centre, radius: s.radius }).collect();
+        let ground_quad = params.ground_quad();
+        let scene = Scene { camera, spheres, ground: ground_quad, lights, environment };
+        let sources: Vec<MaterialSource> = params
+            .spheres
+            .iter()
+            .map(|s| MaterialSource::parse(&s.material))
+            .collect::<Result<_, _>>()
+            .map_err(failed)?;
+        let needs_measured = sources.iter().any(|s| matches!(s, MaterialSource::Measured));
+        let measured = match (needs_measured, inputs.optional("brrdf")) {
+            (false, _) => None,
+            (true, None) => {
+                return Err(StageError::Input {
+                    port: "brrdf".into(),
+                    message: "a sphere has material = \"measured\" but no binned BRRDF is connected; add \
+                              `inputs = { brrdf = \"<a resample stage>\" }` or name a library material"
+                        .into(),
+                })
+            }
+            (true, Some(artifact)) => Some(
+                MeasuredBrrdf::from_binned(&BinnedBrrdf::read(artifact)?)
+                    .map_err(|message| StageError::Input { port: "brrdf".into(), message })?,
+            ),
+        };
+        let peak = scene.light_peak();
+        let strongest = peak.iter().copied().fold(0.0, f64::max);
+        let excited = peak.map(|p| p > 1e-4 * strongest);
+        let ground = match MaterialSource::parse(&params.ground.material).map_err(failed)? {
+            MaterialSource::Analytic(m) if scene.ground.is_some() => {
+                Some(Representation::analytic(&m, Reduction::Bispectral, &excited).map_err(failed)?)
+            }
+            _ => None,
+        };
+        Ok(Job { params, scene, sources, measured, ground, excited })
+    }
+
+    pub fn settings(&self) -> Settings {
+        Settings {
+            width: self.params.width,
+            height: self.params.height,
+            samples: self.params.samples,
+            seed: self.params.seed,
+        }
+    }
+
+    /// The representation of sphere `k` under a reduction, or None where it does not apply
+    /// (PCA of an analytic material).
+    pub fn representation(&self, k: usize, reduction: Reduction) -> Option<Representation> {
+        match &self.sources[k] {
+            MaterialSource::Measured => {
+                Some(Representation::measured(self.measured.as_ref()?, reduction, &self.excited, self.measured_lobe()))
+            }
+            MaterialSource::Analytic(m) => Representation::analytic(m, reduction, &self.excited).ok(),
+        }
+    }
+
+    /// Renders with one representation per sphere.
+    pub fn render(
+        &self,
+        representations: Vec<Representation>,
+        ctx: &dyn Context,
+        progress: &Progress,
+    ) -> Result<Rendered, StageError> {
+        let mut materials: Vec<&Representation> = representations.iter().collect();
+        if let Some(g) = &self.ground {
+            materials.push(g);
+        }
+        let start = Instant::now();
+        let row_done = || {
+            progress.row(ctx);
+            !ctx.cancelled()
+        };
+        let image =
+            integrator::render(&self.scene, &materials, &self.settings(), &row_done).ok_or(StageError::Cancelled)?;
+        Ok(Rendered { image, seconds: start.elapsed().as_secs_f64(), representations })
+    }
+
+    /// Every sphere under the same reduction (bispectral where it does not apply).
+    pub fn uniform_assignment(&self, reduction: Reduction) -> Vec<Representation> {
+        (0..self.sources.len())
+            .map(|k| {
+                self.representation(k, reduction)
+                    .or_else(|| self.representation(k, Reduction::Bispectral))
+                    .expect("bispectral always applies")
+            })
+            .collect()
+    }
+
+    fn measured_lobe(&self) -> Lobe {
+        Lobe { glossy_fraction: 0.5, alpha: self.params.sampling_alpha }
+    }
+
+    pub fn sphere_count(&self) -> usize {
+        self.sources.len()
+    }
+
+    pub fn has_measured(&self) -> bool {
+        self.measured.is_some()
+    }
+
+    fn run(&self, ctx: &dyn Context) -> Result<Outputs, StageError> {
+        let compare: Vec<Reduction> = self
+            .params
+            .compare
+            .iter()
+            .map(|n| Reduction::parse(n))
+            .collect::<Result<_, _>>()
+            .map_err(StageError::Failed)?;
+        let truth = self.analytic_truth();
+        let budget_renders = self.params.budget_delta_e.map_or(0, |_| budget::candidates(self).len() + 1);
+        let renders = 1 + compare.len() + usize::from(truth.is_some()) + budget_renders;
+        let progress = Progress::new(renders as u64 * self.params.height as u64);
+
+        let reference = self.render(self.uniform_assignment(Reduction::Bispectral), ctx, &progress)?;
+        let exposure = output::exposure(&reference.image);
+        let mut outputs = Outputs::default();
+        let mut summary = Summary { exposure, ..Summary::default() };
+        let mut rendered: BTreeMap<Reduction, Rendered> = BTreeMap::new();
+        let mut sheet: Vec<(Reduction, Vec<f64>)> = vec![];
+        let mut files: Vec<(String, Vec<u8>)> = vec![];
+        let sphere_pixels = |image: &Image| -> Vec<bool> {
+            image.surface.iter().map(|&s| s >= 0 && (s as usize) < self.sphere_count()).collect()
+        };
+        let mask = sphere_pixels(&reference.image);
+        for &reduction in &compare {
+            let r = self.render(self.uniform_assignment(reduction), ctx, &progress)?;
+            let map = output::delta_e_map(&r.image, &reference.image, exposure);
+            let (mean, p95) = masked_stats(&map, &mask);
+            let tag = metric_tag(reduction);
+            outputs = outputs
+                .metric(&format!("delta_e_mean_{tag}"), mean)
+                .metric(&format!("delta_e_p95_{tag}"), p95)
+                .metric(&format!("seconds_{tag}"), r.seconds);
+            summary.comparisons.push(Comparison {
+                representation: reduction.name(),
+                delta_e_mean: mean,
+                delta_e_p95: p95,
+                per_sphere: per_sphere_stats(&map, &reference.image.surface, self.sphere_count()),
+            });
+            files.push((format!("{}.png", file_tag(reduction)), output::png(&r.image, exposure)));
+            sheet.push((reduction, map));
+            rendered.insert(reduction, r);
+        }
+        if let Some(assignment) = truth {
+            let r = self.render(assignment, ctx, &progress)?;
+            let map = output::delta_e_map(&reference.image, &r.image, exposure);
+            let measured_mask: Vec<bool> = reference
+                .image
+                .surface
+                .iter()
+                .map(|&s| s >= 0 && matches!(self.sources.get(s as usize), Some(MaterialSource::Measured)))
+                .collect();
+            let (mean, p95) = masked_stats(&map, &measured_mask);
+            outputs = outputs.metric("delta_e_mean_vs_analytic", mean).metric("delta_e_p95_vs_analytic", p95);
+            summary.vs_analytic = Some([mean, p95]);
+            files.push(("analytic.png".into(), output::png(&r.image, exposure)));
+        }
+        if let Some(budget_delta_e) = self.params.budget_delta_e {
+            let report = budget::choose(self, budget_delta_e, &reference, &mut rendered, ctx, &progress)?;
+            outputs = report.metrics(outputs);
+            files.push(("budget.png".into(), output::png(&report.chosen_render.image, exposure)));
+            summary.budget = Some(report.table);
+        }
+
+        let mut reference_row = vec![(&reference.image, vec![0.0; mask.len()])];
+        reference_row.extend(sheet.iter().map(|(reduction, map)| (&rendered[reduction].image, map.clone())));
+        let total_seconds: f64 = reference.seconds + rendered.values().map(|r| r.seconds).sum::<f64>();
+        let samples = (renders as f64) * (self.params.width * self.params.height * self.params.samples) as f64;
+        let noise = relative_noise(&reference.image, &mask);
+        summary.representations =
+            std::iter::once(Reduction::Bispectral).chain(compare.iter().copied()).map(|r| r.name()).collect();
+        summary.sheet_rows = summary.representations.clone();
+        let (w, h) = (self.params.width, self.params.height);
+        let stderr: Vec<representation::Radiance> = reference.image.variance.iter().map(|v| v.map(f64::sqrt)).collect();
+        let mut artifact = Artifact::new("render")
+            .with_file("spectral.exr", output::spectral_exr(&reference.image))
+            .with_file("render.exr", output::rgb_exr(&reference.image))
+            .with_file("render.png", output::png(&reference.image, exposure))
+            .with_file("comparison.png", output::comparison_png(&reference_row, exposure, 10.0))
+            .with_npy("bands.npy", &output::bands_npy(&reference.image.radiance, w, h))
+            .with_npy("stderr.npy", &output::bands_npy(&stderr, w, h))
+            .with_npy(
+                "surface.npy",
+                &Array::new(vec![h, w], reference.image.surface.iter().map(|&s| s as i64).collect()),
+            )
+            .with_json("render.json", &summary);
+        for (name, bytes) in files {
+            artifact = artifact.with_file(&name, bytes);
+        }
+        Ok(outputs
+            .metric("seconds_bispectral", reference.seconds)
+            .metric("samples_per_second", samples / total_seconds.max(1e-9))
+            .metric("relative_noise", noise)
+            .metric("exposure", exposure)
+            .with("render", artifact))
+    }
+
+    /// The measured spheres replaced by the analytic material they were measured from, when the
+    /// binned BRRDF names a library material.
+    fn analytic_truth(&self) -> Option<Vec<Representation>> {
+        let name = self.measured.as_ref()?.material.as_deref()?;
+        let material = materials::by_name(name)?;
+        let mut truth = Representation::analytic(&material, Reduction::Bispectral, &self.excited).ok()?;
+        // Sampled like the measured spheres, the two renders share their random directions: the
+        // difference is the representation's, not Monte Carlo noise.
+        truth.lobe = self.measured_lobe();
+        Some(
+            (0..self.sphere_count())
+                .map(|k| match self.sources[k] {
+                    MaterialSource::Measured => truth.clone(),
+                    MaterialSource::Analytic(_) => self.representation(k, Reduction::Bispectral).expect("applies"),
+                })
+                .collect(),
+        )
+    }
+}
+
+impl RenderParams {
+    fn ground_quad(&self) -> Option<scene::Quad> {
+        let g = &self.ground;
+        if !g.enabled {
+            return None;
+        }
+        let s = g.half_size;
+        scene::Quad::new([-s, g.height, s], [2.0 * s, 0.0, 0.0], [0.0, 0.0, -2.0 * s])
+    }
+}
+
+/// Rows rendered over all renders of a stage, reported to the engine's progress bar.
+pub struct Progress {
+    done: AtomicU64,
+    total: u64,
+}
+
+impl Progress {
+    pub fn new(total: u64) -> Progress {
+        Progress { done: AtomicU64::new(0), total }
+    }
+    fn row(&self, ctx: &dyn Context) {
+        let done = self.done.fetch_add(1, Ordering::Relaxed) + 1;
+        ctx.progress(done.min(self.total), self.total);
+    }
+}
+
+/// `pca:3` → `pca3` (metric names are plain identifiers).
+pub fn metric_tag(reduction: Reduction) -> String {
+    reduction.name().replace(':', "")
+}
+
+fn file_tag(reduction: Reduction) -> String {
+    reduction.name().replace(':', "_")
+}
+
+/// Mean and 95th percentile of the finite values under a mask.
+pub fn masked_stats(values: &[f64], mask: &[bool]) -> (f64, f64) {
+    let chosen: Vec<f64> = values.iter().zip(mask).filter(|(v, &m)| m && v.is_finite()).map(|(v, _)| *v).collect();
+    colour::mean_and_p95(&chosen)
+}
+
+fn per_sphere_stats(map: &[f64], surface: &[i32], spheres: usize) -> Vec<[f64; 2]> {
+    (0..spheres)
+        .map(|k| {
+            let mask: Vec<bool> = surface.iter().map(|&s| s == k as i32).collect();
+            let (mean, p95) = masked_stats(map, &mask);
+            [mean, p95]
+        })
+        .collect()
+}
+
+/// Median over object pixels of the standard error of luminance relative to luminance.
+fn relative_noise(image: &Image, mask: &[bool]) -> f64 {
+    let weights = colour::band_xyz_weights();
+    let mut ratios: Vec<f64> = (0..image.radiance.len())
+        .filter(|&p| mask[p])
+        .filter_map(|p| {
+            let y: f64 = (0..colour::EMISSION_BANDS).map(|o| image.radiance[p][o] * weights[o][1]).sum();
+            // Bands are estimated from the same samples; the luminance variance is bounded by the
+            // correlated sum of band standard errors.
+            let se: f64 = (0..colour::EMISSION_BANDS).map(|o| image.variance[p][o].sqrt() * weights[o][1]).sum();
+            (y > 0.0).then_some(se / y)
+        })
+        .collect();
+    if ratios.is_empty() {
+        return f64::NAN;
+    }
+    ratios.sort_by(f64::total_cmp);
+    ratios[ratios.len() / 2]
+}
+
+#[derive(Debug, Default, Serialize)]
+struct Summary {
+    /// Exposure applied to every picture and before ΔE (1 / 99th-percentile object luminance).
+    exposure: f64,
+    /// Rows of comparison.png, top to bottom (left: picture, right: ΔE2000, 0–10, viridis).
+    sheet_rows: Vec<String>,
+    representations: Vec<String>,
+    comparisons: Vec<Comparison>,
+    /// ΔE2000 mean and p95 of the measured spheres against the analytic material they sample.
+    vs_analytic: Option<[f64; 2]>,
+    budget: Option<Vec<budget::Row>>,
+}
+
+#[derive(Debug, Serialize)]
+struct Comparison {
+    representation: String,
+    delta_e_mean: f64,
+    delta_e_p95: f64,
+    /// [mean, p95] per sphere, in the order of `spheres`.
+    per_sphere: Vec<[f64; 2]>,
+}
+
+#[cfg(test)]
+mod tests;

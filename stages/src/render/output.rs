@@ -1,0 +1,196 @@
+//! Files a render writes: a spectral EXR in the layout of Fichet, Pacanowski & Wilkie (JCGT
+//! 10(3), 2021) — emissive channels `S0.<λ>nm` with a comma decimal separator, the
+//! `spectralLayoutVersion` and `emissiveUnits` attributes, plus linear sRGB `R`, `G`, `B` for
+//! viewers that know no spectra — an RGB EXR, tone-mapped sRGB PNGs and the comparison sheet.
+
+use super::colour::{self, EMISSION_BANDS};
+use super::integrator::Image;
+use super::representation::Radiance;
+
+/// `S0.550,000000nm` for 550 nm.
+pub fn emissive_channel_name(nm: f64) -> String {
+    format!("S0.{}nm", format!("{nm:.6}").replace('.', ","))
+}
+
+pub fn linear_srgb(image: &Image) -> Vec<[f64; 3]> {
+    image.radiance.iter().map(|l| colour::xyz_to_linear_srgb(colour::bands_to_xyz(l))).collect()
+}
+
+fn write_exr(width: usize, height: usize, channels: Vec<(String, Vec<f32>)>, attributes: &[(&str, &str)]) -> Vec<u8> {
+    use exr::prelude::*;
+    let list: Vec<AnyChannel<FlatSamples>> =
+        channels.into_iter().map(|(name, data)| AnyChannel::new(name.as_str(), FlatSamples::F32(data))).collect();
+    let mut layer_attributes = LayerAttributes::default();
+    for (name, value) in attributes {
+        layer_attributes.other.insert(Text::from(*name), AttributeValue::Text(Text::from(*value)));
+    }
+    let layer = Layer::new(
+        (width, height),
+        layer_attributes,
+        Encoding::SMALL_LOSSLESS,
+        AnyChannels::sort(SmallVec::from_vec(list)),
+    );
+    let mut out = std::io::Cursor::new(Vec::new());
+    Image::from_layer(layer).write().to_buffered(&mut out).expect("EXR into memory");
+    out.into_inner()
+}
+
+fn rgb_channels(rgb: &[[f64; 3]]) -> Vec<(String, Vec<f32>)> {
+    ["R", "G", "B"]
+        .iter()
+        .enumerate()
+        .map(|(c, name)| (name.to_string(), rgb.iter().map(|p| p[c] as f32).collect()))
+        .collect()
+}
+
+/// The spectral EXR: band-mean spectral radiance (W m⁻² sr⁻¹ nm⁻¹) at each band centre.
+pub fn spectral_exr(image: &Image) -> Vec<u8> {
+    let mut channels = rgb_channels(&linear_srgb(image));
+    for (o, nm) in colour::bands().into_iter().enumerate() {
+        channels.push((emissive_channel_name(nm), image.radiance.iter().map(|l| l[o] as f32).collect()));
+    }
+    write_exr(
+        image.width,
+        image.height,
+        channels,
+        &[("spectralLayoutVersion", "1.0"), ("emissiveUnits", "W.m^-2.sr^-1")],
+    )
+}
+
+pub fn rgb_exr(image: &Image) -> Vec<u8> {
+    write_exr(image.width, image.height, rgb_channels(&linear_srgb(image)), &[])
+}
+
+/// The exposure that maps the 99th percentile of luminance over the object pixels to 1 (or over
+/// all pixels when no object is seen). Every representation of a scene uses the bispectral
+/// render's exposure, so their pictures and ΔE compare like for like.
+pub fn exposure(image: &Image) -> f64 {
+    let luminance = |l: &Radiance| colour::bands_to_xyz(l)[1];
+    let mut values: Vec<f64> = image
+        .radiance
+        .iter()
+        .zip(&image.surface)
+        .filter(|(_, &s)| s >= 0)
+        .map(|(l, _)| luminance(l))
+        .filter(|y| y.is_finite() && *y > 0.0)
+        .collect();
+    if values.is_empty() {
+        values = image.radiance.iter().map(luminance).filter(|y| y.is_finite() && *y > 0.0).collect();
+    }
+    if values.is_empty() {
+        return 1.0;
+    }
+    values.sort_by(f64::total_cmp);
+    1.0 / values[((values.len() as f64 * 0.99) as usize).min(values.len() - 1)]
+}
+
+/// 8-bit sRGB pixels of an image at an exposure.
+pub fn tone_mapped(image: &Image, exposure: f64) -> Vec<u8> {
+    linear_srgb(image).iter().flat_map(|rgb| rgb.map(|c| colour::encode_srgb(c * exposure))).collect()
+}
+
+pub fn png(image: &Image, exposure: f64) -> Vec<u8> {
+    crate::heatmap::encode_rgb_png(&tone_mapped(image, exposure), image.width, image.height)
+}
+
+/// Per-pixel ΔE2000 of `image` against `reference` at an exposure (NaN where neither shows an
+/// object).
+pub fn delta_e_map(image: &Image, reference: &Image, exposure: f64) -> Vec<f64> {
+    image
+        .radiance
+        .iter()
+        .zip(&reference.radiance)
+        .map(|(a, b)| {
+            let scale = |l: &Radiance| colour::bands_to_xyz(l).map(|v| v * exposure);
+            colour::delta_e_2000(scale(a), scale(b))
+        })
+        .collect()
+}
+
+/// The comparison sheet: one row per representation (the reference first), its picture on the
+/// left and its ΔE2000 against the reference on the right (viridis, 0 to `max_delta_e`).
+pub fn comparison_png(rows: &[(&Image, Vec<f64>)], exposure: f64, max_delta_e: f64) -> Vec<u8> {
+    let (width, height) = (rows[0].0.width, rows[0].0.height);
+    let gap = 4;
+    let sheet_width = 2 * width + gap;
+    let sheet_height = rows.len() * height + (rows.len() - 1) * gap;
+    let mut pixels = vec![255u8; sheet_width * sheet_height * 3];
+    for (r, (image, delta_e)) in rows.iter().enumerate() {
+        let picture = tone_mapped(image, exposure);
+        for y in 0..height {
+            for x in 0..width {
+                let top = (r * (height + gap) + y) * sheet_width;
+                let source = (y * width + x) * 3;
+                let left = (top + x) * 3;
+                pixels[left..left + 3].copy_from_slice(&picture[source..source + 3]);
+                let right = (top + width + gap + x) * 3;
+                let de = delta_e[y * width + x];
+                let colour = if de.is_finite() { crate::heatmap::viridis(de / max_delta_e) } else { [0, 0, 0] };
+                pixels[right..right + 3].copy_from_slice(&colour);
+            }
+        }
+    }
+    crate::heatmap::encode_rgb_png(&pixels, sheet_width, sheet_height)
+}
+
+/// H × W × 17 float32 band radiance, for numpy.
+pub fn bands_npy(values: &[Radiance], width: usize, height: usize) -> stage_api::npy::Array<f32> {
+    stage_api::npy::Array::new(
+        vec![height, width, EMISSION_BANDS],
+        values.iter().flat_map(|l| l.iter().map(|&v| v as f32)).collect(),
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn spectral_exr_follows_the_fichet_layout() {
+        use exr::prelude::{read, AttributeValue, ReadChannels, ReadLayers, Text};
+        assert_eq!(emissive_channel_name(550.0), "S0.550,000000nm");
+        let image = Image {
+            width: 3,
+            height: 2,
+            radiance: (0..6).map(|p| std::array::from_fn(|o| (p * 100 + o) as f64)).collect(),
+            variance: vec![[0.0; EMISSION_BANDS]; 6],
+            surface: vec![0; 6],
+        };
+        let bytes = spectral_exr(&image);
+        let read = read()
+            .no_deep_data()
+            .largest_resolution_level()
+            .all_channels()
+            .first_valid_layer()
+            .all_attributes()
+            .from_buffered(std::io::Cursor::new(bytes))
+            .unwrap();
+        let attribute = |name: &str| match read.layer_data.attributes.other.get(&Text::from(name)) {
+            Some(AttributeValue::Text(t)) => t.to_string(),
+            other => panic!("{name}: {other:?}"),
+        };
+        assert_eq!(attribute("spectralLayoutVersion"), "1.0");
+        assert_eq!(attribute("emissiveUnits"), "W.m^-2.sr^-1");
+        let channels = &read.layer_data.channel_data.list;
+        let names: Vec<String> = channels.iter().map(|c| c.name.to_string()).collect();
+        assert_eq!(names.len(), 3 + 17);
+        let band = channels.iter().find(|c| c.name.to_string() == "S0.460,000000nm").unwrap();
+        let values: Vec<f32> = band.sample_data.values_as_f32().collect();
+        assert_eq!(values, vec![3.0, 103.0, 203.0, 303.0, 403.0, 503.0]);
+        assert!(names.contains(&"R".to_string()) && names.contains(&"S0.720,000000nm".to_string()));
+    }
+
+    #[test]
+    fn exposure_uses_object_pixels_and_survives_black_images() {
+        let mut radiance = vec![[0.0; EMISSION_BANDS]; 100];
+        for (k, l) in radiance.iter_mut().enumerate() {
+            *l = [k as f64 / 100.0; EMISSION_BANDS];
+        }
+        let surface = (0..100).map(|k| if k < 50 { 0 } else { -1 }).collect();
+        let image = Image { width: 10, height: 10, radiance, variance: vec![[0.0; 17]; 100], surface };
+        let y49 = colour::bands_to_xyz(&[0.49; EMISSION_BANDS])[1];
+        assert!((exposure(&image) * y49 - 1.0).abs() < 1e-12);
+        let black = Image { radiance: vec![[0.0; 17]; 100], ..image };
+        assert_eq!(exposure(&black), 1.0);
+    }
+}

@@ -1,0 +1,680 @@
+//! Material representations: what the renderer evaluates at a shading point.
+//!
+//! Every representation is a sum of angular coefficients times spectral maps,
+//! R(ω_i, ω_o) = Σ_c a_c(ω_i, ω_o) M_c, with M_c a sparse 17×18 matrix (emission × excitation
+//! bands). The angular coefficients come from the analytic model (coat highlight, diffuse and
+//! emission factors: three per layer) or from the binned BRRDF (trilinear lookups). The paper's
+//! reduced models are linear maps on R, so a reduced representation has the same form with
+//! fewer coefficients:
+//!
+//! * `spectral`: reradiation folded onto the diagonal under an equal-energy illuminant,
+//!   R'[o][o] = Σ_i R[o][i] (fluorescence becomes extra reflectance at its emission band);
+//! * `rgbxrgb`: a 3×3 matrix over blue 380–480, green 500–580, red 600–720 nm band groups,
+//!   M[a][b] = (1/|a|) Σ_{o∈a} Σ_{i∈b} R[o][i], applied to the group means of the light;
+//! * `rgb`: that matrix folded onto its diagonal, rgb_a = Σ_b M[a][b];
+//! * `restricted`: R with the excitation bands no light of the scene reaches removed (exact);
+//! * `pca:<k>`: the binned BRRDF projected on its first k principal components over pairs
+//!   (mean + k coefficient grids), the paper's basis used for rendering;
+//! * `bispectral`: R itself.
+
+use super::colour::{EMISSION_BANDS, EXCITATION_BANDS};
+use super::light_spectra::{colour_group, LightBands};
+use crate::binning::{self, Parameterization};
+use crate::materials::{Material, Vec3};
+use crate::resample::BinnedBrrdf;
+use crate::spectra::{self, Excitation};
+use std::collections::BTreeMap;
+use std::sync::{Arc, OnceLock};
+
+pub type Radiance = [f64; EMISSION_BANDS];
+pub type Matrix = [[f64; EXCITATION_BANDS]; EMISSION_BANDS];
+
+/// The kinds of representation, by their names in a pipeline file.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Reduction {
+    Bispectral,
+    Restricted,
+    Spectral,
+    RgbXRgb,
+    Rgb,
+    Pca(usize),
+}
+
+pub const NAMES: &str = "bispectral, restricted, spectral, rgbxrgb, rgb, pca:<k>";
+
+impl Reduction {
+    pub fn parse(name: &str) -> Result<Reduction, String> {
+        Ok(match name {
+            "bispectral" => Reduction::Bispectral,
+            "restricted" => Reduction::Restricted,
+            "spectral" => Reduction::Spectral,
+            "rgbxrgb" => Reduction::RgbXRgb,
+            "rgb" => Reduction::Rgb,
+            _ => match name.strip_prefix("pca:").and_then(|k| k.parse::<usize>().ok()) {
+                Some(k) if (1..=spectra::all_pairs().len()).contains(&k) => Reduction::Pca(k),
+                _ => return Err(format!("unknown representation `{name}`; use one of {NAMES} (k from 1 to 170)")),
+            },
+        })
+    }
+
+    pub fn name(&self) -> String {
+        match self {
+            Reduction::Bispectral => "bispectral".into(),
+            Reduction::Restricted => "restricted".into(),
+            Reduction::Spectral => "spectral".into(),
+            Reduction::RgbXRgb => "rgbxrgb".into(),
+            Reduction::Rgb => "rgb".into(),
+            Reduction::Pca(k) => format!("pca:{k}"),
+        }
+    }
+}
+
+/// Index of an emission band's own wavelength among the excitation bands (they start 20 nm
+/// lower, at 380 nm).
+pub const fn diagonal(o: usize) -> usize {
+    o + 1
+}
+
+/// Applies a (linear) reduction to a reradiation matrix. `excited` marks the excitation bands
+/// the scene's lights reach. PCA is not a per-matrix map and leaves R unchanged here.
+pub fn reduce(reduction: Reduction, r: &Matrix, excited: &[bool; EXCITATION_BANDS]) -> Matrix {
+    let mut out = [[0.0; EXCITATION_BANDS]; EMISSION_BANDS];
+    let emission = spectra::emission_bands();
+    let excitation = spectra::excitation_bands();
+    let emission_group = |o: usize| colour_group(emission[o]);
+    let excitation_group = |i: usize| colour_group(excitation[i]);
+    let group_size = |g: usize, emitted: bool| {
+        if emitted {
+            (0..EMISSION_BANDS).filter(|&o| emission_group(o) == g).count()
+        } else {
+            (0..EXCITATION_BANDS).filter(|&i| excitation_group(i) == g).count()
+        }
+    };
+    let rgb_matrix = || {
+        let mut m = [[0.0; 3]; 3];
+        for (o, row) in r.iter().enumerate() {
+            for (i, v) in row.iter().enumerate() {
+                m[emission_group(o)][excitation_group(i)] += v / group_size(emission_group(o), true) as f64;
+            }
+        }
+        m
+    };
+    match reduction {
+        Reduction::Bispectral | Reduction::Pca(_) => return *r,
+        Reduction::Restricted => {
+            for o in 0..EMISSION_BANDS {
+                for i in 0..EXCITATION_BANDS {
+                    out[o][i] = if excited[i] { r[o][i] } else { 0.0 };
+                }
+            }
+        }
+        Reduction::Spectral => {
+            for o in 0..EMISSION_BANDS {
+                out[o][diagonal(o)] = r[o].iter().sum();
+            }
+        }
+        Reduction::RgbXRgb => {
+            let m = rgb_matrix();
+            for o in 0..EMISSION_BANDS {
+                for i in 0..EXCITATION_BANDS {
+                    let b = excitation_group(i);
+                    out[o][i] = m[emission_group(o)][b] / group_size(b, false) as f64;
+                }
+            }
+        }
+        Reduction::Rgb => {
+            let m = rgb_matrix();
+            for o in 0..EMISSION_BANDS {
+                let a = emission_group(o);
+                let albedo: f64 = m[a].iter().sum();
+                for i in (0..EXCITATION_BANDS).filter(|&i| excitation_group(i) == a) {
+                    out[o][i] = albedo / group_size(a, false) as f64;
+                }
+            }
+        }
+    }
+    out
+}
+
+/// A sparse spectral map M_c.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SpectralMap {
+    entries: Vec<(u8, u8, f64)>,
+}
+
+impl SpectralMap {
+    pub fn from_dense(m: &Matrix) -> SpectralMap {
+        let mut entries = vec![];
+        for (o, row) in m.iter().enumerate() {
+            for (i, &v) in row.iter().enumerate() {
+                if v != 0.0 {
+                    entries.push((o as u8, i as u8, v));
+                }
+            }
+        }
+        SpectralMap { entries }
+    }
+
+    pub fn is_zero(&self) -> bool {
+        self.entries.is_empty()
+    }
+
+    pub fn nonzeros(&self) -> usize {
+        self.entries.len()
+    }
+
+    /// out += a · M · E.
+    #[inline]
+    fn apply(&self, a: f64, light: &LightBands, out: &mut Radiance) {
+        for &(o, i, v) in &self.entries {
+            out[o as usize] += a * v * light[i as usize];
+        }
+    }
+
+    fn add_to(&self, a: f64, matrix: &mut Matrix) {
+        for &(o, i, v) in &self.entries {
+            matrix[o as usize][i as usize] += a * v;
+        }
+    }
+}
+
+/// The mean over cells and the principal directions over pairs (unit vectors of length 170).
+type PrincipalDirections = (Vec<f64>, Vec<Vec<f64>>);
+
+/// A binned BRRDF laid out for rendering: the 170 pair values of each bin side by side.
+#[derive(Debug, Clone)]
+pub struct MeasuredBrrdf {
+    pub parameterization: Parameterization,
+    pub bins: usize,
+    /// [cell][pair], pairs in `spectra::all_pairs` order.
+    pub values: Arc<Vec<f32>>,
+    pub material: Option<String>,
+    /// Mean and principal directions over pairs, computed once on first use.
+    principal: Arc<OnceLock<PrincipalDirections>>,
+}
+
+impl MeasuredBrrdf {
+    pub fn from_binned(binned: &BinnedBrrdf) -> Result<MeasuredBrrdf, String> {
+        let pairs = spectra::all_pairs();
+        if binned.info.pairs != pairs {
+            return Err(format!(
+                "the binned BRRDF has {} pairs in another order; the renderer needs the 170 pairs of the \
+                 measurement grid",
+                binned.info.pairs.len()
+            ));
+        }
+        let cells = binned.info.bins.pow(3);
+        if binned.tensor.len() != cells * pairs.len() {
+            return Err(format!(
+                "brrdf.npy holds {} values; expected 170 × {}³",
+                binned.tensor.len(),
+                binned.info.bins
+            ));
+        }
+        if let Some(k) = binned.tensor.iter().position(|v| !v.is_finite()) {
+            return Err(format!(
+                "brrdf.npy value {k} (pair {}, bin {}) is {}; the renderer needs finite values",
+                k / cells,
+                k % cells,
+                binned.tensor[k]
+            ));
+        }
+        let mut values = vec![0.0f32; binned.tensor.len()];
+        for p in 0..pairs.len() {
+            for cell in 0..cells {
+                values[cell * pairs.len() + p] = binned.tensor[p * cells + cell];
+            }
+        }
+        Ok(MeasuredBrrdf {
+            parameterization: binned.info.parameterization,
+            bins: binned.info.bins,
+            values: Arc::new(values),
+            material: binned.info.material.clone(),
+            principal: Arc::default(),
+        })
+    }
+
+    /// The binned form of an analytic material: its area-averaged band matrix at every bin
+    /// centre (what a noise-free, complete measurement would give). Bin centres below the horizon
+    /// take the value at 0.5° elevation, as `resample`'s diffusion fill extends measured bins.
+    pub fn from_material(material: &Material, bins: usize, parameterization: Parameterization) -> MeasuredBrrdf {
+        use rayon::prelude::*;
+        let pairs = pair_positions();
+        let analytic = Representation::analytic(material, Reduction::Bispectral, &[true; EXCITATION_BANDS])
+            .expect("bispectral applies to every analytic material");
+        let values: Vec<f32> = (0..bins.pow(3))
+            .into_par_iter()
+            .flat_map_iter(|cell| {
+                let (wi, wo) = parameterization.directions(binning::bin_centre(cell, bins));
+                let m = analytic.area_average_matrix(above_horizon(wi), above_horizon(wo));
+                pairs.iter().map(move |&(o, i)| m[o][i] as f32).collect::<Vec<_>>()
+            })
+            .collect();
+        MeasuredBrrdf {
+            parameterization,
+            bins,
+            values: Arc::new(values),
+            material: Some(material.name.clone()),
+            principal: Arc::default(),
+        }
+    }
+}
+
+/// A direction lifted to at least 0.5° above the surface.
+fn above_horizon(w: Vec3) -> Vec3 {
+    let min_z = 0.5f64.to_radians().sin();
+    if w[2] >= min_z {
+        return w;
+    }
+    let horizontal = (w[0] * w[0] + w[1] * w[1]).sqrt().max(1e-12);
+    let scale = (1.0 - min_z * min_z).sqrt() / horizontal;
+    [w[0] * scale, w[1] * scale, min_z]
+}
+
+/// (emission index, excitation index) of each of the 170 pairs.
+pub fn pair_positions() -> Vec<(usize, usize)> {
+    let emission = spectra::emission_bands();
+    let excitation = spectra::excitation_bands();
+    spectra::all_pairs()
+        .iter()
+        .map(|p| {
+            let Excitation::Band(li) = p.excitation else { unreachable!("the pair grid has band excitations") };
+            (emission.iter().position(|&e| e == p.emission).unwrap(), excitation.iter().position(|&e| e == li).unwrap())
+        })
+        .collect()
+}
+
+fn unit_matrix(o: usize, i: usize) -> Matrix {
+    let mut m = [[0.0; EXCITATION_BANDS]; EMISSION_BANDS];
+    m[o][i] = 1.0;
+    m
+}
+
+#[derive(Debug, Clone)]
+enum Angular {
+    /// Three coefficients per layer: coat highlight, diffuse, emission factors.
+    Analytic(Arc<Material>),
+    /// `coefficients` trilinear grids, interleaved per cell.
+    Grid { parameterization: Parameterization, bins: usize, coefficients: usize, values: Arc<Vec<f32>> },
+}
+
+/// How the renderer importance-samples the material: a mixture of a cosine lobe and, with
+/// probability `glossy_fraction`, a GGX lobe of roughness `alpha` around the normal.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Lobe {
+    pub glossy_fraction: f64,
+    pub alpha: f64,
+}
+
+#[derive(Debug, Clone)]
+pub struct Representation {
+    pub reduction: Reduction,
+    angular: Angular,
+    /// maps[layer][coefficient].
+    maps: Vec<Vec<SpectralMap>>,
+    pub lobe: Lobe,
+}
+
+impl Representation {
+    pub fn analytic(
+        material: &Material,
+        reduction: Reduction,
+        excited: &[bool; EXCITATION_BANDS],
+    ) -> Result<Representation, String> {
+        if let Reduction::Pca(_) = reduction {
+            return Err(format!(
+                "`{}` needs a measured (binned) material; `{}` is analytic",
+                reduction.name(),
+                material.name
+            ));
+        }
+        let mut layers = vec![&material.base];
+        if let Some(s) = &material.speckles {
+            layers.push(&s.layer);
+        }
+        let emission = spectra::emission_bands();
+        let excitation = spectra::excitation_bands();
+        let maps = layers
+            .iter()
+            .map(|layer| {
+                let mut highlight = [[0.0; EXCITATION_BANDS]; EMISSION_BANDS];
+                let mut diffuse = highlight;
+                let mut fluorescence = highlight;
+                for (o, &lo) in emission.iter().enumerate() {
+                    highlight[o][diagonal(o)] = 1.0;
+                    diffuse[o][diagonal(o)] = layer.band_reflectance(lo);
+                    for (i, &li) in excitation.iter().enumerate().filter(|(_, &li)| li <= lo) {
+                        fluorescence[o][i] = layer.band_kernel(lo, li);
+                    }
+                }
+                [highlight, diffuse, fluorescence]
+                    .iter()
+                    .map(|m| SpectralMap::from_dense(&reduce(reduction, m, excited)))
+                    .collect()
+            })
+            .collect();
+        let lobe = match material.coat {
+            Some(coat) => Lobe { glossy_fraction: 0.5, alpha: coat.alpha.max(0.005) },
+            None => Lobe { glossy_fraction: 0.0, alpha: 1.0 },
+        };
+        Ok(Representation { reduction, angular: Angular::Analytic(Arc::new(material.clone())), maps, lobe })
+    }
+
+    pub fn measured(
+        brrdf: &MeasuredBrrdf,
+        reduction: Reduction,
+        excited: &[bool; EXCITATION_BANDS],
+        lobe: Lobe,
+    ) -> Representation {
+        let pairs = pair_positions();
+        let cells = brrdf.bins.pow(3);
+        let (maps, values) = match reduction {
+            Reduction::Pca(k) => principal_components(brrdf, k),
+            _ => {
+                // Pairs whose reduced maps are identical share one summed grid.
+                let mut groups: BTreeMap<Vec<u64>, (SpectralMap, Vec<usize>)> = BTreeMap::new();
+                for (p, &(o, i)) in pairs.iter().enumerate() {
+                    let reduced = reduce(reduction, &unit_matrix(o, i), excited);
+                    let map = SpectralMap::from_dense(&reduced);
+                    if map.is_zero() {
+                        continue;
+                    }
+                    let key = reduced.iter().flatten().map(|v| v.to_bits()).collect();
+                    groups.entry(key).or_insert_with(|| (map, vec![])).1.push(p);
+                }
+                let groups: Vec<(SpectralMap, Vec<usize>)> = groups.into_values().collect();
+                let mut values = vec![0.0f32; cells * groups.len()];
+                for cell in 0..cells {
+                    let row = &brrdf.values[cell * pairs.len()..(cell + 1) * pairs.len()];
+                    for (g, (_, members)) in groups.iter().enumerate() {
+                        values[cell * groups.len() + g] = members.iter().map(|&p| row[p] as f64).sum::<f64>() as f32;
+                    }
+                }
+                (groups.into_iter().map(|(m, _)| m).collect(), values)
+            }
+        };
+        let coefficients = maps.len();
+        Representation {
+            reduction,
+            angular: Angular::Grid {
+                parameterization: brrdf.parameterization,
+                bins: brrdf.bins,
+                coefficients,
+                values: Arc::new(values),
+            },
+            maps: vec![maps],
+            lobe,
+        }
+    }
+
+    pub fn name(&self) -> String {
+        self.reduction.name()
+    }
+
+    /// Angular coefficients evaluated per shading evaluation.
+    pub fn coefficients(&self) -> usize {
+        self.maps[0].len()
+    }
+
+    /// A deterministic cost model (operations per evaluation): 8 gathers per grid coefficient
+    /// or ~40 for the analytic angular terms, plus one multiply–add per map entry.
+    pub fn cost(&self) -> f64 {
+        let angular = match &self.angular {
+            Angular::Analytic(_) => 40.0,
+            Angular::Grid { coefficients, .. } => 8.0 * *coefficients as f64,
+        };
+        angular + self.maps[0].iter().map(|m| m.nonzeros() as f64).sum::<f64>()
+    }
+
+    /// Calls `visit(layer, coefficient, a_c)` for every nonzero coefficient at a direction pair.
+    #[inline]
+    fn coefficients_at(&self, surface_point: Vec3, wi: Vec3, wo: Vec3, mut visit: impl FnMut(usize, usize, f64)) {
+        if wi[2] <= 0.0 || wo[2] <= 0.0 {
+            return;
+        }
+        match &self.angular {
+            Angular::Analytic(material) => {
+                let layer = material.layer_at(surface_point);
+                let index = usize::from(!std::ptr::eq(layer, &material.base));
+                let terms = material.angular_terms(layer, wi, wo);
+                for (c, a) in [terms.specular, terms.diffuse, terms.emission].into_iter().enumerate() {
+                    if a != 0.0 {
+                        visit(index, c, a);
+                    }
+                }
+            }
+            Angular::Grid { parameterization, bins, coefficients, values } => {
+                let corners = binning::trilinear_corners(*bins, parameterization.coordinates(wi, wo));
+                let mut a = [0.0f64; 171];
+                let a = &mut a[..*coefficients];
+                for (cell, weight) in corners {
+                    if weight == 0.0 {
+                        continue;
+                    }
+                    let row = &values[cell * coefficients..(cell + 1) * coefficients];
+                    for (acc, &v) in a.iter_mut().zip(row) {
+                        *acc += weight * v as f64;
+                    }
+                }
+                for (c, &value) in a.iter().enumerate() {
+                    if value != 0.0 {
+                        visit(0, c, value);
+                    }
+                }
+            }
+        }
+    }
+
+    /// out += weight · R(ω_i, ω_o) · E.
+    #[inline]
+    pub fn reflect(
+        &self,
+        surface_point: Vec3,
+        wi: Vec3,
+        wo: Vec3,
+        light: &LightBands,
+        weight: f64,
+        out: &mut Radiance,
+    ) {
+        self.coefficients_at(surface_point, wi, wo, |layer, c, a| self.maps[layer][c].apply(weight * a, light, out));
+    }
+
+    /// R(ω_i, ω_o) averaged over the surface's layers by area (an analytic speckled material's
+    /// base and speckles; otherwise the same as `matrix`).
+    pub fn area_average_matrix(&self, wi: Vec3, wo: Vec3) -> Matrix {
+        let Angular::Analytic(material) = &self.angular else { return self.matrix([0.0, 0.0, 1.0], wi, wo) };
+        let mut m = [[0.0; EXCITATION_BANDS]; EMISSION_BANDS];
+        if wi[2] <= 0.0 || wo[2] <= 0.0 {
+            return m;
+        }
+        for (index, (layer, share)) in material.layers().into_iter().enumerate() {
+            let terms = material.angular_terms(layer, wi, wo);
+            for (c, a) in [terms.specular, terms.diffuse, terms.emission].into_iter().enumerate() {
+                self.maps[index][c].add_to(share * a, &mut m);
+            }
+        }
+        m
+    }
+
+    /// The full reradiation matrix R(ω_i, ω_o) of this representation, sr⁻¹.
+    pub fn matrix(&self, surface_point: Vec3, wi: Vec3, wo: Vec3) -> Matrix {
+        let mut m = [[0.0; EXCITATION_BANDS]; EMISSION_BANDS];
+        self.coefficients_at(surface_point, wi, wo, |layer, c, a| self.maps[layer][c].add_to(a, &mut m));
+        m
+    }
+}
+
+/// Mean and every principal direction over pairs of the binned values (f64, faer thin SVD of
+/// the mean-subtracted cells × pairs matrix); empty directions if the SVD fails.
+fn principal_directions(brrdf: &MeasuredBrrdf) -> PrincipalDirections {
+    let n = spectra::all_pairs().len();
+    let cells = brrdf.bins.pow(3);
+    let row = |cell: usize| &brrdf.values[cell * n..(cell + 1) * n];
+    let mean: Vec<f64> = (0..n).map(|p| (0..cells).map(|c| row(c)[p] as f64).sum::<f64>() / cells as f64).collect();
+    let centred = faer::Mat::<f64>::from_fn(cells, n, |c, p| row(c)[p] as f64 - mean[p]);
+    let directions = match centred.thin_svd() {
+        Ok(svd) => (0..n.min(cells)).map(|j| (0..n).map(|p| svd.V()[(p, j)]).collect()).collect(),
+        Err(_) => vec![],
+    };
+    (mean, directions)
+}
+
+/// Mean + k principal components: a constant grid with the mean's map, and k coefficient grids.
+fn principal_components(brrdf: &MeasuredBrrdf, k: usize) -> (Vec<SpectralMap>, Vec<f32>) {
+    let pairs = pair_positions();
+    let (n, cells) = (pairs.len(), brrdf.bins.pow(3));
+    let row = |cell: usize| &brrdf.values[cell * n..(cell + 1) * n];
+    let (mean, directions) = brrdf.principal.get_or_init(|| principal_directions(brrdf));
+    let basis = &directions[..k.min(directions.len())];
+    let to_map = |weights: &[f64]| {
+        let mut m = [[0.0; EXCITATION_BANDS]; EMISSION_BANDS];
+        for (p, &(o, i)) in pairs.iter().enumerate() {
+            m[o][i] = weights[p];
+        }
+        SpectralMap::from_dense(&m)
+    };
+    let mut maps = vec![to_map(mean)];
+    maps.extend(basis.iter().map(|b| to_map(b)));
+    let width = maps.len();
+    let mut values = vec![0.0f32; cells * width];
+    for cell in 0..cells {
+        let r = row(cell);
+        values[cell * width] = 1.0;
+        for (j, b) in basis.iter().enumerate() {
+            values[cell * width + 1 + j] = (0..n).map(|p| (r[p] as f64 - mean[p]) * b[p]).sum::<f64>() as f32;
+        }
+    }
+    (maps, values)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::materials;
+
+    fn direction(theta_deg: f64, phi_deg: f64) -> Vec3 {
+        let (t, p) = (theta_deg.to_radians(), phi_deg.to_radians());
+        [t.sin() * p.cos(), t.sin() * p.sin(), t.cos()]
+    }
+
+    const ALL: [bool; EXCITATION_BANDS] = [true; EXCITATION_BANDS];
+
+    #[test]
+    fn analytic_factorisation_equals_the_band_matrix() {
+        for name in ["fluorescent_yellow", "speckled", "white_paper", "measured_textile_yellow"] {
+            let material = materials::by_name(name).unwrap();
+            let rep = Representation::analytic(&material, Reduction::Bispectral, &ALL).unwrap();
+            for (wi, wo, point) in [
+                (direction(30.0, 0.0), direction(20.0, 180.0), [0.0, 0.0, 1.0]),
+                (direction(60.0, 40.0), direction(5.0, 10.0), [0.3, 0.5, 0.812]),
+            ] {
+                for (expected, got) in [
+                    (material.band_matrix_at(point, wi, wo), rep.matrix(point, wi, wo)),
+                    (material.band_matrix(wi, wo), rep.area_average_matrix(wi, wo)),
+                ] {
+                    for o in 0..EMISSION_BANDS {
+                        for i in 0..EXCITATION_BANDS {
+                            let tolerance = 1e-9 * (1.0 + expected[o][i].abs());
+                            assert!((got[o][i] - expected[o][i]).abs() < tolerance, "{name} [{o}][{i}]");
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn reductions_keep_what_they_promise() {
+        let m =
+            materials::by_name("fluorescent_yellow").unwrap().band_matrix(direction(20.0, 0.0), direction(30.0, 180.0));
+        let r: Matrix = std::array::from_fn(|o| std::array::from_fn(|i| m[o][i]));
+        // Under an equal-energy light every reduction gives the same output per colour group,
+        // and the spectral one the same output per band.
+        let flat = [1.0; EXCITATION_BANDS];
+        let out = |m: &Matrix, e: &[f64; EXCITATION_BANDS]| -> Radiance {
+            std::array::from_fn(|o| (0..EXCITATION_BANDS).map(|i| m[o][i] * e[i]).sum())
+        };
+        let exact = out(&r, &flat);
+        let spectral = out(&reduce(Reduction::Spectral, &r, &ALL), &flat);
+        for o in 0..EMISSION_BANDS {
+            assert!((spectral[o] - exact[o]).abs() < 1e-12);
+        }
+        let group_mean = |l: &Radiance, g: usize| {
+            let members: Vec<usize> =
+                (0..EMISSION_BANDS).filter(|&o| colour_group(spectra::emission_bands()[o]) == g).collect();
+            members.iter().map(|&o| l[o]).sum::<f64>() / members.len() as f64
+        };
+        for reduction in [Reduction::RgbXRgb, Reduction::Rgb] {
+            let reduced = out(&reduce(reduction, &r, &ALL), &flat);
+            for g in 0..3 {
+                assert!((group_mean(&reduced, g) - group_mean(&exact, g)).abs() < 1e-12, "{reduction:?} {g}");
+            }
+        }
+        // Under blue light only, the spectral model loses the fluorescence entirely; RGB×RGB keeps
+        // the blue → green transfer.
+        let blue: [f64; EXCITATION_BANDS] = std::array::from_fn(|i| f64::from(u8::from((3..5).contains(&i))));
+        let green = |l: &Radiance| group_mean(l, 1);
+        assert!(green(&out(&r, &blue)) > 0.01);
+        assert_eq!(green(&out(&reduce(Reduction::Spectral, &r, &ALL), &blue)), 0.0);
+        assert!(green(&out(&reduce(Reduction::RgbXRgb, &r, &ALL), &blue)) > 0.005);
+        // Restricting to the excited bands is exact for that light.
+        let excited: [bool; EXCITATION_BANDS] = std::array::from_fn(|i| blue[i] > 0.0);
+        assert_eq!(out(&reduce(Reduction::Restricted, &r, &excited), &blue), out(&r, &blue));
+    }
+
+    #[test]
+    fn grid_reductions_collapse_to_few_coefficients_and_agree_with_the_matrix_form() {
+        let material = materials::by_name("fluorescent_yellow").unwrap();
+        let brrdf = MeasuredBrrdf::from_material(&material, 8, Parameterization::Rusinkiewicz);
+        let lobe = Lobe { glossy_fraction: 0.5, alpha: 0.05 };
+        let full = Representation::measured(&brrdf, Reduction::Bispectral, &ALL, lobe);
+        let (wi, wo) = (direction(35.0, 0.0), direction(25.0, 160.0));
+        let exact = full.matrix([0.0; 3], wi, wo);
+        let mut excited = ALL;
+        excited[..4].fill(false);
+        for (reduction, count) in [
+            (Reduction::Spectral, 17),
+            (Reduction::RgbXRgb, 6),
+            (Reduction::Rgb, 3),
+            (Reduction::Restricted, 170 - 17 * 2 - 16 - 15),
+            (Reduction::Bispectral, 170),
+        ] {
+            let rep = Representation::measured(&brrdf, reduction, &excited, lobe);
+            // RGB×RGB: only the 6 blocks on or below the diagonal of the colour groups exist.
+            assert_eq!(rep.coefficients(), count, "{reduction:?}");
+            let expected = reduce(reduction, &exact, &excited);
+            let got = rep.matrix([0.0; 3], wi, wo);
+            for o in 0..EMISSION_BANDS {
+                for i in 0..EXCITATION_BANDS {
+                    assert!((got[o][i] - expected[o][i]).abs() < 1e-5 * (1.0 + expected[o][i].abs()));
+                }
+            }
+        }
+        // PCA with every component reproduces the grid; with few it approximates it.
+        let rel_error = |k: usize| {
+            let rep = Representation::measured(&brrdf, Reduction::Pca(k), &ALL, lobe);
+            let got = rep.matrix([0.0; 3], wi, wo);
+            let (mut e, mut t) = (0.0, 0.0);
+            for o in 0..EMISSION_BANDS {
+                for i in 0..EXCITATION_BANDS {
+                    e += (got[o][i] - exact[o][i]).powi(2);
+                    t += exact[o][i].powi(2);
+                }
+            }
+            (e / t).sqrt()
+        };
+        assert!(rel_error(170) < 1e-5, "{}", rel_error(170));
+        assert!(rel_error(3) < 0.05 && rel_error(1) > rel_error(3), "{} {}", rel_error(1), rel_error(3));
+    }
+
+    #[test]
+    fn names_parse_and_bad_ones_list_the_choices() {
+        assert_eq!(Reduction::parse("pca:4").unwrap(), Reduction::Pca(4));
+        assert_eq!(Reduction::parse("rgbxrgb").unwrap().name(), "rgbxrgb");
+        for bad in ["RGB", "pca:0", "pca:171", "pca"] {
+            assert!(Reduction::parse(bad).unwrap_err().contains("bispectral, restricted"), "{bad}");
+        }
+        let analytic = materials::by_name("glossy_blue").unwrap();
+        assert!(Representation::analytic(&analytic, Reduction::Pca(3), &ALL).unwrap_err().contains("measured"));
+    }
+}
