@@ -106,6 +106,16 @@ fn capture_pipeline_runs_as_the_readme_says() {
     let full = |name: &str| brrdf[name].as_f64().unwrap();
     assert!(full("filled_fraction") < 0.6, "{brrdf}");
     assert!(full("rel_rmse_nonhighlight") < dense_only("rel_rmse_nonhighlight") / 10.0, "{brrdf} vs {binned}");
+    // The main job ends in pictures of the reconstructed material beside its analytic original
+    // (measured: ΔE2000 0.74 under daylight, 2.1 under UV light, where the spectral model is
+    // useless).
+    let daylight = &first["render_daylight"]["metrics"];
+    let d = |name: &str| daylight[name].as_f64().unwrap();
+    assert!(d("delta_e_mean_vs_analytic") < 1.5 && d("delta_e_mean_pca3") < 1.0, "{daylight}");
+    let uv = &first["render_uv"]["metrics"];
+    let u = |name: &str| uv[name].as_f64().unwrap();
+    assert!(u("delta_e_mean_vs_analytic") < 4.0 && u("delta_e_mean_spectral") > 10.0, "{uv}");
+    assert!(u("budget_delta_e_p95_max") <= 1.0 && u("budget_cost_ratio") < 0.5, "{uv}");
     let second = run(&[]);
     for stage in [
         "dense",
@@ -121,6 +131,8 @@ fn capture_pipeline_runs_as_the_readme_says() {
         "sparse_calibrated",
         "reconstructed",
         "brrdf",
+        "render_daylight",
+        "render_uv",
     ] {
         assert_eq!(second[stage]["status"], "cached", "{stage}");
     }

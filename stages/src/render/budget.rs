@@ -4,6 +4,7 @@
 //! (`Representation::cost`), so the choice — and the stage's output — does not depend on timing;
 //! measured render times are reported beside it.
 
+use super::colour::EXCITATION_BANDS;
 use super::representation::Reduction;
 use super::{masked_stats, metric_tag, Job, Progress, Rendered};
 use serde::Serialize;
@@ -19,7 +20,10 @@ pub fn candidates(job: &Job) -> Vec<Reduction> {
     if job.has_measured() {
         list.extend(PCA_COMPONENTS.map(Reduction::Pca));
     }
-    list.push(Reduction::Restricted);
+    // With every excitation band lit, `restricted` is the bispectral representation itself.
+    if job.excited_bands() < EXCITATION_BANDS {
+        list.push(Reduction::Restricted);
+    }
     list
 }
 

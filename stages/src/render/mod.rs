@@ -88,6 +88,9 @@ impl Params for RenderParams {
                 .map_err(|m| ParamError::new("spheres", format!("spheres[{k}]: {m}")))?;
         }
         MaterialSource::parse(&self.ground.material).map_err(|m| ParamError::new("ground", m))?;
+        scene::build_lights(&self.lights, scene::EnvironmentInput::Unknown)
+            .map_err(|m| ParamError::new("lights", m))?;
+        scene::Camera::new(&self.camera, self.width, self.height).map_err(|m| ParamError::new("camera", m))?;
         if self.ground.material == "measured" {
             return Err(ParamError::new("ground", "the ground takes an analytic material (e.g. \"grey:0.4\")"));
         }
@@ -188,7 +191,7 @@ impl<'a> Job<'a> {
     pub fn new(params: &'a RenderParams, inputs: &Inputs) -> Result<Job<'a>, StageError> {
         let failed = StageError::Failed;
         let environment_file = match inputs.optional("environment") {
-            None => None,
+            None => scene::EnvironmentInput::NotConnected,
             Some(artifact) => {
                 if artifact.files.len() != 1 {
                     return Err(StageError::Input {
@@ -199,7 +202,8 @@ impl<'a> Job<'a> {
                         ),
                     });
                 }
-                artifact.files.iter().next().map(|(n, b)| (n.as_str(), b.as_slice()))
+                let (name, bytes) = artifact.files.iter().next().expect("one file");
+                scene::EnvironmentInput::File(name, bytes)
             }
         };
         let (lights, environment) = scene::build_lights(&params.lights, environment_file).map_err(failed)?;
@@ -297,8 +301,18 @@ impl<'a> Job<'a> {
         Lobe { glossy_fraction: 0.5, alpha: self.params.sampling_alpha }
     }
 
+    /// Pixels whose centre sees a sphere (not the ground or the sky).
+    pub fn sphere_mask(&self, image: &Image) -> Vec<bool> {
+        image.surface.iter().map(|&s| s >= 0 && (s as usize) < self.sphere_count()).collect()
+    }
+
     pub fn sphere_count(&self) -> usize {
         self.sources.len()
+    }
+
+    /// How many of the 18 excitation bands some light of the scene reaches.
+    pub fn excited_bands(&self) -> usize {
+        self.excited.iter().filter(|&&e| e).count()
     }
 
     pub fn has_measured(&self) -> bool {
@@ -325,10 +339,7 @@ impl<'a> Job<'a> {
         let mut rendered: BTreeMap<Reduction, Rendered> = BTreeMap::new();
         let mut sheet: Vec<(Reduction, Vec<f64>)> = vec![];
         let mut files: Vec<(String, Vec<u8>)> = vec![];
-        let sphere_pixels = |image: &Image| -> Vec<bool> {
-            image.surface.iter().map(|&s| s >= 0 && (s as usize) < self.sphere_count()).collect()
-        };
-        let mask = sphere_pixels(&reference.image);
+        let mask = self.sphere_mask(&reference.image);
         for &reduction in &compare {
             let r = self.render(self.uniform_assignment(reduction), ctx, &progress)?;
             let map = output::delta_e_map(&r.image, &reference.image, exposure);
@@ -433,6 +444,32 @@ impl RenderParams {
     }
 }
 
+/// The `brrdf` artifact `resample` would write for a complete, noise-free measurement of a
+/// material (Rusinkiewicz bins): for tests and benchmarks of the measured path.
+pub fn noise_free_brrdf(material: &Material, bins: usize) -> Artifact {
+    let binned = MeasuredBrrdf::from_material(material, bins, crate::binning::Parameterization::Rusinkiewicz);
+    let (pairs, cells) = (representation::pair_positions().len(), bins.pow(3));
+    let mut tensor = vec![0.0f32; pairs * cells];
+    for cell in 0..cells {
+        for p in 0..pairs {
+            tensor[p * cells + cell] = binned.values[cell * pairs + p];
+        }
+    }
+    let info = crate::resample::ResampleInfo {
+        units: "per-band reradiation matrix entries R[o][i], sr⁻¹".into(),
+        layout: "brrdf[pair, a, b, c]: noise-free bin-centre values".into(),
+        parameterization: crate::binning::Parameterization::Rusinkiewicz,
+        bins,
+        pairs: crate::spectra::all_pairs(),
+        material: Some(material.name.clone()),
+        solver_iterations_max: 0,
+        solver_residual_max: 0.0,
+    };
+    Artifact::new("brrdf")
+        .with_json("resample.json", &info)
+        .with_npy("brrdf.npy", &Array::new(vec![pairs, bins, bins, bins], tensor))
+}
+
 /// Rows rendered over all renders of a stage, reported to the engine's progress bar.
 pub struct Progress {
     done: AtomicU64,
@@ -475,7 +512,7 @@ fn per_sphere_stats(map: &[f64], surface: &[i32], spheres: usize) -> Vec<[f64; 2
 }
 
 /// Median over object pixels of the standard error of luminance relative to luminance.
-fn relative_noise(image: &Image, mask: &[bool]) -> f64 {
+pub fn relative_noise(image: &Image, mask: &[bool]) -> f64 {
     let weights = colour::band_xyz_weights();
     let mut ratios: Vec<f64> = (0..image.radiance.len())
         .filter(|&p| mask[p])

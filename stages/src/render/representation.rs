@@ -163,12 +163,20 @@ impl SpectralMap {
         self.entries.len()
     }
 
-    /// out += a · M · E.
+    /// out += a · M · E. Entries are sorted by output band: each band's dot product is summed
+    /// in a register and stored once (a store per entry would chain through memory).
     #[inline]
     fn apply(&self, a: f64, light: &LightBands, out: &mut Radiance) {
+        let Some(&(first, _, _)) = self.entries.first() else { return };
+        let (mut band, mut sum) = (first, 0.0);
         for &(o, i, v) in &self.entries {
-            out[o as usize] += a * v * light[i as usize];
+            if o != band {
+                out[band as usize] += a * sum;
+                (band, sum) = (o, 0.0);
+            }
+            sum += v * light[i as usize];
         }
+        out[band as usize] += a * sum;
     }
 
     fn add_to(&self, a: f64, matrix: &mut Matrix) {

@@ -316,10 +316,20 @@ impl Scene {
     }
 }
 
-/// Builds the lights of a scene; `environment_file` is the `environment` input, if connected.
+/// The `environment` input as `build_lights` sees it.
+#[derive(Debug, Clone, Copy)]
+pub enum EnvironmentInput<'a> {
+    /// Connected: the EXR's file name and bytes.
+    File(&'a str, &'a [u8]),
+    NotConnected,
+    /// When a pipeline file is checked, before inputs exist: `map = "input"` is not loaded.
+    Unknown,
+}
+
+/// Builds the lights of a scene.
 pub fn build_lights(
     params: &[LightParams],
-    environment_file: Option<(&str, &[u8])>,
+    environment_file: EnvironmentInput,
 ) -> Result<(Vec<Light>, Option<Environment>), String> {
     let mut lights = vec![];
     let mut environment = None;
@@ -354,16 +364,17 @@ pub fn build_lights(
                         }
                         Environment::sunset(*sun_elevation_deg, 0.0)
                     }
-                    "input" => {
-                        let (name, bytes) = environment_file.ok_or_else(|| {
-                            context(
+                    "input" => match environment_file {
+                        EnvironmentInput::File(name, bytes) => Environment::from_exr(name, bytes).map_err(context)?,
+                        EnvironmentInput::Unknown => Environment::uniform([1.0; 18]),
+                        EnvironmentInput::NotConnected => {
+                            return Err(context(
                                 "map = \"input\" but the `environment` input is not connected; connect a `file` \
                                  stage holding a latitude–longitude EXR"
                                     .into(),
-                            )
-                        })?;
-                        Environment::from_exr(name, bytes).map_err(context)?
-                    }
+                            ))
+                        }
+                    },
                     other => {
                         return Err(context(format!("unknown map `{other}`; use \"uniform\", \"sunset\" or \"input\"")))
                     }
@@ -441,9 +452,9 @@ mod tests {
             ),
         ];
         for (light, expected) in bad {
-            let message = build_lights(&[light], None).unwrap_err();
+            let message = build_lights(&[light], EnvironmentInput::NotConnected).unwrap_err();
             assert!(message.starts_with("lights[0]") && message.contains(expected), "{message}");
         }
-        assert!(build_lights(&[], None).unwrap_err().contains("no lights"));
+        assert!(build_lights(&[], EnvironmentInput::Unknown).unwrap_err().contains("no lights"));
     }
 }

@@ -5,12 +5,11 @@
 
 use super::colour::{EMISSION_BANDS, EXCITATION_BANDS};
 use super::integrator::{self, Settings};
-use super::representation::{pair_positions, Lobe, MeasuredBrrdf, Reduction, Representation};
+use super::representation::{Lobe, MeasuredBrrdf, Reduction, Representation};
 use super::scene::{LightParams, SphereParams};
 use super::vector::{self, Vec3};
 use super::*;
 use crate::binning::Parameterization;
-use crate::resample::ResampleInfo;
 use rand::SeedableRng;
 use stage_api::{Inputs, TestContext};
 use std::f64::consts::PI;
@@ -40,35 +39,9 @@ fn params(spheres: Vec<SphereParams>, lights: Vec<LightParams>) -> RenderParams 
     p
 }
 
-/// The `brrdf` artifact `resample` would write for a noise-free measurement of a material.
-fn binned_artifact(material: &str, bins: usize) -> stage_api::Artifact {
-    let m = materials::by_name(material).unwrap();
-    let binned = MeasuredBrrdf::from_material(&m, bins, Parameterization::Rusinkiewicz);
-    let (pairs, cells) = (pair_positions().len(), bins.pow(3));
-    let mut tensor = vec![0.0f32; pairs * cells];
-    for cell in 0..cells {
-        for p in 0..pairs {
-            tensor[p * cells + cell] = binned.values[cell * pairs + p];
-        }
-    }
-    let info = ResampleInfo {
-        units: "sr⁻¹".into(),
-        layout: "test".into(),
-        parameterization: Parameterization::Rusinkiewicz,
-        bins,
-        pairs: crate::spectra::all_pairs(),
-        material: Some(material.into()),
-        solver_iterations_max: 0,
-        solver_residual_max: 0.0,
-    };
-    stage_api::Artifact::new("brrdf")
-        .with_json("resample.json", &info)
-        .with_npy("brrdf.npy", &stage_api::npy::Array::new(vec![pairs, bins, bins, bins], tensor))
-}
-
 fn inputs_with_brrdf(material: &str, bins: usize) -> Inputs {
     let mut inputs = Inputs::default();
-    inputs.artifacts.insert("brrdf".into(), binned_artifact(material, bins));
+    inputs.artifacts.insert("brrdf".into(), noise_free_brrdf(&materials::by_name(material).unwrap(), bins));
     inputs
 }
 
