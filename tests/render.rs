@@ -59,6 +59,9 @@ fn the_comparison_figure_shows_where_reduced_models_fail() {
     let text = String::from_utf8_lossy(&exr);
     assert!(text.contains("S0.400,000000nm") && text.contains("S0.720,000000nm"));
     assert!(text.contains("spectralLayoutVersion") && text.contains("emissiveUnits"));
+    let reradiation = std::fs::read(out.join("reradiation.exr")).unwrap();
+    let text = String::from_utf8_lossy(&reradiation);
+    assert!(text.contains("T.500,000000nm") && text.contains("T.400,000000nm.520,000000nm"));
     let check = "import numpy as np, sys, json\n\
         d = sys.argv[1]\n\
         b = np.load(d + '/bands.npy'); s = np.load(d + '/stderr.npy'); k = np.load(d + '/surface.npy')\n\

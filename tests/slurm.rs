@@ -38,7 +38,7 @@ fn main_job_args(store: &str) -> Vec<String> {
     for stage in ["dense", "spectralon", "sparse"] {
         args.extend(["--set".into(), format!("{stage}.width=32"), "--set".into(), format!("{stage}.height=32")]);
     }
-    for stage in ["merged", "spectralon_merged", "sparse_merged", "binned", "brrdf"] {
+    for stage in ["merged", "spectralon_merged", "sparse_merged", "binned", "brrdf", "render_daylight", "render_uv"] {
         args.extend(["--set".into(), format!("{stage}.slurm={{ cpus = 2 }}")]);
     }
     args
@@ -74,15 +74,15 @@ fn the_main_job_under_slurm_gives_the_local_run_s_hashes() {
     let slurm = run(pipeline, &ws, &slurm_args.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(slurm.status.success(), "{}", stderr(&slurm));
     let (local, remote) = (outputs(&local.stdout), outputs(&slurm.stdout));
-    assert_eq!(local.len(), 13);
+    assert_eq!(local.len(), 15);
     assert_eq!(local, remote, "every output hash must equal the local run's");
     let summary = events(&String::from_utf8_lossy(&slurm.stdout));
-    assert_eq!(summary["slurm"]["submitted"], 10, "the 10 pure stages are jobs; the 3 captures ran here");
+    assert_eq!(summary["slurm"]["submitted"], 12, "the 12 pure stages are jobs; the 3 captures ran here");
     // The action records were written on the compute node by `pipeline exec`, and a rerun
     // under Slurm submits nothing.
     let again = run(pipeline, &ws, &slurm_args.iter().map(String::as_str).collect::<Vec<_>>());
     let again = events(&String::from_utf8_lossy(&again.stdout));
-    assert_eq!(again["summary"]["cached"], 13);
+    assert_eq!(again["summary"]["cached"], 15);
     assert_eq!(again["slurm"]["submitted"], 0);
 }
 

@@ -156,8 +156,9 @@ impl StageKind for Render {
         vec![Port::new(
             "render",
             "render",
-            "spectral.exr (S0.<λ>nm, Fichet et al. 2021), render.exr (linear sRGB), render.png, comparison.png, \
-             <representation>.png, bands.npy / stderr.npy (H × W × 17), render.json",
+            "spectral.exr (S0.<λ>nm, Fichet et al. 2021), reradiation.exr (T.<λ>nm, T.<λi>nm.<λo>nm), render.exr \
+             (linear sRGB), render.png, comparison.png, <representation>.png, bands.npy / stderr.npy (H × W × 17), \
+             render.json",
         )]
     }
     fn job_resources(_params: &RenderParams) -> JobResources {
@@ -393,6 +394,7 @@ impl<'a> Job<'a> {
         let mut artifact = Artifact::new("render")
             .with_file("spectral.exr", output::spectral_exr(&reference.image))
             .with_file("render.exr", output::rgb_exr(&reference.image))
+            .with_file("reradiation.exr", output::reradiation_exr(w, h, &self.reradiation_image(&reference)))
             .with_file("render.png", output::png(&reference.image, exposure))
             .with_file("comparison.png", output::comparison_png(&reference_row, exposure, 10.0))
             .with_npy("bands.npy", &output::bands_npy(&reference.image.radiance, w, h))
@@ -411,6 +413,38 @@ impl<'a> Job<'a> {
             .metric("relative_noise", noise)
             .metric("exposure", exposure)
             .with("render", artifact))
+    }
+
+    /// Per pixel, the bispectral BRRDF of the surface its centre sees, for light from the first
+    /// point or area light (the normal when there is none) towards the camera.
+    fn reradiation_image(&self, reference: &Rendered) -> Vec<Option<representation::Matrix>> {
+        use rayon::prelude::*;
+        let mut materials: Vec<&Representation> = reference.representations.iter().collect();
+        if let Some(g) = &self.ground {
+            materials.push(g);
+        }
+        let (w, h) = (self.params.width, self.params.height);
+        let scene = &self.scene;
+        (0..w * h)
+            .into_par_iter()
+            .map(|p| {
+                let d = scene.camera.direction((p % w) as f64 + 0.5, (p / w) as f64 + 0.5);
+                let Some(scene::Hit::Surface { index, t }) = scene.intersect(scene.camera.position, d) else {
+                    return None;
+                };
+                let (point, normal) = scene.surface_point(index, scene.camera.position, d, t);
+                let to_light = match scene.lights.first() {
+                    Some(scene::Light::Point { position, .. }) => vector::normalize(vector::sub(*position, point)),
+                    Some(scene::Light::Area { quad, .. }) => {
+                        vector::normalize(vector::sub(quad.point(0.5, 0.5), point))
+                    }
+                    None => normal,
+                };
+                let frame = vector::Frame::around(normal);
+                let (wi, wo) = (frame.to_local(to_light), frame.to_local(vector::scale(d, -1.0)));
+                Some(materials[index].matrix(normal, wi, wo))
+            })
+            .collect()
     }
 
     /// The measured spheres replaced by the analytic material they were measured from, when the

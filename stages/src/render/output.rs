@@ -3,13 +3,29 @@
 //! `spectralLayoutVersion` and `emissiveUnits` attributes, plus linear sRGB `R`, `G`, `B` for
 //! viewers that know no spectra — an RGB EXR, tone-mapped sRGB PNGs and the comparison sheet.
 
+#[cfg(test)]
+use super::colour::EXCITATION_BANDS;
 use super::colour::{self, EMISSION_BANDS};
 use super::integrator::Image;
-use super::representation::Radiance;
+use super::representation::{Matrix, Radiance};
+
+fn wavelength_text(nm: f64) -> String {
+    format!("{nm:.6}").replace('.', ",")
+}
 
 /// `S0.550,000000nm` for 550 nm.
 pub fn emissive_channel_name(nm: f64) -> String {
-    format!("S0.{}nm", format!("{nm:.6}").replace('.', ","))
+    format!("S0.{}nm", wavelength_text(nm))
+}
+
+/// `T.550,000000nm`: the reflective (wavelength-preserving) part at 550 nm.
+pub fn reflective_channel_name(nm: f64) -> String {
+    format!("T.{}nm", wavelength_text(nm))
+}
+
+/// `T.450,000000nm.550,000000nm`: reradiation from 450 nm into 550 nm.
+pub fn reradiation_channel_name(excitation_nm: f64, emission_nm: f64) -> String {
+    format!("{}.{}nm", reflective_channel_name(excitation_nm), wavelength_text(emission_nm))
 }
 
 pub fn linear_srgb(image: &Image) -> Vec<[f64; 3]> {
@@ -55,6 +71,27 @@ pub fn spectral_exr(image: &Image) -> Vec<u8> {
         channels,
         &[("spectralLayoutVersion", "1.0"), ("emissiveUnits", "W.m^-2.sr^-1")],
     )
+}
+
+/// A bispectral reflective EXR: per pixel the radiance factor β = π R (Donaldson's convention; 1
+/// for a white Lambertian surface), reflective channels `T.<λ>nm` on the diagonal and reradiation
+/// channels `T.<λ_i>nm.<λ_o>nm` for λ_o > λ_i, over the 17 bands 400–720 nm (the 380 nm excitation
+/// band has no diagonal and is left out). Pixels without a surface are zero.
+pub fn reradiation_exr(width: usize, height: usize, matrices: &[Option<Matrix>]) -> Vec<u8> {
+    let bands = colour::bands();
+    let mut channels = vec![];
+    let value = |pixel: &Option<Matrix>, o: usize, i: usize| -> f32 {
+        pixel.as_ref().map_or(0.0, |m| (std::f64::consts::PI * m[o][i]) as f32)
+    };
+    for (o, &lo) in bands.iter().enumerate() {
+        let diagonal = super::representation::diagonal(o);
+        channels.push((reflective_channel_name(lo), matrices.iter().map(|m| value(m, o, diagonal)).collect()));
+        for (k, &li) in bands.iter().enumerate().take(o) {
+            let i = super::representation::diagonal(k);
+            channels.push((reradiation_channel_name(li, lo), matrices.iter().map(|m| value(m, o, i)).collect()));
+        }
+    }
+    write_exr(width, height, channels, &[("spectralLayoutVersion", "1.0")])
 }
 
 pub fn rgb_exr(image: &Image) -> Vec<u8> {
@@ -178,6 +215,33 @@ mod tests {
         let values: Vec<f32> = band.sample_data.values_as_f32().collect();
         assert_eq!(values, vec![3.0, 103.0, 203.0, 303.0, 403.0, 503.0]);
         assert!(names.contains(&"R".to_string()) && names.contains(&"S0.720,000000nm".to_string()));
+    }
+
+    #[test]
+    fn reradiation_exr_names_reflective_and_reradiation_channels() {
+        use exr::prelude::{read, ReadChannels, ReadLayers};
+        assert_eq!(reradiation_channel_name(450.0, 550.0), "T.450,000000nm.550,000000nm");
+        let mut m = [[0.0; EXCITATION_BANDS]; EMISSION_BANDS];
+        m[5][6] = 0.2; // 500 nm → 500 nm
+        m[5][2] = 0.05; // 420 nm → 500 nm
+        let bytes = reradiation_exr(2, 1, &[Some(m), None]);
+        let read = read()
+            .no_deep_data()
+            .largest_resolution_level()
+            .all_channels()
+            .first_valid_layer()
+            .all_attributes()
+            .from_buffered(std::io::Cursor::new(bytes))
+            .unwrap();
+        let channels = &read.layer_data.channel_data.list;
+        assert_eq!(channels.len(), 17 + 17 * 16 / 2);
+        let get = |name: &str| -> Vec<f32> {
+            channels.iter().find(|c| c.name.to_string() == name).unwrap().sample_data.values_as_f32().collect()
+        };
+        let pi = std::f32::consts::PI;
+        assert_eq!(get("T.500,000000nm"), vec![0.2 * pi, 0.0]);
+        assert_eq!(get("T.420,000000nm.500,000000nm"), vec![0.05 * pi, 0.0]);
+        assert!(channels.iter().all(|c| !c.name.to_string().contains("380")));
     }
 
     #[test]
