@@ -43,14 +43,7 @@ fn reradiation_pipeline_runs_and_exports_numpy_arrays() {
         assert e[0] == 380 and x[0] == 300 and abs(m[0, 8] - 0.133453) < 1e-12\n\
         assert (m >= 0).all(), 'negatives are clamped by default'\n\
         print('numpy ok')";
-    match Command::new("python3").args(["-c", check, out.to_str().unwrap()]).output() {
-        Ok(o) if String::from_utf8_lossy(&o.stderr).contains("No module named 'numpy'") => {
-            eprintln!("numpy not installed here: the numpy check is skipped (CI installs numpy and runs it)");
-            assert!(std::env::var_os("CI").is_none(), "CI must have numpy");
-        }
-        Ok(o) => assert!(o.status.success(), "numpy could not read the export: {}", String::from_utf8_lossy(&o.stderr)),
-        Err(e) => assert!(std::env::var_os("CI").is_none(), "python3 is needed in CI: {e}"),
-    }
+    common::check_with_numpy(check, &out);
 }
 
 #[test]

@@ -72,14 +72,7 @@ fn the_comparison_figure_shows_where_reduced_models_fail() {
         r = json.load(open(d + '/render.json'))\n\
         assert r['sheet_rows'] == ['bispectral', 'spectral', 'rgbxrgb', 'rgb']\n\
         print('numpy ok')";
-    match Command::new("python3").args(["-c", check, out.to_str().unwrap()]).output() {
-        Ok(o) if String::from_utf8_lossy(&o.stderr).contains("No module named 'numpy'") => {
-            eprintln!("numpy not installed here: the numpy check is skipped (CI installs numpy and runs it)");
-            assert!(std::env::var_os("CI").is_none(), "CI must have numpy");
-        }
-        Ok(o) => assert!(o.status.success(), "numpy could not read the export: {}", String::from_utf8_lossy(&o.stderr)),
-        Err(e) => assert!(std::env::var_os("CI").is_none(), "python3 is needed in CI: {e}"),
-    }
+    common::check_with_numpy(check, &out);
 }
 
 /// A latitude–longitude EXR: the sky above the horizon `top`, the ground `bottom`.

@@ -262,25 +262,15 @@ fn decode_frame(bytes: &[u8], width: usize, height: usize) -> Result<Vec<u16>, S
 /// A single-channel float EXR of raw values in DN (as some camera SDKs write them): every value
 /// must be finite and within the ADC range; values are rounded to whole DN.
 fn decode_exr_frame(bytes: &[u8], width: usize, height: usize, max_dn: u16) -> Result<Vec<u16>, String> {
-    use exr::prelude::*;
-    let image = read()
-        .no_deep_data()
-        .largest_resolution_level()
-        .all_channels()
-        .first_valid_layer()
-        .all_attributes()
-        .from_buffered(std::io::Cursor::new(bytes))
-        .map_err(|e| format!("not a readable EXR: {e}"))?;
-    let layer = &image.layer_data;
-    if (layer.size.0, layer.size.1) != (width, height) {
-        return Err(format!("{}×{} pixels; the setup says {width}×{height}", layer.size.0, layer.size.1));
+    let image = crate::exr_file::decode(bytes)?;
+    if (image.width, image.height) != (width, height) {
+        return Err(format!("{}×{} pixels; the setup says {width}×{height}", image.width, image.height));
     }
-    let channels = &layer.channel_data.list;
-    if channels.len() != 1 {
-        return Err(format!("{} channels; a raw frame has one (e.g. `Y`)", channels.len()));
+    if image.channels.len() != 1 {
+        return Err(format!("{} channels; a raw frame has one (e.g. `Y`)", image.channels.len()));
     }
     let mut pixels = Vec::with_capacity(width * height);
-    for (i, value) in channels[0].sample_data.values_as_f32().enumerate() {
+    for (i, &value) in image.channels[0].1.iter().enumerate() {
         if !value.is_finite() {
             return Err(format!("pixel ({}, {}) is {value}: frames must hold finite values", i % width, i / width));
         }
@@ -294,17 +284,7 @@ fn decode_exr_frame(bytes: &[u8], width: usize, height: usize, max_dn: u16) -> R
 
 /// Writes a single-channel (`Y`) float EXR frame, the float alternative to 16-bit PNG.
 pub fn encode_exr_frame(width: usize, height: usize, values: &[f32]) -> Vec<u8> {
-    use exr::prelude::*;
-    let channel = AnyChannel::new("Y", FlatSamples::F32(values.to_vec()));
-    let layer = Layer::new(
-        (width, height),
-        LayerAttributes::default(),
-        Encoding::FAST_LOSSLESS,
-        AnyChannels::sort(SmallVec::from_vec(vec![channel])),
-    );
-    let mut out = std::io::Cursor::new(Vec::new());
-    Image::from_layer(layer).write().to_buffered(&mut out).expect("EXR into memory");
-    out.into_inner()
+    crate::exr_file::encode(&crate::exr_file::image(width, height, vec![("Y".into(), values.to_vec())], &[]))
 }
 
 #[cfg(test)]

@@ -8,6 +8,7 @@ pub mod capture;
 pub mod dataset;
 pub mod devices;
 pub mod diffusion;
+pub mod exr_file;
 pub mod geometry;
 pub mod hdr_merge;
 pub mod heatmap;

@@ -88,3 +88,16 @@ pub fn events(stdout: &str) -> std::collections::BTreeMap<String, serde_json::Va
 pub fn status_of(events: &std::collections::BTreeMap<String, serde_json::Value>, stage: &str) -> String {
     events[stage]["status"].as_str().unwrap().to_string()
 }
+
+/// Runs a Python script with numpy on an exported directory (its `sys.argv[1]`). Without numpy
+/// or python3 the check is skipped with a note, except under CI, which installs numpy.
+pub fn check_with_numpy(script: &str, dir: &Path) {
+    match Command::new("python3").args(["-c", script, dir.to_str().unwrap()]).output() {
+        Ok(o) if String::from_utf8_lossy(&o.stderr).contains("No module named 'numpy'") => {
+            eprintln!("numpy not installed here: the numpy check is skipped (CI installs numpy and runs it)");
+            assert!(std::env::var_os("CI").is_none(), "CI must have numpy");
+        }
+        Ok(o) => assert!(o.status.success(), "numpy could not read the export: {}", String::from_utf8_lossy(&o.stderr)),
+        Err(e) => assert!(std::env::var_os("CI").is_none(), "python3 is needed in CI: {e}"),
+    }
+}

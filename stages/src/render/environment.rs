@@ -184,26 +184,12 @@ impl Environment {
     /// Reads a latitude–longitude EXR: spectral (`S0.<λ>nm` channels, Fichet et al. 2021) if it
     /// has them, else RGB (`R`, `G`, `B`, linear sRGB) expanded by the box-spectrum method.
     pub fn from_exr(file: &str, bytes: &[u8]) -> Result<Environment, String> {
-        use exr::prelude::*;
-        let image = read()
-            .no_deep_data()
-            .largest_resolution_level()
-            .all_channels()
-            .first_valid_layer()
-            .all_attributes()
-            .from_buffered(std::io::Cursor::new(bytes))
-            .map_err(|e| format!("{file}: not a readable EXR ({e})"))?;
-        let layer = &image.layer_data;
-        let (width, height) = (layer.size.0, layer.size.1);
+        let image = crate::exr_file::decode(bytes).map_err(|e| format!("{file}: {e}"))?;
+        let (width, height) = (image.width, image.height);
         if width < 2 || height < 1 {
             return Err(format!("{file}: {width}×{height} pixels is too small for an environment map"));
         }
-        let channels: Vec<(String, Vec<f32>)> = layer
-            .channel_data
-            .list
-            .iter()
-            .map(|c| (c.name.to_string(), c.sample_data.values_as_f32().collect()))
-            .collect();
+        let channels = image.channels;
         for (name, data) in &channels {
             if let Some(p) = data.iter().position(|v| !v.is_finite() || *v < 0.0) {
                 return Err(format!(
@@ -328,21 +314,9 @@ mod tests {
 
     #[test]
     fn spectral_and_rgb_exr_maps_load_and_bad_ones_are_named() {
-        use exr::prelude::*;
         let write = |channels: Vec<(&str, f32)>| {
-            let list = channels
-                .into_iter()
-                .map(|(name, v)| AnyChannel::new(name, FlatSamples::F32(vec![v; 8])))
-                .collect::<Vec<_>>();
-            let layer = Layer::new(
-                (4, 2),
-                LayerAttributes::default(),
-                Encoding::FAST_LOSSLESS,
-                AnyChannels::sort(SmallVec::from_vec(list)),
-            );
-            let mut out = std::io::Cursor::new(Vec::new());
-            Image::from_layer(layer).write().to_buffered(&mut out).unwrap();
-            out.into_inner()
+            let list = channels.into_iter().map(|(name, v)| (name.to_string(), vec![v; 8])).collect();
+            crate::exr_file::encode(&crate::exr_file::image(4, 2, list, &[]))
         };
         let spectral = write(vec![("S0.500,000000nm", 2.0), ("S0.600,000000nm", 4.0)]);
         let env = Environment::from_exr("sky.exr", &spectral).unwrap();

@@ -33,22 +33,7 @@ pub fn linear_srgb(image: &Image) -> Vec<[f64; 3]> {
 }
 
 fn write_exr(width: usize, height: usize, channels: Vec<(String, Vec<f32>)>, attributes: &[(&str, &str)]) -> Vec<u8> {
-    use exr::prelude::*;
-    let list: Vec<AnyChannel<FlatSamples>> =
-        channels.into_iter().map(|(name, data)| AnyChannel::new(name.as_str(), FlatSamples::F32(data))).collect();
-    let mut layer_attributes = LayerAttributes::default();
-    for (name, value) in attributes {
-        layer_attributes.other.insert(Text::from(*name), AttributeValue::Text(Text::from(*value)));
-    }
-    let layer = Layer::new(
-        (width, height),
-        layer_attributes,
-        Encoding::SMALL_LOSSLESS,
-        AnyChannels::sort(SmallVec::from_vec(list)),
-    );
-    let mut out = std::io::Cursor::new(Vec::new());
-    Image::from_layer(layer).write().to_buffered(&mut out).expect("EXR into memory");
-    out.into_inner()
+    crate::exr_file::encode(&crate::exr_file::image(width, height, channels, attributes))
 }
 
 fn rgb_channels(rgb: &[[f64; 3]]) -> Vec<(String, Vec<f32>)> {
@@ -184,7 +169,6 @@ mod tests {
 
     #[test]
     fn spectral_exr_follows_the_fichet_layout() {
-        use exr::prelude::{read, AttributeValue, ReadChannels, ReadLayers, Text};
         assert_eq!(emissive_channel_name(550.0), "S0.550,000000nm");
         let image = Image {
             width: 3,
@@ -193,55 +177,29 @@ mod tests {
             variance: vec![[0.0; EMISSION_BANDS]; 6],
             surface: vec![0; 6],
         };
-        let bytes = spectral_exr(&image);
-        let read = read()
-            .no_deep_data()
-            .largest_resolution_level()
-            .all_channels()
-            .first_valid_layer()
-            .all_attributes()
-            .from_buffered(std::io::Cursor::new(bytes))
-            .unwrap();
-        let attribute = |name: &str| match read.layer_data.attributes.other.get(&Text::from(name)) {
-            Some(AttributeValue::Text(t)) => t.to_string(),
-            other => panic!("{name}: {other:?}"),
-        };
+        let read = crate::exr_file::decode(&spectral_exr(&image)).unwrap();
+        let attribute = |name: &str| read.attributes[name].clone();
         assert_eq!(attribute("spectralLayoutVersion"), "1.0");
         assert_eq!(attribute("emissiveUnits"), "W.m^-2.sr^-1");
-        let channels = &read.layer_data.channel_data.list;
-        let names: Vec<String> = channels.iter().map(|c| c.name.to_string()).collect();
+        let names: Vec<String> = read.channels.iter().map(|c| c.0.clone()).collect();
         assert_eq!(names.len(), 3 + 17);
-        let band = channels.iter().find(|c| c.name.to_string() == "S0.460,000000nm").unwrap();
-        let values: Vec<f32> = band.sample_data.values_as_f32().collect();
-        assert_eq!(values, vec![3.0, 103.0, 203.0, 303.0, 403.0, 503.0]);
+        assert_eq!(read.channel("S0.460,000000nm").unwrap(), &[3.0, 103.0, 203.0, 303.0, 403.0, 503.0]);
         assert!(names.contains(&"R".to_string()) && names.contains(&"S0.720,000000nm".to_string()));
     }
 
     #[test]
     fn reradiation_exr_names_reflective_and_reradiation_channels() {
-        use exr::prelude::{read, ReadChannels, ReadLayers};
         assert_eq!(reradiation_channel_name(450.0, 550.0), "T.450,000000nm.550,000000nm");
         let mut m = [[0.0; EXCITATION_BANDS]; EMISSION_BANDS];
         m[5][6] = 0.2; // 500 nm → 500 nm
         m[5][2] = 0.05; // 420 nm → 500 nm
-        let bytes = reradiation_exr(2, 1, &[Some(m), None]);
-        let read = read()
-            .no_deep_data()
-            .largest_resolution_level()
-            .all_channels()
-            .first_valid_layer()
-            .all_attributes()
-            .from_buffered(std::io::Cursor::new(bytes))
-            .unwrap();
-        let channels = &read.layer_data.channel_data.list;
-        assert_eq!(channels.len(), 17 + 17 * 16 / 2);
-        let get = |name: &str| -> Vec<f32> {
-            channels.iter().find(|c| c.name.to_string() == name).unwrap().sample_data.values_as_f32().collect()
-        };
+        let read = crate::exr_file::decode(&reradiation_exr(2, 1, &[Some(m), None])).unwrap();
+        assert_eq!(read.channels.len(), 17 + 17 * 16 / 2);
+        let get = |name: &str| read.channel(name).unwrap().to_vec();
         let pi = std::f32::consts::PI;
         assert_eq!(get("T.500,000000nm"), vec![0.2 * pi, 0.0]);
         assert_eq!(get("T.420,000000nm.500,000000nm"), vec![0.05 * pi, 0.0]);
-        assert!(channels.iter().all(|c| !c.name.to_string().contains("380")));
+        assert!(read.channels.iter().all(|c| !c.0.contains("380")));
     }
 
     #[test]

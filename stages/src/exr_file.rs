@@ -1,0 +1,95 @@
+//! Flat OpenEXR images in memory: one scanline part of f32 channels with text attributes, the
+//! form every EXR this project reads or writes takes (raw frames, environment maps, renders).
+
+use std::collections::BTreeMap;
+
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct FlatExr {
+    pub width: usize,
+    pub height: usize,
+    /// Channel name and its values, row-major.
+    pub channels: Vec<(String, Vec<f32>)>,
+    /// Text attributes of the part (others are not read).
+    pub attributes: BTreeMap<String, String>,
+}
+
+impl FlatExr {
+    pub fn channel(&self, name: &str) -> Option<&[f32]> {
+        self.channels.iter().find(|(n, _)| n == name).map(|(_, v)| v.as_slice())
+    }
+}
+
+/// Reads the first valid layer, every channel as f32.
+pub fn decode(bytes: &[u8]) -> Result<FlatExr, String> {
+    use exr::prelude::*;
+    let image = read()
+        .no_deep_data()
+        .largest_resolution_level()
+        .all_channels()
+        .first_valid_layer()
+        .all_attributes()
+        .from_buffered(std::io::Cursor::new(bytes))
+        .map_err(|e| format!("not a readable EXR ({e})"))?;
+    let layer = image.layer_data;
+    let channels =
+        layer.channel_data.list.iter().map(|c| (c.name.to_string(), c.sample_data.values_as_f32().collect())).collect();
+    let attributes = layer
+        .attributes
+        .other
+        .iter()
+        .filter_map(|(k, v)| match v {
+            AttributeValue::Text(t) => Some((k.to_string(), t.to_string())),
+            _ => None,
+        })
+        .collect();
+    Ok(FlatExr { width: layer.size.0, height: layer.size.1, channels, attributes })
+}
+
+/// Writes losslessly compressed f32 channels (sorted by name, as EXR requires).
+pub fn encode(image: &FlatExr) -> Vec<u8> {
+    use exr::prelude::*;
+    let list: Vec<AnyChannel<FlatSamples>> = image
+        .channels
+        .iter()
+        .map(|(name, data)| AnyChannel::new(name.as_str(), FlatSamples::F32(data.clone())))
+        .collect();
+    let mut attributes = LayerAttributes::default();
+    for (name, value) in &image.attributes {
+        attributes.other.insert(Text::from(name.as_str()), AttributeValue::Text(Text::from(value.as_str())));
+    }
+    let layer = Layer::new(
+        (image.width, image.height),
+        attributes,
+        Encoding::SMALL_LOSSLESS,
+        AnyChannels::sort(SmallVec::from_vec(list)),
+    );
+    let mut out = std::io::Cursor::new(Vec::new());
+    Image::from_layer(layer).write().to_buffered(&mut out).expect("EXR into memory");
+    out.into_inner()
+}
+
+/// A flat image from named channels and text attributes.
+pub fn image(width: usize, height: usize, channels: Vec<(String, Vec<f32>)>, attributes: &[(&str, &str)]) -> FlatExr {
+    let attributes = attributes.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect();
+    FlatExr { width, height, channels, attributes }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn channels_and_text_attributes_round_trip() {
+        let original = image(
+            3,
+            2,
+            vec![("S0.500,000000nm".into(), vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.5]), ("B".into(), vec![0.0; 6])],
+            &[("spectralLayoutVersion", "1.0")],
+        );
+        let back = decode(&encode(&original)).unwrap();
+        assert_eq!((back.width, back.height), (3, 2));
+        assert_eq!(back.channel("S0.500,000000nm").unwrap(), &[1.0, 2.0, 3.0, 4.0, 5.0, 6.5]);
+        assert_eq!(back.attributes["spectralLayoutVersion"], "1.0");
+        assert!(decode(b"junk").unwrap_err().contains("not a readable EXR"));
+    }
+}
