@@ -45,26 +45,35 @@ pub fn decode(bytes: &[u8]) -> Result<FlatExr, String> {
     Ok(FlatExr { width: layer.size.0, height: layer.size.1, channels, attributes })
 }
 
-/// Writes losslessly compressed f32 channels (sorted by name, as EXR requires).
+/// Writes losslessly compressed f32 channels (sorted by name, as EXR requires), byte-identical
+/// for identical input. At most two text attributes: the `exr` crate keeps attributes in hash
+/// maps, whose order changes from process to process, so one goes to the part's map and one to
+/// the image's (each written alone, in a fixed order).
 pub fn encode(image: &FlatExr) -> Vec<u8> {
     use exr::prelude::*;
+    assert!(image.attributes.len() <= 2, "exr_file::encode writes at most two text attributes");
     let list: Vec<AnyChannel<FlatSamples>> = image
         .channels
         .iter()
         .map(|(name, data)| AnyChannel::new(name.as_str(), FlatSamples::F32(data.clone())))
         .collect();
-    let mut attributes = LayerAttributes::default();
-    for (name, value) in &image.attributes {
-        attributes.other.insert(Text::from(name.as_str()), AttributeValue::Text(Text::from(value.as_str())));
-    }
+    let text = |(name, value): (&String, &String)| {
+        (Text::from(name.as_str()), AttributeValue::Text(Text::from(value.as_str())))
+    };
+    let mut attributes = image.attributes.iter().map(text);
+    let mut layer_attributes = LayerAttributes::default();
+    layer_attributes.other.extend(attributes.next());
     let layer = Layer::new(
         (image.width, image.height),
-        attributes,
+        layer_attributes,
         Encoding::SMALL_LOSSLESS,
         AnyChannels::sort(SmallVec::from_vec(list)),
     );
+    let mut exr_image = Image::from_layer(layer);
+    exr_image.attributes.other.extend(attributes.next());
     let mut out = std::io::Cursor::new(Vec::new());
-    Image::from_layer(layer).write().to_buffered(&mut out).expect("EXR into memory");
+    // Sequential: the parallel writer's chunk order follows the thread pool.
+    exr_image.write().non_parallel().to_buffered(&mut out).expect("EXR into memory");
     out.into_inner()
 }
 
@@ -90,6 +99,12 @@ mod tests {
         assert_eq!((back.width, back.height), (3, 2));
         assert_eq!(back.channel("S0.500,000000nm").unwrap(), &[1.0, 2.0, 3.0, 4.0, 5.0, 6.5]);
         assert_eq!(back.attributes["spectralLayoutVersion"], "1.0");
+        // Two attributes, one per map: both read back (tests/stability.rs checks that the bytes
+        // agree across processes).
+        let two = image(1, 1, vec![("Y".into(), vec![1.0])], &[("a", "1"), ("b", "2")]);
+        let bytes = encode(&two);
+        assert_eq!(decode(&bytes).unwrap().attributes.len(), 2);
+        assert_eq!(bytes, encode(&two));
         assert!(decode(b"junk").unwrap_err().contains("not a readable EXR"));
     }
 }

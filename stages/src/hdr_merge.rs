@@ -441,7 +441,8 @@ fn accuracy(
             }
         }
     }
-    let rel_rmse = if truth2 > 0.0 { (error2 / truth2).sqrt() } else { 0.0 };
+    // No valid lit pixel: there is no error to report (NaN, shown as null), not a perfect 0.
+    let rel_rmse = if truth2 > 0.0 { (error2 / truth2).sqrt() } else { f64::NAN };
     vec![
         ("rel_rmse", rel_rmse),
         ("snr_db", if error2 > 0.0 { 10.0 * (truth2 / error2).log10() } else { f64::INFINITY }),

@@ -13,6 +13,7 @@ pub mod geometry;
 pub mod hdr_merge;
 pub mod heatmap;
 pub mod import_reradiation;
+pub mod linalg;
 pub mod materials;
 pub mod merl;
 pub mod pca;
@@ -29,6 +30,7 @@ use stage_api::Registry;
 
 /// Every domain stage kind. To add one: write its module, then add its line here.
 pub fn registry() -> Registry {
+    linalg::deterministic();
     let mut registry = Registry::new();
     registry.add::<calibrate::Calibrate>();
     registry.add::<capture::Capture>();

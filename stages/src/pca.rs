@@ -93,7 +93,7 @@ pub struct Pca;
 
 impl StageKind for Pca {
     const KIND: &'static str = "pca";
-    const VERSION: u32 = 2;
+    const VERSION: u32 = 3;
     const DESCRIPTION: &'static str =
         "Principal components of bispectral samples over wavelength pairs (standard or saturated).";
     type Params = PcaParams;
@@ -122,6 +122,7 @@ impl StageKind for Pca {
         let columns = pairs.len();
         let mean: Vec<f64> =
             (0..columns).map(|c| rows.iter().map(|r| transform(r[c])).sum::<f64>() / rows.len() as f64).collect();
+        crate::linalg::deterministic();
         let matrix = faer::Mat::<f64>::from_fn(rows.len(), columns, |i, j| transform(rows[i][j]) - mean[j]);
         let svd = matrix.thin_svd().map_err(|e| StageError::Failed(format!("the SVD did not converge: {e:?}")))?;
         let singular: Vec<f64> = (0..columns).map(|k| svd.S().column_vector()[k]).collect();

@@ -85,7 +85,7 @@ pub struct Reconstruct;
 
 impl StageKind for Reconstruct {
     const KIND: &'static str = "reconstruct";
-    const VERSION: u32 = 2;
+    const VERSION: u32 = 3;
     const DESCRIPTION: &'static str =
         "Reconstructs every wavelength pair at sparse angles from a few measured ones and a PCA basis (paper Eq. 8).";
     type Params = ReconstructParams;
@@ -111,6 +111,7 @@ impl StageKind for Reconstruct {
     }
 
     fn run(params: &ReconstructParams, inputs: &Inputs, ctx: &dyn Context) -> Result<Outputs, StageError> {
+        crate::linalg::deterministic();
         let basis = Basis::read(inputs.get("basis")?)?;
         let dense = Samples::read(inputs.get("dense")?, "dense")?;
         let sparse = Samples::read(inputs.get("sparse")?, "sparse")?;

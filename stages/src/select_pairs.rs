@@ -59,7 +59,7 @@ pub struct SelectPairs;
 
 impl StageKind for SelectPairs {
     const KIND: &'static str = "select_pairs";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const DESCRIPTION: &'static str = "Chooses the wavelength pairs to measure at sparse angles from a PCA basis.";
     type Params = SelectParams;
 
@@ -130,6 +130,7 @@ impl StageKind for SelectPairs {
 /// (σ_max, σ_min) of the selected rows (σ_min over min(m, k) values; 0 if rank-deficient).
 fn sigma_range(rows: &[&[f64]]) -> (f64, f64) {
     let k = rows[0].len();
+    crate::linalg::deterministic();
     let m = faer::Mat::<f64>::from_fn(rows.len(), k, |i, j| rows[i][j]);
     let s = m.singular_values().unwrap_or_default();
     let max = s.iter().copied().fold(0.0, f64::max);

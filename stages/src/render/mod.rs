@@ -140,7 +140,7 @@ pub struct Render;
 
 impl StageKind for Render {
     const KIND: &'static str = "render";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const DESCRIPTION: &'static str = "Renders spheres of measured or analytic bispectral materials under spectral \
                                        lights, and compares the spectral, RGB×RGB and RGB reductions (ΔE2000).";
     type Params = RenderParams;

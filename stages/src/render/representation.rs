@@ -519,6 +519,7 @@ fn principal_directions(brrdf: &MeasuredBrrdf) -> PrincipalDirections {
     let cells = brrdf.bins.pow(3);
     let row = |cell: usize| &brrdf.values[cell * n..(cell + 1) * n];
     let mean: Vec<f64> = (0..n).map(|p| (0..cells).map(|c| row(c)[p] as f64).sum::<f64>() / cells as f64).collect();
+    crate::linalg::deterministic();
     let centred = faer::Mat::<f64>::from_fn(cells, n, |c, p| row(c)[p] as f64 - mean[p]);
     let directions = match centred.thin_svd() {
         Ok(svd) => (0..n.min(cells)).map(|j| (0..n).map(|p| svd.V()[(p, j)]).collect()).collect(),

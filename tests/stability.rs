@@ -1,0 +1,127 @@
+//! Numerical stability end to end: hard inputs give an accurate result or a specific, clear
+//! error, and results do not depend on the thread count or the number of parallel stages. The
+//! README's "Numerical stability" section indexes these with the hard cases tested beside each
+//! stage.
+
+mod common;
+use common::{events, stderr, Workspace};
+use std::collections::BTreeMap;
+use std::process::Command;
+
+fn pipeline(ws: &Workspace, args: &[&str], threads: &str) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_pipeline"))
+        .args(args)
+        .current_dir(ws.path())
+        .env("RAYON_NUM_THREADS", threads)
+        .env_remove("PIPELINE_STORE")
+        .output()
+        .unwrap()
+}
+
+/// The main job at 32² frames and small renders.
+fn main_job_args(store: &str, extra: &[&str]) -> Vec<String> {
+    let file = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/capture.toml");
+    let mut args: Vec<String> =
+        vec!["run".into(), file.display().to_string(), "--json".into(), "--store".into(), store.into()];
+    for stage in ["dense", "spectralon", "sparse"] {
+        args.extend(["--set".into(), format!("{stage}.width=32"), "--set".into(), format!("{stage}.height=32")]);
+    }
+    for stage in ["render_daylight", "render_uv"] {
+        for set in ["width=48", "height=24", "samples=4"] {
+            args.extend(["--set".into(), format!("{stage}.{set}")]);
+        }
+    }
+    args.extend(extra.iter().map(|s| s.to_string()));
+    args
+}
+
+fn output_hashes(stdout: &[u8]) -> BTreeMap<String, serde_json::Value> {
+    events(&String::from_utf8_lossy(stdout))
+        .into_iter()
+        .filter(|(_, e)| e["event"] == "stage")
+        .map(|(stage, e)| (stage, e["outputs"].clone()))
+        .collect()
+}
+
+#[test]
+fn every_output_of_the_main_job_is_the_same_on_one_thread_and_many() {
+    let ws = Workspace::new();
+    let run = |store: &str, threads: &str, jobs: &str| {
+        let args = main_job_args(store, &["--jobs", jobs]);
+        let out = pipeline(&ws, &args.iter().map(String::as_str).collect::<Vec<_>>(), threads);
+        assert!(out.status.success(), "{}", stderr(&out));
+        output_hashes(&out.stdout)
+    };
+    let serial = run("serial", "1", "1");
+    let parallel = run("parallel", "2", "4");
+    assert_eq!(serial.len(), 15);
+    for (stage, outputs) in &serial {
+        assert_eq!(outputs, &parallel[stage], "stage {stage} differs between 1 and 2 threads");
+    }
+}
+
+#[test]
+fn sixty_four_cubed_bins_from_two_angles_converge_and_stay_finite() {
+    let ws = Workspace::new();
+    let args = main_job_args("store", &["--only", "binned", "--set", "binned.bins=64"]);
+    let out = pipeline(&ws, &args.iter().map(String::as_str).collect::<Vec<_>>(), "2");
+    assert!(out.status.success(), "{}", stderr(&out));
+    let metrics = &events(&String::from_utf8_lossy(&out.stdout))["binned"]["metrics"];
+    let m = |name: &str| metrics[name].as_f64().unwrap_or(f64::NAN);
+    // Two angles of 32² pixels reach under 1 % of 64³ bins; the diffusion fill converges and the
+    // filled bins stay as accurate off the highlight as at 32³ within a factor of two.
+    assert!(m("filled_fraction") > 0.99, "{metrics}");
+    assert!(m("solver_residual") <= 1e-6, "{metrics}");
+    assert!(m("rel_rmse_nonhighlight").is_finite() && m("rel_rmse_nonhighlight") < 0.5, "{metrics}");
+}
+
+const EXTREME_EXPOSURES: &str = r#"
+[stage.bright]
+kind = "capture"
+material = "spectralon"
+angles_deg = [10.0]
+pairs = [[560.0, 560.0], [600.0, 600.0]]
+exposure = [30.0]
+width = 16
+height = 16
+
+[stage.dark]
+kind = "capture"
+material = "dull_red"
+angles_deg = [10.0]
+pairs = [[400.0, 400.0], [420.0, 420.0]]
+exposure = [0.0001]
+width = 16
+height = 16
+
+[stage.bright_merged]
+kind = "hdr_merge"
+inputs = { capture = "bright" }
+
+[stage.dark_merged]
+kind = "hdr_merge"
+inputs = { capture = "dark" }
+"#;
+
+#[test]
+fn exposure_series_saturated_or_dark_everywhere_are_flagged_or_unbiased() {
+    let ws = Workspace::new();
+    ws.write("extreme.toml", EXTREME_EXPOSURES);
+    let out = pipeline(&ws, &["run", "extreme.toml", "--json"], "2");
+    assert!(out.status.success(), "{}", stderr(&out));
+    let events = events(&String::from_utf8_lossy(&out.stdout));
+    let bright = &events["bright_merged"]["metrics"];
+    let dark = &events["dark_merged"]["metrics"];
+    // The sphere covers 64 % of the frame; every pixel of it saturates.
+    assert!(events["bright"]["metrics"]["saturated_fraction"].as_f64().unwrap() > 0.6, "{}", events["bright"]);
+    // Every lit pixel saturates its only exposure: flagged invalid, never guessed.
+    assert_eq!(bright["invalid_fraction"].as_f64(), Some(1.0), "{bright}");
+    assert!(bright["rel_rmse"].is_null(), "no valid pixel, no error figure: {bright}");
+    // 0.1 ms of a 4 % reflectance in the weak violet of the lamp collects about nothing: the merge
+    // stays valid and finite, its error is read noise (large), not a clipped or absurd value.
+    assert_eq!(dark["invalid_fraction"].as_f64(), Some(0.0), "{dark}");
+    let error = dark["rel_rmse"].as_f64().unwrap();
+    assert!(error > 0.5 && error < 100.0, "{dark}");
+    // Even there the noise-aware merge stays within a factor 3 of the Cramér–Rao bound (2.0).
+    assert!(dark["variance_to_crlb"].as_f64().unwrap() < 3.0, "{dark}");
+}
