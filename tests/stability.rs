@@ -125,3 +125,69 @@ fn exposure_series_saturated_or_dark_everywhere_are_flagged_or_unbiased() {
     // Even there the noise-aware merge stays within a factor 3 of the Cramér–Rao bound (2.0).
     assert!(dark["variance_to_crlb"].as_f64().unwrap() < 3.0, "{dark}");
 }
+
+const SMALL_CAPTURE: &str = r#"
+[stage.dense]
+kind = "capture"
+material = "fluorescent_pink"
+angles_deg = [30.0, 100.0]
+pairs = [[440.0, 440.0], [440.0, 580.0], [520.0, 600.0]]
+width = 32
+height = 24
+
+[stage.merged]
+kind = "hdr_merge"
+inputs = { capture = "dense" }
+"#;
+
+const REPLAY: &str = r#"
+[stage.dense]
+kind = "capture"
+device = "replay"
+dataset = "recorded"
+
+[stage.merged]
+kind = "hdr_merge"
+inputs = { capture = "dense" }
+"#;
+
+/// merge.json's settings and radiance.npy of an exported merge.
+fn merged(dir: &std::path::Path) -> (Vec<serde_json::Value>, Vec<f32>) {
+    let info: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("merge.json")).unwrap()).unwrap();
+    let radiance = stage_api::npy::decode::<f32>(&std::fs::read(dir.join("radiance.npy")).unwrap()).unwrap();
+    (info["settings"].as_array().unwrap().clone(), radiance.data)
+}
+
+#[test]
+fn the_merge_is_stable_under_a_permutation_of_the_recorded_frames() {
+    let ws = Workspace::new();
+    let ok = |args: &[&str]| {
+        let out = pipeline(&ws, args, "2");
+        assert!(out.status.success(), "{args:?}: {}", stderr(&out));
+    };
+    ws.write("capture.toml", SMALL_CAPTURE);
+    ok(&["run", "capture.toml"]);
+    ok(&["export", "capture.toml", "dense", "recorded"]);
+    ok(&["export", "capture.toml", "merged", "original"]);
+    // The same frames listed in reverse order: series and exposures arrive the other way round.
+    let manifest_path = ws.path().join("recorded/dataset.json");
+    let mut manifest: serde_json::Value = serde_json::from_slice(&std::fs::read(&manifest_path).unwrap()).unwrap();
+    manifest["frames"].as_array_mut().unwrap().reverse();
+    std::fs::write(&manifest_path, serde_json::to_vec_pretty(&manifest).unwrap()).unwrap();
+    ws.write("replay.toml", REPLAY);
+    ok(&["run", "replay.toml", "--store", "replay-store"]);
+    ok(&["export", "replay.toml", "merged", "permuted", "--store", "replay-store"]);
+    let (settings_a, radiance_a) = merged(&ws.path().join("original"));
+    let (settings_b, radiance_b) = merged(&ws.path().join("permuted"));
+    assert_eq!(settings_a.len(), 6);
+    assert_ne!(settings_a, settings_b, "the permutation must change the order the merge sees");
+    let pixels = radiance_a.len() / settings_a.len();
+    for (a, setting) in settings_a.iter().enumerate() {
+        let b = settings_b.iter().position(|s| s == setting).expect("every setting is merged from either order");
+        let (x, y) = (&radiance_a[a * pixels..(a + 1) * pixels], &radiance_b[b * pixels..(b + 1) * pixels]);
+        let scale = x.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+        for (p, (u, v)) in x.iter().zip(y).enumerate() {
+            assert!((u - v).abs() <= 1e-5 * scale, "setting {setting}, pixel {p}: {u} vs {v}");
+        }
+    }
+}
