@@ -2,7 +2,7 @@
 //! replay it, bad datasets, device time-outs and failures, thread-count independence.
 
 mod common;
-use common::{events, stderr, Workspace};
+use common::{events, replay_pipeline, stderr, Workspace, SMALL_CAPTURE};
 use std::process::{Command, Output};
 
 fn pipeline(ws: &Workspace, args: &[&str]) -> Output {
@@ -20,28 +20,10 @@ fn ok(ws: &Workspace, args: &[&str]) -> String {
     String::from_utf8(out.stdout).unwrap()
 }
 
-const SMALL: &str = r#"
-[stage.dense]
-kind = "capture"
-material = "fluorescent_pink"
-angles_deg = [30.0, 100.0]
-pairs = [[440.0, 440.0], [440.0, 580.0], [520.0, 600.0]]
-width = 32
-height = 24
-
-[stage.merged]
-kind = "hdr_merge"
-inputs = { capture = "dense" }
-"#;
-
-fn replay_pipeline(dir: &str) -> String {
-    format!("[stage.dense]\nkind = \"capture\"\ndevice = \"replay\"\ndataset = \"{dir}\"\n\n[stage.merged]\nkind = \"hdr_merge\"\ninputs = {{ capture = \"dense\" }}\n")
-}
-
 #[test]
 fn an_exported_capture_replays_to_the_same_output() {
     let ws = Workspace::new();
-    ws.write("capture.toml", SMALL);
+    ws.write("capture.toml", SMALL_CAPTURE);
     let captured = events(&ok(&ws, &["run", "capture.toml", "--json"]));
     let metrics = &captured["dense"]["metrics"];
     assert_eq!(metrics["pairs"], 3.0);
@@ -66,7 +48,7 @@ fn an_exported_capture_replays_to_the_same_output() {
 #[test]
 fn session_dark_frames_are_taken_once_replay_and_merge_as_well() {
     let ws = Workspace::new();
-    ws.write("capture.toml", SMALL);
+    ws.write("capture.toml", SMALL_CAPTURE);
     let per_angle = events(&ok(&ws, &["run", "capture.toml", "--json"]));
     let once = events(&ok(&ws, &["run", "capture.toml", "--json", "--set", "dense.dark_frames=\"per_session\""]));
     let darks = |e: &std::collections::BTreeMap<String, serde_json::Value>| {
@@ -91,7 +73,7 @@ fn session_dark_frames_are_taken_once_replay_and_merge_as_well() {
 fn captures_do_not_depend_on_thread_count() {
     let hash = |threads: &str| {
         let ws = Workspace::new();
-        ws.write("capture.toml", SMALL);
+        ws.write("capture.toml", SMALL_CAPTURE);
         let out = Command::new(env!("CARGO_BIN_EXE_pipeline"))
             .args(["run", "capture.toml", "--json"])
             .current_dir(ws.path())
@@ -104,7 +86,7 @@ fn captures_do_not_depend_on_thread_count() {
 }
 
 fn exported_dataset(ws: &Workspace) -> std::path::PathBuf {
-    ws.write("capture.toml", SMALL);
+    ws.write("capture.toml", SMALL_CAPTURE);
     ok(ws, &["run", "capture.toml"]);
     ok(ws, &["export", "capture.toml", "dense", "recorded"]);
     ws.path().join("recorded")
@@ -197,7 +179,7 @@ fn non_finite_truth_and_bad_json_are_named() {
 #[test]
 fn timeouts_are_retried_and_a_dead_camera_keeps_its_frames() {
     let ws = Workspace::new();
-    ws.write("capture.toml", SMALL);
+    ws.write("capture.toml", SMALL_CAPTURE);
     let clean = events(&ok(&ws, &["run", "capture.toml", "--json"]));
     let flaky = events(&ok(&ws, &["run", "capture.toml", "--json", "--set", "dense.fault_timeout_every=4"]));
     assert_eq!(flaky["dense"]["metrics"]["frames"], clean["dense"]["metrics"]["frames"], "every frame is still taken");
@@ -219,11 +201,11 @@ fn timeouts_are_retried_and_a_dead_camera_keeps_its_frames() {
 #[test]
 fn bad_capture_parameters_are_configuration_errors() {
     let ws = Workspace::new();
-    ws.write("capture.toml", &SMALL.replace("fluorescent_pink", "fluorescent_purple"));
+    ws.write("capture.toml", &SMALL_CAPTURE.replace("fluorescent_pink", "fluorescent_purple"));
     let out = pipeline(&ws, &["run", "capture.toml"]);
     assert_eq!(out.status.code(), Some(2));
     assert!(stderr(&out).contains("unknown material; choose one of: fluorescent_yellow"), "{}", stderr(&out));
-    ws.write("capture.toml", &SMALL.replace("[520.0, 600.0]", "[600.0, 520.0]"));
+    ws.write("capture.toml", &SMALL_CAPTURE.replace("[520.0, 600.0]", "[600.0, 520.0]"));
     let out = pipeline(&ws, &["run", "capture.toml"]);
     assert_eq!(out.status.code(), Some(2));
     assert!(stderr(&out).contains("not a measurable pair"), "{}", stderr(&out));

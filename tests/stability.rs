@@ -126,31 +126,6 @@ fn exposure_series_saturated_or_dark_everywhere_are_flagged_or_unbiased() {
     assert!(dark["variance_to_crlb"].as_f64().unwrap() < 3.0, "{dark}");
 }
 
-const SMALL_CAPTURE: &str = r#"
-[stage.dense]
-kind = "capture"
-material = "fluorescent_pink"
-angles_deg = [30.0, 100.0]
-pairs = [[440.0, 440.0], [440.0, 580.0], [520.0, 600.0]]
-width = 32
-height = 24
-
-[stage.merged]
-kind = "hdr_merge"
-inputs = { capture = "dense" }
-"#;
-
-const REPLAY: &str = r#"
-[stage.dense]
-kind = "capture"
-device = "replay"
-dataset = "recorded"
-
-[stage.merged]
-kind = "hdr_merge"
-inputs = { capture = "dense" }
-"#;
-
 /// merge.json's settings and radiance.npy of an exported merge.
 fn merged(dir: &std::path::Path) -> (Vec<serde_json::Value>, Vec<f32>) {
     let info: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("merge.json")).unwrap()).unwrap();
@@ -165,7 +140,7 @@ fn the_merge_is_stable_under_a_permutation_of_the_recorded_frames() {
         let out = pipeline(&ws, args, "2");
         assert!(out.status.success(), "{args:?}: {}", stderr(&out));
     };
-    ws.write("capture.toml", SMALL_CAPTURE);
+    ws.write("capture.toml", common::SMALL_CAPTURE);
     ok(&["run", "capture.toml"]);
     ok(&["export", "capture.toml", "dense", "recorded"]);
     ok(&["export", "capture.toml", "merged", "original"]);
@@ -174,7 +149,7 @@ fn the_merge_is_stable_under_a_permutation_of_the_recorded_frames() {
     let mut manifest: serde_json::Value = serde_json::from_slice(&std::fs::read(&manifest_path).unwrap()).unwrap();
     manifest["frames"].as_array_mut().unwrap().reverse();
     std::fs::write(&manifest_path, serde_json::to_vec_pretty(&manifest).unwrap()).unwrap();
-    ws.write("replay.toml", REPLAY);
+    ws.write("replay.toml", &common::replay_pipeline("recorded"));
     ok(&["run", "replay.toml", "--store", "replay-store"]);
     ok(&["export", "replay.toml", "merged", "permuted", "--store", "replay-store"]);
     let (settings_a, radiance_a) = merged(&ws.path().join("original"));

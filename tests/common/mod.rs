@@ -101,3 +101,23 @@ pub fn check_with_numpy(script: &str, dir: &Path) {
         Err(e) => assert!(std::env::var_os("CI").is_none(), "python3 is needed in CI: {e}"),
     }
 }
+
+/// A small capture (three pairs at two angles, 32 × 24) and its merge.
+pub const SMALL_CAPTURE: &str = r#"
+[stage.dense]
+kind = "capture"
+material = "fluorescent_pink"
+angles_deg = [30.0, 100.0]
+pairs = [[440.0, 440.0], [440.0, 580.0], [520.0, 600.0]]
+width = 32
+height = 24
+
+[stage.merged]
+kind = "hdr_merge"
+inputs = { capture = "dense" }
+"#;
+
+/// The replay of a dataset directory and its merge, stage names as in [`SMALL_CAPTURE`].
+pub fn replay_pipeline(dir: &str) -> String {
+    format!("[stage.dense]\nkind = \"capture\"\ndevice = \"replay\"\ndataset = \"{dir}\"\n\n[stage.merged]\nkind = \"hdr_merge\"\ninputs = {{ capture = \"dense\" }}\n")
+}
