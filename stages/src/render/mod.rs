@@ -273,10 +273,7 @@ impl<'a> Job<'a> {
         ctx: &dyn Context,
         progress: &Progress,
     ) -> Result<Rendered, StageError> {
-        let mut materials: Vec<&Representation> = representations.iter().collect();
-        if let Some(g) = &self.ground {
-            materials.push(g);
-        }
+        let materials = self.surface_materials(&representations);
         let start = Instant::now();
         let row_done = || {
             progress.row(ctx);
@@ -285,6 +282,12 @@ impl<'a> Job<'a> {
         let image =
             integrator::render(&self.scene, &materials, &self.settings(), &row_done).ok_or(StageError::Cancelled)?;
         Ok(Rendered { image, seconds: start.elapsed().as_secs_f64(), representations })
+    }
+
+    /// The material of every surface, indexed as the scene numbers them: the spheres' then the
+    /// ground's.
+    fn surface_materials<'r>(&'r self, spheres: &'r [Representation]) -> Vec<&'r Representation> {
+        spheres.iter().chain(self.ground.as_ref()).collect()
     }
 
     /// Every sphere under the same reduction (bispectral where it does not apply).
@@ -419,10 +422,7 @@ impl<'a> Job<'a> {
     /// point or area light (the normal when there is none) towards the camera.
     fn reradiation_image(&self, reference: &Rendered) -> Vec<Option<representation::Matrix>> {
         use rayon::prelude::*;
-        let mut materials: Vec<&Representation> = reference.representations.iter().collect();
-        if let Some(g) = &self.ground {
-            materials.push(g);
-        }
+        let materials = self.surface_materials(&reference.representations);
         let (w, h) = (self.params.width, self.params.height);
         let scene = &self.scene;
         (0..w * h)
