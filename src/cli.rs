@@ -6,7 +6,7 @@ use crate::executor::{Dag, Executor, NodeResult, RemoteRunner, RunContext, RunOp
 use crate::plan::{self, Verdict};
 use crate::report::{Reporter, Summary};
 use crate::slurm::{SlurmOptions, SlurmRunner};
-use crate::sweep;
+use crate::sweep_run;
 use crate::{commands, keys};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use pipeline_cache::{RunRecord, Store};
@@ -103,7 +103,8 @@ enum Command {
         #[command(flatten)]
         target: Target,
     },
-    /// Run the cartesian product of swept values as one merged DAG and tabulate metrics.
+    /// Run a sweep as one merged DAG and tabulate metrics: the cartesian product of `--set
+    /// S.P=V1,V2,…` over a pipeline, or every series of a sweep file (`pipelines/sweep.toml`).
     Sweep {
         #[command(flatten)]
         target: Target,
@@ -115,6 +116,17 @@ enum Command {
         /// Table format [default: markdown].
         #[arg(long, value_enum)]
         format: Option<TableFormat>,
+    },
+    /// Run a sweep file (or a pipeline) and write an HTML report of its records: the sweep file's
+    /// plots as SVG with the same numbers as tables, stage times, and the records as JSON and CSV.
+    Report {
+        #[command(flatten)]
+        target: Target,
+        #[command(flatten)]
+        execution: Execution,
+        /// Directory for index.html, the plots and the records.
+        #[arg(long, default_value = "report")]
+        out: PathBuf,
     },
     /// Run one stage whose inputs are in the store (what a Slurm batch job runs on its node).
     Exec {
@@ -236,8 +248,9 @@ fn dispatch(command: Command, registry: &Registry) -> Result<ExitCode, Failure> 
         Command::Plan { target, recapture } => commands::plan(&target, &recapture, registry),
         Command::Graph { target } => commands::graph(&target, registry),
         Command::Sweep { target, execution, metrics, format } => {
-            sweep_command(&target, &execution, &metrics, format, registry)
+            sweep_run::sweep_command(&target, &execution, &metrics, format, registry)
         }
+        Command::Report { target, execution, out } => sweep_run::report_command(&target, &execution, &out, registry),
         Command::Exec { target, stage, key } => exec(&target, &stage, key, registry),
         Command::Show { target, stage } => commands::show(&target, &stage, registry),
         Command::Export { target, stage, dir } => commands::export(&target, &stage, &dir, registry),
@@ -298,7 +311,7 @@ fn cancel_flag() -> Arc<AtomicBool> {
     flag
 }
 
-fn run_options(execution: &Execution) -> RunOptions {
+pub(crate) fn run_options(execution: &Execution) -> RunOptions {
     // Under Slurm a running stage is a thread waiting on its job: the cluster decides how many run.
     let default_jobs = match execution.executor {
         ExecutorKind::Local => std::thread::available_parallelism().map_or(1, |n| n.get()),
@@ -311,11 +324,11 @@ fn run_options(execution: &Execution) -> RunOptions {
     }
 }
 
-fn kinds_of(dag: &Dag) -> Vec<String> {
+pub(crate) fn kinds_of(dag: &Dag) -> Vec<String> {
     dag.nodes.iter().map(|n| n.stage().kind.kind().to_string()).collect()
 }
 
-fn execute(
+pub(crate) fn execute(
     store: &Store,
     dag: &Dag,
     pipeline: &Pipeline,
@@ -391,7 +404,7 @@ fn exec(target: &Target, stage: &str, key: Option<String>, registry: &Registry) 
     Ok(if matches!(result.status, Status::Ran | Status::Cached) { ExitCode::SUCCESS } else { ExitCode::from(1) })
 }
 
-fn exit_code(summary: &Summary, options: &RunOptions) -> ExitCode {
+pub(crate) fn exit_code(summary: &Summary, options: &RunOptions) -> ExitCode {
     if options.cancel.load(Ordering::SeqCst) {
         ExitCode::from(130)
     } else if summary.failed > 0 || summary.skipped > 0 {
@@ -401,7 +414,7 @@ fn exit_code(summary: &Summary, options: &RunOptions) -> ExitCode {
     }
 }
 
-fn print_failures(dag: &Dag, results: &[NodeResult], reporter: &Reporter) {
+pub(crate) fn print_failures(dag: &Dag, results: &[NodeResult], reporter: &Reporter) {
     for (node, result) in dag.nodes.iter().zip(results) {
         if result.status == Status::Failed {
             reporter.println(&format!("FAILED {}: {}", node.label, result.message.as_deref().unwrap_or("")));
@@ -411,7 +424,7 @@ fn print_failures(dag: &Dag, results: &[NodeResult], reporter: &Reporter) {
 
 /// Records the last run of a file (merged with the previous record for stages that did not
 /// finish this time), so gc keeps its outputs and `plan` can explain changes.
-fn save_run_record(
+pub(crate) fn save_run_record(
     store: &Store,
     run_id: &str,
     pipeline_file: &Path,
@@ -436,7 +449,7 @@ fn save_run_record(
     Ok(())
 }
 
-fn check_executor(execution: &Execution) -> Result<(), Failure> {
+pub(crate) fn check_executor(execution: &Execution) -> Result<(), Failure> {
     if execution.executor == ExecutorKind::Local && (execution.partition.is_some() || !execution.slurm_args.is_empty())
     {
         return Err(Failure::Config(ConfigError::plain(
@@ -478,60 +491,6 @@ fn run(target: &Target, execution: &Execution, registry: &Registry) -> Result<Ex
     eprintln!(
         "{}: {} ran, {} cached, {} failed, {} skipped in {:.2} s",
         pipeline.name, summary.ran, summary.cached, summary.failed, summary.skipped, seconds
-    );
-    Ok(exit_code(&summary, &options))
-}
-
-fn sweep_command(
-    target: &Target,
-    execution: &Execution,
-    metrics: &[String],
-    format: Option<TableFormat>,
-    registry: &Registry,
-) -> Result<ExitCode, Failure> {
-    check_executor(execution)?;
-    let axes: Vec<sweep::Axis> = target.set.iter().map(|s| sweep::Axis::parse(s)).collect::<Result<_, _>>()?;
-    let (swept, fixed): (Vec<sweep::Axis>, Vec<sweep::Axis>) = axes.into_iter().partition(|a| a.values.len() > 1);
-    let fixed: Vec<Override> =
-        fixed.into_iter().map(|a| Override { stage: a.stage, param: a.param, value: a.values[0].clone() }).collect();
-    let sweep = sweep::build(&target.file, &fixed, swept, &execution.only, registry)?;
-    let first = sweep.points[0].pipeline.clone();
-    let store = open_store(target, &first)?;
-    let _store_lock = store.lock_store(false)?;
-    let options = run_options(execution);
-    let reporter = Reporter::new(execution.json, kinds_of(&sweep.dag));
-    let results = execute(&store, &sweep.dag, &first, &options, execution, &reporter);
-    let mut entries = vec![];
-    for (i, point) in sweep.points.iter().enumerate() {
-        for (s, &n) in point.nodes.iter().enumerate() {
-            entries.push((format!("point{i}/{}", point.pipeline.stages[s].name), &sweep.dag.nodes[n], &results[n]));
-        }
-    }
-    let record_id = format!(
-        "#sweep{}",
-        if execution.only.is_empty() { String::new() } else { format!("#only:{}", execution.only.join(",")) }
-    );
-    save_run_record(&store, &keys::run_id(&target.file, &record_id), &target.file, entries)?;
-    let summary = Summary::of(&results);
-    let seconds = reporter.elapsed();
-    let optional: Vec<Option<NodeResult>> = results.iter().cloned().map(Some).collect();
-    let table = commands::sweep_table(&sweep, &optional, metrics);
-    let format = format.unwrap_or(if execution.json { TableFormat::Json } else { TableFormat::Markdown });
-    print!("{}", commands::render_table(&table, format));
-    if execution.json {
-        println!("{}", summary.json(seconds));
-    }
-    print_failures(&sweep.dag, &results, &reporter);
-    eprintln!(
-        "sweep of {} points: {} distinct stage runs for {} stage instances ({} ran, {} cached, {} failed, {} skipped) in {:.2} s",
-        sweep.points.len(),
-        sweep.dag.nodes.len(),
-        sweep.naive_stage_count,
-        summary.ran,
-        summary.cached,
-        summary.failed,
-        summary.skipped,
-        seconds
     );
     Ok(exit_code(&summary, &options))
 }

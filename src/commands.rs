@@ -271,13 +271,16 @@ pub fn sweep_table(sweep: &Sweep, results: &[Option<NodeResult>], metrics: &[Str
     } else {
         metrics.to_vec()
     };
-    let mut columns: Vec<String> = sweep.axes.iter().map(|a| a.name()).collect();
+    let series = sweep.points.iter().any(|p| p.series != sweep.points[0].series);
+    let mut columns: Vec<String> = if series { vec!["series".into()] } else { vec![] };
+    columns.extend(sweep.axes.iter().cloned());
     columns.extend(metric_names.iter().cloned());
     let rows = sweep
         .points
         .iter()
         .map(|point| {
-            let mut row: Vec<String> = point.settings.iter().map(|(_, v)| v.clone()).collect();
+            let mut row: Vec<String> = if series { vec![point.series.clone()] } else { vec![] };
+            row.extend(sweep.axes.iter().map(|axis| point.setting(axis).unwrap_or("").to_string()));
             for m in &metric_names {
                 row.push(sweep::metric_value(point, results, m).map_or("".into(), format_metric));
             }

@@ -190,7 +190,7 @@ fn plain_types(message: &str) -> String {
     out
 }
 
-fn syntax_error(source: &SourceText, e: &toml::de::Error) -> ConfigError {
+pub(crate) fn syntax_error(source: &SourceText, e: &toml::de::Error) -> ConfigError {
     let span = e.span().unwrap_or(0..0);
     let message = e.message().trim().to_string();
     if message.contains("duplicate") {
@@ -231,7 +231,14 @@ impl<'a> Loader<'a> {
                         format!("unknown top-level table `{}`", key.get_ref()),
                         "not part of a pipeline file",
                     )
-                    .help(suggestion("tables", key.get_ref(), vec!["pipeline", "stage"])));
+                    .help(if key.get_ref().as_ref() == "sweep" {
+                        format!(
+                            "this is a sweep file: run it with `pipeline sweep {0}` or `pipeline report {0}`",
+                            self.source.name
+                        )
+                    } else {
+                        suggestion("tables", key.get_ref(), vec!["pipeline", "stage"])
+                    }));
             }
         }
         if root.get("stage").is_none() {

@@ -67,6 +67,12 @@ impl ConfigError {
         }))
     }
 
+    /// The same error under another message (e.g. with the place that caused it in front).
+    pub fn rename(mut self, message: impl Into<String>) -> ConfigError {
+        self.0.message = message.into();
+        self
+    }
+
     pub fn help(mut self, help: impl Into<String>) -> ConfigError {
         self.0.help = Some(help.into());
         self

@@ -9,11 +9,16 @@ pub mod diagnostics;
 pub mod executor;
 pub mod file_source;
 pub mod graph;
+pub mod html_report;
 pub mod keys;
 pub mod plan;
+mod plots;
+pub mod records;
 pub mod report;
 pub mod slurm;
 pub mod sweep;
+pub mod sweep_file;
+mod sweep_run;
 
 /// The domain kinds plus the engine's built-in `file` source.
 pub fn engine_registry(mut domain: stage_api::Registry) -> stage_api::Registry {

@@ -145,6 +145,11 @@ pub fn stage_event(label: &str, kind: &str, result: &NodeResult) -> Value {
     if let Some(message) = &result.message {
         event["message"] = json!(message);
     }
+    // What the stage's run took when it ran (for a cached stage, the run that made it).
+    if let Some(record) = &result.record {
+        event["wall_seconds"] = json!(record.provenance.wall_seconds);
+        event["cpu_seconds"] = json!(record.provenance.cpu_seconds);
+    }
     event
 }
 

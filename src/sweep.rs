@@ -4,22 +4,26 @@
 
 use crate::config::{self, Override, Pipeline};
 use crate::diagnostics::ConfigError;
-use crate::executor::{Dag, Node};
+use crate::executor::{Dag, Node, NodeResult};
 use crate::keys::canonical_json;
 use stage_api::Registry;
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::Arc;
 
-/// One swept parameter and its values (TOML value texts).
+/// One swept axis: one or more parameters that move together, value by value (e.g. the material
+/// of the dense and of the sparse capture). Values are TOML value texts.
 #[derive(Debug, Clone)]
 pub struct Axis {
-    pub stage: String,
-    pub param: String,
-    pub values: Vec<String>,
+    pub name: String,
+    /// (stage, parameter)
+    pub params: Vec<(String, String)>,
+    /// `values[i][j]`: value `i` of parameter `j`.
+    pub values: Vec<Vec<String>>,
 }
 
 impl Axis {
+    /// `STAGE.PARAM=V1,V2,…` from the command line.
     pub fn parse(arg: &str) -> Result<Axis, ConfigError> {
         let single = Override::parse(arg)?;
         let values = split_top_level(&single.value);
@@ -29,11 +33,31 @@ impl Axis {
                 "separate values with commas, e.g. `--set resample.bins=16,32,64`",
             ));
         }
-        Ok(Axis { stage: single.stage, param: single.param, values })
+        Ok(Axis {
+            name: format!("{}.{}", single.stage, single.param),
+            params: vec![(single.stage, single.param)],
+            values: values.into_iter().map(|v| vec![v]).collect(),
+        })
     }
 
-    pub fn name(&self) -> String {
-        format!("{}.{}", self.stage, self.param)
+    pub fn overrides(&self, index: usize) -> impl Iterator<Item = Override> + '_ {
+        self.params.iter().zip(&self.values[index]).map(|((stage, param), value)| Override {
+            stage: stage.clone(),
+            param: param.clone(),
+            value: value.clone(),
+        })
+    }
+
+    /// How a value shows in tables: the first parameter's value, strings unquoted.
+    pub fn label(&self, index: usize) -> String {
+        let text = &self.values[index][0];
+        match format!("v = {text}").parse::<toml::Table>() {
+            Ok(table) => match &table["v"] {
+                toml::Value::String(s) => s.clone(),
+                _ => text.clone(),
+            },
+            Err(_) => text.clone(),
+        }
     }
 }
 
@@ -64,55 +88,72 @@ fn split_top_level(text: &str) -> Vec<String> {
 }
 
 pub struct Point {
-    /// (axis name, value text)
+    /// The series (of a sweep file) the point belongs to; empty on the command line.
+    pub series: String,
+    /// (axis name, value label)
     pub settings: Vec<(String, String)>,
     pub pipeline: Arc<Pipeline>,
     /// Stage index in `pipeline` -> node in the merged DAG.
     pub nodes: Vec<usize>,
 }
 
+impl Point {
+    pub fn setting(&self, axis: &str) -> Option<&str> {
+        self.settings.iter().find(|(name, _)| name == axis).map(|(_, v)| v.as_str())
+    }
+}
+
 pub struct Sweep {
-    pub axes: Vec<Axis>,
+    /// Every axis name of every series, in order of first appearance.
+    pub axes: Vec<String>,
     pub points: Vec<Point>,
     pub dag: Dag,
     /// Stage instances if every point ran on its own.
     pub naive_stage_count: usize,
 }
 
-/// `only`: the stages to run (with what they depend on); empty for all.
-pub fn build(
-    path: &Path,
-    fixed: &[Override],
-    axes: Vec<Axis>,
-    only: &[String],
-    registry: &Registry,
-) -> Result<Sweep, ConfigError> {
-    let mut combos: Vec<Vec<(String, String)>> = vec![vec![]];
-    for axis in &axes {
-        combos = combos
-            .into_iter()
-            .flat_map(|c| axis.values.iter().map(move |v| [c.clone(), vec![(axis.name(), v.clone())]].concat()))
-            .collect();
+/// One series: the cartesian product of its axes over one pipeline file.
+pub struct Series<'a> {
+    pub name: &'a str,
+    pub path: &'a Path,
+    pub fixed: &'a [Override],
+    pub axes: &'a [Axis],
+    /// The stages to run (with what they depend on); empty for all.
+    pub only: &'a [String],
+}
+
+/// Merges the points of any number of series into one DAG: a stage that is identical across
+/// points (same name, kind, version, parameters and upstream stages) is one node.
+#[derive(Default)]
+pub struct Builder {
+    nodes: Vec<Node>,
+    by_identity: BTreeMap<String, usize>,
+    points: Vec<Point>,
+    axes: Vec<String>,
+    naive_stage_count: usize,
+}
+
+impl Builder {
+    pub fn add(&mut self, series: &Series, registry: &Registry) -> Result<(), ConfigError> {
+        for axis in series.axes {
+            if !self.axes.contains(&axis.name) {
+                self.axes.push(axis.name.clone());
+            }
+        }
+        for choice in cartesian(series.axes) {
+            let mut overrides = series.fixed.to_vec();
+            for (axis, &i) in series.axes.iter().zip(&choice) {
+                overrides.extend(axis.overrides(i));
+            }
+            let settings = series.axes.iter().zip(&choice).map(|(a, &i)| (a.name.clone(), a.label(i))).collect();
+            let pipeline = Arc::new(load_restricted(series.path, &overrides, series.only, registry)?);
+            self.add_point(series.name, settings, pipeline);
+        }
+        Ok(())
     }
-    let mut nodes: Vec<Node> = vec![];
-    let mut by_identity: BTreeMap<String, usize> = BTreeMap::new();
-    let mut points = vec![];
-    let mut naive_stage_count = 0;
-    for settings in combos {
-        let mut overrides = fixed.to_vec();
-        for (axis, (_, value)) in axes.iter().zip(&settings) {
-            overrides.push(Override { stage: axis.stage.clone(), param: axis.param.clone(), value: value.clone() });
-        }
-        let full = config::load(path, &overrides, registry)?;
-        if let Some(unknown) = only.iter().find(|name| full.stage_index(name).is_none()) {
-            let known: Vec<&str> = full.stages.iter().map(|s| s.name.as_str()).collect();
-            return Err(ConfigError::plain(
-                format!("--only {unknown}: the pipeline {} has no stage `{unknown}`", path.display()),
-                crate::diagnostics::suggestion("stages", unknown, known),
-            ));
-        }
-        let pipeline = Arc::new(full.restricted_to(only));
-        naive_stage_count += pipeline.stages.len();
+
+    fn add_point(&mut self, series: &str, settings: Vec<(String, String)>, pipeline: Arc<Pipeline>) {
+        self.naive_stage_count += pipeline.stages.len();
         let mut identities: Vec<String> = vec![String::new(); pipeline.stages.len()];
         let mut point_nodes = vec![usize::MAX; pipeline.stages.len()];
         for &s in &pipeline.order {
@@ -134,43 +175,114 @@ pub fn build(
             )
             .to_hex()
             .to_string();
-            let node = *by_identity.entry(identity.clone()).or_insert_with(|| {
+            let nodes = &mut self.nodes;
+            let node = *self.by_identity.entry(identity.clone()).or_insert_with(|| {
                 nodes.push(Node { label: stage.name.clone(), pipeline: pipeline.clone(), stage: s, deps });
                 nodes.len() - 1
             });
             identities[s] = identity;
             point_nodes[s] = node;
         }
-        points.push(Point { settings, pipeline, nodes: point_nodes });
+        self.points.push(Point { series: series.to_string(), settings, pipeline, nodes: point_nodes });
     }
-    let order = merged_order(&points, nodes.len());
-    Ok(Sweep { axes, points, dag: Dag { nodes, order }, naive_stage_count })
+
+    pub fn finish(self) -> Sweep {
+        // Nodes were created in per-point dependency order, so creation order is a valid order.
+        let order = (0..self.nodes.len()).collect();
+        Sweep {
+            axes: self.axes,
+            points: self.points,
+            dag: Dag { nodes: self.nodes, order },
+            naive_stage_count: self.naive_stage_count,
+        }
+    }
 }
 
-/// Nodes were created in per-point dependency order, so creation order is a valid order.
-fn merged_order(_points: &[Point], count: usize) -> Vec<usize> {
-    (0..count).collect()
+/// Every combination of value indices, the last axis varying fastest.
+fn cartesian(axes: &[Axis]) -> Vec<Vec<usize>> {
+    let mut combos: Vec<Vec<usize>> = vec![vec![]];
+    for axis in axes {
+        combos = combos
+            .into_iter()
+            .flat_map(|c| (0..axis.values.len()).map(move |i| [c.clone(), vec![i]].concat()))
+            .collect();
+    }
+    combos
 }
 
-/// Which metric each table column shows: `STAGE.METRIC`, or a bare `METRIC` found in any stage.
-pub fn metric_value(point: &Point, results: &[Option<crate::executor::NodeResult>], metric: &str) -> Option<f64> {
+fn load_restricted(
+    path: &Path,
+    overrides: &[Override],
+    only: &[String],
+    registry: &Registry,
+) -> Result<Pipeline, ConfigError> {
+    let full = config::load(path, overrides, registry)?;
+    if let Some(unknown) = only.iter().find(|name| full.stage_index(name).is_none()) {
+        let known: Vec<&str> = full.stages.iter().map(|s| s.name.as_str()).collect();
+        return Err(ConfigError::plain(
+            format!("--only {unknown}: the pipeline {} has no stage `{unknown}`", path.display()),
+            crate::diagnostics::suggestion("stages", unknown, known),
+        ));
+    }
+    Ok(full.restricted_to(only))
+}
+
+/// The command line's sweep: one series.
+pub fn build(
+    path: &Path,
+    fixed: &[Override],
+    axes: Vec<Axis>,
+    only: &[String],
+    registry: &Registry,
+) -> Result<Sweep, ConfigError> {
+    let mut builder = Builder::default();
+    builder.add(&Series { name: "", path, fixed, axes: &axes, only }, registry)?;
+    Ok(builder.finish())
+}
+
+/// Besides its own metrics every stage has `wall_seconds` and `cpu_seconds`: what its run took
+/// (from its record, so also for a cached stage).
+pub const TIME_METRICS: [&str; 2] = ["wall_seconds", "cpu_seconds"];
+
+/// A stage's metric, or one of [`TIME_METRICS`].
+pub fn stage_metric(result: &NodeResult, name: &str) -> Option<f64> {
+    if let Some(value) = result.metrics.get(name) {
+        return Some(value.0);
+    }
+    let provenance = &result.record.as_ref()?.provenance;
+    match name {
+        "wall_seconds" => Some(provenance.wall_seconds),
+        "cpu_seconds" => Some(provenance.cpu_seconds),
+        _ => None,
+    }
+}
+
+/// A table column or plot coordinate: `STAGE.METRIC`, a bare `METRIC` found in any stage (the
+/// last one that has it), or a bare time metric, summed over the point's stages.
+pub fn metric_value(point: &Point, results: &[Option<NodeResult>], metric: &str) -> Option<f64> {
     let (stage, name) = match metric.split_once('.') {
         Some((s, m)) if point.pipeline.stage_index(s).is_some() => (Some(s), m),
         _ => (None, metric),
     };
+    let result_of = |s: usize| results[point.nodes[s]].as_ref();
+    if stage.is_none() && TIME_METRICS.contains(&name) {
+        let times: Option<Vec<f64>> =
+            point.pipeline.order.iter().map(|&s| result_of(s).and_then(|r| stage_metric(r, name))).collect();
+        return times.map(|t| t.iter().sum());
+    }
     for &s in point.pipeline.order.iter().rev() {
         if stage.is_some_and(|wanted| point.pipeline.stages[s].name != wanted) {
             continue;
         }
-        if let Some(value) = results[point.nodes[s]].as_ref().and_then(|r| r.metrics.get(name)) {
-            return Some(value.0);
+        if let Some(value) = result_of(s).and_then(|r| stage_metric(r, name)) {
+            return Some(value);
         }
     }
     None
 }
 
 /// Every metric any stage of the point reported, as `STAGE.METRIC`.
-pub fn all_metrics(point: &Point, results: &[Option<crate::executor::NodeResult>]) -> Vec<String> {
+pub fn all_metrics(point: &Point, results: &[Option<NodeResult>]) -> Vec<String> {
     let mut names = vec![];
     for &s in &point.pipeline.order {
         if let Some(result) = results[point.nodes[s]].as_ref() {

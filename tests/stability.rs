@@ -166,3 +166,25 @@ fn the_merge_is_stable_under_a_permutation_of_the_recorded_frames() {
         }
     }
 }
+
+#[test]
+fn the_longest_stokes_shift_is_calibrated_and_reconstructed() {
+    // large_stokes_red absorbs in the first excitation band (380 nm) and emits in the last
+    // emission bands (≈705 nm): all of its fluorescence lies more than 280 nm below the diagonal.
+    let ws = Workspace::new();
+    let material = ["--set", "dense.material=\"large_stokes_red\"", "--set", "sparse.material=\"large_stokes_red\""];
+    let mut extra: Vec<&str> = material.to_vec();
+    extra.extend(["--only", "reconstructed"]);
+    let args = main_job_args("store", &extra);
+    let out = pipeline(&ws, &args.iter().map(String::as_str).collect::<Vec<_>>(), "2");
+    assert!(out.status.success(), "{}", stderr(&out));
+    let stages = events(&String::from_utf8_lossy(&out.stdout));
+    let metric = |stage: &str, name: &str| stages[stage]["metrics"][name].as_f64().unwrap();
+    // Measured directly (the noise floor at 32² frames), and reconstructed from 5 pairs.
+    assert!(metric("calibrated", "rel_rmse_fluorescence_far") < 0.10, "{}", stages["calibrated"]);
+    assert!(metric("calibrated", "rel_rmse_diagonal") < 0.03, "{}", stages["calibrated"]);
+    let far = metric("reconstructed", "rel_rmse_fluorescence_far");
+    assert!(far < 0.10 && far < 1.5 * metric("calibrated", "rel_rmse_fluorescence_far"), "{}", stages["reconstructed"]);
+    assert!(metric("reconstructed", "psnr_nonspecular_db") > 45.0, "{}", stages["reconstructed"]);
+    assert!(metric("reconstructed", "psnr_specular_db") > 22.0, "{}", stages["reconstructed"]);
+}

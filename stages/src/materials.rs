@@ -437,8 +437,9 @@ fn red_layer(quantum_yield: f64) -> Layer {
 }
 
 /// The material library: names accepted by `capture`'s `material` parameter.
-pub const LIBRARY: [&str; 16] = [
+pub const LIBRARY: [&str; 17] = [
     "fluorescent_yellow",
+    "large_stokes_red",
     "fluorescent_red",
     "fluorescent_green",
     "fluorescent_orange",
@@ -511,6 +512,18 @@ pub fn by_name(name: &str) -> Option<Material> {
                 |nm| 0.78 * step(nm, 400.0, 15.0),
                 Fluorophore::new(365.0, 50.0, 0.35, 445.0, 50.0, 0.5),
                 0.0,
+            ),
+        ),
+        // The longest Stokes shift the bands can hold: absorbed at the first excitation band,
+        // re-emitted at the last emission band (a hard case for calibration and PCA).
+        "large_stokes_red" => material(
+            name,
+            "matte deep-red dye excited in the near UV (Stokes shift ≈ 320 nm)",
+            None,
+            fluorescent_layer(
+                |nm| 0.05 + 0.80 * step(nm, 690.0, 8.0),
+                Fluorophore::new(385.0, 30.0, 0.85, 705.0, 30.0, 0.6),
+                0.1,
             ),
         ),
         "speckled" => Material {

@@ -69,7 +69,7 @@ pub struct Resample;
 
 impl StageKind for Resample {
     const KIND: &'static str = "resample";
-    const VERSION: u32 = 2;
+    const VERSION: u32 = 3;
     const DESCRIPTION: &'static str =
         "Bins calibrated samples into an n³ grid per wavelength pair and fills empty bins by diffusion.";
     type Params = ResampleParams;
@@ -289,7 +289,9 @@ fn truth_errors(
         }
     }
     let ratio = |e: f64, t: f64| if t > 0.0 { (e / t).sqrt() } else { f64::NAN };
+    let everything: (f64, f64) = (total.iter().step_by(2).sum(), total.iter().skip(1).step_by(2).sum());
     vec![
+        ("rel_rmse", ratio(everything.0, everything.1)),
         ("rel_rmse_measured", ratio(total[0] + total[4], total[1] + total[5])),
         ("rel_rmse_filled", ratio(total[2] + total[6], total[3] + total[7])),
         ("rel_rmse_highlight", ratio(total[4] + total[6], total[5] + total[7])),

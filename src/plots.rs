@@ -1,0 +1,174 @@
+//! SVG plots for reports, drawn with `plotters`: lines of points with an optional Pareto front,
+//! and horizontal bars. Logarithmic axes are drawn as log10 of the data with 10^k tick labels.
+
+use plotters::prelude::*;
+
+/// Tableau's ten categorical colours: distinguishable, also in greyscale print.
+const COLOURS: [RGBColor; 10] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
+    RGBColor(188, 189, 34),
+    RGBColor(23, 190, 207),
+];
+
+pub struct Line {
+    pub label: String,
+    /// (x, y, name written beside the marker), sorted by x.
+    pub points: Vec<(f64, f64, String)>,
+    /// Join the points, or markers only.
+    pub joined: bool,
+}
+
+pub struct Axes<'a> {
+    pub title: &'a str,
+    pub x_label: &'a str,
+    pub y_label: &'a str,
+    pub log_x: bool,
+    pub log_y: bool,
+}
+
+const SIZE: (u32, u32) = (760, 460);
+
+/// `fronts`: Pareto fronts (points sorted by x), each drawn as a thick grey path under the lines.
+pub fn line_plot(axes: &Axes, lines: &[Line], fronts: &[Vec<(f64, f64)>]) -> Result<String, String> {
+    let mut svg = String::new();
+    {
+        let root = SVGBackend::with_string(&mut svg, SIZE).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| e.to_string())?;
+        let transform = |(x, y): (f64, f64)| (scale(x, axes.log_x), scale(y, axes.log_y));
+        let all: Vec<(f64, f64)> = lines.iter().flat_map(|l| l.points.iter().map(|p| transform((p.0, p.1)))).collect();
+        let (x_range, y_range) = (padded(all.iter().map(|p| p.0)), padded(all.iter().map(|p| p.1)));
+        let mut chart = ChartBuilder::on(&root)
+            .caption(axes.title, ("sans-serif", 18))
+            .margin(12)
+            .x_label_area_size(44)
+            .y_label_area_size(70)
+            .build_cartesian_2d(x_range, y_range)
+            .map_err(|e| e.to_string())?;
+        let x_format = |v: &f64| tick(*v, axes.log_x);
+        let y_format = |v: &f64| tick(*v, axes.log_y);
+        chart
+            .configure_mesh()
+            .x_desc(axes.x_label)
+            .y_desc(axes.y_label)
+            .x_label_formatter(&x_format)
+            .y_label_formatter(&y_format)
+            .light_line_style(RGBColor(235, 235, 235))
+            .draw()
+            .map_err(|e| e.to_string())?;
+        for (i, front) in fronts.iter().enumerate() {
+            let path: Vec<(f64, f64)> = front.iter().copied().map(transform).collect();
+            let grey = RGBColor(200, 200, 200).stroke_width(8);
+            let series = chart.draw_series(LineSeries::new(path, grey)).map_err(|e| e.to_string())?;
+            if i == 0 {
+                series.label("Pareto front").legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], grey));
+            }
+        }
+        for (i, line) in lines.iter().enumerate() {
+            let colour = COLOURS[i % COLOURS.len()];
+            let points: Vec<(f64, f64)> = line.points.iter().map(|p| transform((p.0, p.1))).collect();
+            let joined = if line.joined { points.clone() } else { vec![] };
+            chart
+                .draw_series(LineSeries::new(joined, colour.stroke_width(2)))
+                .map_err(|e| e.to_string())?
+                .label(line.label.as_str())
+                .legend(move |(x, y)| Circle::new((x + 10, y), 4, colour.filled()));
+            chart.draw_series(points.iter().map(|&p| Circle::new(p, 4, colour.filled()))).map_err(|e| e.to_string())?;
+            let names = points.iter().zip(&line.points).filter(|(_, p)| !p.2.is_empty());
+            chart
+                .draw_series(names.map(|(&at, p)| {
+                    EmptyElement::at(at)
+                        + Text::new(p.2.clone(), (6, -12), ("sans-serif", 11).into_font().color(&colour))
+                }))
+                .map_err(|e| e.to_string())?;
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.85))
+            .border_style(RGBColor(160, 160, 160))
+            .position(SeriesLabelPosition::UpperRight)
+            .label_font(("sans-serif", 12))
+            .draw()
+            .map_err(|e| e.to_string())?;
+        root.present().map_err(|e| e.to_string())?;
+    }
+    Ok(svg)
+}
+
+/// One bar per (name, value), top to bottom.
+pub fn bar_plot(title: &str, x_label: &str, bars: &[(String, f64)]) -> Result<String, String> {
+    let mut svg = String::new();
+    {
+        let height = (80 + 22 * bars.len() as u32).max(200);
+        let root = SVGBackend::with_string(&mut svg, (SIZE.0, height)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| e.to_string())?;
+        let top = bars.iter().map(|b| b.1).fold(0.0, f64::max).max(1e-9) * 1.05;
+        let count = bars.len().max(1);
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 18))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(150)
+            .build_cartesian_2d(0.0..top, 0.0..count as f64)
+            .map_err(|e| e.to_string())?;
+        let name_of = |v: &f64| {
+            let row = v.floor() as usize;
+            bars.get(count.saturating_sub(row + 1)).map_or(String::new(), |b| b.0.clone())
+        };
+        chart
+            .configure_mesh()
+            .x_desc(x_label)
+            .y_labels(count * 2)
+            .y_label_formatter(&|v| if (v.fract() - 0.5).abs() < 0.01 { name_of(v) } else { String::new() })
+            .disable_y_mesh()
+            .draw()
+            .map_err(|e| e.to_string())?;
+        chart
+            .draw_series(bars.iter().enumerate().map(|(i, (_, value))| {
+                let row = (count - 1 - i) as f64;
+                Rectangle::new([(0.0, row + 0.15), (*value, row + 0.85)], COLOURS[0].filled())
+            }))
+            .map_err(|e| e.to_string())?;
+        root.present().map_err(|e| e.to_string())?;
+    }
+    Ok(svg)
+}
+
+fn scale(v: f64, log: bool) -> f64 {
+    if log {
+        v.log10()
+    } else {
+        v
+    }
+}
+
+fn tick(v: f64, log: bool) -> String {
+    if log {
+        let value = 10f64.powf(v);
+        if (1e-3..1e4).contains(&value) {
+            format!("{:.3}", value).trim_end_matches('0').trim_end_matches('.').to_string()
+        } else {
+            format!("{value:.0e}")
+        }
+    } else if v.abs() >= 1e4 || (v != 0.0 && v.abs() < 1e-3) {
+        format!("{v:.1e}")
+    } else {
+        format!("{}", (v * 1000.0).round() / 1000.0)
+    }
+}
+
+/// The data range with 5 % room on each side (a unit range around a single value).
+fn padded(values: impl Iterator<Item = f64>) -> std::ops::Range<f64> {
+    let (lo, hi) = values.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
+    if !lo.is_finite() || !hi.is_finite() {
+        return 0.0..1.0;
+    }
+    let room = if hi > lo { (hi - lo) * 0.05 } else { 0.5 };
+    (lo - room)..(hi + room)
+}
