@@ -2,7 +2,10 @@
 //! two dense angles, 5 pairs at 29 sparse ones, 512×512 frames, resampled at 32³ and 64³, then
 //! its up-to-date check. Each stage runs in its own `pipeline run --only STAGE --jobs 1` process
 //! (the ones before it cached), so that process's peak RSS is the stage's peak memory, loading
-//! its inputs included. `cargo bench --bench steered_pipeline` (`-- size=N` for N×N frames).
+//! its inputs included. `cargo bench --bench steered_pipeline` (`-- size=N` for N×N frames,
+//! `-- sparse=all` for the main job's 29 sparse angles instead of 7: every stage holds its
+//! artifacts in memory, and at 512² the full job's 31 angles of samples are 12 GB, which
+//! `resample` would hold twice).
 
 use std::os::unix::process::ExitStatusExt;
 use std::path::Path;
@@ -85,6 +88,9 @@ fn median(mut values: Vec<f64>) -> f64 {
 fn main() {
     let size: usize =
         std::env::args().find_map(|a| a.strip_prefix("size=").and_then(|v| v.parse().ok())).unwrap_or(512);
+    let sparse = std::env::args()
+        .find_map(|a| a.strip_prefix("sparse=").map(str::to_string))
+        .unwrap_or_else(|| "0,25,50,75,100,125,150".into());
     let dir = tempfile::tempdir().unwrap();
     let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/capture.toml");
     let mut base: Vec<String> = vec!["run".into(), file.display().to_string(), "--store".into(), "store".into()];
@@ -93,7 +99,10 @@ fn main() {
             base.extend(["--set".into(), format!("{stage}.{param}={value}")]);
         }
     }
-    println!("PCA-steered main job, {size}×{size} frames, 2 dense + 29 sparse angles, --jobs 1\n");
+    if sparse != "all" {
+        base.extend(["--set".into(), format!("sparse.angles_deg=[{sparse}]")]);
+    }
+    println!("PCA-steered main job, {size}×{size} frames, 2 dense angles + sparse angles {sparse}, --jobs 1\n");
     println!("| stage | kind | seconds | CPU s | peak RSS MB | output MB |");
     println!("|---|---|---:|---:|---:|---:|");
     let mut total = 0.0;

@@ -33,18 +33,20 @@ pub struct Axes<'a> {
     pub log_y: bool,
 }
 
-const SIZE: (u32, u32) = (760, 460);
+const SIZE: (u32, u32) = (720, 460);
+const LEGEND_WIDTH: u32 = 240;
 
 /// `fronts`: Pareto fronts (points sorted by x), each drawn as a thick grey path under the lines.
 pub fn line_plot(axes: &Axes, lines: &[Line], fronts: &[Vec<(f64, f64)>]) -> Result<String, String> {
     let mut svg = String::new();
     {
-        let root = SVGBackend::with_string(&mut svg, SIZE).into_drawing_area();
+        let root = SVGBackend::with_string(&mut svg, (SIZE.0 + LEGEND_WIDTH, SIZE.1)).into_drawing_area();
         root.fill(&WHITE).map_err(|e| e.to_string())?;
+        let (plot_area, legend_area) = root.split_horizontally(SIZE.0);
         let transform = |(x, y): (f64, f64)| (scale(x, axes.log_x), scale(y, axes.log_y));
         let all: Vec<(f64, f64)> = lines.iter().flat_map(|l| l.points.iter().map(|p| transform((p.0, p.1)))).collect();
         let (x_range, y_range) = (padded(all.iter().map(|p| p.0)), padded(all.iter().map(|p| p.1)));
-        let mut chart = ChartBuilder::on(&root)
+        let mut chart = ChartBuilder::on(&plot_area)
             .caption(axes.title, ("sans-serif", 18))
             .margin(12)
             .x_label_area_size(44)
@@ -62,23 +64,19 @@ pub fn line_plot(axes: &Axes, lines: &[Line], fronts: &[Vec<(f64, f64)>]) -> Res
             .light_line_style(RGBColor(235, 235, 235))
             .draw()
             .map_err(|e| e.to_string())?;
-        for (i, front) in fronts.iter().enumerate() {
+        let grey = RGBColor(200, 200, 200);
+        for front in fronts {
             let path: Vec<(f64, f64)> = front.iter().copied().map(transform).collect();
-            let grey = RGBColor(200, 200, 200).stroke_width(8);
-            let series = chart.draw_series(LineSeries::new(path, grey)).map_err(|e| e.to_string())?;
-            if i == 0 {
-                series.label("Pareto front").legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], grey));
-            }
+            chart.draw_series(LineSeries::new(path, grey.stroke_width(8))).map_err(|e| e.to_string())?;
         }
         for (i, line) in lines.iter().enumerate() {
             let colour = COLOURS[i % COLOURS.len()];
             let points: Vec<(f64, f64)> = line.points.iter().map(|p| transform((p.0, p.1))).collect();
-            let joined = if line.joined { points.clone() } else { vec![] };
-            chart
-                .draw_series(LineSeries::new(joined, colour.stroke_width(2)))
-                .map_err(|e| e.to_string())?
-                .label(line.label.as_str())
-                .legend(move |(x, y)| Circle::new((x + 10, y), 4, colour.filled()));
+            if line.joined {
+                chart
+                    .draw_series(LineSeries::new(points.clone(), colour.stroke_width(2)))
+                    .map_err(|e| e.to_string())?;
+            }
             chart.draw_series(points.iter().map(|&p| Circle::new(p, 4, colour.filled()))).map_err(|e| e.to_string())?;
             let names = points.iter().zip(&line.points).filter(|(_, p)| !p.2.is_empty());
             chart
@@ -88,14 +86,19 @@ pub fn line_plot(axes: &Axes, lines: &[Line], fronts: &[Vec<(f64, f64)>]) -> Res
                 }))
                 .map_err(|e| e.to_string())?;
         }
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.85))
-            .border_style(RGBColor(160, 160, 160))
-            .position(SeriesLabelPosition::UpperRight)
-            .label_font(("sans-serif", 12))
-            .draw()
-            .map_err(|e| e.to_string())?;
+        // The legend beside the plot, where it hides no point.
+        let mut entries: Vec<(String, ShapeStyle)> =
+            lines.iter().enumerate().map(|(i, l)| (l.label.clone(), COLOURS[i % COLOURS.len()].filled())).collect();
+        if !fronts.is_empty() {
+            entries.push(("Pareto front".into(), grey.filled()));
+        }
+        for (i, (label, style)) in entries.iter().enumerate() {
+            let y = 50 + 20 * i as i32;
+            legend_area.draw(&Circle::new((10, y), 5, *style)).map_err(|e| e.to_string())?;
+            legend_area
+                .draw(&Text::new(label.clone(), (22, y - 7), ("sans-serif", 12).into_font()))
+                .map_err(|e| e.to_string())?;
+        }
         root.present().map_err(|e| e.to_string())?;
     }
     Ok(svg)
@@ -149,17 +152,21 @@ fn scale(v: f64, log: bool) -> f64 {
 }
 
 fn tick(v: f64, log: bool) -> String {
-    if log {
-        let value = 10f64.powf(v);
-        if (1e-3..1e4).contains(&value) {
-            format!("{:.3}", value).trim_end_matches('0').trim_end_matches('.').to_string()
-        } else {
-            format!("{value:.0e}")
-        }
-    } else if v.abs() >= 1e4 || (v != 0.0 && v.abs() < 1e-3) {
-        format!("{v:.1e}")
+    let value = if log { 10f64.powf(v) } else { v };
+    if value == 0.0 {
+        return "0".into();
+    }
+    if value.abs() >= 1e4 || value.abs() < 1e-3 {
+        return format!("{value:.1e}");
+    }
+    // Two significant digits on log axes (their ticks fall between round numbers), three on linear.
+    let digits = if log { 2 } else { 3 };
+    let decimals = (digits - 1 - value.abs().log10().floor() as i32).max(0) as usize;
+    let text = format!("{value:.decimals$}");
+    if text.contains('.') {
+        text.trim_end_matches('0').trim_end_matches('.').to_string()
     } else {
-        format!("{}", (v * 1000.0).round() / 1000.0)
+        text
     }
 }
 

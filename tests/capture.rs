@@ -2,17 +2,8 @@
 //! replay it, bad datasets, device time-outs and failures, thread-count independence.
 
 mod common;
-use common::{events, replay_pipeline, stderr, Workspace, SMALL_CAPTURE};
-use std::process::{Command, Output};
-
-fn pipeline(ws: &Workspace, args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_pipeline"))
-        .args(args)
-        .current_dir(ws.path())
-        .env_remove("PIPELINE_STORE")
-        .output()
-        .unwrap()
-}
+use common::{events, pipeline, replay_pipeline, stderr, Workspace, SMALL_CAPTURE};
+use std::process::Command;
 
 fn ok(ws: &Workspace, args: &[&str]) -> String {
     let out = pipeline(ws, args);

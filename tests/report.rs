@@ -3,18 +3,9 @@
 //! tables hold the plotted numbers, and whose records carry each stage's times and metrics.
 
 mod common;
-use common::{stderr, Workspace};
+use common::{pipeline, stderr, Workspace};
 use std::path::Path;
-use std::process::{Command, Output};
-
-fn pipeline(ws: &Workspace, args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_pipeline"))
-        .args(args)
-        .current_dir(ws.path())
-        .env_remove("PIPELINE_STORE")
-        .output()
-        .unwrap()
-}
+use std::process::Command;
 
 fn components_pipeline() -> String {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/components.toml").display().to_string()

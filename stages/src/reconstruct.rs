@@ -181,7 +181,7 @@ impl StageKind for Reconstruct {
             "truth": truth.as_ref().map(|t| &t.per_angle),
             "vs_dense": versus_reference.as_ref().map(|r| &r.per_angle),
         });
-        let artifact = assemble(&basis, &dense, &sparse, &angles).with_json("reconstruct.json", &report);
+        let artifact = assemble(&basis, &dense, &sparse, angles).with_json("reconstruct.json", &report);
         Ok(outputs.with("samples", artifact))
     }
 }
@@ -911,7 +911,9 @@ impl AcquisitionHours {
 }
 
 /// Dense angles as measured, then every basis pair at each sparse angle.
-fn assemble(basis: &Basis, dense: &Samples, sparse: &Samples, angles: &[ReconstructedAngle]) -> Artifact {
+/// Takes the angles by value and frees each once copied, and encodes one array at a time: at
+/// paper scale (512² frames, 29 sparse angles) every copy held at once is gigabytes.
+fn assemble(basis: &Basis, dense: &Samples, sparse: &Samples, angles: Vec<ReconstructedAngle>) -> Artifact {
     let pixels = dense.pixels;
     let dense_angles = dense.info.angles_deg.len();
     let mut settings = dense.info.settings.clone();
@@ -926,7 +928,7 @@ fn assemble(basis: &Basis, dense: &Samples, sparse: &Samples, angles: &[Reconstr
     let (mut value, mut variance) = (with(&dense.value), with(&dense.variance));
     let mut valid = Vec::with_capacity(total);
     valid.extend_from_slice(&dense.valid);
-    for (a, reconstructed) in angles.iter().enumerate() {
+    for (a, reconstructed) in angles.into_iter().enumerate() {
         for pair in &basis.pairs {
             settings.push(Setting {
                 angle_deg: reconstructed.angle_deg,
@@ -960,10 +962,11 @@ fn assemble(basis: &Basis, dense: &Samples, sparse: &Samples, angles: &[Reconstr
     let shape = vec![settings.len(), height, width];
     let directions = |d: &[f32], s: &[f32]| Array::new(vec![angles_deg.len(), height, width, 3], [d, s].concat());
     debug_assert_eq!(value.len(), settings.len() * pixels);
-    Artifact::new("samples")
-        .with_npy("value.npy", &Array::new(shape.clone(), value))
-        .with_npy("variance.npy", &Array::new(shape.clone(), variance))
-        .with_npy("valid.npy", &Array::new(shape, valid))
+    let mut artifact = Artifact::new("samples");
+    artifact = artifact.with_npy("value.npy", &Array::new(shape.clone(), value));
+    artifact = artifact.with_npy("variance.npy", &Array::new(shape.clone(), variance));
+    artifact = artifact.with_npy("valid.npy", &Array::new(shape, valid));
+    artifact
         .with_npy("wi.npy", &directions(&dense.wi, &sparse.wi))
         .with_npy("wo.npy", &directions(&dense.wo, &sparse.wo))
         .with_json("calibration.json", &info)

@@ -64,6 +64,16 @@ impl Workspace {
     }
 }
 
+/// Runs the product binary `pipeline` in the workspace (no store from the environment).
+pub fn pipeline(ws: &Workspace, args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_pipeline"))
+        .args(args)
+        .current_dir(ws.path())
+        .env_remove("PIPELINE_STORE")
+        .output()
+        .unwrap()
+}
+
 pub fn stderr(out: &Output) -> String {
     String::from_utf8_lossy(&out.stderr).to_string()
 }
