@@ -100,6 +100,8 @@ struct PlottedPoint {
 struct Figure {
     title: String,
     caption: String,
+    x_label: String,
+    y_label: String,
     file: String,
     points: Vec<PlottedPoint>,
     missing: usize,
@@ -199,7 +201,15 @@ fn figure(spec: &PlotSpec, facet: Option<&str>, records: &[PointRecord], index: 
     if let Some(better) = spec.pareto {
         mark_pareto(&mut points, better);
     }
-    Figure { title, caption: spec.caption.clone(), file: format!("plot-{:02}.svg", index + 1), points, missing }
+    Figure {
+        title,
+        caption: spec.caption.clone(),
+        x_label: spec.x_label.clone(),
+        y_label: spec.y_label.clone(),
+        file: format!("plot-{:02}.svg", index + 1),
+        points,
+        missing,
+    }
 }
 
 /// A value that names itself ("dull_red") stands alone; a number or flag gets its axis name.
@@ -346,7 +356,7 @@ fn pivot_table(page: &mut String, f: &Figure) -> bool {
     if !complete || f.points.iter().any(|p| p.pareto) || f.points.is_empty() {
         return false;
     }
-    page.push_str("<table><tr><th>x</th>");
+    let _ = write!(page, "<table><caption>{}</caption><tr><th>{}</th>", escape(&f.y_label), escape(&f.x_label));
     for line in &lines {
         let _ = write!(page, "<th>{}</th>", escape(line));
     }
@@ -364,7 +374,12 @@ fn pivot_table(page: &mut String, f: &Figure) -> bool {
 
 fn long_table(page: &mut String, f: &Figure) {
     let pareto = f.points.iter().any(|p| p.pareto);
-    page.push_str("<table><tr><th>line</th><th>point</th><th>x</th><th>y</th>");
+    let _ = write!(
+        page,
+        "<table><tr><th>line</th><th>point</th><th>{}</th><th>{}</th>",
+        escape(&f.x_label),
+        escape(&f.y_label)
+    );
     if pareto {
         page.push_str("<th>Pareto</th>");
     }
@@ -422,7 +437,7 @@ fn escape(text: &str) -> String {
 const STYLE: &str = "body{font-family:system-ui,sans-serif;max-width:70em;margin:2em auto;padding:0 1em;color:#222}\
 img{max-width:100%;border:1px solid #ddd}table{border-collapse:collapse;font-size:90%;margin:.5em 0 2em}\
 td,th{border:1px solid #ccc;padding:.2em .5em;text-align:right}td:first-child,td:nth-child(2){text-align:left}\
-.caption{color:#444;max-width:50em}.note{color:#a40}#image-check{color:#666;font-size:85%}";
+.caption{color:#444;max-width:50em}caption{text-align:left;font-weight:bold;padding:.2em 0}.note{color:#a40}#image-check{color:#666;font-size:85%}";
 
 /// Says at the foot of the page whether every plot loaded (the headless-browser test reads it).
 const IMAGE_CHECK: &str = "<p id=\"image-check\">checking plots…</p>\n<script>\nwindow.addEventListener('load', () => {\n  const images = Array.from(document.images);\n  const broken = images.filter(i => !(i.complete && i.naturalWidth > 0)).map(i => i.getAttribute('src'));\n  document.getElementById('image-check').textContent = broken.length === 0\n    ? `all ${images.length} plots loaded` : `plots that did not load: ${broken.join(', ')}`;\n});\n</script>\n";
