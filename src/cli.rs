@@ -29,7 +29,7 @@ pub struct Cli {
 
 #[derive(Args, Clone)]
 pub struct Target {
-    /// The pipeline file (TOML).
+    /// The pipeline file (TOML); `sweep` and `report` also take a sweep file.
     pub file: PathBuf,
     /// Override a parameter: STAGE.PARAM=VALUE, VALUE a TOML value (repeatable).
     #[arg(long = "set", value_name = "STAGE.PARAM=VALUE")]
