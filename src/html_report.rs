@@ -268,15 +268,13 @@ fn draw(spec: &PlotSpec, title: &str, figure: &mut Figure) -> Result<String, Str
 }
 
 fn kind_times(records: &[PointRecord]) -> Vec<(String, f64)> {
-    let mut seen: Vec<String> = vec![];
+    let mut seen: std::collections::BTreeSet<&str> = Default::default();
     let mut totals: Vec<(String, f64)> = vec![];
     for stage in records.iter().flat_map(|r| &r.stages) {
         // A stage shared by several points ran once.
-        let identity = format!("{}|{}|{:?}", stage.stage, stage.kind, stage.wall_seconds);
-        if seen.contains(&identity) {
+        if stage.key.as_deref().is_some_and(|key| !seen.insert(key)) {
             continue;
         }
-        seen.push(identity);
         match totals.iter_mut().find(|(k, _)| *k == stage.kind) {
             Some(total) => total.1 += stage.wall_seconds.unwrap_or(0.0),
             None => totals.push((stage.kind.clone(), stage.wall_seconds.unwrap_or(0.0))),

@@ -19,6 +19,8 @@ pub struct PointRecord {
 pub struct StageRecord {
     pub stage: String,
     pub kind: String,
+    /// The stage's cache key: points that share a stage share its key.
+    pub key: Option<String>,
     /// ran, cached, failed or skipped (in the run that made the report).
     pub status: String,
     /// What the stage's run took when it ran, also if it is cached now.
@@ -45,6 +47,7 @@ pub fn collect(sweep: &Sweep, results: &[NodeResult]) -> Vec<PointRecord> {
                     StageRecord {
                         stage: stage.name.clone(),
                         kind: stage.kind.kind().to_string(),
+                        key: result.key.clone(),
                         status: status_name(result.status).to_string(),
                         wall_seconds: sweep::stage_metric(result, "wall_seconds"),
                         cpu_seconds: sweep::stage_metric(result, "cpu_seconds"),
