@@ -1,9 +1,9 @@
 //! The inspection and maintenance commands: plan, graph, show, export, gc, fsck, kinds.
 
 use crate::cli::{last_run, load, open_store, verdict_color, Failure, TableFormat, Target};
-use crate::executor::{load_artifact, Dag, NodeResult};
+use crate::executor::{load_artifact, Dag};
 use crate::plan::{evaluate, Evaluation, Verdict};
-use crate::sweep::{self, Sweep};
+use crate::records::PointRecord;
 use pipeline_cache::{FsckProblem, Store};
 use stage_api::Registry;
 use std::collections::BTreeSet;
@@ -257,32 +257,31 @@ pub struct Table {
     pub rows: Vec<Vec<String>>,
 }
 
-pub fn sweep_table(sweep: &Sweep, results: &[Option<NodeResult>], metrics: &[String]) -> Table {
+/// One row per point: its series (if there are several), its axis values, then the metrics
+/// asked for (`STAGE.METRIC` or `METRIC`), or every metric any point reported.
+pub fn sweep_table(axes: &[String], records: &[PointRecord], metrics: &[String]) -> Table {
     let metric_names: Vec<String> = if metrics.is_empty() {
         let mut seen = vec![];
-        for point in &sweep.points {
-            for m in sweep::all_metrics(point, results) {
-                if !seen.contains(&m) {
-                    seen.push(m);
-                }
+        for m in records.iter().flat_map(PointRecord::metric_names) {
+            if !seen.contains(&m) {
+                seen.push(m);
             }
         }
         seen
     } else {
         metrics.to_vec()
     };
-    let series = sweep.points.iter().any(|p| p.series != sweep.points[0].series);
+    let series = records.iter().any(|p| p.series != records[0].series);
     let mut columns: Vec<String> = if series { vec!["series".into()] } else { vec![] };
-    columns.extend(sweep.axes.iter().cloned());
+    columns.extend(axes.iter().cloned());
     columns.extend(metric_names.iter().cloned());
-    let rows = sweep
-        .points
+    let rows = records
         .iter()
         .map(|point| {
             let mut row: Vec<String> = if series { vec![point.series.clone()] } else { vec![] };
-            row.extend(sweep.axes.iter().map(|axis| point.setting(axis).unwrap_or("").to_string()));
+            row.extend(axes.iter().map(|axis| point.setting(axis).unwrap_or("").to_string()));
             for m in &metric_names {
-                row.push(sweep::metric_value(point, results, m).map_or("".into(), format_metric));
+                row.push(point.metric(m).map_or("".into(), format_metric));
             }
             row
         })

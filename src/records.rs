@@ -2,8 +2,8 @@
 //! and metrics. Reports are drawn from these, and they are written beside a report as JSON and
 //! CSV so that other tools can read them.
 
-use crate::executor::{NodeResult, Status};
-use crate::sweep::{self, Sweep};
+use crate::executor::NodeResult;
+use crate::sweep::Sweep;
 use serde::Serialize;
 use std::collections::BTreeMap;
 
@@ -30,6 +30,10 @@ pub struct StageRecord {
     pub message: Option<String>,
 }
 
+/// Besides its own metrics every stage has these: what its run took (from its record, so also
+/// for a cached stage).
+pub const TIME_METRICS: [&str; 2] = ["wall_seconds", "cpu_seconds"];
+
 pub fn collect(sweep: &Sweep, results: &[NodeResult]) -> Vec<PointRecord> {
     sweep
         .points
@@ -48,9 +52,9 @@ pub fn collect(sweep: &Sweep, results: &[NodeResult]) -> Vec<PointRecord> {
                         stage: stage.name.clone(),
                         kind: stage.kind.kind().to_string(),
                         key: result.key.clone(),
-                        status: status_name(result.status).to_string(),
-                        wall_seconds: sweep::stage_metric(result, "wall_seconds"),
-                        cpu_seconds: sweep::stage_metric(result, "cpu_seconds"),
+                        status: result.status.as_str().to_string(),
+                        wall_seconds: result.record.as_ref().map(|r| r.provenance.wall_seconds),
+                        cpu_seconds: result.record.as_ref().map(|r| r.provenance.cpu_seconds),
                         metrics: result.metrics.iter().map(|(k, v)| (k.clone(), v.0)).collect(),
                         message: result.message.clone(),
                     }
@@ -60,31 +64,37 @@ pub fn collect(sweep: &Sweep, results: &[NodeResult]) -> Vec<PointRecord> {
         .collect()
 }
 
-fn status_name(status: Status) -> &'static str {
-    match status {
-        Status::Ran => "ran",
-        Status::Cached => "cached",
-        Status::Failed => "failed",
-        Status::Skipped => "skipped",
-    }
-}
-
 impl PointRecord {
     pub fn setting(&self, axis: &str) -> Option<&str> {
         self.settings.iter().find(|(name, _)| name == axis).map(|(_, v)| v.as_str())
     }
 
-    /// A coordinate: an axis (its value as a number), `STAGE.METRIC` (including the stage's
-    /// `wall_seconds` and `cpu_seconds`), or `wall_seconds` / `cpu_seconds` of the whole point.
+    /// A coordinate: an axis (its value as a number), or else a [`metric`](Self::metric).
     pub fn value(&self, name: &str) -> Option<f64> {
-        if let Some(setting) = self.setting(name) {
-            return setting.parse().ok();
+        match self.setting(name) {
+            Some(setting) => setting.parse().ok(),
+            None => self.metric(name),
         }
+    }
+
+    /// `STAGE.METRIC` (including the stage's [`TIME_METRICS`]); a bare time metric, summed over
+    /// the point's stages; or a bare `METRIC`, from the last stage that has it.
+    pub fn metric(&self, name: &str) -> Option<f64> {
         if let Some((stage, metric)) = name.split_once('.') {
-            return self.stages.iter().find(|s| s.stage == stage).and_then(|s| s.value(metric));
+            if let Some(stage) = self.stages.iter().find(|s| s.stage == stage) {
+                return stage.value(metric);
+            }
         }
-        let times: Option<Vec<f64>> = self.stages.iter().map(|s| s.value(name)).collect();
-        times.filter(|_| sweep::TIME_METRICS.contains(&name)).map(|t| t.iter().sum())
+        if TIME_METRICS.contains(&name) {
+            let times: Option<Vec<f64>> = self.stages.iter().map(|s| s.value(name)).collect();
+            return times.map(|t| t.iter().sum());
+        }
+        self.stages.iter().rev().find_map(|s| s.value(name))
+    }
+
+    /// Every metric a stage of the point reported, as `STAGE.METRIC`.
+    pub fn metric_names(&self) -> impl Iterator<Item = String> + '_ {
+        self.stages.iter().flat_map(|s| s.metrics.keys().map(move |m| format!("{}.{m}", s.stage)))
     }
 
     /// The settings as `axis=value` pairs.

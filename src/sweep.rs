@@ -4,7 +4,7 @@
 
 use crate::config::{self, Override, Pipeline};
 use crate::diagnostics::ConfigError;
-use crate::executor::{Dag, Node, NodeResult};
+use crate::executor::{Dag, Node};
 use crate::keys::canonical_json;
 use stage_api::Registry;
 use std::collections::BTreeMap;
@@ -238,58 +238,4 @@ pub fn build(
     let mut builder = Builder::default();
     builder.add(&Series { name: "", path, fixed, axes: &axes, only }, registry)?;
     Ok(builder.finish())
-}
-
-/// Besides its own metrics every stage has `wall_seconds` and `cpu_seconds`: what its run took
-/// (from its record, so also for a cached stage).
-pub const TIME_METRICS: [&str; 2] = ["wall_seconds", "cpu_seconds"];
-
-/// A stage's metric, or one of [`TIME_METRICS`].
-pub fn stage_metric(result: &NodeResult, name: &str) -> Option<f64> {
-    if let Some(value) = result.metrics.get(name) {
-        return Some(value.0);
-    }
-    let provenance = &result.record.as_ref()?.provenance;
-    match name {
-        "wall_seconds" => Some(provenance.wall_seconds),
-        "cpu_seconds" => Some(provenance.cpu_seconds),
-        _ => None,
-    }
-}
-
-/// A table column or plot coordinate: `STAGE.METRIC`, a bare `METRIC` found in any stage (the
-/// last one that has it), or a bare time metric, summed over the point's stages.
-pub fn metric_value(point: &Point, results: &[Option<NodeResult>], metric: &str) -> Option<f64> {
-    let (stage, name) = match metric.split_once('.') {
-        Some((s, m)) if point.pipeline.stage_index(s).is_some() => (Some(s), m),
-        _ => (None, metric),
-    };
-    let result_of = |s: usize| results[point.nodes[s]].as_ref();
-    if stage.is_none() && TIME_METRICS.contains(&name) {
-        let times: Option<Vec<f64>> =
-            point.pipeline.order.iter().map(|&s| result_of(s).and_then(|r| stage_metric(r, name))).collect();
-        return times.map(|t| t.iter().sum());
-    }
-    for &s in point.pipeline.order.iter().rev() {
-        if stage.is_some_and(|wanted| point.pipeline.stages[s].name != wanted) {
-            continue;
-        }
-        if let Some(value) = result_of(s).and_then(|r| stage_metric(r, name)) {
-            return Some(value);
-        }
-    }
-    None
-}
-
-/// Every metric any stage of the point reported, as `STAGE.METRIC`.
-pub fn all_metrics(point: &Point, results: &[Option<NodeResult>]) -> Vec<String> {
-    let mut names = vec![];
-    for &s in &point.pipeline.order {
-        if let Some(result) = results[point.nodes[s]].as_ref() {
-            for metric in result.metrics.keys() {
-                names.push(format!("{}.{metric}", point.pipeline.stages[s].name));
-            }
-        }
-    }
-    names
 }

@@ -122,8 +122,8 @@ pub fn sweep_command(
     let built = build(target, execution, registry)?;
     let reporter = Reporter::new(execution.json, kinds_of(&built.sweep.dag));
     let ran = run(target, execution, &built.sweep, &reporter)?;
-    let optional: Vec<Option<NodeResult>> = ran.results.iter().cloned().map(Some).collect();
-    let table = commands::sweep_table(&built.sweep, &optional, metrics);
+    let records = records::collect(&built.sweep, &ran.results);
+    let table = commands::sweep_table(&built.sweep.axes, &records, metrics);
     let format = format.unwrap_or(if execution.json { TableFormat::Json } else { TableFormat::Markdown });
     print!("{}", commands::render_table(&table, format));
     if execution.json {
