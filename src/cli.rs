@@ -50,6 +50,9 @@ pub struct Execution {
     /// Capture this source stage again even if a capture exists (repeatable). Old captures are kept.
     #[arg(long, value_name = "STAGE")]
     pub recapture: Vec<String>,
+    /// Compute this pure stage again even if cached, and replace its stored result (repeatable).
+    #[arg(long, value_name = "STAGE")]
+    pub force: Vec<String>,
     /// One JSON object per finished stage on stdout, then a summary line.
     #[arg(long)]
     pub json: bool,
@@ -97,6 +100,14 @@ enum Command {
         /// Stages whose recapture to assume.
         #[arg(long, value_name = "STAGE")]
         recapture: Vec<String>,
+    },
+    /// Recompute cached pure stages (all, or those named) in a scratch store and compare their
+    /// outputs with the stored ones; exit 1 if any differs (non-determinism or a stale cache).
+    Check {
+        #[command(flatten)]
+        target: Target,
+        /// Stages to check [default: every cached pure stage].
+        stages: Vec<String>,
     },
     /// Print the DAG as Graphviz DOT, stages coloured by cached / will run.
     Graph {
@@ -169,6 +180,10 @@ enum Command {
         /// Store directory [default: ./.pipeline].
         #[arg(long, env = "PIPELINE_STORE")]
         store: Option<PathBuf>,
+        /// Quarantine corrupt objects, drop the action records that need them (the next run
+        /// recomputes those) and move unreadable records aside; lost captures are listed.
+        #[arg(long)]
+        repair: bool,
     },
     /// List stage kinds, or describe one: ports, parameters and defaults.
     Kinds {
@@ -247,6 +262,7 @@ fn dispatch(command: Command, registry: &Registry) -> Result<ExitCode, Failure> 
         Command::Run { target, execution } => run(&target, &execution, registry),
         Command::Plan { target, recapture } => commands::plan(&target, &recapture, registry),
         Command::Graph { target } => commands::graph(&target, registry),
+        Command::Check { target, stages } => crate::check::check(&target, &stages, registry),
         Command::Sweep { target, execution, metrics, format } => {
             sweep_run::sweep_command(&target, &execution, &metrics, format, registry)
         }
@@ -255,7 +271,7 @@ fn dispatch(command: Command, registry: &Registry) -> Result<ExitCode, Failure> 
         Command::Show { target, stage } => commands::show(&target, &stage, registry),
         Command::Export { target, stage, dir } => commands::export(&target, &stage, &dir, registry),
         Command::Gc { store, unpin } => commands::gc(&store_dir(store.as_deref(), None), &unpin),
-        Command::Fsck { store } => commands::fsck(&store_dir(store.as_deref(), None)),
+        Command::Fsck { store, repair } => commands::fsck(&store_dir(store.as_deref(), None), repair),
         Command::Kinds { kind } => commands::kinds(kind.as_deref(), registry),
     }
 }
@@ -285,7 +301,7 @@ pub fn open_store(target: &Target, pipeline: &Pipeline) -> Result<Store, Failure
     Ok(Store::open(store_dir(target.store.as_deref(), Some(pipeline)))?)
 }
 
-fn check_stage_names(pipeline: &Pipeline, names: &[String], flag: &str) -> Result<(), Failure> {
+pub(crate) fn check_stage_names(pipeline: &Pipeline, names: &[String], flag: &str) -> Result<(), Failure> {
     for name in names {
         if pipeline.stage_index(name).is_none() {
             let known: Vec<&str> = pipeline.stages.iter().map(|s| s.name.as_str()).collect();
@@ -319,7 +335,7 @@ pub(crate) fn run_options(execution: &Execution) -> RunOptions {
     };
     let jobs = execution.jobs.unwrap_or(default_jobs);
     RunOptions {
-        recapture: execution.recapture.iter().cloned().collect::<BTreeSet<_>>(),
+        recapture: execution.recapture.iter().chain(&execution.force).cloned().collect::<BTreeSet<_>>(),
         ..RunOptions::new(jobs, execution.keep_going, cancel_flag())
     }
 }
@@ -467,7 +483,7 @@ fn run(target: &Target, execution: &Execution, registry: &Registry) -> Result<Ex
     check_stage_names(&full, &execution.only, "--only")?;
     let pipeline = Arc::new(full.restricted_to(&execution.only));
     tracing::debug!("loaded {} stages in {:.1} ms", pipeline.stages.len(), started.elapsed().as_secs_f64() * 1e3);
-    check_stage_names(&pipeline, &execution.recapture, "--recapture")?;
+    check_recompute_flags(&pipeline, execution)?;
     let store = open_store(target, &pipeline)?;
     let _store_lock = store.lock_store(false)?;
     let dag = Dag::from_pipeline(pipeline.clone());
@@ -493,6 +509,27 @@ fn run(target: &Target, execution: &Execution, registry: &Registry) -> Result<Ex
         pipeline.name, summary.ran, summary.cached, summary.failed, summary.skipped, seconds
     );
     Ok(exit_code(&summary, &options))
+}
+
+/// `--recapture` names source stages, `--force` pure ones: each flag asked of the other kind of
+/// stage would be silently meaningless, so it is an error that says which flag to use.
+pub(crate) fn check_recompute_flags(pipeline: &Pipeline, execution: &Execution) -> Result<(), Failure> {
+    check_stage_names(pipeline, &execution.recapture, "--recapture")?;
+    check_stage_names(pipeline, &execution.force, "--force")?;
+    let role_of = |name: &String| &pipeline.stages[pipeline.stage_index(name).expect("checked")].role;
+    if let Some(name) = execution.recapture.iter().find(|n| *role_of(n) == stage_api::Role::Pure) {
+        return Err(Failure::Config(ConfigError::plain(
+            format!("--recapture {name}: stage `{name}` is not a source (it captures nothing)"),
+            format!("to compute a pure stage again and replace its result, write `--force {name}`"),
+        )));
+    }
+    if let Some(name) = execution.force.iter().find(|n| *role_of(n) != stage_api::Role::Pure) {
+        return Err(Failure::Config(ConfigError::plain(
+            format!("--force {name}: stage `{name}` is a source; its captures are kept, never replaced"),
+            format!("to capture it again (the old capture stays), write `--recapture {name}`"),
+        )));
+    }
+    Ok(())
 }
 
 pub fn last_run(store: &Store, pipeline: &Pipeline) -> Result<Option<RunRecord>, Failure> {

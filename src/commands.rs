@@ -37,7 +37,7 @@ pub fn plan(target: &Target, recapture: &[String], registry: &Registry) -> Resul
             dag.nodes[n].label,
             e.verdict.as_str(),
             kind,
-            e.reasons.join("; ")
+            crate::plan::reasons_text(&e.reasons)
         );
     }
     let count = |v: Verdict| evaluations.iter().filter(|e| e.verdict == v).count();
@@ -110,7 +110,7 @@ pub fn show(target: &Target, stage: &str, registry: &Registry) -> Result<ExitCod
     println!(
         "status:   {}{}",
         e.verdict.as_str(),
-        if e.reasons.is_empty() { String::new() } else { format!(" ({})", e.reasons.join("; ")) }
+        if e.reasons.is_empty() { String::new() } else { format!(" ({})", crate::plan::reasons_text(&e.reasons)) }
     );
     let Some(record) = &e.record else { return Ok(ExitCode::SUCCESS) };
     println!("metrics:");
@@ -142,7 +142,7 @@ pub fn export(target: &Target, stage: &str, dir: &Path, registry: &Registry) -> 
     let Some(record) = &evaluations[n].record else {
         return Err(Failure::Runtime(format!(
             "stage `{stage}` has not been computed for this configuration ({}); run `pipeline run {}` first",
-            evaluations[n].reasons.join("; "),
+            crate::plan::reasons_text(&evaluations[n].reasons),
             target.file.display()
         )));
     };
@@ -175,21 +175,31 @@ pub fn gc(store_dir: &Path, unpin: &[String]) -> Result<ExitCode, Failure> {
         eprintln!("unpinned {removed} capture(s) of source key {key}");
     }
     let report = store.gc()?;
+    for (path, detail) in &report.bad_records {
+        println!("skipped unreadable record {} ({detail}); `pipeline fsck --repair` moves it aside", path.display());
+    }
+    if report.objects_kept_for_bad_capture {
+        println!(
+            "kept every object: a capture record is unreadable, and its objects cannot be told from garbage \
+             (a capture is never collected by accident); restore the record or run `pipeline fsck --repair`, then gc again"
+        );
+    }
     println!(
-        "removed {} objects ({:.1} MB), {} action records and {} leftover temporary files; kept {} objects",
+        "removed {} objects ({:.1} MB), {} action records, {} leftover temporary files and {} lock files; kept {} objects",
         report.objects_removed,
         report.bytes_removed as f64 / 1e6,
         report.actions_removed,
         report.temp_files_removed,
+        report.lock_files_removed,
         report.objects_kept
     );
     Ok(ExitCode::SUCCESS)
 }
 
-pub fn fsck(store_dir: &Path) -> Result<ExitCode, Failure> {
+pub fn fsck(store_dir: &Path, repair: bool) -> Result<ExitCode, Failure> {
     let store = Store::open(store_dir)?;
-    let _lock = store.lock_store(false)?;
-    let report = store.fsck()?;
+    let _lock = store.lock_store(repair)?;
+    let report = store.fsck(repair)?;
     for problem in &report.problems {
         match problem {
             FsckProblem::Corrupt { hash, path } => println!("corrupt: {hash} ({})", path.display()),
@@ -197,15 +207,25 @@ pub fn fsck(store_dir: &Path) -> Result<ExitCode, Failure> {
             FsckProblem::BadRecord { path, detail } => println!("bad record: {} ({detail})", path.display()),
         }
     }
+    for line in &report.repairs {
+        println!("repaired: {line}");
+    }
+    for stage in &report.lost_captures {
+        println!(
+            "lost capture: stage '{stage}) has damaged objects; a capture cannot be recomputed: take it again with \
+             `pipeline run FILE --recapture STAGE`, or restore the store from a backup"
+        );
+    }
     println!(
         "checked {} objects ({:.1} MB): {} problems",
         report.objects_checked,
         report.bytes_checked as f64 / 1e6,
         report.problems.len()
     );
-    if !report.problems.is_empty() {
+    if !report.problems.is_empty() && !repair {
         println!(
-            "a later `pipeline run` recomputes corrupt or missing results; lost captures need `--recapture STAGE`"
+            "`pipeline fsck --repair` quarantines what is corrupt so the next `pipeline run` recomputes it \
+             (a `run` also heals each stage it finds damaged); lost captures need `--recapture STAGE`"
         );
     }
     Ok(if report.problems.is_empty() { ExitCode::SUCCESS } else { ExitCode::from(1) })
@@ -227,6 +247,7 @@ pub fn kinds(kind: Option<&str>, registry: &Registry) -> Result<ExitCode, Failur
         ))
     })?;
     println!("{name} (version {}): {}", k.version(), k.description());
+    println!("code fingerprint: {} (enters every key of this kind)", &k.code_fingerprint()[..16]);
     println!("inputs:");
     for p in k.inputs() {
         println!("  {} : {}{}  {}", p.name, p.artifact_type, if p.optional { " (optional)" } else { "" }, p.doc);

@@ -3,7 +3,7 @@
 //! inputs, and checks the graph; every mistake becomes a [`ConfigError`] with a source span.
 
 use crate::diagnostics::{suggestion, ConfigError, SourceText};
-use stage_api::{DynKind, JobResources, ParsedParams, Port, Registry, Role};
+use stage_api::{ContentFile, DynKind, JobResources, ParsedParams, Port, Registry, Role};
 use std::collections::BTreeMap;
 use std::ops::Range;
 use std::path::{Path, PathBuf};
@@ -63,6 +63,9 @@ pub struct Stage {
     /// What a batch job of this stage asks the cluster for: the kind's defaults, overridden by
     /// the stage's `slurm = { cpus = …, memory_mb = …, time_limit_minutes = … }`.
     pub job: JobResources,
+    /// Files outside the store whose content enters the key (`file`, a replayed dataset),
+    /// listed and checked when the pipeline is loaded.
+    pub content_files: Option<Arc<Vec<ContentFile>>>,
     pub span: Range<usize>,
 }
 
@@ -132,7 +135,7 @@ pub fn load(path: &Path, overrides: &[Override], registry: &Registry) -> Result<
     let dir = if dir.as_os_str().is_empty() { PathBuf::from(".") } else { dir };
     // Absolute, so that file-cache entries and provenance do not depend on the working directory.
     let dir = std::fs::canonicalize(&dir).unwrap_or(dir);
-    let mut loader = Loader { source: &source, registry, overrides: BTreeMap::new() };
+    let mut loader = Loader { source: &source, registry, overrides: BTreeMap::new(), dir: &dir };
     let root = root.get_ref();
     loader.check_top_level(root)?;
     let (name, store) = loader.pipeline_table(root, path)?;
@@ -209,6 +212,8 @@ struct Loader<'a> {
     registry: &'a Registry,
     /// "STAGE.PARAM" -> (value span, value)
     overrides: BTreeMap<String, (Range<usize>, Spanned<DeValue<'a>>)>,
+    /// The pipeline file's directory (absolute), against which stages resolve their paths.
+    dir: &'a Path,
 }
 
 fn entries<'t, 'i>(table: &'t Table<'i>) -> Vec<(&'t Spanned<toml::de::DeString<'i>>, &'t Spanned<DeValue<'i>>)> {
@@ -377,7 +382,7 @@ impl<'a> Loader<'a> {
                 None => {}
             }
         }
-        let parsed = self.parse_params(&stage_name, kind.as_ref(), params, table_span)?;
+        let (parsed, content_files) = self.parse_params(&stage_name, kind.as_ref(), params, table_span)?;
         let params_json = kind.params_json(&parsed);
         let role = kind.role(&parsed);
         let resources = kind.exclusive_resources(&parsed);
@@ -394,6 +399,7 @@ impl<'a> Loader<'a> {
             role,
             resources,
             job,
+            content_files: content_files.map(Arc::new),
             span: name.span(),
         };
         Ok((stage, body.get("inputs")))
@@ -449,7 +455,7 @@ impl<'a> Loader<'a> {
         kind: &dyn DynKind,
         params: Table<'a>,
         table_span: Range<usize>,
-    ) -> Result<ParsedParams, ConfigError> {
+    ) -> Result<(ParsedParams, Option<Vec<ContentFile>>), ConfigError> {
         let defaults = kind.default_params();
         let known: Vec<&str> = defaults.as_object().map(|o| o.keys().map(String::as_str).collect()).unwrap_or_default();
         for key in params.keys() {
@@ -476,11 +482,15 @@ impl<'a> Loader<'a> {
                 .help(format!("`pipeline kinds {}` lists its parameters, their types and defaults", kind.kind()))
         })?;
         kind.validate(&parsed).map_err(|e| {
-            let span = value_spans.get(&e.param).cloned().unwrap_or(table_span);
+            let span = value_spans.get(&e.param).cloned().unwrap_or(table_span.clone());
             self.err(span, format!("parameter `{}` of stage `{stage}` is out of range", e.param), e.message.clone())
                 .help(format!("change `{}`: {}", e.param, e.message))
         })?;
-        Ok(parsed)
+        let content_files = kind.content_files(&parsed, self.dir).map_err(|e| {
+            let span = value_spans.get(&e.param).cloned().unwrap_or(table_span);
+            self.err(span, format!("stage `{stage}` cannot read its `{}`", e.param), "here").help(e.message.clone())
+        })?;
+        Ok((parsed, content_files))
     }
 
     fn resolve_inputs(

@@ -7,6 +7,7 @@ use crate::config::Pipeline;
 use crate::file_source;
 use crate::keys::{stage_key, KeyInputs};
 use pipeline_cache::{ActionRecord, FileCache, MetricValue, Metrics, ObjectRef, Provenance, Store, StoreError};
+use serde::{Deserialize, Serialize};
 use stage_api::{Artifact, Context, Inputs, Role, StageError};
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
@@ -63,7 +64,8 @@ impl Dag {
 pub struct RunOptions {
     pub jobs: usize,
     pub keep_going: bool,
-    /// Source stages (by label) to capture anew even if a capture exists.
+    /// Stages (by label) to compute anew even if cached: source stages capture again
+    /// (`--recapture`; old captures are kept), pure stages replace their record (`--force`).
     pub recapture: BTreeSet<String>,
     pub cancel: Arc<AtomicBool>,
     /// Stages (by label) that must be found in the store, never computed: a batch job's inputs.
@@ -182,7 +184,7 @@ pub struct Executor<'a> {
 enum State {
     Waiting,
     /// Key known, not cached: waiting for a job slot or an exclusive resource.
-    Checked(String),
+    Checked(Keyed),
     Running,
     Finished,
 }
@@ -257,8 +259,8 @@ impl Schedule {
         }
     }
 
-    fn mark_checked(&mut self, n: usize, key: String) {
-        self.state[n] = State::Checked(key);
+    fn mark_checked(&mut self, n: usize, keyed: Keyed) {
+        self.state[n] = State::Checked(keyed);
         self.checked.insert((self.position[n], n));
     }
 
@@ -274,14 +276,14 @@ impl Executor<'_> {
         let mut repairs = vec![0u32; self.dag.nodes.len()];
         let mut held: BTreeSet<String> = BTreeSet::new();
         let mut recaptured: BTreeSet<usize> = BTreeSet::new();
-        let mut file_cache = self.store.file_cache();
+        let file_cache = self.store.file_cache();
         let mut stop_scheduling = false;
         let mut running = 0usize;
         let (sender, receiver) = mpsc::channel::<(usize, WorkerOutcome)>();
         std::thread::scope(|scope| loop {
             stop_scheduling |= self.options.cancel.load(Ordering::SeqCst);
             if !stop_scheduling {
-                stop_scheduling |= self.check_ready(&mut schedule, &mut file_cache, &recaptured);
+                stop_scheduling |= self.check_ready(&mut schedule, &file_cache, &recaptured);
             }
             let candidates: Vec<usize> = schedule.checked.iter().map(|&(_, n)| n).collect();
             for n in candidates {
@@ -290,7 +292,7 @@ impl Executor<'_> {
                 {
                     continue;
                 }
-                let State::Checked(key) = schedule.state[n].clone() else {
+                let State::Checked(keyed) = schedule.state[n].clone() else {
                     unreachable!("checked set holds checked nodes")
                 };
                 let recapture = self.recapture_asked(n, &recaptured);
@@ -307,9 +309,9 @@ impl Executor<'_> {
                     let node = &self.dag.nodes[n];
                     let outcome = match (self.remote, &node.stage().role) {
                         (Some(remote), Role::Pure) => {
-                            WorkerOutcome::Done(Box::new(remote.run(node, &key, &self.options.cancel)))
+                            WorkerOutcome::Done(Box::new(remote.run(node, &keyed.key, &self.options.cancel)))
                         }
-                        _ => self.work(n, key, inputs, recapture),
+                        _ => self.work(n, keyed, inputs, recapture),
                     };
                     let _ = sender.send((n, outcome));
                 });
@@ -338,6 +340,7 @@ impl Executor<'_> {
             }
         });
         let _ = file_cache.save();
+        self.store.save_verified();
         let mut results = schedule.results;
         self.skip_unfinished(&mut results);
         results
@@ -350,25 +353,24 @@ impl Executor<'_> {
     /// Computes keys and looks up the cache for every ready stage, in parallel (the up-to-date
     /// check is mostly syscalls), repeating while cache hits make more stages ready. Returns true
     /// if a failure should stop scheduling.
-    fn check_ready(&self, schedule: &mut Schedule, file_cache: &mut FileCache, recaptured: &BTreeSet<usize>) -> bool {
+    fn check_ready(&self, schedule: &mut Schedule, file_cache: &FileCache, recaptured: &BTreeSet<usize>) -> bool {
         use rayon::prelude::*;
         let mut stop = false;
         while !stop && !schedule.ready.is_empty() {
             let ready: Vec<usize> = std::mem::take(&mut schedule.ready).into_iter().map(|(_, n)| n).collect();
-            let shared_cache: &FileCache = file_cache;
             let results = &schedule.results;
-            let checks: Vec<(usize, Result<KeyedNode, String>, Option<Lookup>)> = ready
+            let checks: Vec<(usize, Result<Keyed, String>, Option<Lookup>)> = ready
                 .par_iter()
                 .map(|&n| {
                     let inputs = self.input_refs(n, results);
-                    let keyed = node_key_with(&self.dag.nodes[n], &inputs, shared_cache);
+                    let keyed = node_key(&self.dag.nodes[n], &inputs, file_cache);
                     let lookup =
-                        keyed.as_ref().ok().map(|(key, _)| self.lookup(n, key, self.recapture_asked(n, recaptured)));
+                        keyed.as_ref().ok().map(|k| self.lookup(n, &k.key, self.recapture_asked(n, recaptured)));
                     (n, keyed, lookup)
                 })
                 .collect();
             for (n, keyed, lookup) in checks {
-                let (key, new_entries) = match keyed {
+                let keyed = match keyed {
                     Ok(k) => k,
                     Err(message) => {
                         self.finish(schedule, n, NodeResult::without_output(Status::Failed, None, message));
@@ -376,9 +378,7 @@ impl Executor<'_> {
                         continue;
                     }
                 };
-                for (path, stamp, hash) in new_entries {
-                    file_cache.insert(&path, stamp, hash);
-                }
+                let key = keyed.key.clone();
                 let label = &self.dag.nodes[n].label;
                 if let Some((_, expected)) = self.options.expected_key.as_ref().filter(|(l, _)| l == label) {
                     if *expected != key {
@@ -407,7 +407,7 @@ impl Executor<'_> {
                         self.finish(schedule, n, NodeResult::without_output(Status::Failed, Some(key), message));
                         stop |= !self.options.keep_going;
                     }
-                    Lookup::Miss => schedule.mark_checked(n, key),
+                    Lookup::Miss => schedule.mark_checked(n, keyed),
                 }
             }
         }
@@ -463,8 +463,9 @@ impl Executor<'_> {
         lookup(self.store, &self.dag.nodes[n], key, recapture)
     }
 
-    fn work(&self, n: usize, key: String, inputs: Vec<(String, ObjectRef)>, recapture: bool) -> WorkerOutcome {
+    fn work(&self, n: usize, keyed: Keyed, inputs: Vec<(String, ObjectRef)>, recapture: bool) -> WorkerOutcome {
         let node = &self.dag.nodes[n];
+        let key = keyed.key.clone();
         let _lock = match self.store.lock_key(&key) {
             Ok(lock) => lock,
             Err(e) => {
@@ -511,18 +512,19 @@ impl Executor<'_> {
         }
         let ctx =
             StageContext { node: n, observer: self.observer, cancel: &self.options.cancel, dir: &node.pipeline.dir };
-        WorkerOutcome::Done(Box::new(self.compute(node, key, &inputs, Inputs { artifacts }, &ctx)))
+        WorkerOutcome::Done(Box::new(self.compute(node, keyed, &inputs, Inputs { artifacts }, &ctx)))
     }
 
     fn compute(
         &self,
         node: &Node,
-        key: String,
+        keyed: Keyed,
         input_refs: &[(String, ObjectRef)],
         inputs: Inputs,
         ctx: &StageContext,
     ) -> NodeResult {
         let stage = node.stage();
+        let key = keyed.key.clone();
         let start_unix = unix_now();
         let started = Instant::now();
         let cpu_before = process_cpu_seconds();
@@ -581,6 +583,8 @@ impl Executor<'_> {
             output_bytes: output_bytes.clone(),
             output_files,
             metrics: outputs.metrics.iter().map(|(k, v)| (k.clone(), MetricValue(*v))).collect(),
+            code: keyed.code,
+            content: keyed.content,
             provenance: Provenance {
                 pipeline_file: self.context.pipeline_file.clone(),
                 pipeline_hash: self.context.pipeline_hash.clone(),
@@ -635,36 +639,32 @@ impl Executor<'_> {
     }
 }
 
-/// A file hash learned while computing a key, for the file cache.
-pub type CacheEntry = (std::path::PathBuf, pipeline_cache::FileStamp, String);
-/// A key and the file-cache entries learned computing it.
-pub type KeyedNode = (String, Vec<CacheEntry>);
-
-/// The key of a node given its inputs' content.
-pub fn node_key(node: &Node, inputs: &[(String, ObjectRef)], file_cache: &mut FileCache) -> Result<String, String> {
-    let (key, entries) = node_key_with(node, inputs, file_cache)?;
-    for (path, stamp, hash) in entries {
-        file_cache.insert(&path, stamp, hash);
-    }
-    Ok(key)
+/// A stage's key and the fingerprints that went into it (recorded, so `plan` can say which
+/// changed).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Keyed {
+    pub key: String,
+    /// The kind's code fingerprint; `None` for a hardware capture.
+    pub code: Option<String>,
+    /// The hash of the files read outside the store, for kinds that read any.
+    pub content: Option<String>,
 }
 
-/// The key of a node, reading the file cache without changing it; returns the new entries.
-pub fn node_key_with(node: &Node, inputs: &[(String, ObjectRef)], file_cache: &FileCache) -> Result<KeyedNode, String> {
+/// The key of a node given its inputs' content. Files a stage reads outside the store are
+/// hashed through `file_cache` (safe to share between threads).
+pub fn node_key(node: &Node, inputs: &[(String, ObjectRef)], file_cache: &FileCache) -> Result<Keyed, String> {
     let stage = node.stage();
-    let mut entries = vec![];
-    let content = if stage.kind.kind() == file_source::KIND {
-        let path = stage.params_json["path"].as_str().unwrap_or_default();
-        let (hash, new) = file_source::fingerprint(&node.pipeline.dir, path, file_cache)
-            .map_err(|e| format!("{e}; check `path` of stage `{}`", node.label))?;
-        entries = new;
-        Some(hash)
-    } else {
-        None
+    let content = match &stage.content_files {
+        Some(files) => Some(
+            file_source::content_hash(files, file_cache)
+                .map_err(|e| format!("{e}; check the files stage `{}` reads", node.label))?,
+        ),
+        None => None,
     };
-    let device = match &stage.role {
-        Role::Source { device } => Some(device.as_str()),
-        Role::Pure => None,
+    let fingerprint = stage.kind.code_fingerprint().to_string();
+    let (device, code) = match &stage.role {
+        Role::Source { device, simulated } => (Some(device.as_str()), simulated.then_some(fingerprint)),
+        Role::Pure => (None, Some(fingerprint)),
     };
     let inputs: Vec<(String, String)> = inputs.iter().map(|(p, r)| (p.clone(), r.hash.clone())).collect();
     let key = stage_key(&KeyInputs {
@@ -674,26 +674,48 @@ pub fn node_key_with(node: &Node, inputs: &[(String, ObjectRef)], file_cache: &F
         inputs: &inputs,
         device,
         content: content.as_deref(),
+        code: code.as_deref(),
     });
-    Ok((key, entries))
+    Ok(Keyed { key, code, content })
 }
 
+/// A cached result, its objects verified (a stat each when verified before; see
+/// `Store::verify_object`). A corrupt object is quarantined on the way: a pure stage is then
+/// computed again, a capture is reported lost with the command that takes it again.
 fn lookup(store: &Store, node: &Node, key: &str, recapture: bool) -> Lookup {
     match node.stage().role {
+        _ if recapture => Lookup::Miss,
         Role::Pure => match store.get_action(key) {
-            Ok(Some(record)) if store.outputs_present(&record) => Lookup::Hit(Box::new(record)),
-            _ => Lookup::Miss,
-        },
-        Role::Source { .. } if recapture => Lookup::Miss,
-        Role::Source { .. } => match store.latest_capture(key) {
-            Ok(Some(capture)) if store.outputs_present(&capture.action) => Lookup::Hit(Box::new(capture.action)),
-            Ok(Some(capture)) => Lookup::Lost(format!(
-                "capture {} of stage `{}` is incomplete in the store (objects missing or corrupt, see `pipeline fsck`). \
-                 A capture cannot be recomputed: capture again with `--recapture {}`, or restore the store from a backup",
-                capture.sequence, node.label, node.label
-            )),
+            Ok(Some(record)) => match store.verify_outputs(&record) {
+                Ok(()) => Lookup::Hit(Box::new(record)),
+                Err(e) => {
+                    if matches!(e, StoreError::Corrupt { .. }) {
+                        tracing::warn!("stage `{}`: {e}; computing it again", node.label);
+                    }
+                    Lookup::Miss
+                }
+            },
             Ok(None) => Lookup::Miss,
-            Err(e) => Lookup::Lost(e.to_string()),
+            Err(e) => {
+                tracing::warn!("stage `{}`: {e}; computing it again", node.label);
+                Lookup::Miss
+            }
+        },
+        Role::Source { .. } => match store.latest_capture(key) {
+            Ok(Some(capture)) => match store.verify_outputs(&capture.action) {
+                Ok(()) => Lookup::Hit(Box::new(capture.action)),
+                Err(e) => Lookup::Lost(format!(
+                    "capture {} of stage `{}` is damaged in the store ({e}). A capture cannot be recomputed: \
+                     capture again with `--recapture {}`, or restore the object from a backup of the store",
+                    capture.sequence, node.label, node.label
+                )),
+            },
+            Ok(None) => Lookup::Miss,
+            Err(e) => Lookup::Lost(format!(
+                "{e}; move the damaged capture record aside (or restore it from a backup) and capture again with \
+                 `--recapture {}`",
+                node.label
+            )),
         },
     }
 }

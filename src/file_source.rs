@@ -1,10 +1,10 @@
 //! The built-in `file` source kind: how user inputs (measured spectra, environment maps, recorded
-//! datasets) enter a pipeline. Its key is the content it reads, found through the store's file
-//! cache so that unchanged large inputs are not rehashed.
+//! datasets) enter a pipeline. Its key is the content it reads (`content_files`, hashed through
+//! the store's stat cache so that unchanged large inputs are not rehashed).
 
-use pipeline_cache::{FileCache, FileStamp};
+use pipeline_cache::FileCache;
 use serde::{Deserialize, Serialize};
-use stage_api::{Artifact, Context, Inputs, Outputs, ParamError, Params, Port, StageError, StageKind};
+use stage_api::{Artifact, ContentFile, Context, Inputs, Outputs, ParamError, Params, Port, StageError, StageKind};
 use std::path::{Path, PathBuf};
 
 pub const KIND: &str = "file";
@@ -42,10 +42,21 @@ impl StageKind for FileSource {
     fn outputs() -> Vec<Port> {
         vec![Port::new("file", "file", "the file's bytes, or every file of the directory by relative path")]
     }
+    fn content_files(params: &FileParams, pipeline_dir: &Path) -> Result<Option<Vec<ContentFile>>, ParamError> {
+        let root = resolve(pipeline_dir, &params.path);
+        let files = list_files(&root).map_err(|message| ParamError::new("path", message))?;
+        if files.is_empty() {
+            return Err(ParamError::new(
+                "path",
+                format!("{} is a directory with no files: put the input files in it, or name a file", root.display()),
+            ));
+        }
+        Ok(Some(files.into_iter().map(|(name, path)| ContentFile { name, path }).collect()))
+    }
     fn run(params: &FileParams, _inputs: &Inputs, ctx: &dyn Context) -> Result<Outputs, StageError> {
         let root = resolve(ctx.pipeline_dir(), &params.path);
         let mut artifact = Artifact::new("file");
-        for (relative, path, _) in list_files(&root).map_err(StageError::Failed)? {
+        for (relative, path) in list_files(&root).map_err(StageError::Failed)? {
             let bytes =
                 std::fs::read(&path).map_err(|e| StageError::Failed(format!("cannot read {}: {e}", path.display())))?;
             artifact = artifact.with_file(&relative, bytes);
@@ -63,13 +74,23 @@ pub fn resolve(pipeline_dir: &Path, path: &str) -> PathBuf {
     }
 }
 
-/// (name in the artifact, path on disk, metadata), sorted by name. A file is named by its file name.
-fn list_files(root: &Path) -> Result<Vec<(String, PathBuf, std::fs::Metadata)>, String> {
+/// (name in the artifact, path on disk), sorted by name. A file is named by its file name. Only
+/// regular files are read: a FIFO would block the run and a device has no content to key.
+fn list_files(root: &Path) -> Result<Vec<(String, PathBuf)>, String> {
     let cannot = |path: &Path, e: std::io::Error| format!("cannot read {}: {e}", path.display());
     let metadata = std::fs::metadata(root).map_err(|e| cannot(root, e))?;
-    if metadata.is_file() {
+    let not_regular = |path: &Path| {
+        format!(
+            "{} is not a regular file (a FIFO, socket or device): name a file or a directory of files",
+            path.display()
+        )
+    };
+    if !metadata.is_dir() {
+        if !metadata.is_file() {
+            return Err(not_regular(root));
+        }
         let name = root.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
-        return Ok(vec![(name, root.to_path_buf(), metadata)]);
+        return Ok(vec![(name, root.to_path_buf())]);
     }
     let mut files = vec![];
     let mut dirs = vec![root.to_path_buf()];
@@ -80,9 +101,11 @@ fn list_files(root: &Path) -> Result<Vec<(String, PathBuf, std::fs::Metadata)>, 
             let metadata = std::fs::metadata(&path).map_err(|e| cannot(&path, e))?;
             if metadata.is_dir() {
                 dirs.push(path);
-            } else {
+            } else if metadata.is_file() {
                 let relative = path.strip_prefix(root).expect("listed under root").to_string_lossy().to_string();
-                files.push((relative, path, metadata));
+                files.push((relative, path));
+            } else {
+                return Err(not_regular(&path));
             }
         }
     }
@@ -90,30 +113,19 @@ fn list_files(root: &Path) -> Result<Vec<(String, PathBuf, std::fs::Metadata)>, 
     Ok(files)
 }
 
-/// A file hash computed because the cache did not know it: (path, stamp, hash).
-pub type LearnedHash = (PathBuf, FileStamp, String);
-
-/// The content hash of what a `file` stage would read, using (size, mtime, inode) stamps to skip
-/// rehashing unchanged files. `pipeline_dir` should be absolute, so cache entries are too.
-pub fn fingerprint(pipeline_dir: &Path, path: &str, cache: &FileCache) -> Result<(String, Vec<LearnedHash>), String> {
-    let root = resolve(pipeline_dir, path);
+/// The content hash of files a stage reads: every (name, blake3) in order, the hashes found
+/// through the store's stat cache so unchanged files are not reread.
+pub fn content_hash(files: &[ContentFile], cache: &FileCache) -> Result<String, String> {
     let mut combined = blake3::Hasher::new();
-    let mut learned = vec![];
-    for (relative, path, metadata) in list_files(&root)? {
-        let stamp = FileStamp::of(&metadata);
-        let hash = match cache.lookup(&path, stamp) {
-            Some(hash) => hash.to_string(),
-            None => {
-                let bytes = std::fs::read(&path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
-                let hash = pipeline_cache::hash_bytes(&bytes);
-                learned.push((path.clone(), stamp, hash.clone()));
-                hash
-            }
-        };
-        combined.update(relative.as_bytes());
+    for file in files {
+        let metadata =
+            std::fs::metadata(&file.path).map_err(|e| format!("cannot read {}: {e}", file.path.display()))?;
+        let hash =
+            cache.hash(&file.path, &metadata).map_err(|e| format!("cannot read {}: {e}", file.path.display()))?;
+        combined.update(file.name.as_bytes());
         combined.update(&[0]);
         combined.update(hash.as_bytes());
         combined.update(&[0]);
     }
-    Ok((combined.finalize().to_hex().to_string(), learned))
+    Ok(combined.finalize().to_hex().to_string())
 }

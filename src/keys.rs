@@ -1,6 +1,8 @@
 //! Stage keys. A key is blake3 over the canonical JSON of
-//! `{"device": D, "content": C, "inputs": [[PORT, HASH], …], "kind": K, "params": P, "version": V}`
-//! where `device` appears only for source stages and `content` only for `file` stages. Canonical
+//! `{"code": F, "content": C, "device": D, "inputs": [[PORT, HASH], …], "kind": K, "params": P, "version": V}`
+//! where `code` (the kind's build-time code fingerprint) appears for pure stages and simulated
+//! sources but never for hardware captures, `device` only for source stages, and `content` only
+//! for stages that read files outside the store (`file`, a replayed dataset). Canonical
 //! JSON: object keys sorted bytewise, no whitespace, numbers as serde_json prints them (integers
 //! exactly, floats in shortest round-trip form), so key order, comments, `1.0` versus `1.00` and
 //! spelling out a default never change a key, and -0.0 is written as 0.0.
@@ -16,6 +18,8 @@ pub struct KeyInputs<'a> {
     pub inputs: &'a [(String, String)],
     pub device: Option<&'a str>,
     pub content: Option<&'a str>,
+    /// The code fingerprint; `None` for a hardware capture (a pinned fact).
+    pub code: Option<&'a str>,
 }
 
 pub fn stage_key(k: &KeyInputs) -> String {
@@ -30,6 +34,9 @@ pub fn stage_key(k: &KeyInputs) -> String {
     }
     if let Some(content) = k.content {
         object.insert("content".into(), Value::from(content));
+    }
+    if let Some(code) = k.code {
+        object.insert("code".into(), Value::from(code));
     }
     blake3::hash(canonical_json(&Value::Object(object)).as_bytes()).to_hex().to_string()
 }

@@ -2,6 +2,7 @@
 //! incrementally over the content-addressed store. It knows no domain: stage kinds come from a
 //! [`stage_api::Registry`] the binary passes in.
 
+pub mod check;
 pub mod cli;
 mod commands;
 pub mod config;
@@ -20,8 +21,10 @@ pub mod sweep;
 pub mod sweep_file;
 mod sweep_run;
 
+include!(concat!(env!("OUT_DIR"), "/code_fingerprints.rs"));
+
 /// The domain kinds plus the engine's built-in `file` source.
 pub fn engine_registry(mut domain: stage_api::Registry) -> stage_api::Registry {
-    domain.add::<file_source::FileSource>();
+    domain.code_fingerprints(&CODE_FINGERPRINTS).add::<file_source::FileSource>();
     domain
 }

@@ -1,7 +1,7 @@
 //! What a run would do and why, computed without running anything: for each stage, cached or
 //! will run, with the reasons found by comparing against the last run of the same file.
 
-use crate::executor::{is_cached, node_key, Dag};
+use crate::executor::{is_cached, node_key, Dag, Keyed};
 use pipeline_cache::{ActionRecord, ObjectRef, RunRecord, RunStage, Store};
 use std::collections::{BTreeMap, BTreeSet};
 
@@ -30,7 +30,89 @@ pub struct Evaluation {
     pub verdict: Verdict,
     pub key: Option<String>,
     pub record: Option<ActionRecord>,
-    pub reasons: Vec<String>,
+    pub reasons: Vec<Reason>,
+}
+
+/// Why a stage will run (or may): each difference from the last run of the same file, as
+/// cargo's `DirtyReason` does for its units. Rendered to text in one place, `Display`.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Reason {
+    NeverRun,
+    /// `--recapture` (a source) or `--force` (a pure stage).
+    RecomputeAsked {
+        source: bool,
+    },
+    KindChanged {
+        from: String,
+        to: String,
+    },
+    VersionBumped {
+        from: u32,
+        to: u32,
+    },
+    /// The code fingerprint of the kind (its module or anything it uses) changed.
+    CodeChanged {
+        kind: String,
+    },
+    ParamChanged {
+        name: String,
+        from: Option<serde_json::Value>,
+        to: Option<serde_json::Value>,
+    },
+    InputChanged {
+        port: String,
+    },
+    /// The files a stage reads outside the store changed.
+    ContentChanged {
+        stage_kind: String,
+    },
+    /// Same key as last time, but its objects are gone (collected, or quarantined as corrupt).
+    OutputsGone,
+    WaitsFor {
+        stages: Vec<String>,
+    },
+    /// The key differs and none of the recorded parts explains it (a record of an older tool).
+    KeyChanged,
+    CannotKey {
+        message: String,
+    },
+}
+
+impl std::fmt::Display for Reason {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let show = |v: &Option<serde_json::Value>| v.as_ref().map_or("(unset)".to_string(), |v| v.to_string());
+        match self {
+            Reason::NeverRun => write!(f, "never run"),
+            Reason::RecomputeAsked { source: true } => write!(f, "recapture asked (--recapture)"),
+            Reason::RecomputeAsked { source: false } => write!(f, "recomputation asked (--force)"),
+            Reason::KindChanged { from, to } => write!(f, "kind changed from `{from}` to `{to}`"),
+            Reason::VersionBumped { from, to } => write!(f, "kind version bumped from {from} to {to}"),
+            Reason::CodeChanged { kind } => write!(f, "code of `{kind}` changed (its module or one it uses)"),
+            Reason::ParamChanged { name, from, to } => {
+                write!(f, "parameter `{name}` changed from {} to {}", show(from), show(to))
+            }
+            Reason::InputChanged { port } => write!(f, "input `{port}` changed"),
+            Reason::ContentChanged { stage_kind } if stage_kind == crate::file_source::KIND => {
+                write!(f, "the content of `path` changed")
+            }
+            Reason::ContentChanged { .. } => write!(f, "the files it reads changed"),
+            Reason::OutputsGone => {
+                write!(f, "its outputs are no longer in the store (collected, or corrupt and quarantined)")
+            }
+            Reason::WaitsFor { stages } => write!(
+                f,
+                "waits for {}, which will run; skipped if it reproduces identical output (early cutoff)",
+                stages.iter().map(|s| format!("`{s}`")).collect::<Vec<_>>().join(", ")
+            ),
+            Reason::KeyChanged => write!(f, "its key changed"),
+            Reason::CannotKey { message } => write!(f, "{message}"),
+        }
+    }
+}
+
+/// Reasons as one line of text.
+pub fn reasons_text(reasons: &[Reason]) -> String {
+    reasons.iter().map(Reason::to_string).collect::<Vec<_>>().join("; ")
 }
 
 pub fn evaluate(
@@ -39,7 +121,7 @@ pub fn evaluate(
     last_run: Option<&RunRecord>,
     recapture: &BTreeSet<String>,
 ) -> Vec<Evaluation> {
-    let mut file_cache = store.file_cache();
+    let file_cache = store.file_cache();
     let mut evaluations: Vec<Option<Evaluation>> = (0..dag.nodes.len()).map(|_| None).collect();
     for &n in &dag.order {
         let node = &dag.nodes[n];
@@ -54,29 +136,32 @@ pub fn evaluate(
             }
         }
         let evaluation = if !waiting_on.is_empty() {
-            reasons.push(format!(
-                "waits for {}, which will run; skipped if it reproduces identical output (early cutoff)",
-                waiting_on.iter().map(|s| format!("`{s}`")).collect::<Vec<_>>().join(", ")
-            ));
+            reasons.push(Reason::WaitsFor { stages: waiting_on });
             Evaluation { verdict: Verdict::Depends, key: None, record: None, reasons }
         } else {
-            match node_key(node, &inputs, &mut file_cache) {
-                Err(message) => Evaluation { verdict: Verdict::Error, key: None, record: None, reasons: vec![message] },
-                Ok(key) => {
+            match node_key(node, &inputs, &file_cache) {
+                Err(message) => Evaluation {
+                    verdict: Verdict::Error,
+                    key: None,
+                    record: None,
+                    reasons: vec![Reason::CannotKey { message }],
+                },
+                Ok(keyed) => {
                     let recapture_asked = recapture.contains(&node.label);
-                    match is_cached(store, node, &key, recapture_asked) {
+                    match is_cached(store, node, &keyed.key, recapture_asked) {
                         Some(record) => Evaluation {
                             verdict: Verdict::Cached,
-                            key: Some(key),
+                            key: Some(keyed.key),
                             record: Some(record),
                             reasons: vec![],
                         },
                         None => {
                             if recapture_asked {
-                                reasons.insert(0, "recapture asked (--recapture)".into());
+                                let source = matches!(node.stage().role, stage_api::Role::Source { .. });
+                                reasons.insert(0, Reason::RecomputeAsked { source });
                             }
-                            explain_miss(&mut reasons, node, previous, &inputs, &key);
-                            Evaluation { verdict: Verdict::WillRun, key: Some(key), record: None, reasons }
+                            explain_miss(&mut reasons, node, previous, &inputs, &keyed);
+                            Evaluation { verdict: Verdict::WillRun, key: Some(keyed.key), record: None, reasons }
                         }
                     }
                 }
@@ -84,18 +169,28 @@ pub fn evaluate(
         };
         evaluations[n] = Some(evaluation);
     }
+    let _ = file_cache.save();
+    store.save_verified();
     evaluations.into_iter().map(|e| e.expect("every node evaluated in order")).collect()
 }
 
-/// Differences of kind version and parameters against the previous run.
-fn changes_since(node: &crate::executor::Node, previous: Option<&RunStage>) -> Vec<String> {
+/// Differences of kind, version, code and parameters against the previous run.
+fn changes_since(node: &crate::executor::Node, previous: Option<&RunStage>) -> Vec<Reason> {
     let stage = node.stage();
     let Some(previous) = previous else { return vec![] };
     let mut reasons = vec![];
     if previous.kind != stage.kind.kind() {
-        reasons.push(format!("kind changed from `{}` to `{}`", previous.kind, stage.kind.kind()));
+        reasons.push(Reason::KindChanged { from: previous.kind.clone(), to: stage.kind.kind().to_string() });
     } else if previous.kind_version != stage.kind.version() {
-        reasons.push(format!("kind version bumped from {} to {}", previous.kind_version, stage.kind.version()));
+        reasons.push(Reason::VersionBumped { from: previous.kind_version, to: stage.kind.version() });
+    }
+    let code_keyed = match &stage.role {
+        stage_api::Role::Pure => true,
+        stage_api::Role::Source { simulated, .. } => *simulated,
+    };
+    let code_changed = previous.code.as_deref().is_some_and(|c| c != stage.kind.code_fingerprint());
+    if previous.kind == stage.kind.kind() && code_keyed && code_changed {
+        reasons.push(Reason::CodeChanged { kind: stage.kind.kind().to_string() });
     }
     let empty = serde_json::Map::new();
     let old = previous.params.as_object().unwrap_or(&empty);
@@ -104,39 +199,35 @@ fn changes_since(node: &crate::executor::Node, previous: Option<&RunStage>) -> V
     for name in names {
         let (before, after) = (old.get(name), new.get(name));
         if before != after {
-            let show = |v: Option<&serde_json::Value>| v.map_or("(unset)".to_string(), |v| v.to_string());
-            reasons.push(format!("parameter `{name}` changed from {} to {}", show(before), show(after)));
+            reasons.push(Reason::ParamChanged { name: name.clone(), from: before.cloned(), to: after.cloned() });
         }
     }
     reasons
 }
 
 fn explain_miss(
-    reasons: &mut Vec<String>,
+    reasons: &mut Vec<Reason>,
     node: &crate::executor::Node,
     previous: Option<&RunStage>,
     inputs: &[(String, ObjectRef)],
-    key: &str,
+    keyed: &Keyed,
 ) {
     let Some(previous) = previous else {
         if reasons.is_empty() {
-            reasons.push("never run".into());
+            reasons.push(Reason::NeverRun);
         }
         return;
     };
     for (port, output) in inputs {
         if previous.inputs.get(port) != Some(&output.hash) {
-            reasons.push(format!("input `{port}` changed"));
+            reasons.push(Reason::InputChanged { port: port.clone() });
         }
     }
+    if keyed.content.is_some() && previous.content.as_ref().is_none_or(|c| Some(c) != keyed.content.as_ref()) {
+        reasons.push(Reason::ContentChanged { stage_kind: node.stage().kind.kind().to_string() });
+    }
     if reasons.is_empty() {
-        if previous.key == key {
-            reasons.push("its outputs are no longer in the store (collected, or corrupt and quarantined)".into());
-        } else if node.stage().kind.kind() == crate::file_source::KIND {
-            reasons.push("the content of `path` changed".into());
-        } else {
-            reasons.push("its key changed".into());
-        }
+        reasons.push(if previous.key == keyed.key { Reason::OutputsGone } else { Reason::KeyChanged });
     }
 }
 
@@ -150,5 +241,7 @@ pub fn run_stage(node: &crate::executor::Node, record: &ActionRecord) -> RunStag
         params: stage.params_json.clone(),
         inputs: record.inputs.iter().cloned().collect::<BTreeMap<_, _>>(),
         outputs: record.outputs.clone(),
+        code: record.code.clone(),
+        content: record.content.clone(),
     }
 }

@@ -2,7 +2,7 @@
 //! replay it, bad datasets, device time-outs and failures, thread-count independence.
 
 mod common;
-use common::{events, pipeline, replay_pipeline, stderr, Workspace, SMALL_CAPTURE};
+use common::{events, pipeline, replay_pipeline, stderr, tree_snapshot, Workspace, SMALL_CAPTURE};
 use std::process::Command;
 
 fn ok(ws: &Workspace, args: &[&str]) -> String {
@@ -91,17 +91,31 @@ fn edit_manifest(dir: &std::path::Path, edit: impl FnOnce(&mut serde_json::Value
 }
 
 /// Replays the damaged dataset and returns the failure message; asserts nothing was stored.
+/// Problems with the files a replay reads (missing, escaping, unparsable manifest) are found
+/// when the pipeline is loaded: a configuration error (exit 2) before the store is touched.
+/// Problems inside the frames are found by the replay itself (exit 1).
 fn replay_failure(ws: &Workspace) -> String {
     ws.write("replay.toml", &replay_pipeline("recorded"));
     let store = ws.path().join("replay-store");
+    let before = tree_snapshot(&store);
     let out = pipeline(ws, &["run", "replay.toml", "--json", "--store", store.to_str().unwrap()]);
-    assert_eq!(out.status.code(), Some(1), "{}", stderr(&out));
-    let captures = store.join("captures");
-    assert!(
-        !captures.exists() || std::fs::read_dir(&captures).unwrap().count() == 0,
-        "a failed validation must store nothing"
-    );
-    events(&String::from_utf8(out.stdout).unwrap())["dense"]["message"].as_str().unwrap().to_string()
+    match out.status.code() {
+        Some(2) => {
+            assert!(before == tree_snapshot(&store), "a configuration error must not touch the store");
+            let message = stderr(&out);
+            assert!(message.contains("stage `dense` cannot read its `dataset`"), "{message}");
+            message
+        }
+        Some(1) => {
+            let captures = store.join("captures");
+            assert!(
+                !captures.exists() || std::fs::read_dir(&captures).unwrap().count() == 0,
+                "a failed validation must store nothing"
+            );
+            events(&String::from_utf8(out.stdout).unwrap())["dense"]["message"].as_str().unwrap().to_string()
+        }
+        other => panic!("exit {other:?}: {}", stderr(&out)),
+    }
 }
 
 #[test]

@@ -11,9 +11,11 @@ use pipeline::executor::{node_key, Dag};
 use proptest::prelude::*;
 use std::sync::Arc;
 
+include!(concat!(env!("OUT_DIR"), "/testkit_code_fingerprints.rs"));
+
 fn registry() -> stage_api::Registry {
     let mut r = stage_api::Registry::new();
-    r.add::<kinds::Number>();
+    r.code_fingerprints(&TESTKIT_CODE_FINGERPRINTS).add::<kinds::Number>();
     pipeline::engine_registry(r)
 }
 
@@ -23,8 +25,8 @@ fn key_of(text: &str) -> String {
     std::fs::write(&path, text).unwrap();
     let pipeline = Arc::new(config::load(&path, &[], &registry()).unwrap());
     let dag = Dag::from_pipeline(pipeline);
-    let mut cache = pipeline_cache::FileCache::load(dir.path().join("cache.json"));
-    node_key(&dag.nodes[0], &[], &mut cache).unwrap()
+    let cache = pipeline_cache::FileCache::load(dir.path().join("cache.json"));
+    node_key(&dag.nodes[0], &[], &cache).unwrap().key
 }
 
 /// Ways to write the same f64 in TOML.

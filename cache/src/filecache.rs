@@ -1,15 +1,32 @@
-//! Remembers the hash of input files by (size, mtime, inode), as git's index does, so an
-//! unchanged large input is not rehashed on every run. A stamp that differs in any field means
-//! the file is hashed again.
+//! Remembers the blake3 of files by their stat stamp (size, mtime, ctime, inode), as git's index
+//! does, so an unchanged large file is not rehashed on every run. Two rules keep it honest:
+//!
+//! - **ctime is in the stamp.** `cp -p` or `rsync -t` can put a rewritten file's mtime back;
+//!   nothing can set its ctime, which moves on every write or metadata change.
+//! - **Racy entries are not trusted** (git's "racy clean" rule). A file written within
+//!   [`TIMESTAMP_GRANULARITY_NS`] before it was hashed could be written again in the same
+//!   timestamp tick without its stamp changing, so such an entry is rehashed, and trusted only
+//!   once a hash was taken a full tick after the last change.
+//!
+//! The same cache, over store objects, records which objects were verified (their hash checked)
+//! and under which stamp: a cached result is trusted by a stat, and rehashed when the stamp moved.
 
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
+use std::io::Read;
 use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+/// The coarsest file timestamp tick this cache allows for: ext3 and HFS+ keep whole seconds,
+/// FAT two; kernels stamp files from a coarse clock even on nanosecond file systems.
+pub const TIMESTAMP_GRANULARITY_NS: i128 = 2_000_000_000;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct FileStamp {
     pub size: u64,
     pub mtime_ns: i128,
+    #[serde(default)]
+    pub ctime_ns: i128,
     pub inode: u64,
 }
 
@@ -19,8 +36,13 @@ impl FileStamp {
         FileStamp {
             size: metadata.len(),
             mtime_ns: metadata.mtime() as i128 * 1_000_000_000 + metadata.mtime_nsec() as i128,
+            ctime_ns: metadata.ctime() as i128 * 1_000_000_000 + metadata.ctime_nsec() as i128,
             inode: metadata.ino(),
         }
+    }
+
+    fn last_change_ns(&self) -> i128 {
+        self.mtime_ns.max(self.ctime_ns)
     }
 }
 
@@ -28,42 +50,132 @@ impl FileStamp {
 struct Entry {
     stamp: FileStamp,
     hash: String,
+    /// Wall clock (ns since the epoch) just before the file was read for `hash`.
+    #[serde(default)]
+    hashed_at_ns: i128,
 }
 
+impl Entry {
+    fn trusted_for(&self, stamp: FileStamp) -> bool {
+        self.stamp == stamp && self.hashed_at_ns > stamp.last_change_ns() + TIMESTAMP_GRANULARITY_NS
+    }
+}
+
+/// Thread-safe: key computations and cache checks look it up from several threads at once.
 pub struct FileCache {
     path: PathBuf,
-    entries: BTreeMap<String, Entry>,
-    dirty: bool,
+    entries: Mutex<BTreeMap<String, Entry>>,
+    dirty: std::sync::atomic::AtomicBool,
+}
+
+pub fn now_ns() -> i128 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as i128).unwrap_or(0)
+}
+
+/// blake3 of a file's bytes, read in chunks (files can be larger than memory).
+pub fn hash_file(path: &Path) -> std::io::Result<String> {
+    let mut file = std::fs::File::open(path)?;
+    let mut hasher = blake3::Hasher::new();
+    let mut buffer = vec![0u8; 1 << 20];
+    loop {
+        let read = file.read(&mut buffer)?;
+        if read == 0 {
+            break;
+        }
+        hasher.update(&buffer[..read]);
+    }
+    Ok(hasher.finalize().to_hex().to_string())
 }
 
 impl FileCache {
     /// Loads the cache; an unreadable cache is treated as empty (it only saves work).
     pub fn load(path: PathBuf) -> FileCache {
         let entries = std::fs::read(&path).ok().and_then(|b| serde_json::from_slice(&b).ok()).unwrap_or_default();
-        FileCache { path, entries, dirty: false }
+        FileCache { path, entries: Mutex::new(entries), dirty: false.into() }
     }
 
-    pub fn lookup(&self, file: &Path, stamp: FileStamp) -> Option<&str> {
-        let entry = self.entries.get(file.to_str()?)?;
-        // Nanosecond mtimes make a same-size rewrite within one tick vanishingly unlikely.
-        (entry.stamp == stamp).then_some(entry.hash.as_str())
+    /// The remembered hash of `file`, if its stamp is unchanged and was taken a tick after its
+    /// last change.
+    pub fn lookup(&self, file: &Path, stamp: FileStamp) -> Option<String> {
+        let entries = self.entries.lock().unwrap();
+        let entry = entries.get(file.to_str()?)?;
+        entry.trusted_for(stamp).then(|| entry.hash.clone())
     }
 
-    pub fn insert(&mut self, file: &Path, stamp: FileStamp, hash: String) {
+    /// Remembers `hash` for `file` as read at `hashed_at_ns` (taken before reading).
+    pub fn insert(&self, file: &Path, stamp: FileStamp, hash: String, hashed_at_ns: i128) {
         if let Some(name) = file.to_str() {
-            self.entries.insert(name.to_string(), Entry { stamp, hash });
-            self.dirty = true;
+            self.entries.lock().unwrap().insert(name.to_string(), Entry { stamp, hash, hashed_at_ns });
+            self.dirty.store(true, std::sync::atomic::Ordering::Relaxed);
         }
+    }
+
+    /// The content hash of `file` with the stamp it had: from the cache when trusted, else read.
+    pub fn hash(&self, file: &Path, metadata: &std::fs::Metadata) -> std::io::Result<String> {
+        let stamp = FileStamp::of(metadata);
+        if let Some(hash) = self.lookup(file, stamp) {
+            return Ok(hash);
+        }
+        let started = now_ns();
+        let hash = hash_file(file)?;
+        self.insert(file, stamp, hash.clone(), started);
+        Ok(hash)
     }
 
     /// Writes the cache back if it changed. Concurrent runs may overwrite each other's additions;
-    /// that costs a rehash, never a wrong result, because a stale entry fails the stamp check.
-    pub fn save(&mut self) -> std::io::Result<()> {
-        if self.dirty {
-            let bytes = serde_json::to_vec(&self.entries).expect("file cache serializes");
+    /// that costs a rehash, never a wrong result, because a stale entry fails the stamp check. A
+    /// read-only store keeps its old cache.
+    pub fn save(&self) -> std::io::Result<()> {
+        if self.dirty.swap(false, std::sync::atomic::Ordering::Relaxed) {
+            let bytes = serde_json::to_vec(&*self.entries.lock().unwrap()).expect("file cache serializes");
             crate::write_atomic(&self.path, &bytes)?;
-            self.dirty = false;
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn set_mtime(path: &Path, mtime: std::time::SystemTime) {
+        std::fs::File::options().write(true).open(path).unwrap().set_modified(mtime).unwrap();
+    }
+
+    #[test]
+    fn a_rewrite_with_its_old_size_and_mtime_is_seen() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("input.bin");
+        std::fs::write(&file, b"aaaa").unwrap();
+        let old = std::time::SystemTime::now() - std::time::Duration::from_secs(3600);
+        set_mtime(&file, old);
+        let cache = FileCache::load(dir.path().join("cache.json"));
+        let first = FileStamp::of(&std::fs::metadata(&file).unwrap());
+        // As if hashed long after the last change: trusted.
+        cache.insert(&file, first, hash_file(&file).unwrap(), first.last_change_ns() + 10 * TIMESTAMP_GRANULARITY_NS);
+        assert!(cache.lookup(&file, first).is_some());
+        // `cp -p`: same size, the old mtime restored; only ctime moves.
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        std::fs::write(&file, b"bbbb").unwrap();
+        set_mtime(&file, old);
+        let second = FileStamp::of(&std::fs::metadata(&file).unwrap());
+        assert_eq!((first.size, first.mtime_ns, first.inode), (second.size, second.mtime_ns, second.inode));
+        assert_eq!(cache.lookup(&file, second), None, "ctime moved: the entry must not be trusted");
+        assert_eq!(cache.hash(&file, &std::fs::metadata(&file).unwrap()).unwrap(), hash_file(&file).unwrap());
+        assert_eq!(hash_file(&file).unwrap(), blake3::hash(b"bbbb").to_hex().to_string());
+    }
+
+    #[test]
+    fn a_file_changed_just_before_hashing_is_racy() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("input.bin");
+        std::fs::write(&file, b"aaaa").unwrap();
+        let cache = FileCache::load(dir.path().join("cache.json"));
+        cache.hash(&file, &std::fs::metadata(&file).unwrap()).unwrap();
+        let stamp = FileStamp::of(&std::fs::metadata(&file).unwrap());
+        assert_eq!(cache.lookup(&file, stamp), None, "hashed within one tick of its last change: not trusted");
+        // Hashed a full tick after its last change: trusted.
+        cache.insert(&file, stamp, "h".into(), stamp.last_change_ns() + TIMESTAMP_GRANULARITY_NS + 1);
+        assert_eq!(cache.lookup(&file, stamp).as_deref(), Some("h"));
     }
 }

@@ -11,7 +11,8 @@
 //! runs/<id>.json          last run of each pipeline file (roots)
 //! locks/                  per-key lock files
 //! quarantine/             corrupt objects moved aside, for inspection
-//! filecache.json          (path, size, mtime, inode) -> hash, so unchanged inputs are not rehashed
+//! filecache.json          (path, size, mtime, ctime, inode) -> hash, so unchanged inputs are not rehashed
+//! verified.json           object -> the stamp it had when its hash was last checked
 //! store.lock              shared by runs, exclusive for gc
 //! ```
 
@@ -20,8 +21,8 @@ mod filecache;
 mod maintenance;
 mod records;
 
-pub use atomic::{is_temp_name, write_atomic};
-pub use filecache::{FileCache, FileStamp};
+pub use atomic::{is_temp_name, sync_dir, write_atomic};
+pub use filecache::{hash_file, FileCache, FileStamp, TIMESTAMP_GRANULARITY_NS};
 pub use maintenance::{FsckProblem, FsckReport, GcReport};
 pub use records::*;
 
@@ -52,25 +53,38 @@ pub fn hash_bytes(bytes: &[u8]) -> String {
     blake3::hash(bytes).to_hex().to_string()
 }
 
-#[derive(Clone, Debug)]
+#[derive(Clone)]
 pub struct Store {
     root: PathBuf,
+    /// Objects whose hash was checked, by the stamp they had then (`verified.json`): a cached
+    /// result is trusted on a stat, and rehashed when the object's stamp moved.
+    verified: std::sync::Arc<std::sync::OnceLock<FileCache>>,
+}
+
+impl std::fmt::Debug for Store {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Store").field("root", &self.root).finish()
+    }
 }
 
 /// Held for the duration of a lock; the lock is released when dropped (or when the process dies).
+/// `None` inside: a read-only store, where nothing can be written and no lock file created.
 pub struct LockGuard {
-    _file: File,
+    _file: Option<File>,
 }
 
 impl Store {
-    /// Opens the store at `root`, creating its directories if needed.
+    /// Opens the store at `root`, creating its directories if needed (a read-only store that
+    /// has them all opens too).
     pub fn open(root: impl Into<PathBuf>) -> Result<Store> {
         let root = root.into();
         for dir in ["objects", "actions", "captures", "runs", "locks", "quarantine"] {
             let path = root.join(dir);
-            fs::create_dir_all(&path).map_err(io_err(&path))?;
+            if !path.is_dir() {
+                create_dir_durable(&path)?;
+            }
         }
-        Ok(Store { root })
+        Ok(Store { root, verified: Default::default() })
     }
 
     pub fn root(&self) -> &Path {
@@ -85,29 +99,75 @@ impl Store {
         self.root.join("actions").join(&key[..2]).join(format!("{}.json", &key[2..]))
     }
 
-    /// Stores `bytes` and returns its reference; an object already present is not rewritten.
+    /// Stores `bytes` and returns its reference. An object already present is kept only once
+    /// verified (its hash checked now, or its stamp unchanged since it last was): a corrupt one
+    /// is quarantined and written anew, so a rerun heals the store instead of pointing at it.
     pub fn put_blob(&self, bytes: &[u8]) -> Result<ObjectRef> {
         let hash = hash_bytes(bytes);
         let reference = ObjectRef { hash, bytes: bytes.len() as u64 };
-        if self.blob_present(&reference) {
-            return Ok(reference);
+        match self.verify_object(&reference) {
+            Ok(()) => return Ok(reference),
+            Err(StoreError::Missing { .. } | StoreError::Corrupt { .. }) => {}
+            Err(e) => return Err(e),
         }
         let path = self.object_path(&reference.hash);
-        let dir = path.parent().unwrap();
-        fs::create_dir_all(dir).map_err(io_err(dir))?;
+        create_dir_durable(path.parent().unwrap())?;
+        let started = filecache::now_ns();
         write_atomic(&path, bytes).map_err(io_err(&path))?;
+        self.remember_verified(&path, &reference.hash, started);
         Ok(reference)
     }
 
-    /// True when the object exists with the recorded size (a cheap check; reads rehash).
+    /// True when the object exists with the recorded size (a stat; see `verify_object`).
     pub fn blob_present(&self, reference: &ObjectRef) -> bool {
         fs::metadata(self.object_path(&reference.hash)).map(|m| m.len() == reference.bytes).unwrap_or(false)
+    }
+
+    fn verified_cache(&self) -> &FileCache {
+        self.verified.get_or_init(|| FileCache::load(self.root.join("verified.json")))
+    }
+
+    fn remember_verified(&self, path: &Path, hash: &str, hashed_at_ns: i128) {
+        if let Ok(metadata) = fs::metadata(path) {
+            self.verified_cache().insert(path, FileStamp::of(&metadata), hash.to_string(), hashed_at_ns);
+        }
+    }
+
+    /// Checks that an object is intact: a stat when its stamp is the one it had when last
+    /// verified, else a rehash. A corrupt object is quarantined.
+    pub fn verify_object(&self, reference: &ObjectRef) -> Result<()> {
+        let path = self.object_path(&reference.hash);
+        let metadata = match fs::metadata(&path) {
+            Ok(m) => m,
+            Err(e) if e.kind() == io::ErrorKind::NotFound => {
+                return Err(StoreError::Missing { hash: reference.hash.clone() })
+            }
+            Err(e) => return Err(io_err(&path)(e)),
+        };
+        if metadata.len() != reference.bytes {
+            let detail = format!("{} bytes, expected {}", metadata.len(), reference.bytes);
+            return Err(self.quarantine(&reference.hash, detail));
+        }
+        let actual = self.verified_cache().hash(&path, &metadata).map_err(io_err(&path))?;
+        if actual != reference.hash {
+            return Err(self.quarantine(&reference.hash, format!("content hashes to {actual}")));
+        }
+        Ok(())
+    }
+
+    /// Writes the verification stamps learned in this process (a read-only store keeps its old
+    /// ones: they only save rehashing).
+    pub fn save_verified(&self) {
+        if let Some(cache) = self.verified.get() {
+            let _ = cache.save();
+        }
     }
 
     /// Reads an object and checks its size and hash. A corrupt object is moved to quarantine so
     /// that it is never used again and the producing stage can be recomputed.
     pub fn get_blob(&self, reference: &ObjectRef) -> Result<Vec<u8>> {
         let path = self.object_path(&reference.hash);
+        let started = filecache::now_ns();
         let bytes = match fs::read(&path) {
             Ok(bytes) => bytes,
             Err(e) if e.kind() == io::ErrorKind::NotFound => {
@@ -123,6 +183,7 @@ impl Store {
         if actual != reference.hash {
             return Err(self.quarantine(&reference.hash, format!("content hashes to {actual}")));
         }
+        self.remember_verified(&path, &actual, started);
         Ok(bytes)
     }
 
@@ -141,6 +202,23 @@ impl Store {
             tree.files.insert(name.clone(), self.put_blob(bytes)?);
         }
         Ok((self.put_blob(&tree_bytes(&tree))?, tree))
+    }
+
+    /// Verifies every object of an action's outputs, trees and files (stats for objects verified
+    /// before and unchanged since; see `verify_object`). Records from before `output_files`
+    /// existed read their trees.
+    pub fn verify_outputs(&self, record: &ActionRecord) -> Result<()> {
+        for (port, tree) in &record.outputs {
+            self.verify_object(tree)?;
+            let files = match record.output_files.get(port) {
+                Some(files) => files.clone(),
+                None => self.get_tree(tree)?.files,
+            };
+            for file in files.values() {
+                self.verify_object(file)?;
+            }
+        }
+        Ok(())
     }
 
     /// True when an action's outputs, trees and files, are all present with their recorded sizes
@@ -190,7 +268,7 @@ impl Store {
     /// Appends a capture of a source stage; earlier captures are kept.
     pub fn add_capture(&self, action: ActionRecord) -> Result<CaptureRecord> {
         let dir = self.capture_dir(&action.key);
-        fs::create_dir_all(&dir).map_err(io_err(&dir))?;
+        create_dir_durable(&dir)?;
         let sequence = self.capture_sequences(&action.key)?.last().map_or(0, |s| s + 1);
         let record = CaptureRecord { sequence, action };
         write_json(&dir.join(format!("{sequence:06}.json")), &record)?;
@@ -274,9 +352,18 @@ impl Store {
     }
 
     fn lock_file(&self, path: &Path, exclusive: bool) -> Result<LockGuard> {
-        let file = fs::OpenOptions::new().create(true).truncate(false).write(true).open(path).map_err(io_err(path))?;
+        let file = match fs::OpenOptions::new().create(true).truncate(false).write(true).open(path) {
+            Ok(file) => file,
+            // A shared lock needs no write access: a read-only store is read under the lock file
+            // it has, or, without one, unlocked (nothing can collect a read-only store meanwhile).
+            Err(e) if !exclusive && is_read_only(&e) => match File::open(path) {
+                Ok(file) => file,
+                Err(_) => return Ok(LockGuard { _file: None }),
+            },
+            Err(e) => return Err(io_err(path)(e)),
+        };
         if exclusive { file.lock() } else { file.lock_shared() }.map_err(io_err(path))?;
-        Ok(LockGuard { _file: file })
+        Ok(LockGuard { _file: Some(file) })
     }
 
     pub fn file_cache(&self) -> FileCache {
@@ -290,9 +377,33 @@ pub fn tree_bytes(tree: &Tree) -> Vec<u8> {
     serde_json::to_vec(tree).expect("trees always serialize")
 }
 
+/// True for the errors a write to a read-only store gives.
+pub fn is_read_only(e: &io::Error) -> bool {
+    e.kind() == io::ErrorKind::PermissionDenied || e.raw_os_error() == Some(libc::EROFS)
+}
+
+/// Creates a directory (and its missing parents) so that it survives a crash: each new
+/// directory's parent is fsynced after it is made, or a power loss can forget an entry that
+/// records already point into.
+pub fn create_dir_durable(dir: &Path) -> Result<()> {
+    if dir.as_os_str().is_empty() || dir.is_dir() {
+        return Ok(());
+    }
+    if let Some(parent) = dir.parent() {
+        create_dir_durable(parent)?;
+    }
+    match fs::create_dir(dir) {
+        Ok(()) => {}
+        Err(e) if e.kind() == io::ErrorKind::AlreadyExists && dir.is_dir() => return Ok(()),
+        Err(e) => return Err(io_err(dir)(e)),
+    }
+    let parent = dir.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    sync_dir(parent).map_err(io_err(parent))
+}
+
 fn write_json<T: serde::Serialize>(path: &Path, value: &T) -> Result<()> {
     let dir = path.parent().unwrap();
-    fs::create_dir_all(dir).map_err(io_err(dir))?;
+    create_dir_durable(dir)?;
     let bytes = serde_json::to_vec(value).expect("records always serialize");
     write_atomic(path, &bytes).map_err(io_err(path))
 }
@@ -368,6 +479,8 @@ mod tests {
             output_bytes: Default::default(),
             output_files: Default::default(),
             metrics: Default::default(),
+            code: None,
+            content: None,
             provenance: Provenance {
                 pipeline_file: "p.toml".into(),
                 pipeline_hash: "0".into(),

@@ -1,6 +1,6 @@
 //! Whole-store checks and garbage collection.
 
-use crate::{hash_bytes, is_temp_name, list_dir_names, ObjectRef, Result, Store, Tree};
+use crate::{hash_file, is_temp_name, list_dir_names, ObjectRef, Result, Store, Tree};
 use std::collections::BTreeSet;
 use std::fs;
 use std::path::PathBuf;
@@ -11,7 +11,7 @@ pub enum FsckProblem {
     Corrupt { hash: String, path: PathBuf },
     /// A record names an object the store does not have.
     Missing { hash: String, referenced_by: String },
-    /// A record that cannot be parsed.
+    /// A record that cannot be parsed (truncated, or not a record).
     BadRecord { path: PathBuf, detail: String },
 }
 
@@ -20,6 +20,10 @@ pub struct FsckReport {
     pub objects_checked: usize,
     pub bytes_checked: u64,
     pub problems: Vec<FsckProblem>,
+    /// What `--repair` did, one line each.
+    pub repairs: Vec<String>,
+    /// Captures whose objects are gone: they cannot be recomputed, only captured again.
+    pub lost_captures: Vec<String>,
 }
 
 #[derive(Debug, Default)]
@@ -29,34 +33,100 @@ pub struct GcReport {
     pub objects_kept: usize,
     pub actions_removed: usize,
     pub temp_files_removed: usize,
+    pub lock_files_removed: usize,
+    /// Records that could not be read; they were skipped.
+    pub bad_records: Vec<(PathBuf, String)>,
+    /// True when objects were kept because a capture record was unreadable (its objects cannot
+    /// be told apart from garbage, and a capture must never be lost).
+    pub objects_kept_for_bad_capture: bool,
+}
+
+/// Who refers to a set of objects.
+#[derive(Debug, Clone, PartialEq)]
+enum Owner {
+    Action(PathBuf, String),
+    Capture(PathBuf, String),
+    Run(String),
+}
+
+impl Owner {
+    fn describe(&self) -> String {
+        match self {
+            Owner::Action(_, stage) => format!("action of stage '{stage}'"),
+            Owner::Capture(_, stage) => format!("capture of stage '{stage}'"),
+            Owner::Run(what) => what.clone(),
+        }
+    }
+}
+
+struct References {
+    owners: Vec<(Owner, Vec<ObjectRef>)>,
+    bad: Vec<(PathBuf, String)>,
+    bad_captures: usize,
 }
 
 impl Store {
-    /// Rehashes every object and checks that every record's objects exist.
-    pub fn fsck(&self) -> Result<FsckReport> {
+    /// Rehashes every object and checks that every record's objects exist. Unreadable records
+    /// are reported and skipped. With `repair`: corrupt objects go to quarantine, action records
+    /// that name a missing or corrupt object are removed (the next run recomputes them),
+    /// unreadable records are moved to `quarantine/records/`; lost captures are listed.
+    pub fn fsck(&self, repair: bool) -> Result<FsckReport> {
         let mut report = FsckReport::default();
+        let mut corrupt = BTreeSet::new();
         for (hash, path) in self.object_files()? {
-            let bytes = fs::read(&path).map_err(crate::io_err(&path))?;
             report.objects_checked += 1;
-            report.bytes_checked += bytes.len() as u64;
-            if hash_bytes(&bytes) != hash {
-                report.problems.push(FsckProblem::Corrupt { hash, path });
+            let actual = match hash_file(&path) {
+                Ok(actual) => actual,
+                Err(e) => format!("unreadable: {e}"),
+            };
+            report.bytes_checked += fs::metadata(&path).map(|m| m.len()).unwrap_or(0);
+            if actual != hash {
+                report.problems.push(FsckProblem::Corrupt { hash: hash.clone(), path });
+                if repair {
+                    self.quarantine(&hash, "fsck --repair".into());
+                    report.repairs.push(format!("moved corrupt object {hash} to quarantine/"));
+                }
+                corrupt.insert(hash);
             }
         }
-        let corrupt: BTreeSet<String> = report
-            .problems
-            .iter()
-            .filter_map(|p| match p {
-                FsckProblem::Corrupt { hash, .. } => Some(hash.clone()),
-                _ => None,
-            })
-            .collect();
-        for (owner, outputs) in self.referenced_outputs(&mut report.problems)? {
+        let references = self.references()?;
+        for (path, detail) in &references.bad {
+            report.problems.push(FsckProblem::BadRecord { path: path.clone(), detail: detail.clone() });
+            if repair {
+                let to = self.quarantine_record(path);
+                report.repairs.push(format!("moved unreadable record {} to {}", path.display(), to.display()));
+            }
+        }
+        for (owner, outputs) in &references.owners {
+            let before = report.problems.len();
             for output in outputs {
-                self.check_reference(&output, &owner, &corrupt, &mut report.problems);
+                self.check_reference(output, &owner.describe(), &corrupt, &mut report.problems);
+            }
+            let broken = report.problems.len() > before || outputs.iter().any(|o| self.touches(o, &corrupt));
+            if !broken {
+                continue;
+            }
+            match owner {
+                Owner::Action(path, stage) if repair => {
+                    fs::remove_file(path).map_err(crate::io_err(path))?;
+                    report
+                        .repairs
+                        .push(format!("removed the action record of stage '{stage}': the next run recomputes it"));
+                }
+                Owner::Capture(_, stage) => report.lost_captures.push(stage.clone()),
+                _ => {}
             }
         }
         Ok(report)
+    }
+
+    fn quarantine_record(&self, path: &std::path::Path) -> PathBuf {
+        let dir = self.root.join("quarantine").join("records");
+        let _ = fs::create_dir_all(&dir);
+        let name = path.strip_prefix(&self.root).unwrap_or(path).to_string_lossy().replace('/', "_");
+        let to = dir.join(name);
+        let _ = fs::rename(path, &to);
+        to
     }
 
     fn check_reference(
@@ -85,35 +155,59 @@ impl Store {
         }
     }
 
+    /// True when a tree or one of its files is among `corrupt`.
+    fn touches(&self, output: &ObjectRef, corrupt: &BTreeSet<String>) -> bool {
+        corrupt.contains(&output.hash)
+            || self.read_tree_unchecked(output).is_ok_and(|t| t.files.values().any(|f| corrupt.contains(&f.hash)))
+    }
+
     fn read_tree_unchecked(&self, reference: &ObjectRef) -> std::result::Result<Tree, ()> {
         let bytes = fs::read(self.object_path(&reference.hash)).map_err(|_| ())?;
         serde_json::from_slice(&bytes).map_err(|_| ())
     }
 
-    /// (description, outputs) for every action, capture and run record.
-    fn referenced_outputs(&self, problems: &mut Vec<FsckProblem>) -> Result<Vec<(String, Vec<ObjectRef>)>> {
-        let mut out = vec![];
+    /// Every action, capture and run record with the outputs it names; unreadable records are
+    /// listed apart, never an error.
+    fn references(&self) -> Result<References> {
+        let mut refs = References { owners: vec![], bad: vec![], bad_captures: 0 };
         for path in self.action_files()? {
-            match fs::read(&path).ok().and_then(|b| serde_json::from_slice::<crate::ActionRecord>(&b).ok()) {
-                Some(a) => out.push((format!("action of stage '{}'", a.stage), a.outputs.into_values().collect())),
-                None => problems.push(FsckProblem::BadRecord { path, detail: "unparsable action record".into() }),
+            match read_record::<crate::ActionRecord>(&path) {
+                Ok(a) => refs.owners.push((Owner::Action(path, a.stage), a.outputs.into_values().collect())),
+                Err(detail) => refs.bad.push((path, detail)),
             }
         }
-        for c in self.all_captures()? {
-            out.push((
-                format!("capture {} of stage '{}'", c.sequence, c.action.stage),
-                c.action.outputs.into_values().collect(),
-            ));
-        }
-        for r in self.all_runs()? {
-            for (name, s) in r.stages {
-                out.push((
-                    format!("last run of {} stage '{name}'", r.pipeline_file),
-                    s.outputs.into_values().collect(),
-                ));
+        let captures = self.root.join("captures");
+        for key in list_dir_names(&captures)? {
+            for name in list_dir_names(&captures.join(&key))? {
+                let path = captures.join(&key).join(name);
+                match read_record::<crate::CaptureRecord>(&path) {
+                    Ok(c) => refs.owners.push((
+                        Owner::Capture(path, format!("{}' (capture {}", c.action.stage, c.sequence)),
+                        c.action.outputs.into_values().collect(),
+                    )),
+                    Err(detail) => {
+                        refs.bad_captures += 1;
+                        refs.bad.push((path, detail));
+                    }
+                }
             }
         }
-        Ok(out)
+        let runs = self.root.join("runs");
+        for name in list_dir_names(&runs)? {
+            let path = runs.join(name);
+            match read_record::<crate::RunRecord>(&path) {
+                Ok(r) => {
+                    for (stage, s) in r.stages {
+                        refs.owners.push((
+                            Owner::Run(format!("last run of {} stage '{stage}'", r.pipeline_file)),
+                            s.outputs.into_values().collect(),
+                        ));
+                    }
+                }
+                Err(detail) => refs.bad.push((path, detail)),
+            }
+        }
+        Ok(refs)
     }
 
     fn object_files(&self) -> Result<Vec<(String, PathBuf)>> {
@@ -139,25 +233,36 @@ impl Store {
     }
 
     /// Removes every object that no root reaches. Roots: the last run of every pipeline file and
-    /// every capture of a source stage. Call with the store locked exclusively.
+    /// every capture of a source stage. Action records go first, then the objects they named, so
+    /// a crash in between leaves no record pointing at nothing. Call with the store locked
+    /// exclusively (no run holds a key lock then, so `locks/` is emptied too).
     pub fn gc(&self) -> Result<GcReport> {
         let mut report = GcReport::default();
+        let references = self.references()?;
         let mut live = BTreeSet::new();
-        let mut ignored = vec![];
-        let mut roots: Vec<ObjectRef> = vec![];
-        for (owner, outputs) in self.referenced_outputs(&mut ignored)? {
-            if !owner.starts_with("action") {
-                roots.extend(outputs);
+        for (owner, outputs) in &references.owners {
+            if matches!(owner, Owner::Action(..)) {
+                continue;
+            }
+            for root in outputs {
+                live.insert(root.hash.clone());
+                if let Ok(tree) = self.read_tree_unchecked(root) {
+                    live.extend(tree.files.values().map(|f| f.hash.clone()));
+                }
             }
         }
-        for root in roots {
-            live.insert(root.hash.clone());
-            if let Ok(tree) = self.read_tree_unchecked(&root) {
-                live.extend(tree.files.values().map(|f| f.hash.clone()));
+        for (owner, outputs) in &references.owners {
+            if let Owner::Action(path, _) = owner {
+                if !outputs.iter().all(|o| live.contains(&o.hash)) {
+                    fs::remove_file(path).map_err(crate::io_err(path))?;
+                    report.actions_removed += 1;
+                }
             }
         }
+        report.bad_records = references.bad;
+        report.objects_kept_for_bad_capture = references.bad_captures > 0;
         for (hash, path) in self.object_files()? {
-            if live.contains(&hash) {
+            if live.contains(&hash) || report.objects_kept_for_bad_capture {
                 report.objects_kept += 1;
                 continue;
             }
@@ -165,18 +270,21 @@ impl Store {
             fs::remove_file(&path).map_err(crate::io_err(&path))?;
             report.objects_removed += 1;
         }
-        for path in self.action_files()? {
-            let keep = fs::read(&path)
-                .ok()
-                .and_then(|b| serde_json::from_slice::<crate::ActionRecord>(&b).ok())
-                .is_some_and(|a| a.outputs.values().all(|o| live.contains(&o.hash)));
-            if !keep {
-                fs::remove_file(&path).map_err(crate::io_err(&path))?;
-                report.actions_removed += 1;
-            }
-        }
         report.temp_files_removed = self.remove_temp_files()?;
+        report.lock_files_removed = self.remove_lock_files()?;
         Ok(report)
+    }
+
+    /// Per-key lock files of finished runs (under gc's exclusive lock no run holds one).
+    fn remove_lock_files(&self) -> Result<usize> {
+        let locks = self.root.join("locks");
+        let mut removed = 0;
+        for name in list_dir_names(&locks)? {
+            let path = locks.join(name);
+            fs::remove_file(&path).map_err(crate::io_err(&path))?;
+            removed += 1;
+        }
+        Ok(removed)
     }
 
     /// Leftovers of writes interrupted by a crash; safe to delete under the exclusive lock.
@@ -197,6 +305,11 @@ impl Store {
         }
         Ok(removed)
     }
+}
+
+fn read_record<T: serde::de::DeserializeOwned>(path: &std::path::Path) -> std::result::Result<T, String> {
+    let bytes = fs::read(path).map_err(|e| format!("unreadable: {e}"))?;
+    serde_json::from_slice(&bytes).map_err(|e| format!("not a valid record ({} bytes): {e}", bytes.len()))
 }
 
 #[cfg(test)]
@@ -221,6 +334,8 @@ mod tests {
                 params: serde_json::json!({}),
                 inputs: Default::default(),
                 outputs: [("out".to_string(), kept.clone())].into(),
+                code: None,
+                content: None,
             },
         );
         store.put_run("p", &run).unwrap();
@@ -233,7 +348,7 @@ mod tests {
         assert!(!store.blob_present(&garbage));
         assert!(store.tree_present(&kept));
         assert!(store.tree_present(&captured));
-        assert!(store.fsck().unwrap().problems.is_empty());
+        assert!(store.fsck(false).unwrap().problems.is_empty());
 
         store.unpin_captures(&"1".repeat(64)).unwrap();
         store.gc().unwrap();
@@ -248,11 +363,11 @@ mod tests {
         let mut action = sample_action("2".repeat(64));
         action.outputs.insert("out".into(), tree.clone());
         store.put_action(&action).unwrap();
-        assert!(store.fsck().unwrap().problems.is_empty());
+        assert!(store.fsck(false).unwrap().problems.is_empty());
         let t = store.get_tree(&tree).unwrap();
         std::fs::write(store.object_path(&t.files["a"].hash), b"aaab").unwrap();
         std::fs::remove_file(store.object_path(&t.files["b"].hash)).unwrap();
-        let problems = store.fsck().unwrap().problems;
+        let problems = store.fsck(false).unwrap().problems;
         assert_eq!(problems.len(), 2, "{problems:?}");
         assert!(problems.iter().any(|p| matches!(p, FsckProblem::Corrupt { hash, .. } if *hash == t.files["a"].hash)));
         assert!(problems.iter().any(|p| matches!(p, FsckProblem::Missing { hash, .. } if *hash == t.files["b"].hash)));

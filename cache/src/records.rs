@@ -79,6 +79,12 @@ pub struct ActionRecord {
     #[serde(default)]
     pub output_files: BTreeMap<String, BTreeMap<String, ObjectRef>>,
     pub metrics: Metrics,
+    /// The kind's code fingerprint that entered the key (absent for hardware captures).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub code: Option<String>,
+    /// The hash of the files read outside the store that entered the key.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub content: Option<String>,
     pub provenance: Provenance,
 }
 
@@ -106,4 +112,10 @@ pub struct RunStage {
     /// Input port -> content hash.
     pub inputs: BTreeMap<String, String>,
     pub outputs: BTreeMap<String, ObjectRef>,
+    /// The kind's code fingerprint (absent for hardware captures and for records of older tools).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub code: Option<String>,
+    /// The hash of the files read outside the store, for kinds that read any.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub content: Option<String>,
 }

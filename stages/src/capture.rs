@@ -16,8 +16,10 @@ use crate::virtual_rig::{Faults, Simulator, VirtualRig};
 use serde::{Deserialize, Serialize};
 use stage_api::npy::Array;
 use stage_api::{
-    Artifact, Context, Inputs, JobResources, Outputs, ParamError, Params, Port, Role, StageError, StageKind,
+    Artifact, ContentFile, Context, Inputs, JobResources, Outputs, ParamError, Params, Port, Role, StageError,
+    StageKind,
 };
+use std::path::Path;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -210,17 +212,24 @@ impl StageKind for Capture {
         )]
     }
     fn role(params: &CaptureParams) -> Role {
-        Role::Source {
-            device: match params.device {
-                Device::Virtual => "virtual-gonioreflectometer-1".into(),
-                Device::Replay => "replay".into(),
-            },
+        // Both are code: the simulator's (and the replay's) fingerprint joins the device identity.
+        match params.device {
+            Device::Virtual => Role::Source { device: "virtual-gonioreflectometer".into(), simulated: true },
+            Device::Replay => Role::Source { device: "replay".into(), simulated: true },
         }
     }
     fn exclusive_resources(params: &CaptureParams) -> Vec<String> {
         match params.device {
             Device::Virtual => vec!["turntable".into()],
             Device::Replay => vec![],
+        }
+    }
+    fn content_files(params: &CaptureParams, pipeline_dir: &Path) -> Result<Option<Vec<ContentFile>>, ParamError> {
+        match params.device {
+            Device::Virtual => Ok(None),
+            Device::Replay => dataset::content_files(&pipeline_dir.join(&params.dataset))
+                .map(|files| Some(files.into_iter().map(|(name, path)| ContentFile { name, path }).collect()))
+                .map_err(|e| ParamError::new("dataset", e.to_string())),
         }
     }
     fn job_resources(_: &CaptureParams) -> JobResources {

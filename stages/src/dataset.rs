@@ -134,11 +134,17 @@ pub struct LoadedDataset {
     pub files: BTreeMap<String, Vec<u8>>,
 }
 
-/// Reads and validates a dataset directory. Every problem names the file and entry.
-pub fn load(dir: &Path) -> Result<LoadedDataset, DatasetError> {
-    let dataset = dir.display().to_string();
-    let err =
-        |place: &str, message: String| DatasetError { dataset: dataset.clone(), place: place.to_string(), message };
+fn error_in(dir: &Path) -> impl Fn(&str, String) -> DatasetError + '_ {
+    move |place: &str, message: String| DatasetError {
+        dataset: dir.display().to_string(),
+        place: place.to_string(),
+        message,
+    }
+}
+
+/// Reads and checks `dataset.json`: its format, and that it names at least one frame.
+fn read_manifest(dir: &Path) -> Result<Manifest, DatasetError> {
+    let err = error_in(dir);
     let manifest_path = dir.join(MANIFEST);
     let text = std::fs::read_to_string(&manifest_path).map_err(|e| err(MANIFEST, format!("cannot read: {e}")))?;
     let manifest: Manifest = serde_json::from_str(&text)
@@ -152,13 +158,59 @@ pub fn load(dir: &Path) -> Result<LoadedDataset, DatasetError> {
             ),
         ));
     }
+    if manifest.frames.is_empty() {
+        return Err(err(MANIFEST, "names no frames: a dataset needs its light and dark frames in `frames`".into()));
+    }
+    Ok(manifest)
+}
+
+/// The path of a file the manifest names, which must stay inside the dataset directory: no `..`,
+/// no absolute path, and no symbolic link that leads out of it.
+fn inside(dir: &Path, file: &str) -> Result<std::path::PathBuf, String> {
+    check_relative(file)?;
+    let path = dir.join(file);
+    let real = std::fs::canonicalize(&path).map_err(|e| format!("cannot read {file}: {e}"))?;
+    let root = std::fs::canonicalize(dir).map_err(|e| format!("cannot read the dataset directory: {e}"))?;
+    if !real.starts_with(&root) {
+        return Err(format!(
+            "`{file}` is a link to {}, outside the dataset directory: copy the file into the dataset",
+            real.display()
+        ));
+    }
+    if !real.is_file() {
+        return Err(format!("`{file}` is not a regular file"));
+    }
+    Ok(path)
+}
+
+/// Every file a replay of the dataset reads, checked (see `inside`): `dataset.json`, the frames
+/// and the truth file. Their content is what a replay's key covers.
+pub fn content_files(dir: &Path) -> Result<Vec<(String, std::path::PathBuf)>, DatasetError> {
+    let err = error_in(dir);
+    let manifest = read_manifest(dir)?;
+    let mut files = vec![(MANIFEST.to_string(), dir.join(MANIFEST))];
+    for (n, entry) in manifest.frames.iter().enumerate() {
+        let path = inside(dir, &entry.file).map_err(|m| err(&format!("frames[{n}] ({})", entry.file), m))?;
+        files.push((entry.file.clone(), path));
+    }
+    if let Some(truth) = &manifest.truth {
+        let path = inside(dir, &truth.rates_file).map_err(|m| err("truth", m))?;
+        files.push((truth.rates_file.clone(), path));
+    }
+    Ok(files)
+}
+
+/// Reads and validates a dataset directory. Every problem names the file and entry.
+pub fn load(dir: &Path) -> Result<LoadedDataset, DatasetError> {
+    let err = error_in(dir);
+    let manifest = read_manifest(dir)?;
     let (width, height) = (manifest.setup.width, manifest.setup.height);
     let mut files = BTreeMap::new();
     let mut frames = Vec::with_capacity(manifest.frames.len());
     let mut seen: BTreeMap<String, usize> = BTreeMap::new();
     for (n, entry) in manifest.frames.iter().enumerate() {
         let place = format!("frames[{n}] ({})", entry.file);
-        check_relative(&entry.file).map_err(|m| err(&place, m))?;
+        let path = inside(dir, &entry.file).map_err(|m| err(&place, m))?;
         let identity = series_identity(&entry.record);
         if let Some(first) = seen.insert(identity, n) {
             return Err(err(
@@ -166,8 +218,7 @@ pub fn load(dir: &Path) -> Result<LoadedDataset, DatasetError> {
                 format!("duplicates frames[{first}] (same kind, angle, wavelengths and exposure)"),
             ));
         }
-        let bytes =
-            std::fs::read(dir.join(&entry.file)).map_err(|e| err(&place, format!("cannot read the frame: {e}")))?;
+        let bytes = std::fs::read(path).map_err(|e| err(&place, format!("cannot read the frame: {e}")))?;
         let pixels = decode_frame_file(&entry.file, &bytes, width, height, manifest.sensor.max_dn())
             .map_err(|m| err(&place, m))?;
         files.insert(entry.file.clone(), bytes);
@@ -175,9 +226,8 @@ pub fn load(dir: &Path) -> Result<LoadedDataset, DatasetError> {
     }
     check_dark_frames(&manifest).map_err(|(n, m)| err(&format!("frames[{n}] ({})", manifest.frames[n].file), m))?;
     if let Some(truth) = &manifest.truth {
-        check_relative(&truth.rates_file).map_err(|m| err("truth", m))?;
-        let bytes = std::fs::read(dir.join(&truth.rates_file))
-            .map_err(|e| err(&truth.rates_file, format!("cannot read: {e}")))?;
+        let path = inside(dir, &truth.rates_file).map_err(|m| err("truth", m))?;
+        let bytes = std::fs::read(path).map_err(|e| err(&truth.rates_file, format!("cannot read: {e}")))?;
         let array = stage_api::npy::decode::<f32>(&bytes).map_err(|e| err(&truth.rates_file, e.to_string()))?;
         if array.shape != [truth.settings.len(), height, width] {
             return Err(err(
@@ -237,7 +287,17 @@ pub fn decode_frame_file(
     if name.to_ascii_lowercase().ends_with(".exr") {
         decode_exr_frame(bytes, width, height, max_dn)
     } else {
-        decode_frame(bytes, width, height)
+        let pixels = decode_frame(bytes, width, height)?;
+        match pixels.iter().position(|&v| v > max_dn) {
+            Some(i) => Err(format!(
+                "pixel ({}, {}) is {}, above the ADC's largest value {max_dn} (2^bits − 1 for the sensor's `bits`): \
+                 the frame does not come from this sensor, or `sensor.bits` is wrong",
+                i % width,
+                i / width,
+                pixels[i]
+            )),
+            None => Ok(pixels),
+        }
     }
 }
 

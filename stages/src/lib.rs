@@ -28,10 +28,13 @@ pub mod virtual_rig;
 
 use stage_api::Registry;
 
+include!(concat!(env!("OUT_DIR"), "/code_fingerprints.rs"));
+
 /// Every domain stage kind. To add one: write its module, then add its line here.
 pub fn registry() -> Registry {
     linalg::deterministic();
     let mut registry = Registry::new();
+    registry.code_fingerprints(&CODE_FINGERPRINTS);
     registry.add::<calibrate::Calibrate>();
     registry.add::<capture::Capture>();
     registry.add::<hdr_merge::HdrMerge>();

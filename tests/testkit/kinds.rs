@@ -182,7 +182,7 @@ impl StageKind for Probe {
         vec![Port::new("value", "number", "the reading")]
     }
     fn role(_: &ProbeParams) -> Role {
-        Role::Source { device: "testkit-probe-0".into() }
+        Role::Source { device: "testkit-probe-0".into(), simulated: false }
     }
     fn exclusive_resources(_: &ProbeParams) -> Vec<String> {
         vec!["turntable".into()]

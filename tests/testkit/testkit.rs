@@ -4,12 +4,15 @@
 
 mod kinds;
 
+include!(concat!(env!("OUT_DIR"), "/testkit_code_fingerprints.rs"));
+
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 fn main() -> std::process::ExitCode {
     let mut registry = stage_api::Registry::new();
     registry
+        .code_fingerprints(&TESTKIT_CODE_FINGERPRINTS)
         .add::<kinds::Number>()
         .add::<kinds::Add>()
         .add::<kinds::Round>()

@@ -6,10 +6,12 @@
 //! metrics. Adding one is one file plus `registry.add::<MyKind>()`.
 
 mod artifact;
+mod code;
 pub mod npy;
 mod registry;
 
 pub use artifact::{Artifact, ArtifactError};
+pub use code::CodeFingerprints;
 pub use registry::{DynKind, ParsedParams, Registry};
 
 use std::collections::BTreeMap;
@@ -60,12 +62,27 @@ impl Port {
 /// How a stage relates to the world.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Role {
-    /// Output is a pure function of kind, version, parameters and inputs.
+    /// Output is a pure function of kind, code, version, parameters and inputs.
     Pure,
     /// Reads the world (a camera, a turntable, a dataset): the output is recorded once and reused
     /// until the parameters change or a recapture is asked for. `device` identifies the hardware
     /// (it enters the key, so two devices never share captures).
-    Source { device: String },
+    Source {
+        device: String,
+        /// A simulation or a replay is code: its code fingerprint joins the device identity, so
+        /// a change of the simulator captures anew. A hardware capture is a pinned fact: driver
+        /// code never re-keys it.
+        simulated: bool,
+    },
+}
+
+/// A file outside the store whose content a stage's output depends on (a dataset's frames, a
+/// user's input file): the engine hashes it into the key, through the store's stat cache.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ContentFile {
+    /// The name it is known by (relative to what the stage reads), part of the key.
+    pub name: String,
+    pub path: std::path::PathBuf,
 }
 
 /// Cluster resources a stage asks for, when run as a batch job.
@@ -148,7 +165,8 @@ pub trait Context: Send + Sync {
 /// A stage kind: the unit a pipeline file names with `kind = "..."`.
 pub trait StageKind: Send + Sync + 'static {
     const KIND: &'static str;
-    /// Bump whenever the code's output for the same inputs changes: it invalidates old results.
+    /// Bump when the output *format* changes on purpose. Code changes need no bump: the build
+    /// computes a fingerprint of the kind's code and of everything it uses, which enters the key.
     const VERSION: u32;
     const DESCRIPTION: &'static str;
     type Params: Params;
@@ -165,6 +183,15 @@ pub trait StageKind: Send + Sync + 'static {
     }
     fn job_resources(_params: &Self::Params) -> JobResources {
         JobResources::default()
+    }
+    /// Files outside the store the output depends on, listed when the pipeline is loaded (a
+    /// problem is a configuration error at that parameter); `None` when it reads none. Their
+    /// content enters the key.
+    fn content_files(
+        _params: &Self::Params,
+        _pipeline_dir: &std::path::Path,
+    ) -> Result<Option<Vec<ContentFile>>, ParamError> {
+        Ok(None)
     }
 
     fn run(params: &Self::Params, inputs: &Inputs, ctx: &dyn Context) -> Result<Outputs, StageError>;

@@ -1,9 +1,13 @@
 //! Type erasure of stage kinds, so the engine can hold every kind in one table.
 
-use crate::{Context, Inputs, JobResources, Outputs, ParamError, Params, Port, Role, StageError, StageKind};
+use crate::{
+    CodeFingerprints, ContentFile, Context, Inputs, JobResources, Outputs, ParamError, Params, Port, Role, StageError,
+    StageKind,
+};
 use std::any::Any;
 use std::collections::BTreeMap;
 use std::marker::PhantomData;
+use std::path::Path;
 use std::sync::Arc;
 
 /// Parameters after deserialization, opaque to the engine.
@@ -22,13 +26,20 @@ pub trait DynKind: Send + Sync {
     fn validate(&self, params: &ParsedParams) -> Result<(), ParamError>;
     /// Parameters with defaults applied, as JSON (the engine canonicalizes it for the key).
     fn params_json(&self, params: &ParsedParams) -> serde_json::Value;
+    /// Fingerprint of the code and embedded data the kind's output depends on (build time).
+    fn code_fingerprint(&self) -> &'static str;
     fn role(&self, params: &ParsedParams) -> Role;
+    fn content_files(&self, params: &ParsedParams, pipeline_dir: &Path)
+        -> Result<Option<Vec<ContentFile>>, ParamError>;
     fn exclusive_resources(&self, params: &ParsedParams) -> Vec<String>;
     fn job_resources(&self, params: &ParsedParams) -> JobResources;
     fn run(&self, params: &ParsedParams, inputs: &Inputs, ctx: &dyn Context) -> Result<Outputs, StageError>;
 }
 
-struct Adapter<K>(PhantomData<fn() -> K>);
+struct Adapter<K> {
+    code: &'static str,
+    kind: PhantomData<fn() -> K>,
+}
 
 impl<K: StageKind> Adapter<K> {
     fn typed(params: &ParsedParams) -> &K::Params {
@@ -65,8 +76,18 @@ impl<K: StageKind> DynKind for Adapter<K> {
     fn params_json(&self, params: &ParsedParams) -> serde_json::Value {
         serde_json::to_value(Self::typed(params)).expect("params serialize")
     }
+    fn code_fingerprint(&self) -> &'static str {
+        self.code
+    }
     fn role(&self, params: &ParsedParams) -> Role {
         K::role(Self::typed(params))
+    }
+    fn content_files(
+        &self,
+        params: &ParsedParams,
+        pipeline_dir: &Path,
+    ) -> Result<Option<Vec<ContentFile>>, ParamError> {
+        K::content_files(Self::typed(params), pipeline_dir)
     }
     fn exclusive_resources(&self, params: &ParsedParams) -> Vec<String> {
         K::exclusive_resources(Self::typed(params))
@@ -79,10 +100,11 @@ impl<K: StageKind> DynKind for Adapter<K> {
     }
 }
 
-/// Every stage kind a `pipeline` binary knows, by name.
+/// Every stage kind a `pipeline` binary knows, by name, each with its code fingerprint.
 #[derive(Default, Clone)]
 pub struct Registry {
     kinds: BTreeMap<&'static str, Arc<dyn DynKind>>,
+    code: Vec<&'static CodeFingerprints>,
 }
 
 impl Registry {
@@ -90,9 +112,26 @@ impl Registry {
         Registry::default()
     }
 
-    /// Registers a kind; a second kind with the same name is a programming error.
+    /// Makes the code fingerprints of one crate's modules known (the table its build script
+    /// generates). A kind can only be added once the table of its crate is known.
+    pub fn code_fingerprints(&mut self, table: &'static CodeFingerprints) -> &mut Registry {
+        self.code.push(table);
+        self
+    }
+
+    /// Registers a kind; a second kind with the same name, or a kind from a crate whose code
+    /// fingerprints are unknown, is a programming error (every binary and test builds its
+    /// registry at start, so neither can go unnoticed).
     pub fn add<K: StageKind>(&mut self) -> &mut Registry {
-        let previous = self.kinds.insert(K::KIND, Arc::new(Adapter::<K>(PhantomData)));
+        let type_name = std::any::type_name::<K>();
+        let code = self.code.iter().find_map(|t| t.of_type(type_name)).unwrap_or_else(|| {
+            panic!(
+                "stage kind `{}` ({type_name}) has no code fingerprint: its crate needs a build script that calls \
+                 `code_fingerprint::Build`, and the registry its table (`Registry::code_fingerprints`)",
+                K::KIND
+            )
+        });
+        let previous = self.kinds.insert(K::KIND, Arc::new(Adapter::<K> { code, kind: PhantomData }));
         assert!(previous.is_none(), "stage kind `{}` registered twice", K::KIND);
         self
     }
