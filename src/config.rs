@@ -2,7 +2,7 @@
 //! Loading resolves kinds, parameters (with defaults, `--set` overrides and range checks) and
 //! inputs, and checks the graph; every mistake becomes a [`ConfigError`] with a source span.
 
-use crate::diagnostics::{suggestion, ConfigError, SourceText};
+use crate::diagnostics::{suggestion, ConfigError, OverrideLine, SourceText};
 use stage_api::{ContentFile, DynKind, JobResources, ParsedParams, Port, Registry, Role};
 use std::collections::BTreeMap;
 use std::ops::Range;
@@ -126,10 +126,10 @@ pub fn load(path: &Path, overrides: &[Override], registry: &Registry) -> Result<
             "check the path; pipelines live in `pipelines/`, e.g. `pipeline run pipelines/capture.toml`",
         )
     })?;
-    let file_source = SourceText { name: path.display().to_string(), text: Arc::new(text.clone()) };
+    let file_source = SourceText::file(path.display().to_string(), text.clone());
     DeTable::parse(&text).map_err(|e| syntax_error(&file_source, &e))?;
-    let combined = with_overrides(&text, overrides);
-    let source = SourceText { name: file_source.name.clone(), text: Arc::new(combined) };
+    let (combined, lines) = with_overrides(&text, overrides);
+    let source = SourceText { name: file_source.name.clone(), text: Arc::new(combined), overrides: Arc::new(lines) };
     let root = DeTable::parse(&source.text).map_err(|e| syntax_error(&source, &e))?;
     let dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
     let dir = if dir.as_os_str().is_empty() { PathBuf::from(".") } else { dir };
@@ -155,15 +155,25 @@ pub fn load(path: &Path, overrides: &[Override], registry: &Registry) -> Result<
     })
 }
 
-fn with_overrides(text: &str, overrides: &[Override]) -> String {
+/// The file's text with the overrides appended as a table, and where each override stands.
+fn with_overrides(text: &str, overrides: &[Override]) -> (String, Vec<OverrideLine>) {
     if overrides.is_empty() {
-        return text.to_string();
+        return (text.to_string(), vec![]);
     }
     let mut combined = format!("{text}\n\n# --set on the command line\n[{OVERRIDE_TABLE}]\n");
+    let mut lines = vec![];
     for o in overrides {
-        combined.push_str(&format!("\"{}.{}\" = {}\n", o.stage, o.param, o.value));
+        let target = format!("{}.{}", o.stage, o.param);
+        let key_start = combined.len();
+        combined.push_str(&format!("{:?}", target));
+        let key = key_start..combined.len();
+        combined.push_str(" = ");
+        let value_start = combined.len();
+        combined.push_str(&o.value);
+        lines.push(OverrideLine { key, value_start, line_end: combined.len(), target, value: o.value.clone() });
+        combined.push('\n');
     }
-    combined
+    (combined, lines)
 }
 
 /// `--set stage.table.field=…` names a field of a table parameter: say how to set it.
@@ -310,6 +320,7 @@ impl<'a> Loader<'a> {
         let mut stages = vec![];
         let mut pending_inputs = vec![];
         for (name, value) in &declared {
+            self.check_stage_name(name)?;
             let body = self.as_table(value, &format!("stage `{}` must be a table", name.get_ref()))?;
             let (stage, inputs) = self.stage(name, body)?;
             stages.push(stage);
@@ -322,6 +333,23 @@ impl<'a> Loader<'a> {
             stages[index].inputs = edges;
         }
         Ok(stages)
+    }
+
+    /// Inputs name stages as `STAGE` or `STAGE.PORT`, and `--set` as `STAGE.PARAM`: a name with a
+    /// dot (or none at all) could never be referred to.
+    fn check_stage_name(&self, name: &Spanned<toml::de::DeString>) -> Result<(), ConfigError> {
+        let text = name.get_ref().as_ref();
+        let bad = text.is_empty() || text.contains('.') || text.chars().any(|c| c.is_whitespace() || c.is_control());
+        if !bad {
+            return Ok(());
+        }
+        let suggestion: String =
+            text.chars().map(|c| if c == '.' || c.is_whitespace() || c.is_control() { '_' } else { c }).collect();
+        Err(self.err(name.span(), format!("stage name `{text}` cannot be used"), "this name").help(format!(
+            "stage names are referred to as `STAGE` or `STAGE.PORT` (and `--set STAGE.PARAM=…`), so they cannot \
+                 be empty or hold dots, spaces or control characters: rename it, e.g. `{}`",
+            if suggestion.is_empty() { "capture".to_string() } else { suggestion }
+        )))
     }
 
     fn check_override_targets(

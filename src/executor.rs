@@ -564,6 +564,14 @@ impl Executor<'_> {
                     stored.insert(port.name.to_string(), reference);
                     output_files.insert(port.name.to_string(), tree.files);
                 }
+                Err(e) if matches!(stage.role, Role::Source { .. }) => {
+                    let kept = rescue_capture(node, &outputs.artifacts);
+                    return NodeResult::without_output(
+                        Status::Failed,
+                        Some(key),
+                        format!("the capture could not be stored ({e}); {kept}"),
+                    );
+                }
                 Err(e) => return NodeResult::without_output(Status::Failed, Some(key), e.to_string()),
             };
         }
@@ -601,7 +609,16 @@ impl Executor<'_> {
             Role::Pure => self.store.put_action(&record),
         };
         if let Err(e) = saved {
-            return NodeResult::without_output(Status::Failed, Some(key), e.to_string());
+            let message = match stage.role {
+                Role::Source { .. } => {
+                    format!(
+                        "the capture record could not be stored ({e}); {}",
+                        rescue_capture(node, &outputs.artifacts)
+                    )
+                }
+                Role::Pure => e.to_string(),
+            };
+            return NodeResult::without_output(Status::Failed, Some(key), message);
         }
         NodeResult {
             status: Status::Ran,
@@ -636,6 +653,37 @@ impl Executor<'_> {
             self.observer.finished(n, &self.dag.nodes[n].label, &result);
             results[n] = Some(result);
         }
+    }
+}
+
+/// A capture that the store could not take (a full disk, a failing store) is written beside the
+/// pipeline as plain files, `partial-captures/STAGE-UNIXTIME/PORT/…`, so nothing measured is lost;
+/// returns the sentence that says where (or that this failed too).
+fn rescue_capture(node: &Node, artifacts: &BTreeMap<String, Artifact>) -> String {
+    let stamp = unix_now() as u64;
+    let dir = node.pipeline.dir.join("partial-captures").join(format!("{}-{stamp}", node.label));
+    let write = || -> std::io::Result<usize> {
+        let mut written = 0;
+        for (port, artifact) in artifacts {
+            for (name, bytes) in &artifact.files {
+                let relative = Path::new(name);
+                if relative.components().any(|c| !matches!(c, std::path::Component::Normal(_))) {
+                    continue;
+                }
+                let path = dir.join(port).join(relative);
+                std::fs::create_dir_all(path.parent().expect("a file under the rescue directory"))?;
+                std::fs::write(&path, bytes)?;
+                written += 1;
+            }
+        }
+        Ok(written)
+    };
+    match write() {
+        Ok(files) => format!(
+            "its {files} files are kept in {} (free space in the store, then replay them with device = \"replay\")",
+            dir.display()
+        ),
+        Err(e) => format!("saving its files to {} failed too: {e}", dir.display()),
     }
 }
 

@@ -31,7 +31,6 @@ use crate::sweep::Axis;
 use serde::Deserialize;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 use toml::Spanned;
 
 pub struct SweepFile {
@@ -104,7 +103,7 @@ pub fn load(path: &Path) -> Result<SweepFile, ConfigError> {
             "check the path, e.g. `pipeline report pipelines/sweep.toml`",
         )
     })?;
-    let source = SourceText { name: path.display().to_string(), text: Arc::new(text.clone()) };
+    let source = SourceText::file(path.display().to_string(), text.clone());
     let file: FileToml = toml::from_str(&text).map_err(|e| config::syntax_error(&source, &e))?;
     let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
     let axes = file

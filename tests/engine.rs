@@ -2,7 +2,7 @@
 //! cutoff, failures, sources, file inputs, corruption repair, plan reasons, sweeps, gc, export.
 
 mod common;
-use common::{events, status_of, Workspace};
+use common::{events, status_of, stderr, Workspace};
 
 const CHAIN: &str = r#"[pipeline]
 name = "chain"
@@ -268,21 +268,14 @@ fn file_stage_key_follows_content_not_timestamps() {
 }
 
 #[test]
-fn missing_input_file_fails_with_its_path() {
+fn missing_input_file_is_a_configuration_error_with_its_path() {
     let ws = Workspace::new();
     ws.write("p.toml", "[stage.input]\nkind = \"file\"\npath = \"absent.csv\"\n");
     let out = ws.run(&["run", "p.toml", "--json"]);
-    assert_eq!(out.status.code(), Some(1));
-    let ev = events(&String::from_utf8(out.stdout.clone()).unwrap());
-    let message = ev["input"]["message"].as_str().unwrap();
-    assert!(message.contains("absent.csv") && message.contains("`path` of stage `input`"), "{message}");
-}
-
-fn object_of(ws: &Workspace, stage: &str) -> std::path::PathBuf {
-    // `show` lists the store paths of a stage's output files.
-    let shown = ws.ok(&["show", "p.toml", stage]);
-    let line = shown.lines().find(|l| l.contains("value.json")).expect("an output file line");
-    ws.path().join(line.rsplit(": ").next().unwrap().trim())
+    assert_eq!(out.status.code(), Some(2), "found when the pipeline is loaded, before the store is touched");
+    let message = stderr(&out);
+    assert!(message.contains("absent.csv") && message.contains("stage `input` cannot read its `path`"), "{message}");
+    assert!(!ws.store().exists());
 }
 
 #[test]
@@ -290,7 +283,7 @@ fn corrupt_object_is_detected_quarantined_and_recomputed() {
     let ws = Workspace::new();
     ws.write("p.toml", CHAIN);
     ws.ok(&["run", "p.toml"]);
-    let object = object_of(&ws, "start");
+    let object = ws.object_of("p.toml", "start");
     std::fs::write(&object, "9.9").unwrap(); // same size as "1.2": only a rehash can tell
     let fsck = ws.run(&["fsck"]);
     assert_eq!(fsck.status.code(), Some(1));
@@ -310,12 +303,19 @@ fn corrupt_capture_is_reported_as_lost() {
     ws.write("p.toml", SOURCE);
     ws.write("sensor.txt", "5");
     ws.ok(&["run", "p.toml"]);
-    std::fs::write(object_of(&ws, "reading"), "4.0").unwrap(); // same size: found only by rehashing
-    let out = ws.run(&["run", "p.toml", "--json", "--set", "scaled.offset=2"]);
+    std::fs::write(ws.object_of("p.toml", "reading"), "4.0").unwrap(); // same size: found only by rehashing
+                                                                       // Found on the cached hit itself (its stamp moved, so it is rehashed), not only when a
+                                                                       // downstream stage reads it: nothing downstream reruns here.
+    let out = ws.run(&["run", "p.toml", "--json"]);
     assert_eq!(out.status.code(), Some(1));
     let ev = events(&String::from_utf8(out.stdout.clone()).unwrap());
-    let message = ev["scaled"]["message"].as_str().unwrap();
-    assert!(message.contains("lost") && message.contains("--recapture reading"), "{message}");
+    let message = ev["reading"]["message"].as_str().unwrap();
+    assert!(message.contains("cannot be recomputed") && message.contains("--recapture reading"), "{message}");
+    assert_eq!(ev["scaled"]["status"], "skipped");
+    // Capturing again writes the object anew (the corrupt one was quarantined, never reused).
+    let again = events(&ws.ok(&["run", "p.toml", "--json", "--recapture", "reading"]));
+    assert_eq!(again["reading"]["metrics"]["value"], 5.0);
+    assert!(ws.ok(&["fsck"]).contains(": 0 problems"));
 }
 
 #[test]

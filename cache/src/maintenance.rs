@@ -46,7 +46,8 @@ pub struct GcReport {
 enum Owner {
     Action(PathBuf, String),
     Capture(PathBuf, String),
-    Run(String),
+    /// A run record's stage: (record path, pipeline file, stage).
+    Run(PathBuf, String, String),
 }
 
 impl Owner {
@@ -54,7 +55,7 @@ impl Owner {
         match self {
             Owner::Action(_, stage) => format!("action of stage '{stage}'"),
             Owner::Capture(_, stage) => format!("capture of stage '{stage}'"),
-            Owner::Run(what) => what.clone(),
+            Owner::Run(_, file, stage) => format!("last run of {file} stage '{stage}'"),
         }
     }
 }
@@ -113,11 +114,24 @@ impl Store {
                         .repairs
                         .push(format!("removed the action record of stage '{stage}': the next run recomputes it"));
                 }
+                Owner::Run(path, file, stage) if repair => {
+                    self.forget_run_stage(path, stage)?;
+                    report.repairs.push(format!(
+                        "dropped stage '{stage}' from the last run of {file}: the next run records it again"
+                    ));
+                }
                 Owner::Capture(_, stage) => report.lost_captures.push(stage.clone()),
                 _ => {}
             }
         }
         Ok(report)
+    }
+
+    fn forget_run_stage(&self, path: &std::path::Path, stage: &str) -> Result<()> {
+        let Ok(mut record) = read_record::<crate::RunRecord>(path) else { return Ok(()) };
+        record.stages.remove(stage);
+        let bytes = serde_json::to_vec(&record).expect("records serialize");
+        crate::write_atomic(path, &bytes).map_err(crate::io_err(path))
     }
 
     fn quarantine_record(&self, path: &std::path::Path) -> PathBuf {
@@ -199,7 +213,7 @@ impl Store {
                 Ok(r) => {
                     for (stage, s) in r.stages {
                         refs.owners.push((
-                            Owner::Run(format!("last run of {} stage '{stage}'", r.pipeline_file)),
+                            Owner::Run(path.clone(), r.pipeline_file.clone(), stage),
                             s.outputs.into_values().collect(),
                         ));
                     }

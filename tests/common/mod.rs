@@ -59,6 +59,13 @@ impl Workspace {
         std::fs::read_to_string(self.path().join("runs.log")).unwrap_or_default().lines().map(str::to_string).collect()
     }
 
+    /// The store path of a stage's `value.json` (as `show` lists it).
+    pub fn object_of(&self, pipeline: &str, stage: &str) -> PathBuf {
+        let shown = self.ok(&["show", pipeline, stage]);
+        let line = shown.lines().find(|l| l.contains("value.json")).expect("an output file line");
+        self.path().join(line.rsplit(": ").next().unwrap().trim())
+    }
+
     pub fn clear_log(&self) {
         let _ = std::fs::remove_file(self.path().join("runs.log"));
     }
