@@ -149,6 +149,10 @@ pub fn stage_event(label: &str, kind: &str, result: &NodeResult) -> Value {
     if let Some(record) = &result.record {
         event["wall_seconds"] = json!(record.provenance.wall_seconds);
         event["cpu_seconds"] = json!(record.provenance.cpu_seconds);
+        event["kind_version"] = json!(record.kind_version);
+        if let Some(code) = &record.code {
+            event["code"] = json!(code);
+        }
     }
     event
 }

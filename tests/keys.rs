@@ -106,3 +106,36 @@ fn negative_zero_is_zero() {
     assert_eq!(key("0.0"), key("-0.0"));
     assert_eq!(key("0.0"), key("0"));
 }
+
+/// The same kinds built from other code: what a rebuilt binary sees.
+static CHANGED_CODE: stage_api::CodeFingerprints =
+    stage_api::CodeFingerprints::new(env!("CARGO_CRATE_NAME"), &[("kinds", "0123456789abcdef-other-code")]);
+
+#[test]
+fn new_code_rekeys_and_plan_names_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("p.toml");
+    std::fs::write(&path, "[stage.n]\nkind = \"number\"\nvalue = 2.0\n").unwrap();
+    let store_dir = dir.path().join("store");
+    let args = ["pipeline", "run", path.to_str().unwrap(), "--store", store_dir.to_str().unwrap()];
+    let mut domain = stage_api::Registry::new();
+    domain.code_fingerprints(&TESTKIT_CODE_FINGERPRINTS).add::<kinds::Number>();
+    let code = pipeline::cli::main_with(domain, args.iter().map(std::ffi::OsString::from));
+    assert_eq!(code, std::process::ExitCode::SUCCESS);
+
+    let mut changed = stage_api::Registry::new();
+    changed.code_fingerprints(&CHANGED_CODE).add::<kinds::Number>();
+    let changed = pipeline::engine_registry(changed);
+    let store = pipeline_cache::Store::open(&store_dir).unwrap();
+    let evaluate = |registry: &stage_api::Registry| {
+        let pipeline = Arc::new(config::load(&path, &[], registry).unwrap());
+        let last = pipeline::cli::last_run(&store, &pipeline).ok().flatten();
+        let dag = Dag::from_pipeline(pipeline);
+        pipeline::plan::evaluate(&store, &dag, last.as_ref(), &Default::default()).remove(0)
+    };
+    assert_eq!(evaluate(&registry()).verdict, pipeline::plan::Verdict::Cached);
+    let after = evaluate(&changed);
+    assert_eq!(after.verdict, pipeline::plan::Verdict::WillRun);
+    assert_eq!(after.reasons, [pipeline::plan::Reason::CodeChanged { kind: "number".into() }]);
+    assert_eq!(pipeline::plan::reasons_text(&after.reasons), "code of `number` changed (its module or one it uses)");
+}

@@ -4,7 +4,7 @@
 //! stage.
 
 mod common;
-use common::{events, stderr, Workspace};
+use common::{events, main_job_args, stderr, Workspace};
 use std::collections::BTreeMap;
 use std::process::Command;
 
@@ -16,23 +16,6 @@ fn pipeline(ws: &Workspace, args: &[&str], threads: &str) -> std::process::Outpu
         .env_remove("PIPELINE_STORE")
         .output()
         .unwrap()
-}
-
-/// The main job at 32² frames and small renders.
-fn main_job_args(store: &str, extra: &[&str]) -> Vec<String> {
-    let file = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/capture.toml");
-    let mut args: Vec<String> =
-        vec!["run".into(), file.display().to_string(), "--json".into(), "--store".into(), store.into()];
-    for stage in ["dense", "spectralon", "sparse"] {
-        args.extend(["--set".into(), format!("{stage}.width=32"), "--set".into(), format!("{stage}.height=32")]);
-    }
-    for stage in ["render_daylight", "render_uv"] {
-        for set in ["width=48", "height=24", "samples=4"] {
-            args.extend(["--set".into(), format!("{stage}.{set}")]);
-        }
-    }
-    args.extend(extra.iter().map(|s| s.to_string()));
-    args
 }
 
 fn output_hashes(stdout: &[u8]) -> BTreeMap<String, serde_json::Value> {

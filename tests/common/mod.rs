@@ -158,3 +158,20 @@ pub fn tree_snapshot(dir: &Path) -> std::collections::BTreeMap<PathBuf, Vec<u8>>
     }
     out
 }
+
+/// `run` of the main job at 32² frames and small renders, into `store`, with `--json`.
+pub fn main_job_args(store: &str, extra: &[&str]) -> Vec<String> {
+    let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/capture.toml");
+    let mut args: Vec<String> =
+        vec!["run".into(), file.display().to_string(), "--json".into(), "--store".into(), store.into()];
+    for stage in ["dense", "spectralon", "sparse"] {
+        args.extend(["--set".into(), format!("{stage}.width=32"), "--set".into(), format!("{stage}.height=32")]);
+    }
+    for stage in ["render_daylight", "render_uv"] {
+        for set in ["width=48", "height=24", "samples=4"] {
+            args.extend(["--set".into(), format!("{stage}.{set}")]);
+        }
+    }
+    args.extend(extra.iter().map(|s| s.to_string()));
+    args
+}
