@@ -34,7 +34,12 @@ fn median_seconds(binary: &str, dir: &Path, repeats: usize) -> f64 {
         assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     };
     run(); // populate the store
-    run(); // warm the file cache and the page cache
+           // Inputs and objects changed within one timestamp tick of being hashed are not trusted by
+           // their stamps (git's racy-clean rule): a user's inputs are older than that.
+    std::thread::sleep(std::time::Duration::from_secs_f64(
+        pipeline_cache::TIMESTAMP_GRANULARITY_NS as f64 * 1e-9 + 0.1,
+    ));
+    run(); // warm the file cache, the verified stamps and the page cache
     let mut times: Vec<f64> = (0..repeats)
         .map(|_| {
             let start = Instant::now();
@@ -49,7 +54,7 @@ fn median_seconds(binary: &str, dir: &Path, repeats: usize) -> f64 {
 fn main() {
     let quick = std::env::args().any(|a| a == "quick");
     let binary = env!("CARGO_BIN_EXE_pipeline-testkit");
-    let sizes: &[usize] = if quick { &[10, 100, 1000] } else { &[10, 100, 1000, 2000, 10000] };
+    let sizes: &[usize] = if quick { &[10, 100, 2000] } else { &[10, 100, 1000, 2000, 10000] };
     println!("| DAG | stages | median wall (ms) | per stage (µs) |");
     println!("|---|---:|---:|---:|");
     for (label, build) in [("file", 0), ("number→add chain", 1)] {

@@ -326,6 +326,18 @@ impl Store {
         write_json(&self.run_path(run_id), record)
     }
 
+    /// Writes a run record unless the stored one has the same bytes (a no-op run writes nothing,
+    /// so it also works on a read-only store).
+    pub fn put_run_if_changed(&self, run_id: &str, record: &RunRecord) -> Result<()> {
+        let path = self.run_path(run_id);
+        let bytes = serde_json::to_vec(record).expect("records always serialize");
+        if fs::read(&path).is_ok_and(|old| old == bytes) {
+            return Ok(());
+        }
+        create_dir_durable(path.parent().unwrap())?;
+        write_atomic(&path, &bytes).map_err(io_err(&path))
+    }
+
     pub fn get_run(&self, run_id: &str) -> Result<Option<RunRecord>> {
         read_json_opt(&self.run_path(run_id))
     }
