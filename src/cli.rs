@@ -462,6 +462,10 @@ pub(crate) fn save_run_record(
             }
         }
     }
+    // A run in which nothing finished, of a file never run before, leaves no record.
+    if record.stages.is_empty() && !all_finished && store.get_run(run_id)?.is_none() {
+        return Ok(());
+    }
     store.put_run_if_changed(run_id, &record)?;
     Ok(())
 }

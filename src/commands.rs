@@ -11,12 +11,18 @@ use std::path::{Component, Path};
 use std::process::ExitCode;
 use std::sync::Arc;
 
+/// The pipeline evaluated against its store. `stage`, when given, must be one of its stages:
+/// checked before the store is opened, so a mistyped name touches nothing.
 fn evaluated(
     target: &Target,
     recapture: &[String],
+    stage: Option<&str>,
     registry: &Registry,
 ) -> Result<(Dag, Vec<Evaluation>, Store), Failure> {
     let pipeline = Arc::new(load(target, registry)?);
+    if let Some(stage) = stage {
+        crate::cli::check_stage_names(&pipeline, &[stage.to_string()], "stage")?;
+    }
     let store = open_store(target, &pipeline)?;
     let previous = last_run(&store, &pipeline)?;
     let dag = Dag::from_pipeline(pipeline);
@@ -26,7 +32,7 @@ fn evaluated(
 }
 
 pub fn plan(target: &Target, recapture: &[String], registry: &Registry) -> Result<ExitCode, Failure> {
-    let (dag, evaluations, _) = evaluated(target, recapture, registry)?;
+    let (dag, evaluations, _) = evaluated(target, recapture, None, registry)?;
     let width = dag.nodes.iter().map(|n| n.label.len()).max().unwrap_or(5);
     let kind_width = dag.nodes.iter().map(|n| n.stage().kind.kind().len()).max().unwrap_or(4);
     for &n in &dag.order {
@@ -52,7 +58,7 @@ pub fn plan(target: &Target, recapture: &[String], registry: &Registry) -> Resul
 }
 
 pub fn graph(target: &Target, registry: &Registry) -> Result<ExitCode, Failure> {
-    let (dag, evaluations, _) = evaluated(target, &[], registry)?;
+    let (dag, evaluations, _) = evaluated(target, &[], None, registry)?;
     let pipeline = &dag.nodes[0].pipeline;
     println!("digraph \"{}\" {{", escape(&pipeline.name));
     println!("  rankdir=LR;\n  node [shape=box, style=\"rounded,filled\", fontname=\"Helvetica\"];");
@@ -99,7 +105,7 @@ fn find_node(dag: &Dag, stage: &str) -> Result<usize, Failure> {
 }
 
 pub fn show(target: &Target, stage: &str, registry: &Registry) -> Result<ExitCode, Failure> {
-    let (dag, evaluations, store) = evaluated(target, &[], registry)?;
+    let (dag, evaluations, store) = evaluated(target, &[], Some(stage), registry)?;
     let n = find_node(&dag, stage)?;
     let node = &dag.nodes[n];
     let e = &evaluations[n];
@@ -137,7 +143,7 @@ pub fn show(target: &Target, stage: &str, registry: &Registry) -> Result<ExitCod
 }
 
 pub fn export(target: &Target, stage: &str, dir: &Path, registry: &Registry) -> Result<ExitCode, Failure> {
-    let (dag, evaluations, store) = evaluated(target, &[], registry)?;
+    let (dag, evaluations, store) = evaluated(target, &[], Some(stage), registry)?;
     let n = find_node(&dag, stage)?;
     let Some(record) = &evaluations[n].record else {
         return Err(Failure::Runtime(format!(

@@ -36,16 +36,21 @@ pub struct OverrideLine {
 /// Longest stretch of a user's text an error repeats: a 10 MB value is not echoed back whole.
 pub const MAX_ECHO: usize = 200;
 
-/// `text` cut to about `MAX_ECHO` characters, saying how much was left out.
+/// `text` cut to about `MAX_ECHO` characters: its head and its tail (where messages say what was
+/// expected), and how much was left out between them.
 pub fn capped(text: &str) -> String {
     if text.len() <= MAX_ECHO {
         return text.to_string();
     }
-    let mut end = MAX_ECHO;
-    while !text.is_char_boundary(end) {
-        end -= 1;
+    let mut head = MAX_ECHO * 2 / 3;
+    while !text.is_char_boundary(head) {
+        head -= 1;
     }
-    format!("{}… ({} more bytes not shown)", &text[..end], text.len() - end)
+    let mut tail = text.len() - MAX_ECHO / 3;
+    while !text.is_char_boundary(tail) {
+        tail += 1;
+    }
+    format!("{}… ({} more bytes not shown) …{}", &text[..head], tail - head, &text[tail..])
 }
 
 /// The source and span an error is shown with: a `--set` argument as typed; a line too long to
