@@ -6,7 +6,7 @@
 //! `locks/` (the lock files of the stages that tried).
 
 mod common;
-use common::{pipeline, replay_pipeline, stderr, tree_snapshot, Workspace, SMALL_CAPTURE};
+use common::{copy_tree, pipeline, replay_pipeline, stderr, tree_snapshot, Workspace, SMALL_CAPTURE};
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
@@ -92,19 +92,7 @@ fn dataset_template() -> &'static Path {
 }
 
 fn with_dataset(ws: &Workspace) {
-    copy_dir(dataset_template(), &ws.path().join("recorded"));
-}
-
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for entry in std::fs::read_dir(from).unwrap() {
-        let entry = entry.unwrap();
-        if entry.file_type().unwrap().is_dir() {
-            copy_dir(&entry.path(), &to.join(entry.file_name()));
-        } else {
-            std::fs::copy(entry.path(), to.join(entry.file_name())).unwrap();
-        }
-    }
+    copy_tree(dataset_template(), &ws.path().join("recorded"));
 }
 
 fn edit_manifest(ws: &Workspace, edit: impl FnOnce(&mut serde_json::Value)) {

@@ -11,7 +11,7 @@
 //!   stale (run `UPDATE_GOLDEN=1 cargo test --test code_keys` after a code change and commit it).
 
 mod common;
-use common::{events, main_job_args, stderr, Workspace};
+use common::{copy_tree, events, main_job_args, stderr, Workspace};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -27,19 +27,6 @@ const KIND_MODULES: [(&str, &str); 9] = [
     ("resample", "resample"),
     ("select_pairs", "select_pairs"),
 ];
-
-fn copy_tree(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for entry in std::fs::read_dir(from).unwrap() {
-        let entry = entry.unwrap();
-        let target = to.join(entry.file_name());
-        if entry.file_type().unwrap().is_dir() {
-            copy_tree(&entry.path(), &target);
-        } else {
-            std::fs::copy(entry.path(), target).unwrap();
-        }
-    }
-}
 
 struct SourceCopy {
     _dir: tempfile::TempDir,
