@@ -272,8 +272,9 @@ pub fn kinds(kind: Option<&str>, registry: &Registry) -> Result<ExitCode, Failur
     if let Ok(defaults) = k.parse_params(toml::de::ValueDeserializer::from(toml::Spanned::new(0..0, empty))) {
         let job = k.job_resources(&defaults);
         println!(
-            "slurm job (with default parameters; a stage's `slurm = {{ … }}` overrides): cpus = {}, memory_mb = {}, time_limit_minutes = {}",
-            job.cpus, job.memory_mb, job.time_limit_minutes
+            "slurm job (with default parameters; a stage's `slurm = {{ … }}` overrides): cpus = {}, memory_mb = {} + {} per MB \
+             of input, time_limit_minutes = {} (clamped to the partition's largest node)",
+            job.cpus, job.memory_mb, job.memory_per_input_mb, job.time_limit_minutes
         );
     }
     Ok(ExitCode::SUCCESS)

@@ -41,6 +41,16 @@ impl Override {
     }
 }
 
+/// A stage's `slurm = { cpus = …, memory_mb = …, time_limit_minutes = … }`: what it asks for
+/// explicitly (the rest comes from the kind).
+#[derive(Debug, Clone, Default, PartialEq, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SlurmRequest {
+    pub cpus: Option<u32>,
+    pub memory_mb: Option<u64>,
+    pub time_limit_minutes: Option<u64>,
+}
+
 /// An input connection: this stage's `port` reads `from`'s output `from_port`.
 #[derive(Debug, Clone)]
 pub struct Edge {
@@ -63,6 +73,8 @@ pub struct Stage {
     /// What a batch job of this stage asks the cluster for: the kind's defaults, overridden by
     /// the stage's `slurm = { cpus = …, memory_mb = …, time_limit_minutes = … }`.
     pub job: JobResources,
+    /// What the stage's `slurm` table asked for explicitly: never clamped to the partition.
+    pub slurm: SlurmRequest,
     /// Files outside the store whose content enters the key (`file`, a replayed dataset),
     /// listed and checked when the pipeline is loaded.
     pub content_files: Option<Arc<Vec<ContentFile>>>,
@@ -414,9 +426,9 @@ impl<'a> Loader<'a> {
         let params_json = kind.params_json(&parsed);
         let role = kind.role(&parsed);
         let resources = kind.exclusive_resources(&parsed);
-        let job = match &slurm_request {
+        let (job, slurm) = match &slurm_request {
             Some(value) => self.job_resources(&stage_name, value, kind.job_resources(&parsed))?,
-            None => kind.job_resources(&parsed),
+            None => (kind.job_resources(&parsed), SlurmRequest::default()),
         };
         let stage = Stage {
             name: stage_name,
@@ -427,6 +439,7 @@ impl<'a> Loader<'a> {
             role,
             resources,
             job,
+            slurm,
             content_files: content_files.map(Arc::new),
             span: name.span(),
         };
@@ -439,26 +452,21 @@ impl<'a> Loader<'a> {
         stage: &str,
         value: &Spanned<DeValue<'a>>,
         defaults: JobResources,
-    ) -> Result<JobResources, ConfigError> {
-        #[derive(serde::Deserialize)]
-        #[serde(deny_unknown_fields)]
-        struct Request {
-            cpus: Option<u32>,
-            memory_mb: Option<u64>,
-            time_limit_minutes: Option<u64>,
-        }
-        let request: Request = serde::Deserialize::deserialize(toml::de::ValueDeserializer::from(value.clone()))
+    ) -> Result<(JobResources, SlurmRequest), ConfigError> {
+        let request: SlurmRequest = serde::Deserialize::deserialize(toml::de::ValueDeserializer::from(value.clone()))
             .map_err(|e| {
-                self.err(
-                    e.span().unwrap_or(value.span()),
-                    format!("bad `slurm` table for stage `{stage}`: {}", plain_types(e.message().trim())),
-                    "here",
-                )
-                .help("write e.g. `slurm = { cpus = 4, memory_mb = 8000, time_limit_minutes = 120 }` (all optional)")
-            })?;
+            self.err(
+                e.span().unwrap_or(value.span()),
+                format!("bad `slurm` table for stage `{stage}`: {}", plain_types(e.message().trim())),
+                "here",
+            )
+            .help("write e.g. `slurm = { cpus = 4, memory_mb = 8000, time_limit_minutes = 120 }` (all optional)")
+        })?;
         let job = JobResources {
             cpus: request.cpus.unwrap_or(defaults.cpus),
             memory_mb: request.memory_mb.unwrap_or(defaults.memory_mb),
+            // An explicit memory request is the whole request.
+            memory_per_input_mb: if request.memory_mb.is_some() { 0.0 } else { defaults.memory_per_input_mb },
             time_limit_minutes: request.time_limit_minutes.unwrap_or(defaults.time_limit_minutes),
         };
         if job.cpus == 0 || job.memory_mb == 0 || job.time_limit_minutes == 0 {
@@ -470,7 +478,7 @@ impl<'a> Loader<'a> {
                 )
                 .help("cpus, memory_mb and time_limit_minutes must be at least 1"));
         }
-        Ok(job)
+        Ok((job, request))
     }
 
     fn known_kinds(&self) -> String {

@@ -90,7 +90,8 @@ impl RunOptions {
 /// Runs a pure stage somewhere else (a cluster job) and returns once its result is known. The
 /// stage's outputs and action record land in the shared store exactly as a local run writes them.
 pub trait RemoteRunner: Sync {
-    fn run(&self, node: &Node, key: &str, cancel: &AtomicBool) -> NodeResult;
+    /// `input_bytes`: the total size of the stage's inputs (a job asks for memory from it).
+    fn run(&self, node: &Node, key: &str, input_bytes: u64, cancel: &AtomicBool) -> NodeResult;
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -304,13 +305,17 @@ impl Executor<'_> {
                 running += 1;
                 self.observer.started(n, &self.dag.nodes[n].label);
                 let inputs = self.input_refs(n, &schedule.results);
+                let input_bytes = self.input_bytes(n, &schedule.results);
                 let sender = sender.clone();
                 scope.spawn(move || {
                     let node = &self.dag.nodes[n];
                     let outcome = match (self.remote, &node.stage().role) {
-                        (Some(remote), Role::Pure) => {
-                            WorkerOutcome::Done(Box::new(remote.run(node, &keyed.key, &self.options.cancel)))
-                        }
+                        (Some(remote), Role::Pure) => WorkerOutcome::Done(Box::new(remote.run(
+                            node,
+                            &keyed.key,
+                            input_bytes,
+                            &self.options.cancel,
+                        ))),
                         _ => self.work(n, keyed, inputs, recapture),
                     };
                     let _ = sender.send((n, outcome));
@@ -446,6 +451,11 @@ impl Executor<'_> {
         schedule.state[n] = State::Waiting;
         schedule.recount(self.dag);
         true
+    }
+
+    fn input_bytes(&self, n: usize, results: &[Option<NodeResult>]) -> u64 {
+        let bytes = |d: usize, port: &String| results[d].as_ref().and_then(|r| r.output_bytes.get(port)).copied();
+        self.dag.nodes[n].deps.iter().map(|(_, d, from_port)| bytes(*d, from_port).unwrap_or(0)).sum()
     }
 
     fn input_refs(&self, n: usize, results: &[Option<NodeResult>]) -> Vec<(String, ObjectRef)> {

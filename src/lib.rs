@@ -17,6 +17,7 @@ mod plots;
 pub mod records;
 pub mod report;
 pub mod slurm;
+mod slurm_request;
 pub mod sweep;
 pub mod sweep_file;
 mod sweep_run;

@@ -13,12 +13,14 @@
 //! and the tail of its log is reported. Ctrl-C cancels every job submitted (`scancel`).
 
 use crate::executor::{cached_result, Node, NodeResult, RemoteRunner, Status};
+use crate::slurm_request::{job_request, query_partition, PartitionLimits};
 use pipeline_cache::Store;
+use stage_api::JobResources;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Condvar, Mutex};
+use std::sync::{Condvar, Mutex, OnceLock};
 use std::time::{Duration, Instant};
 
 pub struct SlurmOptions {
@@ -54,6 +56,8 @@ pub struct SlurmRunner<'a> {
     /// Seconds spent in `sbatch` and in status queries, and how many of each (for the benchmark).
     pub submissions: Mutex<(usize, f64)>,
     pub status_queries: Mutex<(usize, f64)>,
+    /// The partition's largest node, asked once per run (`None` if `sinfo` could not say).
+    limits: OnceLock<Option<PartitionLimits>>,
 }
 
 const FIRST_POLL: Duration = Duration::from_millis(250);
@@ -71,7 +75,23 @@ impl<'a> SlurmRunner<'a> {
             store_clock: Mutex::new(Instant::now()),
             submissions: Mutex::new((0, 0.0)),
             status_queries: Mutex::new((0, 0.0)),
+            limits: OnceLock::new(),
         }
+    }
+
+    fn limits(&self) -> Option<&PartitionLimits> {
+        self.limits
+            .get_or_init(|| match query_partition(self.options.partition.as_deref()) {
+                Ok(limits) => {
+                    tracing::info!(partition = %limits.partition, cpus = limits.cpus, memory_mb = limits.memory_mb, "partition");
+                    Some(limits)
+                }
+                Err(e) => {
+                    tracing::warn!("{e}: job requests are not clamped to the partition");
+                    None
+                }
+            })
+            .as_ref()
     }
 
     /// The store as jobs name it: absolute, since they may start in another directory.
@@ -85,7 +105,7 @@ impl<'a> SlurmRunner<'a> {
     }
 
     /// The batch script of one stage: `pipeline exec` with the pipeline's overrides.
-    fn script(&self, node: &Node, key: &str, log: &Path) -> String {
+    fn script(&self, node: &Node, key: &str, job: &JobResources, log: &Path) -> String {
         let pipeline = &node.pipeline;
         let file = std::fs::canonicalize(&pipeline.path).unwrap_or_else(|_| pipeline.path.clone());
         let store = self.store_root();
@@ -104,7 +124,6 @@ impl<'a> SlurmRunner<'a> {
             command.push("--set".into());
             command.push(quote(&format!("{}.{}={}", o.stage, o.param, o.value)));
         }
-        let job = &node.stage().job;
         format!(
             "#!/bin/sh\n# stage `{label}` of {file}, key {key}\n#SBATCH --job-name={name}\n#SBATCH --output={log}\n\
              #SBATCH --cpus-per-task={cpus}\n#SBATCH --mem={mem}M\n#SBATCH --time={time}\n\
@@ -120,13 +139,13 @@ impl<'a> SlurmRunner<'a> {
         )
     }
 
-    fn submit(&self, node: &Node, key: &str) -> Result<(String, PathBuf), String> {
+    fn submit(&self, node: &Node, key: &str, job: &JobResources) -> Result<(String, PathBuf), String> {
         let dir = self.job_dir();
         std::fs::create_dir_all(&dir).map_err(|e| format!("cannot create {}: {e}", dir.display()))?;
         let stamp = format!("{}-{}", &key[..16], std::process::id());
         let log = dir.join(format!("{}-{stamp}.log", node.label));
         let script = dir.join(format!("{}-{stamp}.sh", node.label));
-        std::fs::write(&script, self.script(node, key, &log))
+        std::fs::write(&script, self.script(node, key, job, &log))
             .map_err(|e| format!("cannot write {}: {e}", script.display()))?;
         let mut command = Command::new("sbatch");
         command.arg("--parsable");
@@ -266,9 +285,10 @@ impl<'a> SlurmRunner<'a> {
 }
 
 impl RemoteRunner for SlurmRunner<'_> {
-    fn run(&self, node: &Node, key: &str, cancel: &AtomicBool) -> NodeResult {
+    fn run(&self, node: &Node, key: &str, input_bytes: u64, cancel: &AtomicBool) -> NodeResult {
         let started = Instant::now();
-        let (id, log) = match self.submit(node, key) {
+        let job = job_request(node.stage(), input_bytes, self.limits());
+        let (id, log) = match self.submit(node, key, &job) {
             Ok(job) => job,
             Err(message) => return NodeResult::failed(Some(key.into()), message),
         };
@@ -291,7 +311,6 @@ impl RemoteRunner for SlurmRunner<'_> {
             _ => {
                 let JobState::Ended(state) = state else { unreachable!("polled until ended") };
                 if let Some(reason) = state.strip_prefix(NEVER) {
-                    let job = &node.stage().job;
                     return NodeResult::failed(
                         Some(key.into()),
                         format!(

@@ -30,16 +30,14 @@ fn outputs(stdout: &[u8]) -> BTreeMap<String, serde_json::Value> {
         .collect()
 }
 
-/// The main job at 32² frames; the stages that ask for 4 CPUs cut to the test node's 2.
+/// The main job at 32² frames, with no `slurm` overrides: the stages that ask for 4 CPUs are
+/// clamped to the test node's 2 by the executor, which asks `sinfo` what the partition offers.
 fn main_job_args(store: &str) -> Vec<String> {
     let file = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/capture.toml");
     let mut args: Vec<String> =
         vec!["run".into(), file.display().to_string(), "--json".into(), "--store".into(), store.into()];
     for stage in ["dense", "spectralon", "sparse"] {
         args.extend(["--set".into(), format!("{stage}.width=32"), "--set".into(), format!("{stage}.height=32")]);
-    }
-    for stage in ["merged", "spectralon_merged", "sparse_merged", "binned", "brrdf", "render_daylight", "render_uv"] {
-        args.extend(["--set".into(), format!("{stage}.slurm={{ cpus = 2 }}")]);
     }
     args
 }
@@ -73,11 +71,25 @@ fn the_main_job_under_slurm_gives_the_local_run_s_hashes() {
     slurm_args.extend(["--executor".into(), "slurm".into()]);
     let slurm = run(pipeline, &ws, &slurm_args.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(slurm.status.success(), "{}", stderr(&slurm));
-    let (local, remote) = (outputs(&local.stdout), outputs(&slurm.stdout));
-    assert_eq!(local.len(), 15);
-    assert_eq!(local, remote, "every output hash must equal the local run's");
+    let (local_hashes, remote) = (outputs(&local.stdout), outputs(&slurm.stdout));
+    assert_eq!(local_hashes.len(), 15);
+    assert_eq!(local_hashes, remote, "every output hash must equal the local run's");
     let summary = events(&String::from_utf8_lossy(&slurm.stdout));
     assert_eq!(summary["slurm"]["submitted"], 12, "the 12 pure stages are jobs; the 3 captures ran here");
+    // The merge's kind asks for 4 CPUs: clamped to the node's 2. Its memory comes from its input
+    // (256 MB + 1.25 × 8 × the capture's MB), not from a fixed 8 GB.
+    let script = std::fs::read_dir(ws.path().join("shared/slurm"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.file_name().unwrap().to_string_lossy().starts_with("merged-") && p.extension().unwrap() == "sh")
+        .expect("the merge's batch script");
+    let text = std::fs::read_to_string(script).unwrap();
+    assert!(text.contains("#SBATCH --cpus-per-task=2\n"), "{text}");
+    let capture_bytes =
+        events(&String::from_utf8_lossy(&local.stdout))["dense"]["outputs"]["capture"]["bytes"].as_f64().unwrap();
+    let memory: f64 = text.split("#SBATCH --mem=").nth(1).unwrap().split('M').next().unwrap().parse().unwrap();
+    let expected = 256.0 + (1.25 * 8.0 * capture_bytes / 1e6).ceil();
+    assert_eq!(memory, expected, "{text}");
     // The action records were written on the compute node by `pipeline exec`, and a rerun
     // under Slurm submits nothing.
     let again = run(pipeline, &ws, &slurm_args.iter().map(String::as_str).collect::<Vec<_>>());

@@ -22,7 +22,7 @@ use crate::spectra::{self, Excitation, Spectrum};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use stage_api::npy::Array;
-use stage_api::{Artifact, Context, Inputs, Outputs, ParamError, Params, Port, StageError, StageKind};
+use stage_api::{Artifact, Context, Inputs, JobResources, Outputs, ParamError, Params, Port, StageError, StageKind};
 use std::collections::BTreeMap;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -92,6 +92,9 @@ impl StageKind for Calibrate {
             Port::new("radiance", "radiance", "the merged capture of the sample"),
             Port::new("reference", "radiance", "the merged capture of the Spectralon target, with every diagonal pair"),
         ]
+    }
+    fn job_resources(_: &CalibrateParams) -> JobResources {
+        JobResources { cpus: 2, memory_mb: 256, memory_per_input_mb: 6.0, time_limit_minutes: 60 }
     }
     fn outputs() -> Vec<Port> {
         vec![Port::new(

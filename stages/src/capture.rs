@@ -233,7 +233,7 @@ impl StageKind for Capture {
         }
     }
     fn job_resources(_: &CaptureParams) -> JobResources {
-        JobResources { cpus: 2, memory_mb: 4096, time_limit_minutes: 120 }
+        JobResources { cpus: 2, memory_mb: 4096, memory_per_input_mb: 0.0, time_limit_minutes: 120 }
     }
 
     fn run(params: &CaptureParams, inputs: &Inputs, ctx: &dyn Context) -> Result<Outputs, StageError> {

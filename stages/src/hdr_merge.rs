@@ -108,7 +108,7 @@ impl StageKind for HdrMerge {
         )]
     }
     fn job_resources(_: &MergeParams) -> JobResources {
-        JobResources { cpus: 4, memory_mb: 8192, time_limit_minutes: 60 }
+        JobResources { cpus: 4, memory_mb: 256, memory_per_input_mb: 8.0, time_limit_minutes: 60 }
     }
 
     fn run(params: &MergeParams, inputs: &Inputs, ctx: &dyn Context) -> Result<Outputs, StageError> {

@@ -107,7 +107,8 @@ impl StageKind for Reconstruct {
         )]
     }
     fn job_resources(_: &ReconstructParams) -> JobResources {
-        JobResources { cpus: 2, memory_mb: 4096, time_limit_minutes: 30 }
+        // The output (every pair at every sparse angle) is ~30× the sparse input.
+        JobResources { cpus: 2, memory_mb: 256, memory_per_input_mb: 24.0, time_limit_minutes: 30 }
     }
 
     fn run(params: &ReconstructParams, inputs: &Inputs, ctx: &dyn Context) -> Result<Outputs, StageError> {

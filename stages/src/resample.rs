@@ -85,8 +85,13 @@ impl StageKind for Resample {
         )]
     }
     fn job_resources(params: &ResampleParams) -> JobResources {
-        let bytes = 170 * params.bins.pow(3) * 24;
-        JobResources { cpus: 4, memory_mb: (bytes / 1_000_000) as u64 + 1024, time_limit_minutes: 60 }
+        let grid_bytes = 170 * params.bins.pow(3) * 24;
+        JobResources {
+            cpus: 4,
+            memory_mb: (grid_bytes / 1_000_000) as u64 + 256,
+            memory_per_input_mb: 3.5,
+            time_limit_minutes: 60,
+        }
     }
 
     fn run(params: &ResampleParams, inputs: &Inputs, ctx: &dyn Context) -> Result<Outputs, StageError> {

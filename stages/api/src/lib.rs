@@ -85,17 +85,23 @@ pub struct ContentFile {
     pub path: std::path::PathBuf,
 }
 
-/// Cluster resources a stage asks for, when run as a batch job.
+/// Cluster resources a stage asks for, when run as a batch job. The memory asked for is
+/// `memory_mb + memory_per_input_mb × (MB of input)` (with a margin, see the Slurm executor), so a
+/// stage asks for what its inputs need; CPUs, memory and time are clamped to what the partition
+/// offers unless the stage's `slurm = { … }` asks explicitly.
 #[derive(Debug, Clone, PartialEq)]
 pub struct JobResources {
     pub cpus: u32,
+    /// The fixed part: the process, and memory that does not grow with the inputs.
     pub memory_mb: u64,
+    /// Peak memory per byte of input, measured (README "Running on a Slurm cluster").
+    pub memory_per_input_mb: f64,
     pub time_limit_minutes: u64,
 }
 
 impl Default for JobResources {
     fn default() -> Self {
-        JobResources { cpus: 1, memory_mb: 1024, time_limit_minutes: 60 }
+        JobResources { cpus: 1, memory_mb: 256, memory_per_input_mb: 4.0, time_limit_minutes: 60 }
     }
 }
 

@@ -162,7 +162,7 @@ impl StageKind for Render {
         )]
     }
     fn job_resources(_params: &RenderParams) -> JobResources {
-        JobResources { cpus: 4, memory_mb: 2048, time_limit_minutes: 60 }
+        JobResources { cpus: 4, memory_mb: 1024, memory_per_input_mb: 16.0, time_limit_minutes: 60 }
     }
 
     fn run(params: &RenderParams, inputs: &Inputs, ctx: &dyn Context) -> Result<Outputs, StageError> {
