@@ -51,12 +51,17 @@ impl StageKind for FileSource {
                 format!("{} is a directory with no files: put the input files in it, or name a file", root.display()),
             ));
         }
-        Ok(Some(files.into_iter().map(|(name, path)| ContentFile { name, path }).collect()))
+        Ok(Some(
+            files
+                .into_iter()
+                .map(|(name, path, metadata)| ContentFile { name, path, metadata: Some(metadata) })
+                .collect(),
+        ))
     }
     fn run(params: &FileParams, _inputs: &Inputs, ctx: &dyn Context) -> Result<Outputs, StageError> {
         let root = resolve(ctx.pipeline_dir(), &params.path);
         let mut artifact = Artifact::new("file");
-        for (relative, path) in list_files(&root).map_err(StageError::Failed)? {
+        for (relative, path, _) in list_files(&root).map_err(StageError::Failed)? {
             let bytes =
                 std::fs::read(&path).map_err(|e| StageError::Failed(format!("cannot read {}: {e}", path.display())))?;
             artifact = artifact.with_file(&relative, bytes);
@@ -74,9 +79,9 @@ pub fn resolve(pipeline_dir: &Path, path: &str) -> PathBuf {
     }
 }
 
-/// (name in the artifact, path on disk), sorted by name. A file is named by its file name. Only
-/// regular files are read: a FIFO would block the run and a device has no content to key.
-fn list_files(root: &Path) -> Result<Vec<(String, PathBuf)>, String> {
+/// (name in the artifact, path on disk, its metadata), sorted by name. A file is named by its file
+/// name. Only regular files are read: a FIFO would block the run and a device has no content to key.
+fn list_files(root: &Path) -> Result<Vec<(String, PathBuf, std::fs::Metadata)>, String> {
     let cannot = |path: &Path, e: std::io::Error| format!("cannot read {}: {e}", path.display());
     let metadata = std::fs::metadata(root).map_err(|e| cannot(root, e))?;
     let not_regular = |path: &Path| {
@@ -90,7 +95,7 @@ fn list_files(root: &Path) -> Result<Vec<(String, PathBuf)>, String> {
             return Err(not_regular(root));
         }
         let name = root.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
-        return Ok(vec![(name, root.to_path_buf())]);
+        return Ok(vec![(name, root.to_path_buf(), metadata)]);
     }
     let mut files = vec![];
     let mut dirs = vec![root.to_path_buf()];
@@ -103,7 +108,7 @@ fn list_files(root: &Path) -> Result<Vec<(String, PathBuf)>, String> {
                 dirs.push(path);
             } else if metadata.is_file() {
                 let relative = path.strip_prefix(root).expect("listed under root").to_string_lossy().to_string();
-                files.push((relative, path));
+                files.push((relative, path, metadata));
             } else {
                 return Err(not_regular(&path));
             }
@@ -118,10 +123,13 @@ fn list_files(root: &Path) -> Result<Vec<(String, PathBuf)>, String> {
 pub fn content_hash(files: &[ContentFile], cache: &FileCache) -> Result<String, String> {
     let mut combined = blake3::Hasher::new();
     for file in files {
-        let metadata =
-            std::fs::metadata(&file.path).map_err(|e| format!("cannot read {}: {e}", file.path.display()))?;
-        let hash =
-            cache.hash(&file.path, &metadata).map_err(|e| format!("cannot read {}: {e}", file.path.display()))?;
+        let cannot = |e: std::io::Error| format!("cannot read {}: {e}", file.path.display());
+        // The listing's own stat, taken when the pipeline was loaded, a few ms ago.
+        let metadata = match &file.metadata {
+            Some(m) => m.clone(),
+            None => std::fs::metadata(&file.path).map_err(cannot)?,
+        };
+        let hash = cache.hash(&file.path, &metadata).map_err(cannot)?;
         combined.update(file.name.as_bytes());
         combined.update(&[0]);
         combined.update(hash.as_bytes());

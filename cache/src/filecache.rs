@@ -46,19 +46,43 @@ impl FileStamp {
     }
 }
 
+/// One file's hash and the stamp it was taken under, stored compactly as
+/// `[hash, size, mtime_ns, ctime_ns, inode, hashed_at_ns]` (the no-op check parses it every run).
 #[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(from = "PackedEntry", into = "PackedEntry")]
 struct Entry {
     stamp: FileStamp,
     hash: String,
     /// Wall clock (ns since the epoch) just before the file was read for `hash`.
-    #[serde(default)]
     hashed_at_ns: i128,
+}
+
+type PackedEntry = (String, u64, i64, i64, u64, i64);
+
+impl From<PackedEntry> for Entry {
+    fn from(p: PackedEntry) -> Entry {
+        let stamp = FileStamp { size: p.1, mtime_ns: p.2 as i128, ctime_ns: p.3 as i128, inode: p.4 };
+        Entry { stamp, hash: p.0, hashed_at_ns: p.5 as i128 }
+    }
+}
+
+impl From<Entry> for PackedEntry {
+    fn from(e: Entry) -> PackedEntry {
+        let s = e.stamp;
+        (e.hash, s.size, s.mtime_ns as i64, s.ctime_ns as i64, s.inode, e.hashed_at_ns as i64)
+    }
 }
 
 impl Entry {
     fn trusted_for(&self, stamp: FileStamp) -> bool {
-        self.stamp == stamp && self.hashed_at_ns > stamp.last_change_ns() + TIMESTAMP_GRANULARITY_NS
+        trusted(self.stamp, self.hashed_at_ns, stamp)
     }
+}
+
+/// A hash recorded under `recorded` at `hashed_at_ns` still holds for a file whose stamp is now
+/// `now`: the stamp is unchanged, and the hash was taken a full tick after the last change.
+pub(crate) fn trusted(recorded: FileStamp, hashed_at_ns: i128, now: FileStamp) -> bool {
+    recorded == now && hashed_at_ns > now.last_change_ns() + TIMESTAMP_GRANULARITY_NS
 }
 
 /// Thread-safe: key computations and cache checks look it up from several threads at once.

@@ -20,6 +20,7 @@ mod atomic;
 mod filecache;
 mod maintenance;
 mod records;
+mod verified;
 
 pub use atomic::{is_temp_name, sync_dir, write_atomic};
 pub use filecache::{hash_file, FileCache, FileStamp, TIMESTAMP_GRANULARITY_NS};
@@ -58,7 +59,7 @@ pub struct Store {
     root: PathBuf,
     /// Objects whose hash was checked, by the stamp they had then (`verified.json`): a cached
     /// result is trusted on a stat, and rehashed when the object's stamp moved.
-    verified: std::sync::Arc<std::sync::OnceLock<FileCache>>,
+    verified: std::sync::Arc<std::sync::OnceLock<verified::VerifiedStamps>>,
 }
 
 impl std::fmt::Debug for Store {
@@ -123,13 +124,13 @@ impl Store {
         fs::metadata(self.object_path(&reference.hash)).map(|m| m.len() == reference.bytes).unwrap_or(false)
     }
 
-    fn verified_cache(&self) -> &FileCache {
-        self.verified.get_or_init(|| FileCache::load(self.root.join("verified.json")))
+    fn verified_stamps(&self) -> &verified::VerifiedStamps {
+        self.verified.get_or_init(|| verified::VerifiedStamps::load(self.root.join("verified.json")))
     }
 
     fn remember_verified(&self, path: &Path, hash: &str, hashed_at_ns: i128) {
         if let Ok(metadata) = fs::metadata(path) {
-            self.verified_cache().insert(path, FileStamp::of(&metadata), hash.to_string(), hashed_at_ns);
+            self.verified_stamps().record(hash, FileStamp::of(&metadata), hashed_at_ns);
         }
     }
 
@@ -148,10 +149,16 @@ impl Store {
             let detail = format!("{} bytes, expected {}", metadata.len(), reference.bytes);
             return Err(self.quarantine(&reference.hash, detail));
         }
-        let actual = self.verified_cache().hash(&path, &metadata).map_err(io_err(&path))?;
+        let stamp = FileStamp::of(&metadata);
+        if self.verified_stamps().is_verified(&reference.hash, stamp) {
+            return Ok(());
+        }
+        let started = filecache::now_ns();
+        let actual = hash_file(&path).map_err(io_err(&path))?;
         if actual != reference.hash {
             return Err(self.quarantine(&reference.hash, format!("content hashes to {actual}")));
         }
+        self.verified_stamps().record(&reference.hash, stamp, started);
         Ok(())
     }
 

@@ -228,7 +228,9 @@ impl StageKind for Capture {
         match params.device {
             Device::Virtual => Ok(None),
             Device::Replay => dataset::content_files(&pipeline_dir.join(&params.dataset))
-                .map(|files| Some(files.into_iter().map(|(name, path)| ContentFile { name, path }).collect()))
+                .map(|files| {
+                    Some(files.into_iter().map(|(name, path)| ContentFile { name, path, metadata: None }).collect())
+                })
                 .map_err(|e| ParamError::new("dataset", e.to_string())),
         }
     }

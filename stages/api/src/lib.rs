@@ -78,11 +78,13 @@ pub enum Role {
 
 /// A file outside the store whose content a stage's output depends on (a dataset's frames, a
 /// user's input file): the engine hashes it into the key, through the store's stat cache.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone)]
 pub struct ContentFile {
     /// The name it is known by (relative to what the stage reads), part of the key.
     pub name: String,
     pub path: std::path::PathBuf,
+    /// Its metadata when the listing already read it (saves the key computation a stat).
+    pub metadata: Option<std::fs::Metadata>,
 }
 
 /// Cluster resources a stage asks for, when run as a batch job. The memory asked for is

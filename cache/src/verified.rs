@@ -1,0 +1,61 @@
+//! Which store objects had their hash checked, and under which stamp (`verified.json`): a cached
+//! result is then trusted on a stat, and rehashed when its stamp moved (see `filecache.rs` for why
+//! a stamp can be trusted: ctime is in it, and racy entries are not).
+//!
+//! Kept apart from the file cache and compact (hash → five numbers): the no-op check loads it
+//! for every run, and at 2,000 stages it holds 4,000 objects.
+
+use crate::filecache::{trusted, FileStamp};
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Mutex;
+
+/// (size, mtime ns, ctime ns, inode, hashed-at ns).
+type Stamped = (u64, i64, i64, u64, i64);
+
+pub struct VerifiedStamps {
+    path: PathBuf,
+    entries: Mutex<HashMap<String, Stamped>>,
+    dirty: AtomicBool,
+}
+
+fn pack(stamp: FileStamp, hashed_at_ns: i128) -> Stamped {
+    (stamp.size, stamp.mtime_ns as i64, stamp.ctime_ns as i64, stamp.inode, hashed_at_ns as i64)
+}
+
+fn unpack(s: Stamped) -> (FileStamp, i128) {
+    (FileStamp { size: s.0, mtime_ns: s.1 as i128, ctime_ns: s.2 as i128, inode: s.3 }, s.4 as i128)
+}
+
+impl VerifiedStamps {
+    /// Loads the stamps; an unreadable file is treated as empty (it only saves rehashing).
+    pub fn load(path: PathBuf) -> VerifiedStamps {
+        let entries = std::fs::read(&path).ok().and_then(|b| serde_json::from_slice(&b).ok()).unwrap_or_default();
+        VerifiedStamps { path, entries: Mutex::new(entries), dirty: false.into() }
+    }
+
+    /// True when the object `hash` was verified under `stamp`, a tick after its last change.
+    pub fn is_verified(&self, hash: &str, stamp: FileStamp) -> bool {
+        let entries = self.entries.lock().unwrap();
+        entries.get(hash).is_some_and(|&s| {
+            let (recorded, hashed_at) = unpack(s);
+            trusted(recorded, hashed_at, stamp)
+        })
+    }
+
+    pub fn record(&self, hash: &str, stamp: FileStamp, hashed_at_ns: i128) {
+        self.entries.lock().unwrap().insert(hash.to_string(), pack(stamp, hashed_at_ns));
+        self.dirty.store(true, Ordering::Relaxed);
+    }
+
+    /// Writes the stamps back if they changed (a read-only store keeps its old ones).
+    pub fn save(&self) -> std::io::Result<()> {
+        if self.dirty.swap(false, Ordering::Relaxed) {
+            let entries = self.entries.lock().unwrap();
+            let sorted: std::collections::BTreeMap<&String, &Stamped> = entries.iter().collect();
+            crate::write_atomic(&self.path, &serde_json::to_vec(&sorted).expect("stamps serialize"))?;
+        }
+        Ok(())
+    }
+}
