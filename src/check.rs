@@ -151,8 +151,7 @@ fn recompute(
         let Some(artifact) = outputs.artifacts.get(port) else {
             return Outcome::Failed(format!("no output `{port}`"));
         };
-        let files: Vec<(String, Vec<u8>)> = artifact.files.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
-        let (tree_ref, tree) = match scratch.put_tree(&artifact.artifact_type, &files) {
+        let (tree_ref, tree) = match scratch.put_tree(&artifact.artifact_type, &artifact.files) {
             Ok(t) => t,
             Err(e) => return Outcome::Failed(e.to_string()),
         };

@@ -568,8 +568,7 @@ impl Executor<'_> {
                 );
                 return NodeResult::without_output(Status::Failed, Some(key), message);
             };
-            let files: Vec<(String, Vec<u8>)> = artifact.files.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
-            match self.store.put_tree(port.artifact_type, &files) {
+            match self.store.put_tree(port.artifact_type, &artifact.files) {
                 Ok((reference, tree)) => {
                     stored.insert(port.name.to_string(), reference);
                     output_files.insert(port.name.to_string(), tree.files);

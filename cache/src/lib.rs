@@ -202,8 +202,13 @@ impl Store {
         StoreError::Corrupt { hash: hash.to_string(), detail, quarantined: to }
     }
 
-    /// Stores the files of one artifact and the tree that names them.
-    pub fn put_tree(&self, artifact_type: &str, files: &[(String, Vec<u8>)]) -> Result<(ObjectRef, Tree)> {
+    /// Stores the files of one artifact and the tree that names them (borrowed: an output is
+    /// never copied to be stored).
+    pub fn put_tree<'a>(
+        &self,
+        artifact_type: &str,
+        files: impl IntoIterator<Item = (&'a String, &'a Vec<u8>)>,
+    ) -> Result<(ObjectRef, Tree)> {
         let mut tree = Tree { artifact_type: artifact_type.to_string(), files: Default::default() };
         for (name, bytes) in files {
             tree.files.insert(name.clone(), self.put_blob(bytes)?);

@@ -335,8 +335,9 @@ mod tests {
     fn gc_keeps_roots_and_removes_the_rest() {
         let dir = tempfile::tempdir().unwrap();
         let store = Store::open(dir.path()).unwrap();
-        let kept = store.put_tree("t", &[("a.bin".into(), b"kept".to_vec())]).unwrap().0;
-        let captured = store.put_tree("t", &[("c.bin".into(), b"captured".to_vec())]).unwrap().0;
+        let files = |name: &str, bytes: &[u8]| std::collections::BTreeMap::from([(name.to_string(), bytes.to_vec())]);
+        let kept = store.put_tree("t", &files("a.bin", b"kept")).unwrap().0;
+        let captured = store.put_tree("t", &files("c.bin", b"captured")).unwrap().0;
         let garbage = store.put_blob(b"garbage").unwrap();
         let mut run = RunRecord { pipeline_file: "p.toml".into(), ..Default::default() };
         run.stages.insert(
@@ -373,7 +374,11 @@ mod tests {
     fn fsck_finds_corrupt_and_missing_objects() {
         let dir = tempfile::tempdir().unwrap();
         let store = Store::open(dir.path()).unwrap();
-        let tree = store.put_tree("t", &[("a".into(), b"aaaa".to_vec()), ("b".into(), b"bbbb".to_vec())]).unwrap().0;
+        let files = std::collections::BTreeMap::from([
+            ("a".to_string(), b"aaaa".to_vec()),
+            ("b".to_string(), b"bbbb".to_vec()),
+        ]);
+        let tree = store.put_tree("t", &files).unwrap().0;
         let mut action = sample_action("2".repeat(64));
         action.outputs.insert("out".into(), tree.clone());
         store.put_action(&action).unwrap();

@@ -385,9 +385,9 @@ impl Calibrated {
             acquisition_hours: sample.info.acquisition_hours,
         };
         Artifact::new("samples")
-            .with_npy("value.npy", &Array::new(shape.clone(), self.value.clone()))
-            .with_npy("variance.npy", &Array::new(shape.clone(), self.variance.clone()))
-            .with_npy("valid.npy", &Array::new(shape, self.valid.clone()))
+            .with_npy_slice("value.npy", &shape, &self.value)
+            .with_npy_slice("variance.npy", &shape, &self.variance)
+            .with_npy_slice("valid.npy", &shape, &self.valid)
             .with_npy("wi.npy", &directions(|s| s.wi))
             .with_npy("wo.npy", &directions(|s| s.wo))
             .with_json("calibration.json", &info)

@@ -408,9 +408,10 @@ fn capture_virtual(params: &CaptureParams, inputs: &Inputs, ctx: &dyn Context) -
     let rescue = |recorder: &Recorder| {
         rescue_partial(ctx, &params.material, base_manifest(recorder, devices::Clock::default()), &recorder.files)
     };
-    let session = run_rig(&mut rig_handles, &plan, &params.overheads, &params.sensor, ctx, &rescue)?;
+    let mut session = run_rig(&mut rig_handles, &plan, &params.overheads, &params.sensor, ctx, &rescue)?;
     let mut manifest = base_manifest(&session.recorder, session.clock);
-    let mut files = session.recorder.files.clone();
+    // The encoded frames move into the output; they are not copied.
+    let mut files = std::mem::take(&mut session.recorder.files);
     if params.truth {
         let (truth, rates) = truth_rates(&rig.simulator, &params.angles_deg, &pairs, &params.material);
         files.push((truth.rates_file.clone(), stage_api::npy::encode(&rates)));
@@ -499,7 +500,7 @@ fn replay(params: &CaptureParams, ctx: &dyn Context) -> Result<Outputs, StageErr
         darks,
     };
     let recorded = &loaded.manifest;
-    let session = run_rig(&mut handles, &plan, &recorded.acquisition.overheads, &recorded.sensor, ctx, &|_| {
+    let mut session = run_rig(&mut handles, &plan, &recorded.acquisition.overheads, &recorded.sensor, ctx, &|_| {
         "the dataset on disk is unchanged".into()
     })?;
     let manifest = Manifest {
@@ -511,7 +512,7 @@ fn replay(params: &CaptureParams, ctx: &dyn Context) -> Result<Outputs, StageErr
         frames: session.recorder.entries.clone(),
         ..recorded.clone()
     };
-    let mut files = session.recorder.files.clone();
+    let mut files = std::mem::take(&mut session.recorder.files);
     if let Some(truth) = &recorded.truth {
         files.push((truth.rates_file.clone(), loaded.files[&truth.rates_file].clone()));
     }

@@ -15,7 +15,6 @@ use crate::sensor::SensorModel;
 use crate::spectra::Excitation;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use stage_api::npy::Array;
 use stage_api::{Artifact, Context, Inputs, JobResources, Outputs, ParamError, Params, Port, StageError, StageKind};
 use std::collections::BTreeMap;
 
@@ -151,9 +150,9 @@ impl StageKind for HdrMerge {
         let shape = vec![settings.len(), height, width];
         let preview_images: Vec<&[f32]> = merged.radiance.chunks(pixels).take(12).collect();
         let artifact = Artifact::new("radiance")
-            .with_npy("radiance.npy", &Array::new(shape.clone(), merged.radiance.clone()))
-            .with_npy("variance.npy", &Array::new(shape.clone(), merged.variance.clone()))
-            .with_npy("valid.npy", &Array::new(shape, merged.valid.clone()))
+            .with_npy_slice("radiance.npy", &shape, &merged.radiance)
+            .with_npy_slice("variance.npy", &shape, &merged.variance)
+            .with_npy_slice("valid.npy", &shape, &merged.valid)
             .with_json("merge.json", &info)
             .with_file("preview.png", crate::heatmap::log_contact_sheet(&preview_images, width, height, 6, 5.0));
         let mut outputs = Outputs::default().with("radiance", artifact);

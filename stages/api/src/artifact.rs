@@ -37,6 +37,11 @@ impl Artifact {
         self.with_file(name, npy::encode(array))
     }
 
+    /// An array from its shape and a borrowed slice (nothing is copied to encode it).
+    pub fn with_npy_slice<T: Element>(self, name: &str, shape: &[usize], data: &[T]) -> Artifact {
+        self.with_file(name, npy::encode_slice(shape, data))
+    }
+
     pub fn file(&self, name: &str) -> Result<&[u8], ArtifactError> {
         self.files.get(name).map(Vec::as_slice).ok_or_else(|| ArtifactError::MissingFile {
             artifact_type: self.artifact_type.clone(),

@@ -60,14 +60,20 @@ impl<T: Element> Array<T> {
 }
 
 pub fn encode<T: Element>(array: &Array<T>) -> Vec<u8> {
+    encode_slice(&array.shape, &array.data)
+}
+
+/// An array's `.npy` bytes from its shape and data, without owning them (no copy to encode).
+pub fn encode_slice<T: Element>(array_shape: &[usize], data: &[T]) -> Vec<u8> {
+    debug_assert_eq!(array_shape.iter().product::<usize>(), data.len(), "shape and data agree");
     let mut shape = String::from("(");
-    for dim in &array.shape {
+    for dim in array_shape {
         write!(shape, "{dim}, ").unwrap();
     }
-    if array.shape.len() > 1 {
+    if array_shape.len() > 1 {
         shape.truncate(shape.len() - 1);
         shape.pop();
-    } else if array.shape.len() == 1 {
+    } else if array_shape.len() == 1 {
         shape.pop();
     }
     shape.push(')');
@@ -76,11 +82,11 @@ pub fn encode<T: Element>(array: &Array<T>) -> Vec<u8> {
     let total = (10 + header.len() + 1).div_ceil(64) * 64;
     header.extend(std::iter::repeat_n(' ', total - 10 - header.len() - 1));
     header.push('\n');
-    let mut out = Vec::with_capacity(total + array.data.len() * std::mem::size_of::<T>());
+    let mut out = Vec::with_capacity(total + data.len() * std::mem::size_of::<T>());
     out.extend_from_slice(b"\x93NUMPY\x01\x00");
     out.extend_from_slice(&(header.len() as u16).to_le_bytes());
     out.extend_from_slice(header.as_bytes());
-    for &value in &array.data {
+    for &value in data {
         value.write_le(&mut out);
     }
     out
