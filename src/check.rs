@@ -2,8 +2,8 @@
 //! hashes with the store's (Nix's `--check`). A difference means the stage is not deterministic,
 //! or the cache served a stale result (a key that missed something its output depends on).
 
-use crate::cli::{last_run, load, open_store, Failure, Target};
 use crate::executor::{load_artifact, Dag};
+use crate::invocation::{last_run, load, open_store, Failure, Target};
 use crate::plan::{evaluate, Verdict};
 use pipeline_cache::{ActionRecord, ObjectRef, Store};
 use stage_api::{Context, Inputs, Registry, Role};
@@ -13,11 +13,14 @@ use std::process::ExitCode;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
+/// A file whose hash differs: (name, stored hash, recomputed hash); `None` where it is absent.
+pub type FileDifference = (String, Option<String>, Option<String>);
+
 /// What one stage's check found.
 pub enum Outcome {
     Same,
-    /// Output port → files whose hashes differ: (name, stored hash, recomputed hash).
-    Differs(BTreeMap<String, Vec<(String, Option<String>, Option<String>)>>),
+    /// Output port → the files whose hashes differ.
+    Differs(BTreeMap<String, Vec<FileDifference>>),
     Failed(String),
 }
 
@@ -38,7 +41,7 @@ impl Context for CheckContext<'_> {
 
 pub fn check(target: &Target, stages: &[String], registry: &Registry) -> Result<ExitCode, Failure> {
     let pipeline = Arc::new(load(target, registry)?);
-    crate::cli::check_stage_names(&pipeline, stages, "check")?;
+    crate::invocation::check_stage_names(&pipeline, stages, "check")?;
     for name in stages {
         let stage = &pipeline.stages[pipeline.stage_index(name).expect("checked")];
         if matches!(stage.role, Role::Source { .. }) {

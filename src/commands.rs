@@ -1,7 +1,7 @@
 //! The inspection and maintenance commands: plan, graph, show, export, gc, fsck, kinds.
 
-use crate::cli::{last_run, load, open_store, verdict_color, Failure, TableFormat, Target};
 use crate::executor::{load_artifact, Dag};
+use crate::invocation::{last_run, load, open_store, verdict_color, Failure, TableFormat, Target};
 use crate::plan::{evaluate, Evaluation, Verdict};
 use crate::records::PointRecord;
 use pipeline_cache::{FsckProblem, Store};
@@ -21,7 +21,7 @@ fn evaluated(
 ) -> Result<(Dag, Vec<Evaluation>, Store), Failure> {
     let pipeline = Arc::new(load(target, registry)?);
     if let Some(stage) = stage {
-        crate::cli::check_stage_names(&pipeline, &[stage.to_string()], "stage")?;
+        crate::invocation::check_stage_names(&pipeline, &[stage.to_string()], "stage")?;
     }
     let store = open_store(target, &pipeline)?;
     let previous = last_run(&store, &pipeline)?;

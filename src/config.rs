@@ -153,7 +153,15 @@ pub fn load(path: &Path, overrides: &[Override], registry: &Registry) -> Result<
     let (name, store) = loader.pipeline_table(root, path)?;
     loader.collect_overrides(root)?;
     let stages = loader.stages(root)?;
-    let order = crate::graph::check_acyclic(&source, &stages)?;
+    let nodes: Vec<crate::graph::StageNode> = stages
+        .iter()
+        .map(|s| crate::graph::StageNode {
+            name: &s.name,
+            span: s.span.clone(),
+            inputs: s.inputs.iter().map(|e| e.from).collect(),
+        })
+        .collect();
+    let order = crate::graph::check_acyclic(&source, &nodes)?;
     Ok(Pipeline {
         path: path.to_path_buf(),
         dir,

@@ -1,19 +1,27 @@
-//! The stage graph: cycle detection with a named cycle, and dependency order.
+//! The stage graph: cycle detection with a named cycle, and dependency order. It sees stages only
+//! as [`StageNode`]s, so it depends on no loader (and the loader on it, not both ways).
 
-use crate::config::Stage;
 use crate::diagnostics::{ConfigError, SourceText};
 use petgraph::algo::tarjan_scc;
 use petgraph::graph::DiGraph;
 use std::cmp::Reverse;
 use std::collections::BinaryHeap;
 
+/// What the graph needs of a stage: its name, where it is declared, and the stages it reads.
+pub struct StageNode<'a> {
+    pub name: &'a str,
+    pub span: std::ops::Range<usize>,
+    /// Indices of the stages whose outputs it reads.
+    pub inputs: Vec<usize>,
+}
+
 /// Returns the stages in dependency order, or an error naming every stage on a cycle.
-pub fn check_acyclic(source: &SourceText, stages: &[Stage]) -> Result<Vec<usize>, ConfigError> {
+pub fn check_acyclic(source: &SourceText, stages: &[StageNode]) -> Result<Vec<usize>, ConfigError> {
     let mut graph = DiGraph::<usize, ()>::new();
     let nodes: Vec<_> = (0..stages.len()).map(|i| graph.add_node(i)).collect();
     for (index, stage) in stages.iter().enumerate() {
-        for edge in &stage.inputs {
-            graph.add_edge(nodes[edge.from], nodes[index], ());
+        for &from in &stage.inputs {
+            graph.add_edge(nodes[from], nodes[index], ());
         }
     }
     match stable_order(stages) {
@@ -43,12 +51,12 @@ pub fn check_acyclic(source: &SourceText, stages: &[Stage]) -> Result<Vec<usize>
 
 /// Kahn's algorithm taking the earliest-declared ready stage first, so that order (and every
 /// listing) follows the file. None if there is a cycle.
-fn stable_order(stages: &[Stage]) -> Option<Vec<usize>> {
+fn stable_order(stages: &[StageNode]) -> Option<Vec<usize>> {
     let mut missing_inputs: Vec<usize> = stages.iter().map(|s| s.inputs.len()).collect();
     let mut dependents: Vec<Vec<usize>> = vec![vec![]; stages.len()];
     for (index, stage) in stages.iter().enumerate() {
-        for edge in &stage.inputs {
-            dependents[edge.from].push(index);
+        for &from in &stage.inputs {
+            dependents[from].push(index);
         }
     }
     let mut ready: BinaryHeap<Reverse<usize>> =

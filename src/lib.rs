@@ -11,6 +11,7 @@ pub mod executor;
 pub mod file_source;
 pub mod graph;
 pub mod html_report;
+pub mod invocation;
 pub mod keys;
 pub mod plan;
 mod plots;

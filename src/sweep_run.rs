@@ -1,14 +1,14 @@
 //! `pipeline sweep` and `pipeline report`: build the merged DAG of a sweep (command-line axes or
 //! a sweep file), run it, and tabulate or report what its points recorded.
 
-use crate::cli::{
-    check_executor, execute, exit_code, kinds_of, open_store, print_failures, run_options, save_run_record, Execution,
-    Failure, TableFormat, Target,
-};
 use crate::config::Override;
 use crate::diagnostics::ConfigError;
 use crate::executor::NodeResult;
 use crate::html_report::{self, PlotSpec};
+use crate::invocation::{
+    check_executor, execute, exit_code, kinds_of, open_store, print_failures, run_options, save_run_record, Execution,
+    Failure, TableFormat, Target,
+};
 use crate::report::{Reporter, Summary};
 use crate::sweep::{self, Sweep};
 use crate::sweep_file;

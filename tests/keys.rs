@@ -129,7 +129,7 @@ fn new_code_rekeys_and_plan_names_it() {
     let store = pipeline_cache::Store::open(&store_dir).unwrap();
     let evaluate = |registry: &stage_api::Registry| {
         let pipeline = Arc::new(config::load(&path, &[], registry).unwrap());
-        let last = pipeline::cli::last_run(&store, &pipeline).ok().flatten();
+        let last = pipeline::invocation::last_run(&store, &pipeline).ok().flatten();
         let dag = Dag::from_pipeline(pipeline);
         pipeline::plan::evaluate(&store, &dag, last.as_ref(), &Default::default()).remove(0)
     };

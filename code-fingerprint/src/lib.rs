@@ -528,7 +528,7 @@ fn resolve(segments: &[String], from: &str, modules: &BTreeSet<String>) -> Optio
         "self" => (split(from), &segments[1..]),
         "super" => {
             let mut base = split(from);
-            let mut rest = &segments[..];
+            let mut rest = segments;
             while rest.first().map(String::as_str) == Some("super") {
                 base.pop();
                 rest = &rest[1..];

@@ -82,7 +82,7 @@ pub fn encode_slice<T: Element>(array_shape: &[usize], data: &[T]) -> Vec<u8> {
     let total = (10 + header.len() + 1).div_ceil(64) * 64;
     header.extend(std::iter::repeat_n(' ', total - 10 - header.len() - 1));
     header.push('\n');
-    let mut out = Vec::with_capacity(total + data.len() * std::mem::size_of::<T>());
+    let mut out = Vec::with_capacity(total + std::mem::size_of_val(data));
     out.extend_from_slice(b"\x93NUMPY\x01\x00");
     out.extend_from_slice(&(header.len() as u16).to_le_bytes());
     out.extend_from_slice(header.as_bytes());
