@@ -56,20 +56,33 @@ pub fn check(target: &Target, stages: &[String], registry: &Registry) -> Result<
     let previous = last_run(&store, &pipeline)?;
     let dag = Dag::from_pipeline(pipeline.clone());
     let evaluations = evaluate(&store, &dag, previous.as_ref(), &BTreeSet::new());
+    // Which stages to check, and whether each is cached: a named stage that is not cached is an
+    // error before anything is recomputed.
+    let mut selected = vec![];
+    let mut unchecked = vec![];
+    for &n in &dag.order {
+        let node = &dag.nodes[n];
+        let wanted = if stages.is_empty() { node.stage().role == Role::Pure } else { stages.contains(&node.label) };
+        match evaluations[n].record.as_ref().filter(|_| evaluations[n].verdict == Verdict::Cached) {
+            Some(record) if wanted => selected.push((n, record)),
+            None if wanted => unchecked.push(node.label.clone()),
+            _ => {}
+        }
+    }
+    if !stages.is_empty() && !unchecked.is_empty() {
+        let names = unchecked.iter().map(|s| format!("`{s}`")).collect::<Vec<_>>().join(", ");
+        return Err(Failure::Runtime(format!(
+            "{names} not checked: not cached for this configuration; run `pipeline run {}` first",
+            target.file.display()
+        )));
+    }
     let scratch_root = store.root().join("scratch").join(format!("check-{}", std::process::id()));
     let scratch = Store::open(&scratch_root)?;
     let cancel = AtomicBool::new(false);
-    let (mut differing, mut checked, mut unchecked) = (0, 0, vec![]);
-    for &n in &dag.order {
+    let mut differing = 0;
+    let checked = selected.len();
+    for (n, record) in selected {
         let node = &dag.nodes[n];
-        let selected = if stages.is_empty() { node.stage().role == Role::Pure } else { stages.contains(&node.label) };
-        if !selected {
-            continue;
-        }
-        let Some(record) = evaluations[n].record.as_ref().filter(|_| evaluations[n].verdict == Verdict::Cached) else {
-            unchecked.push(node.label.clone());
-            continue;
-        };
         let inputs = node
             .deps
             .iter()
@@ -78,7 +91,6 @@ pub fn check(target: &Target, stages: &[String], registry: &Registry) -> Result<
                 (port.clone(), output.cloned().expect("a cached stage's inputs are cached"))
             })
             .collect::<Vec<_>>();
-        checked += 1;
         let ctx = CheckContext { dir: &node.pipeline.dir, cancel: &cancel };
         match recompute(&store, &scratch, node, record, &inputs, &ctx) {
             Outcome::Same => println!("{}: same output", node.label),
@@ -98,14 +110,6 @@ pub fn check(target: &Target, stages: &[String], registry: &Registry) -> Result<
                 println!("{}: recomputing failed: {message}", node.label);
             }
         }
-    }
-    if !stages.is_empty() && !unchecked.is_empty() {
-        let names = unchecked.iter().map(|s| format!("`{s}`")).collect::<Vec<_>>().join(", ");
-        let _ = std::fs::remove_dir_all(&scratch_root);
-        return Err(Failure::Runtime(format!(
-            "{names} not checked: not cached for this configuration; run `pipeline run {}` first",
-            target.file.display()
-        )));
     }
     if !unchecked.is_empty() {
         println!("not cached, not checked: {}", unchecked.join(", "));

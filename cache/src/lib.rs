@@ -222,24 +222,19 @@ impl Store {
     pub fn verify_outputs(&self, record: &ActionRecord) -> Result<()> {
         for (port, tree) in &record.outputs {
             self.verify_object(tree)?;
+            let read;
             let files = match record.output_files.get(port) {
-                Some(files) => files.clone(),
-                None => self.get_tree(tree)?.files,
+                Some(files) => files,
+                None => {
+                    read = self.get_tree(tree)?.files;
+                    &read
+                }
             };
             for file in files.values() {
                 self.verify_object(file)?;
             }
         }
         Ok(())
-    }
-
-    /// True when an action's outputs, trees and files, are all present with their recorded sizes
-    /// (stats only). Records from before `output_files` existed fall back to reading the trees.
-    pub fn outputs_present(&self, record: &ActionRecord) -> bool {
-        record.outputs.iter().all(|(port, tree)| match record.output_files.get(port) {
-            Some(files) => self.blob_present(tree) && files.values().all(|f| self.blob_present(f)),
-            None => self.tree_present(tree),
-        })
     }
 
     pub fn get_tree(&self, reference: &ObjectRef) -> Result<Tree> {
