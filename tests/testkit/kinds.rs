@@ -8,7 +8,9 @@ use std::io::Write;
 fn log_run(tag: &str) {
     if let Ok(path) = std::env::var("PIPELINE_TESTKIT_LOG") {
         let mut file = std::fs::OpenOptions::new().create(true).append(true).open(path).expect("log file");
-        writeln!(file, "{tag}").expect("log write");
+        // One write per line: `writeln!` may split it, and stages running at once would
+        // interleave their tags (O_APPEND makes a single small write atomic).
+        file.write_all(format!("{tag}\n").as_bytes()).expect("log write");
     }
 }
 
