@@ -25,6 +25,7 @@ pub enum Outcome {
 }
 
 struct CheckContext<'a> {
+    scratch: &'a Store,
     dir: &'a Path,
     cancel: &'a AtomicBool,
 }
@@ -36,6 +37,9 @@ impl Context for CheckContext<'_> {
     }
     fn pipeline_dir(&self) -> &Path {
         self.dir
+    }
+    fn create_output(&self) -> std::io::Result<Box<dyn stage_api::OutputSink>> {
+        crate::store_output::create_output(self.scratch)
     }
 }
 
@@ -91,7 +95,7 @@ pub fn check(target: &Target, stages: &[String], registry: &Registry) -> Result<
                 (port.clone(), output.cloned().expect("a cached stage's inputs are cached"))
             })
             .collect::<Vec<_>>();
-        let ctx = CheckContext { dir: &node.pipeline.dir, cancel: &cancel };
+        let ctx = CheckContext { scratch: &scratch, dir: &node.pipeline.dir, cancel: &cancel };
         match recompute(&store, &scratch, node, record, &inputs, &ctx) {
             Outcome::Same => println!("{}: same output", node.label),
             Outcome::Differs(ports) => {
@@ -158,7 +162,7 @@ fn recompute(
         let Some(artifact) = outputs.artifacts.get(port) else {
             return Outcome::Failed(format!("no output `{port}`"));
         };
-        let (tree_ref, tree) = match scratch.put_tree(&artifact.artifact_type, &artifact.files) {
+        let (tree_ref, tree) = match scratch.put_tree(&artifact.artifact_type, crate::store_output::contents(artifact)) {
             Ok(t) => t,
             Err(e) => return Outcome::Failed(e.to_string()),
         };

@@ -521,7 +521,7 @@ impl Executor<'_> {
             }
         }
         let ctx =
-            StageContext { node: n, observer: self.observer, cancel: &self.options.cancel, dir: &node.pipeline.dir };
+            StageContext { store: self.store, node: n, observer: self.observer, cancel: &self.options.cancel, dir: &node.pipeline.dir };
         WorkerOutcome::Done(Box::new(self.compute(node, keyed, &inputs, Inputs { artifacts }, &ctx)))
     }
 
@@ -568,7 +568,7 @@ impl Executor<'_> {
                 );
                 return NodeResult::without_output(Status::Failed, Some(key), message);
             };
-            match self.store.put_tree(port.artifact_type, &artifact.files) {
+            match self.store.put_tree(port.artifact_type, crate::store_output::contents(artifact)) {
                 Ok((reference, tree)) => {
                     stored.insert(port.name.to_string(), reference);
                     output_files.insert(port.name.to_string(), tree.files);
@@ -681,7 +681,7 @@ fn rescue_capture(node: &Node, artifacts: &BTreeMap<String, Artifact>) -> String
                 }
                 let path = dir.join(port).join(relative);
                 std::fs::create_dir_all(path.parent().expect("a file under the rescue directory"))?;
-                std::fs::write(&path, bytes)?;
+                std::fs::write(&path, bytes.as_bytes())?;
                 written += 1;
             }
         }
@@ -798,14 +798,7 @@ pub fn cached_result(record: ActionRecord) -> NodeResult {
     }
 }
 
-pub fn load_artifact(store: &Store, reference: &ObjectRef) -> Result<Artifact, StoreError> {
-    let tree = store.get_tree(reference)?;
-    let mut artifact = Artifact::new(&tree.artifact_type);
-    for (name, file) in &tree.files {
-        artifact.files.insert(name.clone(), store.get_blob(file)?);
-    }
-    Ok(artifact)
-}
+pub use crate::store_output::load_artifact;
 
 fn lock_resources(store: &Store, resources: &[String]) -> Result<Vec<pipeline_cache::LockGuard>, StoreError> {
     let mut sorted: Vec<&String> = resources.iter().collect();
@@ -814,6 +807,7 @@ fn lock_resources(store: &Store, resources: &[String]) -> Result<Vec<pipeline_ca
 }
 
 struct StageContext<'a> {
+    store: &'a Store,
     node: usize,
     observer: &'a dyn Observer,
     cancel: &'a AtomicBool,
@@ -829,6 +823,9 @@ impl Context for StageContext<'_> {
     }
     fn pipeline_dir(&self) -> &Path {
         self.dir
+    }
+    fn create_output(&self) -> std::io::Result<Box<dyn stage_api::OutputSink>> {
+        crate::store_output::create_output(self.store)
     }
 }
 

@@ -18,6 +18,7 @@ mod plots;
 pub mod records;
 pub mod report;
 pub mod slurm;
+pub mod store_output;
 mod slurm_request;
 pub mod sweep;
 pub mod sweep_file;

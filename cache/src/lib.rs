@@ -45,6 +45,13 @@ pub enum StoreError {
 
 pub type Result<T> = std::result::Result<T, StoreError>;
 
+/// One file of an artifact to be stored: bytes in memory, or a finished file on disk.
+#[derive(Debug, Clone, Copy)]
+pub enum Content<'a> {
+    Bytes(&'a [u8]),
+    File { path: &'a Path, hash: Option<&'a str> },
+}
+
 fn io_err(path: &Path) -> impl FnOnce(io::Error) -> StoreError + '_ {
     move |source| StoreError::Io { path: path.to_path_buf(), source }
 }
@@ -194,6 +201,18 @@ impl Store {
         Ok(bytes)
     }
 
+    /// Opens an object for reading in place (to be memory-mapped) after checking it as
+    /// `verify_object` does: a stat when it is unchanged since it was last verified, else a
+    /// rehash that streams the file instead of reading it whole.
+    pub fn open_blob(&self, reference: &ObjectRef) -> Result<File> {
+        self.verify_object(reference)?;
+        let path = self.object_path(&reference.hash);
+        File::open(&path).map_err(|e| match e.kind() {
+            io::ErrorKind::NotFound => StoreError::Missing { hash: reference.hash.clone() },
+            _ => io_err(&path)(e),
+        })
+    }
+
     /// Moves a corrupt object aside and returns the error that reports it.
     pub fn quarantine(&self, hash: &str, detail: String) -> StoreError {
         let from = self.object_path(hash);
@@ -203,17 +222,72 @@ impl Store {
     }
 
     /// Stores the files of one artifact and the tree that names them (borrowed: an output is
-    /// never copied to be stored).
+    /// never copied to be stored; a file streamed to disk is moved in, not read).
     pub fn put_tree<'a>(
         &self,
         artifact_type: &str,
-        files: impl IntoIterator<Item = (&'a String, &'a Vec<u8>)>,
+        files: impl IntoIterator<Item = (&'a String, Content<'a>)>,
     ) -> Result<(ObjectRef, Tree)> {
         let mut tree = Tree { artifact_type: artifact_type.to_string(), files: Default::default() };
-        for (name, bytes) in files {
-            tree.files.insert(name.clone(), self.put_blob(bytes)?);
+        for (name, content) in files {
+            let reference = match content {
+                Content::Bytes(bytes) => self.put_blob(bytes)?,
+                Content::File { path, hash } => self.put_file(path, hash)?,
+            };
+            tree.files.insert(name.clone(), reference);
         }
         Ok((self.put_blob(&tree_bytes(&tree))?, tree))
+    }
+
+    /// Where streamed outputs are written before they are moved into `objects/` (the same file
+    /// system, so the move is a rename). Leftovers of a crash carry the temporary-name prefix and
+    /// are removed by `gc`.
+    pub fn temp_dir(&self) -> Result<PathBuf> {
+        let dir = self.root.join("tmp");
+        if !dir.is_dir() {
+            create_dir_durable(&dir)?;
+        }
+        Ok(dir)
+    }
+
+    /// Moves a finished file into the store as an object (`hash`: its blake3 when the writer
+    /// computed it while writing; otherwise it is hashed here). The file is made durable before
+    /// the rename; an intact object already present is kept and the file left to its owner.
+    pub fn put_file(&self, path: &Path, hash: Option<&str>) -> Result<ObjectRef> {
+        let hash = match hash {
+            Some(hash) => hash.to_string(),
+            None => hash_file(path).map_err(io_err(path))?,
+        };
+        let bytes = fs::metadata(path).map_err(io_err(path))?.len();
+        let reference = ObjectRef { hash, bytes };
+        match self.verify_object(&reference) {
+            Ok(()) => return Ok(reference),
+            Err(StoreError::Missing { .. } | StoreError::Corrupt { .. }) => {}
+            Err(e) => return Err(e),
+        }
+        let target = self.object_path(&reference.hash);
+        let dir = target.parent().unwrap();
+        create_dir_durable(dir)?;
+        let started = filecache::now_ns();
+        File::open(path).and_then(|f| f.sync_all()).map_err(io_err(path))?;
+        match fs::rename(path, &target) {
+            Ok(()) => {}
+            // Not on the store's file system (a stage run outside the engine): copy, atomically.
+            Err(e) if e.raw_os_error() == Some(libc::EXDEV) => {
+                let temp = dir.join(format!(".tmp-{}-copy", std::process::id()));
+                let copied = fs::copy(path, &temp)
+                    .and_then(|_| File::open(&temp)?.sync_all())
+                    .and_then(|_| fs::rename(&temp, &target));
+                if let Err(e) = copied {
+                    let _ = fs::remove_file(&temp);
+                    return Err(io_err(&target)(e));
+                }
+            }
+            Err(e) => return Err(io_err(&target)(e)),
+        }
+        sync_dir(dir).map_err(io_err(dir))?;
+        self.remember_verified(&target, &reference.hash, started);
+        Ok(reference)
     }
 
     /// Verifies every object of an action's outputs, trees and files (stats for objects verified

@@ -331,13 +331,19 @@ mod tests {
     use crate::tests::sample_action;
     use crate::*;
 
+    fn bytes_of(
+        files: &std::collections::BTreeMap<String, Vec<u8>>,
+    ) -> impl Iterator<Item = (&String, Content<'_>)> + '_ {
+        files.iter().map(|(name, bytes)| (name, Content::Bytes(bytes)))
+    }
+
     #[test]
     fn gc_keeps_roots_and_removes_the_rest() {
         let dir = tempfile::tempdir().unwrap();
         let store = Store::open(dir.path()).unwrap();
         let files = |name: &str, bytes: &[u8]| std::collections::BTreeMap::from([(name.to_string(), bytes.to_vec())]);
-        let kept = store.put_tree("t", &files("a.bin", b"kept")).unwrap().0;
-        let captured = store.put_tree("t", &files("c.bin", b"captured")).unwrap().0;
+        let kept = store.put_tree("t", bytes_of(&files("a.bin", b"kept"))).unwrap().0;
+        let captured = store.put_tree("t", bytes_of(&files("c.bin", b"captured"))).unwrap().0;
         let garbage = store.put_blob(b"garbage").unwrap();
         let mut run = RunRecord { pipeline_file: "p.toml".into(), ..Default::default() };
         run.stages.insert(
@@ -378,7 +384,7 @@ mod tests {
             ("a".to_string(), b"aaaa".to_vec()),
             ("b".to_string(), b"bbbb".to_vec()),
         ]);
-        let tree = store.put_tree("t", &files).unwrap().0;
+        let tree = store.put_tree("t", bytes_of(&files)).unwrap().0;
         let mut action = sample_action("2".repeat(64));
         action.outputs.insert("out".into(), tree.clone());
         store.put_action(&action).unwrap();

@@ -8,9 +8,12 @@
 mod artifact;
 mod code;
 pub mod npy;
+mod output;
 mod registry;
 
-pub use artifact::{Artifact, ArtifactError};
+pub use artifact::{Artifact, ArtifactError, FileData, WrittenFile};
+pub use npy::ArrayView;
+pub use output::{temp_sink, unique_temp_path, NpyWriter, OutputSink};
 pub use code::CodeFingerprints;
 pub use registry::{DynKind, ParsedParams, Registry};
 
@@ -168,6 +171,11 @@ pub trait Context: Send + Sync {
     fn cancelled(&self) -> bool;
     /// Where the stage's pipeline file lives, for resolving relative paths in parameters.
     fn pipeline_dir(&self) -> &std::path::Path;
+    /// A new file for streaming one output into (see [`NpyWriter`]). The engine's lives in the
+    /// store and is hashed while written; the default is a temporary file.
+    fn create_output(&self) -> std::io::Result<Box<dyn OutputSink>> {
+        temp_sink(&std::env::temp_dir())
+    }
 }
 
 /// A stage kind: the unit a pipeline file names with `kind = "..."`.

@@ -19,7 +19,7 @@ pub enum NpyError {
 }
 
 /// An element type that can be stored in a `.npy` file.
-pub trait Element: Copy + Sized {
+pub trait Element: bytemuck::Pod + Sized {
     const DESCR: &'static str;
     fn write_le(self, out: &mut Vec<u8>);
     fn read_le(bytes: &[u8]) -> Self;
@@ -66,33 +66,21 @@ pub fn encode<T: Element>(array: &Array<T>) -> Vec<u8> {
 /// An array's `.npy` bytes from its shape and data, without owning them (no copy to encode).
 pub fn encode_slice<T: Element>(array_shape: &[usize], data: &[T]) -> Vec<u8> {
     debug_assert_eq!(array_shape.iter().product::<usize>(), data.len(), "shape and data agree");
-    let mut shape = String::from("(");
-    for dim in array_shape {
-        write!(shape, "{dim}, ").unwrap();
-    }
-    if array_shape.len() > 1 {
-        shape.truncate(shape.len() - 1);
-        shape.pop();
-    } else if array_shape.len() == 1 {
-        shape.pop();
-    }
-    shape.push(')');
-    let mut header = format!("{{'descr': '{}', 'fortran_order': False, 'shape': {}, }}", T::DESCR, shape);
-    // The preamble (10 bytes) plus header must be a multiple of 64, the header ending in '\n'.
-    let total = (10 + header.len() + 1).div_ceil(64) * 64;
-    header.extend(std::iter::repeat_n(' ', total - 10 - header.len() - 1));
-    header.push('\n');
-    let mut out = Vec::with_capacity(total + std::mem::size_of_val(data));
-    out.extend_from_slice(b"\x93NUMPY\x01\x00");
-    out.extend_from_slice(&(header.len() as u16).to_le_bytes());
-    out.extend_from_slice(header.as_bytes());
-    for &value in data {
-        value.write_le(&mut out);
-    }
+    let mut out = header_bytes::<T>(array_shape);
+    out.reserve_exact(std::mem::size_of_val(data));
+    extend_le(&mut out, data);
     out
 }
 
-pub fn decode<T: Element>(bytes: &[u8]) -> Result<Array<T>, NpyError> {
+/// The header of a `.npy` file: its shape, and where the elements start.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Header {
+    pub shape: Vec<usize>,
+    pub data_offset: usize,
+}
+
+/// Reads and checks the header (dtype `T`, C order, data length).
+pub fn header<T: Element>(bytes: &[u8]) -> Result<Header, NpyError> {
     if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
         return Err(NpyError::BadMagic);
     }
@@ -113,14 +101,117 @@ pub fn decode<T: Element>(bytes: &[u8]) -> Result<Array<T>, NpyError> {
         return Err(NpyError::BadHeader("Fortran-ordered arrays are not supported".into()));
     }
     let shape = parse_shape(dict_value(header, "shape")?)?;
-    let data_bytes = &bytes[start + header_len..];
-    let size = std::mem::size_of::<T>();
-    let expected = shape.iter().product::<usize>() * size;
-    if data_bytes.len() != expected {
-        return Err(NpyError::WrongLength { found: data_bytes.len(), expected });
+    let data_offset = start + header_len;
+    let found = bytes.len() - data_offset;
+    let expected = shape
+        .iter()
+        .try_fold(std::mem::size_of::<T>(), |n, &d| n.checked_mul(d))
+        .ok_or_else(|| NpyError::BadHeader(format!("shape {shape:?} overflows")))?;
+    if found != expected {
+        return Err(NpyError::WrongLength { found, expected });
     }
-    let data = data_bytes.chunks_exact(size).map(T::read_le).collect();
-    Ok(Array { shape, data })
+    Ok(Header { shape, data_offset })
+}
+
+pub fn decode<T: Element>(bytes: &[u8]) -> Result<Array<T>, NpyError> {
+    let header = header::<T>(bytes)?;
+    let data = bytes[header.data_offset..].chunks_exact(std::mem::size_of::<T>()).map(T::read_le).collect();
+    Ok(Array { shape: header.shape, data })
+}
+
+/// An array read in place: the elements borrow the file's bytes when they are aligned and the
+/// machine is little-endian (always, for the store's 64-byte-aligned headers on x86-64 and
+/// aarch64), and are a decoded copy otherwise.
+pub struct ArrayView<'a, T: Element> {
+    pub shape: Vec<usize>,
+    data: std::borrow::Cow<'a, [T]>,
+    file: &'a crate::FileData,
+    data_offset: usize,
+}
+
+impl<'a, T: Element> ArrayView<'a, T> {
+    pub fn data(&self) -> &[T] {
+        &self.data
+    }
+
+    /// The number of elements per index of the first axis (one setting, one angle…).
+    pub fn row_len(&self) -> usize {
+        self.shape.iter().skip(1).product()
+    }
+
+    /// Rows `rows` of the first axis.
+    pub fn rows(&self, rows: std::ops::Range<usize>) -> &[T] {
+        let n = self.row_len();
+        &self.data[rows.start * n..rows.end * n]
+    }
+
+    /// Gives back the resident pages of rows a stage is done with (see
+    /// [`crate::FileData::release`]); the view stays valid.
+    pub fn release_rows(&self, rows: std::ops::Range<usize>) {
+        if matches!(self.data, std::borrow::Cow::Borrowed(_)) {
+            let bytes = self.row_len() * std::mem::size_of::<T>();
+            self.file.release(self.data_offset + rows.start * bytes..self.data_offset + rows.end * bytes);
+        }
+    }
+
+    pub fn into_owned(self) -> Array<T> {
+        Array { shape: self.shape, data: self.data.into_owned() }
+    }
+}
+
+impl<T: Element> std::ops::Deref for ArrayView<'_, T> {
+    type Target = [T];
+    fn deref(&self) -> &[T] {
+        &self.data
+    }
+}
+
+/// Views the array in `file` (see [`ArrayView`]).
+pub fn view<T: Element>(file: &crate::FileData) -> Result<ArrayView<'_, T>, NpyError> {
+    let bytes = file.as_bytes();
+    let header = header::<T>(bytes)?;
+    let raw = &bytes[header.data_offset..];
+    let data = match bytemuck::try_cast_slice::<u8, T>(raw) {
+        Ok(slice) if cfg!(target_endian = "little") => std::borrow::Cow::Borrowed(slice),
+        _ => std::borrow::Cow::Owned(raw.chunks_exact(std::mem::size_of::<T>()).map(T::read_le).collect()),
+    };
+    Ok(ArrayView { shape: header.shape, data, file, data_offset: header.data_offset })
+}
+
+/// The `.npy` header for `shape` (padded so the data starts at a multiple of 64 bytes).
+pub fn header_bytes<T: Element>(array_shape: &[usize]) -> Vec<u8> {
+    let mut shape = String::from("(");
+    for dim in array_shape {
+        write!(shape, "{dim}, ").unwrap();
+    }
+    if array_shape.len() > 1 {
+        shape.truncate(shape.len() - 1);
+        shape.pop();
+    } else if array_shape.len() == 1 {
+        shape.pop();
+    }
+    shape.push(')');
+    let mut header = format!("{{'descr': '{}', 'fortran_order': False, 'shape': {}, }}", T::DESCR, shape);
+    // The preamble (10 bytes) plus header must be a multiple of 64, the header ending in '\n'.
+    let total = (10 + header.len() + 1).div_ceil(64) * 64;
+    header.extend(std::iter::repeat_n(' ', total - 10 - header.len() - 1));
+    header.push('\n');
+    let mut out = Vec::with_capacity(total);
+    out.extend_from_slice(b"\x93NUMPY\x01\x00");
+    out.extend_from_slice(&(header.len() as u16).to_le_bytes());
+    out.extend_from_slice(header.as_bytes());
+    out
+}
+
+/// Appends elements in `.npy` (little-endian) byte order.
+pub fn extend_le<T: Element>(out: &mut Vec<u8>, data: &[T]) {
+    if cfg!(target_endian = "little") {
+        out.extend_from_slice(bytemuck::cast_slice(data));
+    } else {
+        for &value in data {
+            value.write_le(out);
+        }
+    }
 }
 
 fn dict_value<'h>(header: &'h str, key: &str) -> Result<&'h str, NpyError> {

@@ -1,0 +1,69 @@
+//! Between artifacts and the store: inputs are opened as memory maps of their store objects, and
+//! outputs a stage streams are written into the store's temporary directory and hashed as they
+//! are written, so storing them is a rename.
+
+use pipeline_cache::{Content, ObjectRef, Store, StoreError};
+use stage_api::{Artifact, FileData, OutputSink, WrittenFile};
+use std::io::{self, Write};
+use std::path::PathBuf;
+use std::sync::Arc;
+
+/// Opens a stored artifact: its tree is read, every file is mapped (checked first, see
+/// `Store::open_blob`), nothing else is read until the stage touches it.
+pub fn load_artifact(store: &Store, reference: &ObjectRef) -> Result<Artifact, StoreError> {
+    let tree = store.get_tree(reference)?;
+    let mut artifact = Artifact::new(&tree.artifact_type);
+    for (name, file) in &tree.files {
+        let opened = store.open_blob(file)?;
+        let path = store.object_path(&file.hash);
+        let data = FileData::map(&opened).map_err(|source| StoreError::Io { path, source })?;
+        artifact.files.insert(name.clone(), data);
+    }
+    Ok(artifact)
+}
+
+/// The files of an artifact as the store takes them (streamed files by path, never read).
+pub fn contents(artifact: &Artifact) -> impl Iterator<Item = (&String, Content<'_>)> {
+    artifact.files.iter().map(|(name, data)| {
+        let content = match data {
+            FileData::Written(file) => Content::File { path: &file.path, hash: file.hash.as_deref() },
+            other => Content::Bytes(other.as_bytes()),
+        };
+        (name, content)
+    })
+}
+
+/// An output file in the store's temporary directory, hashed while it is written.
+struct StoreSink {
+    file: std::fs::File,
+    path: PathBuf,
+    hasher: blake3::Hasher,
+}
+
+impl Write for StoreSink {
+    fn write(&mut self, bytes: &[u8]) -> io::Result<usize> {
+        let written = self.file.write(bytes)?;
+        self.hasher.update(&bytes[..written]);
+        Ok(written)
+    }
+    fn flush(&mut self) -> io::Result<()> {
+        self.file.flush()
+    }
+}
+
+impl OutputSink for StoreSink {
+    fn finish(self: Box<Self>) -> io::Result<FileData> {
+        let StoreSink { file, path, hasher } = *self;
+        drop(file);
+        let hash = hasher.finalize().to_hex().to_string();
+        Ok(FileData::Written(Arc::new(WrittenFile::open(path, Some(hash))?)))
+    }
+}
+
+/// A new output file in `store`'s temporary directory.
+pub fn create_output(store: &Store) -> io::Result<Box<dyn OutputSink>> {
+    let dir = store.temp_dir().map_err(|e| io::Error::other(e.to_string()))?;
+    let path = stage_api::unique_temp_path(&dir);
+    let file = std::fs::OpenOptions::new().write(true).create_new(true).open(&path)?;
+    Ok(Box::new(StoreSink { file, path, hasher: blake3::Hasher::new() }))
+}
