@@ -2,13 +2,13 @@
 //! paper-like size, on one thread and on all cores; and the 16-bit PNG encoding that recording
 //! a frame adds. `cargo bench --bench capture_frames`.
 
-use fluoro_stages::dataset::encode_frame;
-use fluoro_stages::devices::{Camera, EmissionFilter, ExcitationSource, Turntable};
-use fluoro_stages::geometry::Setup;
-use fluoro_stages::materials;
-use fluoro_stages::sensor::SensorModel;
-use fluoro_stages::spectra::Excitation;
-use fluoro_stages::virtual_rig::{Faults, Simulator, VirtualRig};
+use fluoro_stages::acquisition::devices::{Camera, EmissionFilter, ExcitationSource, Turntable};
+use fluoro_stages::acquisition::geometry::Setup;
+use fluoro_stages::acquisition::materials;
+use fluoro_stages::acquisition::sensor::SensorModel;
+use fluoro_stages::acquisition::spectra::Excitation;
+use fluoro_stages::acquisition::virtual_rig::{Faults, Simulator, VirtualRig};
+use fluoro_stages::schema::dataset::encode_frame;
 use std::time::Instant;
 
 fn median(mut v: Vec<f64>) -> f64 {

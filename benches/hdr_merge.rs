@@ -2,12 +2,12 @@
 //! noise-optimal merge against the Debevec–Malik hat baseline, speed and error side by side.
 //! `cargo bench --bench hdr_merge`.
 
-use fluoro_stages::geometry::Setup;
-use fluoro_stages::hdr_merge::{merge_series, DarkModel, Exposure, MergeParams, Method};
-use fluoro_stages::materials;
-use fluoro_stages::sensor::SensorModel;
-use fluoro_stages::spectra::Excitation;
-use fluoro_stages::virtual_rig::Simulator;
+use fluoro_stages::acquisition::geometry::Setup;
+use fluoro_stages::acquisition::materials;
+use fluoro_stages::acquisition::sensor::SensorModel;
+use fluoro_stages::acquisition::spectra::Excitation;
+use fluoro_stages::acquisition::virtual_rig::Simulator;
+use fluoro_stages::processing::hdr_merge::{merge_series, DarkModel, Exposure, MergeParams, Method};
 use std::time::Instant;
 
 fn main() {

@@ -7,11 +7,11 @@
 //! `cargo bench --bench pca_reconstruct` (`-- rows=32768` for 32³).
 
 use faer::Mat;
-use fluoro_stages::capture::PairList;
-use fluoro_stages::pca::PcaInfo;
-use fluoro_stages::reconstruct::{LinearReconstruction, Regularization};
-use fluoro_stages::select_pairs::{SelectPairs, SelectParams};
-use fluoro_stages::spectra;
+use fluoro_stages::acquisition::capture::PairList;
+use fluoro_stages::acquisition::spectra;
+use fluoro_stages::schema::basis::PcaInfo;
+use fluoro_stages::steering::reconstruct::{LinearReconstruction, Regularization};
+use fluoro_stages::steering::select_pairs::{SelectPairs, SelectParams};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};

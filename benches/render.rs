@@ -4,7 +4,7 @@
 //!
 //!   cargo bench --bench render               (--quick: samples per second only)
 
-use fluoro_stages::materials;
+use fluoro_stages::acquisition::materials;
 use fluoro_stages::render::representation::Reduction;
 use fluoro_stages::render::{noise_free_brrdf, relative_noise, Job, Progress, RenderParams};
 use stage_api::{Inputs, TestContext};

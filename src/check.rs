@@ -162,7 +162,8 @@ fn recompute(
         let Some(artifact) = outputs.artifacts.get(port) else {
             return Outcome::Failed(format!("no output `{port}`"));
         };
-        let (tree_ref, tree) = match scratch.put_tree(&artifact.artifact_type, crate::store_output::contents(artifact)) {
+        let (tree_ref, tree) = match scratch.put_tree(&artifact.artifact_type, crate::store_output::contents(artifact))
+        {
             Ok(t) => t,
             Err(e) => return Outcome::Failed(e.to_string()),
         };

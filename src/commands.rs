@@ -165,7 +165,8 @@ pub fn export(target: &Target, stage: &str, dir: &Path, registry: &Registry) -> 
             let path = base.join(relative);
             std::fs::create_dir_all(path.parent().unwrap())
                 .map_err(|e| Failure::Runtime(format!("{}: {e}", path.display())))?;
-            std::fs::write(&path, bytes.as_bytes()).map_err(|e| Failure::Runtime(format!("{}: {e}", path.display())))?;
+            std::fs::write(&path, bytes.as_bytes())
+                .map_err(|e| Failure::Runtime(format!("{}: {e}", path.display())))?;
             written += 1;
         }
     }

@@ -520,8 +520,13 @@ impl Executor<'_> {
                 }
             }
         }
-        let ctx =
-            StageContext { store: self.store, node: n, observer: self.observer, cancel: &self.options.cancel, dir: &node.pipeline.dir };
+        let ctx = StageContext {
+            store: self.store,
+            node: n,
+            observer: self.observer,
+            cancel: &self.options.cancel,
+            dir: &node.pipeline.dir,
+        };
         WorkerOutcome::Done(Box::new(self.compute(node, keyed, &inputs, Inputs { artifacts }, &ctx)))
     }
 

@@ -457,7 +457,7 @@ fn corpus() -> Vec<Case> {
                 pixels[w + 2] = 65535;
                 std::fs::write(
                     ws.path().join("recorded/frames/000001.png"),
-                    fluoro_stages::dataset::encode_frame(w, h, &pixels),
+                    fluoro_stages::schema::dataset::encode_frame(w, h, &pixels),
                 )
                 .unwrap();
             },
@@ -470,7 +470,7 @@ fn corpus() -> Vec<Case> {
                 with_dataset(ws);
                 std::fs::write(
                     ws.path().join("recorded/frames/000001.png"),
-                    fluoro_stages::dataset::encode_frame(10, 10, &[0u16; 100]),
+                    fluoro_stages::schema::dataset::encode_frame(10, 10, &[0u16; 100]),
                 )
                 .unwrap();
             },

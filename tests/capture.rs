@@ -131,11 +131,11 @@ fn a_missing_frame_is_named() {
 fn a_frame_of_the_wrong_size_or_depth_is_named() {
     let ws = Workspace::new();
     let dir = exported_dataset(&ws);
-    let wrong_size = fluoro_stages::dataset::encode_frame(10, 10, &[0u16; 100]);
+    let wrong_size = fluoro_stages::schema::dataset::encode_frame(10, 10, &[0u16; 100]);
     std::fs::write(dir.join("frames/000001.png"), wrong_size).unwrap();
     let message = replay_failure(&ws);
     assert!(message.contains("frames[1]") && message.contains("10×10 pixels; the setup says 32×24"), "{message}");
-    let eight_bit = fluoro_stages::heatmap::encode_rgb_png(&vec![0u8; 32 * 24 * 3], 32, 24);
+    let eight_bit = fluoro_stages::images::heatmap::encode_rgb_png(&vec![0u8; 32 * 24 * 3], 32, 24);
     std::fs::write(dir.join("frames/000001.png"), eight_bit).unwrap();
     let message = replay_failure(&ws);
     assert!(message.contains("16-bit grayscale"), "{message}");
@@ -222,14 +222,16 @@ fn float_exr_frames_replay_and_nan_is_named() {
     let dir = exported_dataset(&ws);
     // Raw DN as floats, as some camera SDKs write them.
     let values: Vec<f32> = (0..32 * 24).map(|i| 200.0 + i as f32 * 0.5).collect();
-    std::fs::write(dir.join("frames/000000.exr"), fluoro_stages::dataset::encode_exr_frame(32, 24, &values)).unwrap();
+    std::fs::write(dir.join("frames/000000.exr"), fluoro_stages::schema::dataset::encode_exr_frame(32, 24, &values))
+        .unwrap();
     edit_manifest(&dir, |m| m["frames"][0]["file"] = serde_json::json!("frames/000000.exr"));
     ws.write("replay.toml", &replay_pipeline("recorded"));
     let replayed = events(&ok(&ws, &["run", "replay.toml", "--json"]));
     assert_eq!(replayed["dense"]["status"], "ran");
     let mut bad = values.clone();
     bad[40] = f32::NAN;
-    std::fs::write(dir.join("frames/000000.exr"), fluoro_stages::dataset::encode_exr_frame(32, 24, &bad)).unwrap();
+    std::fs::write(dir.join("frames/000000.exr"), fluoro_stages::schema::dataset::encode_exr_frame(32, 24, &bad))
+        .unwrap();
     let message = replay_failure(&ws);
     assert!(message.contains("frames[0] (frames/000000.exr)") && message.contains("pixel (8, 1) is NaN"), "{message}");
 }

@@ -17,15 +17,15 @@ use std::path::{Path, PathBuf};
 
 /// Stage kind → the module that defines it (as `stages/src/lib.rs` registers them).
 const KIND_MODULES: [(&str, &str); 9] = [
-    ("calibrate", "calibrate"),
-    ("capture", "capture"),
-    ("hdr_merge", "hdr_merge"),
-    ("import_reradiation", "import_reradiation"),
-    ("pca", "pca"),
-    ("reconstruct", "reconstruct"),
+    ("calibrate", "processing::calibrate"),
+    ("capture", "acquisition::capture"),
+    ("hdr_merge", "processing::hdr_merge"),
+    ("import_reradiation", "acquisition::import_reradiation"),
+    ("pca", "steering::pca"),
+    ("reconstruct", "steering::reconstruct"),
     ("render", "render"),
-    ("resample", "resample"),
-    ("select_pairs", "select_pairs"),
+    ("resample", "processing::resample"),
+    ("select_pairs", "steering::select_pairs"),
 ];
 
 struct SourceCopy {
@@ -73,7 +73,7 @@ fn a_renderer_edit_rekeys_only_render() {
 fn a_shared_module_rekeys_every_kind_that_uses_it() {
     let copy = SourceCopy::new();
     let before = copy.kind_fingerprints();
-    copy.edit("src/materials.rs", "fn ", "fn __added_for_the_test() {}\nfn ");
+    copy.edit("src/acquisition/materials.rs", "fn ", "fn __added_for_the_test() {}\nfn ");
     let changed = rekeyed(&before, &copy.kind_fingerprints());
     for kind in ["capture", "hdr_merge", "calibrate", "pca", "reconstruct", "resample", "render", "select_pairs"] {
         assert!(changed.contains(&kind.to_string()), "{kind} uses materials.rs but was not re-keyed: {changed:?}");
@@ -85,8 +85,8 @@ fn a_shared_module_rekeys_every_kind_that_uses_it() {
 fn comments_docs_and_formatting_rekey_nothing() {
     let copy = SourceCopy::new();
     let before = copy.kind_fingerprints();
-    copy.edit("src/materials.rs", "fn ", "// a new comment\n/// a new doc line\n  fn  ");
-    copy.edit("src/spectra.rs", "\n", "\n\n\n");
+    copy.edit("src/acquisition/materials.rs", "fn ", "// a new comment\n/// a new doc line\n  fn  ");
+    copy.edit("src/acquisition/spectra.rs", "\n", "\n\n\n");
     assert!(rekeyed(&before, &copy.kind_fingerprints()).is_empty());
 }
 

@@ -1,30 +1,16 @@
-//! The domain stages of bispectral BRRDF acquisition, processing and rendering. Each stage kind
-//! is one module; `registry` lists them, one line each.
+//! The domain stages of bispectral BRRDF acquisition, processing and rendering, grouped by the
+//! method's phases: `acquisition` (the instrument and the capture), `processing` (merge,
+//! calibrate, resample), `steering` (PCA, pair selection, reconstruction) and `render`. What flows
+//! between stages — the JSON records beside the arrays — is defined in `schema`, which neither
+//! producer nor consumer owns. Each stage kind is one module; `registry` lists them, one line each.
 
-pub mod bfc;
-pub mod binning;
-pub mod calibrate;
-pub mod capture;
-pub mod dataset;
-pub mod devices;
-pub mod diffusion;
-pub mod exr_file;
-pub mod geometry;
-pub mod hdr_merge;
-pub mod heatmap;
-pub mod import_reradiation;
+pub mod acquisition;
+pub mod images;
 pub mod linalg;
-pub mod materials;
-pub mod merl;
-pub mod pca;
-pub mod reconstruct;
+pub mod processing;
 pub mod render;
-pub mod replay;
-pub mod resample;
-pub mod select_pairs;
-pub mod sensor;
-pub mod spectra;
-pub mod virtual_rig;
+pub mod schema;
+pub mod steering;
 
 use stage_api::Registry;
 
@@ -35,14 +21,14 @@ pub fn registry() -> Registry {
     linalg::deterministic();
     let mut registry = Registry::new();
     registry.code_fingerprints(&CODE_FINGERPRINTS);
-    registry.add::<calibrate::Calibrate>();
-    registry.add::<capture::Capture>();
-    registry.add::<hdr_merge::HdrMerge>();
-    registry.add::<import_reradiation::ImportReradiation>();
-    registry.add::<pca::Pca>();
-    registry.add::<reconstruct::Reconstruct>();
+    registry.add::<processing::calibrate::Calibrate>();
+    registry.add::<acquisition::capture::Capture>();
+    registry.add::<processing::hdr_merge::HdrMerge>();
+    registry.add::<acquisition::import_reradiation::ImportReradiation>();
+    registry.add::<steering::pca::Pca>();
+    registry.add::<steering::reconstruct::Reconstruct>();
     registry.add::<render::Render>();
-    registry.add::<resample::Resample>();
-    registry.add::<select_pairs::SelectPairs>();
+    registry.add::<processing::resample::Resample>();
+    registry.add::<steering::select_pairs::SelectPairs>();
     registry
 }

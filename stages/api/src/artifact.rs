@@ -193,8 +193,7 @@ impl Artifact {
     /// (copied only when they are misaligned or the machine is big-endian).
     pub fn array<T: Element>(&self, name: &str) -> Result<npy::ArrayView<'_, T>, ArtifactError> {
         let data = self.data(name)?;
-        npy::view(data)
-            .map_err(|e| ArtifactError::BadFile { name: name.to_string(), message: e.to_string() })
+        npy::view(data).map_err(|e| ArtifactError::BadFile { name: name.to_string(), message: e.to_string() })
     }
 
     /// An array's view checked against the shape a stage expects (`None` for any extent).

@@ -12,9 +12,9 @@ mod output;
 mod registry;
 
 pub use artifact::{Artifact, ArtifactError, FileData, WrittenFile};
+pub use code::CodeFingerprints;
 pub use npy::ArrayView;
 pub use output::{temp_sink, unique_temp_path, NpyWriter, OutputSink};
-pub use code::CodeFingerprints;
 pub use registry::{DynKind, ParsedParams, Registry};
 
 use std::collections::BTreeMap;

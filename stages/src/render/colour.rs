@@ -7,7 +7,7 @@
 //! images are not white-balanced to the scene's light: they show what a D65-adapted display
 //! shows (a 5600 K scene looks slightly warm, a UV scene violet).
 
-use crate::spectra;
+use crate::acquisition::spectra;
 use palette::color_difference::Ciede2000;
 use palette::white_point::D65;
 use palette::{FromColor, Lab, Xyz};

@@ -184,7 +184,7 @@ impl Environment {
     /// Reads a latitude–longitude EXR: spectral (`S0.<λ>nm` channels, Fichet et al. 2021) if it
     /// has them, else RGB (`R`, `G`, `B`, linear sRGB) expanded by the box-spectrum method.
     pub fn from_exr(file: &str, bytes: &[u8]) -> Result<Environment, String> {
-        let image = crate::exr_file::decode(bytes).map_err(|e| format!("{file}: {e}"))?;
+        let image = crate::images::exr_file::decode(bytes).map_err(|e| format!("{file}: {e}"))?;
         let (width, height) = (image.width, image.height);
         if width < 2 || height < 1 {
             return Err(format!("{file}: {width}×{height} pixels is too small for an environment map"));
@@ -316,7 +316,7 @@ mod tests {
     fn spectral_and_rgb_exr_maps_load_and_bad_ones_are_named() {
         let write = |channels: Vec<(&str, f32)>| {
             let list = channels.into_iter().map(|(name, v)| (name.to_string(), vec![v; 8])).collect();
-            crate::exr_file::encode(&crate::exr_file::image(4, 2, list, &[]))
+            crate::images::exr_file::encode(&crate::images::exr_file::image(4, 2, list, &[]))
         };
         let spectral = write(vec![("S0.500,000000nm", 2.0), ("S0.600,000000nm", 4.0)]);
         let env = Environment::from_exr("sky.exr", &spectral).unwrap();

@@ -18,8 +18,8 @@ pub mod sampling;
 pub mod scene;
 pub mod vector;
 
-use crate::materials::{self, Material};
-use crate::resample::BinnedBrrdf;
+use crate::acquisition::materials::{self, Material};
+use crate::schema::brrdf::BinnedBrrdf;
 use integrator::{Image, Settings};
 use representation::{Lobe, MeasuredBrrdf, Reduction, Representation};
 use scene::{CameraParams, GroundParams, LightParams, Scene, SphereParams};
@@ -481,7 +481,8 @@ impl RenderParams {
 /// The `brrdf` artifact `resample` would write for a complete, noise-free measurement of a
 /// material (Rusinkiewicz bins): for tests and benchmarks of the measured path.
 pub fn noise_free_brrdf(material: &Material, bins: usize) -> Artifact {
-    let binned = MeasuredBrrdf::from_material(material, bins, crate::binning::Parameterization::Rusinkiewicz);
+    let binned =
+        MeasuredBrrdf::from_material(material, bins, crate::processing::binning::Parameterization::Rusinkiewicz);
     let (pairs, cells) = (representation::pair_positions().len(), bins.pow(3));
     let mut tensor = vec![0.0f32; pairs * cells];
     for cell in 0..cells {
@@ -489,12 +490,12 @@ pub fn noise_free_brrdf(material: &Material, bins: usize) -> Artifact {
             tensor[p * cells + cell] = binned.values[cell * pairs + p];
         }
     }
-    let info = crate::resample::ResampleInfo {
+    let info = crate::schema::brrdf::ResampleInfo {
         units: "per-band reradiation matrix entries R[o][i], sr⁻¹".into(),
         layout: "brrdf[pair, a, b, c]: noise-free bin-centre values".into(),
-        parameterization: crate::binning::Parameterization::Rusinkiewicz,
+        parameterization: crate::processing::binning::Parameterization::Rusinkiewicz,
         bins,
-        pairs: crate::spectra::all_pairs(),
+        pairs: crate::acquisition::spectra::all_pairs(),
         material: Some(material.name.clone()),
         solver_iterations_max: 0,
         solver_residual_max: 0.0,

@@ -33,7 +33,7 @@ pub fn linear_srgb(image: &Image) -> Vec<[f64; 3]> {
 }
 
 fn write_exr(width: usize, height: usize, channels: Vec<(String, Vec<f32>)>, attributes: &[(&str, &str)]) -> Vec<u8> {
-    crate::exr_file::encode(&crate::exr_file::image(width, height, channels, attributes))
+    crate::images::exr_file::encode(&crate::images::exr_file::image(width, height, channels, attributes))
 }
 
 fn rgb_channels(rgb: &[[f64; 3]]) -> Vec<(String, Vec<f32>)> {
@@ -112,7 +112,7 @@ pub fn tone_mapped(image: &Image, exposure: f64) -> Vec<u8> {
 }
 
 pub fn png(image: &Image, exposure: f64) -> Vec<u8> {
-    crate::heatmap::encode_rgb_png(&tone_mapped(image, exposure), image.width, image.height)
+    crate::images::heatmap::encode_rgb_png(&tone_mapped(image, exposure), image.width, image.height)
 }
 
 /// Per-pixel ΔE2000 of `image` against `reference` at an exposure (NaN where neither shows an
@@ -147,12 +147,12 @@ pub fn comparison_png(rows: &[(&Image, Vec<f64>)], exposure: f64, max_delta_e: f
                 pixels[left..left + 3].copy_from_slice(&picture[source..source + 3]);
                 let right = (top + width + gap + x) * 3;
                 let de = delta_e[y * width + x];
-                let colour = if de.is_finite() { crate::heatmap::viridis(de / max_delta_e) } else { [0, 0, 0] };
+                let colour = if de.is_finite() { crate::images::heatmap::viridis(de / max_delta_e) } else { [0, 0, 0] };
                 pixels[right..right + 3].copy_from_slice(&colour);
             }
         }
     }
-    crate::heatmap::encode_rgb_png(&pixels, sheet_width, sheet_height)
+    crate::images::heatmap::encode_rgb_png(&pixels, sheet_width, sheet_height)
 }
 
 /// H × W × 17 float32 band radiance, for numpy.
@@ -177,7 +177,7 @@ mod tests {
             variance: vec![[0.0; EMISSION_BANDS]; 6],
             surface: vec![0; 6],
         };
-        let read = crate::exr_file::decode(&spectral_exr(&image)).unwrap();
+        let read = crate::images::exr_file::decode(&spectral_exr(&image)).unwrap();
         let attribute = |name: &str| read.attributes[name].clone();
         assert_eq!(attribute("spectralLayoutVersion"), "1.0");
         assert_eq!(attribute("emissiveUnits"), "W.m^-2.sr^-1");
@@ -193,7 +193,7 @@ mod tests {
         let mut m = [[0.0; EXCITATION_BANDS]; EMISSION_BANDS];
         m[5][6] = 0.2; // 500 nm → 500 nm
         m[5][2] = 0.05; // 420 nm → 500 nm
-        let read = crate::exr_file::decode(&reradiation_exr(2, 1, &[Some(m), None])).unwrap();
+        let read = crate::images::exr_file::decode(&reradiation_exr(2, 1, &[Some(m), None])).unwrap();
         assert_eq!(read.channels.len(), 17 + 17 * 16 / 2);
         let get = |name: &str| read.channel(name).unwrap().to_vec();
         let pi = std::f32::consts::PI;

@@ -19,10 +19,10 @@
 
 use super::colour::{EMISSION_BANDS, EXCITATION_BANDS};
 use super::light_spectra::{colour_group, LightBands};
-use crate::binning::{self, Parameterization};
-use crate::materials::{Material, Vec3};
-use crate::resample::BinnedBrrdf;
-use crate::spectra::{self, Excitation};
+use crate::acquisition::materials::{Material, Vec3};
+use crate::acquisition::spectra::{self, Excitation};
+use crate::processing::binning::{self, Parameterization};
+use crate::schema::brrdf::BinnedBrrdf;
 use std::collections::BTreeMap;
 use std::sync::{Arc, OnceLock};
 
@@ -559,7 +559,7 @@ fn principal_components(brrdf: &MeasuredBrrdf, k: usize) -> (Vec<SpectralMap>, V
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::materials;
+    use crate::acquisition::materials;
 
     fn direction(theta_deg: f64, phi_deg: f64) -> Vec3 {
         let (t, p) = (theta_deg.to_radians(), phi_deg.to_radians());

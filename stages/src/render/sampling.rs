@@ -2,7 +2,7 @@
 //! and a GGX half-vector lobe, with its density for multiple importance sampling.
 
 use super::representation::Lobe;
-use crate::materials::Vec3;
+use crate::acquisition::materials::Vec3;
 use std::f64::consts::PI;
 
 fn ggx_d(alpha: f64, cos_h: f64) -> f64 {
@@ -20,8 +20,8 @@ pub fn pdf(lobe: Lobe, wo: Vec3, wi: Vec3) -> f64 {
     if lobe.glossy_fraction <= 0.0 {
         return cosine;
     }
-    let h = crate::materials::normalize([wi[0] + wo[0], wi[1] + wo[1], wi[2] + wo[2]]);
-    let glossy = ggx_d(lobe.alpha, h[2]) * h[2] / (4.0 * crate::materials::dot(wo, h).abs().max(1e-12));
+    let h = crate::acquisition::materials::normalize([wi[0] + wo[0], wi[1] + wo[1], wi[2] + wo[2]]);
+    let glossy = ggx_d(lobe.alpha, h[2]) * h[2] / (4.0 * crate::acquisition::materials::dot(wo, h).abs().max(1e-12));
     (1.0 - lobe.glossy_fraction) * cosine + lobe.glossy_fraction * glossy
 }
 
@@ -37,7 +37,7 @@ pub fn sample(lobe: Lobe, wo: Vec3, u: [f64; 3]) -> Option<(Vec3, f64)> {
         let sin_h = (1.0 - cos_h * cos_h).max(0.0).sqrt();
         let phi = 2.0 * PI * u[2];
         let h = [sin_h * phi.cos(), sin_h * phi.sin(), cos_h];
-        let k = 2.0 * crate::materials::dot(wo, h);
+        let k = 2.0 * crate::acquisition::materials::dot(wo, h);
         [k * h[0] - wo[0], k * h[1] - wo[1], k * h[2] - wo[2]]
     };
     let density = pdf(lobe, wo, wi);
@@ -54,7 +54,7 @@ mod tests {
     #[test]
     fn density_matches_the_sampler() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
-        let wo = crate::materials::normalize([0.4, 0.1, 0.9]);
+        let wo = crate::acquisition::materials::normalize([0.4, 0.1, 0.9]);
         for lobe in [Lobe { glossy_fraction: 0.0, alpha: 1.0 }, Lobe { glossy_fraction: 0.5, alpha: 0.1 }] {
             // ∫ cosθ dω over the hemisphere is π; samples lost below the surface do not bias it.
             let n = 400_000;

@@ -9,7 +9,7 @@ use super::representation::{Lobe, MeasuredBrrdf, Reduction, Representation};
 use super::scene::{LightParams, SphereParams};
 use super::vector::{self, Vec3};
 use super::*;
-use crate::binning::Parameterization;
+use crate::processing::binning::Parameterization;
 use rand::SeedableRng;
 use stage_api::{Inputs, TestContext};
 use std::f64::consts::PI;
@@ -178,8 +178,8 @@ fn hemispherical_albedo(rep: &Representation, wi: Vec3) -> [[f64; EXCITATION_BAN
 #[test]
 fn fluorescence_never_creates_energy_or_photons() {
     let all = [true; EXCITATION_BANDS];
-    let emission = crate::spectra::emission_bands();
-    let excitation = crate::spectra::excitation_bands();
+    let emission = crate::acquisition::spectra::emission_bands();
+    let excitation = crate::acquisition::spectra::excitation_bands();
     let mut reps: Vec<(String, Representation)> = materials::LIBRARY
         .iter()
         .map(|name| {

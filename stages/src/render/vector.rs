@@ -40,7 +40,7 @@ pub struct Frame {
 
 impl Frame {
     pub fn around(normal: Vec3) -> Frame {
-        let (tangent, bitangent) = crate::geometry::tangent_frame(normal);
+        let (tangent, bitangent) = crate::acquisition::geometry::tangent_frame(normal);
         Frame { tangent, bitangent, normal }
     }
     pub fn to_local(&self, v: Vec3) -> Vec3 {

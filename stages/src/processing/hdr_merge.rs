@@ -9,10 +9,10 @@
 //! a series, for a dark level known exactly, is 1/Σ t_k²/(r t_k + D t_k + σ_r² + g²/12) over its
 //! unsaturated exposures. The Debevec–Malik hat-weighted merge is kept as `method = "hat"`.
 
-use crate::dataset::{self, Manifest, TruthSetting};
-use crate::devices::{FrameKind, FrameRecord};
-use crate::sensor::SensorModel;
-use crate::spectra::Excitation;
+use crate::acquisition::devices::{FrameKind, FrameRecord};
+use crate::acquisition::sensor::SensorModel;
+use crate::schema::dataset::{self, Manifest, TruthSetting};
+use crate::schema::merge::{MergeInfo, Setting};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use stage_api::{Artifact, Context, Inputs, JobResources, Outputs, ParamError, Params, Port, StageError, StageKind};
@@ -63,28 +63,6 @@ impl Params for MergeParams {
         }
         Ok(())
     }
-}
-
-/// One measured setting: an exposure series of one pair at one angle.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Setting {
-    pub angle_deg: f64,
-    pub excitation: Excitation,
-    pub emission_nm: f64,
-}
-
-/// What `merge.json` says about the merged arrays.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct MergeInfo {
-    pub units: String,
-    pub settings: Vec<Setting>,
-    pub setup: crate::geometry::Setup,
-    pub sensor: SensorModel,
-    pub spectra: dataset::SpectralData,
-    pub material: Option<String>,
-    /// Hours the capture took (from its manifest), carried on for acquisition-time reports.
-    #[serde(default)]
-    pub acquisition_hours: Option<f64>,
 }
 
 pub struct HdrMerge;
@@ -154,7 +132,10 @@ impl StageKind for HdrMerge {
             .with_npy_slice("variance.npy", &shape, &merged.variance)
             .with_npy_slice("valid.npy", &shape, &merged.valid)
             .with_json("merge.json", &info)
-            .with_file("preview.png", crate::heatmap::log_contact_sheet(&preview_images, width, height, 6, 5.0));
+            .with_file(
+                "preview.png",
+                crate::images::heatmap::log_contact_sheet(&preview_images, width, height, 6, 5.0),
+            );
         let mut outputs = Outputs::default().with("radiance", artifact);
         for (name, value) in metrics {
             outputs = outputs.metric(name, value);

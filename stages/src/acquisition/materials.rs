@@ -18,8 +18,8 @@
 //! (λ_i/λ_o converts photons to energy). A "speckled" material mixes a second layer on a
 //! fraction of the surface. Measured materials take ρ and A·q·e from a Donaldson matrix.
 
-use crate::bfc;
-use crate::spectra::{self, Spectrum, GRID_LEN};
+use crate::acquisition::bfc;
+use crate::acquisition::spectra::{self, Spectrum, GRID_LEN};
 use std::sync::Arc;
 
 /// A direction in the local frame of the surface (normal = +z).
@@ -559,14 +559,18 @@ pub fn by_name(name: &str) -> Option<Material> {
 /// A measured Donaldson matrix with the analytic angular model (textiles matte, others coated).
 fn measured(name: &str) -> Option<Material> {
     let (file, text, coat) = match name {
-        "measured_textile_yellow" => ("TEXTYELL.BFC", include_str!("../data/reradiation/TEXTYELL.BFC"), None),
-        "measured_fluorescent_green" => ("POLGREE.BFC", include_str!("../data/reradiation/POLGREE.BFC"), Some(GLOSSY)),
-        "measured_pigment_cerise" => ("HERPICER.BFC", include_str!("../data/reradiation/HERPICER.BFC"), Some(GLOSSY)),
+        "measured_textile_yellow" => ("TEXTYELL.BFC", include_str!("../../data/reradiation/TEXTYELL.BFC"), None),
+        "measured_fluorescent_green" => {
+            ("POLGREE.BFC", include_str!("../../data/reradiation/POLGREE.BFC"), Some(GLOSSY))
+        }
+        "measured_pigment_cerise" => {
+            ("HERPICER.BFC", include_str!("../../data/reradiation/HERPICER.BFC"), Some(GLOSSY))
+        }
         "measured_brightened_plastic_ciba12" => {
-            ("CIBA12.BFC", include_str!("../data/reradiation/CIBA12.BFC"), Some(GLOSSY))
+            ("CIBA12.BFC", include_str!("../../data/reradiation/CIBA12.BFC"), Some(GLOSSY))
         }
         "measured_brightened_plastic_ciplaw10" => {
-            ("CIPLAW10.BFC", include_str!("../data/reradiation/CIPLAW10.BFC"), Some(GLOSSY))
+            ("CIPLAW10.BFC", include_str!("../../data/reradiation/CIPLAW10.BFC"), Some(GLOSSY))
         }
         _ => return None,
     };

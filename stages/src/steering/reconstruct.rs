@@ -13,12 +13,13 @@
 //! The output is the full sample set (dense angles as measured, sparse angles reconstructed) in
 //! the `samples` format of `calibrate`, so resampling and rendering take it like a dense one.
 
-use crate::calibrate::CalibrationInfo;
-use crate::geometry::Setup;
-use crate::hdr_merge::Setting;
-use crate::materials;
-use crate::pca::{desaturate, desaturate_slope, saturate, saturate_slope, PcaInfo};
-use crate::spectra::{self, Excitation, Pair};
+use crate::acquisition::geometry::Setup;
+use crate::acquisition::materials;
+use crate::acquisition::spectra::{self, Excitation, Pair};
+use crate::schema::basis::PcaInfo;
+use crate::schema::calibration::CalibrationInfo;
+use crate::schema::merge::Setting;
+use crate::steering::pca::{desaturate, desaturate_slope, saturate, saturate_slope};
 use faer::Mat;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};

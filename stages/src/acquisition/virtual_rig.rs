@@ -8,11 +8,13 @@
 //! term (a delta for reflection, φ for fluorescence). `scale` is set so that Spectralon seen
 //! face-on at the 560/560 nm pair gives [`REFERENCE_RATE`].
 
-use crate::devices::{Camera, DeviceError, EmissionFilter, ExcitationSource, MeterReading, RawFrame, Turntable};
-use crate::geometry::Setup;
-use crate::materials::{AngularTerms, Layer, Material};
-use crate::sensor::SensorModel;
-use crate::spectra::{self, Excitation, Spectrum, GRID_LEN};
+use crate::acquisition::devices::{
+    Camera, DeviceError, EmissionFilter, ExcitationSource, MeterReading, RawFrame, Turntable,
+};
+use crate::acquisition::geometry::Setup;
+use crate::acquisition::materials::{AngularTerms, Layer, Material};
+use crate::acquisition::sensor::SensorModel;
+use crate::acquisition::spectra::{self, Excitation, Spectrum, GRID_LEN};
 use rayon::prelude::*;
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -306,7 +308,7 @@ impl Turntable for VirtualTurntable {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::materials;
+    use crate::acquisition::materials;
     use std::f64::consts::PI;
 
     /// Disk-integrated brightness of a Lambertian sphere at phase angle α (Russell's law):

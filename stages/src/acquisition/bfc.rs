@@ -111,7 +111,7 @@ fn parse_numbers(line: &str) -> Result<Vec<f64>, String> {
 mod tests {
     use super::*;
 
-    const TEXTYELL: &str = include_str!("../data/reradiation/TEXTYELL.BFC");
+    const TEXTYELL: &str = include_str!("../../data/reradiation/TEXTYELL.BFC");
 
     #[test]
     fn parses_the_measured_textile_yellow() {

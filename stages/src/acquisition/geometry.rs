@@ -7,7 +7,7 @@
 //! direction l(α) = (sin α, 0, cos α). Pinhole intrinsics in pixels: focal length f, principal
 //! point (W/2, H/2); pixel (u, v) is sampled at its centre (u + ½, v + ½).
 
-use crate::materials::{dot, normalize, Vec3};
+use crate::acquisition::materials::{dot, normalize, Vec3};
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

@@ -4,8 +4,9 @@
 //! of X ↦ sign(X)(X² + |X|), before the decomposition, so that the specular highlight no longer
 //! dominates the first components.
 
-use crate::calibrate::CalibrationInfo;
-use crate::spectra::{self, Excitation, Pair};
+use crate::acquisition::spectra::{self, Excitation, Pair};
+use crate::schema::basis::PcaInfo;
+use crate::schema::calibration::CalibrationInfo;
 use serde::{Deserialize, Serialize};
 use stage_api::npy::Array;
 use stage_api::{Artifact, Context, Inputs, JobResources, Outputs, ParamError, Params, Port, StageError, StageKind};
@@ -72,21 +73,6 @@ impl Params for PcaParams {
         }
         Ok(())
     }
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct PcaInfo {
-    /// The wavelength pair of each column (and of each row of `basis.npy`).
-    pub pairs: Vec<Pair>,
-    pub saturated: bool,
-    pub components: usize,
-    pub rows: usize,
-    pub material: Option<String>,
-    /// Per pair: the crosstalk leak c left in the samples the basis was computed from (value =
-    /// R[o][i] + c·R[i][i]; 0 when calibration removed it), so a reconstruction can tell which
-    /// leak its measurements carry beyond the basis's.
-    #[serde(default)]
-    pub leak_coefficient: Vec<f64>,
 }
 
 pub struct Pca;

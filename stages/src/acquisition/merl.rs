@@ -4,7 +4,7 @@
 //! φ_d + 180·θ_d + 180·90·θ_h with θ_h warped as √(θ_h/(π/2)); stored values are divided by
 //! the scale factors 1/1500, 1.15/1500, 1.66/1500 that readers multiply by.
 
-use crate::materials::Vec3;
+use crate::acquisition::materials::Vec3;
 use std::f64::consts::{FRAC_PI_2, PI};
 
 pub const DIMENSIONS: [usize; 3] = [90, 90, 180];
@@ -48,7 +48,7 @@ pub fn band_rgb_weights(band_centres: &[f64]) -> Vec<[f64; 3]> {
 
 /// (nm, x̄, ȳ, z̄) from the CIE table shipped in `stages/data/cie/`.
 fn cie_1931() -> Vec<(f64, f64, f64, f64)> {
-    include_str!("../data/cie/cie1931_2deg_cmfs_360_830_1nm.csv")
+    include_str!("../../data/cie/cie1931_2deg_cmfs_360_830_1nm.csv")
         .lines()
         .skip(1)
         .filter_map(|line| {

@@ -3,8 +3,8 @@
 //! entries below the diagonal-in-wavelength (λ_o < λ_i, anti-Stokes) are zero by physics and
 //! negative entries are measurement noise.
 
-use crate::bfc;
-use crate::heatmap;
+use crate::acquisition::bfc;
+use crate::images::heatmap;
 use serde::{Deserialize, Serialize};
 use stage_api::npy::Array;
 use stage_api::{Artifact, Context, Inputs, Outputs, ParamError, Params, Port, StageError, StageKind};

@@ -14,11 +14,12 @@
 //! leaks reflection into the measurement, m_io − (ref_io/ref_ii)·m_ii removes it, and the rest
 //! is fluorescence, normalised by ∫R_o·∫E_i/w from the dataset's spectral data.
 
-use crate::dataset::SpectralData;
-use crate::geometry::{PixelSample, Setup};
-use crate::hdr_merge::{MergeInfo, Setting};
-use crate::materials::{self, dot, normalize, Vec3};
-use crate::spectra::{self, Excitation, Spectrum};
+use crate::acquisition::geometry::{PixelSample, Setup};
+use crate::acquisition::materials::{self, dot, normalize, Vec3};
+use crate::acquisition::spectra::{self, Excitation, Spectrum};
+use crate::schema::calibration::CalibrationInfo;
+use crate::schema::dataset::SpectralData;
+use crate::schema::merge::{MergeInfo, Setting};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use stage_api::npy::Array;
@@ -55,28 +56,6 @@ impl Params for CalibrateParams {
         }
         Ok(())
     }
-}
-
-/// What `calibration.json` records.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct CalibrationInfo {
-    pub units: String,
-    pub settings: Vec<Setting>,
-    /// Index into `angles_deg` of each setting.
-    pub angle_index: Vec<usize>,
-    pub angles_deg: Vec<f64>,
-    pub setup: Setup,
-    pub material: Option<String>,
-    /// Per setting: the scale a (signal per unit R per unit cosθ_i) and the crosstalk ratio used.
-    pub scale: Vec<f64>,
-    pub crosstalk_ratio: Vec<f64>,
-    /// Per setting: c such that the value is R[o][i] + c·R[i][i], the crosstalk leak left in
-    /// where the diagonal pair was not measured at that angle (0 where none is left).
-    #[serde(default)]
-    pub leak_coefficient: Vec<f64>,
-    /// Hours the capture took, when the dataset says.
-    #[serde(default)]
-    pub acquisition_hours: Option<f64>,
 }
 
 pub struct Calibrate;
@@ -582,8 +561,8 @@ fn truth_errors(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sensor::SensorModel;
-    use crate::virtual_rig::Simulator;
+    use crate::acquisition::sensor::SensorModel;
+    use crate::acquisition::virtual_rig::Simulator;
 
     /// Noise-free merged diagonal pairs of a matte sample at one angle.
     fn merged(material: &str, setup: Setup) -> Merged {
@@ -600,7 +579,7 @@ mod tests {
             settings,
             setup,
             sensor: SensorModel::default(),
-            spectra: crate::dataset::SpectralData::of_virtual_rig(),
+            spectra: crate::schema::dataset::SpectralData::of_virtual_rig(),
             material: Some(material.into()),
             acquisition_hours: None,
         };

@@ -1,10 +1,10 @@
 //! The on-disk format of a recorded capture, written by every capture and read back by replay.
 //! Documented for labs in README ("Recorded datasets"); this module is its reference.
 
-use crate::devices::{FrameKind, FrameRecord, Overheads};
-use crate::geometry::Setup;
-use crate::sensor::SensorModel;
-use crate::spectra::{self, Excitation};
+use crate::acquisition::devices::{FrameKind, FrameRecord, Overheads};
+use crate::acquisition::geometry::Setup;
+use crate::acquisition::sensor::SensorModel;
+use crate::acquisition::spectra::{self, Excitation};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::{Component, Path};
@@ -322,7 +322,7 @@ fn decode_frame(bytes: &[u8], width: usize, height: usize) -> Result<Vec<u16>, S
 /// A single-channel float EXR of raw values in DN (as some camera SDKs write them): every value
 /// must be finite and within the ADC range; values are rounded to whole DN.
 fn decode_exr_frame(bytes: &[u8], width: usize, height: usize, max_dn: u16) -> Result<Vec<u16>, String> {
-    let image = crate::exr_file::decode(bytes)?;
+    let image = crate::images::exr_file::decode(bytes)?;
     if (image.width, image.height) != (width, height) {
         return Err(format!("{}×{} pixels; the setup says {width}×{height}", image.width, image.height));
     }
@@ -344,7 +344,12 @@ fn decode_exr_frame(bytes: &[u8], width: usize, height: usize, max_dn: u16) -> R
 
 /// Writes a single-channel (`Y`) float EXR frame, the float alternative to 16-bit PNG.
 pub fn encode_exr_frame(width: usize, height: usize, values: &[f32]) -> Vec<u8> {
-    crate::exr_file::encode(&crate::exr_file::image(width, height, vec![("Y".into(), values.to_vec())], &[]))
+    crate::images::exr_file::encode(&crate::images::exr_file::image(
+        width,
+        height,
+        vec![("Y".into(), values.to_vec())],
+        &[],
+    ))
 }
 
 #[cfg(test)]
@@ -372,7 +377,7 @@ mod tests {
         let bytes = encode_frame(4, 3, &pixels);
         assert_eq!(decode_frame(&bytes, 4, 3).unwrap(), pixels);
         assert!(decode_frame(&bytes, 3, 4).unwrap_err().contains("4×3 pixels"));
-        let eight_bit = crate::heatmap::encode_rgb_png(&[0; 12], 2, 2);
+        let eight_bit = crate::images::heatmap::encode_rgb_png(&[0; 12], 2, 2);
         assert!(decode_frame(&eight_bit, 2, 2).unwrap_err().contains("16-bit grayscale"));
     }
 

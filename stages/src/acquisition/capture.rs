@@ -2,17 +2,17 @@
 //! recorded dataset) through the device traits, and outputs the raw frames with their metadata
 //! as a dataset (see `dataset.rs`), plus, for the virtual device, the ground truth.
 
-use crate::dataset::{self, Acquisition, Devices, FrameEntry, Manifest, SpectralData, Truth, TruthSetting};
-use crate::devices::{
+use crate::acquisition::devices::{
     self, Camera, DarkSchedule, EmissionFilter, ExcitationSource, ExposurePolicy, FrameKind, FrameRecord, Overheads,
     RawFrame, Rig, SessionPlan, Turntable,
 };
-use crate::geometry::Setup;
-use crate::materials;
-use crate::replay::ReplayRig;
-use crate::sensor::SensorModel;
-use crate::spectra::{self, Excitation, Pair};
-use crate::virtual_rig::{Faults, Simulator, VirtualRig};
+use crate::acquisition::geometry::Setup;
+use crate::acquisition::materials;
+use crate::acquisition::replay::ReplayRig;
+use crate::acquisition::sensor::SensorModel;
+use crate::acquisition::spectra::{self, Excitation, Pair};
+use crate::acquisition::virtual_rig::{Faults, Simulator, VirtualRig};
+use crate::schema::dataset::{self, Acquisition, Devices, FrameEntry, Manifest, SpectralData, Truth, TruthSetting};
 use serde::{Deserialize, Serialize};
 use stage_api::npy::Array;
 use stage_api::{
@@ -296,7 +296,7 @@ impl Recorder {
             .map(|i| self.thumbnails[i].2.as_slice())
             .collect();
         let height = self.thumbnails[0].2.len() / self.width;
-        Some(crate::heatmap::log_contact_sheet(&images, self.width, height, columns, 5.0))
+        Some(crate::images::heatmap::log_contact_sheet(&images, self.width, height, columns, 5.0))
     }
 
     fn record(&mut self, record: FrameRecord, frame: RawFrame) {

@@ -1,11 +1,12 @@
 //! `resample`: bins calibrated samples of every wavelength pair into an n×n×n angular grid with
 //! variance-weighted averaging, and fills the bins no sample reached by diffusion.
 
-use crate::binning::{self, Parameterization};
-use crate::calibrate::CalibrationInfo;
-use crate::diffusion;
-use crate::materials::{self, Vec3};
-use crate::spectra::{self, Excitation, Pair};
+use crate::acquisition::materials::{self, Vec3};
+use crate::acquisition::spectra::{self, Excitation, Pair};
+use crate::processing::binning::{self, Parameterization};
+use crate::processing::diffusion;
+use crate::schema::brrdf::{BinnedBrrdf, ResampleInfo};
+use crate::schema::calibration::CalibrationInfo;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use stage_api::npy::Array;
@@ -50,19 +51,6 @@ impl Params for ResampleParams {
         }
         Ok(())
     }
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct ResampleInfo {
-    pub units: String,
-    pub layout: String,
-    pub parameterization: Parameterization,
-    pub bins: usize,
-    /// λ_i, λ_o of each row of the tensor (the 170 pairs).
-    pub pairs: Vec<Pair>,
-    pub material: Option<String>,
-    pub solver_iterations_max: usize,
-    pub solver_residual_max: f64,
 }
 
 pub struct Resample;
@@ -190,62 +178,6 @@ impl StageKind for Resample {
     }
 }
 
-/// The binned BRRDF as the renderer will use it: multilinear lookup per pair.
-pub struct BinnedBrrdf {
-    pub info: ResampleInfo,
-    pub tensor: Vec<f32>,
-}
-
-impl BinnedBrrdf {
-    pub fn read(artifact: &Artifact) -> Result<BinnedBrrdf, StageError> {
-        Ok(BinnedBrrdf { info: artifact.json("resample.json")?, tensor: artifact.npy::<f32>("brrdf.npy")?.data })
-    }
-
-    /// R[o][i] of pair `pair` at directions (ω_i, ω_o) in the local frame, trilinear in the bins.
-    pub fn lookup(&self, pair: usize, wi: Vec3, wo: Vec3) -> f64 {
-        if wi[2] <= 0.0 || wo[2] <= 0.0 {
-            return 0.0;
-        }
-        let cells = self.info.bins.pow(3);
-        let coordinates = self.info.parameterization.coordinates(wi, wo);
-        binning::trilinear(&self.tensor[pair * cells..(pair + 1) * cells], self.info.bins, coordinates)
-    }
-}
-
-impl BinnedBrrdf {
-    /// The wavelength-preserving part (the diagonal pairs) in linear sRGB, as a MERL file.
-    pub fn merl(&self) -> Vec<u8> {
-        let diagonal: Vec<(usize, f64)> = self
-            .info
-            .pairs
-            .iter()
-            .enumerate()
-            .filter(|(_, p)| p.excitation == Excitation::Band(p.emission))
-            .map(|(k, p)| (k, p.emission))
-            .collect();
-        let weights = crate::merl::band_rgb_weights(&diagonal.iter().map(|d| d.1).collect::<Vec<_>>());
-        let rgb: Vec<[f64; 3]> = (0..90 * 90 * 180)
-            .into_par_iter()
-            .map(|index| {
-                let (h, d, p) = (index / (90 * 180), (index / 180) % 90, index % 180);
-                let (wi, wo) = Parameterization::Rusinkiewicz.directions(crate::merl::bin_coordinates(h, d, p));
-                if !crate::merl::above_surface(wi, wo) {
-                    return [0.0; 3];
-                }
-                let mut value = [0.0; 3];
-                for ((pair, _), w) in diagonal.iter().zip(&weights) {
-                    let r = self.lookup(*pair, wi, wo);
-                    for c in 0..3 {
-                        value[c] += w[c] * r;
-                    }
-                }
-                value
-            })
-            .collect();
-        crate::merl::encode(|h, d, p| rgb[p + 180 * d + 180 * 90 * h])
-    }
-}
-
 /// Errors against the true per-band matrix at bin centres, for measured and for filled bins,
 /// inside the highlight (θ_h < 10°) and outside it, weighted by (cosθ_i cosθ_o)².
 fn truth_errors(
@@ -307,9 +239,9 @@ fn truth_errors(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::calibrate::CalibrationInfo;
-    use crate::geometry::Setup;
-    use crate::hdr_merge::Setting;
+    use crate::acquisition::geometry::Setup;
+    use crate::schema::calibration::CalibrationInfo;
+    use crate::schema::merge::Setting;
     use rand::{Rng, SeedableRng};
 
     fn hemisphere(rng: &mut impl Rng) -> Vec3 {

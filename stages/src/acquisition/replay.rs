@@ -1,12 +1,12 @@
 //! Replay of a recorded dataset through the same device traits as the hardware: the turntable
 //! and filters remember what was asked, the camera returns the recorded frame for it.
 
-use crate::dataset::LoadedDataset;
-use crate::devices::{
+use crate::acquisition::devices::{
     series_key, Camera, DarkSchedule, DeviceError, EmissionFilter, ExcitationSource, FrameKind, MeterReading, RawFrame,
     Turntable,
 };
-use crate::spectra::{Excitation, Pair};
+use crate::acquisition::spectra::{Excitation, Pair};
+use crate::schema::dataset::LoadedDataset;
 use std::collections::{BTreeMap, HashMap};
 use std::sync::{Arc, Mutex};
 

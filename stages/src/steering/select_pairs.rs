@@ -7,9 +7,9 @@
 //!   continues greedily on σ_min;
 //! * `max_sigma_min` — repeatedly add the pair that maximises σ_min(P).
 
-use crate::capture::PairList;
-use crate::pca::PcaInfo;
-use crate::spectra::{Excitation, Pair};
+use crate::acquisition::capture::PairList;
+use crate::acquisition::spectra::{Excitation, Pair};
+use crate::schema::basis::PcaInfo;
 use serde::{Deserialize, Serialize};
 use stage_api::{Artifact, Context, Inputs, Outputs, ParamError, Params, Port, StageError, StageKind};
 

@@ -7,7 +7,7 @@
 //!
 //! Coordinates are in [0, 1)³; bin k of n covers [k/n, (k+1)/n) and its centre is (k+½)/n.
 
-use crate::materials::{dot, normalize, Vec3};
+use crate::acquisition::materials::{dot, normalize, Vec3};
 use serde::{Deserialize, Serialize};
 use std::f64::consts::{FRAC_PI_2, PI};
 

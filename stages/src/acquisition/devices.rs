@@ -2,7 +2,7 @@
 //! driver. A lab implements the four traits for its own drivers; the virtual gonioreflectometer
 //! and dataset replay implement the same traits.
 
-use crate::spectra::{Excitation, Pair};
+use crate::acquisition::spectra::{Excitation, Pair};
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

@@ -1,0 +1,4 @@
+//! Image files the stages write: OpenEXR and false-colour heat maps.
+
+pub mod exr_file;
+pub mod heatmap;

@@ -1,0 +1,20 @@
+//! `pca.json`: the record beside a PCA basis (mean.npy, basis.npy: pairs × k), written by `pca`,
+//! read by `select_pairs` and `reconstruct`.
+
+use crate::acquisition::spectra::Pair;
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PcaInfo {
+    /// The wavelength pair of each column (and of each row of `basis.npy`).
+    pub pairs: Vec<Pair>,
+    pub saturated: bool,
+    pub components: usize,
+    pub rows: usize,
+    pub material: Option<String>,
+    /// Per pair: the crosstalk leak c left in the samples the basis was computed from (value =
+    /// R[o][i] + c·R[i][i]; 0 when calibration removed it), so a reconstruction can tell which
+    /// leak its measurements carry beyond the basis's.
+    #[serde(default)]
+    pub leak_coefficient: Vec<f64>,
+}

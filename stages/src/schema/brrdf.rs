@@ -1,0 +1,79 @@
+//! The binned bispectral BRRDF (brrdf.npy: pairs × n × n × n, sr⁻¹; mask.npy; resample.json),
+//! written by `resample`, read by `render`.
+
+use crate::acquisition::materials::Vec3;
+use crate::acquisition::spectra::{Excitation, Pair};
+use crate::processing::binning::{self, Parameterization};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use stage_api::{Artifact, StageError};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ResampleInfo {
+    pub units: String,
+    pub layout: String,
+    pub parameterization: Parameterization,
+    pub bins: usize,
+    /// λ_i, λ_o of each row of the tensor (the 170 pairs).
+    pub pairs: Vec<Pair>,
+    pub material: Option<String>,
+    pub solver_iterations_max: usize,
+    pub solver_residual_max: f64,
+}
+
+/// The binned BRRDF as the renderer will use it: multilinear lookup per pair.
+pub struct BinnedBrrdf {
+    pub info: ResampleInfo,
+    pub tensor: Vec<f32>,
+}
+
+impl BinnedBrrdf {
+    pub fn read(artifact: &Artifact) -> Result<BinnedBrrdf, StageError> {
+        Ok(BinnedBrrdf { info: artifact.json("resample.json")?, tensor: artifact.npy::<f32>("brrdf.npy")?.data })
+    }
+
+    /// R[o][i] of pair `pair` at directions (ω_i, ω_o) in the local frame, trilinear in the bins.
+    pub fn lookup(&self, pair: usize, wi: Vec3, wo: Vec3) -> f64 {
+        if wi[2] <= 0.0 || wo[2] <= 0.0 {
+            return 0.0;
+        }
+        let cells = self.info.bins.pow(3);
+        let coordinates = self.info.parameterization.coordinates(wi, wo);
+        binning::trilinear(&self.tensor[pair * cells..(pair + 1) * cells], self.info.bins, coordinates)
+    }
+}
+
+impl BinnedBrrdf {
+    /// The wavelength-preserving part (the diagonal pairs) in linear sRGB, as a MERL file.
+    pub fn merl(&self) -> Vec<u8> {
+        let diagonal: Vec<(usize, f64)> = self
+            .info
+            .pairs
+            .iter()
+            .enumerate()
+            .filter(|(_, p)| p.excitation == Excitation::Band(p.emission))
+            .map(|(k, p)| (k, p.emission))
+            .collect();
+        let weights = crate::acquisition::merl::band_rgb_weights(&diagonal.iter().map(|d| d.1).collect::<Vec<_>>());
+        let rgb: Vec<[f64; 3]> = (0..90 * 90 * 180)
+            .into_par_iter()
+            .map(|index| {
+                let (h, d, p) = (index / (90 * 180), (index / 180) % 90, index % 180);
+                let (wi, wo) =
+                    Parameterization::Rusinkiewicz.directions(crate::acquisition::merl::bin_coordinates(h, d, p));
+                if !crate::acquisition::merl::above_surface(wi, wo) {
+                    return [0.0; 3];
+                }
+                let mut value = [0.0; 3];
+                for ((pair, _), w) in diagonal.iter().zip(&weights) {
+                    let r = self.lookup(*pair, wi, wo);
+                    for c in 0..3 {
+                        value[c] += w[c] * r;
+                    }
+                }
+                value
+            })
+            .collect();
+        crate::acquisition::merl::encode(|h, d, p| rgb[p + 180 * d + 180 * 90 * h])
+    }
+}

@@ -1,0 +1,29 @@
+//! `calibration.json`: the record beside calibrated samples (value.npy, variance.npy, valid.npy:
+//! settings × H × W in sr⁻¹; wi.npy, wo.npy: angles × H × W × 3), written by `calibrate` and
+//! `reconstruct`, read by `pca`, `reconstruct` and `resample`.
+
+use crate::acquisition::geometry::Setup;
+use crate::schema::merge::Setting;
+use serde::{Deserialize, Serialize};
+
+/// What `calibration.json` records.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CalibrationInfo {
+    pub units: String,
+    pub settings: Vec<Setting>,
+    /// Index into `angles_deg` of each setting.
+    pub angle_index: Vec<usize>,
+    pub angles_deg: Vec<f64>,
+    pub setup: Setup,
+    pub material: Option<String>,
+    /// Per setting: the scale a (signal per unit R per unit cosθ_i) and the crosstalk ratio used.
+    pub scale: Vec<f64>,
+    pub crosstalk_ratio: Vec<f64>,
+    /// Per setting: c such that the value is R[o][i] + c·R[i][i], the crosstalk leak left in
+    /// where the diagonal pair was not measured at that angle (0 where none is left).
+    #[serde(default)]
+    pub leak_coefficient: Vec<f64>,
+    /// Hours the capture took, when the dataset says.
+    #[serde(default)]
+    pub acquisition_hours: Option<f64>,
+}
