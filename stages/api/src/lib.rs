@@ -13,7 +13,7 @@ mod registry;
 
 pub use artifact::{Artifact, ArtifactError, FileData, WrittenFile};
 pub use code::CodeFingerprints;
-pub use npy::ArrayView;
+pub use npy::{ArrayView, Element};
 pub use output::{temp_sink, unique_temp_path, NpyWriter, OutputSink};
 pub use registry::{DynKind, ParsedParams, Registry};
 

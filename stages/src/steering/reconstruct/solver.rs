@@ -1,0 +1,373 @@
+//! Eq. 8 per sparse angle: the affine map from the measured pairs to every pair (a stabilised
+//! pseudo-inverse of the basis rows measured), and Gauss–Newton where the saturated basis meets
+//! a crosstalk leak.
+
+use super::inputs::{Basis, Samples};
+use super::{ReconstructParams, Regularization};
+use crate::steering::pca::{desaturate, saturate, saturate_slope};
+use faer::Mat;
+use rayon::prelude::*;
+use stage_api::StageError;
+
+/// Pixels solved together (their per-pixel results are held until scattered into the angle).
+const PIXEL_BLOCK: usize = 4096;
+
+/// One measured pair at a sparse angle, as the reconstruction sees it.
+pub(super) struct Measurement {
+    pub setting: usize,
+    pub row: usize,
+    /// The leak beyond the basis's: value = R_row + leak·R_diagonal.
+    pub leak: f64,
+    pub diagonal: Option<usize>,
+}
+
+/// The solver of one sparse angle: G = B·P⁺ and offset = mean − G·mean_P, in the basis's space.
+pub(super) struct AngleModel {
+    pub measurements: Vec<Measurement>,
+    pub gain: Mat<f64>,
+    pub offset: Vec<f64>,
+    /// P⁺ (k × m), the start of the Gauss–Newton iterations.
+    pub pinv: Mat<f64>,
+    pub nonlinear: bool,
+    pub cond: f64,
+    pub truncated: usize,
+    pub unused_settings: usize,
+}
+
+impl AngleModel {
+    pub fn new(
+        basis: &Basis,
+        sparse: &Samples,
+        angle: usize,
+        params: &ReconstructParams,
+    ) -> Result<AngleModel, StageError> {
+        let angle_deg = sparse.info.angles_deg[angle];
+        let (mut measurements, mut unused_settings) = (vec![], 0);
+        for (s, setting) in sparse.info.settings.iter().enumerate() {
+            if sparse.info.angle_index[s] != angle {
+                continue;
+            }
+            let Some(row) = basis.index_of(setting.excitation, setting.emission_nm) else {
+                unused_settings += 1;
+                continue;
+            };
+            let diagonal = basis.index_of(setting.excitation, setting.excitation.wavelength());
+            let recorded = sparse.info.leak_coefficient.get(s).copied().unwrap_or(0.0);
+            let leak = if params.model_crosstalk && diagonal.is_some() { recorded - basis.leak[row] } else { 0.0 };
+            let pixels = &sparse.valid[s * sparse.pixels..(s + 1) * sparse.pixels];
+            if !pixels.contains(&1) {
+                return Err(StageError::Input {
+                    port: "sparse".into(),
+                    message: format!(
+                        "the pair {:?} → {} nm has no valid pixel at {angle_deg}° (no light reaches it?): \
+                         list it in select_pairs' `unavailable` and select again",
+                        setting.excitation, setting.emission_nm
+                    ),
+                });
+            }
+            measurements.push(Measurement { setting: s, row, leak, diagonal });
+        }
+        if measurements.is_empty() {
+            return Err(StageError::Input {
+                port: "sparse".into(),
+                message: format!(
+                    "angle {angle_deg}° has no pair of the basis: capture it with the pairs select_pairs chose"
+                ),
+            });
+        }
+        let effective = Mat::<f64>::from_fn(measurements.len(), basis.k, |j, l| {
+            let m = &measurements[j];
+            basis.row(m.row)[l] + m.diagonal.map_or(0.0, |d| m.leak * basis.row(d)[l])
+        });
+        let effective_mean: Vec<f64> = measurements
+            .iter()
+            .map(|m| basis.mean[m.row] + m.diagonal.map_or(0.0, |d| m.leak * basis.mean[d]))
+            .collect();
+        let nonlinear = basis.saturated && measurements.iter().any(|m| m.leak != 0.0);
+        // The leak-free start of the nonlinear case uses P itself; the linear case is exact with
+        // the leak rows.
+        let start = if nonlinear {
+            Mat::<f64>::from_fn(measurements.len(), basis.k, |j, l| basis.row(measurements[j].row)[l])
+        } else {
+            effective
+        };
+        let start_mean: Vec<f64> =
+            if nonlinear { measurements.iter().map(|m| basis.mean[m.row]).collect() } else { effective_mean };
+        let LinearReconstruction { gain, offset, inverse } = LinearReconstruction::new(
+            &basis.matrix,
+            &basis.mean,
+            &start,
+            &start_mean,
+            params.regularization,
+            params.rcond,
+        )?;
+        Ok(AngleModel {
+            measurements,
+            gain,
+            offset,
+            pinv: inverse.pinv,
+            nonlinear,
+            cond: inverse.cond,
+            truncated: inverse.truncated,
+            unused_settings,
+        })
+    }
+}
+
+/// Eq. 8 as one affine map from the m measurements to all n pairs: f = gain·m + offset with
+/// gain = B·P⁺ and offset = mean − gain·mean_P.
+pub struct LinearReconstruction {
+    pub gain: Mat<f64>,
+    pub offset: Vec<f64>,
+    pub inverse: Pseudoinverse,
+}
+
+impl LinearReconstruction {
+    /// `b`: the basis (n × k); `p`: what each measurement sees of it (m × k), `p_mean` its mean.
+    pub fn new(
+        b: &Mat<f64>,
+        mean: &[f64],
+        p: &Mat<f64>,
+        p_mean: &[f64],
+        regularization: Regularization,
+        rcond: f64,
+    ) -> Result<LinearReconstruction, StageError> {
+        let inverse = stabilized_pinv(p, regularization, rcond)?;
+        let gain = b * &inverse.pinv;
+        let offset =
+            (0..b.nrows()).map(|r| mean[r] - (0..p.nrows()).map(|j| gain[(r, j)] * p_mean[j]).sum::<f64>()).collect();
+        Ok(LinearReconstruction { gain, offset, inverse })
+    }
+
+    pub fn apply(&self, measured: &[f64]) -> Vec<f64> {
+        (0..self.offset.len())
+            .map(|r| self.offset[r] + measured.iter().enumerate().map(|(j, m)| self.gain[(r, j)] * m).sum::<f64>())
+            .collect()
+    }
+}
+
+pub struct Pseudoinverse {
+    pub pinv: Mat<f64>,
+    pub cond: f64,
+    pub truncated: usize,
+}
+
+/// P⁺ by the SVD with small singular values dropped (truncated) or damped (Tikhonov).
+pub fn stabilized_pinv(p: &Mat<f64>, regularization: Regularization, rcond: f64) -> Result<Pseudoinverse, StageError> {
+    let svd = p.thin_svd().map_err(|e| StageError::Failed(format!("the SVD of P did not converge: {e:?}")))?;
+    let s: Vec<f64> = svd.S().column_vector().iter().copied().collect();
+    let max = s.iter().copied().fold(0.0, f64::max);
+    let min = s.iter().copied().fold(f64::INFINITY, f64::min);
+    let threshold = rcond * max;
+    let mut truncated = 0;
+    let factors: Vec<f64> = s
+        .iter()
+        .map(|&sigma| match regularization {
+            Regularization::TruncatedSvd if sigma <= threshold || sigma == 0.0 => {
+                truncated += 1;
+                0.0
+            }
+            Regularization::TruncatedSvd => 1.0 / sigma,
+            Regularization::Tikhonov if sigma == 0.0 => {
+                truncated += 1;
+                0.0
+            }
+            Regularization::Tikhonov => sigma / (sigma * sigma + threshold * threshold),
+        })
+        .collect();
+    let (u, v) = (svd.U(), svd.V());
+    let pinv = Mat::<f64>::from_fn(p.ncols(), p.nrows(), |l, j| {
+        (0..s.len()).map(|t| v[(l, t)] * factors[t] * u[(j, t)]).sum()
+    });
+    Ok(Pseudoinverse { pinv, cond: if min > 0.0 { max / min } else { f64::INFINITY }, truncated })
+}
+
+/// Every basis pair at every pixel of one sparse angle.
+pub(super) struct ReconstructedAngle {
+    pub angle_deg: f64,
+    /// pairs × pixels.
+    pub value: Vec<f32>,
+    pub variance: Vec<f32>,
+    pub valid: Vec<u8>,
+    pub measured: usize,
+    pub cond: f64,
+    pub truncated: usize,
+    pub iterations: usize,
+    /// Pixels with some measured pair valid but not all (or a result that is not finite).
+    pub invalid_inputs: usize,
+    pub unused_settings: usize,
+}
+
+pub(super) fn reconstruct_angle(
+    basis: &Basis,
+    sparse: &Samples,
+    angle: usize,
+    angle_deg: f64,
+    model: &AngleModel,
+) -> ReconstructedAngle {
+    let n = basis.pairs.len();
+    let pixels = sparse.pixels;
+    let (mut value, mut variance, mut valid) =
+        (vec![0f32; n * pixels], vec![f32::INFINITY; n * pixels], vec![0u8; n * pixels]);
+    let (mut iterations, mut invalid_inputs) = (0, 0);
+    // Pixels are solved in blocks so that only one block's per-pixel results exist at a time
+    // (all of them at once were more memory than the angle's output).
+    for start in (0..pixels).step_by(PIXEL_BLOCK) {
+        let end = (start + PIXEL_BLOCK).min(pixels);
+        let solved: Vec<Option<PixelResult>> = (start..end)
+            .into_par_iter()
+            .map(|p| {
+                let has_geometry = sparse.wi(angle, p)[2].is_finite();
+                has_geometry.then(|| solve_pixel(basis, sparse, model, p)).flatten()
+            })
+            .collect();
+        for (p, result) in (start..end).zip(solved) {
+            match result {
+                Some(r) if r.values.iter().all(|v| v.is_finite()) => {
+                    for c in 0..n {
+                        value[c * pixels + p] = r.values[c] as f32;
+                        variance[c * pixels + p] = r.variances[c] as f32;
+                        valid[c * pixels + p] = 1;
+                    }
+                    iterations = iterations.max(r.iterations);
+                }
+                Some(_) => invalid_inputs += 1,
+                None => {
+                    let measured_somewhere =
+                        model.measurements.iter().any(|m| sparse.valid[m.setting * pixels + p] == 1);
+                    invalid_inputs += usize::from(measured_somewhere && sparse.wi(angle, p)[2].is_finite());
+                }
+            }
+        }
+    }
+    ReconstructedAngle {
+        angle_deg,
+        value,
+        variance,
+        valid,
+        measured: model.measurements.len(),
+        cond: model.cond,
+        truncated: model.truncated,
+        iterations,
+        invalid_inputs,
+        unused_settings: model.unused_settings,
+    }
+}
+
+struct PixelResult {
+    values: Vec<f64>,
+    variances: Vec<f64>,
+    iterations: usize,
+}
+
+/// Eq. 8 at one pixel; `None` when a measured pair is invalid or not finite there.
+fn solve_pixel(basis: &Basis, sparse: &Samples, model: &AngleModel, p: usize) -> Option<PixelResult> {
+    let mut measured = Vec::with_capacity(model.measurements.len());
+    for m in &model.measurements {
+        let i = m.setting * sparse.pixels + p;
+        let (v, var) = (sparse.value[i] as f64, sparse.variance[i] as f64);
+        if sparse.valid[i] == 0 || !v.is_finite() || !var.is_finite() {
+            return None;
+        }
+        measured.push((v, var));
+    }
+    let transformed: Vec<f64> = measured.iter().map(|&(v, _)| basis.forward(v)).collect();
+    let n = basis.pairs.len();
+    // d forward(m)/dm, for the variance.
+    let forward_slope: Vec<f64> =
+        measured.iter().map(|&(v, _)| if basis.saturated { saturate_slope(v) } else { 1.0 }).collect();
+    let (latent, gain, iterations) =
+        if model.nonlinear { gauss_newton(basis, model, &transformed) } else { (None, None, 0) };
+    let mut values = vec![0.0; n];
+    let mut variances = vec![0.0; n];
+    for c in 0..n {
+        let y = match &latent {
+            Some(w) => basis.mean[c] + dot(basis.row(c), w),
+            None => model.offset[c] + (0..transformed.len()).map(|j| model.gain[(c, j)] * transformed[j]).sum::<f64>(),
+        };
+        values[c] = basis.inverse(y);
+        let slope = basis.inverse_slope(y);
+        variances[c] = (0..measured.len())
+            .map(|j| {
+                let g = gain.as_ref().map_or(model.gain[(c, j)], |g| g[(c, j)]);
+                (slope * g * forward_slope[j]).powi(2) * measured[j].1
+            })
+            .sum();
+    }
+    Some(PixelResult { values, variances, iterations })
+}
+
+/// The saturated basis with leaking pairs: minimise Σ_j (sat(m_j) − sat(F_j(w)))² with
+/// F_j = desat(μ_j + B_j·w) + c_j·desat(μ_d + B_d·w), from the leak-free solution. Returns the
+/// latent weights, the gain B·J⁺ at the solution (for the variance), and the iterations.
+fn gauss_newton(basis: &Basis, model: &AngleModel, transformed: &[f64]) -> (Option<Vec<f64>>, Option<Mat<f64>>, usize) {
+    let k = basis.k;
+    let m = model.measurements.len();
+    let start_mean: Vec<f64> = model.measurements.iter().map(|x| basis.mean[x.row]).collect();
+    let mut w: Vec<f64> =
+        (0..k).map(|l| (0..m).map(|j| model.pinv[(l, j)] * (transformed[j] - start_mean[j])).sum()).collect();
+    let mut iterations = 0;
+    let mut jacobian_pinv = model.pinv.clone();
+    for _ in 0..30 {
+        iterations += 1;
+        let mut residual = vec![0.0; m];
+        let mut jacobian = Mat::<f64>::zeros(m, k);
+        for (j, x) in model.measurements.iter().enumerate() {
+            let y = basis.mean[x.row] + dot(basis.row(x.row), &w);
+            let (mut f, mut df): (f64, Vec<f64>) =
+                (desaturate(y), basis.row(x.row).iter().map(|b| b * basis.inverse_slope(y)).collect());
+            if let (Some(d), true) = (x.diagonal, x.leak != 0.0) {
+                let yd = basis.mean[d] + dot(basis.row(d), &w);
+                f += x.leak * desaturate(yd);
+                for (l, dl) in df.iter_mut().enumerate() {
+                    *dl += x.leak * basis.inverse_slope(yd) * basis.row(d)[l];
+                }
+            }
+            residual[j] = transformed[j] - saturate(f);
+            let slope = saturate_slope(f);
+            for l in 0..k {
+                jacobian[(j, l)] = slope * df[l];
+            }
+        }
+        let Ok(inverse) = stabilized_pinv(&jacobian, Regularization::TruncatedSvd, 1e-10) else { break };
+        let step: Vec<f64> = (0..k).map(|l| (0..m).map(|j| inverse.pinv[(l, j)] * residual[j]).sum()).collect();
+        jacobian_pinv = inverse.pinv;
+        for l in 0..k {
+            w[l] += step[l];
+        }
+        if step.iter().map(|s| s * s).sum::<f64>().sqrt() <= 1e-12 * (1.0 + w.iter().map(|x| x * x).sum::<f64>().sqrt())
+        {
+            break;
+        }
+    }
+    (Some(w), Some(&basis.matrix * &jacobian_pinv), iterations)
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+/// What is kept of a reconstructed angle once its arrays are written.
+pub(super) struct AngleSummary {
+    pub angle_deg: f64,
+    pub measured: usize,
+    pub cond: f64,
+    pub truncated: usize,
+    pub iterations: usize,
+    pub invalid_inputs: usize,
+    pub unused_settings: usize,
+}
+
+impl ReconstructedAngle {
+    pub fn summary(&self) -> AngleSummary {
+        AngleSummary {
+            angle_deg: self.angle_deg,
+            measured: self.measured,
+            cond: self.cond,
+            truncated: self.truncated,
+            iterations: self.iterations,
+            invalid_inputs: self.invalid_inputs,
+            unused_settings: self.unused_settings,
+        }
+    }
+}
