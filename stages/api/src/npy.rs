@@ -154,6 +154,11 @@ impl<'a, T: Element> ArrayView<'a, T> {
         }
     }
 
+    /// The elements, borrowed from the file for as long as it lives (or owned, see above).
+    pub fn into_cow(self) -> std::borrow::Cow<'a, [T]> {
+        self.data
+    }
+
     pub fn into_owned(self) -> Array<T> {
         Array { shape: self.shape, data: self.data.into_owned() }
     }

@@ -22,8 +22,11 @@ use crate::schema::dataset::SpectralData;
 use crate::schema::merge::{MergeInfo, Setting};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use stage_api::npy::Array;
-use stage_api::{Artifact, Context, Inputs, JobResources, Outputs, ParamError, Params, Port, StageError, StageKind};
+use stage_api::{
+    Artifact, Context, FileData, Inputs, JobResources, NpyWriter, Outputs, ParamError, Params, Port, StageError,
+    StageKind,
+};
+use std::borrow::Cow;
 use std::collections::BTreeMap;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -91,43 +94,64 @@ impl StageKind for Calibrate {
         let geometry: Vec<Vec<Option<PixelSample>>> = angles.iter().map(|&a| sample.info.setup.pixels(a)).collect();
         let references = reference.pair_levels(params.min_cosine)?;
         let mut calibrated = Calibrated::new(&sample, &angles);
+        let shape = [sample.info.settings.len(), sample.info.setup.height, sample.info.setup.width];
+        let (mut value, mut variance, mut valid) =
+            (NpyWriter::create(ctx, &shape)?, NpyWriter::create(ctx, &shape)?, NpyWriter::create(ctx, &shape)?);
+        // Setting by setting, straight into the output: no calibrated array is held whole.
         for (s, setting) in sample.info.settings.iter().enumerate() {
             if ctx.cancelled() {
                 return Err(StageError::Cancelled);
             }
-            calibrated.setting(s, setting, &sample, &geometry, &references, &model, params)?;
+            let row = calibrated.setting(s, setting, &sample, &geometry, &references, &model, params)?;
+            value.write(&row.value)?;
+            variance.write(&row.variance)?;
+            valid.write(&row.valid)?;
             ctx.progress(s as u64 + 1, sample.info.settings.len() as u64);
         }
-        let reciprocity = reciprocity_residual(&calibrated, &sample, &geometry, &angles);
+        let artifact = calibrated.artifact(
+            ctx,
+            &sample,
+            &geometry,
+            &angles,
+            [value, variance].map(NpyWriter::finish),
+            valid.finish(),
+        )?;
+        // The metrics read the output back from the store's file (page cache, not a copy).
+        let (values, valids) = (artifact.array::<f32>("value.npy")?, artifact.array::<u8>("valid.npy")?);
+        let reciprocity = reciprocity_residual(&calibrated, &values, &valids, &sample, &geometry, &angles);
         let mut outputs = Outputs::default()
             .metric("reciprocity_residual", reciprocity)
             .metric("uncorrected_crosstalk_settings", calibrated.uncorrected as f64);
         if let Some(material) = sample.info.material.as_deref().and_then(materials::by_name) {
-            for (name, value) in truth_errors(&calibrated, &sample, &geometry, &material, params.truth_pixels) {
+            for (name, value) in
+                truth_errors(&calibrated, &values, &valids, &sample, &geometry, &material, params.truth_pixels)
+            {
                 outputs = outputs.metric(name, value);
             }
         }
-        Ok(outputs.with("samples", calibrated.artifact(&sample, &geometry, &angles)))
+        drop((values, valids));
+        Ok(outputs.with("samples", artifact))
     }
 }
 
 /// A merged capture read back.
-struct Merged {
+/// A merged capture, viewed in place.
+struct Merged<'a> {
     info: MergeInfo,
-    radiance: Vec<f32>,
-    variance: Vec<f32>,
-    valid: Vec<u8>,
+    radiance: Cow<'a, [f32]>,
+    variance: Cow<'a, [f32]>,
+    valid: Cow<'a, [u8]>,
     pixels: usize,
 }
 
-impl Merged {
-    fn read(artifact: &Artifact, port: &str) -> Result<Merged, StageError> {
+impl<'a> Merged<'a> {
+    fn read(artifact: &'a Artifact, port: &str) -> Result<Merged<'a>, StageError> {
         let info: MergeInfo = artifact.json("merge.json")?;
         let pixels = info.setup.width * info.setup.height;
-        let radiance = artifact.npy::<f32>("radiance.npy")?.data;
-        let variance = artifact.npy::<f32>("variance.npy")?.data;
-        let valid = artifact.npy::<u8>("valid.npy")?.data;
-        if radiance.len() != info.settings.len() * pixels {
+        let radiance = artifact.array::<f32>("radiance.npy")?.into_cow();
+        let variance = artifact.array::<f32>("variance.npy")?.into_cow();
+        let valid = artifact.array::<u8>("valid.npy")?.into_cow();
+        if [radiance.len(), variance.len(), valid.len()].iter().any(|&n| n != info.settings.len() * pixels) {
             return Err(StageError::Input {
                 port: port.into(),
                 message: "radiance.npy does not match merge.json".into(),
@@ -234,10 +258,15 @@ impl SpectralModel {
     }
 }
 
-struct Calibrated {
+/// One calibrated setting.
+struct Row {
     value: Vec<f32>,
     variance: Vec<f32>,
     valid: Vec<u8>,
+}
+
+/// What calibration records per setting, beside the arrays it writes.
+struct Calibrated {
     angle_index: Vec<usize>,
     scale: Vec<f64>,
     crosstalk: Vec<f64>,
@@ -248,19 +277,9 @@ struct Calibrated {
 
 impl Calibrated {
     fn new(sample: &Merged, angles: &[f64]) -> Calibrated {
-        let n = sample.radiance.len();
         let angle_index =
             sample.info.settings.iter().map(|s| angles.iter().position(|&a| a == s.angle_deg).unwrap()).collect();
-        Calibrated {
-            value: vec![0.0; n],
-            variance: vec![f32::INFINITY; n],
-            valid: vec![0; n],
-            angle_index,
-            scale: vec![],
-            crosstalk: vec![],
-            leak: vec![],
-            uncorrected: 0,
-        }
+        Calibrated { angle_index, scale: vec![], crosstalk: vec![], leak: vec![], uncorrected: 0 }
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -273,7 +292,7 @@ impl Calibrated {
         references: &BTreeMap<PairKey, f64>,
         model: &SpectralModel,
         params: &CalibrateParams,
-    ) -> Result<(), StageError> {
+    ) -> Result<Row, StageError> {
         let diagonal = Setting { emission_nm: setting.excitation.wavelength(), ..setting.clone() };
         let (reflect_model, fluoresce_model) = model.integrals(setting.excitation, setting.emission_nm);
         let (diagonal_model, _) = model.integrals(setting.excitation, diagonal.emission_nm);
@@ -330,25 +349,36 @@ impl Calibrated {
                 ((m / divisor) as f32, (v / (divisor * divisor)) as f32, 1)
             })
             .collect();
-        for (p, (value, variance, valid)) in results.into_iter().enumerate() {
-            let i = s * p_count + p;
-            (self.value[i], self.variance[i], self.valid[i]) = (value, variance, valid);
+        let mut row = Row { value: vec![], variance: vec![], valid: vec![] };
+        for (value, variance, valid) in results {
+            row.value.push(value);
+            row.variance.push(variance);
+            row.valid.push(valid);
         }
         self.scale.push(scale);
         self.crosstalk.push(ratio);
         self.leak.push(leak);
-        Ok(())
+        Ok(row)
     }
 
-    fn artifact(&self, sample: &Merged, geometry: &[Vec<Option<PixelSample>>], angles: &[f64]) -> Artifact {
+    fn artifact(
+        &self,
+        ctx: &dyn Context,
+        sample: &Merged,
+        geometry: &[Vec<Option<PixelSample>>],
+        angles: &[f64],
+        [value, variance]: [Result<FileData, StageError>; 2],
+        valid: Result<FileData, StageError>,
+    ) -> Result<Artifact, StageError> {
         let (w, h) = (sample.info.setup.width, sample.info.setup.height);
-        let shape = vec![sample.info.settings.len(), h, w];
-        let directions = |pick: fn(&PixelSample) -> Vec3| -> Array<f32> {
-            let data = geometry
-                .iter()
-                .flat_map(|g| g.iter().flat_map(|s| s.as_ref().map_or([f32::NAN; 3], |s| pick(s).map(|c| c as f32))))
-                .collect();
-            Array::new(vec![angles.len(), h, w, 3], data)
+        let directions = |pick: fn(&PixelSample) -> Vec3| -> Result<FileData, StageError> {
+            let mut out = NpyWriter::<f32>::create(ctx, &[angles.len(), h, w, 3])?;
+            for g in geometry {
+                let data: Vec<f32> =
+                    g.iter().flat_map(|s| s.as_ref().map_or([f32::NAN; 3], |s| pick(s).map(|c| c as f32))).collect();
+                out.write(&data)?;
+            }
+            out.finish()
         };
         let info = CalibrationInfo {
             units: "per-band reradiation matrix entries R[o][i], sr⁻¹ (radiance in band o per irradiance in band i)"
@@ -363,13 +393,13 @@ impl Calibrated {
             leak_coefficient: self.leak.clone(),
             acquisition_hours: sample.info.acquisition_hours,
         };
-        Artifact::new("samples")
-            .with_npy_slice("value.npy", &shape, &self.value)
-            .with_npy_slice("variance.npy", &shape, &self.variance)
-            .with_npy_slice("valid.npy", &shape, &self.valid)
-            .with_npy("wi.npy", &directions(|s| s.wi))
-            .with_npy("wo.npy", &directions(|s| s.wo))
-            .with_json("calibration.json", &info)
+        Ok(Artifact::new("samples")
+            .with_data("value.npy", value?)
+            .with_data("variance.npy", variance?)
+            .with_data("valid.npy", valid?)
+            .with_data("wi.npy", directions(|s| s.wi)?)
+            .with_data("wo.npy", directions(|s| s.wo)?)
+            .with_json("calibration.json", &info))
     }
 }
 
@@ -407,7 +437,14 @@ fn mirror(v: Vec3, light: Vec3, camera: Vec3) -> Vec3 {
 }
 
 /// RMS relative difference between f̂(n) and f̂(M·n) over the diagonal pairs.
-fn reciprocity_residual(c: &Calibrated, sample: &Merged, geometry: &[Vec<Option<PixelSample>>], angles: &[f64]) -> f64 {
+fn reciprocity_residual(
+    c: &Calibrated,
+    values: &[f32],
+    valids: &[u8],
+    sample: &Merged,
+    geometry: &[Vec<Option<PixelSample>>],
+    angles: &[f64],
+) -> f64 {
     let setup = &sample.info.setup;
     let (mut sum, mut count) = (0.0, 0usize);
     for (s, setting) in sample.info.settings.iter().enumerate() {
@@ -425,19 +462,19 @@ fn reciprocity_residual(c: &Calibrated, sample: &Merged, geometry: &[Vec<Option<
                 continue;
             }
             let i = s * sample.pixels + p;
-            if c.valid[i] == 0 {
+            if valids[i] == 0 {
                 continue;
             }
             let target = mirror(g.normal, light, g.wo_world);
             let Some(b) = interpolate_at_normal(
                 setup,
                 target,
-                &c.value[s * sample.pixels..(s + 1) * sample.pixels],
-                &c.valid[s * sample.pixels..(s + 1) * sample.pixels],
+                &values[s * sample.pixels..(s + 1) * sample.pixels],
+                &valids[s * sample.pixels..(s + 1) * sample.pixels],
             ) else {
                 continue;
             };
-            let a = c.value[i] as f64;
+            let a = values[i] as f64;
             if a + b > 0.0 {
                 sum += ((a - b) / (0.5 * (a + b))).powi(2);
                 count += 1;
@@ -482,8 +519,11 @@ fn interpolate_at_normal(setup: &Setup, n: Vec3, values: &[f32], valid: &[u8]) -
 }
 
 /// Errors against `band_matrix` of the true material at a deterministic subset of pixels.
+#[allow(clippy::too_many_arguments)]
 fn truth_errors(
     c: &Calibrated,
+    values: &[f32],
+    valids: &[u8],
     sample: &Merged,
     geometry: &[Vec<Option<PixelSample>>],
     material: &materials::Material,
@@ -516,16 +556,15 @@ fn truth_errors(
             };
             for (k, &p) in chosen.iter().enumerate() {
                 let idx = s * sample.pixels + p;
-                if c.valid[idx] == 0 {
+                if valids[idx] == 0 {
                     continue;
                 }
                 let truth = truths[k][o][i];
-                let error = (c.value[idx] as f64 - truth).powi(2);
+                let error = (values[idx] as f64 - truth).powi(2);
                 // Where the leak was recorded rather than removed, the value models R_io + c·R_ii.
                 let leaked = emission.iter().position(|&x| x == li).map_or(0.0, |d| c.leak[s] * truths[k][d][i]);
                 let modelled = truth + leaked;
-                (e_model, t_model) =
-                    (e_model + (c.value[idx] as f64 - modelled).powi(2), t_model + modelled * modelled);
+                (e_model, t_model) = (e_model + (values[idx] as f64 - modelled).powi(2), t_model + modelled * modelled);
                 if setting.emission_nm == li {
                     (e_diag, t_diag) = (e_diag + error, t_diag + truth * truth);
                 } else {
@@ -565,7 +604,7 @@ mod tests {
     use crate::acquisition::virtual_rig::Simulator;
 
     /// Noise-free merged diagonal pairs of a matte sample at one angle.
-    fn merged(material: &str, setup: Setup) -> Merged {
+    fn merged(material: &str, setup: Setup) -> Merged<'static> {
         let sim = Simulator::new(materials::by_name(material).unwrap(), setup, SensorModel::default(), 1);
         let settings: Vec<Setting> = [480.0, 560.0, 640.0]
             .iter()
@@ -586,8 +625,8 @@ mod tests {
         Merged {
             info,
             valid: radiance.iter().map(|&r| u8::from(r > 0.0)).collect(),
-            variance: vec![1.0; n],
-            radiance,
+            variance: vec![1.0; n].into(),
+            radiance: radiance.into(),
             pixels: setup.width * setup.height,
         }
     }
@@ -601,13 +640,17 @@ mod tests {
         let references = reference.pair_levels(0.1).unwrap();
         let model = SpectralModel::new(&sample.info.spectra);
         let mut c = Calibrated::new(&sample, &angles);
+        let (mut values, mut valids) = (vec![], vec![]);
         for (s, setting) in sample.info.settings.clone().iter().enumerate() {
-            c.setting(s, setting, &sample, &geometry, &references, &model, &CalibrateParams::default()).unwrap();
+            let row =
+                c.setting(s, setting, &sample, &geometry, &references, &model, &CalibrateParams::default()).unwrap();
+            values.extend(row.value);
+            valids.extend(row.valid);
         }
-        reciprocity_residual(&c, &sample, &geometry, &angles)
+        reciprocity_residual(&c, &values, &valids, &sample, &geometry, &angles)
     }
 
-    fn clone(m: &Merged) -> Merged {
+    fn clone<'a>(m: &Merged<'a>) -> Merged<'a> {
         Merged {
             info: m.info.clone(),
             radiance: m.radiance.clone(),
@@ -636,12 +679,16 @@ mod tests {
         let angles = distinct_angles(&reference.info.settings);
         let geometry: Vec<Vec<Option<PixelSample>>> = angles.iter().map(|&a| setup.pixels(a)).collect();
         let mut c = Calibrated::new(&reference, &angles);
+        let (mut value, mut valid) = (vec![], vec![]);
         for (s, setting) in reference.info.settings.iter().enumerate() {
-            c.setting(s, setting, &reference, &geometry, &references, &model, &CalibrateParams::default()).unwrap();
+            let row =
+                c.setting(s, setting, &reference, &geometry, &references, &model, &CalibrateParams::default()).unwrap();
+            value.extend(row.value);
+            valid.extend(row.valid);
         }
         // Calibrated Spectralon: R = 0.99/π on every diagonal pair, at every lit pixel.
         let expected = 0.99 / std::f64::consts::PI;
-        let values: Vec<f64> = c.value.iter().zip(&c.valid).filter(|(_, &v)| v == 1).map(|(&x, _)| x as f64).collect();
+        let values: Vec<f64> = value.iter().zip(&valid).filter(|(_, &v)| v == 1).map(|(&x, _)| x as f64).collect();
         assert!(!values.is_empty());
         assert!(values.iter().all(|v| (v / expected - 1.0).abs() < 1e-3), "{:?}", &values[..3]);
     }

@@ -15,7 +15,10 @@ use crate::schema::dataset::{self, Manifest, TruthSetting};
 use crate::schema::merge::{MergeInfo, Setting};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use stage_api::{Artifact, Context, Inputs, JobResources, Outputs, ParamError, Params, Port, StageError, StageKind};
+use stage_api::{
+    ArrayView, Artifact, Context, Inputs, JobResources, NpyWriter, Outputs, ParamError, Params, Port, StageError,
+    StageKind,
+};
 use std::collections::BTreeMap;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -91,70 +94,89 @@ impl StageKind for HdrMerge {
     fn run(params: &MergeParams, inputs: &Inputs, ctx: &dyn Context) -> Result<Outputs, StageError> {
         let capture = inputs.get("capture")?;
         let manifest: Manifest = capture.json(dataset::MANIFEST)?;
-        let frames = decode_all(capture, &manifest)?;
         let series = group_series(&manifest);
         let darks = dark_frames(&manifest);
         let (width, height) = (manifest.setup.width, manifest.setup.height);
         let pixels = width * height;
-        let mut merged = Merged::with_capacity(series.len() * pixels);
-        for (done, s) in series.iter().enumerate() {
+        let settings: Vec<Setting> = series.iter().map(|s| s.setting.clone()).collect();
+        let truth = TruthRates::of(capture, &manifest, &settings)?;
+        let mut accuracy = Accuracy::new(&manifest, params.saturation_margin_sigma, truth.is_some());
+        let shape = [settings.len(), height, width];
+        let (mut radiance, mut variance, mut valid) =
+            (NpyWriter::create(ctx, &shape)?, NpyWriter::create(ctx, &shape)?, NpyWriter::create(ctx, &shape)?);
+        // One series at a time: its light frames are decoded, merged, written and dropped; dark
+        // frames are decoded once and kept (a handful per exposure, shared across series).
+        let mut dark_cache: BTreeMap<usize, Vec<u16>> = BTreeMap::new();
+        let mut preview: Vec<Vec<f32>> = vec![];
+        for (done, serie) in series.iter().enumerate() {
             if ctx.cancelled() {
                 return Err(StageError::Cancelled);
             }
-            let exposures = s
-                .frames
+            let records: Vec<&FrameRecord> = serie.frames.iter().map(|&f| &manifest.frames[f].record).collect();
+            let dark_of: Vec<Option<usize>> = records.iter().map(|r| darks.find(r.angle_deg, r.exposure_s)).collect();
+            for &d in dark_of.iter().flatten() {
+                if !dark_cache.contains_key(&d) {
+                    dark_cache.insert(d, decode_frame(capture, &manifest, d)?);
+                }
+            }
+            let lights =
+                serie.frames.par_iter().map(|&f| decode_frame(capture, &manifest, f)).collect::<Result<Vec<_>, _>>()?;
+            let exposures: Vec<Exposure> = records
                 .iter()
-                .map(|&f| {
-                    let record = &manifest.frames[f].record;
-                    let dark = darks.find(record.angle_deg, record.exposure_s).map(|d| frames[d].as_slice());
-                    Exposure { exposure_s: record.exposure_s, light: &frames[f], dark }
+                .zip(&lights)
+                .zip(&dark_of)
+                .map(|((record, light), dark)| Exposure {
+                    exposure_s: record.exposure_s,
+                    light,
+                    dark: dark.map(|d| dark_cache[&d].as_slice()),
                 })
-                .collect::<Vec<_>>();
-            merged.append(&merge_series(&exposures, &manifest.sensor, params, pixels)?);
+                .collect();
+            let merged = merge_series(&exposures, &manifest.sensor, params, pixels)?;
+            accuracy.add(serie, &merged, truth.as_ref().map(|t| t.row(done)));
+            radiance.write(&merged.radiance)?;
+            variance.write(&merged.variance)?;
+            valid.write(&merged.valid)?;
+            if preview.len() < PREVIEW_SETTINGS {
+                preview.push(merged.radiance);
+            }
             ctx.progress(done as u64 + 1, series.len() as u64);
         }
-        let settings: Vec<Setting> = series.iter().map(|s| s.setting.clone()).collect();
-        let truth = truth_for(capture, &manifest, &settings)?;
-        let metrics = accuracy(&merged, truth.as_deref(), &series, &manifest, params.saturation_margin_sigma);
         let info = MergeInfo {
             units: "electrons per second of signal (dark current and bias removed)".into(),
-            settings: settings.clone(),
+            settings,
             setup: manifest.setup,
             sensor: manifest.sensor,
             spectra: manifest.spectra.clone(),
             material: manifest.truth.as_ref().map(|t| t.material.clone()),
             acquisition_hours: Some(manifest.acquisition.hours),
         };
-        let shape = vec![settings.len(), height, width];
-        let preview_images: Vec<&[f32]> = merged.radiance.chunks(pixels).take(12).collect();
+        let preview_images: Vec<&[f32]> = preview.iter().map(Vec::as_slice).collect();
         let artifact = Artifact::new("radiance")
-            .with_npy_slice("radiance.npy", &shape, &merged.radiance)
-            .with_npy_slice("variance.npy", &shape, &merged.variance)
-            .with_npy_slice("valid.npy", &shape, &merged.valid)
+            .with_data("radiance.npy", radiance.finish()?)
+            .with_data("variance.npy", variance.finish()?)
+            .with_data("valid.npy", valid.finish()?)
             .with_json("merge.json", &info)
             .with_file(
                 "preview.png",
                 crate::images::heatmap::log_contact_sheet(&preview_images, width, height, 6, 5.0),
             );
         let mut outputs = Outputs::default().with("radiance", artifact);
-        for (name, value) in metrics {
+        for (name, value) in accuracy.finish() {
             outputs = outputs.metric(name, value);
         }
         Ok(outputs)
     }
 }
 
-fn decode_all(capture: &Artifact, manifest: &Manifest) -> Result<Vec<Vec<u16>>, StageError> {
+/// Settings shown in `preview.png`.
+const PREVIEW_SETTINGS: usize = 12;
+
+fn decode_frame(capture: &Artifact, manifest: &Manifest, frame: usize) -> Result<Vec<u16>, StageError> {
     let (width, height, max_dn) = (manifest.setup.width, manifest.setup.height, manifest.sensor.max_dn());
-    manifest
-        .frames
-        .par_iter()
-        .map(|entry| {
-            let bytes = capture.file(&entry.file)?;
-            dataset::decode_frame_file(&entry.file, bytes, width, height, max_dn)
-                .map_err(|m| StageError::Input { port: "capture".into(), message: format!("{}: {m}", entry.file) })
-        })
-        .collect()
+    let entry = &manifest.frames[frame];
+    let bytes = capture.file(&entry.file)?;
+    dataset::decode_frame_file(&entry.file, bytes, width, height, max_dn)
+        .map_err(|m| StageError::Input { port: "capture".into(), message: format!("{}: {m}", entry.file) })
 }
 
 struct Series {
@@ -220,17 +242,6 @@ pub struct Merged {
     pub radiance: Vec<f32>,
     pub variance: Vec<f32>,
     pub valid: Vec<u8>,
-}
-
-impl Merged {
-    fn with_capacity(n: usize) -> Merged {
-        Merged { radiance: Vec::with_capacity(n), variance: Vec::with_capacity(n), valid: Vec::with_capacity(n) }
-    }
-    fn append(&mut self, other: &Merged) {
-        self.radiance.extend_from_slice(&other.radiance);
-        self.variance.extend_from_slice(&other.variance);
-        self.valid.extend_from_slice(&other.valid);
-    }
 }
 
 /// Merges one exposure series (any order) pixel by pixel.
@@ -349,22 +360,43 @@ fn merge_pixel(
     }
 }
 
-/// The truth rates in the order of `settings`, if the capture carries them.
-fn truth_for(capture: &Artifact, manifest: &Manifest, settings: &[Setting]) -> Result<Option<Vec<f32>>, StageError> {
-    let Some(truth) = &manifest.truth else { return Ok(None) };
-    let rates = capture.npy::<f32>(&truth.rates_file)?;
-    let pixels = manifest.setup.width * manifest.setup.height;
-    let position = |s: &Setting| {
-        truth.settings.iter().position(|t: &TruthSetting| {
-            t.angle_deg == s.angle_deg && t.excitation == s.excitation && t.emission_nm == s.emission_nm
-        })
-    };
-    let mut ordered = Vec::with_capacity(settings.len() * pixels);
-    for s in settings {
-        let Some(i) = position(s) else { return Ok(None) };
-        ordered.extend_from_slice(&rates.data[i * pixels..(i + 1) * pixels]);
+/// The capture's truth rates (viewed in place), row of each merged setting, if it carries them
+/// for every setting.
+struct TruthRates<'a> {
+    rates: ArrayView<'a, f32>,
+    rows: Vec<usize>,
+    pixels: usize,
+}
+
+impl<'a> TruthRates<'a> {
+    fn of(
+        capture: &'a Artifact,
+        manifest: &Manifest,
+        settings: &[Setting],
+    ) -> Result<Option<TruthRates<'a>>, StageError> {
+        let Some(truth) = &manifest.truth else { return Ok(None) };
+        let rates = capture.array::<f32>(&truth.rates_file)?;
+        let pixels = manifest.setup.width * manifest.setup.height;
+        let position = |s: &Setting| {
+            truth.settings.iter().position(|t: &TruthSetting| {
+                t.angle_deg == s.angle_deg && t.excitation == s.excitation && t.emission_nm == s.emission_nm
+            })
+        };
+        let Some(rows) = settings.iter().map(position).collect::<Option<Vec<usize>>>() else { return Ok(None) };
+        if rows.iter().any(|&r| (r + 1) * pixels > rates.len()) {
+            return Err(StageError::Input {
+                port: "capture".into(),
+                message: format!("{} is smaller than its settings × pixels", truth.rates_file),
+            });
+        }
+        Ok(Some(TruthRates { rates, rows, pixels }))
     }
-    Ok(Some(ordered))
+
+    /// The truth of merged setting `s`.
+    fn row(&self, s: usize) -> &[f32] {
+        let r = self.rows[s];
+        &self.rates[r * self.pixels..(r + 1) * self.pixels]
+    }
 }
 
 /// The Cramér–Rao bound of a pixel's series for the true rate (dark level known exactly).
@@ -378,57 +410,83 @@ pub fn crlb(rate: f64, exposures: &[(f64, bool)], sensor: &SensorModel) -> f64 {
     1.0 / information
 }
 
-fn accuracy(
-    merged: &Merged,
-    truth: Option<&[f32]>,
-    series: &[Series],
-    manifest: &Manifest,
-    margin_sigma: f64,
-) -> Vec<(&'static str, f64)> {
-    let sensor = &manifest.sensor;
-    let pixels = manifest.setup.width * manifest.setup.height;
-    let saturated = sensor.saturation_dn(margin_sigma);
-    let Some(truth) = truth else {
-        let invalid = merged.valid.iter().filter(|&&v| v == 0).count() as f64 / merged.valid.len().max(1) as f64;
-        return vec![("invalid_fraction", invalid)];
-    };
-    let (mut error2, mut truth2, mut lit, mut invalid) = (0.0f64, 0.0f64, 0usize, 0usize);
-    // The bound's sums leave out pixels whose mean saturates every exposure (a noise draw just
-    // under the clip made them valid; their bound is infinite).
-    let (mut bounded_error2, mut bound) = (0.0f64, 0.0f64);
-    for (s, serie) in series.iter().enumerate() {
-        let exposures: Vec<f64> = serie.frames.iter().map(|&f| manifest.frames[f].record.exposure_s).collect();
-        for p in 0..pixels {
-            let i = s * pixels + p;
-            let true_rate = truth[i] as f64;
+/// The merge's accuracy against the truth (when the capture has one), series by series.
+struct Accuracy<'m> {
+    manifest: &'m Manifest,
+    saturated: f64,
+    with_truth: bool,
+    error2: f64,
+    truth2: f64,
+    lit: usize,
+    invalid: usize,
+    /// The bound's sums leave out pixels whose mean saturates every exposure (a noise draw just
+    /// under the clip made them valid; their bound is infinite).
+    bounded_error2: f64,
+    bound: f64,
+    samples: usize,
+}
+
+impl<'m> Accuracy<'m> {
+    fn new(manifest: &'m Manifest, margin_sigma: f64, with_truth: bool) -> Accuracy<'m> {
+        Accuracy {
+            manifest,
+            saturated: manifest.sensor.saturation_dn(margin_sigma),
+            with_truth,
+            error2: 0.0,
+            truth2: 0.0,
+            lit: 0,
+            invalid: 0,
+            bounded_error2: 0.0,
+            bound: 0.0,
+            samples: 0,
+        }
+    }
+
+    fn add(&mut self, serie: &Series, merged: &Merged, truth: Option<&[f32]>) {
+        self.samples += merged.valid.len();
+        let Some(truth) = truth.filter(|_| self.with_truth) else {
+            self.invalid += merged.valid.iter().filter(|&&v| v == 0).count();
+            return;
+        };
+        let sensor = &self.manifest.sensor;
+        let exposures: Vec<f64> = serie.frames.iter().map(|&f| self.manifest.frames[f].record.exposure_s).collect();
+        for (p, &rate) in truth.iter().enumerate() {
+            let true_rate = rate as f64;
             if true_rate <= 0.0 {
                 continue;
             }
-            lit += 1;
-            if merged.valid[i] == 0 {
-                invalid += 1;
+            self.lit += 1;
+            if merged.valid[p] == 0 {
+                self.invalid += 1;
                 continue;
             }
-            let e = merged.radiance[i] as f64 - true_rate;
-            error2 += e * e;
-            truth2 += true_rate * true_rate;
+            let e = merged.radiance[p] as f64 - true_rate;
+            self.error2 += e * e;
+            self.truth2 += true_rate * true_rate;
             let unsaturated: Vec<(f64, bool)> =
-                exposures.iter().map(|&t| (t, sensor.mean_dn(true_rate, t) >= saturated)).collect();
+                exposures.iter().map(|&t| (t, sensor.mean_dn(true_rate, t) >= self.saturated)).collect();
             let pixel_bound = crlb(true_rate, &unsaturated, sensor);
             if pixel_bound.is_finite() {
-                bound += pixel_bound;
-                bounded_error2 += e * e;
+                self.bound += pixel_bound;
+                self.bounded_error2 += e * e;
             }
         }
     }
-    // No valid lit pixel: there is no error to report (NaN, shown as null), not a perfect 0.
-    let rel_rmse = if truth2 > 0.0 { (error2 / truth2).sqrt() } else { f64::NAN };
-    vec![
-        ("rel_rmse", rel_rmse),
-        ("snr_db", if error2 > 0.0 { 10.0 * (truth2 / error2).log10() } else { f64::INFINITY }),
-        ("variance_to_crlb", if bound > 0.0 { bounded_error2 / bound } else { f64::NAN }),
-        ("invalid_fraction", if lit > 0 { invalid as f64 / lit as f64 } else { 0.0 }),
-    ]
+
+    fn finish(self) -> Vec<(&'static str, f64)> {
+        if !self.with_truth {
+            return vec![("invalid_fraction", self.invalid as f64 / self.samples.max(1) as f64)];
+        }
+        let (error2, truth2) = (self.error2, self.truth2);
+        // No valid lit pixel: there is no error to report (NaN, shown as null), not a perfect 0.
+        let rel_rmse = if truth2 > 0.0 { (error2 / truth2).sqrt() } else { f64::NAN };
+        vec![
+            ("rel_rmse", rel_rmse),
+            ("snr_db", if error2 > 0.0 { 10.0 * (truth2 / error2).log10() } else { f64::INFINITY }),
+            ("variance_to_crlb", if self.bound > 0.0 { self.bounded_error2 / self.bound } else { f64::NAN }),
+            ("invalid_fraction", if self.lit > 0 { self.invalid as f64 / self.lit as f64 } else { 0.0 }),
+        ]
+    }
 }
 
 #[cfg(test)]

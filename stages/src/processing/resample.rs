@@ -9,7 +9,6 @@ use crate::schema::brrdf::{BinnedBrrdf, ResampleInfo};
 use crate::schema::calibration::CalibrationInfo;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use stage_api::npy::Array;
 use stage_api::{Artifact, Context, Inputs, JobResources, Outputs, ParamError, Params, Port, StageError, StageKind};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -85,46 +84,71 @@ impl StageKind for Resample {
     fn run(params: &ResampleParams, inputs: &Inputs, ctx: &dyn Context) -> Result<Outputs, StageError> {
         let samples = inputs.get("samples")?;
         let info: CalibrationInfo = samples.json("calibration.json")?;
-        let value = samples.npy::<f32>("value.npy")?;
-        let variance = samples.npy::<f32>("variance.npy")?.data;
-        let valid = samples.npy::<u8>("valid.npy")?.data;
-        let wi = samples.npy::<f32>("wi.npy")?.data;
-        let wo = samples.npy::<f32>("wo.npy")?.data;
+        let pixels = info.setup.width * info.setup.height;
+        let settings = info.settings.len();
+        let angles = info.angles_deg.len();
+        let per_setting = [Some(settings), Some(info.setup.height), Some(info.setup.width)];
+        let per_angle = [Some(angles), Some(info.setup.height), Some(info.setup.width), Some(3)];
+        let value = samples.array_shaped::<f32>("value.npy", &per_setting)?;
+        let variance = samples.array_shaped::<f32>("variance.npy", &per_setting)?;
+        let valid = samples.array_shaped::<u8>("valid.npy", &per_setting)?;
+        let wi = samples.array_shaped::<f32>("wi.npy", &per_angle)?;
+        let wo = samples.array_shaped::<f32>("wo.npy", &per_angle)?;
+        if info.angle_index.len() != settings || info.angle_index.iter().any(|&a| a >= angles) {
+            return Err(StageError::Input {
+                port: "samples".into(),
+                message: "calibration.json: `angle_index` does not match `settings` and `angles_deg`".into(),
+            });
+        }
         let pairs = spectra::all_pairs();
         let cells = params.bins.pow(3);
-        let pixels = info.setup.width * info.setup.height;
-        let direction = |data: &[f32], a: usize, p: usize| -> Vec3 {
-            let k = (a * pixels + p) * 3;
-            [data[k] as f64, data[k + 1] as f64, data[k + 2] as f64]
-        };
-        // Per pair: Σ v/σ², Σ 1/σ² per bin.
-        let mut sums = vec![(0.0f64, 0.0f64); pairs.len() * cells];
+        let direction =
+            |data: &[f32], k: usize| -> Vec3 { [data[k * 3] as f64, data[k * 3 + 1] as f64, data[k * 3 + 2] as f64] };
+        // The bin of every pixel at every angle, once: it is the same for all the angle's pairs.
+        let bin_of: Vec<u32> = (0..angles * pixels)
+            .into_par_iter()
+            .map(|k| {
+                let coordinates = params.parameterization.coordinates(direction(&wi, k), direction(&wo, k));
+                binning::bin_of(coordinates, params.bins).map_or(u32::MAX, |b| b as u32)
+            })
+            .collect();
+        let mut settings_of_pair = vec![vec![]; pairs.len()];
         for (s, setting) in info.settings.iter().enumerate() {
             let Excitation::Band(li) = setting.excitation else { continue };
-            let Some(pair) =
+            if let Some(pair) =
                 pairs.iter().position(|p| p.excitation == Excitation::Band(li) && p.emission == setting.emission_nm)
-            else {
-                continue;
-            };
-            let a = info.angle_index[s];
-            for p in 0..pixels {
-                let i = s * pixels + p;
-                if valid[i] == 0 {
-                    continue;
-                }
-                let (v, var) = (value.data[i] as f64, variance[i] as f64);
-                if !(v.is_finite() && var.is_finite()) {
-                    continue;
-                }
-                let coordinates = params.parameterization.coordinates(direction(&wi, a, p), direction(&wo, a, p));
-                let Some(bin) = binning::bin_of(coordinates, params.bins) else { continue };
-                // A floor on σ² keeps a nearly noise-free sample from taking a bin alone.
-                let weight = 1.0 / var.max(1e-12).max((1e-4 * v).powi(2));
-                let cell = &mut sums[pair * cells + bin];
-                cell.0 += weight * v;
-                cell.1 += weight;
+            {
+                settings_of_pair[pair].push(s);
             }
         }
+        // Per pair: Σ v/σ², Σ 1/σ² per bin. Pairs own disjoint cells, so they are summed in
+        // parallel, each in setting order (the result does not depend on the thread count).
+        let mut sums = vec![(0.0f64, 0.0f64); pairs.len() * cells];
+        sums.par_chunks_mut(cells).zip(&settings_of_pair).for_each(|(grid, settings)| {
+            for &s in settings {
+                let a = info.angle_index[s];
+                let (values, variances, valids) = (value.rows(s..s + 1), variance.rows(s..s + 1), valid.rows(s..s + 1));
+                for p in 0..pixels {
+                    let bin = bin_of[a * pixels + p];
+                    if valids[p] == 0 || bin == u32::MAX {
+                        continue;
+                    }
+                    let (v, var) = (values[p] as f64, variances[p] as f64);
+                    if !(v.is_finite() && var.is_finite()) {
+                        continue;
+                    }
+                    // A floor on σ² keeps a nearly noise-free sample from taking a bin alone.
+                    let weight = 1.0 / var.max(1e-12).max((1e-4 * v).powi(2));
+                    let cell = &mut grid[bin as usize];
+                    cell.0 += weight * v;
+                    cell.1 += weight;
+                }
+                // Done with this setting: its pages of the mapped input can go.
+                for array in [&value as &dyn Release, &variance, &valid] {
+                    array.release(s);
+                }
+            }
+        });
         let mask: Vec<u8> = sums.iter().map(|&(_, w)| u8::from(w > 0.0)).collect();
         let mut tensor: Vec<f64> = sums.iter().map(|&(s, w)| if w > 0.0 { s / w } else { 0.0 }).collect();
         let reports: Vec<diffusion::SolveReport> = tensor
@@ -168,12 +192,12 @@ impl StageKind for Resample {
         let shape = vec![pairs.len(), n, n, n];
         let binned = BinnedBrrdf { info: meta, tensor };
         let mut artifact = Artifact::new("brrdf")
-            .with_npy("mask.npy", &Array::new(shape.clone(), mask))
+            .with_data("mask.npy", write_array(ctx, &shape, &mask)?)
             .with_json("resample.json", &binned.info);
         if params.merl {
             artifact = artifact.with_file("merl.binary", binned.merl());
         }
-        let artifact = artifact.with_npy("brrdf.npy", &Array::new(shape, binned.tensor));
+        let artifact = artifact.with_data("brrdf.npy", write_array(ctx, &shape, &binned.tensor)?);
         Ok(outputs.with("brrdf", artifact))
     }
 }
@@ -243,6 +267,7 @@ mod tests {
     use crate::schema::calibration::CalibrationInfo;
     use crate::schema::merge::Setting;
     use rand::{Rng, SeedableRng};
+    use stage_api::npy::Array;
 
     fn hemisphere(rng: &mut impl Rng) -> Vec3 {
         let (u, v): (f64, f64) = (rng.random(), rng.random());
@@ -369,4 +394,26 @@ mod merl_tests {
             assert!((read / expected - 1.0).abs() < 1e-5, "channel {c}: {read} vs {expected}");
         }
     }
+}
+
+/// A view whose rows can be given back once read.
+trait Release: Sync {
+    fn release(&self, row: usize);
+}
+
+impl<T: stage_api::Element + Sync> Release for stage_api::ArrayView<'_, T> {
+    fn release(&self, row: usize) {
+        self.release_rows(row..row + 1);
+    }
+}
+
+/// An output array written straight to the store (no encoded copy in memory).
+fn write_array<T: stage_api::Element>(
+    ctx: &dyn Context,
+    shape: &[usize],
+    data: &[T],
+) -> Result<stage_api::FileData, StageError> {
+    let mut writer = stage_api::NpyWriter::create(ctx, shape)?;
+    writer.write(data)?;
+    writer.finish()
 }
