@@ -1,0 +1,77 @@
+//! Stages run in bounded memory: inputs are memory maps of store objects and large outputs are
+//! streamed into the store, so the heavy stages of the main job fit under a heap limit that the
+//! whole-artifact design exceeded.
+//!
+//! The limit is `RLIMIT_DATA` (Linux ≥ 4.7): it caps the process's private writable memory —
+//! heap, anonymous maps, thread stacks — and not the read-only maps of store objects, whose pages
+//! the kernel can drop and reread at will. That is exactly the memory a stage cannot give back.
+
+mod common;
+use std::os::unix::process::CommandExt;
+use std::process::Command;
+
+/// The heap limit each stage is run under, in MB. At 64² frames these stages first pass at
+/// 96–128 MB with this design (tried in 32 MB steps; the margin covers allocator and
+/// thread-count variation). The whole-artifact design needed 96–128 MB for the merges and
+/// calibrations too at this size (their fixed cost dominates), but 576–640 MB for
+/// `reconstruct`, which held every reconstructed angle and encoded copies of the output.
+const HEAP_LIMIT_MB: u64 = 192;
+
+fn main_job_at_64(store: &str, extra: &[&str]) -> Vec<String> {
+    let mut args = common::main_job_args(store, &[]);
+    for value in args.iter_mut() {
+        for stage in ["dense", "spectralon", "sparse"] {
+            for side in ["width", "height"] {
+                if *value == format!("{stage}.{side}=32") {
+                    *value = format!("{stage}.{side}=64");
+                }
+            }
+        }
+    }
+    args.extend(extra.iter().map(|s| s.to_string()));
+    args
+}
+
+fn run_with_heap_limit(args: &[String], limit_mb: Option<u64>) -> std::process::Output {
+    let mut command = Command::new(env!("CARGO_BIN_EXE_pipeline"));
+    command.args(args);
+    if let Some(mb) = limit_mb {
+        let bytes = mb * 1024 * 1024;
+        // SAFETY: setrlimit is async-signal-safe; it only changes the child's own limit.
+        unsafe {
+            command.pre_exec(move || {
+                let limit = libc::rlimit { rlim_cur: bytes, rlim_max: bytes };
+                if libc::setrlimit(libc::RLIMIT_DATA, &limit) == 0 {
+                    Ok(())
+                } else {
+                    Err(std::io::Error::last_os_error())
+                }
+            });
+        }
+    }
+    command.output().unwrap()
+}
+
+#[test]
+fn heavy_stages_run_under_a_heap_limit_the_old_design_exceeded() {
+    let ws = common::Workspace::new();
+    let store = ws.store();
+    let store = store.to_str().unwrap();
+    let first = run_with_heap_limit(&main_job_at_64(store, &["--only", "reconstructed"]), None);
+    assert!(first.status.success(), "{}", common::stderr(&first));
+    for stage in ["merged", "calibrated", "sparse_calibrated", "reconstructed"] {
+        let args = main_job_at_64(store, &["--only", stage, "--force", stage, "--jobs", "1"]);
+        let limited = run_with_heap_limit(&args, Some(HEAP_LIMIT_MB));
+        assert!(
+            limited.status.success(),
+            "`{stage}` did not fit in {HEAP_LIMIT_MB} MB of heap: {}",
+            common::stderr(&limited)
+        );
+        let events = common::events(&String::from_utf8_lossy(&limited.stdout));
+        assert_eq!(common::status_of(&events, stage), "ran", "{events:?}");
+    }
+    // The limit does bite: a stage that needs more than it fails instead of passing by luck.
+    let args = main_job_at_64(store, &["--only", "reconstructed", "--force", "reconstructed", "--jobs", "1"]);
+    let starved = run_with_heap_limit(&args, Some(24));
+    assert!(!starved.status.success(), "reconstruct ran in 24 MB of heap: the limit is not enforced");
+}
