@@ -1,11 +1,10 @@
 //! The main job (PCA-steered acquisition, `pipelines/capture.toml`) at paper scale: 170 pairs at
-//! two dense angles, 5 pairs at 29 sparse ones, 512×512 frames, resampled at 32³ and 64³, then
-//! its up-to-date check. Each stage runs in its own `pipeline run --only STAGE --jobs 1` process
-//! (the ones before it cached), so that process's peak RSS is the stage's peak memory, loading
-//! its inputs included. `cargo bench --bench steered_pipeline` (`-- size=N` for N×N frames,
-//! `-- sparse=all` for the main job's 29 sparse angles instead of 7: every stage holds its
-//! artifacts in memory, and at 512² the full job's 31 angles of samples are 12 GB, which
-//! `resample` would hold twice).
+//! two dense angles, 5 pairs at the main job's 29 sparse angles, 512×512 frames, resampled at 32³
+//! and 64³, then its up-to-date check. Each stage runs in its own `pipeline run --only STAGE
+//! --jobs 1` process (the ones before it cached), so that process's peak RSS is the stage's peak
+//! memory, loading its inputs included. `cargo bench --bench steered_pipeline` (`-- size=N` for
+//! N×N frames, `-- sparse=0,25,50` for other sparse angles, e.g. to see how memory grows with
+//! their number).
 
 use std::os::unix::process::ExitStatusExt;
 use std::path::Path;
@@ -88,9 +87,8 @@ fn median(mut values: Vec<f64>) -> f64 {
 fn main() {
     let size: usize =
         std::env::args().find_map(|a| a.strip_prefix("size=").and_then(|v| v.parse().ok())).unwrap_or(512);
-    let sparse = std::env::args()
-        .find_map(|a| a.strip_prefix("sparse=").map(str::to_string))
-        .unwrap_or_else(|| "0,25,50,75,100,125,150".into());
+    let sparse =
+        std::env::args().find_map(|a| a.strip_prefix("sparse=").map(str::to_string)).unwrap_or_else(|| "all".into());
     let dir = tempfile::tempdir().unwrap();
     let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/capture.toml");
     let mut base: Vec<String> = vec!["run".into(), file.display().to_string(), "--store".into(), "store".into()];

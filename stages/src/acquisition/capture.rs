@@ -14,10 +14,9 @@ use crate::acquisition::spectra::{self, Excitation, Pair};
 use crate::acquisition::virtual_rig::{Faults, Simulator, VirtualRig};
 use crate::schema::dataset::{self, Acquisition, Devices, FrameEntry, Manifest, SpectralData, Truth, TruthSetting};
 use serde::{Deserialize, Serialize};
-use stage_api::npy::Array;
 use stage_api::{
-    Artifact, ContentFile, Context, Inputs, JobResources, Outputs, ParamError, Params, Port, Role, StageError,
-    StageKind,
+    Artifact, ContentFile, Context, FileData, Inputs, JobResources, NpyWriter, Outputs, ParamError, Params, Port, Role,
+    StageError, StageKind,
 };
 use std::path::Path;
 
@@ -248,7 +247,9 @@ impl StageKind for Capture {
 
 /// Collects frames as the session delivers them.
 struct Recorder {
-    files: Vec<(String, Vec<u8>)>,
+    /// Frames as taken: each is written to the store as it arrives (kept in memory only if that
+    /// write fails, so that nothing measured is lost).
+    files: Vec<(String, FileData)>,
     entries: Vec<FrameEntry>,
     /// Per exposure series: (shortest exposure, saturated pixels in it, pixels).
     shortest: std::collections::BTreeMap<String, (f64, u64, u64)>,
@@ -299,7 +300,7 @@ impl Recorder {
         Some(crate::images::heatmap::log_contact_sheet(&images, self.width, height, columns, 5.0))
     }
 
-    fn record(&mut self, record: FrameRecord, frame: RawFrame) {
+    fn record(&mut self, record: FrameRecord, frame: RawFrame, ctx: &dyn Context) {
         if let (FrameKind::Light, Some(excitation)) = (record.kind, record.excitation) {
             let series = devices::series_key(record.angle_deg, &Pair { excitation, emission: record.emission_nm });
             let entry = self.shortest.entry(series).or_insert((f64::INFINITY, 0, 0));
@@ -320,7 +321,8 @@ impl Recorder {
             }
         }
         let file = dataset::frame_file(record.index);
-        self.files.push((file.clone(), dataset::encode_frame(frame.width, frame.height, &frame.pixels)));
+        let encoded = dataset::encode_frame(frame.width, frame.height, &frame.pixels);
+        self.files.push((file.clone(), write_out(ctx, encoded)));
         self.entries.push(FrameEntry { file, record });
     }
 }
@@ -344,7 +346,7 @@ fn run_rig(
         plan,
         params_overheads,
         sensor.usable_dn(),
-        &mut |record, frame| recorder.record(record, frame),
+        &mut |record, frame| recorder.record(record, frame, ctx),
         &mut |done, total| {
             ctx.progress(done, total);
             !ctx.cancelled()
@@ -413,29 +415,36 @@ fn capture_virtual(params: &CaptureParams, inputs: &Inputs, ctx: &dyn Context) -
     // The encoded frames move into the output; they are not copied.
     let mut files = std::mem::take(&mut session.recorder.files);
     if params.truth {
-        let (truth, rates) = truth_rates(&rig.simulator, &params.angles_deg, &pairs, &params.material);
-        files.push((truth.rates_file.clone(), stage_api::npy::encode(&rates)));
+        let (truth, rates) = truth_rates(&rig.simulator, &params.angles_deg, &pairs, &params.material, ctx)?;
+        files.push((truth.rates_file.clone(), rates));
         manifest.truth = Some(truth);
     }
     Ok(finish(manifest, files, &session.recorder, pairs.len(), params.angles_deg.len()))
 }
 
-fn truth_rates(simulator: &Simulator, angles: &[f64], pairs: &[Pair], material: &str) -> (Truth, Array<f32>) {
+/// The true rates of every (angle, pair), streamed to the output setting by setting.
+fn truth_rates(
+    simulator: &Simulator,
+    angles: &[f64],
+    pairs: &[Pair],
+    material: &str,
+    ctx: &dyn Context,
+) -> Result<(Truth, FileData), StageError> {
+    let shape = [angles.len() * pairs.len(), simulator.setup.height, simulator.setup.width];
+    let mut writer = NpyWriter::<f32>::create(ctx, &shape)?;
     let mut settings = vec![];
-    let mut data = Vec::with_capacity(angles.len() * pairs.len() * simulator.setup.width * simulator.setup.height);
     for &angle in angles {
         for pair in pairs {
             settings.push(TruthSetting { angle_deg: angle, excitation: pair.excitation, emission_nm: pair.emission });
-            data.extend(simulator.rates(angle, Some(pair.excitation), pair.emission));
+            writer.write(&simulator.rates(angle, Some(pair.excitation), pair.emission))?;
         }
     }
-    let shape = vec![settings.len(), simulator.setup.height, simulator.setup.width];
-    (Truth { material: material.into(), rates_file: "truth/rates.npy".into(), settings }, Array::new(shape, data))
+    Ok((Truth { material: material.into(), rates_file: "truth/rates.npy".into(), settings }, writer.finish()?))
 }
 
 fn finish(
     manifest: Manifest,
-    mut files: Vec<(String, Vec<u8>)>,
+    mut files: Vec<(String, FileData)>,
     recorder: &Recorder,
     pairs: usize,
     angles: usize,
@@ -444,13 +453,14 @@ fn finish(
     let dark = manifest.frames.iter().filter(|f| f.record.kind == FrameKind::Dark).count();
     let hours = manifest.acquisition.hours;
     let exposure_hours = manifest.acquisition.exposure_hours;
-    files.push((dataset::MANIFEST.into(), serde_json::to_vec_pretty(&manifest).expect("manifest serializes")));
+    let manifest_bytes = serde_json::to_vec_pretty(&manifest).expect("manifest serializes");
+    files.push((dataset::MANIFEST.into(), manifest_bytes.into()));
     if let Some(preview) = recorder.preview(angles) {
-        files.push(("preview.png".into(), preview));
+        files.push(("preview.png".into(), preview.into()));
     }
     let mut artifact = Artifact::new("capture");
-    for (name, bytes) in files {
-        artifact = artifact.with_file(&name, bytes);
+    for (name, data) in files {
+        artifact = artifact.with_data(&name, data);
     }
     let saturated_fraction = recorder.saturated_fraction();
     Outputs::default()
@@ -467,13 +477,13 @@ fn finish(
 
 /// Writes the frames of a failed session as a dataset beside the pipeline, so nothing measured
 /// is lost, and says where.
-fn rescue_partial(ctx: &dyn Context, label: &str, manifest: Manifest, files: &[(String, Vec<u8>)]) -> String {
+fn rescue_partial(ctx: &dyn Context, label: &str, manifest: Manifest, files: &[(String, FileData)]) -> String {
     let stamp = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
     let dir = ctx.pipeline_dir().join("partial-captures").join(format!("{label}-{stamp}"));
     let write = || -> std::io::Result<()> {
         std::fs::create_dir_all(dir.join("frames"))?;
-        for (name, bytes) in files {
-            std::fs::write(dir.join(name), bytes)?;
+        for (name, data) in files {
+            std::fs::write(dir.join(name), data.as_bytes())?;
         }
         std::fs::write(dir.join(dataset::MANIFEST), serde_json::to_vec_pretty(&manifest).expect("manifest serializes"))
     };
@@ -514,7 +524,7 @@ fn replay(params: &CaptureParams, ctx: &dyn Context) -> Result<Outputs, StageErr
     };
     let mut files = std::mem::take(&mut session.recorder.files);
     if let Some(truth) = &recorded.truth {
-        files.push((truth.rates_file.clone(), loaded.files[&truth.rates_file].clone()));
+        files.push((truth.rates_file.clone(), FileData::Bytes(loaded.files[&truth.rates_file].clone())));
     }
     Ok(finish(manifest, files, &session.recorder, pairs.len(), angles.len()))
 }
@@ -549,4 +559,16 @@ mod tests {
         assert_eq!(pairs.len(), 1 + 17);
         assert!(pairs.iter().any(|p| p.excitation == Excitation::Led(400.0) && p.emission == 400.0));
     }
+}
+
+/// Writes a finished file to the output (the store's, for the engine); if that fails, the
+/// bytes are kept in memory instead: a frame is never dropped for a write error here (the store
+/// reports it when the capture is stored, and the executor keeps the capture elsewhere).
+fn write_out(ctx: &dyn Context, bytes: Vec<u8>) -> FileData {
+    let written = ctx.create_output().and_then(|mut sink| {
+        use std::io::Write;
+        sink.write_all(&bytes)?;
+        sink.finish()
+    });
+    written.unwrap_or(FileData::Bytes(bytes))
 }

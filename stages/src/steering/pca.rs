@@ -4,7 +4,7 @@
 //! of X ↦ sign(X)(X² + |X|), before the decomposition, so that the specular highlight no longer
 //! dominates the first components.
 
-use crate::acquisition::spectra::{self, Excitation, Pair};
+use crate::acquisition::spectra::{self, Excitation};
 use crate::schema::basis::PcaInfo;
 use crate::schema::calibration::CalibrationInfo;
 use serde::{Deserialize, Serialize};
@@ -101,16 +101,20 @@ impl StageKind for Pca {
     fn run(params: &PcaParams, inputs: &Inputs, _ctx: &dyn Context) -> Result<Outputs, StageError> {
         let samples = inputs.get("samples")?;
         let info: CalibrationInfo = samples.json("calibration.json")?;
-        let value = samples.npy::<f32>("value.npy")?.data;
-        let valid = samples.npy::<u8>("valid.npy")?.data;
-        let (pairs, rows) = sample_matrix(&info, &value, &valid)?;
+        let value = samples.array::<f32>("value.npy")?;
+        let valid = samples.array::<u8>("valid.npy")?;
+        let rows = SampleRows::select(&info, &value, &valid)?;
+        let pairs = spectra::all_pairs();
         let transform = |x: f64| if params.saturated { saturate(x) } else { x };
         let columns = pairs.len();
-        let mean: Vec<f64> =
-            (0..columns).map(|c| rows.iter().map(|r| transform(r[c])).sum::<f64>() / rows.len() as f64).collect();
+        let mean: Vec<f64> = (0..columns)
+            .map(|c| (0..rows.len()).map(|r| transform(rows.value(r, c))).sum::<f64>() / rows.len() as f64)
+            .collect();
         crate::linalg::deterministic();
-        let matrix = faer::Mat::<f64>::from_fn(rows.len(), columns, |i, j| transform(rows[i][j]) - mean[j]);
+        // Built straight from the mapped samples: the matrix is the only copy.
+        let matrix = faer::Mat::<f64>::from_fn(rows.len(), columns, |i, j| transform(rows.value(i, j)) - mean[j]);
         let svd = matrix.thin_svd().map_err(|e| StageError::Failed(format!("the SVD did not converge: {e:?}")))?;
+        drop(matrix);
         let singular: Vec<f64> = (0..columns).map(|k| svd.S().column_vector()[k]).collect();
         let residual = residual_energies(&singular);
         let chosen = match &params.components {
@@ -120,6 +124,7 @@ impl StageKind for Pca {
         let v = svd.V();
         let basis: Vec<f64> = (0..columns).flat_map(|p| (0..chosen).map(move |k| v[(p, k)])).collect();
         let projection_error = projection_error(&rows, &mean, &basis, chosen, params.saturated);
+        let row_count = rows.len();
         let artifact = Artifact::new("basis")
             .with_npy("mean.npy", &Array::new(vec![columns], mean.clone()))
             .with_npy("basis.npy", &Array::new(vec![columns, chosen], basis))
@@ -131,7 +136,7 @@ impl StageKind for Pca {
                     pairs,
                     saturated: params.saturated,
                     components: chosen,
-                    rows: rows.len(),
+                    rows: row_count,
                     material: info.material.clone(),
                     leak_coefficient: leak_per_pair(&info),
                 },
@@ -142,59 +147,83 @@ impl StageKind for Pca {
             .metric("components_1pct", components_for(&residual, 0.01) as f64)
             .metric("components_01pct", components_for(&residual, 0.001) as f64)
             .metric("residual_energy", residual[chosen])
-            .metric("rows", rows.len() as f64)
+            .metric("rows", row_count as f64)
             .metric("rel_rmse_projection", projection_error))
     }
 }
 
-/// Rows: every (angle, pixel) valid in every measured 170-grid pair at that angle; columns: the
-/// pairs, in `spectra::all_pairs` order. Every pair must be measured.
-fn sample_matrix(
-    info: &CalibrationInfo,
-    value: &[f32],
-    valid: &[u8],
-) -> Result<(Vec<Pair>, Vec<Vec<f64>>), StageError> {
-    let pixels = info.setup.width * info.setup.height;
-    let all = spectra::all_pairs();
-    let mut columns: Vec<Vec<Option<usize>>> = vec![vec![None; all.len()]; info.angles_deg.len()];
-    for (s, setting) in info.settings.iter().enumerate() {
-        let Excitation::Band(_) = setting.excitation else { continue };
-        if let Some(p) =
-            all.iter().position(|p| p.excitation == setting.excitation && p.emission == setting.emission_nm)
-        {
-            columns[info.angle_index[s]][p] = Some(s);
+/// The sample matrix, by reference into the samples: rows are every (angle, pixel) valid in
+/// every measured 170-grid pair at that angle; columns the pairs, in `spectra::all_pairs` order.
+/// Every pair must be measured.
+struct SampleRows<'a> {
+    value: &'a [f32],
+    pixels: usize,
+    /// Per angle, the setting of each pair.
+    settings: Vec<Vec<usize>>,
+    /// (angle, pixel) of each row.
+    rows: Vec<(u32, u32)>,
+}
+
+impl<'a> SampleRows<'a> {
+    fn select(info: &CalibrationInfo, value: &'a [f32], valid: &[u8]) -> Result<SampleRows<'a>, StageError> {
+        let pixels = info.setup.width * info.setup.height;
+        let all = spectra::all_pairs();
+        let mut columns: Vec<Vec<Option<usize>>> = vec![vec![None; all.len()]; info.angles_deg.len()];
+        for (s, setting) in info.settings.iter().enumerate() {
+            let Excitation::Band(_) = setting.excitation else { continue };
+            if let Some(p) =
+                all.iter().position(|p| p.excitation == setting.excitation && p.emission == setting.emission_nm)
+            {
+                columns[info.angle_index[s]][p] = Some(s);
+            }
         }
-    }
-    let mut rows = vec![];
-    for (angle, settings) in columns.iter().enumerate() {
-        if let Some(missing) = settings.iter().position(Option::is_none) {
+        if value.len() != info.settings.len() * pixels || valid.len() != value.len() {
             return Err(StageError::Input {
                 port: "samples".into(),
-                message: format!(
-                    "angle {}° lacks the pair {:?}: PCA needs every pair at its angles (capture them with pairs = \"all\")",
-                    info.angles_deg[angle], all[missing]
-                ),
+                message: "value.npy / valid.npy do not match calibration.json".into(),
             });
         }
-        for p in 0..pixels {
-            let row: Option<Vec<f64>> = settings
-                .iter()
-                .map(|s| {
-                    let i = s.unwrap() * pixels + p;
-                    let v = value[i] as f64;
-                    (valid[i] == 1 && v.is_finite()).then_some(v)
-                })
-                .collect();
-            rows.extend(row);
+        let mut settings = vec![];
+        let mut rows = vec![];
+        for (angle, columns) in columns.iter().enumerate() {
+            if let Some(missing) = columns.iter().position(Option::is_none) {
+                return Err(StageError::Input {
+                    port: "samples".into(),
+                    message: format!(
+                        "angle {}° lacks the pair {:?}: PCA needs every pair at its angles (capture them with pairs = \"all\")",
+                        info.angles_deg[angle], all[missing]
+                    ),
+                });
+            }
+            let columns: Vec<usize> = columns.iter().map(|s| s.unwrap()).collect();
+            for p in 0..pixels {
+                let usable = columns.iter().all(|&s| {
+                    let i = s * pixels + p;
+                    valid[i] == 1 && value[i].is_finite()
+                });
+                if usable {
+                    rows.push((angle as u32, p as u32));
+                }
+            }
+            settings.push(columns);
         }
+        if rows.len() < 2 {
+            return Err(StageError::Input {
+                port: "samples".into(),
+                message: format!("only {} valid samples: PCA needs at least 2", rows.len()),
+            });
+        }
+        Ok(SampleRows { value, pixels, settings, rows })
     }
-    if rows.len() < 2 {
-        return Err(StageError::Input {
-            port: "samples".into(),
-            message: format!("only {} valid samples: PCA needs at least 2", rows.len()),
-        });
+
+    fn len(&self) -> usize {
+        self.rows.len()
     }
-    Ok((all, rows))
+
+    fn value(&self, row: usize, column: usize) -> f64 {
+        let (angle, p) = self.rows[row];
+        self.value[self.settings[angle as usize][column] * self.pixels + p as usize] as f64
+    }
 }
 
 /// The mean leak coefficient of each pair over the angles it was measured at (a property of the
@@ -237,10 +266,11 @@ pub fn components_for(residual: &[f64], target: f64) -> usize {
 }
 
 /// Relative RMSE of the rows projected onto the basis and mapped back to the original units.
-fn projection_error(rows: &[Vec<f64>], mean: &[f64], basis: &[f64], k: usize, saturated: bool) -> f64 {
+fn projection_error(rows: &SampleRows, mean: &[f64], basis: &[f64], k: usize, saturated: bool) -> f64 {
     let (mut error, mut total) = (0.0, 0.0);
     let columns = mean.len();
-    for row in rows {
+    for r in 0..rows.len() {
+        let row: Vec<f64> = (0..columns).map(|c| rows.value(r, c)).collect();
         let centred: Vec<f64> =
             (0..columns).map(|c| if saturated { saturate(row[c]) } else { row[c] } - mean[c]).collect();
         let weights: Vec<f64> = (0..k).map(|j| (0..columns).map(|c| basis[c * k + j] * centred[c]).sum()).collect();
