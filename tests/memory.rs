@@ -32,22 +32,26 @@ fn main_job_at_64(store: &str, extra: &[&str]) -> Vec<String> {
     args
 }
 
+fn limit_heap(command: &mut Command, limit_mb: u64) {
+    let bytes = limit_mb * 1024 * 1024;
+    // SAFETY: setrlimit is async-signal-safe; it only changes the child's own limit.
+    unsafe {
+        command.pre_exec(move || {
+            let limit = libc::rlimit { rlim_cur: bytes, rlim_max: bytes };
+            if libc::setrlimit(libc::RLIMIT_DATA, &limit) == 0 {
+                Ok(())
+            } else {
+                Err(std::io::Error::last_os_error())
+            }
+        });
+    }
+}
+
 fn run_with_heap_limit(args: &[String], limit_mb: Option<u64>) -> std::process::Output {
     let mut command = Command::new(env!("CARGO_BIN_EXE_pipeline"));
     command.args(args);
     if let Some(mb) = limit_mb {
-        let bytes = mb * 1024 * 1024;
-        // SAFETY: setrlimit is async-signal-safe; it only changes the child's own limit.
-        unsafe {
-            command.pre_exec(move || {
-                let limit = libc::rlimit { rlim_cur: bytes, rlim_max: bytes };
-                if libc::setrlimit(libc::RLIMIT_DATA, &limit) == 0 {
-                    Ok(())
-                } else {
-                    Err(std::io::Error::last_os_error())
-                }
-            });
-        }
+        limit_heap(&mut command, mb);
     }
     command.output().unwrap()
 }
@@ -70,8 +74,30 @@ fn heavy_stages_run_under_a_heap_limit_the_old_design_exceeded() {
         let events = common::events(&String::from_utf8_lossy(&limited.stdout));
         assert_eq!(common::status_of(&events, stage), "ran", "{events:?}");
     }
-    // The limit does bite: a stage that needs more than it fails instead of passing by luck.
+    // The limit does bite: a stage that needs more than it fails instead of passing by luck. (A
+    // process starved this hard can hang in the standard library's out-of-memory report, whose
+    // backtrace lock a failing panic already holds: it is given a minute and then killed.)
     let args = main_job_at_64(store, &["--only", "reconstructed", "--force", "reconstructed", "--jobs", "1"]);
-    let starved = run_with_heap_limit(&args, Some(24));
-    assert!(!starved.status.success(), "reconstruct ran in 24 MB of heap: the limit is not enforced");
+    assert!(!finishes_successfully(&args, 24, std::time::Duration::from_secs(60)), "reconstruct ran in 24 MB of heap");
+}
+
+/// Runs `pipeline ARGS` under a heap limit of `limit_mb`; false if it fails or is still running
+/// after `timeout` (then it is killed).
+fn finishes_successfully(args: &[String], limit_mb: u64, timeout: std::time::Duration) -> bool {
+    let mut command = Command::new(env!("CARGO_BIN_EXE_pipeline"));
+    command.args(args).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null());
+    limit_heap(&mut command, limit_mb);
+    let mut child = command.spawn().unwrap();
+    let deadline = std::time::Instant::now() + timeout;
+    loop {
+        if let Some(status) = child.try_wait().unwrap() {
+            return status.success();
+        }
+        if std::time::Instant::now() > deadline {
+            let _ = child.kill();
+            let _ = child.wait();
+            return false;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
 }
