@@ -52,11 +52,21 @@ impl Write for StoreSink {
 }
 
 impl OutputSink for StoreSink {
-    fn finish(self: Box<Self>) -> io::Result<FileData> {
-        let StoreSink { file, path, hasher } = *self;
-        drop(file);
-        let hash = hasher.finalize().to_hex().to_string();
+    fn finish(mut self: Box<Self>) -> io::Result<FileData> {
+        self.file.flush()?;
+        let hash = self.hasher.finalize().to_hex().to_string();
+        // From here the file belongs to the WrittenFile (which removes it unless it is stored).
+        let path = std::mem::take(&mut self.path);
         Ok(FileData::Written(Arc::new(WrittenFile::open(path, Some(hash))?)))
+    }
+}
+
+/// A stream abandoned before `finish` (a failed or cancelled stage) leaves nothing behind.
+impl Drop for StoreSink {
+    fn drop(&mut self) {
+        if !self.path.as_os_str().is_empty() {
+            let _ = std::fs::remove_file(&self.path);
+        }
     }
 }
 

@@ -238,3 +238,31 @@ fn ctrl_c_on_the_submit_host_cancels_what_it_submitted() {
         Command::new("squeue").args(["--noheader", "--states=all", "--format=%T", "--jobs", &id]).output().unwrap();
     assert_eq!(String::from_utf8_lossy(&state.stdout).trim(), "CANCELLED");
 }
+
+/// Where the test cluster enforces memory (task/cgroup, see `tests/slurm/cluster.sh`), a job
+/// that asks for less than its stage needs is killed and reported as such; the request the
+/// executor computes from the inputs (the main-job test above) fits.
+#[test]
+fn a_memory_request_that_is_too_small_fails_under_enforcement() {
+    if !cluster_available() {
+        return;
+    }
+    let enforcement = std::env::var("PIPELINE_SLURM_MEMORY").unwrap_or_else(|_| "none: not reported".into());
+    if !enforcement.starts_with("cgroup") {
+        eprintln!("the test cluster does not enforce memory ({enforcement}): skipped");
+        return;
+    }
+    let ws = Workspace::new();
+    // The 32³ resample holds its grid of sums, 170 × 32³ × 16 bytes = 89 MB, whatever the frame
+    // size. (A merge would not do: it streams, and at 128² fits in 8 MB of heap.)
+    let mut args = main_job_args("shared");
+    args.extend(
+        ["--only", "binned", "--executor", "slurm", "--set", "binned.slurm={ memory_mb = 40 }"].map(String::from),
+    );
+    let out = run(env!("CARGO_BIN_EXE_pipeline"), &ws, &args.iter().map(String::as_str).collect::<Vec<_>>());
+    assert_eq!(out.status.code(), Some(1), "{}", stderr(&out));
+    let events = events(&String::from_utf8_lossy(&out.stdout));
+    assert_eq!(events["binned"]["status"], "failed");
+    let message = events["binned"]["message"].as_str().unwrap();
+    assert!(message.contains("OUT_OF_MEMORY"), "{message}");
+}

@@ -184,12 +184,16 @@ fn gc_and_fsck_skip_damaged_records_and_repair_heals() {
     ws.write("s.txt", "5");
     ws.ok(&["run", "p.toml"]);
     ws.ok(&["run", "s.toml"]);
-    // A truncated action record and a corrupt object.
+    // A truncated action record (of `total`: which file that is depends on the keys) and a
+    // corrupt object (of `start`).
+    let object = ws.object_of("p.toml", "start");
     let actions: Vec<_> = walk(&ws.store().join("actions"));
-    let truncated = &actions[0];
+    let truncated = actions
+        .iter()
+        .find(|path| std::fs::read_to_string(path).unwrap().contains("\"stage\":\"total\""))
+        .expect("the action record of `total`");
     let text = std::fs::read(truncated).unwrap();
     std::fs::write(truncated, &text[..text.len() / 2]).unwrap();
-    let object = ws.object_of("p.toml", "start");
     std::fs::write(&object, b"9.9").unwrap();
     let fsck = ws.run(&["fsck"]);
     assert_eq!(fsck.status.code(), Some(1));

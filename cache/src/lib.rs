@@ -532,6 +532,30 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_finished_file_is_moved_in_by_its_hash_and_a_present_one_is_kept() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path().join("store")).unwrap();
+        let write = |bytes: &[u8]| {
+            let path = store.temp_dir().unwrap().join(".tmp-test");
+            std::fs::write(&path, bytes).unwrap();
+            path
+        };
+        let path = write(b"streamed");
+        let reference = store.put_file(&path, None).unwrap();
+        assert_eq!(reference, ObjectRef { hash: hash_bytes(b"streamed"), bytes: 8 });
+        assert!(!path.exists(), "moved, not copied");
+        assert_eq!(store.get_blob(&reference).unwrap(), b"streamed");
+        // Already present and intact: kept, the new file left to its owner.
+        let again = write(b"streamed");
+        assert_eq!(store.put_file(&again, Some(&reference.hash)).unwrap(), reference);
+        assert!(again.exists());
+        // Present but corrupt: replaced by the new file.
+        std::fs::write(store.object_path(&reference.hash), b"streamex").unwrap();
+        assert_eq!(store.put_file(&again, None).unwrap(), reference);
+        assert_eq!(store.get_blob(&reference).unwrap(), b"streamed");
+    }
+
+    #[test]
     fn blob_roundtrip_and_corruption_is_quarantined() {
         let dir = tempfile::tempdir().unwrap();
         let store = Store::open(dir.path()).unwrap();

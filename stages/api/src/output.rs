@@ -40,10 +40,19 @@ impl Write for TempFileSink {
 }
 
 impl OutputSink for TempFileSink {
-    fn finish(self: Box<Self>) -> io::Result<FileData> {
-        let TempFileSink { file, path } = *self;
-        drop(file);
+    fn finish(mut self: Box<Self>) -> io::Result<FileData> {
+        self.file.flush()?;
+        let path = std::mem::take(&mut self.path);
         Ok(FileData::Written(std::sync::Arc::new(WrittenFile::open(path, None)?)))
+    }
+}
+
+/// An abandoned stream (a failed stage) leaves nothing behind.
+impl Drop for TempFileSink {
+    fn drop(&mut self) {
+        if !self.path.as_os_str().is_empty() {
+            let _ = std::fs::remove_file(&self.path);
+        }
     }
 }
 
@@ -110,5 +119,53 @@ impl<T: Element> NpyWriter<T> {
         }
         let sink = self.out.into_inner().map_err(|e| io_error(e.into_error()))?;
         sink.finish().map_err(io_error)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{Artifact, TestContext};
+
+    #[test]
+    fn a_streamed_array_reads_back_in_place_and_numpy_s_bytes() {
+        let mut writer = NpyWriter::<f32>::create(&TestContext, &[3, 2]).unwrap();
+        writer.write(&[1.0, 2.0]).unwrap();
+        writer.write(&[3.0, 4.0, 5.0, 6.0]).unwrap();
+        let data = writer.finish().unwrap();
+        let path = match &data {
+            FileData::Written(file) => file.path.clone(),
+            other => panic!("not streamed: {other:?}"),
+        };
+        // The same bytes as the in-memory encoder, viewed without a copy.
+        let expected = npy::encode(&npy::Array::new(vec![3, 2], vec![1.0f32, 2.0, 3.0, 4.0, 5.0, 6.0]));
+        assert_eq!(data.as_bytes(), &expected[..]);
+        let artifact = Artifact::new("t").with_data("a.npy", data);
+        let view = artifact.array::<f32>("a.npy").unwrap();
+        assert_eq!(view.shape, vec![3, 2]);
+        assert_eq!(view.rows(1..2), &[3.0, 4.0]);
+        view.release_rows(0..3);
+        assert_eq!(view.data(), &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0], "released pages read back the same");
+        assert!(matches!(artifact.array::<u8>("a.npy"), Err(crate::ArtifactError::BadFile { .. })));
+        drop(view);
+        drop(artifact);
+        assert!(!path.exists(), "a stream nobody stored is removed");
+    }
+
+    #[test]
+    fn a_wrong_element_count_is_an_error() {
+        let mut writer = NpyWriter::<u8>::create(&TestContext, &[4]).unwrap();
+        assert!(writer.write(&[1, 2, 3, 4, 5]).is_err(), "too many");
+        writer.write(&[1, 2]).unwrap();
+        let message = writer.finish().unwrap_err().to_string();
+        assert!(message.contains("2 elements short"), "{message}");
+    }
+
+    #[test]
+    fn an_array_shaped_check_names_the_shape() {
+        let artifact = Artifact::new("t").with_npy("a.npy", &npy::Array::new(vec![2, 3], vec![0u16; 6]));
+        assert!(artifact.array_shaped::<u16>("a.npy", &[Some(2), None]).is_ok());
+        let message = artifact.array_shaped::<u16>("a.npy", &[Some(3), None]).err().unwrap().to_string();
+        assert!(message.contains("[2, 3]") && message.contains("(3, any)"), "{message}");
     }
 }

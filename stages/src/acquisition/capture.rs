@@ -415,31 +415,45 @@ fn capture_virtual(params: &CaptureParams, inputs: &Inputs, ctx: &dyn Context) -
     // The encoded frames move into the output; they are not copied.
     let mut files = std::mem::take(&mut session.recorder.files);
     if params.truth {
-        let (truth, rates) = truth_rates(&rig.simulator, &params.angles_deg, &pairs, &params.material, ctx)?;
+        let (truth, rates) = truth_rates(&rig.simulator, &params.angles_deg, &pairs, &params.material, ctx);
         files.push((truth.rates_file.clone(), rates));
         manifest.truth = Some(truth);
     }
     Ok(finish(manifest, files, &session.recorder, pairs.len(), params.angles_deg.len()))
 }
 
-/// The true rates of every (angle, pair), streamed to the output setting by setting.
+/// The true rates of every (angle, pair), streamed to the output setting by setting; kept in
+/// memory instead when the output cannot be written (a full disk must not lose the capture:
+/// the executor keeps what the store cannot take).
 fn truth_rates(
     simulator: &Simulator,
     angles: &[f64],
     pairs: &[Pair],
     material: &str,
     ctx: &dyn Context,
-) -> Result<(Truth, FileData), StageError> {
+) -> (Truth, FileData) {
     let shape = [angles.len() * pairs.len(), simulator.setup.height, simulator.setup.width];
-    let mut writer = NpyWriter::<f32>::create(ctx, &shape)?;
     let mut settings = vec![];
     for &angle in angles {
         for pair in pairs {
             settings.push(TruthSetting { angle_deg: angle, excitation: pair.excitation, emission_nm: pair.emission });
-            writer.write(&simulator.rates(angle, Some(pair.excitation), pair.emission))?;
         }
     }
-    Ok((Truth { material: material.into(), rates_file: "truth/rates.npy".into(), settings }, writer.finish()?))
+    let rates = |s: &TruthSetting| simulator.rates(s.angle_deg, Some(s.excitation), s.emission_nm);
+    let streamed = NpyWriter::<f32>::create(ctx, &shape).and_then(|mut writer| {
+        for setting in &settings {
+            writer.write(&rates(setting))?;
+        }
+        writer.finish()
+    });
+    let data = streamed.unwrap_or_else(|_| {
+        let mut bytes = stage_api::npy::header_bytes::<f32>(&shape);
+        for setting in &settings {
+            stage_api::npy::extend_le(&mut bytes, &rates(setting));
+        }
+        FileData::Bytes(bytes)
+    });
+    (Truth { material: material.into(), rates_file: "truth/rates.npy".into(), settings }, data)
 }
 
 fn finish(

@@ -77,7 +77,7 @@ pub fn choose(
     let mut candidate_seconds = vec![];
     for reduction in candidates(job) {
         if let std::collections::btree_map::Entry::Vacant(slot) = rendered.entry(reduction) {
-            slot.insert(job.render(job.uniform_assignment(reduction), ctx, progress)?);
+            slot.insert(job.render(job.uniform_assignment(reduction), ctx, progress)?.image_only());
         }
         let r = &rendered[&reduction];
         candidate_seconds.push((reduction, r.seconds));

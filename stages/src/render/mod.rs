@@ -188,6 +188,14 @@ pub struct Rendered {
     pub representations: Vec<Representation>,
 }
 
+impl Rendered {
+    /// The image and time without the representations' tables (tens of megabytes each at 32³
+    /// bins): what a comparison keeps of a render once it is done.
+    pub fn image_only(self) -> Rendered {
+        Rendered { representations: vec![], ..self }
+    }
+}
+
 impl<'a> Job<'a> {
     pub fn new(params: &'a RenderParams, inputs: &Inputs) -> Result<Job<'a>, StageError> {
         let failed = StageError::Failed;
@@ -361,7 +369,7 @@ impl<'a> Job<'a> {
             });
             files.push((format!("{}.png", file_tag(reduction)), output::png(&r.image, exposure)));
             sheet.push((reduction, map));
-            rendered.insert(reduction, r);
+            rendered.insert(reduction, r.image_only());
         }
         if let Some(assignment) = truth {
             let r = self.render(assignment, ctx, &progress)?;
