@@ -91,7 +91,7 @@ impl StageKind for Calibrate {
         let reference = Merged::read(inputs.get("reference")?, "reference")?;
         let model = SpectralModel::new(&sample.info.spectra);
         let angles = distinct_angles(&sample.info.settings);
-        let geometry: Vec<Vec<Option<PixelSample>>> = angles.iter().map(|&a| sample.info.setup.pixels(a)).collect();
+        let geometry = Geometry::new(sample.info.setup, &angles);
         let references = reference.pair_levels(params.min_cosine)?;
         let mut calibrated = Calibrated::new(&sample, &angles);
         let shape = [sample.info.settings.len(), sample.info.setup.height, sample.info.setup.width];
@@ -204,6 +204,37 @@ fn distinct_angles(settings: &[Setting]) -> Vec<f64> {
     angles
 }
 
+/// What each pixel sees at each turntable angle, computed one angle at a time and kept for the
+/// angle last asked for: all angles at once are 128 bytes per pixel and angle (1 GB for 29
+/// angles at 512²), and the settings of an angle come together.
+struct Geometry {
+    setup: Setup,
+    angles: Vec<f64>,
+    last: std::sync::Mutex<Option<(usize, std::sync::Arc<Vec<Option<PixelSample>>>)>>,
+}
+
+impl Geometry {
+    fn new(setup: Setup, angles: &[f64]) -> Geometry {
+        Geometry { setup, angles: angles.to_vec(), last: Default::default() }
+    }
+
+    fn angles(&self) -> usize {
+        self.angles.len()
+    }
+
+    fn angle(&self, a: usize) -> std::sync::Arc<Vec<Option<PixelSample>>> {
+        let mut last = self.last.lock().expect("geometry cache");
+        match &*last {
+            Some((cached, pixels)) if *cached == a => pixels.clone(),
+            _ => {
+                let pixels = std::sync::Arc::new(self.setup.pixels(self.angles[a]));
+                *last = Some((a, pixels.clone()));
+                pixels
+            }
+        }
+    }
+}
+
 /// Model spectra of the setup, from the dataset's spectral data.
 struct SpectralModel {
     lamp: Spectrum,
@@ -288,7 +319,7 @@ impl Calibrated {
         s: usize,
         setting: &Setting,
         sample: &Merged,
-        geometry: &[Vec<Option<PixelSample>>],
+        geometry: &Geometry,
         references: &BTreeMap<PairKey, f64>,
         model: &SpectralModel,
         params: &CalibrateParams,
@@ -328,10 +359,11 @@ impl Calibrated {
         };
         let angle = self.angle_index[s];
         let p_count = sample.pixels;
+        let pixels = geometry.angle(angle);
         let results: Vec<(f32, f32, u8)> = (0..p_count)
             .into_par_iter()
             .map(|p| {
-                let Some(g) = &geometry[angle][p] else { return (0.0, f32::INFINITY, 0) };
+                let Some(g) = &pixels[p] else { return (0.0, f32::INFINITY, 0) };
                 let i = s * p_count + p;
                 if sample.valid[i] == 0 || g.wi[2] < params.min_cosine || g.wo[2] < params.min_cosine {
                     return (0.0, f32::INFINITY, 0);
@@ -365,21 +397,24 @@ impl Calibrated {
         &self,
         ctx: &dyn Context,
         sample: &Merged,
-        geometry: &[Vec<Option<PixelSample>>],
+        geometry: &Geometry,
         angles: &[f64],
         [value, variance]: [Result<FileData, StageError>; 2],
         valid: Result<FileData, StageError>,
     ) -> Result<Artifact, StageError> {
         let (w, h) = (sample.info.setup.width, sample.info.setup.height);
-        let directions = |pick: fn(&PixelSample) -> Vec3| -> Result<FileData, StageError> {
-            let mut out = NpyWriter::<f32>::create(ctx, &[angles.len(), h, w, 3])?;
-            for g in geometry {
-                let data: Vec<f32> =
-                    g.iter().flat_map(|s| s.as_ref().map_or([f32::NAN; 3], |s| pick(s).map(|c| c as f32))).collect();
-                out.write(&data)?;
-            }
-            out.finish()
-        };
+        // Both directions in one pass over the angles (each angle's geometry computed once).
+        let shape = [angles.len(), h, w, 3];
+        let (mut wi, mut wo) = (NpyWriter::<f32>::create(ctx, &shape)?, NpyWriter::<f32>::create(ctx, &shape)?);
+        for a in 0..angles.len() {
+            let g = geometry.angle(a);
+            let pick = |f: fn(&PixelSample) -> Vec3| -> Vec<f32> {
+                g.iter().flat_map(|s| s.as_ref().map_or([f32::NAN; 3], |s| f(s).map(|c| c as f32))).collect()
+            };
+            wi.write(&pick(|s| s.wi))?;
+            wo.write(&pick(|s| s.wo))?;
+        }
+        let (wi, wo) = (wi.finish(), wo.finish());
         let info = CalibrationInfo {
             units: "per-band reradiation matrix entries R[o][i], sr⁻¹ (radiance in band o per irradiance in band i)"
                 .into(),
@@ -397,8 +432,8 @@ impl Calibrated {
             .with_data("value.npy", value?)
             .with_data("variance.npy", variance?)
             .with_data("valid.npy", valid?)
-            .with_data("wi.npy", directions(|s| s.wi)?)
-            .with_data("wo.npy", directions(|s| s.wo)?)
+            .with_data("wi.npy", wi?)
+            .with_data("wo.npy", wo?)
             .with_json("calibration.json", &info))
     }
 }
@@ -442,7 +477,7 @@ fn reciprocity_residual(
     values: &[f32],
     valids: &[u8],
     sample: &Merged,
-    geometry: &[Vec<Option<PixelSample>>],
+    geometry: &Geometry,
     angles: &[f64],
 ) -> f64 {
     let setup = &sample.info.setup;
@@ -453,7 +488,7 @@ fn reciprocity_residual(
         }
         let angle = angles[c.angle_index[s]];
         let light = Setup::light_direction(angle);
-        for (p, g) in geometry[c.angle_index[s]].iter().enumerate() {
+        for (p, g) in geometry.angle(c.angle_index[s]).iter().enumerate() {
             let Some(g) = g else { continue };
             // Within 15° of the mirror direction a highlight changes faster than a pixel can
             // resolve; the check uses the rest of the sphere.
@@ -525,7 +560,7 @@ fn truth_errors(
     values: &[f32],
     valids: &[u8],
     sample: &Merged,
-    geometry: &[Vec<Option<PixelSample>>],
+    geometry: &Geometry,
     material: &materials::Material,
     per_angle: usize,
 ) -> Vec<(&'static str, f64)> {
@@ -535,7 +570,8 @@ fn truth_errors(
         (0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0f64);
     let (mut e_far, mut t_far) = (0.0f64, 0.0f64);
     let (mut e_model, mut t_model) = (0.0f64, 0.0f64);
-    for (a, pixels) in geometry.iter().enumerate() {
+    for a in 0..geometry.angles() {
+        let pixels = geometry.angle(a);
         let lit: Vec<usize> =
             (0..pixels.len()).filter(|&p| pixels[p].is_some_and(|g| g.wi[2] > 0.1 && g.wo[2] > 0.1)).collect();
         let stride = (lit.len() / per_angle.max(1)).max(1);
@@ -636,7 +672,7 @@ mod tests {
         let mut sample = clone(sample);
         sample.info.setup = assumed;
         let angles = distinct_angles(&sample.info.settings);
-        let geometry: Vec<Vec<Option<PixelSample>>> = angles.iter().map(|&a| assumed.pixels(a)).collect();
+        let geometry = Geometry::new(assumed, &angles);
         let references = reference.pair_levels(0.1).unwrap();
         let model = SpectralModel::new(&sample.info.spectra);
         let mut c = Calibrated::new(&sample, &angles);
@@ -677,7 +713,7 @@ mod tests {
         let references = reference.pair_levels(0.1).unwrap();
         let model = SpectralModel::new(&reference.info.spectra);
         let angles = distinct_angles(&reference.info.settings);
-        let geometry: Vec<Vec<Option<PixelSample>>> = angles.iter().map(|&a| setup.pixels(a)).collect();
+        let geometry = Geometry::new(setup, &angles);
         let mut c = Calibrated::new(&reference, &angles);
         let (mut value, mut valid) = (vec![], vec![]);
         for (s, setting) in reference.info.settings.iter().enumerate() {
