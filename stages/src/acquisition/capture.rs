@@ -543,6 +543,18 @@ fn replay(params: &CaptureParams, ctx: &dyn Context) -> Result<Outputs, StageErr
     Ok(finish(manifest, files, &session.recorder, pairs.len(), angles.len()))
 }
 
+/// Writes a finished file to the output (the store's, for the engine); if that fails, the
+/// bytes are kept in memory instead: a frame is never dropped for a write error here (the store
+/// reports it when the capture is stored, and the executor keeps the capture elsewhere).
+fn write_out(ctx: &dyn Context, bytes: Vec<u8>) -> FileData {
+    let written = ctx.create_output().and_then(|mut sink| {
+        use std::io::Write;
+        sink.write_all(&bytes)?;
+        sink.finish()
+    });
+    written.unwrap_or(FileData::Bytes(bytes))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -573,16 +585,4 @@ mod tests {
         assert_eq!(pairs.len(), 1 + 17);
         assert!(pairs.iter().any(|p| p.excitation == Excitation::Led(400.0) && p.emission == 400.0));
     }
-}
-
-/// Writes a finished file to the output (the store's, for the engine); if that fails, the
-/// bytes are kept in memory instead: a frame is never dropped for a write error here (the store
-/// reports it when the capture is stored, and the executor keeps the capture elsewhere).
-fn write_out(ctx: &dyn Context, bytes: Vec<u8>) -> FileData {
-    let written = ctx.create_output().and_then(|mut sink| {
-        use std::io::Write;
-        sink.write_all(&bytes)?;
-        sink.finish()
-    });
-    written.unwrap_or(FileData::Bytes(bytes))
 }

@@ -76,7 +76,7 @@ impl StageKind for Calibrate {
         ]
     }
     fn job_resources(_: &CalibrateParams) -> JobResources {
-        JobResources { cpus: 2, memory_mb: 256, memory_per_input_mb: 6.0, time_limit_minutes: 60 }
+        JobResources { cpus: 2, memory_mb: 256, memory_per_input_mb: 2.0, time_limit_minutes: 60 }
     }
     fn outputs() -> Vec<Port> {
         vec![Port::new(
@@ -204,13 +204,16 @@ fn distinct_angles(settings: &[Setting]) -> Vec<f64> {
     angles
 }
 
+/// What every pixel sees at one angle.
+type AnglePixels = std::sync::Arc<Vec<Option<PixelSample>>>;
+
 /// What each pixel sees at each turntable angle, computed one angle at a time and kept for the
 /// angle last asked for: all angles at once are 128 bytes per pixel and angle (1 GB for 29
 /// angles at 512²), and the settings of an angle come together.
 struct Geometry {
     setup: Setup,
     angles: Vec<f64>,
-    last: std::sync::Mutex<Option<(usize, std::sync::Arc<Vec<Option<PixelSample>>>)>>,
+    last: std::sync::Mutex<Option<(usize, AnglePixels)>>,
 }
 
 impl Geometry {
@@ -222,7 +225,7 @@ impl Geometry {
         self.angles.len()
     }
 
-    fn angle(&self, a: usize) -> std::sync::Arc<Vec<Option<PixelSample>>> {
+    fn angle(&self, a: usize) -> AnglePixels {
         let mut last = self.last.lock().expect("geometry cache");
         match &*last {
             Some((cached, pixels)) if *cached == a => pixels.clone(),

@@ -88,7 +88,7 @@ impl StageKind for HdrMerge {
         )]
     }
     fn job_resources(_: &MergeParams) -> JobResources {
-        JobResources { cpus: 4, memory_mb: 256, memory_per_input_mb: 8.0, time_limit_minutes: 60 }
+        JobResources { cpus: 4, memory_mb: 256, memory_per_input_mb: 1.5, time_limit_minutes: 60 }
     }
 
     fn run(params: &MergeParams, inputs: &Inputs, ctx: &dyn Context) -> Result<Outputs, StageError> {
@@ -115,8 +115,8 @@ impl StageKind for HdrMerge {
             let records: Vec<&FrameRecord> = serie.frames.iter().map(|&f| &manifest.frames[f].record).collect();
             let dark_of: Vec<Option<usize>> = records.iter().map(|r| darks.find(r.angle_deg, r.exposure_s)).collect();
             for &d in dark_of.iter().flatten() {
-                if !dark_cache.contains_key(&d) {
-                    dark_cache.insert(d, decode_frame(capture, &manifest, d)?);
+                if let std::collections::btree_map::Entry::Vacant(slot) = dark_cache.entry(d) {
+                    slot.insert(decode_frame(capture, &manifest, d)?);
                 }
             }
             let lights =

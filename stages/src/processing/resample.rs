@@ -76,7 +76,7 @@ impl StageKind for Resample {
         JobResources {
             cpus: 4,
             memory_mb: (grid_bytes / 1_000_000) as u64 + 256,
-            memory_per_input_mb: 3.5,
+            memory_per_input_mb: 0.3,
             time_limit_minutes: 60,
         }
     }

@@ -208,4 +208,4 @@ impl StageKind for Reconstruct {
 
 /// Peak memory per MB of input (README "Running on a Slurm cluster"): one angle's output and
 /// the pages of the mapped inputs being read.
-const MEMORY_PER_INPUT_MB: f64 = 24.0;
+const MEMORY_PER_INPUT_MB: f64 = 1.0;
