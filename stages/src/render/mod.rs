@@ -405,7 +405,7 @@ impl<'a> Job<'a> {
         let mut artifact = Artifact::new("render")
             .with_file("spectral.exr", output::spectral_exr(&reference.image))
             .with_file("render.exr", output::rgb_exr(&reference.image))
-            .with_file("reradiation.exr", output::reradiation_exr(w, h, &self.reradiation_image(&reference)))
+            .with_file("reradiation.exr", self.reradiation_exr(&reference))
             .with_file("render.png", output::png(&reference.image, exposure))
             .with_file("comparison.png", output::comparison_png(&reference_row, exposure, 10.0))
             .with_npy("bands.npy", &output::bands_npy(&reference.image.radiance, w, h))
@@ -428,31 +428,26 @@ impl<'a> Job<'a> {
 
     /// Per pixel, the bispectral BRRDF of the surface its centre sees, for light from the first
     /// point or area light (the normal when there is none) towards the camera.
-    fn reradiation_image(&self, reference: &Rendered) -> Vec<Option<representation::Matrix>> {
-        use rayon::prelude::*;
+    /// `reradiation.exr`: the matrices are evaluated pixel by pixel into its f32 channels.
+    fn reradiation_exr(&self, reference: &Rendered) -> Vec<u8> {
         let materials = self.surface_materials(&reference.representations);
         let (w, h) = (self.params.width, self.params.height);
         let scene = &self.scene;
-        (0..w * h)
-            .into_par_iter()
-            .map(|p| {
-                let d = scene.camera.direction((p % w) as f64 + 0.5, (p / w) as f64 + 0.5);
-                let Some(scene::Hit::Surface { index, t }) = scene.intersect(scene.camera.position, d) else {
-                    return None;
-                };
-                let (point, normal) = scene.surface_point(index, scene.camera.position, d, t);
-                let to_light = match scene.lights.first() {
-                    Some(scene::Light::Point { position, .. }) => vector::normalize(vector::sub(*position, point)),
-                    Some(scene::Light::Area { quad, .. }) => {
-                        vector::normalize(vector::sub(quad.point(0.5, 0.5), point))
-                    }
-                    None => normal,
-                };
-                let frame = vector::Frame::around(normal);
-                let (wi, wo) = (frame.to_local(to_light), frame.to_local(vector::scale(d, -1.0)));
-                Some(materials[index].matrix(normal, wi, wo))
-            })
-            .collect()
+        output::reradiation_exr_of(w, h, |p| {
+            let d = scene.camera.direction((p % w) as f64 + 0.5, (p / w) as f64 + 0.5);
+            let Some(scene::Hit::Surface { index, t }) = scene.intersect(scene.camera.position, d) else {
+                return None;
+            };
+            let (point, normal) = scene.surface_point(index, scene.camera.position, d, t);
+            let to_light = match scene.lights.first() {
+                Some(scene::Light::Point { position, .. }) => vector::normalize(vector::sub(*position, point)),
+                Some(scene::Light::Area { quad, .. }) => vector::normalize(vector::sub(quad.point(0.5, 0.5), point)),
+                None => normal,
+            };
+            let frame = vector::Frame::around(normal);
+            let (wi, wo) = (frame.to_local(to_light), frame.to_local(vector::scale(d, -1.0)));
+            Some(materials[index].matrix(normal, wi, wo))
+        })
     }
 
     /// The measured spheres replaced by the analytic material they were measured from, when the

@@ -63,19 +63,37 @@ pub fn spectral_exr(image: &Image) -> Vec<u8> {
 /// channels `T.<λ_i>nm.<λ_o>nm` for λ_o > λ_i, over the 17 bands 400–720 nm (the 380 nm excitation
 /// band has no diagonal and is left out). Pixels without a surface are zero.
 pub fn reradiation_exr(width: usize, height: usize, matrices: &[Option<Matrix>]) -> Vec<u8> {
+    reradiation_exr_of(width, height, |p| matrices[p])
+}
+
+/// The same from a function of the pixel (evaluated once per pixel, in parallel): only the f32
+/// channels are held, never a 17 × 18 f64 matrix per pixel.
+pub fn reradiation_exr_of(width: usize, height: usize, matrix_at: impl Fn(usize) -> Option<Matrix> + Sync) -> Vec<u8> {
+    use rayon::prelude::*;
     let bands = colour::bands();
-    let mut channels = vec![];
-    let value = |pixel: &Option<Matrix>, o: usize, i: usize| -> f32 {
-        pixel.as_ref().map_or(0.0, |m| (std::f64::consts::PI * m[o][i]) as f32)
-    };
+    // (name, o, i) of every channel, in file order.
+    let mut layout = vec![];
     for (o, &lo) in bands.iter().enumerate() {
-        let diagonal = super::representation::diagonal(o);
-        channels.push((reflective_channel_name(lo), matrices.iter().map(|m| value(m, o, diagonal)).collect()));
+        layout.push((reflective_channel_name(lo), o, super::representation::diagonal(o)));
         for (k, &li) in bands.iter().enumerate().take(o) {
-            let i = super::representation::diagonal(k);
-            channels.push((reradiation_channel_name(li, lo), matrices.iter().map(|m| value(m, o, i)).collect()));
+            layout.push((reradiation_channel_name(li, lo), o, super::representation::diagonal(k)));
         }
     }
+    let count = layout.len();
+    let mut pixel_major = vec![0.0f32; width * height * count];
+    pixel_major.par_chunks_mut(count).enumerate().for_each(|(p, values)| {
+        if let Some(m) = matrix_at(p) {
+            for (value, (_, o, i)) in values.iter_mut().zip(&layout) {
+                *value = (std::f64::consts::PI * m[*o][*i]) as f32;
+            }
+        }
+    });
+    let channels = layout
+        .into_iter()
+        .enumerate()
+        .map(|(c, (name, _, _))| (name, pixel_major.iter().skip(c).step_by(count).copied().collect()))
+        .collect();
+    drop(pixel_major);
     write_exr(width, height, channels, &[("spectralLayoutVersion", "1.0")])
 }
 
