@@ -66,7 +66,7 @@ impl<'s, 'a> SamplesWriter<'s, 'a> {
         let dense_angles = self.dense.info.angles_deg.len();
         for pair in &self.basis.pairs {
             self.settings.push(Setting {
-                angle_deg: reconstructed.angle_deg,
+                angle_deg: reconstructed.summary.angle_deg,
                 excitation: pair.excitation,
                 emission_nm: pair.emission,
             });

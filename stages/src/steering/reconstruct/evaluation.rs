@@ -164,7 +164,7 @@ impl<'t> Comparer<'t> {
         let mut both = regions[0];
         both.merge(&regions[1]);
         self.per_angle.push(AngleErrors {
-            angle_deg: reconstructed.angle_deg,
+            angle_deg: reconstructed.summary.angle_deg,
             specular: regions[0],
             nonspecular: regions[1],
             psnr_specular_db: regions[0].psnr_db(),

@@ -165,7 +165,7 @@ impl StageKind for Reconstruct {
                 comparer.add(&basis, &sparse, a, &reconstructed);
             }
             output.append(a, &reconstructed)?;
-            angles.push(reconstructed.summary());
+            angles.push(reconstructed.summary);
             ctx.progress(a as u64 + 1, sparse.info.angles_deg.len() as u64);
         }
         let truth = truth.map(Comparer::finish);

@@ -184,18 +184,11 @@ pub fn stabilized_pinv(p: &Mat<f64>, regularization: Regularization, rcond: f64)
 
 /// Every basis pair at every pixel of one sparse angle.
 pub(super) struct ReconstructedAngle {
-    pub angle_deg: f64,
+    pub summary: AngleSummary,
     /// pairs × pixels.
     pub value: Vec<f32>,
     pub variance: Vec<f32>,
     pub valid: Vec<u8>,
-    pub measured: usize,
-    pub cond: f64,
-    pub truncated: usize,
-    pub iterations: usize,
-    /// Pixels with some measured pair valid but not all (or a result that is not finite).
-    pub invalid_inputs: usize,
-    pub unused_settings: usize,
 }
 
 pub(super) fn reconstruct_angle(
@@ -240,18 +233,16 @@ pub(super) fn reconstruct_angle(
             }
         }
     }
-    ReconstructedAngle {
+    let summary = AngleSummary {
         angle_deg,
-        value,
-        variance,
-        valid,
         measured: model.measurements.len(),
         cond: model.cond,
         truncated: model.truncated,
         iterations,
         invalid_inputs,
         unused_settings: model.unused_settings,
-    }
+    };
+    ReconstructedAngle { summary, value, variance, valid }
 }
 
 struct PixelResult {
@@ -354,20 +345,7 @@ pub(super) struct AngleSummary {
     pub cond: f64,
     pub truncated: usize,
     pub iterations: usize,
+    /// Pixels with some measured pair valid but not all (or a result that is not finite).
     pub invalid_inputs: usize,
     pub unused_settings: usize,
-}
-
-impl ReconstructedAngle {
-    pub fn summary(&self) -> AngleSummary {
-        AngleSummary {
-            angle_deg: self.angle_deg,
-            measured: self.measured,
-            cond: self.cond,
-            truncated: self.truncated,
-            iterations: self.iterations,
-            invalid_inputs: self.invalid_inputs,
-            unused_settings: self.unused_settings,
-        }
-    }
 }
