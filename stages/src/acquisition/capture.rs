@@ -511,7 +511,8 @@ fn replay(params: &CaptureParams, ctx: &dyn Context) -> Result<Outputs, StageErr
     let dir = ctx.pipeline_dir().join(&params.dataset);
     let loaded =
         dataset::load(&dir).map_err(|e| StageError::Input { port: "dataset".into(), message: e.to_string() })?;
-    let rig = ReplayRig::new(&loaded);
+    let loaded = std::sync::Arc::new(loaded);
+    let rig = ReplayRig::new(loaded.clone());
     let (angles, pairs, series, darks) = ReplayRig::plan(&loaded);
     let (mut camera, mut excitation, mut emission, mut turntable) = rig.devices();
     let mut handles =
@@ -537,10 +538,27 @@ fn replay(params: &CaptureParams, ctx: &dyn Context) -> Result<Outputs, StageErr
         ..recorded.clone()
     };
     let mut files = std::mem::take(&mut session.recorder.files);
-    if let Some(truth) = &recorded.truth {
-        files.push((truth.rates_file.clone(), FileData::Bytes(loaded.files[&truth.rates_file].clone())));
+    if let (Some(truth), Some(path)) = (&recorded.truth, &loaded.truth_path) {
+        files.push((truth.rates_file.clone(), copy_out(ctx, path)?));
     }
     Ok(finish(manifest, files, &session.recorder, pairs.len(), angles.len()))
+}
+
+/// Copies a file of the dataset to the output as a stream (read whole only where no output
+/// file can be made).
+fn copy_out(ctx: &dyn Context, path: &Path) -> Result<FileData, StageError> {
+    let unreadable = |e: std::io::Error| StageError::Input {
+        port: "dataset".into(),
+        message: format!("{}: cannot read: {e}", path.display()),
+    };
+    let streamed = ctx.create_output().and_then(|mut sink| {
+        std::io::copy(&mut std::fs::File::open(path)?, &mut sink)?;
+        sink.finish()
+    });
+    match streamed {
+        Ok(data) => Ok(data),
+        Err(_) => Ok(FileData::Bytes(std::fs::read(path).map_err(unreadable)?)),
+    }
 }
 
 /// Writes a finished file to the output (the store's, for the engine); if that fails, the

@@ -24,30 +24,33 @@ fn frame_key(kind: FrameKind, angle: f64, excitation: Option<Excitation>, emissi
     (kind, angle.to_bits(), excitation, emission.to_bits(), exposure.to_bits())
 }
 
+/// Where each recorded frame is: read from its file when the camera is asked for it.
+type FrameIndex = HashMap<FrameKey, (usize, f64)>;
+
 pub struct ReplayRig {
-    frames: Arc<HashMap<FrameKey, RawFrame>>,
+    dataset: Arc<LoadedDataset>,
+    frames: Arc<FrameIndex>,
     settings: Arc<Mutex<Settings>>,
     camera_id: String,
 }
 
 impl ReplayRig {
-    pub fn new(dataset: &LoadedDataset) -> ReplayRig {
-        let (width, height) = (dataset.manifest.setup.width, dataset.manifest.setup.height);
+    pub fn new(dataset: Arc<LoadedDataset>) -> ReplayRig {
         let frames = dataset
             .manifest
             .frames
             .iter()
-            .zip(&dataset.frames)
-            .map(|(entry, pixels)| {
+            .enumerate()
+            .map(|(n, entry)| {
                 let r = &entry.record;
-                let key = frame_key(r.kind, r.angle_deg, r.excitation, r.emission_nm, r.exposure_s);
-                (key, RawFrame { width, height, pixels: pixels.clone(), timestamp_s: Some(r.timestamp_s) })
+                (frame_key(r.kind, r.angle_deg, r.excitation, r.emission_nm, r.exposure_s), (n, r.timestamp_s))
             })
             .collect();
         ReplayRig {
             frames: Arc::new(frames),
             settings: Arc::default(),
             camera_id: dataset.manifest.devices.camera.clone(),
+            dataset,
         }
     }
 
@@ -84,7 +87,12 @@ impl ReplayRig {
     pub fn devices(&self) -> (ReplayCamera, ReplaySettings, ReplaySettings, ReplaySettings) {
         let settings = || ReplaySettings { settings: self.settings.clone() };
         (
-            ReplayCamera { frames: self.frames.clone(), settings: self.settings.clone(), id: self.camera_id.clone() },
+            ReplayCamera {
+                dataset: self.dataset.clone(),
+                frames: self.frames.clone(),
+                settings: self.settings.clone(),
+                id: self.camera_id.clone(),
+            },
             settings(),
             settings(),
             settings(),
@@ -93,7 +101,8 @@ impl ReplayRig {
 }
 
 pub struct ReplayCamera {
-    frames: Arc<HashMap<FrameKey, RawFrame>>,
+    dataset: Arc<LoadedDataset>,
+    frames: Arc<FrameIndex>,
     settings: Arc<Mutex<Settings>>,
     id: String,
 }
@@ -113,15 +122,20 @@ impl Camera for ReplayCamera {
             Some(_) => (FrameKind::Light, s.emission_nm),
             None => (FrameKind::Dark, 0.0),
         };
-        self.frames.get(&frame_key(kind, s.angle_deg, s.excitation, emission, exposure_s)).cloned().ok_or_else(|| {
-            DeviceError::Failed {
+        let &(n, timestamp_s) = self
+            .frames
+            .get(&frame_key(kind, s.angle_deg, s.excitation, emission, exposure_s))
+            .ok_or_else(|| DeviceError::Failed {
                 device: "replay".into(),
                 message: format!(
                     "the dataset has no {kind:?} frame at {}° for {:?} → {emission} nm, {exposure_s} s",
                     s.angle_deg, s.excitation
                 ),
-            }
-        })
+            })?;
+        let pixels =
+            self.dataset.frame(n).map_err(|message| DeviceError::Failed { device: "replay".into(), message })?;
+        let (width, height) = (self.dataset.manifest.setup.width, self.dataset.manifest.setup.height);
+        Ok(RawFrame { width, height, pixels, timestamp_s: Some(timestamp_s) })
     }
     fn meter(&mut self) -> Result<MeterReading, DeviceError> {
         Err(DeviceError::Failed {

@@ -125,13 +125,26 @@ pub struct DatasetError {
     pub message: String,
 }
 
-/// A dataset read from disk and validated.
+/// A dataset checked on disk. Its frames are read and decoded once to validate them and then
+/// dropped: a replay reads each again when it is asked for (see [`LoadedDataset::frame`]), so
+/// replaying a dataset larger than memory works.
 pub struct LoadedDataset {
     pub manifest: Manifest,
-    /// Decoded frames, in manifest order.
-    pub frames: Vec<Vec<u16>>,
-    /// Every file of the dataset that the manifest names (frames, truth), by relative path.
-    pub files: BTreeMap<String, Vec<u8>>,
+    /// The file of every frame, in manifest order.
+    pub frame_paths: Vec<std::path::PathBuf>,
+    /// The truth rates file, when the manifest has one.
+    pub truth_path: Option<std::path::PathBuf>,
+}
+
+impl LoadedDataset {
+    /// Frame `n`'s pixels, read and decoded from its file.
+    pub fn frame(&self, n: usize) -> Result<Vec<u16>, String> {
+        let entry = &self.manifest.frames[n];
+        let path = &self.frame_paths[n];
+        let bytes = std::fs::read(path).map_err(|e| format!("{}: cannot read the frame: {e}", path.display()))?;
+        let (width, height) = (self.manifest.setup.width, self.manifest.setup.height);
+        decode_frame_file(&entry.file, &bytes, width, height, self.manifest.sensor.max_dn())
+    }
 }
 
 fn error_in(dir: &Path) -> impl Fn(&str, String) -> DatasetError + '_ {
@@ -205,8 +218,7 @@ pub fn load(dir: &Path) -> Result<LoadedDataset, DatasetError> {
     let err = error_in(dir);
     let manifest = read_manifest(dir)?;
     let (width, height) = (manifest.setup.width, manifest.setup.height);
-    let mut files = BTreeMap::new();
-    let mut frames = Vec::with_capacity(manifest.frames.len());
+    let mut frame_paths = Vec::with_capacity(manifest.frames.len());
     let mut seen: BTreeMap<String, usize> = BTreeMap::new();
     for (n, entry) in manifest.frames.iter().enumerate() {
         let place = format!("frames[{n}] ({})", entry.file);
@@ -218,16 +230,15 @@ pub fn load(dir: &Path) -> Result<LoadedDataset, DatasetError> {
                 format!("duplicates frames[{first}] (same kind, angle, wavelengths and exposure)"),
             ));
         }
-        let bytes = std::fs::read(path).map_err(|e| err(&place, format!("cannot read the frame: {e}")))?;
-        let pixels = decode_frame_file(&entry.file, &bytes, width, height, manifest.sensor.max_dn())
-            .map_err(|m| err(&place, m))?;
-        files.insert(entry.file.clone(), bytes);
-        frames.push(pixels);
+        let bytes = std::fs::read(&path).map_err(|e| err(&place, format!("cannot read the frame: {e}")))?;
+        decode_frame_file(&entry.file, &bytes, width, height, manifest.sensor.max_dn()).map_err(|m| err(&place, m))?;
+        frame_paths.push(path);
     }
     check_dark_frames(&manifest).map_err(|(n, m)| err(&format!("frames[{n}] ({})", manifest.frames[n].file), m))?;
+    let mut truth_path = None;
     if let Some(truth) = &manifest.truth {
         let path = inside(dir, &truth.rates_file).map_err(|m| err("truth", m))?;
-        let bytes = std::fs::read(path).map_err(|e| err(&truth.rates_file, format!("cannot read: {e}")))?;
+        let bytes = std::fs::read(&path).map_err(|e| err(&truth.rates_file, format!("cannot read: {e}")))?;
         let array = stage_api::npy::decode::<f32>(&bytes).map_err(|e| err(&truth.rates_file, e.to_string()))?;
         if array.shape != [truth.settings.len(), height, width] {
             return Err(err(
@@ -238,9 +249,9 @@ pub fn load(dir: &Path) -> Result<LoadedDataset, DatasetError> {
         if array.data.iter().any(|v| !v.is_finite()) {
             return Err(err(&truth.rates_file, "holds NaN or infinite values".into()));
         }
-        files.insert(truth.rates_file.clone(), bytes);
+        truth_path = Some(path);
     }
-    Ok(LoadedDataset { manifest, frames, files })
+    Ok(LoadedDataset { manifest, frame_paths, truth_path })
 }
 
 fn series_identity(r: &FrameRecord) -> String {
