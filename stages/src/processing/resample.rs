@@ -144,9 +144,9 @@ impl StageKind for Resample {
                     cell.1 += weight;
                 }
                 // Done with this setting: its pages of the mapped input can go.
-                for array in [&value as &dyn Release, &variance, &valid] {
-                    array.release(s);
-                }
+                value.release_rows(s..s + 1);
+                variance.release_rows(s..s + 1);
+                valid.release_rows(s..s + 1);
             }
         });
         let mask: Vec<u8> = sums.iter().map(|&(_, w)| u8::from(w > 0.0)).collect();
@@ -393,17 +393,6 @@ mod merl_tests {
             let read = values[c * count + index] * scale;
             assert!((read / expected - 1.0).abs() < 1e-5, "channel {c}: {read} vs {expected}");
         }
-    }
-}
-
-/// A view whose rows can be given back once read.
-trait Release: Sync {
-    fn release(&self, row: usize);
-}
-
-impl<T: stage_api::Element + Sync> Release for stage_api::ArrayView<'_, T> {
-    fn release(&self, row: usize) {
-        self.release_rows(row..row + 1);
     }
 }
 
