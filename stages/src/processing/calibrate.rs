@@ -113,8 +113,7 @@ impl StageKind for Calibrate {
             &sample,
             &geometry,
             &angles,
-            [value, variance].map(NpyWriter::finish),
-            valid.finish(),
+            Arrays { value: value.finish()?, variance: variance.finish()?, valid: valid.finish()? },
         )?;
         // The metrics read the output back from the store's file (page cache, not a copy).
         let (values, valids) = (artifact.array::<f32>("value.npy")?, artifact.array::<u8>("valid.npy")?);
@@ -292,6 +291,13 @@ impl SpectralModel {
     }
 }
 
+/// The calibrated arrays, streamed and finished (settings × H × W).
+struct Arrays {
+    value: FileData,
+    variance: FileData,
+    valid: FileData,
+}
+
 /// One calibrated setting.
 struct Row {
     value: Vec<f32>,
@@ -402,8 +408,7 @@ impl Calibrated {
         sample: &Merged,
         geometry: &Geometry,
         angles: &[f64],
-        [value, variance]: [Result<FileData, StageError>; 2],
-        valid: Result<FileData, StageError>,
+        arrays: Arrays,
     ) -> Result<Artifact, StageError> {
         let (w, h) = (sample.info.setup.width, sample.info.setup.height);
         // Both directions in one pass over the angles (each angle's geometry computed once).
@@ -432,9 +437,9 @@ impl Calibrated {
             acquisition_hours: sample.info.acquisition_hours,
         };
         Ok(Artifact::new("samples")
-            .with_data("value.npy", value?)
-            .with_data("variance.npy", variance?)
-            .with_data("valid.npy", valid?)
+            .with_data("value.npy", arrays.value)
+            .with_data("variance.npy", arrays.variance)
+            .with_data("valid.npy", arrays.valid)
             .with_data("wi.npy", wi?)
             .with_data("wo.npy", wo?)
             .with_json("calibration.json", &info))

@@ -444,7 +444,7 @@ impl<'m> Accuracy<'m> {
 
     fn add(&mut self, serie: &Series, merged: &Merged, truth: Option<&[f32]>) {
         self.samples += merged.valid.len();
-        let Some(truth) = truth.filter(|_| self.with_truth) else {
+        let Some(truth) = truth else {
             self.invalid += merged.valid.iter().filter(|&&v| v == 0).count();
             return;
         };
