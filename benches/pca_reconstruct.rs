@@ -10,6 +10,7 @@ use faer::Mat;
 use fluoro_stages::acquisition::capture::PairList;
 use fluoro_stages::acquisition::spectra;
 use fluoro_stages::schema::basis::PcaInfo;
+use fluoro_stages::steering::principal_axes::{gram_axes, gram_is_accurate, streamed_qr_axes, InMemory};
 use fluoro_stages::steering::reconstruct::{LinearReconstruction, Regularization};
 use fluoro_stages::steering::select_pairs::{SelectPairs, SelectParams};
 use rand::{Rng, SeedableRng};
@@ -94,6 +95,48 @@ fn main() {
         agreement
     );
 
+    // The stage's streamed routes, alternated with faer's SVD of the held matrix in the same run.
+    let held = InMemory(&centred);
+    let (mut gram_times, mut qr_times, mut svd_times) = (vec![], vec![], vec![]);
+    let (mut gram, mut qr) = (None, None);
+    for _ in 0..5 {
+        let start = Instant::now();
+        gram = Some(gram_axes(&held).expect("Gram route"));
+        gram_times.push(start.elapsed().as_secs_f64());
+        let start = Instant::now();
+        qr = Some(streamed_qr_axes(&held).expect("streamed QR"));
+        qr_times.push(start.elapsed().as_secs_f64());
+        let start = Instant::now();
+        let _ = centred.thin_svd().expect("faer SVD");
+        svd_times.push(start.elapsed().as_secs_f64());
+    }
+    let (gram, qr) = (gram.unwrap(), qr.unwrap());
+    let largest = reference_sigma[0];
+    let worst_above = |sigma: &[f64], floor: f64| {
+        sigma
+            .iter()
+            .zip(&reference_sigma)
+            .filter(|(_, r)| **r >= floor * largest)
+            .map(|(a, b)| ((a - b) / b).abs())
+            .fold(0.0, f64::max)
+    };
+    let svd_median = median(svd_times);
+    println!(
+        "streamed PCA (median of 5, alternated with faer's SVD {svd_median:.3} s): Gram {:.3} s ({:.1}× faster), \
+         streamed QR {:.3} s ({:.1}×); the stage takes the {} route here (σ_min/σ_max = {:.1e})",
+        median(gram_times.clone()),
+        svd_median / median(gram_times),
+        median(qr_times.clone()),
+        svd_median / median(qr_times),
+        if gram_is_accurate(&gram.singular_values, PAIRS) { "Gram" } else { "streamed QR" },
+        gram.singular_values[PAIRS - 1] / gram.singular_values[0],
+    );
+    println!(
+        "  largest relative σ difference from nalgebra's SVD: Gram {:.1e} (all σ), streamed QR {:.1e} (all σ)",
+        worst_above(&gram.singular_values, 0.0),
+        worst_above(&qr.singular_values, 0.0),
+    );
+
     // Reconstruction: time and error of Eq. 8 from m pairs with k components.
     let test: Vec<(Vec<f64>, Vec<f64>)> = (0..20_000).map(|_| model.row(&mut rng, true)).collect();
     let v = svd.V();
@@ -135,6 +178,7 @@ fn select(b: &Mat<f64>, mean: &[f64], m: usize) -> Vec<usize> {
         rows: 0,
         material: None,
         leak_coefficient: vec![0.0; PAIRS],
+        decomposition: "gram".into(),
     };
     let basis = Artifact::new("basis")
         .with_npy("mean.npy", &Array::new(vec![PAIRS], mean.to_vec()))

@@ -17,4 +17,8 @@ pub struct PcaInfo {
     /// leak its measurements carry beyond the basis's.
     #[serde(default)]
     pub leak_coefficient: Vec<f64>,
+    /// How the axes were computed: `"gram"` (eigenvectors of AᵀA) or `"streamed_qr"` (SVD of
+    /// the R of a block-wise QR, where the Gram route would lose accuracy).
+    #[serde(default)]
+    pub decomposition: String,
 }

@@ -1,12 +1,14 @@
 //! `pca`: the principal components of bispectral samples (Hullin et al. 2010, Section 5): one row
-//! per angular sample, one column per wavelength pair, mean subtracted, decomposed by a thin SVD
-//! (faer). Saturated PCA (Section 5.1) applies sat(x) = sign(x)(√(1 + 4|x|) − 1)/2, the inverse
+//! per angular sample, one column per wavelength pair, mean subtracted, decomposed without
+//! holding the matrix (`principal_axes`: the Gram matrix's eigenvectors, or a streamed QR and
+//! the SVD of its R where the Gram route would lose accuracy). Saturated PCA (Section 5.1) applies sat(x) = sign(x)(√(1 + 4|x|) − 1)/2, the inverse
 //! of X ↦ sign(X)(X² + |X|), before the decomposition, so that the specular highlight no longer
 //! dominates the first components.
 
 use crate::acquisition::spectra::{self, Excitation};
 use crate::schema::basis::PcaInfo;
 use crate::schema::calibration::CalibrationInfo;
+use crate::steering::principal_axes::{principal_axes, Route, RowBlocks};
 use serde::{Deserialize, Serialize};
 use stage_api::npy::Array;
 use stage_api::{Artifact, Context, Inputs, JobResources, Outputs, ParamError, Params, Port, StageError, StageKind};
@@ -79,7 +81,7 @@ pub struct Pca;
 
 impl StageKind for Pca {
     const KIND: &'static str = "pca";
-    const VERSION: u32 = 3;
+    const VERSION: u32 = 4;
     const DESCRIPTION: &'static str =
         "Principal components of bispectral samples over wavelength pairs (standard or saturated).";
     type Params = PcaParams;
@@ -110,19 +112,15 @@ impl StageKind for Pca {
         let mean: Vec<f64> = (0..columns)
             .map(|c| (0..rows.len()).map(|r| transform(rows.value(r, c))).sum::<f64>() / rows.len() as f64)
             .collect();
-        crate::linalg::deterministic();
-        // Built straight from the mapped samples: the matrix is the only copy.
-        let matrix = faer::Mat::<f64>::from_fn(rows.len(), columns, |i, j| transform(rows.value(i, j)) - mean[j]);
-        let svd = matrix.thin_svd().map_err(|e| StageError::Failed(format!("the SVD did not converge: {e:?}")))?;
-        drop(matrix);
-        let singular: Vec<f64> = (0..columns).map(|k| svd.S().column_vector()[k]).collect();
+        let centred = CentredRows { rows: &rows, mean: &mean, saturated: params.saturated };
+        let axes = principal_axes(&centred).map_err(|e| StageError::Failed(format!("PCA: {e}")))?;
+        let (singular, vectors, route) = (axes.singular_values, axes.axes, axes.route);
         let residual = residual_energies(&singular);
         let chosen = match &params.components {
             Components::Count(k) => (*k).min(columns),
             Components::Named(_) => components_for(&residual, params.residual_target),
         };
-        let v = svd.V();
-        let basis: Vec<f64> = (0..columns).flat_map(|p| (0..chosen).map(move |k| v[(p, k)])).collect();
+        let basis: Vec<f64> = (0..columns * chosen).map(|i| vectors[(i / chosen, i % chosen)]).collect();
         let projection_error = projection_error(&rows, &mean, &basis, chosen, params.saturated);
         let row_count = rows.len();
         let artifact = Artifact::new("basis")
@@ -139,6 +137,7 @@ impl StageKind for Pca {
                     rows: row_count,
                     material: info.material.clone(),
                     leak_coefficient: leak_per_pair(&info),
+                    decomposition: route.name().into(),
                 },
             );
         Ok(Outputs::default()
@@ -148,6 +147,7 @@ impl StageKind for Pca {
             .metric("components_01pct", components_for(&residual, 0.001) as f64)
             .metric("residual_energy", residual[chosen])
             .metric("rows", row_count as f64)
+            .metric("gram_route", if route == Route::Gram { 1.0 } else { 0.0 })
             .metric("rel_rmse_projection", projection_error))
     }
 }
@@ -223,6 +223,32 @@ impl<'a> SampleRows<'a> {
     fn value(&self, row: usize, column: usize) -> f64 {
         let (angle, p) = self.rows[row];
         self.value[self.settings[angle as usize][column] * self.pixels + p as usize] as f64
+    }
+}
+
+/// The sample matrix transformed (saturated PCA) and centred, read block by block: the
+/// decomposition holds one block per thread, never the matrix.
+struct CentredRows<'a> {
+    rows: &'a SampleRows<'a>,
+    mean: &'a [f64],
+    saturated: bool,
+}
+
+impl RowBlocks for CentredRows<'_> {
+    fn rows(&self) -> usize {
+        self.rows.len()
+    }
+    fn columns(&self) -> usize {
+        self.mean.len()
+    }
+    fn fill(&self, start: usize, mut block: faer::MatMut<'_, f64>) {
+        // Column by column: consecutive rows are consecutive pixels of one setting's image.
+        for c in 0..self.mean.len() {
+            for i in 0..block.nrows() {
+                let x = self.rows.value(start + i, c);
+                block[(i, c)] = if self.saturated { saturate(x) } else { x } - self.mean[c];
+            }
+        }
     }
 }
 

@@ -54,6 +54,7 @@ impl Synthetic {
             rows: 100,
             material: None,
             leak_coefficient: vec![0.0; n],
+            decomposition: "gram".into(),
         };
         Artifact::new("basis")
             .with_npy("mean.npy", &Array::new(vec![n], self.mean.clone()))
