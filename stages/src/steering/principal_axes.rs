@@ -314,8 +314,8 @@ mod tests {
         }
         // The same as faer's SVD of the whole matrix (an independent route) to 1e-10 above 1e-5·σ_max.
         let svd = a.thin_svd().unwrap();
-        for k in 0..30 {
-            if sigma[k] >= 1e-5 {
+        for (k, &truth) in sigma.iter().enumerate() {
+            if truth >= 1e-5 {
                 let d = (axes.singular_values[k] - svd.S()[k]).abs() / svd.S()[k];
                 assert!(d < RELATIVE_TOLERANCE, "σ_{k} against faer's SVD: {d:e}");
             }
