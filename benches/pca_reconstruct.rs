@@ -9,8 +9,8 @@
 use faer::Mat;
 use fluoro_stages::acquisition::capture::PairList;
 use fluoro_stages::acquisition::spectra;
+use fluoro_stages::linalg::principal_axes::{gram_axes, gram_is_accurate, streamed_qr_axes, InMemory};
 use fluoro_stages::schema::basis::PcaInfo;
-use fluoro_stages::steering::principal_axes::{gram_axes, gram_is_accurate, streamed_qr_axes, InMemory};
 use fluoro_stages::steering::reconstruct::{LinearReconstruction, Regularization};
 use fluoro_stages::steering::select_pairs::{SelectPairs, SelectParams};
 use rand::{Rng, SeedableRng};

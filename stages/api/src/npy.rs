@@ -121,7 +121,8 @@ pub fn decode<T: Element>(bytes: &[u8]) -> Result<Array<T>, NpyError> {
 
 /// An array read in place: the elements borrow the file's bytes when they are aligned and the
 /// machine is little-endian (always, for the store's 64-byte-aligned headers on x86-64 and
-/// aarch64), and are a decoded copy otherwise.
+/// aarch64), and are a decoded copy otherwise. Cloning a borrowed view copies no elements.
+#[derive(Clone)]
 pub struct ArrayView<'a, T: Element> {
     pub shape: Vec<usize>,
     data: std::borrow::Cow<'a, [T]>,

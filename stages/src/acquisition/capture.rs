@@ -253,8 +253,10 @@ struct Recorder {
     entries: Vec<FrameEntry>,
     /// Per exposure series: (shortest exposure, saturated pixels in it, pixels).
     shortest: std::collections::BTreeMap<String, (f64, u64, u64)>,
-    /// Per (angle, pair), in recorded order: the shortest exposure's signal in DN/s, for the preview.
+    /// Per (angle, pair), in recorded order: the shortest exposure's signal in DN/s, box-averaged
+    /// to at most `THUMBNAIL_SIDE` pixels a side, for the preview.
     thumbnails: Vec<(String, f64, Vec<f32>)>,
+    /// The thumbnails' width (0 before the first light frame).
     width: usize,
     bias_dn: f64,
     saturation_dn: u16,
@@ -307,13 +309,9 @@ impl Recorder {
             if record.exposure_s < entry.0 {
                 let saturated = frame.pixels.iter().filter(|&&v| v >= self.saturation_dn).count() as u64;
                 *entry = (record.exposure_s, saturated, frame.pixels.len() as u64);
-                let signal = frame
-                    .pixels
-                    .iter()
-                    .map(|&v| ((v as f64 - self.bias_dn).max(0.0) / record.exposure_s) as f32)
-                    .collect();
+                let (signal, width) = thumbnail(&frame, self.bias_dn, record.exposure_s);
                 let key = devices::series_key(record.angle_deg, &Pair { excitation, emission: record.emission_nm });
-                self.width = frame.width;
+                self.width = width;
                 match self.thumbnails.iter_mut().find(|t| t.0 == key) {
                     Some(t) => *t = (key, record.exposure_s, signal),
                     None => self.thumbnails.push((key, record.exposure_s, signal)),
@@ -325,6 +323,30 @@ impl Recorder {
         self.files.push((file.clone(), write_out(ctx, encoded)));
         self.entries.push(FrameEntry { file, record });
     }
+}
+
+/// The preview's tiles are at most this many pixels a side: a contact sheet of a 4096² camera
+/// at full resolution would be gigabytes, and would hold every series' image until the end.
+const THUMBNAIL_SIDE: usize = 128;
+
+/// A frame's signal in DN/s (bias removed, clipped at zero), box-averaged by the smallest
+/// integer factor that brings both sides to at most `THUMBNAIL_SIDE` (1 for the main job's
+/// 128² frames: no averaging). Returns the pixels and the thumbnail's width.
+fn thumbnail(frame: &RawFrame, bias_dn: f64, exposure_s: f64) -> (Vec<f32>, usize) {
+    let factor = frame.width.max(frame.height).div_ceil(THUMBNAIL_SIDE).max(1);
+    let (width, height) = (frame.width.div_ceil(factor), frame.height.div_ceil(factor));
+    let mut sums = vec![0.0f64; width * height];
+    let mut counts = vec![0u32; width * height];
+    for y in 0..frame.height {
+        for x in 0..frame.width {
+            let signal = (frame.pixels[y * frame.width + x] as f64 - bias_dn).max(0.0) / exposure_s;
+            let tile = (y / factor) * width + x / factor;
+            sums[tile] += signal;
+            counts[tile] += 1;
+        }
+    }
+    let pixels = sums.iter().zip(&counts).map(|(s, &n)| (s / n.max(1) as f64) as f32).collect();
+    (pixels, width)
 }
 
 struct SessionResult {
@@ -576,6 +598,22 @@ fn write_out(ctx: &dyn Context, bytes: Vec<u8>) -> FileData {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn thumbnails_box_average_large_frames_and_keep_small_ones_exact() {
+        // 300 × 260 → factor 3 → 100 × 87 tiles, the last row of tiles two pixels high.
+        let (width, height) = (300, 260);
+        let pixels: Vec<u16> = (0..width * height).map(|i| (100 + (i % width) + 2 * (i / width)) as u16).collect();
+        let frame = RawFrame { width, height, pixels, timestamp_s: None };
+        let (tiles, tile_width) = thumbnail(&frame, 100.0, 0.5);
+        assert_eq!((tile_width, tiles.len()), (100, 100 * 87));
+        // Tile (x 1, y 0): x 3..6, y 0..3 → mean of x + 2y = 4 + 2 = 6 DN, over 0.5 s.
+        assert_eq!(tiles[1], 12.0);
+        // Last tile row: y 258, 259 → mean 2·258.5 = 517, plus x mean 298 for the last column.
+        assert_eq!(tiles[86 * 100 + 99], ((298.0 + 517.0) / 0.5) as f32);
+        let small = RawFrame { width: 8, height: 8, pixels: vec![90; 64], timestamp_s: None };
+        assert_eq!(thumbnail(&small, 100.0, 1.0), (vec![0.0; 64], 8));
+    }
 
     #[test]
     fn pairs_from_an_input_override_the_parameter() {

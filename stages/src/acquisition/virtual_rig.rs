@@ -38,6 +38,9 @@ struct PixelTerms {
     terms: AngularTerms,
 }
 
+/// Every pixel's terms at one turntable angle (None off the sphere).
+type AnglePixelTerms = Arc<Vec<Option<PixelTerms>>>;
+
 /// ∫∫ of each term for one wavelength setting, per layer.
 #[derive(Clone, Copy, Default)]
 struct LayerIntegrals {
@@ -56,7 +59,9 @@ pub struct Simulator {
     pub sensor: SensorModel,
     pub seed: u64,
     scale: f64,
-    geometry: Mutex<HashMap<u64, Arc<Vec<Option<PixelTerms>>>>>,
+    /// The pixel terms of the angle last asked for. One angle only: a session takes an angle's
+    /// frames together, and keeping every angle grew memory by 12 MB per angle at 512².
+    geometry: Mutex<Option<(u64, AnglePixelTerms)>>,
     spectral: Mutex<HashMap<(u64, u64, bool), Arc<Integrals>>>,
 }
 
@@ -94,14 +99,16 @@ impl Simulator {
             sensor,
             seed,
             scale: REFERENCE_RATE / reference,
-            geometry: Mutex::new(HashMap::new()),
+            geometry: Mutex::new(None),
             spectral: Mutex::new(HashMap::new()),
         }
     }
 
-    fn pixel_terms(&self, angle_deg: f64) -> Arc<Vec<Option<PixelTerms>>> {
-        if let Some(cached) = self.geometry.lock().unwrap().get(&angle_deg.to_bits()) {
-            return cached.clone();
+    fn pixel_terms(&self, angle_deg: f64) -> AnglePixelTerms {
+        if let Some((angle, cached)) = self.geometry.lock().unwrap().as_ref() {
+            if *angle == angle_deg.to_bits() {
+                return cached.clone();
+            }
         }
         let layers = self.material.layers();
         let terms: Vec<Option<PixelTerms>> = self
@@ -120,7 +127,7 @@ impl Simulator {
             })
             .collect();
         let terms = Arc::new(terms);
-        self.geometry.lock().unwrap().insert(angle_deg.to_bits(), terms.clone());
+        *self.geometry.lock().unwrap() = Some((angle_deg.to_bits(), terms.clone()));
         terms
     }
 

@@ -23,10 +23,9 @@ use crate::schema::merge::{MergeInfo, Setting};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use stage_api::{
-    Artifact, Context, FileData, Inputs, JobResources, NpyWriter, Outputs, ParamError, Params, Port, StageError,
-    StageKind,
+    ArrayView, Artifact, Context, FileData, Inputs, JobResources, NpyWriter, Outputs, ParamError, Params, Port,
+    StageError, StageKind,
 };
-use std::borrow::Cow;
 use std::collections::BTreeMap;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -106,6 +105,7 @@ impl StageKind for Calibrate {
             value.write(&row.value)?;
             variance.write(&row.variance)?;
             valid.write(&row.valid)?;
+            sample.release_setting(s);
             ctx.progress(s as u64 + 1, sample.info.settings.len() as u64);
         }
         let artifact = calibrated.artifact(
@@ -117,13 +117,18 @@ impl StageKind for Calibrate {
         )?;
         // The metrics read the output back from the store's file (page cache, not a copy).
         let (values, valids) = (artifact.array::<f32>("value.npy")?, artifact.array::<u8>("valid.npy")?);
-        let reciprocity = reciprocity_residual(&calibrated, &values, &valids, &sample, &geometry, &angles);
+        // Each metric pass gives back a setting's pages of the output once it has read them.
+        let done = |s: usize| {
+            values.release_rows(s..s + 1);
+            valids.release_rows(s..s + 1);
+        };
+        let reciprocity = reciprocity_residual(&calibrated, &values, &valids, &sample, &geometry, &angles, done);
         let mut outputs = Outputs::default()
             .metric("reciprocity_residual", reciprocity)
             .metric("uncorrected_crosstalk_settings", calibrated.uncorrected as f64);
         if let Some(material) = sample.info.material.as_deref().and_then(materials::by_name) {
             for (name, value) in
-                truth_errors(&calibrated, &values, &valids, &sample, &geometry, &material, params.truth_pixels)
+                truth_errors(&calibrated, &values, &valids, &sample, &geometry, &material, params.truth_pixels, done)
             {
                 outputs = outputs.metric(name, value);
             }
@@ -133,13 +138,12 @@ impl StageKind for Calibrate {
     }
 }
 
-/// A merged capture read back.
 /// A merged capture, viewed in place.
 struct Merged<'a> {
     info: MergeInfo,
-    radiance: Cow<'a, [f32]>,
-    variance: Cow<'a, [f32]>,
-    valid: Cow<'a, [u8]>,
+    radiance: ArrayView<'a, f32>,
+    variance: ArrayView<'a, f32>,
+    valid: ArrayView<'a, u8>,
     pixels: usize,
 }
 
@@ -147,9 +151,9 @@ impl<'a> Merged<'a> {
     fn read(artifact: &'a Artifact, port: &str) -> Result<Merged<'a>, StageError> {
         let info: MergeInfo = artifact.json("merge.json")?;
         let pixels = info.setup.width * info.setup.height;
-        let radiance = artifact.array::<f32>("radiance.npy")?.into_cow();
-        let variance = artifact.array::<f32>("variance.npy")?.into_cow();
-        let valid = artifact.array::<u8>("valid.npy")?.into_cow();
+        let radiance = artifact.array::<f32>("radiance.npy")?;
+        let variance = artifact.array::<f32>("variance.npy")?;
+        let valid = artifact.array::<u8>("valid.npy")?;
         if [radiance.len(), variance.len(), valid.len()].iter().any(|&n| n != info.settings.len() * pixels) {
             return Err(StageError::Input {
                 port: port.into(),
@@ -157,6 +161,15 @@ impl<'a> Merged<'a> {
             });
         }
         Ok(Merged { info, radiance, variance, valid, pixels })
+    }
+
+    /// Gives back the mapped pages of setting `s` (a diagonal setting read again later is
+    /// faulted back in from the page cache), so that resident memory does not grow with the
+    /// number of settings.
+    fn release_setting(&self, s: usize) {
+        self.radiance.release_rows(s..s + 1);
+        self.variance.release_rows(s..s + 1);
+        self.valid.release_rows(s..s + 1);
     }
 
     /// Per (excitation, emission): the Lambertian level m/cosθ_i (median over well-lit pixels),
@@ -487,6 +500,7 @@ fn reciprocity_residual(
     sample: &Merged,
     geometry: &Geometry,
     angles: &[f64],
+    setting_done: impl Fn(usize),
 ) -> f64 {
     let setup = &sample.info.setup;
     let (mut sum, mut count) = (0.0, 0usize);
@@ -523,6 +537,7 @@ fn reciprocity_residual(
                 count += 1;
             }
         }
+        setting_done(s);
     }
     if count > 0 {
         (sum / count as f64).sqrt()
@@ -571,6 +586,7 @@ fn truth_errors(
     geometry: &Geometry,
     material: &materials::Material,
     per_angle: usize,
+    setting_done: impl Fn(usize),
 ) -> Vec<(&'static str, f64)> {
     let emission = spectra::emission_bands();
     let excitation = spectra::excitation_bands();
@@ -623,6 +639,7 @@ fn truth_errors(
                     }
                 }
             }
+            setting_done(s);
         }
     }
     let ratio = |e: f64, t: f64| if t > 0.0 { (e / t).sqrt() } else { f64::NAN };
@@ -657,6 +674,7 @@ mod tests {
         let radiance: Vec<f32> =
             settings.iter().flat_map(|s| sim.rates(s.angle_deg, Some(s.excitation), s.emission_nm)).collect();
         let n = radiance.len();
+        let valid: Vec<u8> = radiance.iter().map(|&r| u8::from(r > 0.0)).collect();
         let info = MergeInfo {
             units: String::new(),
             settings,
@@ -666,13 +684,14 @@ mod tests {
             material: Some(material.into()),
             acquisition_hours: None,
         };
-        Merged {
-            info,
-            valid: radiance.iter().map(|&r| u8::from(r > 0.0)).collect(),
-            variance: vec![1.0; n].into(),
-            radiance: radiance.into(),
-            pixels: setup.width * setup.height,
-        }
+        let shape = [info.settings.len(), setup.height, setup.width];
+        let artifact = Artifact::new("merged")
+            .with_json("merge.json", &info)
+            .with_npy_slice("radiance.npy", &shape, &radiance)
+            .with_npy_slice("variance.npy", &shape, &vec![1.0f32; n])
+            .with_npy_slice("valid.npy", &shape, &valid);
+        // Tests only: the views borrow the artifact for the rest of the test process.
+        Merged::read(Box::leak(Box::new(artifact)), "radiance").unwrap()
     }
 
     fn residual(sample: &Merged, assumed: Setup) -> f64 {
@@ -691,7 +710,7 @@ mod tests {
             values.extend(row.value);
             valids.extend(row.valid);
         }
-        reciprocity_residual(&c, &values, &valids, &sample, &geometry, &angles)
+        reciprocity_residual(&c, &values, &valids, &sample, &geometry, &angles, |_| {})
     }
 
     fn clone<'a>(m: &Merged<'a>) -> Merged<'a> {

@@ -174,9 +174,13 @@ const PREVIEW_SETTINGS: usize = 12;
 fn decode_frame(capture: &Artifact, manifest: &Manifest, frame: usize) -> Result<Vec<u16>, StageError> {
     let (width, height, max_dn) = (manifest.setup.width, manifest.setup.height, manifest.sensor.max_dn());
     let entry = &manifest.frames[frame];
-    let bytes = capture.file(&entry.file)?;
-    dataset::decode_frame_file(&entry.file, bytes, width, height, max_dn)
-        .map_err(|m| StageError::Input { port: "capture".into(), message: format!("{}: {m}", entry.file) })
+    let data = capture.data(&entry.file)?;
+    let decoded = dataset::decode_frame_file(&entry.file, data.as_bytes(), width, height, max_dn)
+        .map_err(|m| StageError::Input { port: "capture".into(), message: format!("{}: {m}", entry.file) });
+    // Each frame is decoded once (darks are kept decoded): its mapped pages can go, or the
+    // resident set grows with every frame of the capture.
+    data.release(0..data.as_bytes().len());
+    decoded
 }
 
 struct Series {

@@ -44,6 +44,9 @@ pub struct Report {
     pub chosen_render: Rendered,
     pub reference_seconds: f64,
     pub candidate_seconds: Vec<(Reduction, f64)>,
+    /// Seconds spent rendering candidates that were not rendered before (for the stage's
+    /// samples per second).
+    pub fresh_seconds: f64,
     pub final_p95: Vec<f64>,
     pub cost_ratio: f64,
 }
@@ -66,7 +69,7 @@ pub fn choose(
     job: &Job,
     budget: f64,
     reference: &Rendered,
-    rendered: &mut BTreeMap<Reduction, Rendered>,
+    rendered: &BTreeMap<Reduction, Rendered>,
     ctx: &dyn Context,
     progress: &Progress,
 ) -> Result<Report, StageError> {
@@ -75,11 +78,19 @@ pub fn choose(
     let sphere_mask = |k: usize| -> Vec<bool> { surface.iter().map(|&s| s == k as i32).collect() };
     let mut table = vec![];
     let mut candidate_seconds = vec![];
+    let mut fresh_seconds = 0.0;
     for reduction in candidates(job) {
-        if let std::collections::btree_map::Entry::Vacant(slot) = rendered.entry(reduction) {
-            slot.insert(job.render(job.uniform_assignment(reduction), ctx, progress)?.image_only());
-        }
-        let r = &rendered[&reduction];
+        // A candidate the stage did not render for its comparisons is rendered here, measured
+        // and dropped (an image per candidate, 9 MB each at 256 × 128, is not kept).
+        let fresh;
+        let r = match rendered.get(&reduction) {
+            Some(r) => r,
+            None => {
+                fresh = job.render(job.uniform_assignment(reduction), ctx, progress)?.image_only();
+                fresh_seconds += fresh.seconds;
+                &fresh
+            }
+        };
         candidate_seconds.push((reduction, r.seconds));
         let map = super::output::delta_e_map(&r.image, &reference.image, exposure);
         for k in 0..job.sphere_count() {
@@ -110,7 +121,15 @@ pub fn choose(
     let chosen_render = job.render(chosen, ctx, progress)?;
     let map = super::output::delta_e_map(&chosen_render.image, &reference.image, exposure);
     let final_p95 = (0..job.sphere_count()).map(|k| masked_stats(&map, &sphere_mask(k)).1).collect();
-    Ok(Report { table, chosen_render, reference_seconds: reference.seconds, candidate_seconds, final_p95, cost_ratio })
+    Ok(Report {
+        table,
+        chosen_render,
+        reference_seconds: reference.seconds,
+        candidate_seconds,
+        fresh_seconds,
+        final_p95,
+        cost_ratio,
+    })
 }
 
 fn row(sphere: usize, representation: &super::Representation, mean: f64, p95: f64, budget: f64) -> Row {

@@ -385,8 +385,10 @@ impl<'a> Job<'a> {
             summary.vs_analytic = Some([mean, p95]);
             files.push(("analytic.png".into(), output::png(&r.image, exposure)));
         }
+        let mut budget_seconds = 0.0;
         if let Some(budget_delta_e) = self.params.budget_delta_e {
-            let report = budget::choose(self, budget_delta_e, &reference, &mut rendered, ctx, &progress)?;
+            let report = budget::choose(self, budget_delta_e, &reference, &rendered, ctx, &progress)?;
+            budget_seconds = report.fresh_seconds;
             outputs = report.metrics(outputs);
             files.push(("budget.png".into(), output::png(&report.chosen_render.image, exposure)));
             summary.budget = Some(report.table);
@@ -394,7 +396,7 @@ impl<'a> Job<'a> {
 
         let mut reference_row = vec![(&reference.image, vec![0.0; mask.len()])];
         reference_row.extend(sheet.iter().map(|(reduction, map)| (&rendered[reduction].image, map.clone())));
-        let total_seconds: f64 = reference.seconds + rendered.values().map(|r| r.seconds).sum::<f64>();
+        let total_seconds: f64 = reference.seconds + rendered.values().map(|r| r.seconds).sum::<f64>() + budget_seconds;
         let samples = (renders as f64) * (self.params.width * self.params.height * self.params.samples) as f64;
         let noise = relative_noise(&reference.image, &mask);
         summary.representations =

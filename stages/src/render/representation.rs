@@ -21,6 +21,7 @@ use super::colour::{EMISSION_BANDS, EXCITATION_BANDS};
 use super::light_spectra::{colour_group, LightBands};
 use crate::acquisition::materials::{Material, Vec3};
 use crate::acquisition::spectra::{self, Excitation};
+use crate::linalg::principal_axes::{principal_axes, RowBlocks};
 use crate::processing::binning::{self, Parameterization};
 use crate::schema::brrdf::BinnedBrrdf;
 use std::collections::BTreeMap;
@@ -512,20 +513,45 @@ impl Representation {
     }
 }
 
-/// Mean and every principal direction over pairs of the binned values (f64, faer thin SVD of
-/// the mean-subtracted cells × pairs matrix); empty directions if the SVD fails.
+/// Mean and every principal direction over pairs of the binned values (the mean-subtracted
+/// cells × pairs matrix, decomposed by `principal_axes` block by block: the matrix and an SVD's
+/// workspace, 1.1 GB of address space at 32³, are never allocated); empty directions if the
+/// decomposition fails.
 fn principal_directions(brrdf: &MeasuredBrrdf) -> PrincipalDirections {
     let n = spectra::all_pairs().len();
     let cells = brrdf.bins.pow(3);
     let row = |cell: usize| &brrdf.values[cell * n..(cell + 1) * n];
     let mean: Vec<f64> = (0..n).map(|p| (0..cells).map(|c| row(c)[p] as f64).sum::<f64>() / cells as f64).collect();
-    crate::linalg::deterministic();
-    let centred = faer::Mat::<f64>::from_fn(cells, n, |c, p| row(c)[p] as f64 - mean[p]);
-    let directions = match centred.thin_svd() {
-        Ok(svd) => (0..n.min(cells)).map(|j| (0..n).map(|p| svd.V()[(p, j)]).collect()).collect(),
+    let centred = CentredCells { values: &brrdf.values, mean: &mean };
+    let directions = match principal_axes(&centred) {
+        Ok(axes) => (0..n.min(cells)).map(|j| (0..n).map(|p| axes.axes[(p, j)]).collect()).collect(),
         Err(_) => vec![],
     };
     (mean, directions)
+}
+
+/// The binned values as a cells × pairs matrix, mean subtracted, read block by block.
+struct CentredCells<'a> {
+    values: &'a [f32],
+    mean: &'a [f64],
+}
+
+impl RowBlocks for CentredCells<'_> {
+    fn rows(&self) -> usize {
+        self.values.len() / self.mean.len()
+    }
+    fn columns(&self) -> usize {
+        self.mean.len()
+    }
+    fn fill(&self, start: usize, mut block: faer::MatMut<'_, f64>) {
+        let n = self.mean.len();
+        for i in 0..block.nrows() {
+            let row = &self.values[(start + i) * n..(start + i + 1) * n];
+            for (p, &v) in row.iter().enumerate() {
+                block[(i, p)] = v as f64 - self.mean[p];
+            }
+        }
+    }
 }
 
 /// Mean + k principal components: a constant grid with the mean's map, and k coefficient grids.

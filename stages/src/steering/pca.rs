@@ -6,9 +6,9 @@
 //! dominates the first components.
 
 use crate::acquisition::spectra::{self, Excitation};
+use crate::linalg::principal_axes::{principal_axes, Route, RowBlocks};
 use crate::schema::basis::PcaInfo;
 use crate::schema::calibration::CalibrationInfo;
-use crate::steering::principal_axes::{principal_axes, Route, RowBlocks};
 use serde::{Deserialize, Serialize};
 use stage_api::npy::Array;
 use stage_api::{Artifact, Context, Inputs, JobResources, Outputs, ParamError, Params, Port, StageError, StageKind};

@@ -125,6 +125,18 @@ impl<'a> Samples<'a> {
     pub fn wo(&self, angle: usize, p: usize) -> [f64; 3] {
         Samples::direction(&self.wo, angle, self.pixels, p)
     }
+
+    /// Gives back the mapped pages of one angle's images and directions once they are read, so
+    /// that resident memory does not grow with the number of angles.
+    pub fn release_angle(&self, angle: usize) {
+        for (s, _) in self.info.angle_index.iter().enumerate().filter(|(_, &a)| a == angle) {
+            self.value.release_rows(s..s + 1);
+            self.variance.release_rows(s..s + 1);
+            self.valid.release_rows(s..s + 1);
+        }
+        self.wi.release_rows(angle..angle + 1);
+        self.wo.release_rows(angle..angle + 1);
+    }
 }
 
 pub(super) fn check_compatible(dense: &Samples, sparse: &Samples) -> Result<(), StageError> {
@@ -154,11 +166,13 @@ pub(super) struct Reference<'a> {
     pub samples: Samples<'a>,
     /// Per sparse angle, per basis pair: the reference's setting.
     settings: Vec<Vec<Option<usize>>>,
+    /// Per sparse angle: the reference's angle.
+    angles: Vec<usize>,
 }
 
 impl<'a> Reference<'a> {
     pub fn new(samples: Samples<'a>, basis: &Basis, sparse: &Samples) -> Result<Reference<'a>, StageError> {
-        let mut settings = vec![];
+        let (mut settings, mut angles) = (vec![], vec![]);
         for &a in &sparse.info.angles_deg {
             let Some(r) = samples.info.angles_deg.iter().position(|&x| x == a) else {
                 return Err(StageError::Input {
@@ -166,6 +180,7 @@ impl<'a> Reference<'a> {
                     message: format!("the reference lacks the sparse angle {a}°: capture it at every sparse angle"),
                 });
             };
+            angles.push(r);
             settings.push(
                 basis
                     .pairs
@@ -186,7 +201,12 @@ impl<'a> Reference<'a> {
                 message: "the reference's frames differ in size from the sparse capture's".into(),
             });
         }
-        Ok(Reference { samples, settings })
+        Ok(Reference { samples, settings, angles })
+    }
+
+    /// See [`Samples::release_angle`]; `angle` is a sparse angle.
+    pub fn release_angle(&self, angle: usize) {
+        self.samples.release_angle(self.angles[angle]);
     }
 
     /// The reference's value of every basis pair at pixel p of sparse angle `angle` (NaN where

@@ -165,6 +165,10 @@ impl StageKind for Reconstruct {
                 comparer.add(&basis, &sparse, a, &reconstructed);
             }
             output.append(a, &reconstructed)?;
+            sparse.release_angle(a);
+            if let Some(reference) = &reference {
+                reference.release_angle(a);
+            }
             angles.push(reconstructed.summary);
             ctx.progress(a as u64 + 1, sparse.info.angles_deg.len() as u64);
         }
