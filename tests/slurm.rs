@@ -32,14 +32,10 @@ fn outputs(stdout: &[u8]) -> BTreeMap<String, serde_json::Value> {
 
 /// The main job at 32² frames, with no `slurm` overrides: the stages that ask for 4 CPUs are
 /// clamped to the test node's 2 by the executor, which asks `sinfo` what the partition offers.
+/// The main job exactly as `pipelines/capture.toml` declares it (128² frames), no overrides.
 fn main_job_args(store: &str) -> Vec<String> {
     let file = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/capture.toml");
-    let mut args: Vec<String> =
-        vec!["run".into(), file.display().to_string(), "--json".into(), "--store".into(), store.into()];
-    for stage in ["dense", "spectralon", "sparse"] {
-        args.extend(["--set".into(), format!("{stage}.width=32"), "--set".into(), format!("{stage}.height=32")]);
-    }
-    args
+    vec!["run".into(), file.display().to_string(), "--json".into(), "--store".into(), store.into()]
 }
 
 /// The id of the job named `name` once `squeue` lists it (in `state`, if not empty).
@@ -77,7 +73,7 @@ fn the_main_job_under_slurm_gives_the_local_run_s_hashes() {
     let summary = events(&String::from_utf8_lossy(&slurm.stdout));
     assert_eq!(summary["slurm"]["submitted"], 12, "the 12 pure stages are jobs; the 3 captures ran here");
     // The merge's kind asks for 4 CPUs: clamped to the node's 2. Its memory comes from its input
-    // (256 MB + 1.25 × 1.5 × the capture's MB), not from a fixed 8 GB.
+    // (256 MB + 1.25 × 1.0 × the capture's MB), not from a fixed 8 GB.
     let script = std::fs::read_dir(ws.path().join("shared/slurm"))
         .unwrap()
         .map(|e| e.unwrap().path())
@@ -88,7 +84,7 @@ fn the_main_job_under_slurm_gives_the_local_run_s_hashes() {
     let capture_bytes =
         events(&String::from_utf8_lossy(&local.stdout))["dense"]["outputs"]["capture"]["bytes"].as_f64().unwrap();
     let memory: f64 = text.split("#SBATCH --mem=").nth(1).unwrap().split('M').next().unwrap().parse().unwrap();
-    let expected = 256.0 + (1.25 * 1.5 * capture_bytes / 1e6).ceil();
+    let expected = 256.0 + (1.25 * 1.0 * capture_bytes / 1e6).ceil();
     assert_eq!(memory, expected, "{text}");
     // The action records were written on the compute node by `pipeline exec`, and a rerun
     // under Slurm submits nothing.

@@ -75,7 +75,7 @@ impl StageKind for Calibrate {
         ]
     }
     fn job_resources(_: &CalibrateParams) -> JobResources {
-        JobResources { cpus: 2, memory_mb: 256, memory_per_input_mb: 2.0, time_limit_minutes: 60 }
+        JobResources { cpus: 2, memory_mb: 256, memory_per_input_mb: 1.0, time_limit_minutes: 60 }
     }
     fn outputs() -> Vec<Port> {
         vec![Port::new(

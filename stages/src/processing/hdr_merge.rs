@@ -88,7 +88,7 @@ impl StageKind for HdrMerge {
         )]
     }
     fn job_resources(_: &MergeParams) -> JobResources {
-        JobResources { cpus: 4, memory_mb: 256, memory_per_input_mb: 1.5, time_limit_minutes: 60 }
+        JobResources { cpus: 4, memory_mb: 256, memory_per_input_mb: 1.0, time_limit_minutes: 60 }
     }
 
     fn run(params: &MergeParams, inputs: &Inputs, ctx: &dyn Context) -> Result<Outputs, StageError> {
@@ -105,8 +105,10 @@ impl StageKind for HdrMerge {
         let (mut radiance, mut variance, mut valid) =
             (NpyWriter::create(ctx, &shape)?, NpyWriter::create(ctx, &shape)?, NpyWriter::create(ctx, &shape)?);
         // One series at a time: its light frames are decoded, merged, written and dropped; dark
-        // frames are decoded once and kept (a handful per exposure, shared across series).
+        // frames are decoded once and kept while the series of one angle use them (a handful
+        // per exposure), then dropped: kept for every angle they grew memory with the angles.
         let mut dark_cache: BTreeMap<usize, Vec<u16>> = BTreeMap::new();
+        let mut cached_angle: Option<u64> = None;
         let mut preview: Vec<Vec<f32>> = vec![];
         for (done, serie) in series.iter().enumerate() {
             if ctx.cancelled() {
@@ -114,6 +116,11 @@ impl StageKind for HdrMerge {
             }
             let records: Vec<&FrameRecord> = serie.frames.iter().map(|&f| &manifest.frames[f].record).collect();
             let dark_of: Vec<Option<usize>> = records.iter().map(|r| darks.find(r.angle_deg, r.exposure_s)).collect();
+            let angle = serie.setting.angle_deg.to_bits();
+            if cached_angle != Some(angle) {
+                dark_cache.retain(|d, _| dark_of.contains(&Some(*d)));
+                cached_angle = Some(angle);
+            }
             for &d in dark_of.iter().flatten() {
                 if let std::collections::btree_map::Entry::Vacant(slot) = dark_cache.entry(d) {
                     slot.insert(decode_frame(capture, &manifest, d)?);

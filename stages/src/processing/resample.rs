@@ -105,13 +105,16 @@ impl StageKind for Resample {
         let direction =
             |data: &[f32], k: usize| -> Vec3 { [data[k * 3] as f64, data[k * 3 + 1] as f64, data[k * 3 + 2] as f64] };
         // The bin of every pixel at every angle, once: it is the same for all the angle's pairs.
-        let bin_of: Vec<u32> = (0..angles * pixels)
-            .into_par_iter()
-            .map(|k| {
+        // Angle by angle, giving back each angle's direction pages once binned.
+        let mut bin_of: Vec<u32> = Vec::with_capacity(angles * pixels);
+        for a in 0..angles {
+            bin_of.par_extend((a * pixels..(a + 1) * pixels).into_par_iter().map(|k| {
                 let coordinates = params.parameterization.coordinates(direction(&wi, k), direction(&wo, k));
                 binning::bin_of(coordinates, params.bins).map_or(u32::MAX, |b| b as u32)
-            })
-            .collect();
+            }));
+            wi.release_rows(a..a + 1);
+            wo.release_rows(a..a + 1);
+        }
         let mut settings_of_pair = vec![vec![]; pairs.len()];
         for (s, setting) in info.settings.iter().enumerate() {
             let Excitation::Band(li) = setting.excitation else { continue };

@@ -97,7 +97,7 @@ impl StageKind for Pca {
         )]
     }
     fn job_resources(_: &PcaParams) -> JobResources {
-        JobResources { cpus: 2, memory_mb: 256, memory_per_input_mb: 2.0, time_limit_minutes: 30 }
+        JobResources { cpus: 2, memory_mb: 256, memory_per_input_mb: 1.0, time_limit_minutes: 30 }
     }
 
     fn run(params: &PcaParams, inputs: &Inputs, _ctx: &dyn Context) -> Result<Outputs, StageError> {
