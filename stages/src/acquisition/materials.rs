@@ -20,7 +20,7 @@
 
 use crate::acquisition::bfc;
 use crate::acquisition::spectra::{self, Spectrum, GRID_LEN};
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 
 /// A direction in the local frame of the surface (normal = +z).
 pub type Vec3 = [f64; 3];
@@ -104,6 +104,18 @@ pub struct Layer {
     pub fluorescence: Option<Arc<Vec<f64>>>,
     /// β of the emission's angular profile g(θ_o).
     pub emission_anisotropy: f64,
+    /// The band averages `band_matrix` needs, computed on first use (they do not depend on
+    /// direction: without them every pixel's truth took 68,000 kernel lookups).
+    pub band_averages: OnceLock<Arc<BandAverages>>,
+}
+
+/// A layer's spectra averaged over the measurement's 20 nm bands, 20 nodes a side.
+#[derive(Debug)]
+pub struct BandAverages {
+    /// Per emission band: the mean diffuse reflectance over the band.
+    pub diffuse: Vec<f64>,
+    /// [o][i]: the kernel's mean over the band square, times the band width (nm⁻¹ sr⁻¹ · nm).
+    pub fluorescence: Vec<Vec<f64>>,
 }
 
 impl Layer {
@@ -292,37 +304,65 @@ impl Material {
     fn band_matrix_of(&self, layers: &[(&Layer, f64)], wi: Vec3, wo: Vec3) -> Vec<Vec<f64>> {
         let emission = spectra::emission_bands();
         let excitation = spectra::excitation_bands();
-        let half = spectra::BAND_WIDTH / 2.0;
-        let samples = 20;
-        let nodes: Vec<f64> =
-            (0..samples).map(|k| -half + spectra::BAND_WIDTH * (k as f64 + 0.5) / samples as f64).collect();
         let mut matrix = vec![vec![0.0; excitation.len()]; emission.len()];
-        for (o, &lo) in emission.iter().enumerate() {
-            for (i, &li) in excitation.iter().enumerate() {
-                if lo < li {
-                    continue;
-                }
-                let mut total = 0.0;
-                for &(layer, share) in layers {
-                    let mut value = 0.0;
+        for &(layer, share) in layers {
+            // The angular terms do not depend on wavelength, the band averages not on direction.
+            let a = self.angular_terms(layer, wi, wo);
+            let averages = layer.band_averages();
+            for (o, &lo) in emission.iter().enumerate() {
+                for (i, &li) in excitation.iter().enumerate() {
+                    if lo < li {
+                        continue;
+                    }
+                    let mut value = a.emission * averages.fluorescence[o][i];
                     if lo == li {
-                        value +=
-                            nodes.iter().map(|d| self.reflective(layer, wi, wo, lo + d)).sum::<f64>() / samples as f64;
+                        value += a.specular + a.diffuse * averages.diffuse[o];
                     }
-                    let mut fl = 0.0;
-                    for dout in &nodes {
-                        for din in &nodes {
-                            fl += self.fluorescent(layer, wi, wo, lo + dout, li + din);
-                        }
-                    }
-                    // (1/w) ∫∫ over a w×w square with samples² points: mean × w² / w.
-                    value += fl / (samples * samples) as f64 * spectra::BAND_WIDTH;
-                    total += share * value;
+                    matrix[o][i] += share * value;
                 }
-                matrix[o][i] = total;
             }
         }
         matrix
+    }
+}
+
+impl Layer {
+    /// Band averages of the diffuse reflectance and the fluorescence kernel (midpoint rule, 20
+    /// nodes per 20 nm band), computed once per layer.
+    pub fn band_averages(&self) -> &BandAverages {
+        self.band_averages.get_or_init(|| {
+            let emission = spectra::emission_bands();
+            let excitation = spectra::excitation_bands();
+            let half = spectra::BAND_WIDTH / 2.0;
+            let samples = 20;
+            let nodes: Vec<f64> =
+                (0..samples).map(|k| -half + spectra::BAND_WIDTH * (k as f64 + 0.5) / samples as f64).collect();
+            let diffuse = emission
+                .iter()
+                .map(|&lo| nodes.iter().map(|d| self.diffuse.at(lo + d)).sum::<f64>() / samples as f64)
+                .collect();
+            let fluorescence = emission
+                .iter()
+                .map(|&lo| {
+                    excitation
+                        .iter()
+                        .map(|&li| {
+                            if lo < li || self.fluorescence.is_none() {
+                                return 0.0;
+                            }
+                            let total: f64 = nodes
+                                .iter()
+                                .flat_map(|dout| nodes.iter().map(move |din| (dout, din)))
+                                .map(|(dout, din)| self.kernel(lo + dout, li + din))
+                                .sum();
+                            // (1/w) ∫∫ over a w×w square with samples² points: mean × w² / w.
+                            total / (samples * samples) as f64 * spectra::BAND_WIDTH
+                        })
+                        .collect()
+                })
+                .collect();
+            Arc::new(BandAverages { diffuse, fluorescence })
+        })
     }
 }
 
@@ -407,11 +447,18 @@ fn fluorescent_layer(reflectance: impl Fn(f64) -> f64, f: Fluorophore, anisotrop
         lobe: DiffuseLobe::Lambert,
         fluorescence: Some(f.kernel()),
         emission_anisotropy: anisotropy,
+        band_averages: OnceLock::new(),
     }
 }
 
 fn plain_layer(reflectance: impl Fn(f64) -> f64, lobe: DiffuseLobe) -> Layer {
-    Layer { diffuse: Spectrum::from_fn(reflectance), lobe, fluorescence: None, emission_anisotropy: 0.0 }
+    Layer {
+        diffuse: Spectrum::from_fn(reflectance),
+        lobe,
+        fluorescence: None,
+        emission_anisotropy: 0.0,
+        band_averages: OnceLock::new(),
+    }
 }
 
 const GLOSSY: Coat = Coat { ior: 1.5, alpha: 0.03 };
@@ -617,7 +664,13 @@ pub fn layer_from_donaldson(m: &bfc::DonaldsonMatrix) -> Layer {
             phi[o * GRID_LEN + i] = table(lo, li) / (std::f64::consts::PI * step);
         }
     }
-    Layer { diffuse, lobe: DiffuseLobe::Lambert, fluorescence: Some(Arc::new(phi)), emission_anisotropy: 0.0 }
+    Layer {
+        diffuse,
+        lobe: DiffuseLobe::Lambert,
+        fluorescence: Some(Arc::new(phi)),
+        emission_anisotropy: 0.0,
+        band_averages: OnceLock::new(),
+    }
 }
 
 fn interpolate(points: &[(f64, f64)], x: f64) -> f64 {

@@ -140,6 +140,9 @@ impl StageKind for HdrMerge {
                 .collect();
             let merged = merge_series(&exposures, &manifest.sensor, params, pixels)?;
             accuracy.add(serie, &merged, truth.as_ref().map(|t| t.row(done)));
+            if let Some(truth) = &truth {
+                truth.release(done);
+            }
             radiance.write(&merged.radiance)?;
             variance.write(&merged.variance)?;
             valid.write(&merged.valid)?;
@@ -407,6 +410,12 @@ impl<'a> TruthRates<'a> {
     fn row(&self, s: usize) -> &[f32] {
         let r = self.rows[s];
         &self.rates[r * self.pixels..(r + 1) * self.pixels]
+    }
+
+    /// Gives back the mapped pages of setting `s`'s truth once compared (the truth of 29 angles
+    /// × 5 pairs at 512² is 152 MB).
+    fn release(&self, s: usize) {
+        self.rates.release_rows(self.rows[s]..self.rows[s] + 1);
     }
 }
 

@@ -203,6 +203,19 @@ pub(super) fn reconstruct_angle(
     let (mut value, mut variance, mut valid) =
         (vec![0f32; n * pixels], vec![f32::INFINITY; n * pixels], vec![0u8; n * pixels]);
     let (mut iterations, mut invalid_inputs) = (0, 0);
+    if !model.nonlinear && !basis.saturated {
+        invalid_inputs = linear_blocks(sparse, angle, model, &mut value, &mut variance, &mut valid);
+        let summary = AngleSummary {
+            angle_deg,
+            measured: model.measurements.len(),
+            cond: model.cond,
+            truncated: model.truncated,
+            iterations: 0,
+            invalid_inputs,
+            unused_settings: model.unused_settings,
+        };
+        return ReconstructedAngle { summary, value, variance, valid };
+    }
     // Pixels are solved in blocks so that only one block's per-pixel results exist at a time
     // (all of them at once were more memory than the angle's output).
     for start in (0..pixels).step_by(PIXEL_BLOCK) {
@@ -243,6 +256,91 @@ pub(super) fn reconstruct_angle(
         unused_settings: model.unused_settings,
     };
     ReconstructedAngle { summary, value, variance, valid }
+}
+
+/// The linear, unsaturated case of Eq. 8 (the default): value = offset + G·m and variance =
+/// (G∘G)·σ², evaluated pair by pair (in parallel over pairs, each writing its own row of the
+/// output in place) over chunks of pixels, so that the inner loop runs over pixels with no
+/// reduction to reorder and the compiler vectorises it. The operations are those of
+/// `solve_pixel`, in the same order, so the results are bit-identical to it. Returns the pixels
+/// with some measured pair valid but not all (or a result that is not finite).
+fn linear_blocks(
+    sparse: &Samples,
+    angle: usize,
+    model: &AngleModel,
+    value: &mut [f32],
+    variance: &mut [f32],
+    valid: &mut [u8],
+) -> usize {
+    let pixels = sparse.pixels;
+    let m = model.measurements.len();
+    let has_geometry: Vec<bool> = (0..pixels).map(|p| sparse.wi(angle, p)[2].is_finite()).collect();
+    let mut usable = has_geometry.clone();
+    let mut measured_somewhere = vec![false; pixels];
+    let (mut measured, mut variances) = (vec![vec![0.0f64; pixels]; m], vec![vec![0.0f64; pixels]; m]);
+    for (j, x) in model.measurements.iter().enumerate() {
+        let row = x.setting * pixels..(x.setting + 1) * pixels;
+        let (v, var, ok) = (&sparse.value[row.clone()], &sparse.variance[row.clone()], &sparse.valid[row]);
+        for p in 0..pixels {
+            let (v, var) = (v[p] as f64, var[p] as f64);
+            measured_somewhere[p] |= ok[p] == 1;
+            usable[p] &= ok[p] == 1 && v.is_finite() && var.is_finite();
+            measured[j][p] = v;
+            variances[j][p] = var;
+        }
+    }
+    let not_finite: Vec<Vec<usize>> = value
+        .par_chunks_mut(pixels)
+        .zip(variance.par_chunks_mut(pixels))
+        .zip(valid.par_chunks_mut(pixels))
+        .enumerate()
+        .map(|(c, ((values, vars), valids))| {
+            let gain: Vec<f64> = (0..m).map(|j| model.gain[(c, j)]).collect();
+            // (1·g·1)² in `solve_pixel`: the same bits as g·g.
+            let gain_squared: Vec<f64> = gain.iter().map(|g| g * g).collect();
+            let mut not_finite = vec![];
+            const CHUNK: usize = 1024;
+            // Sums start at −0.0, as `Iterator::sum` does (x + −0.0 is x for every x, zeros too).
+            let (mut y, mut s2) = ([-0.0f64; CHUNK], [-0.0f64; CHUNK]);
+            for start in (0..pixels).step_by(CHUNK) {
+                let len = CHUNK.min(pixels - start);
+                y[..len].fill(-0.0);
+                s2[..len].fill(-0.0);
+                for j in 0..m {
+                    let (t, var) = (&measured[j][start..start + len], &variances[j][start..start + len]);
+                    for i in 0..len {
+                        y[i] += gain[j] * t[i];
+                        s2[i] += gain_squared[j] * var[i];
+                    }
+                }
+                for i in 0..len {
+                    let p = start + i;
+                    if usable[p] {
+                        let v = model.offset[c] + y[i];
+                        if !v.is_finite() {
+                            not_finite.push(p);
+                        }
+                        values[p] = v as f32;
+                        vars[p] = s2[i] as f32;
+                        valids[p] = 1;
+                    }
+                }
+            }
+            not_finite
+        })
+        .collect();
+    // A pixel with any pair not finite is invalid in every pair, as in `solve_pixel`.
+    let mut dropped: Vec<usize> = not_finite.into_iter().flatten().collect();
+    dropped.sort_unstable();
+    dropped.dedup();
+    for &p in &dropped {
+        for c in 0..model.offset.len() {
+            let at = c * pixels + p;
+            (value[at], variance[at], valid[at]) = (0.0, f32::INFINITY, 0);
+        }
+    }
+    let unusable = (0..pixels).filter(|&p| !usable[p] && measured_somewhere[p] && has_geometry[p]).count();
+    dropped.len() + unusable
 }
 
 struct PixelResult {
