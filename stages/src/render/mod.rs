@@ -113,7 +113,7 @@ impl Params for RenderParams {
 #[derive(Debug, Clone)]
 pub enum MaterialSource {
     Measured,
-    Analytic(Material),
+    Analytic(Box<Material>),
 }
 
 impl MaterialSource {
@@ -123,11 +123,11 @@ impl MaterialSource {
         }
         if let Some(albedo) = name.strip_prefix("grey:") {
             return match albedo.parse::<f64>() {
-                Ok(a) if (0.0..=1.0).contains(&a) => Ok(MaterialSource::Analytic(materials::grey(a))),
+                Ok(a) if (0.0..=1.0).contains(&a) => Ok(MaterialSource::Analytic(Box::new(materials::grey(a)))),
                 _ => Err(format!("`{name}`: the albedo after `grey:` must be a number from 0 to 1")),
             };
         }
-        materials::by_name(name).map(MaterialSource::Analytic).ok_or_else(|| {
+        materials::by_name(name).map(|m| MaterialSource::Analytic(Box::new(m))).ok_or_else(|| {
             format!(
                 "unknown material `{name}`; use `measured` (the brrdf input), `grey:<albedo>` or one of: {}",
                 materials::LIBRARY.join(", ")
