@@ -1,9 +1,9 @@
 //! `pca`: the principal components of bispectral samples (Hullin et al. 2010, Section 5): one row
 //! per angular sample, one column per wavelength pair, mean subtracted, decomposed without
 //! holding the matrix (`principal_axes`: the Gram matrix's eigenvectors, or a streamed QR and
-//! the SVD of its R where the Gram route would lose accuracy). Saturated PCA (Section 5.1) applies sat(x) = sign(x)(√(1 + 4|x|) − 1)/2, the inverse
-//! of X ↦ sign(X)(X² + |X|), before the decomposition, so that the specular highlight no longer
-//! dominates the first components.
+//! the SVD of its R where the Gram route would lose accuracy). Saturated PCA (Section 5.1)
+//! applies sat(x) = sign(x)(√(1 + 4|x|) − 1)/2, the inverse of X ↦ sign(X)(X² + |X|), before the
+//! decomposition, so that the specular highlight no longer dominates the first components.
 
 use crate::acquisition::spectra::{self, Excitation};
 use crate::linalg::principal_axes::{principal_axes, Route, RowBlocks};

@@ -200,22 +200,48 @@ pub(super) fn reconstruct_angle(
 ) -> ReconstructedAngle {
     let n = basis.pairs.len();
     let pixels = sparse.pixels;
-    let (mut value, mut variance, mut valid) =
-        (vec![0f32; n * pixels], vec![f32::INFINITY; n * pixels], vec![0u8; n * pixels]);
+    let mut arrays = AngleArrays {
+        value: vec![0f32; n * pixels],
+        variance: vec![f32::INFINITY; n * pixels],
+        valid: vec![0u8; n * pixels],
+    };
+    let (iterations, invalid_inputs) = if !model.nonlinear && !basis.saturated {
+        (0, solve_linear_by_pair(sparse, angle, model, &mut arrays))
+    } else {
+        solve_by_pixel(basis, sparse, angle, model, &mut arrays)
+    };
+    let summary = AngleSummary {
+        angle_deg,
+        measured: model.measurements.len(),
+        cond: model.cond,
+        truncated: model.truncated,
+        iterations,
+        invalid_inputs,
+        unused_settings: model.unused_settings,
+    };
+    let AngleArrays { value, variance, valid } = arrays;
+    ReconstructedAngle { summary, value, variance, valid }
+}
+
+/// One angle's output, pairs × pixels, filled with "invalid" (0, ∞, 0) until solved.
+struct AngleArrays {
+    value: Vec<f32>,
+    variance: Vec<f32>,
+    valid: Vec<u8>,
+}
+
+/// Every pixel by `solve_pixel` (the saturated case, with Gauss–Newton where leaks meet the
+/// saturated basis). Returns the most Gauss–Newton iterations and the invalid inputs.
+fn solve_by_pixel(
+    basis: &Basis,
+    sparse: &Samples,
+    angle: usize,
+    model: &AngleModel,
+    arrays: &mut AngleArrays,
+) -> (usize, usize) {
+    let n = basis.pairs.len();
+    let pixels = sparse.pixels;
     let (mut iterations, mut invalid_inputs) = (0, 0);
-    if !model.nonlinear && !basis.saturated {
-        invalid_inputs = linear_blocks(sparse, angle, model, &mut value, &mut variance, &mut valid);
-        let summary = AngleSummary {
-            angle_deg,
-            measured: model.measurements.len(),
-            cond: model.cond,
-            truncated: model.truncated,
-            iterations: 0,
-            invalid_inputs,
-            unused_settings: model.unused_settings,
-        };
-        return ReconstructedAngle { summary, value, variance, valid };
-    }
     // Pixels are solved in blocks so that only one block's per-pixel results exist at a time
     // (all of them at once were more memory than the angle's output).
     for start in (0..pixels).step_by(PIXEL_BLOCK) {
@@ -231,9 +257,9 @@ pub(super) fn reconstruct_angle(
             match result {
                 Some(r) if r.values.iter().all(|v| v.is_finite()) => {
                     for c in 0..n {
-                        value[c * pixels + p] = r.values[c] as f32;
-                        variance[c * pixels + p] = r.variances[c] as f32;
-                        valid[c * pixels + p] = 1;
+                        arrays.value[c * pixels + p] = r.values[c] as f32;
+                        arrays.variance[c * pixels + p] = r.variances[c] as f32;
+                        arrays.valid[c * pixels + p] = 1;
                     }
                     iterations = iterations.max(r.iterations);
                 }
@@ -246,16 +272,7 @@ pub(super) fn reconstruct_angle(
             }
         }
     }
-    let summary = AngleSummary {
-        angle_deg,
-        measured: model.measurements.len(),
-        cond: model.cond,
-        truncated: model.truncated,
-        iterations,
-        invalid_inputs,
-        unused_settings: model.unused_settings,
-    };
-    ReconstructedAngle { summary, value, variance, valid }
+    (iterations, invalid_inputs)
 }
 
 /// The linear, unsaturated case of Eq. 8 (the default): value = offset + G·m and variance =
@@ -264,14 +281,8 @@ pub(super) fn reconstruct_angle(
 /// reduction to reorder and the compiler vectorises it. The operations are those of
 /// `solve_pixel`, in the same order, so the results are bit-identical to it. Returns the pixels
 /// with some measured pair valid but not all (or a result that is not finite).
-fn linear_blocks(
-    sparse: &Samples,
-    angle: usize,
-    model: &AngleModel,
-    value: &mut [f32],
-    variance: &mut [f32],
-    valid: &mut [u8],
-) -> usize {
+fn solve_linear_by_pair(sparse: &Samples, angle: usize, model: &AngleModel, arrays: &mut AngleArrays) -> usize {
+    let AngleArrays { value, variance, valid } = arrays;
     let pixels = sparse.pixels;
     let m = model.measurements.len();
     let has_geometry: Vec<bool> = (0..pixels).map(|p| sparse.wi(angle, p)[2].is_finite()).collect();
