@@ -406,6 +406,26 @@ fn corpus() -> Vec<Case> {
             &["p.toml:", "replay needs `dataset = \"DIR\"`"],
         )
         .product(),
+        // A replay plays what was recorded: a virtual-device setting is an error naming it,
+        // never silently ignored; so is a dataset given to the virtual device.
+        case(
+            "replay with a material",
+            "[stage.dense]\nkind = \"capture\"\ndevice = \"replay\"\ndataset = \"recorded\"\nmaterial = \"dull_red\"\n",
+            &["p.toml:", "material", "applies to the virtual device only", "remove it"],
+        )
+        .product(),
+        case(
+            "replay with a frame size",
+            "[stage.dense]\nkind = \"capture\"\ndevice = \"replay\"\ndataset = \"recorded\"\nwidth = 64\n",
+            &["p.toml:", "width", "applies to the virtual device only"],
+        )
+        .product(),
+        case(
+            "a dataset for the virtual device",
+            "[stage.dense]\nkind = \"capture\"\ndataset = \"recorded\"\n",
+            &["p.toml:", "dataset", "only with `device = \"replay\"`"],
+        )
+        .product(),
         case(
             "unknown material",
             &SMALL_CAPTURE.replace("fluorescent_pink", "fluorescent_purple"),

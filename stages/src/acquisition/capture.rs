@@ -99,6 +99,33 @@ impl Default for CaptureParams {
     }
 }
 
+impl CaptureParams {
+    /// The parameters of the virtual device that differ from their defaults: a replay cannot
+    /// honour them, so naming one is an error rather than silently ignored. (A parameter written
+    /// with its default value cannot be told apart from one left out.)
+    fn virtual_only_settings(&self) -> Vec<&'static str> {
+        let d = CaptureParams::default();
+        let differs = [
+            ("material", self.material != d.material),
+            ("angles_deg", self.angles_deg != d.angles_deg),
+            ("pairs", self.pairs != d.pairs),
+            ("leds_nm", self.leds_nm != d.leds_nm),
+            ("exposure", self.exposure != d.exposure),
+            ("width", self.width != d.width),
+            ("height", self.height != d.height),
+            ("seed", self.seed != d.seed),
+            ("sensor", self.sensor != d.sensor),
+            ("overheads", self.overheads != d.overheads),
+            ("max_retries", self.max_retries != d.max_retries),
+            ("dark_frames", self.dark_frames != d.dark_frames),
+            ("fault_timeout_every", self.fault_timeout_every != d.fault_timeout_every),
+            ("fault_fail_after_frames", self.fault_fail_after_frames != d.fault_fail_after_frames),
+            ("truth", self.truth != d.truth),
+        ];
+        differs.into_iter().filter(|(_, differs)| *differs).map(|(name, _)| name).collect()
+    }
+}
+
 impl Params for CaptureParams {
     fn validate(&self) -> Result<(), ParamError> {
         if self.device == Device::Virtual && materials::by_name(&self.material).is_none() {
@@ -109,6 +136,21 @@ impl Params for CaptureParams {
         }
         if self.device == Device::Replay && self.dataset.trim().is_empty() {
             return Err(ParamError::new("dataset", "replay needs `dataset = \"DIR\"`, a recorded dataset directory"));
+        }
+        if self.device == Device::Virtual && !self.dataset.is_empty() {
+            return Err(ParamError::new(
+                "dataset",
+                "a dataset is replayed only with `device = \"replay\"`: set it, or remove `dataset`",
+            ));
+        }
+        if self.device == Device::Replay {
+            if let Some(name) = self.virtual_only_settings().into_iter().next() {
+                return Err(ParamError::new(
+                    name,
+                    "applies to the virtual device only: a replayed dataset plays what was recorded \
+                     (its material, angles, pairs, exposures, frame size and sensor); remove it",
+                ));
+            }
         }
         if self.angles_deg.is_empty() || self.angles_deg.iter().any(|a| !(0.0..=180.0).contains(a)) {
             return Err(ParamError::new("angles_deg", "give one or more turntable angles between 0 and 180 degrees"));
@@ -240,7 +282,17 @@ impl StageKind for Capture {
     fn run(params: &CaptureParams, inputs: &Inputs, ctx: &dyn Context) -> Result<Outputs, StageError> {
         match params.device {
             Device::Virtual => capture_virtual(params, inputs, ctx),
-            Device::Replay => replay(params, ctx),
+            Device::Replay => {
+                if inputs.optional("pairs").is_some() {
+                    return Err(StageError::Input {
+                        port: "pairs".into(),
+                        message: "a replay plays the pairs its dataset recorded and cannot measure chosen ones: \
+                                  remove the `pairs` input (or record a dataset with those pairs)"
+                            .into(),
+                    });
+                }
+                replay(params, ctx)
+            }
         }
     }
 }
@@ -598,6 +650,21 @@ fn write_out(ctx: &dyn Context, bytes: Vec<u8>) -> FileData {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_replay_refuses_a_pairs_input_it_cannot_honour() {
+        let params = CaptureParams { device: Device::Replay, dataset: "recorded".into(), ..Default::default() };
+        let chosen = PairList { pairs: vec![Pair { excitation: Excitation::Band(440.0), emission: 540.0 }] };
+        let mut inputs = Inputs::default();
+        inputs.artifacts.insert("pairs".into(), Artifact::new("pairs").with_json("pairs.json", &chosen));
+        match Capture::run(&params, &inputs, &stage_api::TestContext) {
+            Err(StageError::Input { port, message }) => {
+                assert_eq!(port, "pairs");
+                assert!(message.contains("remove the `pairs` input"), "{message}");
+            }
+            other => panic!("expected an input error, got {:?}", other.map(|_| ())),
+        }
+    }
 
     #[test]
     fn thumbnails_box_average_large_frames_and_keep_small_ones_exact() {
