@@ -279,8 +279,13 @@ impl Material {
         self.layers()
             .iter()
             .map(|(layer, share)| {
+                // `reflective` with its angular terms hoisted out of the wavelength loop.
+                let a = self.angular_terms(layer, wi, wo);
                 let sum: f64 = (0..samples)
-                    .map(|k| self.reflective(layer, wi, wo, band_nm - 10.0 + 20.0 * (k as f64 + 0.5) / samples as f64))
+                    .map(|k| {
+                        let nm = band_nm - 10.0 + 20.0 * (k as f64 + 0.5) / samples as f64;
+                        a.specular + a.diffuse * layer.diffuse.at(nm)
+                    })
                     .sum();
                 share * sum / samples as f64
             })

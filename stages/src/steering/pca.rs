@@ -23,6 +23,15 @@ pub fn desaturate(y: f64) -> f64 {
     y.signum() * (y * y + y.abs())
 }
 
+/// What PCA decomposes: sat(x) for saturated PCA, x itself otherwise.
+fn forward(saturated: bool, x: f64) -> f64 {
+    if saturated {
+        saturate(x)
+    } else {
+        x
+    }
+}
+
 /// d saturate(x)/dx.
 pub fn saturate_slope(x: f64) -> f64 {
     1.0 / (1.0 + 4.0 * x.abs()).sqrt()
@@ -107,7 +116,7 @@ impl StageKind for Pca {
         let valid = samples.array::<u8>("valid.npy")?;
         let rows = SampleRows::select(&info, &value, &valid)?;
         let pairs = spectra::all_pairs();
-        let transform = |x: f64| if params.saturated { saturate(x) } else { x };
+        let transform = |x: f64| forward(params.saturated, x);
         let columns = pairs.len();
         let mean: Vec<f64> = (0..columns)
             .map(|c| (0..rows.len()).map(|r| transform(rows.value(r, c))).sum::<f64>() / rows.len() as f64)
@@ -246,7 +255,7 @@ impl RowBlocks for CentredRows<'_> {
         for c in 0..self.mean.len() {
             for i in 0..block.nrows() {
                 let x = self.rows.value(start + i, c);
-                block[(i, c)] = if self.saturated { saturate(x) } else { x } - self.mean[c];
+                block[(i, c)] = forward(self.saturated, x) - self.mean[c];
             }
         }
     }
@@ -297,8 +306,7 @@ fn projection_error(rows: &SampleRows, mean: &[f64], basis: &[f64], k: usize, sa
     let columns = mean.len();
     for r in 0..rows.len() {
         let row: Vec<f64> = (0..columns).map(|c| rows.value(r, c)).collect();
-        let centred: Vec<f64> =
-            (0..columns).map(|c| if saturated { saturate(row[c]) } else { row[c] } - mean[c]).collect();
+        let centred: Vec<f64> = (0..columns).map(|c| forward(saturated, row[c]) - mean[c]).collect();
         let weights: Vec<f64> = (0..k).map(|j| (0..columns).map(|c| basis[c * k + j] * centred[c]).sum()).collect();
         for c in 0..columns {
             let y = mean[c] + (0..k).map(|j| basis[c * k + j] * weights[j]).sum::<f64>();
