@@ -137,6 +137,12 @@ pub fn show(target: &Target, stage: &str, registry: &Registry) -> Result<ExitCod
             for (name, file) in &tree.files {
                 println!("    {name} ({} bytes): {}", file.bytes, store.object_path(&file.hash).display());
             }
+            // A program's log: the end of it is usually what one came for.
+            if tree.artifact_type == crate::command::LOG_TYPE {
+                for file in tree.files.values() {
+                    println!("  the end of the log:\n{}", crate::command::log_tail(&store.object_path(&file.hash), 20));
+                }
+            }
         }
     }
     Ok(ExitCode::SUCCESS)

@@ -3,7 +3,7 @@
 //! inputs, and checks the graph; every mistake becomes a [`ConfigError`] with a source span.
 
 use crate::diagnostics::{suggestion, ConfigError, OverrideLine, SourceText};
-use stage_api::{ContentFile, DynKind, JobResources, ParsedParams, Port, Registry, Role};
+use stage_api::{ArtifactSchema, ContentFile, DynKind, JobResources, ParsedParams, Port, Registry, Role};
 use std::collections::BTreeMap;
 use std::ops::Range;
 use std::path::{Path, PathBuf};
@@ -68,6 +68,10 @@ pub struct Stage {
     pub params_json: serde_json::Value,
     /// Connected inputs, in the kind's port order.
     pub inputs: Vec<Edge>,
+    /// The input ports for these parameters (for an open-input kind: one per named input).
+    pub input_ports: Vec<Port>,
+    /// The output ports for these parameters, each with its type's schema where one is known.
+    pub output_ports: Vec<(Port, Option<ArtifactSchema>)>,
     pub role: Role,
     pub resources: Vec<String>,
     /// What a batch job of this stage asks the cluster for: the kind's defaults, overridden by
@@ -438,12 +442,27 @@ impl<'a> Loader<'a> {
             Some(value) => self.job_resources(&stage_name, value, kind.job_resources(&parsed))?,
             None => (kind.job_resources(&parsed), SlurmRequest::default()),
         };
+        let input_ports = if kind.open_inputs() {
+            self.open_input_ports(&stage_name, body.get("inputs"))?
+        } else {
+            kind.input_ports(&parsed)
+        };
+        let output_ports = kind
+            .output_ports(&parsed)
+            .into_iter()
+            .map(|port| {
+                let schema = self.registry.schema(&port.artifact_type).copied();
+                (port, schema)
+            })
+            .collect();
         let stage = Stage {
             name: stage_name,
             kind,
             params: Arc::new(parsed),
             params_json,
             inputs: vec![],
+            input_ports,
+            output_ports,
             role,
             resources,
             job,
@@ -452,6 +471,23 @@ impl<'a> Loader<'a> {
             span: name.span(),
         };
         Ok((stage, body.get("inputs")))
+    }
+
+    /// A kind that takes any inputs gets one required port of type `any` per name in `inputs`.
+    fn open_input_ports(&self, stage: &str, inputs: Option<&Spanned<DeValue<'a>>>) -> Result<Vec<Port>, ConfigError> {
+        let Some(inputs) = inputs else { return Ok(vec![]) };
+        let table = self.as_table(inputs, "`inputs` must be a table: `inputs = { PORT = \"STAGE\" }`")?;
+        let mut ports = vec![];
+        for (port, _) in entries(table) {
+            let name = port.get_ref().to_string();
+            let usable = !name.is_empty() && name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
+            if !usable {
+                return Err(self.err(port.span(), format!("input name `{name}` of stage `{stage}` cannot be used"), "this name")
+                    .help("input names become directory and variable names: use letters, digits, `_` and `-`"));
+            }
+            ports.push(Port::named(name, stage_api::ANY_ARTIFACT.to_string(), "an input the pipeline names"));
+        }
+        Ok(ports)
     }
 
     /// `slurm = { cpus = 4, memory_mb = 8000, time_limit_minutes = 120 }` over the kind's defaults.
@@ -545,7 +581,7 @@ impl<'a> Loader<'a> {
         inputs: Option<&Spanned<DeValue>>,
     ) -> Result<Vec<Edge>, ConfigError> {
         let stage = &stages[index];
-        let ports = stage.kind.inputs();
+        let ports = &stage.input_ports;
         let mut connected: BTreeMap<String, (Edge, Range<usize>)> = BTreeMap::new();
         if let Some(inputs) = inputs {
             let table = self.as_table(inputs, "`inputs` must be a table: `inputs = { PORT = \"STAGE\" }`")?;
@@ -558,7 +594,7 @@ impl<'a> Loader<'a> {
                             format!("stage `{}` (kind `{}`) has no input `{port_name}`", stage.name, stage.kind.kind()),
                             "no such input",
                         )
-                        .help(suggestion("inputs", &port_name, ports.iter().map(|p| p.name).collect())));
+                        .help(suggestion("inputs", &port_name, ports.iter().map(|p| p.name.as_ref()).collect())));
                 };
                 let text = self.as_str(reference, "an input")?;
                 let edge = self.resolve_reference(stages, by_name, index, spec, text, reference.span())?;
@@ -566,8 +602,8 @@ impl<'a> Loader<'a> {
             }
         }
         let mut edges = vec![];
-        for port in &ports {
-            match connected.remove(port.name) {
+        for port in ports {
+            match connected.remove(port.name.as_ref()) {
                 Some((edge, _)) => edges.push(edge),
                 None if port.optional => {}
                 None => {
@@ -610,13 +646,13 @@ impl<'a> Loader<'a> {
                 )
                 .help(suggestion("stages", from_name, names)));
         };
-        let outputs = stages[from].kind.outputs();
+        let outputs: Vec<&Port> = stages[from].output_ports.iter().map(|(port, _)| port).collect();
         let output = match from_port {
-            Some(p) => outputs.iter().find(|o| o.name == p).ok_or_else(|| {
+            Some(p) => *outputs.iter().find(|o| o.name == p).ok_or_else(|| {
                 self.err(span.clone(), format!("stage `{from_name}` has no output `{p}`"), "no such output")
-                    .help(suggestion("outputs", p, outputs.iter().map(|o| o.name).collect()))
+                    .help(suggestion("outputs", p, outputs.iter().map(|o| o.name.as_ref()).collect()))
             })?,
-            None if outputs.len() == 1 => &outputs[0],
+            None if outputs.len() == 1 => outputs[0],
             None => {
                 let choices: Vec<String> = outputs.iter().map(|o| format!("`{from_name}.{}`", o.name)).collect();
                 return Err(self
@@ -624,7 +660,7 @@ impl<'a> Loader<'a> {
                     .help(format!("write one of {}", choices.join(", "))));
             }
         };
-        if output.artifact_type != port.artifact_type && port.artifact_type != "any" {
+        if output.artifact_type != port.artifact_type && port.artifact_type != stage_api::ANY_ARTIFACT {
             return Err(self
                 .err(
                     span,

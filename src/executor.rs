@@ -526,6 +526,7 @@ impl Executor<'_> {
             observer: self.observer,
             cancel: &self.options.cancel,
             dir: &node.pipeline.dir,
+            scratch: Mutex::new(vec![]),
         };
         WorkerOutcome::Done(Box::new(self.compute(node, keyed, &inputs, Inputs { artifacts }, &ctx)))
     }
@@ -564,8 +565,8 @@ impl Executor<'_> {
         };
         let mut stored = BTreeMap::new();
         let mut output_files = BTreeMap::new();
-        for port in stage.kind.outputs() {
-            let Some(artifact) = outputs.artifacts.get(port.name) else {
+        for (port, schema) in &stage.output_ports {
+            let Some(artifact) = outputs.artifacts.get(port.name.as_ref()) else {
                 let message = format!(
                     "stage kind `{}` returned no output `{}` (a bug in the kind)",
                     stage.kind.kind(),
@@ -573,7 +574,14 @@ impl Executor<'_> {
                 );
                 return NodeResult::without_output(Status::Failed, Some(key), message);
             };
-            match self.store.put_tree(port.artifact_type, crate::store_output::contents(artifact)) {
+            if let Some(problem) = schema.as_ref().and_then(|schema| schema.validate(artifact).err()) {
+                let mut message = format!("output `{}` of stage `{}`: {problem}", port.name, node.label);
+                if matches!(stage.role, Role::Source { .. }) {
+                    message = format!("{message}; {}", rescue_capture(node, &outputs.artifacts));
+                }
+                return NodeResult::without_output(Status::Failed, Some(key), message);
+            }
+            match self.store.put_tree(&port.artifact_type, crate::store_output::contents(artifact)) {
                 Ok((reference, tree)) => {
                     stored.insert(port.name.to_string(), reference);
                     output_files.insert(port.name.to_string(), tree.files);
@@ -817,6 +825,18 @@ struct StageContext<'a> {
     observer: &'a dyn Observer,
     cancel: &'a AtomicBool,
     dir: &'a Path,
+    /// Scratch directories handed out, removed when the run is over.
+    scratch: Mutex<Vec<std::path::PathBuf>>,
+}
+
+impl Drop for StageContext<'_> {
+    fn drop(&mut self) {
+        for dir in self.scratch.get_mut().map(std::mem::take).unwrap_or_default() {
+            if let Err(e) = std::fs::remove_dir_all(&dir) {
+                tracing::warn!("could not remove the scratch directory {}: {e}", dir.display());
+            }
+        }
+    }
 }
 
 impl Context for StageContext<'_> {
@@ -832,6 +852,13 @@ impl Context for StageContext<'_> {
     fn create_output(&self) -> std::io::Result<Box<dyn stage_api::OutputSink>> {
         crate::store_output::create_output(self.store)
     }
+    fn scratch_dir(&self) -> std::io::Result<std::path::PathBuf> {
+        let temp = self.store.temp_dir().map_err(|e| std::io::Error::other(e.to_string()))?;
+        let dir = stage_api::unique_temp_path(&temp);
+        std::fs::create_dir(&dir)?;
+        self.scratch.lock().unwrap_or_else(|e| e.into_inner()).push(dir.clone());
+        Ok(dir)
+    }
 }
 
 pub fn unix_now() -> f64 {
@@ -839,11 +866,17 @@ pub fn unix_now() -> f64 {
 }
 
 fn process_cpu_seconds() -> f64 {
-    // SAFETY: getrusage only writes into the struct we pass.
-    let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
-    unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut usage) };
+    // Children count too: a `command` stage's work is done by its program.
     let seconds = |t: libc::timeval| t.tv_sec as f64 + t.tv_usec as f64 * 1e-6;
-    seconds(usage.ru_utime) + seconds(usage.ru_stime)
+    [libc::RUSAGE_SELF, libc::RUSAGE_CHILDREN]
+        .into_iter()
+        .map(|who| {
+            // SAFETY: an all-zero rusage is valid, and getrusage only writes into the struct we pass.
+            let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
+            unsafe { libc::getrusage(who, &mut usage) };
+            seconds(usage.ru_utime) + seconds(usage.ru_stime)
+        })
+        .sum()
 }
 
 pub fn host_name() -> String {

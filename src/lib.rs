@@ -4,6 +4,7 @@
 
 pub mod check;
 pub mod cli;
+pub mod command;
 mod commands;
 pub mod config;
 pub mod diagnostics;
@@ -26,8 +27,8 @@ mod sweep_run;
 
 include!(concat!(env!("OUT_DIR"), "/code_fingerprints.rs"));
 
-/// The domain kinds plus the engine's built-in `file` source.
+/// The domain kinds plus the engine's built-in kinds: the `file` source and `command`.
 pub fn engine_registry(mut domain: stage_api::Registry) -> stage_api::Registry {
-    domain.code_fingerprints(&CODE_FINGERPRINTS).add::<file_source::FileSource>();
+    domain.code_fingerprints(&CODE_FINGERPRINTS).add::<file_source::FileSource>().add::<command::Command>();
     domain
 }

@@ -16,7 +16,7 @@ pub fn load_artifact(store: &Store, reference: &ObjectRef) -> Result<Artifact, S
     for (name, file) in &tree.files {
         let opened = store.open_blob(file)?;
         let path = store.object_path(&file.hash);
-        let data = FileData::map(&opened).map_err(|source| StoreError::Io { path, source })?;
+        let data = FileData::map_at(&opened, path.clone()).map_err(|source| StoreError::Io { path, source })?;
         artifact.files.insert(name.clone(), data);
     }
     Ok(artifact)

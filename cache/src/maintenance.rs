@@ -309,9 +309,16 @@ impl Store {
             let Ok(entries) = fs::read_dir(&dir) else { continue };
             for entry in entries.flatten() {
                 let path = entry.path();
+                let temp = entry.file_name().to_str().is_some_and(is_temp_name);
                 if entry.file_type().is_ok_and(|t| t.is_dir()) {
-                    dirs.push(path);
-                } else if entry.file_name().to_str().is_some_and(is_temp_name) {
+                    // A stage's scratch directory (a program's sandbox) left by a crash.
+                    if temp {
+                        fs::remove_dir_all(&path).map_err(crate::io_err(&path))?;
+                        removed += 1;
+                    } else {
+                        dirs.push(path);
+                    }
+                } else if temp {
                     fs::remove_file(&path).map_err(crate::io_err(&path))?;
                     removed += 1;
                 }

@@ -21,6 +21,9 @@ pub fn registry() -> Registry {
     linalg::deterministic();
     let mut registry = Registry::new();
     registry.code_fingerprints(&CODE_FINGERPRINTS);
+    for schema in schema::contracts::artifact_schemas() {
+        registry.artifact_schema(schema);
+    }
     registry.add::<processing::calibrate::Calibrate>();
     registry.add::<acquisition::capture::Capture>();
     registry.add::<processing::hdr_merge::HdrMerge>();

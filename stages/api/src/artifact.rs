@@ -24,9 +24,16 @@ pub enum FileData {
     /// Built in memory (small records, images).
     Bytes(Vec<u8>),
     /// A read-only map of a file (an input's store object).
-    Mapped(Arc<memmap2::Mmap>),
+    Mapped(Arc<MappedFile>),
     /// A file a stage streamed to disk; the engine moves it into the store without reading it.
     Written(Arc<WrittenFile>),
+}
+
+/// A read-only map of a file that is never modified in place, with its path when known (a store
+/// object: a program that needs the input as a file can link it rather than copy it).
+pub struct MappedFile {
+    map: memmap2::Mmap,
+    path: Option<PathBuf>,
 }
 
 /// A finished output file on disk, mapped read-only so that it can be read back.
@@ -61,13 +68,30 @@ impl FileData {
     pub fn map(file: &std::fs::File) -> std::io::Result<FileData> {
         // SAFETY: see above; the store writes objects atomically by rename and never in place.
         let map = unsafe { memmap2::Mmap::map(file)? };
-        Ok(FileData::Mapped(Arc::new(map)))
+        Ok(FileData::Mapped(Arc::new(MappedFile { map, path: None })))
+    }
+
+    /// Maps `file`, which lives at `path` (same promise as [`FileData::map`]).
+    pub fn map_at(file: &std::fs::File, path: PathBuf) -> std::io::Result<FileData> {
+        // SAFETY: as for `map`.
+        let map = unsafe { memmap2::Mmap::map(file)? };
+        Ok(FileData::Mapped(Arc::new(MappedFile { map, path: Some(path) })))
+    }
+
+    /// The file on disk that holds these bytes, if there is one (a store object, a streamed
+    /// output); bytes built in memory have none.
+    pub fn path(&self) -> Option<&std::path::Path> {
+        match self {
+            FileData::Mapped(mapped) => mapped.path.as_deref(),
+            FileData::Written(file) => Some(&file.path),
+            FileData::Bytes(_) => None,
+        }
     }
 
     pub fn as_bytes(&self) -> &[u8] {
         match self {
             FileData::Bytes(bytes) => bytes,
-            FileData::Mapped(map) => map,
+            FileData::Mapped(mapped) => &mapped.map,
             FileData::Written(file) => &file.map,
         }
     }
@@ -77,7 +101,7 @@ impl FileData {
     /// scans a large input in order keeps only the part it is working on resident.
     pub fn release(&self, range: std::ops::Range<usize>) {
         let map = match self {
-            FileData::Mapped(map) => &**map,
+            FileData::Mapped(mapped) => &mapped.map,
             FileData::Written(file) => &file.map,
             FileData::Bytes(_) => return,
         };

@@ -10,13 +10,16 @@ mod code;
 pub mod npy;
 mod output;
 mod registry;
+mod schema;
 
-pub use artifact::{Artifact, ArtifactError, FileData, WrittenFile};
+pub use artifact::{Artifact, ArtifactError, FileData, MappedFile, WrittenFile};
 pub use code::CodeFingerprints;
 pub use npy::{ArrayView, Element};
 pub use output::{temp_sink, unique_temp_path, NpyWriter, OutputSink};
 pub use registry::{DynKind, ParsedParams, Registry};
+pub use schema::ArtifactSchema;
 
+use std::borrow::Cow;
 use std::collections::BTreeMap;
 
 /// Typed parameters of a stage kind. `Default` gives the documented defaults; the engine rejects
@@ -43,11 +46,13 @@ impl ParamError {
 }
 
 /// An input or output of a stage kind. `artifact_type` is checked when a pipeline is loaded:
-/// an input only accepts an upstream output of the same type.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// an input only accepts an upstream output of the same type (or any type, for `"any"`).
+/// Names are usually fixed by the kind; a kind whose ports depend on its parameters (`command`)
+/// builds them at load time ([`Port::named`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Port {
-    pub name: &'static str,
-    pub artifact_type: &'static str,
+    pub name: Cow<'static, str>,
+    pub artifact_type: Cow<'static, str>,
     /// An optional input may be left unconnected.
     pub optional: bool,
     pub doc: &'static str,
@@ -55,12 +60,19 @@ pub struct Port {
 
 impl Port {
     pub const fn new(name: &'static str, artifact_type: &'static str, doc: &'static str) -> Port {
-        Port { name, artifact_type, optional: false, doc }
+        Port { name: Cow::Borrowed(name), artifact_type: Cow::Borrowed(artifact_type), optional: false, doc }
     }
-    pub const fn optional(self) -> Port {
+    /// A port whose name and type are only known from a stage's parameters.
+    pub fn named(name: String, artifact_type: String, doc: &'static str) -> Port {
+        Port { name: Cow::Owned(name), artifact_type: Cow::Owned(artifact_type), optional: false, doc }
+    }
+    pub fn optional(self) -> Port {
         Port { optional: true, ..self }
     }
 }
+
+/// The artifact type an input port declares to take whatever it is connected to.
+pub const ANY_ARTIFACT: &str = "any";
 
 /// How a stage relates to the world.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -176,6 +188,15 @@ pub trait Context: Send + Sync {
     fn create_output(&self) -> std::io::Result<Box<dyn OutputSink>> {
         temp_sink(&std::env::temp_dir())
     }
+    /// A new empty directory for a stage's working files (a program's sandbox), on the file
+    /// system of [`Context::create_output`]'s files so that a file left there can be stored by
+    /// rename. The engine removes it once the run's outputs are stored; the default (unit
+    /// tests) is a directory under the system's temporary directory, removed by the caller.
+    fn scratch_dir(&self) -> std::io::Result<std::path::PathBuf> {
+        let dir = unique_temp_path(&std::env::temp_dir());
+        std::fs::create_dir(&dir)?;
+        Ok(dir)
+    }
 }
 
 /// A stage kind: the unit a pipeline file names with `kind = "..."`.
@@ -189,6 +210,19 @@ pub trait StageKind: Send + Sync + 'static {
 
     fn inputs() -> Vec<Port>;
     fn outputs() -> Vec<Port>;
+    /// The input ports of a stage with these parameters (the kind's fixed ports unless it says
+    /// otherwise).
+    fn input_ports(_params: &Self::Params) -> Vec<Port> {
+        Self::inputs()
+    }
+    /// The output ports of a stage with these parameters.
+    fn output_ports(_params: &Self::Params) -> Vec<Port> {
+        Self::outputs()
+    }
+    /// True for a kind that takes whatever inputs a stage names, of any type, under the port
+    /// names the pipeline gives them (`inputs = { brrdf = "resample" }`): then `input_ports` is
+    /// not consulted and every named input is required.
+    const OPEN_INPUTS: bool = false;
 
     fn role(_params: &Self::Params) -> Role {
         Role::Pure

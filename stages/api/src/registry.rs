@@ -1,7 +1,7 @@
 //! Type erasure of stage kinds, so the engine can hold every kind in one table.
 
 use crate::{
-    CodeFingerprints, ContentFile, Context, Inputs, JobResources, Outputs, ParamError, Params, Port, Role, StageError,
+    ArtifactSchema, CodeFingerprints, ContentFile, Context, Inputs, JobResources, Outputs, ParamError, Params, Port, Role, StageError,
     StageKind,
 };
 use std::any::Any;
@@ -20,6 +20,9 @@ pub trait DynKind: Send + Sync {
     fn description(&self) -> &'static str;
     fn inputs(&self) -> Vec<Port>;
     fn outputs(&self) -> Vec<Port>;
+    fn input_ports(&self, params: &ParsedParams) -> Vec<Port>;
+    fn output_ports(&self, params: &ParsedParams) -> Vec<Port>;
+    fn open_inputs(&self) -> bool;
     /// The defaults, as JSON: also the list of parameter names.
     fn default_params(&self) -> serde_json::Value;
     fn parse_params(&self, value: toml::de::ValueDeserializer<'_>) -> Result<ParsedParams, toml::de::Error>;
@@ -63,6 +66,15 @@ impl<K: StageKind> DynKind for Adapter<K> {
     fn outputs(&self) -> Vec<Port> {
         K::outputs()
     }
+    fn input_ports(&self, params: &ParsedParams) -> Vec<Port> {
+        K::input_ports(Self::typed(params))
+    }
+    fn output_ports(&self, params: &ParsedParams) -> Vec<Port> {
+        K::output_ports(Self::typed(params))
+    }
+    fn open_inputs(&self) -> bool {
+        K::OPEN_INPUTS
+    }
     fn default_params(&self) -> serde_json::Value {
         serde_json::to_value(K::Params::default()).expect("default params serialize")
     }
@@ -105,6 +117,7 @@ impl<K: StageKind> DynKind for Adapter<K> {
 pub struct Registry {
     kinds: BTreeMap<&'static str, Arc<dyn DynKind>>,
     code: Vec<&'static CodeFingerprints>,
+    schemas: BTreeMap<&'static str, ArtifactSchema>,
 }
 
 impl Registry {
@@ -142,6 +155,22 @@ impl Registry {
 
     pub fn names(&self) -> impl Iterator<Item = &'static str> + '_ {
         self.kinds.keys().copied()
+    }
+
+    /// Makes an artifact type's contract known: every output of that type is checked against it
+    /// before it is stored. A second schema for one type is a programming error.
+    pub fn artifact_schema(&mut self, schema: ArtifactSchema) -> &mut Registry {
+        let previous = self.schemas.insert(schema.artifact_type, schema);
+        assert!(previous.is_none(), "artifact type `{}` has two schemas", schema.artifact_type);
+        self
+    }
+
+    pub fn schema(&self, artifact_type: &str) -> Option<&ArtifactSchema> {
+        self.schemas.get(artifact_type)
+    }
+
+    pub fn schemas(&self) -> impl Iterator<Item = &ArtifactSchema> + '_ {
+        self.schemas.values()
     }
 }
 

@@ -5,5 +5,6 @@
 pub mod basis;
 pub mod brrdf;
 pub mod calibration;
+pub mod contracts;
 pub mod dataset;
 pub mod merge;
