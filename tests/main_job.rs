@@ -129,6 +129,38 @@ fn capture_pipeline_runs_as_the_readme_says() {
     ] {
         assert_eq!(second[stage]["status"], "cached", "{stage}");
     }
+    energy_check_reads_the_main_jobs_brrdf(&store);
+}
+
+/// `pipelines/energy_check.toml`: numpy's own reading of the exported BRRDF. The coated yellow
+/// reflects at most ~0.9 × (1 − F)² plus its highlight, so every directional albedo is below 1;
+/// measured 0.826 (700 nm, 45°) at 128². The tolerance is the
+/// physical bound above and a floor that a misread layout (zeros, wrong pairs) would miss.
+fn energy_check_reads_the_main_jobs_brrdf(store: &std::path::Path) {
+    if Command::new("python3").args(["-c", "import numpy"]).output().map_or(true, |o| !o.status.success()) {
+        eprintln!("python3 with numpy is not installed here: the energy check is skipped (CI runs it)");
+        assert!(std::env::var_os("CI").is_none(), "CI must have numpy");
+        return;
+    }
+    let repo = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let export = store.parent().unwrap().join("export/brrdf");
+    let capture = repo.join("pipelines/capture.toml");
+    let out = Command::new(pipeline_binary())
+        .args(["export", capture.to_str().unwrap(), "brrdf", export.to_str().unwrap(), "--store", store.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", common::stderr(&out));
+    let path = format!("brrdf.path={:?}", export.display().to_string());
+    let file = repo.join("pipelines/energy_check.toml");
+    let args = ["run", file.to_str().unwrap(), "--json", "--store", store.to_str().unwrap(), "--set", &path];
+    let out = Command::new(pipeline_binary()).args(args).output().unwrap();
+    assert!(out.status.success(), "{}", common::stderr(&out));
+    let run = common::events(&String::from_utf8_lossy(&out.stdout));
+    let energy = &run["energy"]["metrics"];
+    let albedo = energy["albedo_max"].as_f64().unwrap();
+    assert!((0.7..1.0).contains(&albedo) && energy["cases_over_limit"] == 0.0, "{energy}");
+    let render = &run["render"]["metrics"];
+    assert!(render["delta_e_mean_vs_analytic"].as_f64().unwrap() < 1.5, "{render}");
 }
 
 /// The other example pipelines run as they are (at a smaller frame size, to keep the suite
