@@ -262,3 +262,27 @@ fn a_memory_request_that_is_too_small_fails_under_enforcement() {
     let message = events["binned"]["message"].as_str().unwrap();
     assert!(message.contains("OUT_OF_MEMORY"), "{message}");
 }
+
+/// A `command` stage runs on the node like any stage: the same keys and output hashes as a
+/// local run, its log stored, its metrics reported.
+#[test]
+fn a_command_stage_runs_on_a_node_as_it_runs_locally() {
+    if !cluster_available() {
+        return;
+    }
+    let ws = Workspace::new();
+    ws.write("numbers.csv", "1\n2\n3\n");
+    ws.write(
+        "p.toml",
+        "[stage.table]\nkind = \"file\"\npath = \"numbers.csv\"\n\n[stage.count]\nkind = \"command\"\ninputs = { table = \"table\" }\n\
+         shell = \"wc -l < \\\"$PIPELINE_INPUT_TABLE/numbers.csv\\\" > \\\"$PIPELINE_OUTPUT_OUT/n.txt\\\"; echo '{\\\"lines\\\": 3}' > \\\"$PIPELINE_METRICS\\\"\"\noutputs = [\"out\"]\n",
+    );
+    let testkit = common::testkit();
+    let local = run(testkit, &ws, &["run", "p.toml", "--json", "--store", "local"]);
+    assert!(local.status.success(), "{}", stderr(&local));
+    let remote = run(testkit, &ws, &["run", "p.toml", "--json", "--store", "shared", "--executor", "slurm"]);
+    assert!(remote.status.success(), "{}", stderr(&remote));
+    assert_eq!(outputs(&local.stdout), outputs(&remote.stdout));
+    let events = events(&String::from_utf8_lossy(&remote.stdout));
+    assert_eq!(events["count"]["metrics"]["lines"], 3.0, "{}", events["count"]);
+}

@@ -7,7 +7,8 @@ use crate::acquisition::devices::{
     RawFrame, Rig, SessionPlan, Turntable,
 };
 use crate::acquisition::geometry::Setup;
-use crate::acquisition::materials;
+use crate::acquisition::materials::{self, Material};
+use crate::acquisition::material_spec;
 use crate::acquisition::replay::ReplayRig;
 use crate::acquisition::sensor::SensorModel;
 use crate::acquisition::spectra::{self, Excitation, Pair};
@@ -128,10 +129,15 @@ impl CaptureParams {
 
 impl Params for CaptureParams {
     fn validate(&self) -> Result<(), ParamError> {
-        if self.device == Device::Virtual && materials::by_name(&self.material).is_none() {
+        let from_file = self.material == material_spec::FROM_INPUT;
+        if self.device == Device::Virtual && !from_file && materials::by_name(&self.material).is_none() {
             return Err(ParamError::new(
                 "material",
-                format!("unknown material; choose one of: {}", materials::LIBRARY.join(", ")),
+                format!(
+                    "unknown material; choose one of: {}, or \"input\" for a material file connected as \
+                     `inputs = {{ material = \"<a file stage>\" }}`",
+                    materials::LIBRARY.join(", ")
+                ),
             ));
         }
         if self.device == Device::Replay && self.dataset.trim().is_empty() {
@@ -242,8 +248,12 @@ impl StageKind for Capture {
     type Params = CaptureParams;
 
     fn inputs() -> Vec<Port> {
-        vec![Port::new("pairs", "pairs", "wavelength pairs to measure (e.g. from select_pairs); overrides `pairs`")
-            .optional()]
+        vec![
+            Port::new("pairs", "pairs", "wavelength pairs to measure (e.g. from select_pairs); overrides `pairs`")
+                .optional(),
+            Port::new("material", "file", "a material file (TOML, README \"Materials from files\") for material = \"input\"")
+                .optional(),
+        ]
     }
     fn outputs() -> Vec<Port> {
         vec![Port::new(
@@ -283,6 +293,14 @@ impl StageKind for Capture {
         match params.device {
             Device::Virtual => capture_virtual(params, inputs, ctx),
             Device::Replay => {
+                if inputs.optional("material").is_some() {
+                    return Err(StageError::Input {
+                        port: "material".into(),
+                        message: "a replay plays a recorded sample; a material file means nothing to it: remove the \
+                                  `material` input"
+                            .into(),
+                    });
+                }
                 if inputs.optional("pairs").is_some() {
                     return Err(StageError::Input {
                         port: "pairs".into(),
@@ -440,7 +458,7 @@ fn run_rig(
 }
 
 fn capture_virtual(params: &CaptureParams, inputs: &Inputs, ctx: &dyn Context) -> Result<Outputs, StageError> {
-    let material = materials::by_name(&params.material).expect("validated");
+    let (material, identity) = sample_material(params, inputs)?;
     let setup = Setup::new(params.width, params.height);
     let faults =
         Faults { timeout_every: params.fault_timeout_every, fail_after_frames: params.fault_fail_after_frames };
@@ -482,18 +500,39 @@ fn capture_virtual(params: &CaptureParams, inputs: &Inputs, ctx: &dyn Context) -
         truth: None,
     };
     let rescue = |recorder: &Recorder| {
-        rescue_partial(ctx, &params.material, base_manifest(recorder, devices::Clock::default()), &recorder.files)
+        rescue_partial(ctx, &identity, base_manifest(recorder, devices::Clock::default()), &recorder.files)
     };
     let mut session = run_rig(&mut rig_handles, &plan, &params.overheads, &params.sensor, ctx, &rescue)?;
     let mut manifest = base_manifest(&session.recorder, session.clock);
     // The encoded frames move into the output; they are not copied.
     let mut files = std::mem::take(&mut session.recorder.files);
     if params.truth {
-        let (truth, rates) = truth_rates(&rig.simulator, &params.angles_deg, &pairs, &params.material, ctx);
+        let (truth, rates) = truth_rates(&rig.simulator, &params.angles_deg, &pairs, &identity, ctx);
         files.push((truth.rates_file.clone(), rates));
         manifest.truth = Some(truth);
     }
     Ok(finish(manifest, files, &session.recorder, pairs.len(), params.angles_deg.len()))
+}
+
+/// The sample's material and how records name it (see `material_spec::identity`): a library
+/// material, or the file of the `material` input when `material = "input"`.
+fn sample_material(params: &CaptureParams, inputs: &Inputs) -> Result<(Material, String), StageError> {
+    let port = |message: String| StageError::Input { port: "material".into(), message };
+    match (params.material == material_spec::FROM_INPUT, inputs.optional("material")) {
+        (true, Some(artifact)) => {
+            let (spec, material) = material_spec::from_input(artifact).map_err(port)?;
+            Ok((material, material_spec::identity(&spec)))
+        }
+        (true, None) => Err(port(
+            "material = \"input\" needs a material file: add `inputs = { material = \"<a file stage>\" }`".into(),
+        )),
+        (false, Some(_)) => Err(port(format!(
+            "a material file is connected, but material = \"{}\": set material = \"input\" to measure the file's \
+             material, or remove the input",
+            params.material
+        ))),
+        (false, None) => Ok((materials::by_name(&params.material).expect("validated"), params.material.clone())),
+    }
 }
 
 /// The true rates of every (angle, pair), streamed to the output setting by setting; kept in

@@ -188,7 +188,13 @@ fn band_nodes() -> Vec<f64> {
 
 /// A grey Lambertian material of constant albedo (ground planes, white-furnace tests).
 pub fn grey(albedo: f64) -> Material {
-    material(&format!("grey_{albedo}"), "grey Lambertian", None, plain_layer(|_| albedo, DiffuseLobe::Lambert))
+    Material {
+        name: format!("grey_{albedo}"),
+        description: "grey Lambertian".into(),
+        coat: None,
+        base: plain_layer(Spectrum::from_fn(|_| albedo), DiffuseLobe::Lambert),
+        speckles: None,
+    }
 }
 
 fn grid_position(nm: f64) -> (usize, f64) {
@@ -386,44 +392,14 @@ pub fn speckle_mask(p: Vec3, cell_deg: f64, coverage: f64) -> bool {
     u < coverage
 }
 
-fn gaussian(nm: f64, centre: f64, fwhm: f64) -> f64 {
-    let sigma = fwhm / 2.354_820_045;
-    (-0.5 * ((nm - centre) / sigma).powi(2)).exp()
-}
-
-fn step(nm: f64, edge: f64, width: f64) -> f64 {
-    1.0 / (1.0 + (-(nm - edge) / width).exp())
-}
-
-/// An analytic fluorophore: absorption A(λ), photon emission spectrum (normalized here), yield.
-struct Fluorophore {
-    absorption: Spectrum,
-    emission: Spectrum,
-    quantum_yield: f64,
+/// An analytic fluorophore: absorption A(λ), photon emission spectrum (unit area), yield.
+pub struct Fluorophore {
+    pub absorption: Spectrum,
+    pub emission: Spectrum,
+    pub quantum_yield: f64,
 }
 
 impl Fluorophore {
-    fn new(
-        absorb_peak: f64,
-        absorb_fwhm: f64,
-        absorb_max: f64,
-        emit_peak: f64,
-        emit_fwhm: f64,
-        quantum_yield: f64,
-    ) -> Fluorophore {
-        // Emission spectra are skewed towards long wavelengths (mirror image of absorption).
-        let emission = Spectrum::from_fn(|nm| {
-            let width = if nm < emit_peak { emit_fwhm * 0.8 } else { emit_fwhm * 1.2 };
-            gaussian(nm, emit_peak, width)
-        });
-        let area = emission.integral();
-        Fluorophore {
-            absorption: Spectrum::from_fn(|nm| absorb_max * gaussian(nm, absorb_peak, absorb_fwhm)),
-            emission: Spectrum(emission.0.into_iter().map(|v| v / area).collect()),
-            quantum_yield,
-        }
-    }
-
     fn kernel(&self) -> Arc<Vec<f64>> {
         let mut phi = vec![0.0; GRID_LEN * GRID_LEN];
         for o in 0..GRID_LEN {
@@ -446,49 +422,24 @@ impl Fluorophore {
     }
 }
 
-fn fluorescent_layer(reflectance: impl Fn(f64) -> f64, f: Fluorophore, anisotropy: f64) -> Layer {
+/// A layer with a fluorophore; its diffuse reflectance is limited to 0.98 − A(λ) (the model's
+/// rule: a paint loses at least 2 % of what it does not absorb).
+pub fn fluorescent_layer(reflectance: Spectrum, f: Fluorophore, anisotropy: f64, lobe: DiffuseLobe) -> Layer {
     Layer {
-        diffuse: f.limit(Spectrum::from_fn(reflectance)),
-        lobe: DiffuseLobe::Lambert,
+        diffuse: f.limit(reflectance),
+        lobe,
         fluorescence: Some(f.kernel()),
         emission_anisotropy: anisotropy,
         band_averages: OnceLock::new(),
     }
 }
 
-fn plain_layer(reflectance: impl Fn(f64) -> f64, lobe: DiffuseLobe) -> Layer {
-    Layer {
-        diffuse: Spectrum::from_fn(reflectance),
-        lobe,
-        fluorescence: None,
-        emission_anisotropy: 0.0,
-        band_averages: OnceLock::new(),
-    }
+pub fn plain_layer(reflectance: Spectrum, lobe: DiffuseLobe) -> Layer {
+    Layer { diffuse: reflectance, lobe, fluorescence: None, emission_anisotropy: 0.0, band_averages: OnceLock::new() }
 }
 
-const GLOSSY: Coat = Coat { ior: 1.5, alpha: 0.03 };
-
-fn material(name: &str, description: &str, coat: Option<Coat>, base: Layer) -> Material {
-    Material { name: name.into(), description: description.into(), coat, base, speckles: None }
-}
-
-fn yellow_layer() -> Layer {
-    fluorescent_layer(
-        |nm| 0.03 + 0.87 * step(nm, 505.0, 10.0),
-        Fluorophore::new(450.0, 70.0, 0.85, 530.0, 50.0, 0.85),
-        0.15,
-    )
-}
-
-fn red_layer(quantum_yield: f64) -> Layer {
-    fluorescent_layer(
-        |nm| 0.04 + 0.86 * step(nm, 598.0, 10.0),
-        Fluorophore::new(545.0, 80.0, 0.8, 612.0, 45.0, quantum_yield),
-        0.15,
-    )
-}
-
-/// The material library: names accepted by `capture`'s `material` parameter.
+/// The material library: names accepted by `capture`'s `material` parameter, each a file in
+/// `stages/data/materials/` (see [`super::material_spec`]).
 pub const LIBRARY: [&str; 17] = [
     "fluorescent_yellow",
     "large_stokes_red",
@@ -509,126 +460,9 @@ pub const LIBRARY: [&str; 17] = [
     "measured_brightened_plastic_ciplaw10",
 ];
 
+/// A built-in material, or one a record names by its definition (see `material_spec::identity`).
 pub fn by_name(name: &str) -> Option<Material> {
-    let m = match name {
-        "fluorescent_yellow" => {
-            material(name, "fluorescent yellow paint with clear coat", Some(GLOSSY), yellow_layer())
-        }
-        "fluorescent_red" => material(name, "fluorescent red paint with clear coat", Some(GLOSSY), red_layer(0.7)),
-        "fluorescent_green" => material(
-            name,
-            "fluorescent green paint with clear coat",
-            Some(GLOSSY),
-            fluorescent_layer(
-                |nm| 0.04 + 0.55 * gaussian(nm, 525.0, 70.0),
-                Fluorophore::new(445.0, 60.0, 0.8, 515.0, 40.0, 0.8),
-                0.15,
-            ),
-        ),
-        "fluorescent_orange" => material(
-            name,
-            "fluorescent orange paint with clear coat",
-            Some(GLOSSY),
-            fluorescent_layer(
-                |nm| 0.04 + 0.86 * step(nm, 572.0, 10.0),
-                Fluorophore::new(490.0, 80.0, 0.85, 588.0, 45.0, 0.75),
-                0.15,
-            ),
-        ),
-        "fluorescent_pink" => material(
-            name,
-            "fluorescent pink paint with clear coat (rhodamine-like)",
-            Some(GLOSSY),
-            fluorescent_layer(
-                |nm| 0.35 * gaussian(nm, 420.0, 90.0) + 0.85 * step(nm, 595.0, 12.0),
-                Fluorophore::new(530.0, 60.0, 0.75, 585.0, 50.0, 0.8),
-                0.15,
-            ),
-        ),
-        "dull_red" => material(name, "matte fluorescent red (no coat)", None, red_layer(0.4)),
-        "white_paper" => material(
-            name,
-            "white paper with optical brightener (UV → blue), matte",
-            None,
-            fluorescent_layer(
-                |nm| 0.86 * step(nm, 405.0, 12.0),
-                Fluorophore::new(360.0, 50.0, 0.6, 440.0, 45.0, 0.7),
-                0.05,
-            ),
-        ),
-        "white_cloth" => material(
-            name,
-            "white cloth with a weak brightener, matte",
-            None,
-            fluorescent_layer(
-                |nm| 0.78 * step(nm, 400.0, 15.0),
-                Fluorophore::new(365.0, 50.0, 0.35, 445.0, 50.0, 0.5),
-                0.0,
-            ),
-        ),
-        // The longest Stokes shift the bands can hold: absorbed at the first excitation band,
-        // re-emitted at the last emission band (a hard case for calibration and PCA).
-        "large_stokes_red" => material(
-            name,
-            "matte deep-red dye excited in the near UV (Stokes shift ≈ 320 nm)",
-            None,
-            fluorescent_layer(
-                |nm| 0.05 + 0.80 * step(nm, 690.0, 8.0),
-                Fluorophore::new(385.0, 30.0, 0.85, 705.0, 30.0, 0.6),
-                0.1,
-            ),
-        ),
-        "speckled" => Material {
-            speckles: Some(Speckles {
-                layer: plain_layer(|nm| 0.05 + 0.6 * step(nm, 600.0, 12.0), DiffuseLobe::FaceOn),
-                coverage: 0.25,
-                cell_deg: 3.0,
-            }),
-            ..material(
-                name,
-                "fluorescent yellow with red speckles that fade at grazing angles",
-                Some(GLOSSY),
-                yellow_layer(),
-            )
-        },
-        "glossy_blue" => material(
-            name,
-            "non-fluorescent glossy blue paint (reciprocity and calibration checks)",
-            Some(Coat { ior: 1.5, alpha: 0.05 }),
-            plain_layer(|nm| 0.05 + 0.6 * gaussian(nm, 460.0, 80.0), DiffuseLobe::Lambert),
-        ),
-        "spectralon" => material(
-            name,
-            "Spectralon calibration target: 99 % Lambertian",
-            None,
-            plain_layer(|_| 0.99, DiffuseLobe::Lambert),
-        ),
-        _ => return measured(name),
-    };
-    Some(m)
-}
-
-/// A measured Donaldson matrix with the analytic angular model (textiles matte, others coated).
-fn measured(name: &str) -> Option<Material> {
-    let (file, text, coat) = match name {
-        "measured_textile_yellow" => ("TEXTYELL.BFC", include_str!("../../data/reradiation/TEXTYELL.BFC"), None),
-        "measured_fluorescent_green" => {
-            ("POLGREE.BFC", include_str!("../../data/reradiation/POLGREE.BFC"), Some(GLOSSY))
-        }
-        "measured_pigment_cerise" => {
-            ("HERPICER.BFC", include_str!("../../data/reradiation/HERPICER.BFC"), Some(GLOSSY))
-        }
-        "measured_brightened_plastic_ciba12" => {
-            ("CIBA12.BFC", include_str!("../../data/reradiation/CIBA12.BFC"), Some(GLOSSY))
-        }
-        "measured_brightened_plastic_ciplaw10" => {
-            ("CIPLAW10.BFC", include_str!("../../data/reradiation/CIPLAW10.BFC"), Some(GLOSSY))
-        }
-        _ => return None,
-    };
-    let matrix = bfc::parse(file, text).expect("the shipped BFC files parse");
-    let layer = layer_from_donaldson(&matrix);
-    Some(material(name, &format!("measured Donaldson matrix {file} ({})", matrix.sample), coat, layer))
+    super::material_spec::resolve(name)
 }
 
 /// ρ(λ) from the diagonal, φ = D(λ_o, λ_i)/(π Δλ_i) from the entries below it, both linearly

@@ -18,6 +18,7 @@ pub mod sampling;
 pub mod scene;
 pub mod vector;
 
+use crate::acquisition::material_spec;
 use crate::acquisition::materials::{self, Material};
 use crate::schema::brrdf::BinnedBrrdf;
 use integrator::{Image, Settings};
@@ -84,8 +85,10 @@ impl Params for RenderParams {
             if !(sphere.radius > 0.0 && sphere.radius.is_finite()) {
                 return Err(ParamError::new("spheres", format!("spheres[{k}].radius must be positive")));
             }
-            MaterialSource::parse(&sphere.material)
-                .map_err(|m| ParamError::new("spheres", format!("spheres[{k}]: {m}")))?;
+            if sphere.material != material_spec::FROM_INPUT {
+                MaterialSource::parse(&sphere.material)
+                    .map_err(|m| ParamError::new("spheres", format!("spheres[{k}]: {m}")))?;
+            }
         }
         MaterialSource::parse(&self.ground.material).map_err(|m| ParamError::new("ground", m))?;
         scene::build_lights(&self.lights, scene::EnvironmentInput::Unknown)
@@ -106,6 +109,21 @@ impl Params for RenderParams {
             return Err(ParamError::new("sampling_alpha", "must be in (0, 1]"));
         }
         Ok(())
+    }
+}
+
+/// The material of the `material` input, when a sphere asks for it; an input no sphere uses, or a
+/// sphere asking for a missing one, is an error.
+fn material_input(params: &RenderParams, inputs: &Inputs) -> Result<Option<Material>, StageError> {
+    let wanted = params.spheres.iter().any(|s| s.material == material_spec::FROM_INPUT);
+    let port = |message: String| StageError::Input { port: "material".into(), message };
+    match (wanted, inputs.optional("material")) {
+        (true, Some(artifact)) => material_spec::from_input(artifact).map(|(_, m)| Some(m)).map_err(port),
+        (true, None) => Err(port("a sphere has material = \"input\" but no material file is connected: add \
+             `inputs = { material = \"<a file stage>\" }`".into())),
+        (false, Some(_)) => Err(port("a material file is connected but no sphere has material = \"input\": \
+             set a sphere's material to \"input\" or remove the input".into())),
+        (false, None) => Ok(None),
     }
 }
 
@@ -149,6 +167,8 @@ impl StageKind for Render {
         vec![
             Port::new("brrdf", "brrdf", "the binned BRRDF for spheres with material = \"measured\"").optional(),
             Port::new("environment", "file", "a latitude–longitude EXR for an environment light with map = \"input\"")
+                .optional(),
+            Port::new("material", "file", "a material file (TOML, README \"Materials from files\") for spheres with material = \"input\"")
                 .optional(),
         ]
     }
@@ -220,10 +240,16 @@ impl<'a> Job<'a> {
         let spheres = params.spheres.iter().map(|s| scene::Sphere { centre: s.centre, radius: s.radius }).collect();
         let ground_quad = params.ground_quad();
         let scene = Scene { camera, spheres, ground: ground_quad, lights, environment };
+        let from_file = material_input(params, inputs)?;
         let sources: Vec<MaterialSource> = params
             .spheres
             .iter()
-            .map(|s| MaterialSource::parse(&s.material))
+            .map(|s| match &from_file {
+                Some(material) if s.material == material_spec::FROM_INPUT => {
+                    Ok(MaterialSource::Analytic(Box::new(material.clone())))
+                }
+                _ => MaterialSource::parse(&s.material),
+            })
             .collect::<Result<_, _>>()
             .map_err(failed)?;
         let needs_measured = sources.iter().any(|s| matches!(s, MaterialSource::Measured));
