@@ -9,14 +9,23 @@ use std::time::Instant;
 
 fn pipeline(stages: usize) -> String {
     (0..stages)
-        .map(|k| format!("[stage.s{k}]\nkind = \"command\"\nrun = [\"true\"]\nparams = {{ k = {k} }}\noutputs = [\"out\"]\n\n"))
+        .map(|k| {
+            format!(
+                "[stage.s{k}]\nkind = \"command\"\nrun = [\"true\"]\nparams = {{ k = {k} }}\noutputs = [\"out\"]\n\n"
+            )
+        })
         .collect()
 }
 
 fn run_seconds(binary: &str, dir: &Path, file: &str, round: usize) -> f64 {
     let store = dir.join(format!("store-{file}-{round}"));
     let started = Instant::now();
-    let out = Command::new(binary).current_dir(dir).args(["run", file, "--jobs", "1", "--store"]).arg(&store).output().unwrap();
+    let out = Command::new(binary)
+        .current_dir(dir)
+        .args(["run", file, "--jobs", "1", "--store"])
+        .arg(&store)
+        .output()
+        .unwrap();
     let seconds = started.elapsed().as_secs_f64();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     seconds

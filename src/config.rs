@@ -482,7 +482,8 @@ impl<'a> Loader<'a> {
             let name = port.get_ref().to_string();
             let usable = !name.is_empty() && name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
             if !usable {
-                return Err(self.err(port.span(), format!("input name `{name}` of stage `{stage}` cannot be used"), "this name")
+                return Err(self
+                    .err(port.span(), format!("input name `{name}` of stage `{stage}` cannot be used"), "this name")
                     .help("input names become directory and variable names: use letters, digits, `_` and `-`"));
             }
             ports.push(Port::named(name, stage_api::ANY_ARTIFACT.to_string(), "an input the pipeline names"));

@@ -33,7 +33,8 @@ outputs = ["stats"]
 "#;
 
 fn has_numpy() -> bool {
-    let ok = std::process::Command::new("python3").args(["-c", "import numpy"]).output().is_ok_and(|o| o.status.success());
+    let ok =
+        std::process::Command::new("python3").args(["-c", "import numpy"]).output().is_ok_and(|o| o.status.success());
     if !ok {
         eprintln!("python3 with numpy is not installed here: skipped (CI installs numpy and runs it)");
         assert!(std::env::var_os("CI").is_none(), "CI must have numpy");
@@ -64,12 +65,22 @@ fn a_numpy_stage_runs_is_cached_and_reruns_when_its_script_params_or_input_chang
     assert!((first["stats"]["metrics"]["mean"].as_f64().unwrap() - 2.0 * mean).abs() < 1e-12);
     assert!((first["stats"]["metrics"]["std"].as_f64().unwrap() - std).abs() < 1e-12);
     let shown = ws.ok(&["show", "p.toml", "stats"]);
-    assert!(shown.contains("scaled.npy") && shown.contains("read 4 numbers"), "show lists outputs and the log's tail: {shown}");
+    assert!(
+        shown.contains("scaled.npy") && shown.contains("read 4 numbers"),
+        "show lists outputs and the log's tail: {shown}"
+    );
 
     assert_eq!(status_of(&events(&ws.ok(&["run", "p.toml", "--json"])), "stats"), "cached");
     ws.write("scripts/stats.py", &format!("{NUMPY_SCRIPT}# an edit\n"));
-    assert_eq!(status_of(&events(&ws.ok(&["run", "p.toml", "--json"])), "stats"), "ran", "script content is in the key");
-    assert_eq!(status_of(&events(&ws.ok(&["run", "p.toml", "--json", "--set", "stats.params={ scale = 3.0 }"])), "stats"), "ran");
+    assert_eq!(
+        status_of(&events(&ws.ok(&["run", "p.toml", "--json"])), "stats"),
+        "ran",
+        "script content is in the key"
+    );
+    assert_eq!(
+        status_of(&events(&ws.ok(&["run", "p.toml", "--json", "--set", "stats.params={ scale = 3.0 }"])), "stats"),
+        "ran"
+    );
     ws.write("numbers.csv", "x\n1.0\n");
     let changed = events(&ws.ok(&["run", "p.toml", "--json"]));
     assert_eq!(status_of(&changed, "stats"), "ran", "input content is in the key");
@@ -122,10 +133,7 @@ fn a_shell_stage_writes_its_outputs_and_extra_files_in_a_declared_output_are_kep
 
 #[test]
 fn anything_under_outputs_that_no_output_declares_is_an_error() {
-    let ws = workspace(&SHELL_PIPELINE.replace(
-        "echo counted\"",
-        "echo stray > \\\"$PIPELINE_OUTPUTS/stray.txt\\\"\"",
-    ));
+    let ws = workspace(&SHELL_PIPELINE.replace("echo counted\"", "echo stray > \\\"$PIPELINE_OUTPUTS/stray.txt\\\"\""));
     let out = ws.run(&["run", "p.toml"]);
     let text = stderr(&out);
     assert!(!out.status.success() && text.contains("`outputs/stray.txt`, which is not a declared output"), "{text}");
@@ -283,8 +291,14 @@ outputs = ["out"]
     ws.write("p.toml", "[stage.t]\nkind = \"command\"\nrun = [\"true\"]\noutputs = [\"out\"]\n");
     let plan = ws.ok(&["run", "p.toml", "--json"]);
     assert_eq!(status_of(&events(&plan), "t"), "ran");
-    assert_eq!(status_of(&events(&ws.ok(&["run", "p.toml", "--json", "--set", "t.version=\"coreutils 9\""])), "t"), "ran");
-    assert_eq!(status_of(&events(&ws.ok(&["run", "p.toml", "--json", "--set", "t.version=\"coreutils 9\""])), "t"), "cached");
+    assert_eq!(
+        status_of(&events(&ws.ok(&["run", "p.toml", "--json", "--set", "t.version=\"coreutils 9\""])), "t"),
+        "ran"
+    );
+    assert_eq!(
+        status_of(&events(&ws.ok(&["run", "p.toml", "--json", "--set", "t.version=\"coreutils 9\""])), "t"),
+        "cached"
+    );
 }
 
 #[test]

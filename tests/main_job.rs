@@ -146,7 +146,14 @@ fn energy_check_reads_the_main_jobs_brrdf(store: &std::path::Path) {
     let export = store.parent().unwrap().join("export/brrdf");
     let capture = repo.join("pipelines/capture.toml");
     let out = Command::new(pipeline_binary())
-        .args(["export", capture.to_str().unwrap(), "brrdf", export.to_str().unwrap(), "--store", store.to_str().unwrap()])
+        .args([
+            "export",
+            capture.to_str().unwrap(),
+            "brrdf",
+            export.to_str().unwrap(),
+            "--store",
+            store.to_str().unwrap(),
+        ])
         .output()
         .unwrap();
     assert!(out.status.success(), "{}", common::stderr(&out));

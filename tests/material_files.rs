@@ -6,11 +6,8 @@ mod common;
 use common::{events, stderr, Workspace};
 
 fn pipeline_text(material: &str, with_file: bool) -> String {
-    let (capture_material, sphere, inputs) = if with_file {
-        ("input", "input", ", material = \"sample\"")
-    } else {
-        (material, material, "")
-    };
+    let (capture_material, sphere, inputs) =
+        if with_file { ("input", "input", ", material = \"sample\"") } else { (material, material, "") };
     let file_stage = if with_file { "[stage.sample]\nkind = \"file\"\npath = \"paint\"\n\n" } else { "" };
     format!(
         r#"{file_stage}[stage.dense]
@@ -51,7 +48,8 @@ spheres = [{{ centre = [0.0, 0.0, 0.0], material = "{sphere}" }}]
 {render_inputs}
 "#,
         capture_inputs = if with_file { "inputs = { material = \"sample\" }\n" } else { "" },
-        render_inputs = if with_file { format!("inputs = {{ {} }}\n", inputs.trim_start_matches(", ")) } else { String::new() },
+        render_inputs =
+            if with_file { format!("inputs = {{ {} }}\n", inputs.trim_start_matches(", ")) } else { String::new() },
     )
 }
 
@@ -62,8 +60,10 @@ fn run(ws: &Workspace, file: &str) -> std::collections::BTreeMap<String, serde_j
 }
 
 fn shipped(name: &str) -> String {
-    std::fs::read_to_string(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("stages/data/materials/{name}.toml")))
-        .unwrap()
+    std::fs::read_to_string(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("stages/data/materials/{name}.toml")),
+    )
+    .unwrap()
 }
 
 #[test]
@@ -79,15 +79,22 @@ fn a_material_file_feeds_capture_and_render_exactly_as_the_builtin_it_copies() {
     }
 
     // Under its own name the same values measure the same frames and keep truth downstream.
-    ws.write("paint/pink.toml", &shipped("fluorescent_pink").replace("name = \"fluorescent_pink\"", "name = \"my_pink\""));
+    ws.write(
+        "paint/pink.toml",
+        &shipped("fluorescent_pink").replace("name = \"fluorescent_pink\"", "name = \"my_pink\""),
+    );
     let renamed = run(&ws, "from_file.toml");
     let metric = |run: &std::collections::BTreeMap<String, serde_json::Value>, stage: &str, name: &str| {
         run[stage]["metrics"][name].as_f64().unwrap_or_else(|| panic!("{stage}.{name} in {}", run[stage]))
     };
-    for (stage, name) in [("merged", "rel_rmse"), ("calibrated", "rel_rmse_diagonal"), ("render", "samples_per_second")] {
+    for (stage, name) in [("merged", "rel_rmse"), ("calibrated", "rel_rmse_diagonal"), ("render", "samples_per_second")]
+    {
         let _ = metric(&renamed, stage, name);
     }
-    assert_eq!(metric(&renamed, "calibrated", "rel_rmse_diagonal"), metric(&builtin, "calibrated", "rel_rmse_diagonal"));
+    assert_eq!(
+        metric(&renamed, "calibrated", "rel_rmse_diagonal"),
+        metric(&builtin, "calibrated", "rel_rmse_diagonal")
+    );
     assert_ne!(renamed["dense"]["outputs"], builtin["dense"]["outputs"], "the dataset names its material");
     let export = |file: &str, dir: &str| {
         let out = common::pipeline(&ws, &["export", file, "merged", dir]);
@@ -131,10 +138,22 @@ fn an_impossible_material_file_is_refused_with_the_wavelength_and_value() {
     let out = common::pipeline(&ws, &["run", "from_file.toml"]);
     let text = stderr(&out);
     assert!(!out.status.success());
-    assert!(text.contains("bad.toml: base: reflectance 0.800 + absorption 0.500 = 1.300 at 450 nm exceeds 1"), "{text}");
+    assert!(
+        text.contains("bad.toml: base: reflectance 0.800 + absorption 0.500 = 1.300 at 450 nm exceeds 1"),
+        "{text}"
+    );
 
-    ws.write("builtin.toml", &pipeline_text("fluorescent_pink", false).replace("width = 24\nheight = 24\n\n[stage.merged]", "width = 24\nheight = 24\ninputs = { material = \"sample\" }\n\n[stage.merged]"));
-    let builtin_with_input = format!("[stage.sample]\nkind = \"file\"\npath = \"paint\"\n\n{}", std::fs::read_to_string(ws.path().join("builtin.toml")).unwrap());
+    ws.write(
+        "builtin.toml",
+        &pipeline_text("fluorescent_pink", false).replace(
+            "width = 24\nheight = 24\n\n[stage.merged]",
+            "width = 24\nheight = 24\ninputs = { material = \"sample\" }\n\n[stage.merged]",
+        ),
+    );
+    let builtin_with_input = format!(
+        "[stage.sample]\nkind = \"file\"\npath = \"paint\"\n\n{}",
+        std::fs::read_to_string(ws.path().join("builtin.toml")).unwrap()
+    );
     ws.write("builtin.toml", &builtin_with_input);
     let out = common::pipeline(&ws, &["run", "builtin.toml"]);
     let text = stderr(&out);

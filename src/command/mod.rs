@@ -13,9 +13,7 @@ mod sandbox;
 
 use crate::file_source;
 use serde::{Deserialize, Serialize};
-use stage_api::{
-    Artifact, ContentFile, Context, Inputs, Outputs, ParamError, Params, Port, StageError, StageKind,
-};
+use stage_api::{Artifact, ContentFile, Context, Inputs, Outputs, ParamError, Params, Port, StageError, StageKind};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -158,7 +156,10 @@ impl Params for CommandParams {
                 ));
             }
             if !is_plain_name(artifact_type) {
-                return Err(ParamError::new("outputs", format!("output `{name}`: `{artifact_type}` is not a type name")));
+                return Err(ParamError::new(
+                    "outputs",
+                    format!("output `{name}`: `{artifact_type}` is not a type name"),
+                ));
             }
         }
         for name in self.env.keys() {
@@ -226,8 +227,8 @@ impl StageKind for Command {
     fn content_files(params: &CommandParams, pipeline_dir: &Path) -> Result<Option<Vec<ContentFile>>, ParamError> {
         let mut files = vec![];
         for script in params.script.items() {
-            for (name, path, metadata) in sandbox::list_declared(pipeline_dir, script)
-                .map_err(|message| ParamError::new("script", message))?
+            for (name, path, metadata) in
+                sandbox::list_declared(pipeline_dir, script).map_err(|message| ParamError::new("script", message))?
             {
                 files.push(ContentFile { name: format!("script:{name}"), path, metadata: Some(metadata) });
             }

@@ -38,14 +38,7 @@ pub fn run(
     let log_err = log.try_clone().map_err(|e| failed(format!("cannot share the log: {e}")))?;
     let root = sandbox.root();
     let mut command = std::process::Command::new(program);
-    command
-        .args(args)
-        .current_dir(root)
-        .env_clear()
-        .stdin(Stdio::null())
-        .stdout(log)
-        .stderr(log_err)
-        .process_group(0);
+    command.args(args).current_dir(root).env_clear().stdin(Stdio::null()).stdout(log).stderr(log_err).process_group(0);
     for name in PASSED_ON {
         if let Some(value) = std::env::var_os(name) {
             command.env(name, value);

@@ -156,8 +156,8 @@ impl Sandbox {
             std::fs::create_dir_all(parent).map_err(io("create", parent))?;
             match data.path() {
                 Some(source) => {
-                    let linked = std::fs::hard_link(source, &target)
-                        .or_else(|_| std::os::unix::fs::symlink(source, &target));
+                    let linked =
+                        std::fs::hard_link(source, &target).or_else(|_| std::os::unix::fs::symlink(source, &target));
                     linked.map_err(io("link", &target))?;
                     let before = stamp(source).unwrap_or((0, None));
                     self.linked.push((format!("{port}/{name}"), target, before));
@@ -214,7 +214,8 @@ impl Sandbox {
     pub fn metrics(&self) -> Result<BTreeMap<String, f64>, StageError> {
         let path = self.metrics_path();
         let Ok(bytes) = std::fs::read(&path) else { return Ok(BTreeMap::new()) };
-        let bad = |why: String| failed(format!("metrics.json: {why}; write an object of numbers, e.g. {{\"rmse\": 0.01}}"));
+        let bad =
+            |why: String| failed(format!("metrics.json: {why}; write an object of numbers, e.g. {{\"rmse\": 0.01}}"));
         let value: serde_json::Value = serde_json::from_slice(&bytes).map_err(|e| bad(e.to_string()))?;
         let object = value.as_object().ok_or_else(|| bad("not a JSON object".into()))?;
         let mut metrics = BTreeMap::new();

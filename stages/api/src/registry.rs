@@ -1,8 +1,8 @@
 //! Type erasure of stage kinds, so the engine can hold every kind in one table.
 
 use crate::{
-    ArtifactSchema, CodeFingerprints, ContentFile, Context, Inputs, JobResources, Outputs, ParamError, Params, Port, Role, StageError,
-    StageKind,
+    ArtifactSchema, CodeFingerprints, ContentFile, Context, Inputs, JobResources, Outputs, ParamError, Params, Port,
+    Role, StageError, StageKind,
 };
 use std::any::Any;
 use std::collections::BTreeMap;

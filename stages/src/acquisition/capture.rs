@@ -7,8 +7,8 @@ use crate::acquisition::devices::{
     RawFrame, Rig, SessionPlan, Turntable,
 };
 use crate::acquisition::geometry::Setup;
-use crate::acquisition::materials::{self, Material};
 use crate::acquisition::material_spec;
+use crate::acquisition::materials::{self, Material};
 use crate::acquisition::replay::ReplayRig;
 use crate::acquisition::sensor::SensorModel;
 use crate::acquisition::spectra::{self, Excitation, Pair};
@@ -251,8 +251,12 @@ impl StageKind for Capture {
         vec![
             Port::new("pairs", "pairs", "wavelength pairs to measure (e.g. from select_pairs); overrides `pairs`")
                 .optional(),
-            Port::new("material", "file", "a material file (TOML, README \"Materials from files\") for material = \"input\"")
-                .optional(),
+            Port::new(
+                "material",
+                "file",
+                "a material file (TOML, README \"Materials from files\") for material = \"input\"",
+            )
+            .optional(),
         ]
     }
     fn outputs() -> Vec<Port> {

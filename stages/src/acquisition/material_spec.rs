@@ -268,8 +268,12 @@ pub fn build(spec: &MaterialSpec) -> Result<Material, String> {
         return Err("`name` is empty: give the material a name".into());
     }
     let coat = match spec.coat {
-        Some(c) if !(c.ior > 1.0 && c.ior < 4.0) => return Err(format!("coat.ior = {}: a coat's index is between 1 and 4", c.ior)),
-        Some(c) if !(c.alpha > 0.0 && c.alpha <= 1.0) => return Err(format!("coat.alpha = {}: GGX α is in (0, 1]", c.alpha)),
+        Some(c) if !(c.ior > 1.0 && c.ior < 4.0) => {
+            return Err(format!("coat.ior = {}: a coat's index is between 1 and 4", c.ior))
+        }
+        Some(c) if !(c.alpha > 0.0 && c.alpha <= 1.0) => {
+            return Err(format!("coat.alpha = {}: GGX α is in (0, 1]", c.alpha))
+        }
         Some(c) => Some(Coat { ior: c.ior, alpha: c.alpha }),
         None => None,
     };
@@ -281,7 +285,11 @@ pub fn build(spec: &MaterialSpec) -> Result<Material, String> {
         Some(s) if !(s.cell_deg > 0.0 && s.cell_deg <= 90.0) => {
             return Err(format!("speckles.cell_deg = {}: degrees in (0, 90]", s.cell_deg))
         }
-        Some(s) => Some(Speckles { layer: build_layer(&s.layer, "speckles.layer")?, coverage: s.coverage, cell_deg: s.cell_deg }),
+        Some(s) => Some(Speckles {
+            layer: build_layer(&s.layer, "speckles.layer")?,
+            coverage: s.coverage,
+            cell_deg: s.cell_deg,
+        }),
         None => None,
     };
     Ok(Material { name: spec.name.clone(), description: spec.description.clone(), coat, base, speckles })
@@ -345,14 +353,20 @@ fn fluorophore(f: &FluorophoreSpec, at: &str) -> Result<materials::Fluorophore, 
     let absorption = f.absorption.sampled();
     check_range(&absorption, &format!("{at}.fluorophore.absorption"))?;
     if !(0.0..=1.0).contains(&f.quantum_yield) {
-        return Err(format!("{at}.fluorophore.quantum_yield = {}: photons out per photon absorbed, 0–1", f.quantum_yield));
+        return Err(format!(
+            "{at}.fluorophore.quantum_yield = {}: photons out per photon absorbed, 0–1",
+            f.quantum_yield
+        ));
     }
     if !(f.anisotropy >= 0.0 && f.anisotropy.is_finite()) {
         return Err(format!("{at}.fluorophore.anisotropy = {}: β ≥ 0", f.anisotropy));
     }
     let emission = f.emission.sampled();
     if let Some((i, v)) = emission.0.iter().enumerate().find(|(_, v)| !(**v >= 0.0) || !v.is_finite()) {
-        return Err(format!("{at}.fluorophore.emission is {v} at {} nm: an emission spectrum is ≥ 0", spectra::grid_wavelength(i)));
+        return Err(format!(
+            "{at}.fluorophore.emission is {v} at {} nm: an emission spectrum is ≥ 0",
+            spectra::grid_wavelength(i)
+        ));
     }
     let area = emission.integral();
     if !(area > 0.0) {
@@ -363,7 +377,8 @@ fn fluorophore(f: &FluorophoreSpec, at: &str) -> Result<materials::Fluorophore, 
         let total: f64 = s.0.iter().sum();
         s.0.iter().enumerate().map(|(i, v)| spectra::grid_wavelength(i) * v).sum::<f64>() / total
     };
-    let absorbed_peak = absorption.0.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).map(|(i, _)| spectra::grid_wavelength(i));
+    let absorbed_peak =
+        absorption.0.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).map(|(i, _)| spectra::grid_wavelength(i));
     if let Some(peak) = absorbed_peak.filter(|_| absorption.0.iter().any(|&a| a > 0.0)) {
         let emitted = centroid(&emission);
         if emitted <= peak {
@@ -373,7 +388,11 @@ fn fluorophore(f: &FluorophoreSpec, at: &str) -> Result<materials::Fluorophore, 
             ));
         }
     }
-    Ok(materials::Fluorophore { absorption, emission: Spectrum(emission.0.into_iter().map(|v| v / area).collect()), quantum_yield: f.quantum_yield })
+    Ok(materials::Fluorophore {
+        absorption,
+        emission: Spectrum(emission.0.into_iter().map(|v| v / area).collect()),
+        quantum_yield: f.quantum_yield,
+    })
 }
 
 fn check_donaldson(m: &bfc::DonaldsonMatrix, file: &str) -> Result<(), String> {
@@ -420,8 +439,14 @@ const LIBRARY_FILES: [(&str, &str); 17] = [
     ("measured_textile_yellow", include_str!("../../data/materials/measured_textile_yellow.toml")),
     ("measured_fluorescent_green", include_str!("../../data/materials/measured_fluorescent_green.toml")),
     ("measured_pigment_cerise", include_str!("../../data/materials/measured_pigment_cerise.toml")),
-    ("measured_brightened_plastic_ciba12", include_str!("../../data/materials/measured_brightened_plastic_ciba12.toml")),
-    ("measured_brightened_plastic_ciplaw10", include_str!("../../data/materials/measured_brightened_plastic_ciplaw10.toml")),
+    (
+        "measured_brightened_plastic_ciba12",
+        include_str!("../../data/materials/measured_brightened_plastic_ciba12.toml"),
+    ),
+    (
+        "measured_brightened_plastic_ciplaw10",
+        include_str!("../../data/materials/measured_brightened_plastic_ciplaw10.toml"),
+    ),
 ];
 
 const LIBRARY_MATRICES: [(&str, &str); 5] = [
@@ -442,7 +467,11 @@ pub fn library_spec(name: &str) -> Option<MaterialSpec> {
     let file = format!("stages/data/materials/{name}.toml");
     let mut spec = MaterialSpec::parse(&file, text).expect("the shipped material files parse");
     let lookup = |path: &str| {
-        LIBRARY_MATRICES.iter().find(|(p, _)| *p == path).map(|(_, t)| t.to_string()).ok_or_else(|| format!("{path} is not shipped"))
+        LIBRARY_MATRICES
+            .iter()
+            .find(|(p, _)| *p == path)
+            .map(|(_, t)| t.to_string())
+            .ok_or_else(|| format!("{path} is not shipped"))
     };
     spec.resolve(&lookup).expect("the shipped material files name shipped matrices");
     Some(spec)
@@ -511,7 +540,9 @@ pub fn resolve(identity: &str) -> Option<Material> {
 /// A short name for messages and tables (a definition's `name`).
 pub fn display_name(identity: &str) -> String {
     match identity.strip_prefix(DEFINITION_PREFIX) {
-        Some(json) => serde_json::from_str::<MaterialSpec>(json).map(|s| format!("{} (from a file)", s.name)).unwrap_or_default(),
+        Some(json) => {
+            serde_json::from_str::<MaterialSpec>(json).map(|s| format!("{} (from a file)", s.name)).unwrap_or_default()
+        }
         None => identity.to_string(),
     }
 }
@@ -520,7 +551,10 @@ pub fn display_name(identity: &str) -> String {
 pub fn artifact_lookup(files: &BTreeMap<String, Vec<u8>>) -> impl Fn(&str) -> Result<String, String> + '_ {
     move |name: &str| {
         let bytes = files.get(name.trim_start_matches("./")).ok_or_else(|| {
-            format!("`{name}` is not among the material input's files ({})", files.keys().cloned().collect::<Vec<_>>().join(", "))
+            format!(
+                "`{name}` is not among the material input's files ({})",
+                files.keys().cloned().collect::<Vec<_>>().join(", ")
+            )
         })?;
         String::from_utf8(bytes.clone()).map_err(|_| format!("{name} is not UTF-8 text"))
     }
@@ -548,23 +582,23 @@ mod tests {
     #[test]
     fn library_files_reproduce_the_closed_forms_they_replaced() {
         const RECORDED: [(&str, &str); 17] = [
-        ("fluorescent_yellow", "f5719bd78e9bb1d5"),
-        ("large_stokes_red", "59842d32be088bda"),
-        ("fluorescent_red", "39e839a9aed35146"),
-        ("fluorescent_green", "bd215a531e5e0df0"),
-        ("fluorescent_orange", "0076ec7c4b2581b5"),
-        ("fluorescent_pink", "f03db6137e2d3e32"),
-        ("dull_red", "855a6113e9e3a8d8"),
-        ("white_paper", "e10543f416e66891"),
-        ("white_cloth", "6f81abf0fed4671e"),
-        ("speckled", "74ced68a2f6a0a87"),
-        ("glossy_blue", "604ef2f9dc8a4a40"),
-        ("spectralon", "ee838dc4d27d6e91"),
-        ("measured_textile_yellow", "02f836dd10f9f69f"),
-        ("measured_fluorescent_green", "9e3fb7894b03e13a"),
-        ("measured_pigment_cerise", "5c905455e39c4bd4"),
-        ("measured_brightened_plastic_ciba12", "48e985ae91040518"),
-        ("measured_brightened_plastic_ciplaw10", "f59c2182eb538f70"),
+            ("fluorescent_yellow", "f5719bd78e9bb1d5"),
+            ("large_stokes_red", "59842d32be088bda"),
+            ("fluorescent_red", "39e839a9aed35146"),
+            ("fluorescent_green", "bd215a531e5e0df0"),
+            ("fluorescent_orange", "0076ec7c4b2581b5"),
+            ("fluorescent_pink", "f03db6137e2d3e32"),
+            ("dull_red", "855a6113e9e3a8d8"),
+            ("white_paper", "e10543f416e66891"),
+            ("white_cloth", "6f81abf0fed4671e"),
+            ("speckled", "74ced68a2f6a0a87"),
+            ("glossy_blue", "604ef2f9dc8a4a40"),
+            ("spectralon", "ee838dc4d27d6e91"),
+            ("measured_textile_yellow", "02f836dd10f9f69f"),
+            ("measured_fluorescent_green", "9e3fb7894b03e13a"),
+            ("measured_pigment_cerise", "5c905455e39c4bd4"),
+            ("measured_brightened_plastic_ciba12", "48e985ae91040518"),
+            ("measured_brightened_plastic_ciplaw10", "f59c2182eb538f70"),
         ];
         for (name, expected) in RECORDED {
             let m = materials::by_name(name).unwrap();
@@ -593,7 +627,8 @@ mod tests {
         static COPY: [(&str, &str); 1] = [("m.toml", include_str!("../../data/materials/fluorescent_yellow.toml"))];
         let (spec, _) = load_file("m.toml", &lookup(&COPY)).unwrap();
         assert_eq!(identity(&spec), "fluorescent_yellow");
-        static EDITED: [(&str, &str); 1] = [("m.toml", "name = \"fluorescent_yellow\"\n[base]\nreflectance = { constant = 0.5 }\n")];
+        static EDITED: [(&str, &str); 1] =
+            [("m.toml", "name = \"fluorescent_yellow\"\n[base]\nreflectance = { constant = 0.5 }\n")];
         let e = load_file("m.toml", &lookup(&EDITED)).unwrap_err();
         assert!(e.contains("is a built-in material with other values"), "{e}");
     }
@@ -643,12 +678,18 @@ mod tests {
     fn a_measured_matrix_with_anti_stokes_emission_or_excess_energy_is_refused() {
         let text = include_str!("../../data/reradiation/TEXTYELL.BFC");
         let mut m = bfc::parse("T.BFC", text).unwrap();
-        let (r, c) = (m.emission_nm.iter().position(|&v| v == 450.0).unwrap(), m.excitation_nm.iter().position(|&v| v == 500.0).unwrap());
+        let (r, c) = (
+            m.emission_nm.iter().position(|&v| v == 450.0).unwrap(),
+            m.excitation_nm.iter().position(|&v| v == 500.0).unwrap(),
+        );
         m.values[r * m.excitation_nm.len() + c] = 0.3;
         let e = check_donaldson(&m, "T.BFC").unwrap_err();
         assert!(e.contains("D(λo = 450 nm, λi = 500 nm) = 0.3") && e.contains("anti-Stokes"), "{e}");
         let mut m = bfc::parse("T.BFC", text).unwrap();
-        let (r, c) = (m.emission_nm.iter().position(|&v| v == 600.0).unwrap(), m.excitation_nm.iter().position(|&v| v == 500.0).unwrap());
+        let (r, c) = (
+            m.emission_nm.iter().position(|&v| v == 600.0).unwrap(),
+            m.excitation_nm.iter().position(|&v| v == 500.0).unwrap(),
+        );
         m.values[r * m.excitation_nm.len() + c] = 0.9;
         let e = check_donaldson(&m, "T.BFC").unwrap_err();
         assert!(e.contains("the column λi = 500 nm sums to") && e.contains("> 1"), "{e}");

@@ -119,10 +119,16 @@ fn material_input(params: &RenderParams, inputs: &Inputs) -> Result<Option<Mater
     let port = |message: String| StageError::Input { port: "material".into(), message };
     match (wanted, inputs.optional("material")) {
         (true, Some(artifact)) => material_spec::from_input(artifact).map(|(_, m)| Some(m)).map_err(port),
-        (true, None) => Err(port("a sphere has material = \"input\" but no material file is connected: add \
-             `inputs = { material = \"<a file stage>\" }`".into())),
-        (false, Some(_)) => Err(port("a material file is connected but no sphere has material = \"input\": \
-             set a sphere's material to \"input\" or remove the input".into())),
+        (true, None) => Err(port(
+            "a sphere has material = \"input\" but no material file is connected: add \
+             `inputs = { material = \"<a file stage>\" }`"
+                .into(),
+        )),
+        (false, Some(_)) => Err(port(
+            "a material file is connected but no sphere has material = \"input\": \
+             set a sphere's material to \"input\" or remove the input"
+                .into(),
+        )),
         (false, None) => Ok(None),
     }
 }
@@ -168,8 +174,12 @@ impl StageKind for Render {
             Port::new("brrdf", "brrdf", "the binned BRRDF for spheres with material = \"measured\"").optional(),
             Port::new("environment", "file", "a latitude–longitude EXR for an environment light with map = \"input\"")
                 .optional(),
-            Port::new("material", "file", "a material file (TOML, README \"Materials from files\") for spheres with material = \"input\"")
-                .optional(),
+            Port::new(
+                "material",
+                "file",
+                "a material file (TOML, README \"Materials from files\") for spheres with material = \"input\"",
+            )
+            .optional(),
         ]
     }
     fn outputs() -> Vec<Port> {

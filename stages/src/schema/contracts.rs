@@ -99,8 +99,7 @@ fn check_samples(artifact: &Artifact) -> Result<(), String> {
     for name in ["wi.npy", "wo.npy"] {
         expect_shape(name, &shape::<f32>(artifact, name)?, &directions, "angles × H × W × 3")?;
     }
-    if info.angle_index.len() != info.settings.len() || info.angle_index.iter().any(|&a| a >= info.angles_deg.len())
-    {
+    if info.angle_index.len() != info.settings.len() || info.angle_index.iter().any(|&a| a >= info.angles_deg.len()) {
         return Err("calibration.json: `angle_index` must give every setting an index into `angles_deg`".into());
     }
     Ok(())
