@@ -200,6 +200,11 @@ fn with_overrides(text: &str, overrides: &[Override]) -> (String, Vec<OverrideLi
     (combined, lines)
 }
 
+/// A port or output name that becomes a directory and an environment-variable name.
+pub(crate) fn is_plain_name(name: &str) -> bool {
+    !name.is_empty() && name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
+}
+
 /// `--set stage.table.field=…` names a field of a table parameter: say how to set it.
 fn nested_hint(stage: &str, key: &str, known: &[&str]) -> Option<String> {
     let (table, field) = key.split_once('.')?;
@@ -480,8 +485,7 @@ impl<'a> Loader<'a> {
         let mut ports = vec![];
         for (port, _) in entries(table) {
             let name = port.get_ref().to_string();
-            let usable = !name.is_empty() && name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-');
-            if !usable {
+            if !is_plain_name(&name) {
                 return Err(self
                     .err(port.span(), format!("input name `{name}` of stage `{stage}` cannot be used"), "this name")
                     .help("input names become directory and variable names: use letters, digits, `_` and `-`"));

@@ -81,7 +81,7 @@ pub fn resolve(pipeline_dir: &Path, path: &str) -> PathBuf {
 
 /// (name in the artifact, path on disk, its metadata), sorted by name. A file is named by its file
 /// name. Only regular files are read: a FIFO would block the run and a device has no content to key.
-fn list_files(root: &Path) -> Result<Vec<(String, PathBuf, std::fs::Metadata)>, String> {
+pub(crate) fn list_files(root: &Path) -> Result<Vec<(String, PathBuf, std::fs::Metadata)>, String> {
     let cannot = |path: &Path, e: std::io::Error| format!("cannot read {}: {e}", path.display());
     let metadata = std::fs::metadata(root).map_err(|e| cannot(root, e))?;
     let not_regular = |path: &Path| {

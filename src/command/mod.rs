@@ -11,6 +11,7 @@
 mod process;
 mod sandbox;
 
+use crate::config::is_plain_name;
 use crate::file_source;
 use serde::{Deserialize, Serialize};
 use stage_api::{Artifact, ContentFile, Context, Inputs, Outputs, ParamError, Params, Port, StageError, StageKind};
@@ -110,11 +111,6 @@ impl Default for CommandParams {
             timeout_seconds: 0.0,
         }
     }
-}
-
-/// Names that become directory and environment-variable names.
-fn is_plain_name(name: &str) -> bool {
-    !name.is_empty() && name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
 }
 
 impl Params for CommandParams {

@@ -44,33 +44,19 @@ pub fn check_relative(script: &str) -> Result<(), String> {
 }
 
 /// The regular files a declared path names: itself, or every file under a directory, by path
-/// relative to the pipeline directory.
+/// relative to the pipeline directory (listed as a `file` stage lists its path).
 pub fn list_declared(pipeline_dir: &Path, script: &str) -> Result<Vec<(String, PathBuf, std::fs::Metadata)>, String> {
     let root = pipeline_dir.join(script);
-    let metadata = std::fs::metadata(&root).map_err(|e| format!("cannot read {}: {e}", root.display()))?;
     let base = script.trim_start_matches("./").trim_end_matches('/');
-    if metadata.is_file() {
-        return Ok(vec![(base.to_string(), root, metadata)]);
-    }
-    if !metadata.is_dir() {
-        return Err(format!("{} is not a regular file or a directory", root.display()));
-    }
-    let mut files = vec![];
-    let mut dirs = vec![root.clone()];
-    while let Some(dir) = dirs.pop() {
-        for entry in std::fs::read_dir(&dir).map_err(|e| format!("cannot read {}: {e}", dir.display()))? {
-            let path = entry.map_err(|e| format!("cannot read {}: {e}", dir.display()))?.path();
-            let metadata = std::fs::metadata(&path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
-            if metadata.is_dir() {
-                dirs.push(path);
-            } else if metadata.is_file() {
-                let relative = path.strip_prefix(&root).expect("listed under root").to_string_lossy().to_string();
-                files.push((format!("{base}/{relative}"), path, metadata));
-            }
-        }
-    }
-    files.sort_by(|a, b| a.0.cmp(&b.0));
-    Ok(files)
+    let single_file = std::fs::metadata(&root).is_ok_and(|m| m.is_file());
+    let files = crate::file_source::list_files(&root)?;
+    Ok(files
+        .into_iter()
+        .map(|(relative, path, metadata)| {
+            let name = if single_file { base.to_string() } else { format!("{base}/{relative}") };
+            (name, path, metadata)
+        })
+        .collect())
 }
 
 /// Size and modification time of a linked input: a program that writes into it changes them.

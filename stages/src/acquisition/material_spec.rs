@@ -25,7 +25,6 @@ use super::bfc;
 use super::materials::{self, Coat, DiffuseLobe, Layer, Material, Speckles};
 use super::spectra::{self, Spectrum};
 use serde::{Deserialize, Serialize};
-use std::collections::BTreeMap;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -142,7 +141,8 @@ fn step(nm: f64, edge: f64, width: f64) -> f64 {
     1.0 / (1.0 + (-(nm - edge) / width).exp())
 }
 
-fn interpolate(points: &[[f64; 2]], x: f64) -> f64 {
+/// Linear interpolation through ascending (nm, value) points, held constant past the ends.
+pub fn interpolate(points: &[[f64; 2]], x: f64) -> f64 {
     let (first, last) = (points[0], points[points.len() - 1]);
     if x <= first[0] {
         return first[1];
@@ -501,9 +501,7 @@ pub const FROM_INPUT: &str = "input";
 /// The material a `file` input holds: its one `.toml` file, with the CSV and BFC files it names
 /// beside it (a directory input), read and checked.
 pub fn from_input(artifact: &stage_api::Artifact) -> Result<(MaterialSpec, Material), String> {
-    let files: BTreeMap<String, Vec<u8>> =
-        artifact.files.iter().map(|(name, data)| (name.clone(), data.as_bytes().to_vec())).collect();
-    let tomls: Vec<&String> = files.keys().filter(|n| n.ends_with(".toml")).collect();
+    let tomls: Vec<&String> = artifact.files.keys().filter(|n| n.ends_with(".toml")).collect();
     let file = match tomls.as_slice() {
         [one] => one.to_string(),
         [] => return Err("the material input holds no `.toml` file: point its `file` stage at a material file".into()),
@@ -512,9 +510,7 @@ pub fn from_input(artifact: &stage_api::Artifact) -> Result<(MaterialSpec, Mater
             return Err(format!("the material input holds several `.toml` files ({}): give it one", names.join(", ")));
         }
     };
-    let lookup = artifact_lookup(&files);
-    let loaded = load_file(&file, &lookup);
-    loaded
+    load_file(&file, &artifact_lookup(artifact))
 }
 
 /// How records name a material: a built-in by its name, any other by its whole (resolved) spec,
@@ -547,16 +543,16 @@ pub fn display_name(identity: &str) -> String {
     }
 }
 
-/// Files of an artifact by name, as text (a `file` stage's output).
-pub fn artifact_lookup(files: &BTreeMap<String, Vec<u8>>) -> impl Fn(&str) -> Result<String, String> + '_ {
+/// Files of an artifact by name, as text (a `file` stage's output), read in place.
+pub fn artifact_lookup(artifact: &stage_api::Artifact) -> impl Fn(&str) -> Result<String, String> + '_ {
     move |name: &str| {
-        let bytes = files.get(name.trim_start_matches("./")).ok_or_else(|| {
+        let bytes = artifact.file(name.trim_start_matches("./")).map_err(|_| {
             format!(
                 "`{name}` is not among the material input's files ({})",
-                files.keys().cloned().collect::<Vec<_>>().join(", ")
+                artifact.files.keys().cloned().collect::<Vec<_>>().join(", ")
             )
         })?;
-        String::from_utf8(bytes.clone()).map_err(|_| format!("{name} is not UTF-8 text"))
+        std::str::from_utf8(bytes).map(str::to_string).map_err(|_| format!("{name} is not UTF-8 text"))
     }
 }
 

@@ -470,15 +470,15 @@ pub fn by_name(name: &str) -> Option<Material> {
 /// deliberate choices, matching `import_reradiation`'s defaults.
 pub fn layer_from_donaldson(m: &bfc::DonaldsonMatrix) -> Layer {
     let step = m.excitation_nm[1] - m.excitation_nm[0];
-    let diagonal: Vec<(f64, f64)> = m
+    let diagonal: Vec<[f64; 2]> = m
         .emission_nm
         .iter()
         .enumerate()
         .filter_map(|(r, &lo)| {
-            m.excitation_nm.iter().position(|&li| li == lo).map(|c| (lo, m.get(r, c).clamp(0.0, 1.0)))
+            m.excitation_nm.iter().position(|&li| li == lo).map(|c| [lo, m.get(r, c).clamp(0.0, 1.0)])
         })
         .collect();
-    let diffuse = Spectrum::from_fn(|nm| interpolate(&diagonal, nm));
+    let diffuse = Spectrum::from_fn(|nm| super::material_spec::interpolate(&diagonal, nm));
     let table = |lo: f64, li: f64| -> f64 {
         let (r, fr) = index(&m.emission_nm, lo);
         let (c, fc) = index(&m.excitation_nm, li);
@@ -510,19 +510,6 @@ pub fn layer_from_donaldson(m: &bfc::DonaldsonMatrix) -> Layer {
         emission_anisotropy: 0.0,
         band_averages: OnceLock::new(),
     }
-}
-
-fn interpolate(points: &[(f64, f64)], x: f64) -> f64 {
-    if x <= points[0].0 {
-        return points[0].1;
-    }
-    for w in points.windows(2) {
-        if x <= w[1].0 {
-            let f = (x - w[0].0) / (w[1].0 - w[0].0);
-            return w[0].1 * (1.0 - f) + w[1].1 * f;
-        }
-    }
-    points.last().unwrap().1
 }
 
 /// Lower index and fraction of x on an ascending grid, clamped to its range.

@@ -1,6 +1,7 @@
 //! What `reconstruct` reads: the PCA basis, and calibrated samples (dense, sparse, and the
 //! optional dense reference) as views of their arrays.
 
+use crate::acquisition::material_spec;
 use crate::acquisition::spectra::{Excitation, Pair};
 use crate::schema::basis::PcaInfo;
 use crate::schema::calibration::CalibrationInfo;
@@ -155,6 +156,7 @@ pub(super) fn check_compatible(dense: &Samples, sparse: &Samples) -> Result<(), 
     }
     if let (Some(a), Some(b)) = (&dense.info.material, &sparse.info.material) {
         if a != b {
+            let (a, b) = (material_spec::display_name(a), material_spec::display_name(b));
             return Err(bad(format!("the sparse capture is of {b} but the dense one (and the basis) of {a}")));
         }
     }
