@@ -55,6 +55,19 @@ fn the_comparison_figure_shows_where_reduced_models_fail() {
         let bytes = std::fs::read(out.join(png)).unwrap();
         assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{png}");
     }
+    // The comparison figure says what it shows: a title naming the light, each representation's
+    // row with its ΔE, and the colour bar's scale.
+    let svg = std::fs::read_to_string(out.join("comparison.svg")).unwrap();
+    assert!(svg.contains(">Render comparison under uv</text>"), "{}", &svg[..svg.len().min(2000)]);
+    for row in ["bispectral", "spectral", "rgbxrgb", "rgb"] {
+        assert!(svg.contains(&format!(">{row}</text>")), "no row label `{row}`");
+    }
+    let mean_rgb = metric("uv", "delta_e_mean_rgb");
+    assert!(svg.contains(&format!("ΔE2000 mean {mean_rgb:.2}, p95")), "the rgb row quotes its ΔE {mean_rgb:.2}");
+    for tick in ["0", "2", "4", "6", "8", "10"] {
+        assert!(svg.contains(&format!(">{tick}</text>")), "no colour-bar tick {tick}");
+    }
+    assert!(svg.contains("ΔE2000 per pixel"), "the colour bar is labelled");
     let exr = std::fs::read(out.join("spectral.exr")).unwrap();
     let text = String::from_utf8_lossy(&exr);
     assert!(text.contains("S0.400,000000nm") && text.contains("S0.720,000000nm"));

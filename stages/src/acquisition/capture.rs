@@ -319,6 +319,14 @@ impl StageKind for Capture {
     }
 }
 
+struct Thumbnail {
+    series: String,
+    angle_deg: f64,
+    /// "450→520 nm" (excitation → emission).
+    pair: String,
+    signal: Vec<f32>,
+}
+
 /// Collects frames as the session delivers them.
 struct Recorder {
     /// Frames as taken: each is written to the store as it arrives (kept in memory only if that
@@ -329,7 +337,7 @@ struct Recorder {
     shortest: std::collections::BTreeMap<String, (f64, u64, u64)>,
     /// Per (angle, pair), in recorded order: the shortest exposure's signal in DN/s, box-averaged
     /// to at most `THUMBNAIL_SIDE` pixels a side, for the preview.
-    thumbnails: Vec<(String, f64, Vec<f32>)>,
+    thumbnails: Vec<Thumbnail>,
     /// The thumbnails' width (0 before the first light frame).
     width: usize,
     bias_dn: f64,
@@ -361,19 +369,43 @@ impl Recorder {
     }
 
     /// A contact sheet: one row per angle, up to 12 pairs across, log-scaled signal (DN/s) of the
-    /// shortest exposure of each series.
-    fn preview(&self, angles: usize) -> Option<Vec<u8>> {
+    /// shortest exposure of each series, labelled with its angle and pair.
+    fn preview(&self, angles: usize) -> Option<Result<crate::images::figure::Drawn, String>> {
+        use crate::images::figure::{self, Grid, Row};
         let per_angle = self.thumbnails.len() / angles.max(1);
         if per_angle == 0 || self.width == 0 {
             return None;
         }
         let columns = per_angle.min(12);
-        let images: Vec<&[f32]> = (0..angles)
+        let chosen: Vec<&Thumbnail> = (0..angles)
             .flat_map(|a| (0..columns).map(move |c| a * per_angle + c * per_angle / columns))
-            .map(|i| self.thumbnails[i].2.as_slice())
+            .map(|i| &self.thumbnails[i])
             .collect();
-        let height = self.thumbnails[0].2.len() / self.width;
-        Some(crate::images::heatmap::log_contact_sheet(&images, self.width, height, columns, 5.0))
+        let height = chosen[0].signal.len() / self.width;
+        let images: Vec<&[f32]> = chosen.iter().map(|t| t.signal.as_slice()).collect();
+        let quantity = "signal of the shortest exposure (DN/s above bias), log scale";
+        let (mut tiles, bar) = figure::log_tiles(&images, self.width, height, 5.0, quantity);
+        let rows = chosen
+            .chunks(columns)
+            .map(|row| Row {
+                label: vec![format!("θ = {}°", row[0].angle_deg)],
+                panels: tiles.drain(..row.len()).map(Some).collect(),
+            })
+            .collect();
+        let shown = if columns < per_angle {
+            format!("{columns} of {per_angle} pairs shown")
+        } else {
+            format!("{per_angle} pairs")
+        };
+        Some(figure::grid(&Grid {
+            title: "Capture: one frame per exposure series".into(),
+            notes: vec![format!("{angles} turntable angles (rows) × {shown} (columns: excitation → emission)")],
+            columns: chosen[..columns].iter().map(|t| t.pair.clone()).collect(),
+            rows,
+            cell: (self.width, height),
+            zoom: (96.0 / self.width as f64).ceil().max(1.0),
+            colour_bars: vec![bar],
+        }))
     }
 
     fn record(&mut self, record: FrameRecord, frame: RawFrame, ctx: &dyn Context) {
@@ -386,9 +418,11 @@ impl Recorder {
                 let (signal, width) = thumbnail(&frame, self.bias_dn, record.exposure_s);
                 let key = devices::series_key(record.angle_deg, &Pair { excitation, emission: record.emission_nm });
                 self.width = width;
-                match self.thumbnails.iter_mut().find(|t| t.0 == key) {
-                    Some(t) => *t = (key, record.exposure_s, signal),
-                    None => self.thumbnails.push((key, record.exposure_s, signal)),
+                let pair = format!("{}→{} nm", excitation_label(&excitation), record.emission_nm);
+                let thumbnail = Thumbnail { series: key, angle_deg: record.angle_deg, pair, signal };
+                match self.thumbnails.iter_mut().find(|t| t.series == thumbnail.series) {
+                    Some(t) => *t = thumbnail,
+                    None => self.thumbnails.push(thumbnail),
                 }
             }
         }
@@ -586,8 +620,14 @@ fn finish(
     let exposure_hours = manifest.acquisition.exposure_hours;
     let manifest_bytes = serde_json::to_vec_pretty(&manifest).expect("manifest serializes");
     files.push((dataset::MANIFEST.into(), manifest_bytes.into()));
-    if let Some(preview) = recorder.preview(angles) {
-        files.push(("preview.png".into(), preview.into()));
+    match recorder.preview(angles) {
+        Some(Ok(preview)) => {
+            files.push(("preview.png".into(), preview.png.into()));
+            files.push(("preview.svg".into(), preview.svg.into_bytes().into()));
+        }
+        // A figure that cannot be drawn must not lose the capture: keep the frames, say why.
+        Some(Err(e)) => files.push(("preview-error.txt".into(), e.into_bytes().into())),
+        None => {}
     }
     let mut artifact = Artifact::new("capture");
     for (name, data) in files {
@@ -681,6 +721,13 @@ fn copy_out(ctx: &dyn Context, path: &Path) -> Result<FileData, StageError> {
 /// Writes a finished file to the output (the store's, for the engine); if that fails, the
 /// bytes are kept in memory instead: a frame is never dropped for a write error here (the store
 /// reports it when the capture is stored, and the executor keeps the capture elsewhere).
+fn excitation_label(excitation: &Excitation) -> String {
+    match excitation {
+        Excitation::Band(nm) => format!("{nm}"),
+        Excitation::Led(nm) => format!("LED {nm}"),
+    }
+}
+
 fn write_out(ctx: &dyn Context, bytes: Vec<u8>) -> FileData {
     let written = ctx.create_output().and_then(|mut sink| {
         use std::io::Write;

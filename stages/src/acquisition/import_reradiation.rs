@@ -4,7 +4,6 @@
 //! negative entries are measurement noise.
 
 use crate::acquisition::bfc;
-use crate::images::heatmap;
 use serde::{Deserialize, Serialize};
 use stage_api::npy::Array;
 use stage_api::{Artifact, Context, Inputs, Outputs, ParamError, Params, Port, StageError, StageKind};
@@ -63,7 +62,7 @@ impl StageKind for ImportReradiation {
         vec![Port::new(
             "reradiation",
             "reradiation",
-            "matrix.npy (emission × excitation), emission_nm.npy, excitation_nm.npy, meta.json, matrix.png",
+            "matrix.npy (emission × excitation), emission_nm.npy, excitation_nm.npy, meta.json, matrix.png / .svg (labelled heat map)",
         )]
     }
 
@@ -79,6 +78,7 @@ impl StageKind for ImportReradiation {
         let report = clean(&mut matrix, params)?;
         let rows = matrix.emission_nm.len();
         let columns = matrix.excitation_nm.len();
+        let figure = matrix_figure(&matrix, &name).map_err(StageError::Failed)?;
         let artifact = Artifact::new("reradiation")
             .with_npy("matrix.npy", &Array::new(vec![rows, columns], matrix.values.clone()))
             .with_npy("emission_nm.npy", &Array::new(vec![rows], matrix.emission_nm.clone()))
@@ -94,13 +94,52 @@ impl StageKind for ImportReradiation {
                     "anti_stokes_policy": params.anti_stokes,
                 }),
             )
-            .with_file("matrix.png", heatmap::log_heatmap_png(&matrix.values, rows, columns, 8, 4.0));
+            .with_file("matrix.png", figure.png)
+            .with_file("matrix.svg", figure.svg.into_bytes());
         let mut outputs = Outputs::default().with("reradiation", artifact);
         for (metric, value) in report.metrics(&matrix) {
             outputs = outputs.metric(metric, value);
         }
         Ok(outputs)
     }
+}
+
+/// The matrix as a labelled heat map: excitation across, emission increasing upwards, log scale
+/// over four decades.
+fn matrix_figure(matrix: &bfc::DonaldsonMatrix, file: &str) -> Result<crate::images::figure::Drawn, String> {
+    use crate::images::figure::{self, HeatMap, Matrices, Scale};
+    let (rows, columns) = (matrix.emission_nm.len(), matrix.excitation_nm.len());
+    let flipped: Vec<f64> =
+        (0..rows).rev().flat_map(|r| matrix.values[r * columns..(r + 1) * columns].to_vec()).collect();
+    let max = flipped.iter().copied().filter(|v| v.is_finite()).fold(0.0f64, f64::max);
+    let every = |count: usize| (count / 6).max(1);
+    let x_ticks = (0..columns)
+        .step_by(every(columns))
+        .map(|c| (c as f64 + 0.5, format!("{}", matrix.excitation_nm[c])))
+        .collect();
+    let y_ticks = (0..rows)
+        .step_by(every(rows))
+        .map(|r| ((rows - 1 - r) as f64 + 0.5, format!("{}", matrix.emission_nm[r])))
+        .collect();
+    figure::matrices(&Matrices {
+        title: format!("Donaldson matrix: {}", matrix.sample),
+        notes: vec![format!(
+            "from {file}; bispectral radiance factor; black: ≤ 0 or more than four decades below the maximum"
+        )],
+        x_label: "excitation λ_i (nm)".into(),
+        y_label: "emission λ_o (nm)".into(),
+        x_ticks,
+        y_ticks,
+        panels: vec![HeatMap {
+            title: "measured".into(),
+            values: flipped,
+            rows,
+            columns,
+            scale: Scale::Log { max, decades: 4.0 },
+            quantity: "radiance factor, log scale".into(),
+        }],
+        cell: (360.0 / columns.max(rows) as f64).clamp(3.0, 16.0),
+    })
 }
 
 fn choose_member<'a>(source: &'a Artifact, member: &str) -> Result<(String, &'a [u8]), StageError> {

@@ -160,16 +160,14 @@ impl StageKind for HdrMerge {
             material: manifest.truth.as_ref().map(|t| t.material.clone()),
             acquisition_hours: Some(manifest.acquisition.hours),
         };
-        let preview_images: Vec<&[f32]> = preview.iter().map(Vec::as_slice).collect();
+        let preview = preview_figure(&preview, &info.settings, width, height).map_err(StageError::Failed)?;
         let artifact = Artifact::new("radiance")
             .with_data("radiance.npy", radiance.finish()?)
             .with_data("variance.npy", variance.finish()?)
             .with_data("valid.npy", valid.finish()?)
             .with_json("merge.json", &info)
-            .with_file(
-                "preview.png",
-                crate::images::heatmap::log_contact_sheet(&preview_images, width, height, 6, 5.0),
-            );
+            .with_file("preview.png", preview.png)
+            .with_file("preview.svg", preview.svg.into_bytes());
         let mut outputs = Outputs::default().with("radiance", artifact);
         for (name, value) in accuracy.finish() {
             outputs = outputs.metric(name, value);
@@ -509,6 +507,56 @@ impl<'m> Accuracy<'m> {
     }
 }
 
+/// The first merged settings as labelled tiles on one log scale (e⁻/s), a row per angle.
+fn preview_figure(
+    images: &[Vec<f32>],
+    settings: &[Setting],
+    width: usize,
+    height: usize,
+) -> Result<crate::images::figure::Drawn, String> {
+    use crate::images::figure::{self, Grid, Row};
+    let views: Vec<&[f32]> = images.iter().map(Vec::as_slice).collect();
+    let (tiles, bar) = figure::log_tiles(&views, width, height, 5.0, "merged signal rate (e⁻/s), log scale");
+    let label = |s: &Setting| format!("{}→{} nm", s.excitation.wavelength(), s.emission_nm);
+    let mut rows: Vec<Row> = vec![];
+    let mut columns: Vec<String> = vec![];
+    let mut last_angle = None;
+    let mut aligned = true;
+    for (tile, setting) in tiles.iter().zip(settings) {
+        if last_angle != Some(setting.angle_deg) {
+            rows.push(Row { label: vec![format!("θ = {}°", setting.angle_deg)], panels: vec![] });
+            last_angle = Some(setting.angle_deg);
+        }
+        let row = rows.last_mut().expect("a row was pushed");
+        match columns.get(row.panels.len()) {
+            None => columns.push(label(setting)),
+            Some(heading) => aligned &= *heading == label(setting),
+        }
+        row.panels.push(Some(tile.clone()));
+    }
+    if !aligned {
+        // Angles with different pairs: one labelled row per setting.
+        columns = vec!["merged".into()];
+        rows = tiles
+            .into_iter()
+            .zip(settings)
+            .map(|(tile, s)| Row { label: vec![format!("θ = {}°", s.angle_deg), label(s)], panels: vec![Some(tile)] })
+            .collect();
+    }
+    figure::grid(&Grid {
+        title: "HDR merge: the first merged settings".into(),
+        notes: vec![format!(
+            "{} of {} settings shown (rows: turntable angle; columns: excitation → emission)",
+            images.len(),
+            settings.len()
+        )],
+        columns,
+        rows,
+        cell: (width, height),
+        zoom: (96.0 / width as f64).ceil().max(1.0),
+        colour_bars: vec![bar],
+    })
+}
 #[cfg(test)]
 mod tests {
     use super::*;

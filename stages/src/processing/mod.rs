@@ -1,6 +1,7 @@
 //! Processing: from raw frames to the bispectral BRRDF — HDR merging, radiometric calibration, binning and resampling (with the diffusion fill of unmeasured bins).
 
 pub mod binning;
+pub mod brrdf_figures;
 pub mod calibrate;
 pub mod diffusion;
 pub mod hdr_merge;

@@ -4,7 +4,7 @@
 use crate::acquisition::materials::{self, Vec3};
 use crate::acquisition::spectra::{self, Excitation, Pair};
 use crate::processing::binning::{self, Parameterization};
-use crate::processing::diffusion;
+use crate::processing::{brrdf_figures, diffusion};
 use crate::schema::brrdf::{BinnedBrrdf, ResampleInfo};
 use crate::schema::calibration::CalibrationInfo;
 use rayon::prelude::*;
@@ -68,7 +68,7 @@ impl StageKind for Resample {
         vec![Port::new(
             "brrdf",
             "brrdf",
-            "brrdf.npy (float32, 170 × n × n × n, sr⁻¹), mask.npy (uint8: 1 measured), resample.json",
+            "brrdf.npy (float32, 170 × n × n × n, sr⁻¹), mask.npy (uint8: 1 measured), resample.json, slice_*.png/.svg and reradiation_matrix.png/.svg (labelled pictures)",
         )]
     }
     fn job_resources(params: &ResampleParams) -> JobResources {
@@ -173,11 +173,30 @@ impl StageKind for Resample {
             .metric("solver_iterations", iterations as f64)
             .metric("solver_residual", residual)
             .metric("pairs_without_data", empty_pairs as f64);
-        if let Some(material) = info.material.as_deref().and_then(materials::by_name) {
-            for (name, v) in truth_errors(&tensor, &mask, &pairs, &material, params) {
+        let material = info.material.as_deref().and_then(materials::by_name);
+        if let Some(material) = &material {
+            for (name, v) in truth_errors(&tensor, &mask, &pairs, material, params) {
                 outputs = outputs.metric(name, v);
             }
         }
+        let view = brrdf_figures::View {
+            tensor: &tensor,
+            bins: params.bins,
+            parameterization: params.parameterization,
+            pairs: &pairs,
+            truth: material.as_ref(),
+            material_name: match info.material.as_deref() {
+                Some(name) if name.starts_with('{') || name.contains(':') => "material from a file",
+                Some(name) => name,
+                None => "recorded sample",
+            },
+        };
+        let mut figures = vec![];
+        for k in view.slice_pairs() {
+            let pair = &pairs[k];
+            figures.push((format!("slice_{}_{}", pair.excitation.wavelength(), pair.emission), view.slice(k)));
+        }
+        figures.push(("reradiation_matrix".into(), view.reradiation_matrix()));
         let n = params.bins;
         let meta = ResampleInfo {
             units: "per-band reradiation matrix entries R[o][i], sr⁻¹".into(),
@@ -197,6 +216,12 @@ impl StageKind for Resample {
         let mut artifact = Artifact::new("brrdf")
             .with_data("mask.npy", write_array(ctx, &shape, &mask)?)
             .with_json("resample.json", &binned.info);
+        for (name, figure) in figures {
+            let figure = figure.map_err(|e| StageError::Failed(format!("figure {name}: {e}")))?;
+            artifact = artifact
+                .with_file(&format!("{name}.png"), figure.png)
+                .with_file(&format!("{name}.svg"), figure.svg.into_bytes());
+        }
         if params.merl {
             artifact = artifact.with_file("merl.binary", binned.merl());
         }

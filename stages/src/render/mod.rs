@@ -187,7 +187,7 @@ impl StageKind for Render {
             "render",
             "render",
             "spectral.exr (S0.<λ>nm, Fichet et al. 2021), reradiation.exr (T.<λ>nm, T.<λi>nm.<λo>nm), render.exr \
-             (linear sRGB), render.png, comparison.png, <representation>.png, bands.npy / stderr.npy (H × W × 17), \
+             (linear sRGB), render.png, comparison.png and .svg (labelled), <representation>.png, bands.npy / stderr.npy (H × W × 17), \
              render.json",
         )]
     }
@@ -358,6 +358,63 @@ impl<'a> Job<'a> {
         self.sources.len()
     }
 
+    /// comparison.svg / .png: every representation beside the reference with its ΔE2000, the
+    /// analytic original last where the scene has one.
+    fn comparison_figure(
+        &self,
+        reference: &Image,
+        sheet: &[(Reduction, Vec<f64>)],
+        rendered: &BTreeMap<Reduction, Rendered>,
+        analytic: Option<&(Image, Vec<f64>, f64, f64)>,
+        exposure: f64,
+    ) -> Result<crate::images::figure::Drawn, StageError> {
+        let mask = self.sphere_mask(reference);
+        let mut rows = vec![output::SheetRow { name: "bispectral".into(), image: reference, delta_e: None }];
+        for (reduction, map) in sheet {
+            let (mean, p95) = masked_stats(map, &mask);
+            let against = "vs bispectral, sphere pixels".to_string();
+            let delta_e = Some(output::DeltaE { map, mean, p95, against });
+            rows.push(output::SheetRow { name: reduction.name(), image: &rendered[reduction].image, delta_e });
+        }
+        if let Some((image, map, mean, p95)) = analytic {
+            let against = "vs bispectral, measured spheres".to_string();
+            let delta_e = Some(output::DeltaE { map, mean: *mean, p95: *p95, against });
+            rows.push(output::SheetRow { name: "analytic original".into(), image, delta_e });
+        }
+        let (title, notes) = self.describe();
+        output::comparison_figure(&title, notes, &rows, exposure, 10.0).map_err(StageError::Failed)
+    }
+
+    /// A figure's title and notes: the spheres, the lights, the sampling.
+    fn describe(&self) -> (String, Vec<String>) {
+        let mut spectra: Vec<&str> = self.params.lights.iter().map(|l| l.spectrum_name()).collect();
+        spectra.dedup();
+        let materials: Vec<String> = self
+            .params
+            .spheres
+            .iter()
+            .zip(&self.sources)
+            .map(|(s, source)| match (s.material.as_str(), source) {
+                ("measured", _) => "measured BRRDF (brrdf input)".to_string(),
+                // A material file is named by the name it gives itself: a copy of a built-in draws
+                // the same figure as the built-in.
+                (_, MaterialSource::Analytic(material)) => material.name.clone(),
+                (other, _) => other.to_string(),
+            })
+            .collect();
+        let lights: Vec<String> = self.params.lights.iter().map(|l| l.describe()).collect();
+        let p = self.params;
+        let notes = vec![
+            format!("spheres: {}", materials.join(", ")),
+            format!("lights: {}", lights.join("; ")),
+            format!(
+                "{} × {} px, {} samples per pixel; one exposure (99th percentile of the reference's object luminance) for every row",
+                p.width, p.height, p.samples
+            ),
+        ];
+        (format!("Render comparison under {}", spectra.join(" + ")), notes)
+    }
+
     /// How many of the 18 excitation bands some light of the scene reaches.
     pub fn excited_bands(&self) -> usize {
         self.excited.iter().filter(|&&e| e).count()
@@ -407,6 +464,7 @@ impl<'a> Job<'a> {
             sheet.push((reduction, map));
             rendered.insert(reduction, r.image_only());
         }
+        let mut analytic = None;
         if let Some(assignment) = truth {
             let r = self.render(assignment, ctx, &progress)?;
             let map = output::delta_e_map(&reference.image, &r.image, exposure);
@@ -420,6 +478,7 @@ impl<'a> Job<'a> {
             outputs = outputs.metric("delta_e_mean_vs_analytic", mean).metric("delta_e_p95_vs_analytic", p95);
             summary.vs_analytic = Some([mean, p95]);
             files.push(("analytic.png".into(), output::png(&r.image, exposure)));
+            analytic = Some((r.image, map, mean, p95));
         }
         let mut budget_seconds = 0.0;
         if let Some(budget_delta_e) = self.params.budget_delta_e {
@@ -430,14 +489,16 @@ impl<'a> Job<'a> {
             summary.budget = Some(report.table);
         }
 
-        let mut reference_row = vec![(&reference.image, vec![0.0; mask.len()])];
-        reference_row.extend(sheet.iter().map(|(reduction, map)| (&rendered[reduction].image, map.clone())));
+        let figure = self.comparison_figure(&reference.image, &sheet, &rendered, analytic.as_ref(), exposure)?;
         let total_seconds: f64 = reference.seconds + rendered.values().map(|r| r.seconds).sum::<f64>() + budget_seconds;
         let samples = (renders as f64) * (self.params.width * self.params.height * self.params.samples) as f64;
         let noise = relative_noise(&reference.image, &mask);
         summary.representations =
             std::iter::once(Reduction::Bispectral).chain(compare.iter().copied()).map(|r| r.name()).collect();
         summary.sheet_rows = summary.representations.clone();
+        if analytic.is_some() {
+            summary.sheet_rows.push("analytic original".into());
+        }
         let (w, h) = (self.params.width, self.params.height);
         let stderr: Vec<representation::Radiance> = reference.image.variance.iter().map(|v| v.map(f64::sqrt)).collect();
         let mut artifact = Artifact::new("render")
@@ -445,7 +506,8 @@ impl<'a> Job<'a> {
             .with_file("render.exr", output::rgb_exr(&reference.image))
             .with_file("reradiation.exr", self.reradiation_exr(&reference))
             .with_file("render.png", output::png(&reference.image, exposure))
-            .with_file("comparison.png", output::comparison_png(&reference_row, exposure, 10.0))
+            .with_file("comparison.png", figure.png)
+            .with_file("comparison.svg", figure.svg.into_bytes())
             .with_npy("bands.npy", &output::bands_npy(&reference.image.radiance, w, h))
             .with_npy("stderr.npy", &output::bands_npy(&stderr, w, h))
             .with_npy(
@@ -611,7 +673,7 @@ pub fn relative_noise(image: &Image, mask: &[bool]) -> f64 {
 struct Summary {
     /// Exposure applied to every picture and before ΔE (1 / 99th-percentile object luminance).
     exposure: f64,
-    /// Rows of comparison.png, top to bottom (left: picture, right: ΔE2000, 0–10, viridis).
+    /// Rows of comparison.png / .svg, top to bottom (left: picture, right: ΔE2000, 0–10, viridis).
     sheet_rows: Vec<String>,
     representations: Vec<String>,
     comparisons: Vec<Comparison>,

@@ -147,30 +147,73 @@ pub fn delta_e_map(image: &Image, reference: &Image, exposure: f64) -> Vec<f64> 
         .collect()
 }
 
-/// The comparison sheet: one row per representation (the reference first), its picture on the
-/// left and its ΔE2000 against the reference on the right (viridis, 0 to `max_delta_e`).
-pub fn comparison_png(rows: &[(&Image, Vec<f64>)], exposure: f64, max_delta_e: f64) -> Vec<u8> {
-    let (width, height) = (rows[0].0.width, rows[0].0.height);
-    let gap = 4;
-    let sheet_width = 2 * width + gap;
-    let sheet_height = rows.len() * height + (rows.len() - 1) * gap;
-    let mut pixels = vec![255u8; sheet_width * sheet_height * 3];
-    for (r, (image, delta_e)) in rows.iter().enumerate() {
-        let picture = tone_mapped(image, exposure);
-        for y in 0..height {
-            for x in 0..width {
-                let top = (r * (height + gap) + y) * sheet_width;
-                let source = (y * width + x) * 3;
-                let left = (top + x) * 3;
-                pixels[left..left + 3].copy_from_slice(&picture[source..source + 3]);
-                let right = (top + width + gap + x) * 3;
-                let de = delta_e[y * width + x];
-                let colour = if de.is_finite() { crate::images::heatmap::viridis(de / max_delta_e) } else { [0, 0, 0] };
-                pixels[right..right + 3].copy_from_slice(&colour);
+/// One row of the comparison figure: a picture and, except for the reference, its per-pixel
+/// ΔE2000 with the summary statistics the row's label quotes.
+pub struct SheetRow<'a> {
+    pub name: String,
+    pub image: &'a Image,
+    pub delta_e: Option<DeltaE<'a>>,
+}
+
+pub struct DeltaE<'a> {
+    pub map: &'a [f64],
+    pub mean: f64,
+    pub p95: f64,
+    /// What the ΔE is measured against, and over which pixels.
+    pub against: String,
+}
+
+/// ΔE2000 per pixel as viridis from 0 to `max_delta_e` (clipped above; black where no object).
+fn delta_e_png(map: &[f64], width: usize, height: usize, max_delta_e: f64) -> Vec<u8> {
+    let pixels: Vec<u8> = map
+        .iter()
+        .flat_map(|&de| if de.is_finite() { crate::images::heatmap::viridis(de / max_delta_e) } else { [0, 0, 0] })
+        .collect();
+    crate::images::heatmap::encode_rgb_png(&pixels, width, height)
+}
+
+/// The comparison figure: one row per representation (the reference first), its picture on the
+/// left at the reference's exposure and its ΔE2000 on the right, every row labelled with its
+/// representation and ΔE mean and p95, under a title naming the scene and light, with the ΔE
+/// colour bar and its scale.
+pub fn comparison_figure(
+    title: &str,
+    notes: Vec<String>,
+    rows: &[SheetRow],
+    exposure: f64,
+    max_delta_e: f64,
+) -> Result<crate::images::figure::Drawn, String> {
+    use crate::images::figure::{self, ColourBar, Grid, Row};
+    let (width, height) = (rows[0].image.width, rows[0].image.height);
+    // Small renders are enlarged to at least 200 px across, by a whole factor.
+    let zoom = (200.0 / width as f64).ceil().clamp(1.0, 8.0);
+    let grid_rows = rows
+        .iter()
+        .map(|row| {
+            let picture = Some(png(row.image, exposure));
+            match &row.delta_e {
+                None => Row { label: vec![row.name.clone(), "reference".into()], panels: vec![picture, None] },
+                Some(de) => Row {
+                    label: vec![
+                        row.name.clone(),
+                        format!("ΔE2000 mean {:.2}, p95 {:.2}", de.mean, de.p95),
+                        de.against.clone(),
+                    ],
+                    panels: vec![picture, Some(delta_e_png(de.map, width, height, max_delta_e))],
+                },
             }
-        }
-    }
-    crate::images::heatmap::encode_rgb_png(&pixels, sheet_width, sheet_height)
+        })
+        .collect();
+    let bar_label = format!("ΔE2000 per pixel (CIEDE2000 at that exposure; clipped at {max_delta_e})");
+    figure::grid(&Grid {
+        title: title.into(),
+        notes,
+        columns: vec!["render (sRGB)".into(), "ΔE2000".into()],
+        rows: grid_rows,
+        cell: (width, height),
+        zoom,
+        colour_bars: vec![ColourBar::linear(&bar_label, crate::images::heatmap::viridis, 0.0, max_delta_e)],
+    })
 }
 
 /// H × W × 17 float32 band radiance, for numpy.

@@ -91,6 +91,34 @@ pub enum LightParams {
     },
 }
 
+impl LightParams {
+    /// What a figure says about the light: its type, spectrum and strength.
+    pub fn describe(&self) -> String {
+        match self {
+            LightParams::Point { spectrum, intensity, .. } => format!("point light, {spectrum} × {intensity}"),
+            LightParams::Area { spectrum, radiance, .. } => format!("area light, {spectrum} × {radiance}"),
+            LightParams::Environment { map, spectrum, intensity, .. } if map == "uniform" => {
+                format!("uniform environment, {spectrum} × {intensity}")
+            }
+            LightParams::Environment { map, intensity, .. } => format!("{map} environment × {intensity}"),
+        }
+    }
+
+    /// The spectrum's name, or the map's for an environment that brings its own.
+    pub fn spectrum_name(&self) -> &str {
+        match self {
+            LightParams::Point { spectrum, .. } | LightParams::Area { spectrum, .. } => spectrum,
+            LightParams::Environment { map, spectrum, .. } => {
+                if map == "uniform" {
+                    spectrum
+                } else {
+                    map
+                }
+            }
+        }
+    }
+}
+
 fn daylight() -> String {
     "daylight_5600k".into()
 }
