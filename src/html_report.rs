@@ -129,7 +129,8 @@ pub fn write(
             figures.push(figure);
         }
     }
-    let times = plots::bar_plot("Wall time per stage kind (all points, as run)", "seconds", &kind_times(records))?;
+    let times =
+        plots::bar_plot("Wall time per stage kind (all points, as run)", "wall time (s)", &kind_times(records))?;
     save("stage-times.svg", times.as_bytes())?;
     let json = serde_json::to_string_pretty(records).map_err(|e| e.to_string())?;
     save("records.json", json.as_bytes())?;
@@ -183,12 +184,15 @@ fn figure(spec: &PlotSpec, facet: Option<&str>, records: &[PointRecord], index: 
                     missing += 1;
                     continue;
                 };
-                let line = [layer.label.as_str()]
+                let line: Vec<&str> = [layer.label.as_str()]
                     .into_iter()
                     .chain(group.iter().map(String::as_str))
-                    .filter(|s| !s.is_empty());
+                    .filter(|s| !s.is_empty())
+                    .collect();
+                // A line with no label or group is named by its series: a legend has no empty entry.
+                let line = if line.is_empty() { layer.series.clone() } else { line.join(" ") };
                 points.push(PlottedPoint {
-                    line: line.collect::<Vec<_>>().join(" "),
+                    line,
                     tag: entry.map_or_else(|| record.describe(&hidden), str::to_string),
                     group: group.join(" "),
                     x,
@@ -246,7 +250,13 @@ fn draw(spec: &PlotSpec, title: &str, figure: &mut Figure) -> Result<String, Str
         let name = if named { p.tag.clone() } else { String::new() };
         match lines.iter_mut().find(|l| l.label == p.line) {
             Some(line) => line.points.push((p.x, p.y, name)),
-            None => lines.push(Line { label: p.line.clone(), points: vec![(p.x, p.y, name)], joined: spec.lines }),
+            // A Pareto plot shows points and their front; a line through them in x order would
+            // zig-zag across the trade-off.
+            None => lines.push(Line {
+                label: p.line.clone(),
+                points: vec![(p.x, p.y, name)],
+                joined: spec.lines && spec.pareto.is_none(),
+            }),
         }
     }
     for line in &mut lines {
@@ -420,7 +430,7 @@ fn stage_table(page: &mut String, records: &[PointRecord]) {
     page.push_str("</table>\n");
 }
 
-fn number(v: f64) -> String {
+pub(crate) fn number(v: f64) -> String {
     if v != 0.0 && (v.abs() >= 1e5 || v.abs() < 1e-3) {
         format!("{v:.4e}")
     } else {
@@ -428,17 +438,18 @@ fn number(v: f64) -> String {
     }
 }
 
-fn escape(text: &str) -> String {
+pub(crate) fn escape(text: &str) -> String {
     text.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;")
 }
 
-const STYLE: &str = "body{font-family:system-ui,sans-serif;max-width:70em;margin:2em auto;padding:0 1em;color:#222}\
+pub(crate) const STYLE: &str = "body{font-family:system-ui,sans-serif;max-width:70em;margin:2em auto;padding:0 1em;color:#222}\
 img{max-width:100%;border:1px solid #ddd}table{border-collapse:collapse;font-size:90%;margin:.5em 0 2em}\
 td,th{border:1px solid #ccc;padding:.2em .5em;text-align:right}td:first-child,td:nth-child(2){text-align:left}\
-.caption{color:#444;max-width:50em}caption{text-align:left;font-weight:bold;padding:.2em 0}.note{color:#a40}#image-check{color:#666;font-size:85%}";
+.caption{color:#444;max-width:50em}caption{text-align:left;font-weight:bold;padding:.2em 0}.note{color:#a40}#image-check{color:#666;font-size:85%}\
+figure{margin:1em 0}figcaption{color:#555;font-size:90%}section.stage{border-top:1px solid #ddd;margin-top:1.5em}h2 small{font-weight:normal;color:#555}";
 
 /// Says at the foot of the page whether every plot loaded (the headless-browser test reads it).
-const IMAGE_CHECK: &str = "<p id=\"image-check\">checking plots…</p>\n<script>\nwindow.addEventListener('load', () => {\n  const images = Array.from(document.images);\n  const broken = images.filter(i => !(i.complete && i.naturalWidth > 0)).map(i => i.getAttribute('src'));\n  document.getElementById('image-check').textContent = broken.length === 0\n    ? `all ${images.length} plots loaded` : `plots that did not load: ${broken.join(', ')}`;\n});\n</script>\n";
+pub(crate) const IMAGE_CHECK: &str = "<p id=\"image-check\">checking plots…</p>\n<script>\nwindow.addEventListener('load', () => {\n  const images = Array.from(document.images);\n  const broken = images.filter(i => !(i.complete && i.naturalWidth > 0)).map(i => i.getAttribute('src'));\n  document.getElementById('image-check').textContent = broken.length === 0\n    ? `all ${images.length} plots loaded` : `plots that did not load: ${broken.join(', ')}`;\n});\n</script>\n";
 
 #[cfg(test)]
 mod tests {

@@ -2,6 +2,7 @@
 //! and horizontal bars. Logarithmic axes are drawn as log10 of the data with 10^k tick labels.
 
 use plotters::prelude::*;
+use plotters::style::text_anchor::{HPos, Pos, VPos};
 
 /// Tableau's ten categorical colours: distinguishable, also in greyscale print.
 const COLOURS: [RGBColor; 10] = [
@@ -34,7 +35,12 @@ pub struct Axes<'a> {
 }
 
 const SIZE: (u32, u32) = (720, 460);
-const LEGEND_WIDTH: u32 = 240;
+const LEGEND_WIDTH: u32 = 260;
+const FONT: &str = "sans-serif";
+/// Readable at the report's page width (70 em, the SVG shown at its own size or smaller).
+const TITLE_SIZE: u32 = 20;
+const LABEL_SIZE: u32 = 16;
+const TICK_SIZE: u32 = 14;
 
 /// `fronts`: Pareto fronts (points sorted by x), each drawn as a thick grey path under the lines.
 pub fn line_plot(axes: &Axes, lines: &[Line], fronts: &[Vec<(f64, f64)>]) -> Result<String, String> {
@@ -47,10 +53,10 @@ pub fn line_plot(axes: &Axes, lines: &[Line], fronts: &[Vec<(f64, f64)>]) -> Res
         let all: Vec<(f64, f64)> = lines.iter().flat_map(|l| l.points.iter().map(|p| transform((p.0, p.1)))).collect();
         let (x_range, y_range) = (padded(all.iter().map(|p| p.0)), padded(all.iter().map(|p| p.1)));
         let mut chart = ChartBuilder::on(&plot_area)
-            .caption(axes.title, ("sans-serif", 18))
+            .caption(axes.title, (FONT, TITLE_SIZE))
             .margin(12)
-            .x_label_area_size(44)
-            .y_label_area_size(70)
+            .x_label_area_size(50)
+            .y_label_area_size(80)
             .build_cartesian_2d(x_range, y_range)
             .map_err(|e| e.to_string())?;
         let x_format = |v: &f64| tick(*v, axes.log_x);
@@ -61,6 +67,8 @@ pub fn line_plot(axes: &Axes, lines: &[Line], fronts: &[Vec<(f64, f64)>]) -> Res
             .y_desc(axes.y_label)
             .x_label_formatter(&x_format)
             .y_label_formatter(&y_format)
+            .label_style((FONT, TICK_SIZE))
+            .axis_desc_style((FONT, LABEL_SIZE))
             .light_line_style(RGBColor(235, 235, 235))
             .draw()
             .map_err(|e| e.to_string())?;
@@ -81,8 +89,7 @@ pub fn line_plot(axes: &Axes, lines: &[Line], fronts: &[Vec<(f64, f64)>]) -> Res
             let names = points.iter().zip(&line.points).filter(|(_, p)| !p.2.is_empty());
             chart
                 .draw_series(names.map(|(&at, p)| {
-                    EmptyElement::at(at)
-                        + Text::new(p.2.clone(), (6, -12), ("sans-serif", 11).into_font().color(&colour))
+                    EmptyElement::at(at) + Text::new(p.2.clone(), (6, -14), (FONT, 12).into_font().color(&colour))
                 }))
                 .map_err(|e| e.to_string())?;
         }
@@ -93,10 +100,10 @@ pub fn line_plot(axes: &Axes, lines: &[Line], fronts: &[Vec<(f64, f64)>]) -> Res
             entries.push(("Pareto front".into(), grey.filled()));
         }
         for (i, (label, style)) in entries.iter().enumerate() {
-            let y = 50 + 20 * i as i32;
+            let y = 50 + 22 * i as i32;
             legend_area.draw(&Circle::new((10, y), 5, *style)).map_err(|e| e.to_string())?;
             legend_area
-                .draw(&Text::new(label.clone(), (22, y - 7), ("sans-serif", 12).into_font()))
+                .draw(&Text::new(label.clone(), (22, y - 8), (FONT, 14).into_font()))
                 .map_err(|e| e.to_string())?;
         }
         root.present().map_err(|e| e.to_string())?;
@@ -104,40 +111,48 @@ pub fn line_plot(axes: &Axes, lines: &[Line], fronts: &[Vec<(f64, f64)>]) -> Res
     Ok(svg)
 }
 
-/// One bar per (name, value), top to bottom.
+/// One bar per (name, value), top to bottom, each named on the axis and its value written at
+/// its end (plotters' own y labels fall on its tick positions, not on the bars).
 pub fn bar_plot(title: &str, x_label: &str, bars: &[(String, f64)]) -> Result<String, String> {
     let mut svg = String::new();
     {
-        let height = (80 + 22 * bars.len() as u32).max(200);
+        let count = bars.len().max(1);
+        let height = (90 + 26 * count as u32).max(200);
+        let longest = bars.iter().map(|b| b.0.chars().count()).max().unwrap_or(4) as u32;
+        let name_width = (longest * 8 + 20).clamp(90, 320);
         let root = SVGBackend::with_string(&mut svg, (SIZE.0, height)).into_drawing_area();
         root.fill(&WHITE).map_err(|e| e.to_string())?;
-        let top = bars.iter().map(|b| b.1).fold(0.0, f64::max).max(1e-9) * 1.05;
-        let count = bars.len().max(1);
+        let top = bars.iter().map(|b| b.1).fold(0.0, f64::max).max(1e-9) * 1.15;
         let mut chart = ChartBuilder::on(&root)
-            .caption(title, ("sans-serif", 18))
+            .caption(title, (FONT, TITLE_SIZE))
             .margin(12)
-            .x_label_area_size(40)
-            .y_label_area_size(150)
+            .x_label_area_size(48)
+            .y_label_area_size(name_width)
             .build_cartesian_2d(0.0..top, 0.0..count as f64)
             .map_err(|e| e.to_string())?;
-        let name_of = |v: &f64| {
-            let row = v.floor() as usize;
-            bars.get(count.saturating_sub(row + 1)).map_or(String::new(), |b| b.0.clone())
-        };
         chart
             .configure_mesh()
             .x_desc(x_label)
-            .y_labels(count * 2)
-            .y_label_formatter(&|v| if (v.fract() - 0.5).abs() < 0.01 { name_of(v) } else { String::new() })
+            .label_style((FONT, TICK_SIZE))
+            .axis_desc_style((FONT, LABEL_SIZE))
+            .y_labels(0)
             .disable_y_mesh()
             .draw()
             .map_err(|e| e.to_string())?;
+        let row_of = |i: usize| (count - 1 - i) as f64;
         chart
             .draw_series(bars.iter().enumerate().map(|(i, (_, value))| {
-                let row = (count - 1 - i) as f64;
-                Rectangle::new([(0.0, row + 0.15), (*value, row + 0.85)], COLOURS[0].filled())
+                Rectangle::new([(0.0, row_of(i) + 0.15), (*value, row_of(i) + 0.85)], COLOURS[0].filled())
             }))
             .map_err(|e| e.to_string())?;
+        let name_style = TextStyle::from((FONT, TICK_SIZE).into_font()).pos(Pos::new(HPos::Right, VPos::Center));
+        let value_style = TextStyle::from((FONT, TICK_SIZE - 1).into_font()).pos(Pos::new(HPos::Left, VPos::Center));
+        for (i, (name, value)) in bars.iter().enumerate() {
+            let (x0, y) = chart.backend_coord(&(0.0, row_of(i) + 0.5));
+            root.draw(&Text::new(name.clone(), (x0 - 8, y), name_style.clone())).map_err(|e| e.to_string())?;
+            let (x1, _) = chart.backend_coord(&(*value, row_of(i) + 0.5));
+            root.draw(&Text::new(tick(*value, false), (x1 + 6, y), value_style.clone())).map_err(|e| e.to_string())?;
+        }
         root.present().map_err(|e| e.to_string())?;
     }
     Ok(svg)

@@ -145,6 +145,9 @@ pub fn report_command(
     let reporter = Reporter::new(execution.json, kinds_of(&built.sweep.dag));
     let ran = run(target, execution, &built.sweep, &reporter)?;
     let records = records::collect(&built.sweep, &ran.results);
+    if built.plots.is_empty() && built.sweep.points.len() == 1 && !sweep_file::is_sweep_file(&target.file) {
+        return single_pipeline_report(target, execution, out, &built, ran, records);
+    }
     let summary = html_report::Summary {
         title: built.title.clone(),
         description: built.description.clone(),
@@ -158,6 +161,42 @@ pub fn report_command(
     };
     let page = html_report::write(out, &summary, &built.plots, &records).map_err(Failure::Runtime)?;
     eprintln!("{}", describe_run(&built.sweep, &ran));
+    eprintln!("report: {}", page.display());
+    Ok(exit_code(&ran.summary, &run_options(execution)))
+}
+
+/// One pipeline (no swept axis): its DAG, every stage's status, time, metrics and pictures.
+fn single_pipeline_report(
+    target: &Target,
+    execution: &Execution,
+    out: &Path,
+    built: &Built,
+    ran: Ran,
+    mut records: Vec<records::PointRecord>,
+) -> Result<ExitCode, Failure> {
+    let point = &built.sweep.points[0];
+    let store = open_store(target, &point.pipeline)?;
+    let summary = crate::pipeline_report::Summary {
+        title: built.title.clone(),
+        description: built.description.clone(),
+        ran: ran.summary.ran,
+        cached: ran.summary.cached,
+        failed: ran.summary.failed,
+        skipped: ran.summary.skipped,
+        seconds: ran.seconds,
+    };
+    // The records list stages in pipeline order, the DAG's results by node: reorder by node.
+    let stages = std::mem::take(&mut records[0].stages);
+    let by_node: Vec<records::StageRecord> = (0..built.sweep.dag.nodes.len())
+        .map(|n| {
+            let name = &built.sweep.dag.nodes[n].label;
+            stages.iter().find(|s| &s.stage == name).cloned().ok_or_else(|| {
+                Failure::Runtime(format!("internal: stage `{name}` of the DAG has no record in this run"))
+            })
+        })
+        .collect::<Result<_, _>>()?;
+    let page = crate::pipeline_report::write(out, &summary, &built.sweep.dag, &ran.results, &by_node, &store)
+        .map_err(Failure::Runtime)?;
     eprintln!("report: {}", page.display());
     Ok(exit_code(&ran.summary, &run_options(execution)))
 }
