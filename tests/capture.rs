@@ -36,6 +36,50 @@ fn an_exported_capture_replays_to_the_same_output() {
     assert!(captured["merged"]["metrics"]["rel_rmse"].as_f64().unwrap() < 0.05);
 }
 
+/// A recorded dataset reprocessed as if only some of its angles and pairs had been measured
+/// (the paper's experiment on a dense capture): the replay plays exactly that subset — its
+/// frames are the original's, its merge matches the original's on those settings, its hours are
+/// the subset's — and a subset the dataset lacks is an error naming what is missing.
+#[test]
+fn a_replay_plays_the_angles_and_pairs_it_is_asked_for() {
+    let ws = Workspace::new();
+    ws.write("capture.toml", SMALL_CAPTURE);
+    let captured = events(&ok(&ws, &["run", "capture.toml", "--json"]));
+    ok(&ws, &["export", "capture.toml", "dense", "recorded"]);
+    // The replay of one angle and one pair of the two angles × three pairs recorded.
+    let text = format!(
+        "[stage.dense]\nkind = \"capture\"\ndevice = \"replay\"\ndataset = \"recorded\"\nangles_deg = [100.0]\npairs = [[440.0, 580.0]]\n\n[stage.merged]\nkind = \"hdr_merge\"\ninputs = {{ capture = \"dense\" }}\n"
+    );
+    ws.write("subset.toml", &text);
+    let replayed = events(&ok(&ws, &["run", "subset.toml", "--json"]));
+    let (sub, all) = (&replayed["dense"]["metrics"], &captured["dense"]["metrics"]);
+    assert_eq!((sub["pairs"].as_f64(), sub["angles"].as_f64()), (Some(1.0), Some(1.0)), "{sub}");
+    let (sub_hours, all_hours) =
+        (sub["acquisition_hours"].as_f64().unwrap(), all["acquisition_hours"].as_f64().unwrap());
+    assert!(sub_hours > 0.0 && sub_hours < 0.5 * all_hours, "one series of six: {sub_hours} h of {all_hours} h");
+    ok(&ws, &["export", "subset.toml", "merged", "merged_subset"]);
+    ok(&ws, &["export", "capture.toml", "merged", "merged_all"]);
+    let check = "import numpy as np, json, sys\n\
+        d = sys.argv[1]\n\
+        sub = json.load(open(d + '/merged_subset/merge.json'))['settings']\n\
+        full = json.load(open(d + '/merged_all/merge.json'))['settings']\n\
+        assert len(sub) == 1 and sub[0]['angle_deg'] == 100.0 and sub[0]['emission_nm'] == 580.0, sub\n\
+        k = full.index(sub[0])\n\
+        a = np.load(d + '/merged_subset/radiance.npy'); b = np.load(d + '/merged_all/radiance.npy')\n\
+        assert a.shape[0] == 1 and np.array_equal(a[0], b[k]), 'the same frames merge to the same rates'\n\
+        print('numpy ok')";
+    common::check_with_numpy(check, ws.path());
+    // A subset the dataset did not record names what is missing and what it has.
+    ws.write("missing.toml", &text.replace("[[440.0, 580.0]]", "[[440.0, 580.0], [500.0, 660.0]]"));
+    let out = pipeline(&ws, &["run", "missing.toml"]);
+    assert_eq!(out.status.code(), Some(1), "{}", stderr(&out));
+    let err = stderr(&out);
+    assert!(err.contains("did not record 500→660 nm") && err.contains("440→580 nm"), "{err}");
+    ws.write("missing_angle.toml", &text.replace("angles_deg = [100.0]", "angles_deg = [100.0, 45.0]"));
+    let err = stderr(&pipeline(&ws, &["run", "missing_angle.toml"]));
+    assert!(err.contains("angles_deg") && err.contains("did not record 45°") && err.contains("30°, 100°"), "{err}");
+}
+
 #[test]
 fn session_dark_frames_are_taken_once_replay_and_merge_as_well() {
     let ws = Workspace::new();
@@ -58,6 +102,18 @@ fn session_dark_frames_are_taken_once_replay_and_merge_as_well() {
     ws.write("replay.toml", &replay_pipeline("recorded"));
     let replayed = events(&ok(&ws, &["run", "replay.toml", "--json"]));
     assert_eq!(replayed["dense"]["outputs"], once["dense"]["outputs"], "the replay keeps the session's darks");
+    // The first angle alone: the session's darks were taken after the last angle, which this
+    // subset does not reach; they still serve, and the merge is as good.
+    ws.write(
+        "first.toml",
+        &replay_pipeline("recorded")
+            .replace("dataset = \"recorded\"\n", "dataset = \"recorded\"\nangles_deg = [30.0]\n"),
+    );
+    let first = events(&ok(&ws, &["run", "first.toml", "--json"]));
+    assert_eq!(first["dense"]["metrics"]["angles"], 1.0);
+    // Only the exposure times this angle's series used (7 of the session's 10 measured).
+    assert!(darks(&first) > 0.0 && darks(&first) < darks(&once), "{} of {}", darks(&first), darks(&once));
+    assert!((rel(&first) - rel(&once)).abs() < 0.01, "{} vs {}", rel(&first), rel(&once));
 }
 
 #[test]

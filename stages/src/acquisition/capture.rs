@@ -51,8 +51,10 @@ pub struct CaptureParams {
     pub device: Device,
     /// A material of the library (`pipeline kinds capture` lists them); virtual device only.
     pub material: String,
-    /// Turntable angles: the angle between light and camera, degrees.
-    pub angles_deg: Vec<f64>,
+    /// Turntable angles: the angle between light and camera, degrees. Unset: 20°, 75°, 130° for
+    /// the virtual device, every recorded angle for a replay (which replays the subset given).
+    pub angles_deg: Option<Vec<f64>>,
+    /// `"all"`, or a list of [excitation_nm, emission_nm]; a replay plays the subset given.
     pub pairs: PairsParam,
     /// Near-UV LEDs (370–420 nm) to excite with, each measured at every emission band above it.
     pub leds_nm: Vec<f64>,
@@ -81,7 +83,7 @@ impl Default for CaptureParams {
         CaptureParams {
             device: Device::Virtual,
             material: "fluorescent_yellow".into(),
-            angles_deg: vec![20.0, 75.0, 130.0],
+            angles_deg: None,
             pairs: PairsParam::Named("all".into()),
             leds_nm: vec![],
             exposure: ExposureParam::Named("auto".into()),
@@ -101,6 +103,11 @@ impl Default for CaptureParams {
 }
 
 impl CaptureParams {
+    /// The angles the virtual device measures.
+    fn virtual_angles(&self) -> Vec<f64> {
+        self.angles_deg.clone().unwrap_or_else(|| vec![20.0, 75.0, 130.0])
+    }
+
     /// The parameters of the virtual device that differ from their defaults: a replay cannot
     /// honour them, so naming one is an error rather than silently ignored. (A parameter written
     /// with its default value cannot be told apart from one left out.)
@@ -108,8 +115,6 @@ impl CaptureParams {
         let d = CaptureParams::default();
         let differs = [
             ("material", self.material != d.material),
-            ("angles_deg", self.angles_deg != d.angles_deg),
-            ("pairs", self.pairs != d.pairs),
             ("leds_nm", self.leds_nm != d.leds_nm),
             ("exposure", self.exposure != d.exposure),
             ("width", self.width != d.width),
@@ -154,11 +159,12 @@ impl Params for CaptureParams {
                 return Err(ParamError::new(
                     name,
                     "applies to the virtual device only: a replayed dataset plays what was recorded \
-                     (its material, angles, pairs, exposures, frame size and sensor); remove it",
+                     (its material, exposures, frame size and sensor; `angles_deg` and `pairs` choose a \
+                     subset of its angles and pairs); remove it",
                 ));
             }
         }
-        if self.angles_deg.is_empty() || self.angles_deg.iter().any(|a| !(0.0..=180.0).contains(a)) {
+        if self.angles_deg.as_ref().is_some_and(|a| a.is_empty() || a.iter().any(|a| !(0.0..=180.0).contains(a))) {
             return Err(ParamError::new("angles_deg", "give one or more turntable angles between 0 and 180 degrees"));
         }
         if !(8..=4096).contains(&self.width) || !(8..=4096).contains(&self.height) {
@@ -305,15 +311,7 @@ impl StageKind for Capture {
                             .into(),
                     });
                 }
-                if inputs.optional("pairs").is_some() {
-                    return Err(StageError::Input {
-                        port: "pairs".into(),
-                        message: "a replay plays the pairs its dataset recorded and cannot measure chosen ones: \
-                                  remove the `pairs` input (or record a dataset with those pairs)"
-                            .into(),
-                    });
-                }
-                replay(params, ctx)
+                replay(params, inputs, ctx)
             }
         }
     }
@@ -514,7 +512,7 @@ fn capture_virtual(params: &CaptureParams, inputs: &Inputs, ctx: &dyn Context) -
         ExposureParam::Named(_) => ExposurePolicy::Auto,
     };
     let plan = SessionPlan {
-        angles_deg: params.angles_deg.clone(),
+        angles_deg: params.virtual_angles(),
         pairs: pairs.clone(),
         exposure,
         max_retries: params.max_retries,
@@ -545,11 +543,11 @@ fn capture_virtual(params: &CaptureParams, inputs: &Inputs, ctx: &dyn Context) -
     // The encoded frames move into the output; they are not copied.
     let mut files = std::mem::take(&mut session.recorder.files);
     if params.truth {
-        let (truth, rates) = truth_rates(&rig.simulator, &params.angles_deg, &pairs, &identity, ctx);
+        let (truth, rates) = truth_rates(&rig.simulator, &params.virtual_angles(), &pairs, &identity, ctx);
         files.push((truth.rates_file.clone(), rates));
         manifest.truth = Some(truth);
     }
-    Ok(finish(manifest, files, &session.recorder, pairs.len(), params.angles_deg.len()))
+    Ok(finish(manifest, files, &session.recorder, pairs.len(), params.virtual_angles().len()))
 }
 
 /// The sample's material and how records name it (see `material_spec::identity`): a library
@@ -664,13 +662,24 @@ fn rescue_partial(ctx: &dyn Context, label: &str, manifest: Manifest, files: &[(
     }
 }
 
-fn replay(params: &CaptureParams, ctx: &dyn Context) -> Result<Outputs, StageError> {
+fn replay(params: &CaptureParams, inputs: &Inputs, ctx: &dyn Context) -> Result<Outputs, StageError> {
     let dir = ctx.pipeline_dir().join(&params.dataset);
     let loaded =
         dataset::load(&dir).map_err(|e| StageError::Input { port: "dataset".into(), message: e.to_string() })?;
     let loaded = std::sync::Arc::new(loaded);
     let rig = ReplayRig::new(loaded.clone());
-    let (angles, pairs, series, darks) = ReplayRig::plan(&loaded);
+    let (recorded_angles, recorded_pairs, mut series, darks) = ReplayRig::plan(&loaded);
+    let angles = match &params.angles_deg {
+        None => recorded_angles,
+        Some(wanted) => subset(wanted, &recorded_angles, |a| format!("{a}°"))
+            .map_err(|message| StageError::Failed(format!("angles_deg: {message}")))?,
+    };
+    let pairs = match replay_pairs(params, inputs)? {
+        None => recorded_pairs,
+        Some((wanted, port)) => subset(&wanted, &recorded_pairs, pair_label)
+            .map_err(|message| StageError::Input { port: port.into(), message })?,
+    };
+    series.retain(|key, _| angles.iter().any(|&a| pairs.iter().any(|p| devices::series_key(a, p) == *key)));
     let (mut camera, mut excitation, mut emission, mut turntable) = rig.devices();
     let mut handles =
         Rig { camera: &mut camera, excitation: &mut excitation, emission: &mut emission, turntable: &mut turntable };
@@ -721,6 +730,44 @@ fn copy_out(ctx: &dyn Context, path: &Path) -> Result<FileData, StageError> {
 /// Writes a finished file to the output (the store's, for the engine); if that fails, the
 /// bytes are kept in memory instead: a frame is never dropped for a write error here (the store
 /// reports it when the capture is stored, and the executor keeps the capture elsewhere).
+/// The pairs a replay is asked for — the `pairs` input, or a `pairs` list — and where they came
+/// from; `None` for all it recorded.
+fn replay_pairs(params: &CaptureParams, inputs: &Inputs) -> Result<Option<(Vec<Pair>, &'static str)>, StageError> {
+    if let Some(artifact) = inputs.optional("pairs") {
+        let list: PairList = artifact.json("pairs.json")?;
+        return Ok(Some((list.pairs, "pairs")));
+    }
+    Ok(match &params.pairs {
+        PairsParam::List(list) => Some((
+            list.iter().map(|&[e, o]| Pair { excitation: Excitation::Band(e), emission: o }).collect(),
+            "pairs (parameter)",
+        )),
+        PairsParam::Named(_) => None,
+    })
+}
+
+/// `wanted` in the dataset's recorded order, or an error naming what the dataset lacks.
+fn subset<T: PartialEq + Clone>(wanted: &[T], recorded: &[T], label: impl Fn(&T) -> String) -> Result<Vec<T>, String> {
+    let missing: Vec<String> = wanted.iter().filter(|w| !recorded.contains(w)).map(&label).collect();
+    if !missing.is_empty() {
+        let had: Vec<String> = recorded.iter().map(&label).collect();
+        return Err(format!(
+            "the dataset did not record {}; it has {}",
+            missing.join(", "),
+            if had.len() > 12 {
+                format!("{} of them ({} …)", had.len(), had[..12].join(", "))
+            } else {
+                had.join(", ")
+            }
+        ));
+    }
+    Ok(recorded.iter().filter(|r| wanted.contains(r)).cloned().collect())
+}
+
+fn pair_label(pair: &Pair) -> String {
+    format!("{}→{} nm", excitation_label(&pair.excitation), pair.emission)
+}
+
 fn excitation_label(excitation: &Excitation) -> String {
     match excitation {
         Excitation::Band(nm) => format!("{nm}"),
@@ -742,18 +789,13 @@ mod tests {
     use super::*;
 
     #[test]
-    fn a_replay_refuses_a_pairs_input_it_cannot_honour() {
-        let params = CaptureParams { device: Device::Replay, dataset: "recorded".into(), ..Default::default() };
-        let chosen = PairList { pairs: vec![Pair { excitation: Excitation::Band(440.0), emission: 540.0 }] };
-        let mut inputs = Inputs::default();
-        inputs.artifacts.insert("pairs".into(), Artifact::new("pairs").with_json("pairs.json", &chosen));
-        match Capture::run(&params, &inputs, &stage_api::TestContext) {
-            Err(StageError::Input { port, message }) => {
-                assert_eq!(port, "pairs");
-                assert!(message.contains("remove the `pairs` input"), "{message}");
-            }
-            other => panic!("expected an input error, got {:?}", other.map(|_| ())),
-        }
+    fn a_subset_keeps_the_recorded_order_and_names_what_is_missing() {
+        let label = |a: &f64| format!("{a}°");
+        assert_eq!(subset(&[130.0, 20.0], &[20.0, 75.0, 130.0], label).unwrap(), [20.0, 130.0]);
+        let message = subset(&[20.0, 45.0], &[20.0, 75.0], label).unwrap_err();
+        assert_eq!(message, "the dataset did not record 45°; it has 20°, 75°");
+        let many: Vec<f64> = (0..20).map(f64::from).collect();
+        assert!(subset(&[99.0], &many, label).unwrap_err().contains("20 of them (0°, 1°"));
     }
 
     #[test]
@@ -774,7 +816,7 @@ mod tests {
 
     #[test]
     fn pairs_from_an_input_override_the_parameter() {
-        let params = CaptureParams { width: 16, height: 16, angles_deg: vec![45.0], ..Default::default() };
+        let params = CaptureParams { width: 16, height: 16, angles_deg: Some(vec![45.0]), ..Default::default() };
         let chosen = PairList { pairs: vec![Pair { excitation: Excitation::Band(440.0), emission: 540.0 }] };
         let mut inputs = Inputs::default();
         inputs.artifacts.insert("pairs".into(), Artifact::new("pairs").with_json("pairs.json", &chosen));

@@ -27,9 +27,14 @@ fn frame_key(kind: FrameKind, angle: f64, excitation: Option<Excitation>, emissi
 /// Where each recorded frame is: read from its file when the camera is asked for it.
 type FrameIndex = HashMap<FrameKey, (usize, f64)>;
 
+/// Dark frames by exposure alone, when the dataset took them once per session (at one angle): a
+/// replay of a subset of its angles ends at another angle, and the session's darks still serve.
+type SessionDarks = HashMap<u64, (usize, f64)>;
+
 pub struct ReplayRig {
     dataset: Arc<LoadedDataset>,
     frames: Arc<FrameIndex>,
+    session_darks: Arc<SessionDarks>,
     settings: Arc<Mutex<Settings>>,
     camera_id: String,
 }
@@ -46,8 +51,20 @@ impl ReplayRig {
                 (frame_key(r.kind, r.angle_deg, r.excitation, r.emission_nm, r.exposure_s), (n, r.timestamp_s))
             })
             .collect();
+        let mut dark_angles: Vec<u64> = vec![];
+        let mut session_darks = SessionDarks::new();
+        for (n, entry) in dataset.manifest.frames.iter().enumerate().filter(|(_, e)| e.record.kind == FrameKind::Dark) {
+            if !dark_angles.contains(&entry.record.angle_deg.to_bits()) {
+                dark_angles.push(entry.record.angle_deg.to_bits());
+            }
+            session_darks.insert(entry.record.exposure_s.to_bits(), (n, entry.record.timestamp_s));
+        }
+        if dark_angles.len() != 1 {
+            session_darks.clear();
+        }
         ReplayRig {
             frames: Arc::new(frames),
+            session_darks: Arc::new(session_darks),
             settings: Arc::default(),
             camera_id: dataset.manifest.devices.camera.clone(),
             dataset,
@@ -90,6 +107,7 @@ impl ReplayRig {
             ReplayCamera {
                 dataset: self.dataset.clone(),
                 frames: self.frames.clone(),
+                session_darks: self.session_darks.clone(),
                 settings: self.settings.clone(),
                 id: self.camera_id.clone(),
             },
@@ -103,6 +121,7 @@ impl ReplayRig {
 pub struct ReplayCamera {
     dataset: Arc<LoadedDataset>,
     frames: Arc<FrameIndex>,
+    session_darks: Arc<SessionDarks>,
     settings: Arc<Mutex<Settings>>,
     id: String,
 }
@@ -122,16 +141,15 @@ impl Camera for ReplayCamera {
             Some(_) => (FrameKind::Light, s.emission_nm),
             None => (FrameKind::Dark, 0.0),
         };
-        let &(n, timestamp_s) = self
-            .frames
-            .get(&frame_key(kind, s.angle_deg, s.excitation, emission, exposure_s))
-            .ok_or_else(|| DeviceError::Failed {
-                device: "replay".into(),
-                message: format!(
-                    "the dataset has no {kind:?} frame at {}° for {:?} → {emission} nm, {exposure_s} s",
-                    s.angle_deg, s.excitation
-                ),
-            })?;
+        let recorded = self.frames.get(&frame_key(kind, s.angle_deg, s.excitation, emission, exposure_s));
+        let session_dark = || self.session_darks.get(&exposure_s.to_bits()).filter(|_| kind == FrameKind::Dark);
+        let &(n, timestamp_s) = recorded.or_else(session_dark).ok_or_else(|| DeviceError::Failed {
+            device: "replay".into(),
+            message: format!(
+                "the dataset has no {kind:?} frame at {}° for {:?} → {emission} nm, {exposure_s} s",
+                s.angle_deg, s.excitation
+            ),
+        })?;
         let pixels =
             self.dataset.frame(n).map_err(|message| DeviceError::Failed { device: "replay".into(), message })?;
         let (width, height) = (self.dataset.manifest.setup.width, self.dataset.manifest.setup.height);
