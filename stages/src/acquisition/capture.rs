@@ -416,7 +416,7 @@ impl Recorder {
                 let (signal, width) = thumbnail(&frame, self.bias_dn, record.exposure_s);
                 let key = devices::series_key(record.angle_deg, &Pair { excitation, emission: record.emission_nm });
                 self.width = width;
-                let pair = format!("{}→{} nm", excitation_label(&excitation), record.emission_nm);
+                let pair = Pair { excitation, emission: record.emission_nm }.label();
                 let thumbnail = Thumbnail { series: key, angle_deg: record.angle_deg, pair, signal };
                 match self.thumbnails.iter_mut().find(|t| t.series == thumbnail.series) {
                     Some(t) => *t = thumbnail,
@@ -676,7 +676,7 @@ fn replay(params: &CaptureParams, inputs: &Inputs, ctx: &dyn Context) -> Result<
     };
     let pairs = match replay_pairs(params, inputs)? {
         None => recorded_pairs,
-        Some((wanted, port)) => subset(&wanted, &recorded_pairs, pair_label)
+        Some((wanted, port)) => subset(&wanted, &recorded_pairs, Pair::label)
             .map_err(|message| StageError::Input { port: port.into(), message })?,
     };
     series.retain(|key, _| angles.iter().any(|&a| pairs.iter().any(|p| devices::series_key(a, p) == *key)));
@@ -762,17 +762,6 @@ fn subset<T: PartialEq + Clone>(wanted: &[T], recorded: &[T], label: impl Fn(&T)
         ));
     }
     Ok(recorded.iter().filter(|r| wanted.contains(r)).cloned().collect())
-}
-
-fn pair_label(pair: &Pair) -> String {
-    format!("{}→{} nm", excitation_label(&pair.excitation), pair.emission)
-}
-
-fn excitation_label(excitation: &Excitation) -> String {
-    match excitation {
-        Excitation::Band(nm) => format!("{nm}"),
-        Excitation::Led(nm) => format!("LED {nm}"),
-    }
 }
 
 fn write_out(ctx: &dyn Context, bytes: Vec<u8>) -> FileData {

@@ -54,6 +54,14 @@ impl Excitation {
             Excitation::Band(nm) | Excitation::Led(nm) => nm,
         }
     }
+
+    /// "450" for a band, "LED 400" for an LED (nm).
+    pub fn label(&self) -> String {
+        match self {
+            Excitation::Band(nm) => format!("{nm}"),
+            Excitation::Led(nm) => format!("LED {nm}"),
+        }
+    }
 }
 
 /// One wavelength pair: excitation and the emission band the camera filter passes.
@@ -61,6 +69,13 @@ impl Excitation {
 pub struct Pair {
     pub excitation: Excitation,
     pub emission: f64,
+}
+
+impl Pair {
+    /// "450→520 nm": excitation → emission, as figures and messages name a pair.
+    pub fn label(&self) -> String {
+        format!("{}→{} nm", self.excitation.label(), self.emission)
+    }
 }
 
 pub fn grid_wavelength(index: usize) -> f64 {

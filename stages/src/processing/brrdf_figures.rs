@@ -73,12 +73,7 @@ impl View<'_> {
         let (a_name, b_name, c_name) = axis_names(self.parameterization);
         let centre_b = (fixed as f64 + 0.5) / n as f64 * 90.0;
         let pair = &self.pairs[k];
-        let title = format!(
-            "{}: BRRDF {}→{} nm at {b_name} ≈ {centre_b:.0}°",
-            self.material_name,
-            pair.excitation.wavelength(),
-            pair.emission
-        );
+        let title = format!("{}: BRRDF {} at {b_name} ≈ {centre_b:.0}°", self.material_name, pair.label());
         let notes = vec![
             format!(
                 "{n}³ bins ({}); empty bins are filled by diffusion; values: reradiation matrix entry R (sr⁻¹)",

@@ -517,7 +517,8 @@ fn preview_figure(
     use crate::images::figure::{self, Grid, Row};
     let views: Vec<&[f32]> = images.iter().map(Vec::as_slice).collect();
     let (tiles, bar) = figure::log_tiles(&views, width, height, 5.0, "merged signal rate (e⁻/s), log scale");
-    let label = |s: &Setting| format!("{}→{} nm", s.excitation.wavelength(), s.emission_nm);
+    let label =
+        |s: &Setting| crate::acquisition::spectra::Pair { excitation: s.excitation, emission: s.emission_nm }.label();
     let mut rows: Vec<Row> = vec![];
     let mut columns: Vec<String> = vec![];
     let mut last_angle = None;
