@@ -34,7 +34,7 @@ struct Picture {
     png: Option<String>,
 }
 
-/// Pictures larger than this are linked, not copied (a report stays small enough to mail).
+/// Pictures larger than this are left out of the report (it stays small enough to mail).
 const LARGEST_PICTURE: u64 = 32 << 20;
 
 /// Writes `index.html`, `dag.svg`, `dag.dot`, `stage-times.svg`, the stages' pictures under
@@ -47,12 +47,7 @@ pub fn write(
     stages: &[StageRecord],
     store: &Store,
 ) -> Result<PathBuf, String> {
-    let save = |name: &str, bytes: &[u8]| {
-        let path = out.join(name);
-        std::fs::create_dir_all(path.parent().unwrap_or(out))
-            .and_then(|_| std::fs::write(&path, bytes))
-            .map_err(|e| format!("cannot write {}: {e}", path.display()))
-    };
+    let save = |name: &str, bytes: &[u8]| save(out, name, bytes);
     std::fs::create_dir_all(out).map_err(|e| format!("cannot create {}: {e}", out.display()))?;
     let dot = dot_text(dag, results);
     save("dag.dot", dot.as_bytes())?;
@@ -95,18 +90,16 @@ fn copy_pictures(out: &Path, stage: &str, result: &NodeResult, store: &Store) ->
             if file.bytes > LARGEST_PICTURE {
                 continue;
             }
-            let bytes = store.get_blob(file).map_err(|e| format!("stage `{stage}` picture {name}: {e}"))?;
-            let path = out.join(&relative);
-            std::fs::create_dir_all(path.parent().unwrap_or(out))
-                .and_then(|_| std::fs::write(&path, &bytes))
-                .map_err(|e| format!("cannot write {}: {e}", path.display()))?;
+            let copy = |relative: &str, file: &pipeline_cache::ObjectRef| {
+                let bytes = store.get_blob(file).map_err(|e| format!("stage `{stage}` picture {relative}: {e}"))?;
+                save(out, relative, &bytes)
+            };
+            copy(&relative, file)?;
             let twin = format!("{stem}.png");
             let png = match tree.files.get(&twin) {
                 Some(png_file) if name.ends_with(".svg") => {
-                    let bytes = store.get_blob(png_file).map_err(|e| format!("stage `{stage}` picture {twin}: {e}"))?;
                     let twin_path = format!("stages/{stage}/{port}/{twin}");
-                    std::fs::write(out.join(&twin_path), &bytes)
-                        .map_err(|e| format!("cannot write {}: {e}", out.join(&twin_path).display()))?;
+                    copy(&twin_path, png_file)?;
                     Some(twin_path)
                 }
                 _ => None,
@@ -115,6 +108,14 @@ fn copy_pictures(out: &Path, stage: &str, result: &NodeResult, store: &Store) ->
         }
     }
     Ok(pictures)
+}
+
+/// Writes `bytes` to `relative` under `out`, making its directories.
+fn save(out: &Path, relative: &str, bytes: &[u8]) -> Result<(), String> {
+    let path = out.join(relative);
+    std::fs::create_dir_all(path.parent().unwrap_or(out))
+        .and_then(|_| std::fs::write(&path, bytes))
+        .map_err(|e| format!("cannot write {}: {e}", path.display()))
 }
 
 fn status_colour(status: Status) -> &'static str {
