@@ -178,3 +178,26 @@ fn no_output_changes_without_its_code_or_version_changing() {
         stale.join("\n")
     );
 }
+
+/// The engine's built-in kinds are keyed by their own modules, not by the whole engine: an edit
+/// to the report re-keys neither `file` nor `command` (a `pub(crate)` once made `file_source` use
+/// the crate root, and so every module of the engine).
+#[test]
+fn an_engine_edit_outside_the_built_in_kinds_rekeys_neither() {
+    let dir = tempfile::tempdir().unwrap();
+    copy_tree(&Path::new(env!("CARGO_MANIFEST_DIR")).join("src"), &dir.path().join("src"));
+    let builtins = || {
+        let graph =
+            code_fingerprint::crate_graph(&dir.path().join("src/lib.rs"), BTreeMap::new(), "test".into()).unwrap();
+        ["file_source", "command"].map(|m| graph.fingerprint(m))
+    };
+    let before = builtins();
+    let report = dir.path().join("src/pipeline_report.rs");
+    let text = std::fs::read_to_string(&report).unwrap();
+    std::fs::write(&report, text.replacen("fn ", "fn __added_for_the_test() {}\nfn ", 1)).unwrap();
+    assert_eq!(builtins(), before);
+    let source = dir.path().join("src/file_source.rs");
+    let text = std::fs::read_to_string(&source).unwrap();
+    std::fs::write(&source, text.replacen("fn ", "fn __added_for_the_test() {}\nfn ", 1)).unwrap();
+    assert_ne!(builtins()[0], before[0], "an edit to file_source.rs must re-key `file`");
+}

@@ -462,6 +462,15 @@ fn collect_paths(trees: &[TokenTree], prefix: &[String], out: &mut Vec<Vec<Strin
     let mut i = 0;
     while i < trees.len() {
         match &trees[i] {
+            // `pub(crate)`, `pub(super)`, `pub(in crate::a)`: a visibility names who may see an
+            // item, not code the item uses (counting it made every `pub(crate)` module use the root,
+            // and so the whole crate).
+            TokenTree::Ident(ident)
+                if ident == "pub"
+                    && matches!(trees.get(i + 1), Some(TokenTree::Group(g)) if g.delimiter() == Delimiter::Parenthesis) =>
+            {
+                i += 2;
+            }
             TokenTree::Ident(ident) => {
                 let mut segments = prefix.to_vec();
                 segments.push(ident.to_string());

@@ -11,7 +11,7 @@ fn fixture() -> tempfile::TempDir {
         ("alpha.rs", "use crate::{gamma as _, shared::{self, Thing}};\npub fn a() -> Thing { shared::make() }\n"),
         ("beta/mod.rs", "pub mod inner;\npub const DATA: &str = include_str!(\"../../data.txt\");\n"),
         ("beta/inner.rs", "pub fn b() -> u32 { super::super::shared::make().0 }\n"),
-        ("gamma.rs", "/// Doc.\npub fn g() -> u32 { 1 + 2 }\n#[cfg(test)]\nmod tests { #[test] fn t() {} }\n"),
+        ("gamma.rs", "/// Doc.\npub fn g() -> u32 { 1 + 2 }\npub(crate) fn h() {}\npub(in crate::gamma) fn k() {}\n#[cfg(test)]\nmod tests { #[test] fn t() {} }\n"),
         ("shared.rs", "pub struct Thing(pub u32);\npub fn make() -> Thing { Thing(7) }\n"),
         ("tests.rs", "#[test] fn x() {}\n"),
     ];
