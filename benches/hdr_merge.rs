@@ -40,7 +40,7 @@ fn main() {
             let mut merged = None;
             for _ in 0..5 {
                 let start = Instant::now();
-                merged = Some(merge_series(&exposures, &sensor, &params, truth.len()).unwrap());
+                merged = Some(merge_series(&exposures, None, &sensor, &params, truth.len()).unwrap());
                 runs.push(start.elapsed().as_secs_f64());
             }
             runs.sort_by(f64::total_cmp);

@@ -463,8 +463,11 @@ fn pca_steered_reconstruction_from_one_dense_angle_matches_truth_and_a_dense_cap
     let m = &run["reconstructed"]["metrics"];
     let metric = |name: &str| m[name].as_f64().unwrap_or(f64::NAN);
     assert_eq!(metric("measured_pairs"), 5.0, "{m}");
-    // (Measured: 52.6 and 56.1 dB, 2.3 % overall and 0.76 % on the diagonal.)
-    assert!(metric("psnr_nonspecular_db") > 45.0 && metric("psnr_specular_db") > 40.0, "{m}");
+    // Measured: per pair (own peak) median 27.5 dB off the highlight, 22.8 dB on it (the worst
+    // pairs are next to the diagonal: the filters' tails); pooled over pairs 52.7 and 55.6 dB;
+    // 2.4 % overall and 0.96 % on the diagonal. Margins 1.5 dB (the run is deterministic).
+    assert!(metric("psnr_nonspecular_median_db") > 26.0 && metric("psnr_specular_median_db") > 21.3, "{m}");
+    assert!(metric("psnr_nonspecular_pooled_db") > 51.0 && metric("psnr_specular_pooled_db") > 54.0, "{m}");
     assert!(metric("rel_rmse") < 0.05 && metric("rel_rmse_diagonal") < 0.015, "{m}");
     // Against a dense capture of the same angles (with its own noise): close, not identical.
     assert!(metric("rel_rmse_vs_dense") < 0.03 && metric("rel_rmse_vs_dense") > 0.0, "{m}");
@@ -488,6 +491,10 @@ fn pca_steered_reconstruction_from_one_dense_angle_matches_truth_and_a_dense_cap
     let plain = events(&ok(&ws, &args));
     let m = &plain["reconstructed"]["metrics"];
     assert!(m["rel_rmse_diagonal"].as_f64().unwrap() < 0.015, "{m}");
-    assert!(m["psnr_nonspecular_db"].as_f64().unwrap() > 45.0, "{m}");
+    // Without fluorescence every scored pair is a reflection (measured: median 46.9 dB, minimum
+    // 35.8 dB off the highlight; pooled 51.7 dB).
+    let plain_metric = |name: &str| m[name].as_f64().unwrap_or(f64::NAN);
+    assert!(plain_metric("psnr_nonspecular_median_db") > 45.4 && plain_metric("psnr_nonspecular_min_db") > 34.3, "{m}");
+    assert!(plain_metric("psnr_nonspecular_pooled_db") > 50.2, "{m}");
     assert!(m["rel_rmse_fluorescence"].is_null(), "no fluorescence to be relative to: {m}");
 }

@@ -68,11 +68,21 @@ fn capture_pipeline_runs_as_the_readme_says() {
     let merged = &first["merged"]["metrics"];
     let ratio = merged["variance_to_crlb"].as_f64().unwrap();
     assert!((0.9..1.2).contains(&ratio), "the noise-aware merge is near the Cramér–Rao bound: {merged}");
+    // Pooled, bright pixels dominate; by brightness quarter the fitted dark keeps the dim ones at
+    // the bound too (measured 1.03, 1.06, 1.00, 0.95; one dark frame per exposure gave 2.02 in
+    // the dimmest quarter and 1.43 in the next).
+    for quarter in ["dimmest", "second", "third", "brightest"] {
+        let q = merged[format!("variance_to_crlb_{quarter}_quarter")].as_f64().unwrap();
+        assert!((0.88..1.15).contains(&q), "{quarter} quarter {q}: {merged}");
+    }
     assert!(merged["rel_rmse"].as_f64().unwrap() < 0.02, "{merged}");
     let calibrated = &first["calibrated"]["metrics"];
     let value = |name: &str| calibrated[name].as_f64().unwrap();
     assert!(value("crosstalk_residual") < 0.02 && value("rel_rmse_diagonal") < 0.02, "{calibrated}");
     assert!(value("rel_rmse_fluorescence_far") < 0.05 && value("reciprocity_residual") < 0.05, "{calibrated}");
+    // Next to the diagonal (Stokes shift ≤ 40 nm) the reflection leaking through the filters'
+    // tails is not yet rectified: measured 0.99. A guard against worse, not a target.
+    assert!(value("rel_rmse_fluorescence_near") < 1.1, "{calibrated}");
     let binned = &first["binned"]["metrics"];
     let dense_only = |name: &str| binned[name].as_f64().unwrap();
     assert!(dense_only("filled_fraction") > 0.9, "two angles leave most bins empty: {binned}");
@@ -85,12 +95,18 @@ fn capture_pipeline_runs_as_the_readme_says() {
     assert!(basis["residual_energy"].as_f64().unwrap() < 1e-3, "{basis}");
     assert_eq!(first["select"]["metrics"]["cond_p"].as_f64().map(|c| c < 10.0), Some(true), "{}", first["select"]);
     assert_eq!(first["sparse"]["metrics"]["pairs"], 5.0, "the sparse capture measures the selected pairs");
-    // The targets: ≥ 45 dB off the highlight and ≥ 22 dB on it at an intermediate angle
-    // from 5 pairs, at ≥ 8× less acquisition time (measured: 52.7 dB, 63.2 dB, 10.2×).
+    // At the intermediate angle from 5 pairs, at ≥ 8× less acquisition time (measured 10.1×).
+    // PSNR per pair, each with its own peak (the field's definition): measured median 29.6 dB off
+    // the highlight, minimum 3.1 dB (540→560 nm, next to the diagonal: the filters' tails, not
+    // yet rectified), 31.2 dB on it. Pooled over pairs with the brightest pair's peak (what was
+    // quoted before, against targets of 45 and 22 dB): 52.7 and 63.2 dB. Margins: 1.5 dB for
+    // code changes (the run is deterministic).
     let reconstructed = &first["reconstructed"]["metrics"];
     let r = |name: &str| reconstructed[name].as_f64().unwrap();
     assert_eq!(r("measured_pairs"), 5.0);
-    assert!(r("psnr_nonspecular_db") >= 45.0 && r("psnr_specular_db") >= 22.0, "{reconstructed}");
+    assert!(r("psnr_nonspecular_median_db") >= 28.0 && r("psnr_specular_median_db") >= 29.5, "{reconstructed}");
+    assert!(r("psnr_nonspecular_min_db") >= 1.5, "{reconstructed}");
+    assert!(r("psnr_nonspecular_pooled_db") >= 51.0 && r("psnr_specular_pooled_db") >= 61.5, "{reconstructed}");
     assert!(r("acquisition_speedup") >= 8.0, "{reconstructed}");
     assert!(r("rel_rmse_diagonal") < 0.01 && r("rel_rmse_fluorescence_far") < 0.08, "{reconstructed}");
     // The sparse angles fill the grid: off the highlight the full BRRDF is far better than the

@@ -168,6 +168,12 @@ fn the_longest_stokes_shift_is_calibrated_and_reconstructed() {
     assert!(metric("calibrated", "rel_rmse_diagonal") < 0.03, "{}", stages["calibrated"]);
     let far = metric("reconstructed", "rel_rmse_fluorescence_far");
     assert!(far < 0.10 && far < 1.5 * metric("calibrated", "rel_rmse_fluorescence_far"), "{}", stages["reconstructed"]);
-    assert!(metric("reconstructed", "psnr_nonspecular_db") > 45.0, "{}", stages["reconstructed"]);
-    assert!(metric("reconstructed", "psnr_specular_db") > 22.0, "{}", stages["reconstructed"]);
+    // Per pair (own peak), measured: median 48.7 dB on and off the highlight, minimum 18.7 dB;
+    // pooled over pairs 51.4 dB. Margins 1.5 dB (the run is deterministic).
+    for region in ["nonspecular", "specular"] {
+        let median = metric("reconstructed", &format!("psnr_{region}_median_db"));
+        let min = metric("reconstructed", &format!("psnr_{region}_min_db"));
+        let pooled = metric("reconstructed", &format!("psnr_{region}_pooled_db"));
+        assert!(median > 47.2 && min > 16.5 && pooled > 49.9, "{region}: {}", stages["reconstructed"]);
+    }
 }

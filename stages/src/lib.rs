@@ -4,6 +4,7 @@
 //! between stages — the JSON records beside the arrays — is defined in `schema`, which neither
 //! producer nor consumer owns. Each stage kind is one module; `registry` lists them, one line each.
 
+pub mod accuracy;
 pub mod acquisition;
 pub mod images;
 pub mod linalg;

@@ -593,6 +593,9 @@ fn truth_errors(
     let (mut e_diag, mut t_diag, mut e_off, mut t_off, mut e_cross, mut t_cross) =
         (0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0f64);
     let (mut e_far, mut t_far) = (0.0f64, 0.0f64);
+    let (mut e_near, mut t_near) = (0.0f64, 0.0f64);
+    // Samples per class, so a class's RMS truth can be held against the diagonal's.
+    let (mut n_diag, mut n_off, mut n_near, mut n_far) = (0usize, 0usize, 0usize, 0usize);
     let (mut e_model, mut t_model) = (0.0f64, 0.0f64);
     for a in 0..geometry.angles() {
         let pixels = geometry.angle(a);
@@ -626,11 +629,13 @@ fn truth_errors(
                 let modelled = truth + leaked;
                 (e_model, t_model) = (e_model + (values[idx] as f64 - modelled).powi(2), t_model + modelled * modelled);
                 if setting.emission_nm == li {
-                    (e_diag, t_diag) = (e_diag + error, t_diag + truth * truth);
+                    (e_diag, t_diag, n_diag) = (e_diag + error, t_diag + truth * truth, n_diag + 1);
                 } else {
-                    (e_off, t_off) = (e_off + error, t_off + truth * truth);
+                    (e_off, t_off, n_off) = (e_off + error, t_off + truth * truth, n_off + 1);
                     if setting.emission_nm - li > 2.0 * spectra::BAND_WIDTH {
-                        (e_far, t_far) = (e_far + error, t_far + truth * truth);
+                        (e_far, t_far, n_far) = (e_far + error, t_far + truth * truth, n_far + 1);
+                    } else {
+                        (e_near, t_near, n_near) = (e_near + error, t_near + truth * truth, n_near + 1);
                     }
                     let diagonal_row = emission.iter().position(|&x| x == li);
                     if let (true, Some(d)) = (setting.emission_nm - li <= spectra::BAND_WIDTH, diagonal_row) {
@@ -643,12 +648,18 @@ fn truth_errors(
         }
     }
     let ratio = |e: f64, t: f64| if t > 0.0 { (e / t).sqrt() } else { f64::NAN };
+    // A fluorescence class is held against the reflection's RMS: with (almost) no fluorescence
+    // there, its relative error is noise over nothing, and not reported.
+    let reflection_rms = if n_diag > 0 { (t_diag / n_diag as f64).sqrt() } else { 0.0 };
+    let fluorescence = |e: f64, t: f64, n: usize| crate::accuracy::relative_rmse(e, t, n, reflection_rms);
     vec![
         ("rel_rmse", ratio(e_diag + e_off, t_diag + t_off)),
         ("rel_rmse_diagonal", ratio(e_diag, t_diag)),
-        ("rel_rmse_fluorescence", ratio(e_off, t_off)),
+        ("rel_rmse_fluorescence", fluorescence(e_off, t_off, n_off)),
+        // Stokes shifts up to 40 nm: where reflection leaks in through the passbands' tails.
+        ("rel_rmse_fluorescence_near", fluorescence(e_near, t_near, n_near)),
         // Stokes shifts above 40 nm: away from where the filters' passbands overlap the diagonal.
-        ("rel_rmse_fluorescence_far", ratio(e_far, t_far)),
+        ("rel_rmse_fluorescence_far", fluorescence(e_far, t_far, n_far)),
         // Error left in the pairs next to the diagonal, relative to the reflection that leaks
         // into them: what crosstalk correction has not removed.
         ("crosstalk_residual", ratio(e_cross, t_cross)),

@@ -11,6 +11,7 @@
 
 use crate::acquisition::devices::{FrameKind, FrameRecord};
 use crate::acquisition::sensor::SensorModel;
+use crate::processing::dark_fit::FittedDark;
 use crate::schema::dataset::{self, Manifest, TruthSetting};
 use crate::schema::merge::{MergeInfo, Setting};
 use rayon::prelude::*;
@@ -34,9 +35,14 @@ pub enum Method {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum DarkModel {
-    /// Subtract the dark frame of the same exposure, pixel by pixel (keeps hot pixels and fixed
-    /// pattern out; adds the dark frame's noise).
+    /// Subtract a dark level fitted to every dark frame of the angle (the session's where the
+    /// angle has none): per-pixel bias plus a shared dark current, hot pixels with their own
+    /// (keeps fixed pattern and hot pixels out; adds about 1/n of one frame's noise for n dark
+    /// frames). See [`super::dark_fit`].
     #[default]
+    Fitted,
+    /// Subtract the dark frame of the same exposure, pixel by pixel (keeps hot pixels and fixed
+    /// pattern out; adds the dark frame's noise: twice the variance of a dim pixel).
     Frame,
     /// Subtract the dark frame's mean (no added noise; assumes no fixed pattern).
     Mean,
@@ -55,7 +61,7 @@ pub struct MergeParams {
 
 impl Default for MergeParams {
     fn default() -> Self {
-        MergeParams { method: Method::NoiseOptimal, dark: DarkModel::Frame, saturation_margin_sigma: 2.0 }
+        MergeParams { method: Method::NoiseOptimal, dark: DarkModel::Fitted, saturation_margin_sigma: 2.0 }
     }
 }
 
@@ -72,7 +78,7 @@ pub struct HdrMerge;
 
 impl StageKind for HdrMerge {
     const KIND: &'static str = "hdr_merge";
-    const VERSION: u32 = 4;
+    const VERSION: u32 = 5;
     const DESCRIPTION: &'static str =
         "Merges exposure series into per-pixel signal rates with variances and a validity mask.";
     type Params = MergeParams;
@@ -109,6 +115,8 @@ impl StageKind for HdrMerge {
         // per exposure), then dropped: kept for every angle they grew memory with the angles.
         let mut dark_cache: BTreeMap<usize, Vec<u16>> = BTreeMap::new();
         let mut cached_angle: Option<u64> = None;
+        let mut fitted: Option<FittedDark> = None;
+        let (mut fitted_frames, mut hot_pixels) = (usize::MAX, 0usize);
         let mut preview: Vec<Vec<f32>> = vec![];
         for (done, serie) in series.iter().enumerate() {
             if ctx.cancelled() {
@@ -120,8 +128,13 @@ impl StageKind for HdrMerge {
             if cached_angle != Some(angle) {
                 dark_cache.retain(|d, _| dark_of.contains(&Some(*d)));
                 cached_angle = Some(angle);
+                if params.dark == DarkModel::Fitted {
+                    let fit = fit_dark(capture, &manifest, &darks, serie.setting.angle_deg)?;
+                    (fitted_frames, hot_pixels) = (fitted_frames.min(fit.frames), hot_pixels.max(fit.hot_pixels));
+                    fitted = Some(fit);
+                }
             }
-            for &d in dark_of.iter().flatten() {
+            for &d in dark_of.iter().flatten().filter(|_| params.dark != DarkModel::Fitted) {
                 if let std::collections::btree_map::Entry::Vacant(slot) = dark_cache.entry(d) {
                     slot.insert(decode_frame(capture, &manifest, d)?);
                 }
@@ -135,10 +148,10 @@ impl StageKind for HdrMerge {
                 .map(|((record, light), dark)| Exposure {
                     exposure_s: record.exposure_s,
                     light,
-                    dark: dark.map(|d| dark_cache[&d].as_slice()),
+                    dark: dark.and_then(|d| dark_cache.get(&d)).map(Vec::as_slice),
                 })
                 .collect();
-            let merged = merge_series(&exposures, &manifest.sensor, params, pixels)?;
+            let merged = merge_series(&exposures, fitted.as_ref(), &manifest.sensor, params, pixels)?;
             accuracy.add(serie, &merged, truth.as_ref().map(|t| t.row(done)));
             if let Some(truth) = &truth {
                 truth.release(done);
@@ -169,6 +182,11 @@ impl StageKind for HdrMerge {
             .with_file("preview.png", preview.png)
             .with_file("preview.svg", preview.svg.into_bytes());
         let mut outputs = Outputs::default().with("radiance", artifact);
+        if params.dark == DarkModel::Fitted {
+            outputs = outputs
+                .metric("dark_frames_fitted_min_per_angle", fitted_frames as f64)
+                .metric("hot_pixels_max_per_angle", hot_pixels as f64);
+        }
         for (name, value) in accuracy.finish() {
             outputs = outputs.metric(name, value);
         }
@@ -189,6 +207,28 @@ fn decode_frame(capture: &Artifact, manifest: &Manifest, frame: usize) -> Result
     // resident set grows with every frame of the capture.
     data.release(0..data.as_bytes().len());
     decoded
+}
+
+/// The dark level of one angle, fitted to its dark frames (the session's where the angle has
+/// none), decoded one at a time.
+fn fit_dark(
+    capture: &Artifact,
+    manifest: &Manifest,
+    darks: &DarkFrames,
+    angle_deg: f64,
+) -> Result<FittedDark, StageError> {
+    let frames = darks.of_angle(angle_deg);
+    let decoded = frames.iter().map(|&f| decode_frame(capture, manifest, f)).collect::<Result<Vec<_>, _>>()?;
+    let input: Vec<(f64, &[u16])> =
+        frames.iter().zip(&decoded).map(|(&f, d)| (manifest.frames[f].record.exposure_s, d.as_slice())).collect();
+    if input.is_empty() {
+        return Err(StageError::Input {
+            port: "capture".into(),
+            message: format!("no dark frame for angle {angle_deg}°; capture them, or set `dark = \"model\"`"),
+        });
+    }
+    FittedDark::fit(&input, &manifest.sensor)
+        .map_err(|m| StageError::Input { port: "capture".into(), message: format!("angle {angle_deg}°: {m}") })
 }
 
 struct Series {
@@ -220,6 +260,17 @@ struct DarkFrames {
 }
 
 impl DarkFrames {
+    /// Every dark frame taken at `angle_deg`, or the session's (one per exposure time) if none was.
+    fn of_angle(&self, angle_deg: f64) -> Vec<usize> {
+        let at_angle: Vec<usize> =
+            self.by_angle.iter().filter(|((a, _), _)| *a == angle_deg.to_bits()).map(|(_, &i)| i).collect();
+        if at_angle.is_empty() {
+            self.by_exposure.values().copied().collect()
+        } else {
+            at_angle
+        }
+    }
+
     fn find(&self, angle_deg: f64, exposure_s: f64) -> Option<usize> {
         self.by_angle
             .get(&(angle_deg.to_bits(), exposure_s.to_bits()))
@@ -257,8 +308,10 @@ pub struct Merged {
 }
 
 /// Merges one exposure series (any order) pixel by pixel.
+/// `fitted` is the angle's fitted dark level, which `dark = "fitted"` needs.
 pub fn merge_series(
     exposures: &[Exposure],
+    fitted: Option<&FittedDark>,
     sensor: &SensorModel,
     params: &MergeParams,
     pixels: usize,
@@ -266,7 +319,15 @@ pub fn merge_series(
     if exposures.is_empty() {
         return Err(StageError::Failed("an exposure series without frames".into()));
     }
-    if params.dark != DarkModel::Model {
+    if params.dark == DarkModel::Fitted {
+        match fitted {
+            None => return Err(StageError::Failed("`dark = \"fitted\"` without a fitted dark level".into())),
+            Some(f) if f.pixels() != pixels => {
+                return Err(StageError::Failed(format!("a fitted dark level of {} pixels for {pixels}", f.pixels())))
+            }
+            Some(_) => {}
+        }
+    } else if params.dark != DarkModel::Model {
         if let Some(missing) = exposures.iter().find(|e| e.dark.is_none()) {
             return Err(StageError::Input {
                 port: "capture".into(),
@@ -277,7 +338,12 @@ pub fn merge_series(
             });
         }
     }
-    let dark_levels: Vec<Vec<f64>> = exposures.iter().map(|e| dark_level(e, sensor, params.dark, pixels)).collect();
+    let dark_levels: Vec<Vec<f64>> = match (params.dark, fitted) {
+        (DarkModel::Fitted, Some(fit)) => {
+            exposures.iter().map(|e| (0..pixels).map(|p| fit.level(p, e.exposure_s)).collect()).collect()
+        }
+        _ => exposures.iter().map(|e| dark_level(e, sensor, params.dark, pixels)).collect(),
+    };
     let saturated = sensor.saturation_dn(params.saturation_margin_sigma);
     let results: Vec<(f32, f32, u8)> = (0..pixels)
         .into_par_iter()
@@ -292,7 +358,12 @@ pub fn merge_series(
                     electrons: (e.light[p] as f64 - dark[p]) * sensor.gain_e_per_dn,
                 })
                 .collect();
-            merge_pixel(&samples, exposures, sensor, params, saturated)
+            let dark_error = |inverse_time: f64| {
+                fitted
+                    .filter(|_| params.dark == DarkModel::Fitted)
+                    .map_or(0.0, |fit| fit.rate_variance(p, inverse_time) * sensor.gain_e_per_dn * sensor.gain_e_per_dn)
+            };
+            merge_pixel(&samples, exposures, sensor, params, saturated, dark_error)
         })
         .collect();
     Ok(Merged {
@@ -325,6 +396,7 @@ fn merge_pixel(
     sensor: &SensorModel,
     params: &MergeParams,
     saturated: f64,
+    dark_error: impl Fn(f64) -> f64,
 ) -> (f32, f32, u8) {
     if samples.is_empty() {
         let shortest = exposures.iter().map(|e| e.exposure_s).fold(f64::INFINITY, f64::min);
@@ -343,31 +415,36 @@ fn merge_pixel(
         Method::NoiseOptimal => {
             let total_time: f64 = samples.iter().map(|s| s.exposure_s).sum();
             let mut rate = samples.iter().map(|s| s.electrons).sum::<f64>() / total_time;
-            let mut information = 0.0;
+            let (mut information, mut inverse_time) = (0.0, 0.0);
             for _ in 0..3 {
-                let (mut numerator, mut denominator) = (0.0, 0.0);
+                let (mut numerator, mut denominator, mut per_time) = (0.0, 0.0, 0.0);
                 for s in samples {
                     let w = s.exposure_s * s.exposure_s / variance_of(rate, s.exposure_s);
                     numerator += w * s.electrons / s.exposure_s;
                     denominator += w;
+                    per_time += w / s.exposure_s;
                 }
                 rate = numerator / denominator;
-                information = denominator;
+                (information, inverse_time) = (denominator, per_time / denominator);
             }
-            (rate as f32, (1.0 / information) as f32, 1)
+            // A fitted dark level's error is common to every exposure: it adds to the variance
+            // once, not per sample.
+            (rate as f32, (1.0 / information + dark_error(inverse_time)) as f32, 1)
         }
         Method::Hat => {
             let (low, high) = (sensor.bias_dn, saturated);
             let middle = 0.5 * (low + high);
-            let (mut numerator, mut denominator, mut variance) = (0.0, 0.0, 0.0);
+            let (mut numerator, mut denominator, mut variance, mut per_time) = (0.0, 0.0, 0.0, 0.0);
             for s in samples {
                 let w = if s.dn <= middle { s.dn - low } else { high - s.dn }.max(1e-3);
                 numerator += w * s.electrons / s.exposure_s;
                 denominator += w;
+                per_time += w / s.exposure_s;
                 variance += w * w * variance_of(s.electrons.max(0.0) / s.exposure_s, s.exposure_s)
                     / (s.exposure_s * s.exposure_s);
             }
-            ((numerator / denominator) as f32, (variance / (denominator * denominator)) as f32, 1)
+            let dark = dark_error(per_time / denominator);
+            ((numerator / denominator) as f32, (variance / (denominator * denominator) + dark) as f32, 1)
         }
     }
 }
@@ -441,7 +518,39 @@ struct Accuracy<'m> {
     /// under the clip made them valid; their bound is infinite).
     bounded_error2: f64,
     bound: f64,
+    by_brightness: BrightnessBins,
     samples: usize,
+}
+
+/// Squared error and bound by true rate, in bins of 1/32 decade, so the ratio can be given per
+/// brightness quartile without holding a value per pixel: pooled, bright pixels dominate it, and
+/// the dim ones (where fluorescence lives) are exactly where a noisy dark frame adds variance.
+#[derive(Default)]
+struct BrightnessBins(BTreeMap<i32, (usize, f64, f64)>);
+
+impl BrightnessBins {
+    const PER_DECADE: f64 = 32.0;
+
+    fn add(&mut self, rate: f64, error2: f64, bound: f64) {
+        let bin = (rate.log10() * Self::PER_DECADE).floor() as i32;
+        let entry = self.0.entry(bin).or_default();
+        *entry = (entry.0 + 1, entry.1 + error2, entry.2 + bound);
+    }
+
+    /// error² / bound in each quartile of pixels by true rate, dimmest first (a bin goes to the
+    /// quartile its middle pixel falls in; 1/32 decade is finer than any quartile of a capture).
+    fn quartile_ratios(&self) -> [f64; 4] {
+        let total: usize = self.0.values().map(|b| b.0).sum();
+        let mut sums = [(0.0, 0.0); 4];
+        let mut before = 0usize;
+        for &(count, error2, bound) in self.0.values() {
+            let middle = before as f64 + count as f64 / 2.0;
+            let q = ((4.0 * middle / total as f64) as usize).min(3);
+            sums[q] = (sums[q].0 + error2, sums[q].1 + bound);
+            before += count;
+        }
+        sums.map(|(error2, bound)| if bound > 0.0 { error2 / bound } else { f64::NAN })
+    }
 }
 
 impl<'m> Accuracy<'m> {
@@ -456,6 +565,7 @@ impl<'m> Accuracy<'m> {
             invalid: 0,
             bounded_error2: 0.0,
             bound: 0.0,
+            by_brightness: BrightnessBins::default(),
             samples: 0,
         }
     }
@@ -487,6 +597,7 @@ impl<'m> Accuracy<'m> {
             if pixel_bound.is_finite() {
                 self.bound += pixel_bound;
                 self.bounded_error2 += e * e;
+                self.by_brightness.add(true_rate, e * e, pixel_bound);
             }
         }
     }
@@ -498,10 +609,15 @@ impl<'m> Accuracy<'m> {
         let (error2, truth2) = (self.error2, self.truth2);
         // No valid lit pixel: there is no error to report (NaN, shown as null), not a perfect 0.
         let rel_rmse = if truth2 > 0.0 { (error2 / truth2).sqrt() } else { f64::NAN };
+        let [q1, q2, q3, q4] = self.by_brightness.quartile_ratios();
         vec![
             ("rel_rmse", rel_rmse),
             ("snr_db", if error2 > 0.0 { 10.0 * (truth2 / error2).log10() } else { f64::INFINITY }),
             ("variance_to_crlb", if self.bound > 0.0 { self.bounded_error2 / self.bound } else { f64::NAN }),
+            ("variance_to_crlb_dimmest_quarter", q1),
+            ("variance_to_crlb_second_quarter", q2),
+            ("variance_to_crlb_third_quarter", q3),
+            ("variance_to_crlb_brightest_quarter", q4),
             ("invalid_fraction", if self.lit > 0 { self.invalid as f64 / self.lit as f64 } else { 0.0 }),
         ]
     }
@@ -562,6 +678,29 @@ fn preview_figure(
 mod tests {
     use super::*;
 
+    /// Four decades of rates, evenly in log: each quartile is one decade. The dimmest decade has
+    /// twice the bound's error, the rest exactly the bound; the pooled ratio hides it under the
+    /// bright pixels' far larger bound.
+    #[test]
+    fn brightness_quartiles_show_what_pooling_hides() {
+        let mut bins = BrightnessBins::default();
+        let (mut error2, mut bound) = (0.0, 0.0);
+        for i in 0..1280 {
+            let rate = 10f64.powf(4.0 * (i as f64 + 0.5) / 1280.0);
+            let b = rate + 64.0;
+            let e2 = if rate < 10.0 { 2.0 * b } else { b };
+            bins.add(rate, e2, b);
+            (error2, bound) = (error2 + e2, bound + b);
+        }
+        let [q1, q2, q3, q4] = bins.quartile_ratios();
+        assert!(
+            (q1 - 2.0).abs() < 1e-12 && [q2, q3, q4].iter().all(|q| (q - 1.0).abs() < 1e-12),
+            "{q1} {q2} {q3} {q4}"
+        );
+        assert!(error2 / bound < 1.03, "pooled {}", error2 / bound);
+        assert!(BrightnessBins::default().quartile_ratios().iter().all(|q| q.is_nan()), "no pixel: no ratio");
+    }
+
     fn series_for(rates: &[f32], times: &[f64], sensor: &SensorModel, seed: u64) -> (Vec<Vec<u16>>, Vec<Vec<u16>>) {
         let zeros = vec![0.0f32; rates.len()];
         let lights =
@@ -582,7 +721,36 @@ mod tests {
             .zip(lights.iter().zip(&darks))
             .map(|(&t, (l, d))| Exposure { exposure_s: t, light: l, dark: Some(d) })
             .collect();
-        merge_series(&exposures, &sensor, params, rates.len()).unwrap()
+        let frames: Vec<(f64, &[u16])> = times.iter().zip(&darks).map(|(&t, d)| (t, d.as_slice())).collect();
+        let fit = (params.dark == DarkModel::Fitted).then(|| FittedDark::fit(&frames, &sensor).unwrap());
+        merge_series(&exposures, fit.as_ref(), &sensor, params, rates.len()).unwrap()
+    }
+
+    /// A dim pixel's noise is mostly read noise: subtracting one dark frame doubles it, the
+    /// fitted dark level (5 frames here) adds about a fifth. Both report what they add.
+    #[test]
+    fn a_fitted_dark_keeps_dim_pixels_near_the_bound() {
+        let sensor = SensorModel::default();
+        let rate = 40.0f32;
+        let rates = vec![rate; 20_000];
+        let exposures: Vec<(f64, bool)> = SERIES.iter().map(|&t| (t, false)).collect();
+        let bound = crlb(rate as f64, &exposures, &sensor);
+        let ratio = |dark: DarkModel| {
+            let merged = merge(&rates, &SERIES, &MergeParams { dark, ..Default::default() });
+            let n = rates.len() as f64;
+            let mse = merged.radiance.iter().map(|&r| (r as f64 - rate as f64).powi(2)).sum::<f64>() / n;
+            let reported = merged.variance.iter().map(|&v| v as f64).sum::<f64>() / n;
+            (mse / bound, reported / mse)
+        };
+        let (frame, frame_honesty) = ratio(DarkModel::Frame);
+        let (fitted, fitted_honesty) = ratio(DarkModel::Fitted);
+        assert!(frame > 1.7 && frame < 2.3, "one dark frame: {frame}× the bound");
+        assert!(fitted < 1.3, "fitted dark: {fitted}× the bound");
+        // Each pixel's bias error is its own (only the shared slope is common, and it is fitted to
+        // all pixels), so the spread over pixels measures the variance the merge reports.
+        for honesty in [frame_honesty, fitted_honesty] {
+            assert!((honesty - 1.0).abs() < 0.1, "reported variance / measured: {honesty}");
+        }
     }
 
     const SERIES: [f64; 5] = [0.001, 0.004, 0.016, 0.064, 0.256];
@@ -635,7 +803,7 @@ mod tests {
 
     #[test]
     fn single_exposure_out_of_order_and_a_million_to_one_highlight() {
-        let single = merge(&vec![2e5f32; 1000], &[0.05], &MergeParams::default());
+        let single = merge(&vec![2e5f32; 1000], &[0.05], &MergeParams { dark: DarkModel::Frame, ..Default::default() });
         let mean = single.radiance.iter().map(|&r| r as f64).sum::<f64>() / 1000.0;
         assert!((mean / 2e5 - 1.0).abs() < 0.01, "{mean}");
         let rates: Vec<f32> = (0..2000).map(|i| if i % 2 == 0 { 1e7 } else { 10.0 }).collect();
@@ -659,10 +827,12 @@ mod tests {
         let sensor = SensorModel::default();
         let light = vec![300u16; 4];
         let exposures = [Exposure { exposure_s: 0.1, light: &light, dark: None }];
-        let error = merge_series(&exposures, &sensor, &MergeParams::default(), 4).unwrap_err().to_string();
+        let frame = MergeParams { dark: DarkModel::Frame, ..Default::default() };
+        let error = merge_series(&exposures, None, &sensor, &frame, 4).unwrap_err().to_string();
         assert!(error.contains("no dark frame for exposure 0.1 s") && error.contains("dark = \"model\""), "{error}");
-        assert!(
-            merge_series(&exposures, &sensor, &MergeParams { dark: DarkModel::Model, ..Default::default() }, 4).is_ok()
-        );
+        let model = MergeParams { dark: DarkModel::Model, ..Default::default() };
+        assert!(merge_series(&exposures, None, &sensor, &model, 4).is_ok());
+        let error = merge_series(&exposures, None, &sensor, &MergeParams::default(), 4).unwrap_err().to_string();
+        assert!(error.contains("without a fitted dark level"), "{error}");
     }
 }

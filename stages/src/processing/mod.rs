@@ -3,6 +3,7 @@
 pub mod binning;
 pub mod brrdf_figures;
 pub mod calibrate;
+pub mod dark_fit;
 pub mod diffusion;
 pub mod hdr_merge;
 pub mod resample;

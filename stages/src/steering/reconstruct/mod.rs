@@ -203,7 +203,11 @@ impl StageKind for Reconstruct {
                 "truncated_directions": a.truncated, "gauss_newton_iterations": a.iterations,
             })).collect::<Vec<_>>(),
             "truth": truth.as_ref().map(|t| &t.per_angle),
+            "truth_psnr_all_angles": truth.as_ref().map(|t| t.psnr_summary()),
+            // A dense capture of the same rig carries the same calibration errors: agreement with
+            // it is not accuracy.
             "vs_dense": versus_reference.as_ref().map(|r| &r.per_angle),
+            "vs_dense_psnr_all_angles": versus_reference.as_ref().map(|r| r.psnr_summary()),
         });
         let artifact = output.finish(ctx)?.with_json("reconstruct.json", &report);
         Ok(outputs.with("samples", artifact))
