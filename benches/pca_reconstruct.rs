@@ -179,6 +179,9 @@ fn select(b: &Mat<f64>, mean: &[f64], m: usize) -> Vec<usize> {
         material: None,
         leak_coefficient: vec![0.0; PAIRS],
         decomposition: "gram".into(),
+        noise_variance: vec![],
+        signal_rms: vec![],
+        leak_without_diagonal: vec![],
     };
     let basis = Artifact::new("basis")
         .with_npy("mean.npy", &Array::new(vec![PAIRS], mean.to_vec()))

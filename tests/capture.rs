@@ -463,12 +463,14 @@ fn pca_steered_reconstruction_from_one_dense_angle_matches_truth_and_a_dense_cap
     let m = &run["reconstructed"]["metrics"];
     let metric = |name: &str| m[name].as_f64().unwrap_or(f64::NAN);
     assert_eq!(metric("measured_pairs"), 5.0, "{m}");
-    // Measured: per pair (own peak) median 27.5 dB off the highlight, 22.8 dB on it (the worst
-    // pairs are next to the diagonal: the filters' tails); pooled over pairs 52.7 and 55.6 dB;
-    // 2.4 % overall and 0.96 % on the diagonal. Margins 1.5 dB (the run is deterministic).
-    assert!(metric("psnr_nonspecular_median_db") > 26.0 && metric("psnr_specular_median_db") > 21.3, "{m}");
-    assert!(metric("psnr_nonspecular_pooled_db") > 51.0 && metric("psnr_specular_pooled_db") > 54.0, "{m}");
-    assert!(metric("rel_rmse") < 0.05 && metric("rel_rmse_diagonal") < 0.015, "{m}");
+    // Measured: per pair (own peak) median 31.5 dB off the highlight, 29.6 dB on it (the worst
+    // pairs are next to the diagonal: the filters' tails); pooled over pairs 54.8 and 67.1 dB;
+    // 0.86 % overall and 0.66 % on the diagonal (27.5 / 22.8 / 52.7 / 55.6 dB, 2.4 % and 0.96 %
+    // while the 380 nm leak was left in and pairs past k came in list order). Margins 1.5 dB
+    // and a quarter of each error (the run is deterministic).
+    assert!(metric("psnr_nonspecular_median_db") > 30.0 && metric("psnr_specular_median_db") > 28.1, "{m}");
+    assert!(metric("psnr_nonspecular_pooled_db") > 53.3 && metric("psnr_specular_pooled_db") > 65.6, "{m}");
+    assert!(metric("rel_rmse") < 0.011 && metric("rel_rmse_diagonal") < 0.0085, "{m}");
     // Against a dense capture of the same angles (with its own noise): close, not identical.
     assert!(metric("rel_rmse_vs_dense") < 0.03 && metric("rel_rmse_vs_dense") > 0.0, "{m}");
     assert!(metric("acquisition_speedup") > 1.0, "{m}");
@@ -491,10 +493,11 @@ fn pca_steered_reconstruction_from_one_dense_angle_matches_truth_and_a_dense_cap
     let plain = events(&ok(&ws, &args));
     let m = &plain["reconstructed"]["metrics"];
     assert!(m["rel_rmse_diagonal"].as_f64().unwrap() < 0.015, "{m}");
-    // Without fluorescence every scored pair is a reflection (measured: median 46.9 dB, minimum
-    // 35.8 dB off the highlight; pooled 51.7 dB).
+    // Without fluorescence every scored pair is a reflection (measured: median 48.2 dB, minimum
+    // 35.7 dB off the highlight; pooled 53.5 dB; 46.9 / 35.8 / 51.7 dB with pairs past k in list
+    // order, 44.0 dB median when they minimised the summed rather than the relative noise).
     let plain_metric = |name: &str| m[name].as_f64().unwrap_or(f64::NAN);
-    assert!(plain_metric("psnr_nonspecular_median_db") > 45.4 && plain_metric("psnr_nonspecular_min_db") > 34.3, "{m}");
-    assert!(plain_metric("psnr_nonspecular_pooled_db") > 50.2, "{m}");
+    assert!(plain_metric("psnr_nonspecular_median_db") > 46.7 && plain_metric("psnr_nonspecular_min_db") > 34.2, "{m}");
+    assert!(plain_metric("psnr_nonspecular_pooled_db") > 52.0, "{m}");
     assert!(m["rel_rmse_fluorescence"].is_null(), "no fluorescence to be relative to: {m}");
 }

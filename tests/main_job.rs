@@ -80,9 +80,11 @@ fn capture_pipeline_runs_as_the_readme_says() {
     let value = |name: &str| calibrated[name].as_f64().unwrap();
     assert!(value("crosstalk_residual") < 0.02 && value("rel_rmse_diagonal") < 0.02, "{calibrated}");
     assert!(value("rel_rmse_fluorescence_far") < 0.05 && value("reciprocity_residual") < 0.05, "{calibrated}");
-    // Next to the diagonal (Stokes shift ≤ 40 nm) the reflection leaking through the filters'
-    // tails is not yet rectified: measured 0.99. A guard against worse, not a target.
-    assert!(value("rel_rmse_fluorescence_near") < 1.1, "{calibrated}");
+    // Next to the diagonal (Stokes shift ≤ 40 nm): measured 13.2 % (99 % while the 380 → 400 nm
+    // leak, which has no diagonal pair of its own, was left in). What is left is the leak's
+    // residual where the reflectance bends inside the passbands (not yet rectified).
+    assert!(value("rel_rmse_fluorescence_near") < 0.16, "{calibrated}");
+    assert_eq!(value("uncorrected_crosstalk_settings"), 0.0, "{calibrated}");
     let binned = &first["binned"]["metrics"];
     let dense_only = |name: &str| binned[name].as_f64().unwrap();
     assert!(dense_only("filled_fraction") > 0.9, "two angles leave most bins empty: {binned}");
@@ -93,22 +95,29 @@ fn capture_pipeline_runs_as_the_readme_says() {
     );
     let basis = &first["basis"]["metrics"];
     assert!(basis["residual_energy"].as_f64().unwrap() < 1e-3, "{basis}");
-    assert_eq!(first["select"]["metrics"]["cond_p"].as_f64().map(|c| c < 10.0), Some(true), "{}", first["select"]);
+    // k against the noise: the samples' variance says 10⁻⁴ of the energy is noise; 2 components.
+    assert_eq!(basis["components"], 2.0, "{basis}");
+    assert!((5e-5..2e-4).contains(&basis["noise_energy"].as_f64().unwrap()), "{basis}");
+    let select = &first["select"]["metrics"];
+    assert_eq!(select["cond_p"].as_f64().map(|c| c < 10.0), Some(true), "{select}");
+    assert_eq!(select["uncorrectable_leak_pairs_chosen"], 0.0, "{select}");
     assert_eq!(first["sparse"]["metrics"]["pairs"], 5.0, "the sparse capture measures the selected pairs");
-    // At the intermediate angle from 5 pairs, at ≥ 8× less acquisition time (measured 10.1×).
+    // At the intermediate angle from 5 pairs, at ≥ 8× less acquisition time (measured 9.6×).
     // PSNR per pair, each with its own peak (the field's definition): measured median 29.6 dB off
     // the highlight, minimum 3.1 dB (540→560 nm, next to the diagonal: the filters' tails, not
-    // yet rectified), 31.2 dB on it. Pooled over pairs with the brightest pair's peak (what was
-    // quoted before, against targets of 45 and 22 dB): 52.7 and 63.2 dB. Margins: 1.5 dB for
+    // yet rectified), 29.9 dB on it. Pooled over pairs with the brightest pair's peak (what was
+    // quoted before, against targets of 45 and 22 dB): 52.0 and 72.2 dB. Margins: 1.5 dB for
     // code changes (the run is deterministic).
     let reconstructed = &first["reconstructed"]["metrics"];
     let r = |name: &str| reconstructed[name].as_f64().unwrap();
     assert_eq!(r("measured_pairs"), 5.0);
-    assert!(r("psnr_nonspecular_median_db") >= 28.0 && r("psnr_specular_median_db") >= 29.5, "{reconstructed}");
+    assert!(r("psnr_nonspecular_median_db") >= 28.0 && r("psnr_specular_median_db") >= 28.3, "{reconstructed}");
     assert!(r("psnr_nonspecular_min_db") >= 1.5, "{reconstructed}");
-    assert!(r("psnr_nonspecular_pooled_db") >= 51.0 && r("psnr_specular_pooled_db") >= 61.5, "{reconstructed}");
+    assert!(r("psnr_nonspecular_pooled_db") >= 50.5 && r("psnr_specular_pooled_db") >= 70.7, "{reconstructed}");
     assert!(r("acquisition_speedup") >= 8.0, "{reconstructed}");
-    assert!(r("rel_rmse_diagonal") < 0.01 && r("rel_rmse_fluorescence_far") < 0.08, "{reconstructed}");
+    // Measured 0.57 %, 4.6 % (far) and 13.3 % (near, 213 % with the 380 → 400 nm leak left in).
+    assert!(r("rel_rmse_diagonal") < 0.008 && r("rel_rmse_fluorescence_far") < 0.06, "{reconstructed}");
+    assert!(r("rel_rmse_fluorescence_near") < 0.16, "{reconstructed}");
     // The sparse angles fill the grid: off the highlight the full BRRDF is far better than the
     // dense angles alone.
     let brrdf = &first["brrdf"]["metrics"];

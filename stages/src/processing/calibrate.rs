@@ -12,7 +12,12 @@
 //! defines it): on the diagonal m/(cosθ_i · a_ii) with a_ii = Spectralon/(0.99/π), so every
 //! Spectralon row sums to 0.99 (as radiance factor π·R); off the diagonal the filters' crosstalk
 //! leaks reflection into the measurement, m_io − (ref_io/ref_ii)·m_ii removes it, and the rest
-//! is fluorescence, normalised by ∫R_o·∫E_i/w from the dataset's spectral data.
+//! is fluorescence, normalised by ∫R_o·∫E_i/w from the dataset's spectral data. An excitation
+//! band below the emission grid (380 nm) has no diagonal pair: its leak is reflection from
+//! between its passband and the first emission band's (≈390 nm for 380 → 400 nm), so where that
+//! band's diagonal pair (400 → 400 nm) was measured at the same angle, it stands in for the
+//! missing one (the Spectralon's ratio to it gives the leak); elsewhere the leak stays in, and
+//! `leak_without_diagonal` says so, so that selection can avoid the pair.
 
 use crate::acquisition::geometry::{PixelSample, Setup};
 use crate::acquisition::materials::{self, dot, normalize, Vec3};
@@ -324,6 +329,8 @@ struct Calibrated {
     scale: Vec<f64>,
     crosstalk: Vec<f64>,
     leak: Vec<f64>,
+    /// Per setting: it leaks, and its excitation band has no diagonal pair of its own.
+    without_diagonal: Vec<bool>,
     /// Settings whose crosstalk leak could not be removed (no diagonal pair at their angle).
     uncorrected: usize,
 }
@@ -332,7 +339,14 @@ impl Calibrated {
     fn new(sample: &Merged, angles: &[f64]) -> Calibrated {
         let angle_index =
             sample.info.settings.iter().map(|s| angles.iter().position(|&a| a == s.angle_deg).unwrap()).collect();
-        Calibrated { angle_index, scale: vec![], crosstalk: vec![], leak: vec![], uncorrected: 0 }
+        Calibrated {
+            angle_index,
+            scale: vec![],
+            crosstalk: vec![],
+            leak: vec![],
+            without_diagonal: vec![],
+            uncorrected: 0,
+        }
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -350,6 +364,7 @@ impl Calibrated {
         let (reflect_model, fluoresce_model) = model.integrals(setting.excitation, setting.emission_nm);
         let (diagonal_model, _) = model.integrals(setting.excitation, diagonal.emission_nm);
         let reference_diagonal = references.get(&pair_key(&diagonal)).copied();
+        let has_diagonal = spectra::emission_bands().contains(&diagonal.emission_nm);
         // Signal per unit R and unit cosθ_i for this excitation band, from the Spectralon; bands
         // without a diagonal pair (λ_i below the lowest emission band) take the median over bands.
         let per_unit = match reference_diagonal {
@@ -358,17 +373,34 @@ impl Calibrated {
         };
         let is_diagonal = setting.emission_nm == diagonal.emission_nm;
         let scale = per_unit * if is_diagonal { reflect_model } else { fluoresce_model };
-        let diagonal_index = sample.info.settings.iter().position(|x| *x == diagonal);
         // Reflection leaked through crosstalk can only be removed where the diagonal was measured.
         let leaks = !is_diagonal && reflect_model / diagonal_model > 1e-3;
+        // Without a diagonal pair of its own, the first emission band's stands in (see above).
+        let stand_in = match (has_diagonal, setting.excitation) {
+            (false, Excitation::Band(_)) => Some(Setting {
+                excitation: Excitation::Band(spectra::emission_bands()[0]),
+                emission_nm: spectra::emission_bands()[0],
+                ..setting.clone()
+            }),
+            _ => None,
+        };
+        let diagonal_index = sample.info.settings.iter().position(|x| *x == diagonal).or_else(|| {
+            let stand_in = stand_in.as_ref()?;
+            let measured = references.contains_key(&pair_key(stand_in)) && references.contains_key(&pair_key(setting));
+            measured.then(|| sample.info.settings.iter().position(|x| x == stand_in)).flatten()
+        });
         if leaks && params.crosstalk_correction && diagonal_index.is_none() {
             self.uncorrected += 1;
         }
         // The leak, in signal units: m_io = a_io·R_io + ratio·m_ii (the Spectralon's off-diagonal
         // signal is nothing but leak).
-        let leak_ratio = match reference_diagonal {
-            Some(level) => references.get(&pair_key(setting)).map_or(reflect_model / diagonal_model, |r| r / level),
-            None => reflect_model / diagonal_model,
+        let leak_ratio = match (reference_diagonal, stand_in.as_ref().and_then(|d| references.get(&pair_key(d)))) {
+            (Some(level), _) => {
+                references.get(&pair_key(setting)).map_or(reflect_model / diagonal_model, |r| r / level)
+            }
+            // Both measured on the Spectralon (checked where the stand-in was chosen).
+            (None, Some(&level)) if diagonal_index.is_some() => references[&pair_key(setting)] / level,
+            _ => reflect_model / diagonal_model,
         };
         let corrected = !is_diagonal && params.crosstalk_correction && diagonal_index.is_some();
         let ratio = if corrected { leak_ratio } else { 0.0 };
@@ -412,6 +444,7 @@ impl Calibrated {
         self.scale.push(scale);
         self.crosstalk.push(ratio);
         self.leak.push(leak);
+        self.without_diagonal.push(leaks && !has_diagonal);
         Ok(row)
     }
 
@@ -447,6 +480,7 @@ impl Calibrated {
             scale: self.scale.clone(),
             crosstalk_ratio: self.crosstalk.clone(),
             leak_coefficient: self.leak.clone(),
+            leak_without_diagonal: self.without_diagonal.clone(),
             acquisition_hours: sample.info.acquisition_hours,
         };
         Ok(Artifact::new("samples")
@@ -677,10 +711,15 @@ mod tests {
 
     /// Noise-free merged diagonal pairs of a matte sample at one angle.
     fn merged(material: &str, setup: Setup) -> Merged<'static> {
+        merged_pairs(material, setup, &[(480.0, 480.0), (560.0, 560.0), (640.0, 640.0)])
+    }
+
+    /// Noise-free merged (excitation, emission) pairs at one angle.
+    fn merged_pairs(material: &str, setup: Setup, pairs: &[(f64, f64)]) -> Merged<'static> {
         let sim = Simulator::new(materials::by_name(material).unwrap(), setup, SensorModel::default(), 1);
-        let settings: Vec<Setting> = [480.0, 560.0, 640.0]
+        let settings: Vec<Setting> = pairs
             .iter()
-            .map(|&nm| Setting { angle_deg: 60.0, excitation: Excitation::Band(nm), emission_nm: nm })
+            .map(|&(e, o)| Setting { angle_deg: 60.0, excitation: Excitation::Band(e), emission_nm: o })
             .collect();
         let radiance: Vec<f32> =
             settings.iter().flat_map(|s| sim.rates(s.angle_deg, Some(s.excitation), s.emission_nm)).collect();
@@ -765,5 +804,63 @@ mod tests {
         let values: Vec<f64> = value.iter().zip(&valid).filter(|(_, &v)| v == 1).map(|(&x, _)| x as f64).collect();
         assert!(!values.is_empty());
         assert!(values.iter().all(|v| (v / expected - 1.0).abs() < 1e-3), "{:?}", &values[..3]);
+    }
+
+    /// Calibrated values of every setting (settings × pixels) and their validity.
+    fn calibrate(sample: &Merged, reference: &Merged, params: &CalibrateParams) -> (Calibrated, Vec<f32>, Vec<u8>) {
+        let angles = distinct_angles(&sample.info.settings);
+        let geometry = Geometry::new(sample.info.setup, &angles);
+        let references = reference.pair_levels(0.1).unwrap();
+        let model = SpectralModel::new(&sample.info.spectra);
+        let mut c = Calibrated::new(sample, &angles);
+        let (mut value, mut valid) = (vec![], vec![]);
+        for (s, setting) in sample.info.settings.iter().enumerate() {
+            let row = c.setting(s, setting, sample, &geometry, &references, &model, params).unwrap();
+            value.extend(row.value);
+            valid.extend(row.valid);
+        }
+        (c, value, valid)
+    }
+
+    /// 380 nm has no diagonal pair; its leak into 380 → 400 nm is reflection near 390 nm, which
+    /// the 400 → 400 nm pair stands in for. The truth is `band_matrix` of the material, its own
+    /// code path (the simulator integrates the continuous spectra through the filters).
+    #[test]
+    fn the_380_nm_leak_is_removed_with_the_first_diagonal_standing_in() {
+        let setup = Setup::new(48, 48);
+        let pairs = [(380.0, 400.0), (400.0, 400.0)];
+        let reference = merged_pairs("spectralon", setup, &pairs);
+        let left_in = CalibrateParams { crosstalk_correction: false, ..CalibrateParams::default() };
+        let geometry = Geometry::new(setup, &[60.0]);
+        let pixels = geometry.angle(0);
+        for material in ["dull_red", "fluorescent_yellow", "measured_brightened_plastic_ciba12"] {
+            let sample = merged_pairs(material, setup, &pairs);
+            let truth = materials::by_name(material).unwrap();
+            // Mean |error| of 380 → 400 nm relative to the mean 400 nm reflection.
+            let error = |params: &CalibrateParams| {
+                let (c, value, valid) = calibrate(&sample, &reference, params);
+                assert_eq!(c.without_diagonal, [true, false]);
+                let p = sample.pixels;
+                let (mut error, mut diagonal, mut n) = (0.0, 0.0, 0.0);
+                for i in (0..p).filter(|&i| valid[i] == 1 && valid[p + i] == 1) {
+                    let g = pixels[i].unwrap();
+                    let r = truth.band_matrix_at(g.normal, g.wi, g.wo);
+                    error += (value[i] as f64 - r[0][0]).abs();
+                    diagonal += r[0][1];
+                    n += 1.0;
+                }
+                assert!(n > 100.0);
+                error / diagonal
+            };
+            let (kept, removed) = (error(&left_in), error(&CalibrateParams::default()));
+            assert!(kept > 0.05, "{material}: the leak is there to remove: {kept}");
+            // Measured (error / R[400][400]): 11.4 % → 5·10⁻⁹ (dull red), 11.4 % → 3.7·10⁻⁵
+            // (fluorescent yellow); 8.7 % → 3.1 % on the optically brightened plastic, whose
+            // reflectance climbs steeply from 390 to 400 nm (its brightener absorbs the UV), so
+            // the 400 nm pair is an imperfect stand-in there and part of what is left is the
+            // passbands' shape next to the diagonal (bandpass rectification is not done yet).
+            let bound = if material.contains("brightened") { 0.4 } else { 1e-3 };
+            assert!(removed < bound * kept, "{material}: the stand-in removes it: {removed} vs {kept}");
+        }
     }
 }

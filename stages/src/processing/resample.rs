@@ -332,6 +332,7 @@ mod tests {
             scale: vec![],
             crosstalk_ratio: vec![],
             leak_coefficient: vec![],
+            leak_without_diagonal: vec![],
             acquisition_hours: None,
         };
         let n = value.len();

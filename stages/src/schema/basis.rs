@@ -21,4 +21,18 @@ pub struct PcaInfo {
     /// the R of a block-wise QR, where the Gram route would lose accuracy).
     #[serde(default)]
     pub decomposition: String,
+    /// Per pair: the mean noise variance of one sample, in the space of the basis (sat′(x)²·σ²
+    /// for saturated PCA), from the calibrated samples' variance: what a measurement of that
+    /// pair adds to a reconstruction's noise.
+    #[serde(default)]
+    pub noise_variance: Vec<f64>,
+    /// Per pair: the RMS of its samples in the space of the basis, the level a per-pair error
+    /// (PSNR with the pair's own peak) is relative to.
+    #[serde(default)]
+    pub signal_rms: Vec<f64>,
+    /// Per pair: it leaks and its excitation band has no diagonal pair (see
+    /// `CalibrationInfo::leak_without_diagonal`): measured at a sparse angle without the stand-in
+    /// diagonal, its leak can be neither removed nor modelled.
+    #[serde(default)]
+    pub leak_without_diagonal: Vec<bool>,
 }

@@ -23,6 +23,11 @@ pub struct CalibrationInfo {
     /// where the diagonal pair was not measured at that angle (0 where none is left).
     #[serde(default)]
     pub leak_coefficient: Vec<f64>,
+    /// Per setting: it leaks reflection through crosstalk and its excitation band has no
+    /// diagonal pair in the grid (380 nm), so the leak is removed only where the first emission
+    /// band's diagonal pair stands in (measured at the same angle) and stays in elsewhere.
+    #[serde(default)]
+    pub leak_without_diagonal: Vec<bool>,
     /// Hours the capture took, when the dataset says.
     #[serde(default)]
     pub acquisition_hours: Option<f64>,

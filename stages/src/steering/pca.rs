@@ -42,8 +42,9 @@ pub fn desaturate_slope(y: f64) -> f64 {
     2.0 * y.abs() + 1.0
 }
 
-/// A number of components, or `"auto"`: the fewest that bring the residual energy under
-/// `residual_target`.
+/// A number of components; `"auto"`: the fewest whose residual energy is down to the noise the
+/// samples' variance predicts (more would fit noise); or `"energy"`: the fewest that bring the
+/// residual energy fraction under `residual_target`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(untagged)]
 pub enum Components {
@@ -55,23 +56,36 @@ pub enum Components {
 #[serde(default, deny_unknown_fields)]
 pub struct PcaParams {
     pub components: Components,
-    pub residual_target: f64,
+    /// The residual energy fraction of `components = "energy"` (default 10⁻³); only with it.
+    pub residual_target: Option<f64>,
     pub saturated: bool,
 }
+
+/// The residual energy fraction `components = "energy"` aims under unless told otherwise.
+const DEFAULT_RESIDUAL_TARGET: f64 = 1e-3;
+
+/// `"auto"` stops at the first k whose residual energy is at most this multiple of the noise
+/// energy: the merge's variance estimate is good to a few per cent (variance_to_crlb 0.95–1.06),
+/// and each component past the signal removes only ~1/170 of the noise, so a rule at exactly 1×
+/// would add a handful of noise components for a 5 % underestimate.
+const NOISE_MARGIN: f64 = 1.1;
 
 impl Default for PcaParams {
     fn default() -> Self {
         // Standard PCA projects the main job's samples with less error than saturated PCA
         // (0.65 % against 0.82 %, README); revisit when reconstruction from few pairs lands.
-        PcaParams { components: Components::Named("auto".into()), residual_target: 1e-3, saturated: false }
+        PcaParams { components: Components::Named("auto".into()), residual_target: None, saturated: false }
     }
 }
 
 impl Params for PcaParams {
     fn validate(&self) -> Result<(), ParamError> {
         match &self.components {
-            Components::Named(n) if n != "auto" => {
-                return Err(ParamError::new("components", "a number of components, or \"auto\""))
+            Components::Named(n) if n != "auto" && n != "energy" => {
+                return Err(ParamError::new(
+                    "components",
+                    "a number of components, \"auto\" (down to the noise) or \"energy\" (residual_target)",
+                ))
             }
             Components::Count(0) => return Err(ParamError::new("components", "at least 1")),
             Components::Count(k) if *k > 170 => {
@@ -79,8 +93,17 @@ impl Params for PcaParams {
             }
             _ => {}
         }
-        if !(self.residual_target > 0.0 && self.residual_target < 1.0) {
-            return Err(ParamError::new("residual_target", "a fraction of the energy in (0, 1), e.g. 0.001"));
+        match self.residual_target {
+            Some(_) if self.components != Components::Named("energy".into()) => {
+                return Err(ParamError::new(
+                    "residual_target",
+                    "applies only with components = \"energy\": remove it, or set components = \"energy\"",
+                ))
+            }
+            Some(t) if !(t > 0.0 && t < 1.0) => {
+                return Err(ParamError::new("residual_target", "a fraction of the energy in (0, 1), e.g. 0.001"))
+            }
+            _ => {}
         }
         Ok(())
     }
@@ -113,8 +136,9 @@ impl StageKind for Pca {
         let samples = inputs.get("samples")?;
         let info: CalibrationInfo = samples.json("calibration.json")?;
         let value = samples.array::<f32>("value.npy")?;
+        let variance = samples.array::<f32>("variance.npy")?;
         let valid = samples.array::<u8>("valid.npy")?;
-        let rows = SampleRows::select(&info, &value, &valid)?;
+        let rows = SampleRows::select(&info, &value, &variance, &valid)?;
         let pairs = spectra::all_pairs();
         let transform = |x: f64| forward(params.saturated, x);
         let columns = pairs.len();
@@ -125,9 +149,16 @@ impl StageKind for Pca {
         let axes = principal_axes(&centred).map_err(|e| StageError::Failed(format!("PCA: {e}")))?;
         let (singular, vectors, route) = (axes.singular_values, axes.axes, axes.route);
         let residual = residual_energies(&singular);
+        let (noise, signal_rms) = rows.noise_and_level(params.saturated);
+        let total_energy: f64 = singular.iter().map(|s| s * s).sum();
+        let noise_fraction =
+            if total_energy > 0.0 { noise.iter().sum::<f64>() * rows.len() as f64 / total_energy } else { 0.0 };
         let chosen = match &params.components {
             Components::Count(k) => (*k).min(columns),
-            Components::Named(_) => components_for(&residual, params.residual_target),
+            Components::Named(rule) if rule == "energy" => {
+                components_for(&residual, params.residual_target.unwrap_or(DEFAULT_RESIDUAL_TARGET))
+            }
+            Components::Named(_) => components_for_noise(&residual, noise_fraction),
         };
         let basis: Vec<f64> = (0..columns * chosen).map(|i| vectors[(i / chosen, i % chosen)]).collect();
         let projection_error = projection_error(&rows, &mean, &basis, chosen, params.saturated);
@@ -147,6 +178,9 @@ impl StageKind for Pca {
                     material: info.material.clone(),
                     leak_coefficient: leak_per_pair(&info),
                     decomposition: route.name().into(),
+                    noise_variance: noise,
+                    signal_rms,
+                    leak_without_diagonal: leak_without_diagonal_per_pair(&info),
                 },
             );
         Ok(Outputs::default()
@@ -154,6 +188,8 @@ impl StageKind for Pca {
             .metric("components", chosen as f64)
             .metric("components_1pct", components_for(&residual, 0.01) as f64)
             .metric("components_01pct", components_for(&residual, 0.001) as f64)
+            .metric("components_noise", components_for_noise(&residual, noise_fraction) as f64)
+            .metric("noise_energy", noise_fraction)
             .metric("residual_energy", residual[chosen])
             .metric("rows", row_count as f64)
             .metric("gram_route", if route == Route::Gram { 1.0 } else { 0.0 })
@@ -166,6 +202,7 @@ impl StageKind for Pca {
 /// Every pair must be measured.
 struct SampleRows<'a> {
     value: &'a [f32],
+    variance: &'a [f32],
     pixels: usize,
     /// Per angle, the setting of each pair.
     settings: Vec<Vec<usize>>,
@@ -174,7 +211,12 @@ struct SampleRows<'a> {
 }
 
 impl<'a> SampleRows<'a> {
-    fn select(info: &CalibrationInfo, value: &'a [f32], valid: &[u8]) -> Result<SampleRows<'a>, StageError> {
+    fn select(
+        info: &CalibrationInfo,
+        value: &'a [f32],
+        variance: &'a [f32],
+        valid: &[u8],
+    ) -> Result<SampleRows<'a>, StageError> {
         let pixels = info.setup.width * info.setup.height;
         let all = spectra::all_pairs();
         let mut columns: Vec<Vec<Option<usize>>> = vec![vec![None; all.len()]; info.angles_deg.len()];
@@ -186,10 +228,10 @@ impl<'a> SampleRows<'a> {
                 columns[info.angle_index[s]][p] = Some(s);
             }
         }
-        if value.len() != info.settings.len() * pixels || valid.len() != value.len() {
+        if value.len() != info.settings.len() * pixels || valid.len() != value.len() || variance.len() != value.len() {
             return Err(StageError::Input {
                 port: "samples".into(),
-                message: "value.npy / valid.npy do not match calibration.json".into(),
+                message: "value.npy / variance.npy / valid.npy do not match calibration.json".into(),
             });
         }
         let mut settings = vec![];
@@ -208,7 +250,7 @@ impl<'a> SampleRows<'a> {
             for p in 0..pixels {
                 let usable = columns.iter().all(|&s| {
                     let i = s * pixels + p;
-                    valid[i] == 1 && value[i].is_finite()
+                    valid[i] == 1 && value[i].is_finite() && variance[i].is_finite()
                 });
                 if usable {
                     rows.push((angle as u32, p as u32));
@@ -222,7 +264,26 @@ impl<'a> SampleRows<'a> {
                 message: format!("only {} valid samples: PCA needs at least 2", rows.len()),
             });
         }
-        Ok(SampleRows { value, pixels, settings, rows })
+        Ok(SampleRows { value, variance, pixels, settings, rows })
+    }
+
+    /// Per pair, in the space PCA decomposes: the mean noise variance of one sample (for
+    /// saturated PCA the variance times sat′(x)²) and the samples' RMS (the pair's level).
+    fn noise_and_level(&self, saturated: bool) -> (Vec<f64>, Vec<f64>) {
+        let columns = self.settings.first().map_or(0, Vec::len);
+        (0..columns)
+            .map(|c| {
+                let (mut noise, mut square) = (0.0, 0.0);
+                for &(angle, p) in &self.rows {
+                    let i = self.settings[angle as usize][c] * self.pixels + p as usize;
+                    let x = self.value[i] as f64;
+                    let slope = if saturated { saturate_slope(x) } else { 1.0 };
+                    noise += self.variance[i] as f64 * slope * slope;
+                    square += forward(saturated, x).powi(2);
+                }
+                (noise / self.len() as f64, (square / self.len() as f64).sqrt())
+            })
+            .unzip()
     }
 
     fn len(&self) -> usize {
@@ -283,6 +344,19 @@ fn leak_per_pair(info: &CalibrationInfo) -> Vec<f64> {
         .collect()
 }
 
+/// Per pair: whether it leaks without a diagonal pair of its own (at any angle).
+fn leak_without_diagonal_per_pair(info: &CalibrationInfo) -> Vec<bool> {
+    spectra::all_pairs()
+        .iter()
+        .map(|pair| {
+            info.settings
+                .iter()
+                .zip(&info.leak_without_diagonal)
+                .any(|(s, &flagged)| flagged && s.excitation == pair.excitation && s.emission_nm == pair.emission)
+        })
+        .collect()
+}
+
 /// residual[k] = Σ_{j ≥ k} σ_j² / Σ σ_j²: the energy the first k components leave.
 pub fn residual_energies(singular: &[f64]) -> Vec<f64> {
     let total: f64 = singular.iter().map(|s| s * s).sum();
@@ -298,6 +372,14 @@ pub fn residual_energies(singular: &[f64]) -> Vec<f64> {
 /// The fewest components whose residual energy is below `target`.
 pub fn components_for(residual: &[f64], target: f64) -> usize {
     residual.iter().position(|&r| r < target).unwrap_or(residual.len() - 1).max(1)
+}
+
+/// The fewest components whose residual energy fraction is at most [`NOISE_MARGIN`] times the
+/// noise's (`noise_fraction`, the samples' variance over their energy): the components past it
+/// fit noise. Noise-free samples stop where the residual reaches rounding (10⁻¹²).
+pub fn components_for_noise(residual: &[f64], noise_fraction: f64) -> usize {
+    let floor = (NOISE_MARGIN * noise_fraction).max(1e-12);
+    residual.iter().position(|&r| r <= floor).unwrap_or(residual.len() - 1).max(1)
 }
 
 /// Relative RMSE of the rows projected onto the basis and mapped back to the original units.
@@ -366,5 +448,46 @@ mod tests {
         let residual = residual_energies(&s);
         assert!(residual[2] < 1e-20, "{residual:?}");
         assert!(residual[1] > 1e-3);
+    }
+
+    /// Noise of known σ on a matrix of known rank: the noise rule finds the rank, where an
+    /// energy target fits the noise (the matte samples' 34 components). The singular values come
+    /// from faer's SVD of the held matrix, not from `principal_axes`.
+    #[test]
+    fn the_noise_rule_stops_at_the_signal_and_the_energy_rule_does_not() {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        let (rows, columns, sigma) = (2000, 170, 0.02);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let normal = Normal::new(0.0, sigma).unwrap();
+        let noise: Vec<f64> = (0..rows * columns).map(|_| normal.sample(&mut rng)).collect();
+        for rank in [0usize, 1, 3] {
+            // Rank-`rank` signal well above the noise: amplitude 1, 0.5, 0.25 per component.
+            let m = faer::Mat::<f64>::from_fn(rows, columns, |r, c| {
+                let signal: f64 = (0..rank)
+                    .map(|j| {
+                        0.5f64.powi(j as i32)
+                            * ((r * (j + 3)) as f64 * 0.011).sin()
+                            * ((c * (j + 1)) as f64 * 0.07).cos()
+                    })
+                    .sum();
+                signal + noise[r * columns + c]
+            });
+            let mean: Vec<f64> =
+                (0..columns).map(|c| (0..rows).map(|r| m[(r, c)]).sum::<f64>() / rows as f64).collect();
+            let centred = faer::Mat::<f64>::from_fn(rows, columns, |r, c| m[(r, c)] - mean[c]);
+            let svd = centred.thin_svd().unwrap();
+            let singular: Vec<f64> = (0..columns).map(|k| svd.S().column_vector()[k]).collect();
+            let residual = residual_energies(&singular);
+            let total: f64 = singular.iter().map(|s| s * s).sum();
+            let noise_fraction = (rows * columns) as f64 * sigma * sigma / total;
+            assert_eq!(components_for_noise(&residual, noise_fraction), rank.max(1), "rank {rank}");
+            if rank == 0 {
+                assert!(components_for(&residual, 1e-3) > 100, "the energy rule fits the noise");
+            }
+        }
+        // A variance estimate 5 % low still stops at the rank (the margin).
+        let residual = [1.0, 0.3, 0.2 * 0.95, 0.19 * 0.95, 0.0];
+        assert_eq!(components_for_noise(&residual, 0.2 * 0.95 / 1.05), 2);
     }
 }

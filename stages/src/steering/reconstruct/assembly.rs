@@ -103,6 +103,11 @@ impl<'s, 'a> SamplesWriter<'s, 'a> {
             scale: pad(&dense.info.scale),
             crosstalk_ratio: pad(&dense.info.crosstalk_ratio),
             leak_coefficient: pad(&dense.info.leak_coefficient),
+            // The reconstruction models every leak it was told of; the dense settings keep theirs.
+            leak_without_diagonal: match dense.info.leak_without_diagonal.as_slice() {
+                [] => vec![],
+                flags => flags.iter().copied().chain(std::iter::repeat_n(false, added)).collect(),
+            },
             acquisition_hours: dense.info.acquisition_hours.zip(sparse.info.acquisition_hours).map(|(a, b)| a + b),
         };
         Ok(Artifact::new("samples")

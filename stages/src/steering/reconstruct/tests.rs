@@ -55,6 +55,9 @@ impl Synthetic {
             material: None,
             leak_coefficient: vec![0.0; n],
             decomposition: "gram".into(),
+            noise_variance: vec![1e-8; n],
+            signal_rms: vec![],
+            leak_without_diagonal: vec![false; n],
         };
         Artifact::new("basis")
             .with_npy("mean.npy", &Array::new(vec![n], self.mean.clone()))
@@ -100,6 +103,7 @@ fn samples(basis: &Synthetic, angles: &[f64], first_angle: usize, rows: &[usize]
         scale: vec![1.0; n],
         crosstalk_ratio: vec![0.0; n],
         leak_coefficient: leaks,
+        leak_without_diagonal: vec![],
         acquisition_hours: Some(angles.len() as f64 * rows.len() as f64 * 0.01),
     };
     Artifact::new("samples")
