@@ -127,6 +127,11 @@ pub struct NodeResult {
 }
 
 impl NodeResult {
+    /// What the stage warned of when it ran (kept in its record).
+    pub fn warnings(&self) -> &[String] {
+        self.record.as_ref().map_or(&[], |r| r.warnings.as_slice())
+    }
+
     pub fn failed(key: Option<String>, message: String) -> NodeResult {
         NodeResult::without_output(Status::Failed, key, message)
     }
@@ -613,6 +618,7 @@ impl Executor<'_> {
             output_bytes: output_bytes.clone(),
             output_files,
             metrics: outputs.metrics.iter().map(|(k, v)| (k.clone(), MetricValue(*v))).collect(),
+            warnings: outputs.warnings.clone(),
             code: keyed.code,
             content: keyed.content,
             provenance: Provenance {

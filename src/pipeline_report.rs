@@ -317,6 +317,9 @@ fn stage_section(page: &mut String, s: &StageRecord, pictures: &[Picture]) {
     if let Some(message) = &s.message {
         let _ = writeln!(page, "<pre class=\"note\">{}</pre>", escape(message));
     }
+    for warning in &s.warnings {
+        let _ = writeln!(page, "<p class=\"note\">warning: {}</p>", escape(warning));
+    }
     if !s.metrics.is_empty() {
         page.push_str("<table class=\"metrics\"><tr><th>metric</th><th>value</th></tr>\n");
         for (name, value) in &s.metrics {

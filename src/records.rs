@@ -28,6 +28,9 @@ pub struct StageRecord {
     pub cpu_seconds: Option<f64>,
     pub metrics: BTreeMap<String, f64>,
     pub message: Option<String>,
+    /// What the stage warned of when it ran.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub warnings: Vec<String>,
 }
 
 /// Besides its own metrics every stage has these: what its run took (from its record, so also
@@ -57,6 +60,7 @@ pub fn collect(sweep: &Sweep, results: &[NodeResult]) -> Vec<PointRecord> {
                         cpu_seconds: result.record.as_ref().map(|r| r.provenance.cpu_seconds),
                         metrics: result.metrics.iter().map(|(k, v)| (k.clone(), v.0)).collect(),
                         message: result.message.clone(),
+                        warnings: result.warnings().to_vec(),
                     }
                 })
                 .collect(),

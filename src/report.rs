@@ -93,6 +93,15 @@ impl Observer for Reporter {
             Some(message) => format!("{} {label}: {message}", result.status.as_str()),
             None => format!("{} {label} ({:.2} s)", result.status.as_str(), result.seconds),
         };
+        // A stage's warnings come with its result whether it ran or was cached.
+        let warnings: Vec<String> =
+            result.warnings().iter().map(|w| format!("warning: stage `{label}`: {w}")).collect();
+        for warning in &warnings {
+            match &self.live {
+                Some(live) => live.multi.suspend(|| eprintln!("{warning}")),
+                None => tracing::warn!(stage = label, "{warning}"),
+            }
+        }
         match &self.live {
             Some(live) => {
                 if let Some(bar) = live.running.lock().unwrap().remove(&node) {
@@ -144,6 +153,9 @@ pub fn stage_event(label: &str, kind: &str, result: &NodeResult) -> Value {
     });
     if let Some(message) = &result.message {
         event["message"] = json!(message);
+    }
+    if !result.warnings().is_empty() {
+        event["warnings"] = json!(result.warnings());
     }
     // What the stage's run took when it ran (for a cached stage, the run that made it).
     if let Some(record) = &result.record {

@@ -46,9 +46,12 @@ fn a_replay_plays_the_angles_and_pairs_it_is_asked_for() {
     ws.write("capture.toml", SMALL_CAPTURE);
     let captured = events(&ok(&ws, &["run", "capture.toml", "--json"]));
     ok(&ws, &["export", "capture.toml", "dense", "recorded"]);
-    // The replay of one angle and one pair of the two angles × three pairs recorded.
+    // The replay of one angle and one pair of the two angles × three pairs recorded. Merged
+    // with each light frame minus its own dark frame, so that the same frames must give the
+    // same rates (the default, a dark model fitted to every dark frame of the angle, sees fewer
+    // of them in a subset).
     let text = format!(
-        "[stage.dense]\nkind = \"capture\"\ndevice = \"replay\"\ndataset = \"recorded\"\nangles_deg = [100.0]\npairs = [[440.0, 580.0]]\n\n[stage.merged]\nkind = \"hdr_merge\"\ninputs = {{ capture = \"dense\" }}\n"
+        "[stage.dense]\nkind = \"capture\"\ndevice = \"replay\"\ndataset = \"recorded\"\nangles_deg = [100.0]\npairs = [[440.0, 580.0]]\n\n[stage.merged]\nkind = \"hdr_merge\"\ninputs = {{ capture = \"dense\" }}\ndark = \"frame\"\n"
     );
     ws.write("subset.toml", &text);
     let replayed = events(&ok(&ws, &["run", "subset.toml", "--json"]));
@@ -58,7 +61,9 @@ fn a_replay_plays_the_angles_and_pairs_it_is_asked_for() {
         (sub["acquisition_hours"].as_f64().unwrap(), all["acquisition_hours"].as_f64().unwrap());
     assert!(sub_hours > 0.0 && sub_hours < 0.5 * all_hours, "one series of six: {sub_hours} h of {all_hours} h");
     ok(&ws, &["export", "subset.toml", "merged", "merged_subset"]);
-    ok(&ws, &["export", "capture.toml", "merged", "merged_all"]);
+    let per_frame = ["--set", "merged.dark=\"frame\""];
+    ok(&ws, &[&["run", "capture.toml"][..], &per_frame].concat());
+    ok(&ws, &[&["export", "capture.toml", "merged", "merged_all"][..], &per_frame].concat());
     let check = "import numpy as np, json, sys\n\
         d = sys.argv[1]\n\
         sub = json.load(open(d + '/merged_subset/merge.json'))['settings']\n\
@@ -78,6 +83,32 @@ fn a_replay_plays_the_angles_and_pairs_it_is_asked_for() {
     ws.write("missing_angle.toml", &text.replace("angles_deg = [100.0]", "angles_deg = [100.0, 45.0]"));
     let err = stderr(&pipeline(&ws, &["run", "missing_angle.toml"]));
     assert!(err.contains("angles_deg") && err.contains("did not record 45°") && err.contains("30°, 100°"), "{err}");
+}
+
+/// A lab dataset whose truth block names a material this project cannot build replays, and
+/// says on every run — cached too — that its truth metrics are off, instead of dropping them in
+/// silence.
+#[test]
+fn a_truth_naming_an_unknown_material_is_a_warning_on_every_run() {
+    let ws = Workspace::new();
+    ws.write("capture.toml", SMALL_CAPTURE);
+    let captured = events(&ok(&ws, &["run", "capture.toml", "--json"]));
+    assert!(captured["dense"].get("warnings").is_none(), "a known material warns of nothing: {}", captured["dense"]);
+    ok(&ws, &["export", "capture.toml", "dense", "recorded"]);
+    let manifest = ws.path().join("recorded/dataset.json");
+    let mut dataset: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&manifest).unwrap()).unwrap();
+    dataset["truth"]["material"] = "herpiora_coated".into();
+    std::fs::write(&manifest, serde_json::to_string_pretty(&dataset).unwrap()).unwrap();
+    ws.write("replay.toml", &replay_pipeline("recorded"));
+    let replayed = events(&ok(&ws, &["run", "replay.toml", "--json"]));
+    let warnings = replayed["dense"]["warnings"].as_array().cloned().unwrap_or_default();
+    assert_eq!(warnings.len(), 1, "{}", replayed["dense"]);
+    let warning = warnings[0].as_str().unwrap();
+    assert!(warning.contains("`herpiora_coated`") && warning.contains("truth metrics are off"), "{warning}");
+    let again = pipeline(&ws, &["run", "replay.toml"]);
+    assert!(again.status.success());
+    let err = stderr(&again);
+    assert!(err.contains("warning: stage `dense`") && err.contains("herpiora_coated"), "cached, still said: {err}");
 }
 
 #[test]

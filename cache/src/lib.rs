@@ -596,6 +596,7 @@ mod tests {
             output_bytes: Default::default(),
             output_files: Default::default(),
             metrics: Default::default(),
+            warnings: vec![],
             code: None,
             content: None,
             provenance: Provenance {

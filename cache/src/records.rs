@@ -79,6 +79,9 @@ pub struct ActionRecord {
     #[serde(default)]
     pub output_files: BTreeMap<String, BTreeMap<String, ObjectRef>>,
     pub metrics: Metrics,
+    /// What the stage warned of when it ran (see `stage_api::Outputs::warnings`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub warnings: Vec<String>,
     /// The kind's code fingerprint that entered the key (absent for hardware captures).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub code: Option<String>,

@@ -17,9 +17,32 @@ pub fn relative_rmse(error2: f64, truth2: f64, count: usize, reference_rms: f64)
     }
 }
 
+/// The true material a record names, to compare with: `Ok(None)` when it names none (a lab
+/// recording), `Err(warning)` when it names one this project cannot build — truth metrics are
+/// then off, and the stage says so rather than leaving them out in silence.
+pub fn truth_material(named: Option<&str>) -> Result<Option<crate::acquisition::materials::Material>, String> {
+    let Some(name) = named else { return Ok(None) };
+    crate::acquisition::materials::by_name(name).map(Some).ok_or_else(|| {
+        let shown: String = name.chars().take(80).collect();
+        format!(
+            "the truth names the material `{shown}`, which this project does not know (the library: {}; or a \
+             material file's definition): truth metrics are off",
+            crate::acquisition::materials::LIBRARY.join(", ")
+        )
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_unknown_truth_material_is_a_warning_not_a_silence() {
+        assert!(truth_material(None).unwrap().is_none());
+        assert!(truth_material(Some("fluorescent_yellow")).unwrap().is_some());
+        let warning = truth_material(Some("herpiora_coated")).err().unwrap();
+        assert!(warning.contains("`herpiora_coated`") && warning.contains("truth metrics are off"), "{warning}");
+    }
 
     #[test]
     fn a_relative_error_needs_a_truth_above_the_floor() {

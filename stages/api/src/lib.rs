@@ -139,11 +139,15 @@ impl Inputs {
     }
 }
 
-/// What a run returns: one artifact per output port, and numeric metrics.
+/// What a run returns: one artifact per output port, numeric metrics, and warnings.
 #[derive(Debug, Default)]
 pub struct Outputs {
     pub artifacts: BTreeMap<String, Artifact>,
     pub metrics: BTreeMap<String, f64>,
+    /// What the user should know that is not an error (a figure that could not be computed,
+    /// part of an input that could not be used): kept with the result and shown on every run,
+    /// cached or not, so that nothing is left out in silence.
+    pub warnings: Vec<String>,
 }
 
 impl Outputs {
@@ -153,6 +157,10 @@ impl Outputs {
     }
     pub fn metric(mut self, name: &str, value: f64) -> Outputs {
         self.metrics.insert(name.to_string(), value);
+        self
+    }
+    pub fn warning(mut self, text: impl Into<String>) -> Outputs {
+        self.warnings.push(text.into());
         self
     }
 }

@@ -707,7 +707,11 @@ fn replay(params: &CaptureParams, inputs: &Inputs, ctx: &dyn Context) -> Result<
     if let (Some(truth), Some(path)) = (&recorded.truth, &loaded.truth_path) {
         files.push((truth.rates_file.clone(), copy_out(ctx, path)?));
     }
-    Ok(finish(manifest, files, &session.recorder, pairs.len(), angles.len()))
+    let outputs = finish(manifest, files, &session.recorder, pairs.len(), angles.len());
+    Ok(match crate::accuracy::truth_material(recorded.truth.as_ref().map(|t| t.material.as_str())) {
+        Err(warning) => outputs.warning(warning),
+        Ok(_) => outputs,
+    })
 }
 
 /// Copies a file of the dataset to the output as a stream (read whole only where no output

@@ -131,12 +131,23 @@ impl StageKind for Calibrate {
         let mut outputs = Outputs::default()
             .metric("reciprocity_residual", reciprocity)
             .metric("uncorrected_crosstalk_settings", calibrated.uncorrected as f64);
-        if let Some(material) = sample.info.material.as_deref().and_then(materials::by_name) {
-            for (name, value) in
-                truth_errors(&calibrated, &values, &valids, &sample, &geometry, &material, params.truth_pixels, done)
-            {
-                outputs = outputs.metric(name, value);
+        match crate::accuracy::truth_material(sample.info.material.as_deref()) {
+            Ok(Some(material)) => {
+                for (name, value) in truth_errors(
+                    &calibrated,
+                    &values,
+                    &valids,
+                    &sample,
+                    &geometry,
+                    &material,
+                    params.truth_pixels,
+                    done,
+                ) {
+                    outputs = outputs.metric(name, value);
+                }
             }
+            Ok(None) => {}
+            Err(warning) => outputs = outputs.warning(warning),
         }
         drop((values, valids));
         Ok(outputs.with("samples", artifact))

@@ -173,7 +173,13 @@ impl StageKind for Resample {
             .metric("solver_iterations", iterations as f64)
             .metric("solver_residual", residual)
             .metric("pairs_without_data", empty_pairs as f64);
-        let material = info.material.as_deref().and_then(materials::by_name);
+        let material = match crate::accuracy::truth_material(info.material.as_deref()) {
+            Ok(material) => material,
+            Err(warning) => {
+                outputs = outputs.warning(warning);
+                None
+            }
+        };
         if let Some(material) = &material {
             for (name, v) in truth_errors(&tensor, &mask, &pairs, material, params) {
                 outputs = outputs.metric(name, v);

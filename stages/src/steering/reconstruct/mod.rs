@@ -29,7 +29,6 @@ mod tests;
 
 pub use solver::{stabilized_pinv, LinearReconstruction, Pseudoinverse};
 
-use crate::acquisition::materials;
 use accounting::AcquisitionHours;
 use assembly::SamplesWriter;
 use evaluation::{entry, intermediate_angle, Comparer};
@@ -137,7 +136,10 @@ impl StageKind for Reconstruct {
         let evaluation_angle = params
             .evaluation_angle_deg
             .unwrap_or_else(|| intermediate_angle(&dense.info.angles_deg, &sparse.info.angles_deg));
-        let material = sparse.info.material.as_deref().and_then(materials::by_name);
+        let (material, unknown_truth) = match crate::accuracy::truth_material(sparse.info.material.as_deref()) {
+            Ok(material) => (material, None),
+            Err(warning) => (None, Some(warning)),
+        };
         let truth_at = |angle: usize, p: usize, wi: [f64; 3], wo: [f64; 3]| -> Vec<f64> {
             let m = material.as_ref().expect("truth is compared only with a known material");
             // The truth of a pixel is the layer at its surface point (speckles included).
@@ -191,6 +193,9 @@ impl StageKind for Reconstruct {
         }
         if let Some(t) = &truth {
             outputs = t.metrics(outputs, "");
+        }
+        if let Some(warning) = unknown_truth {
+            outputs = outputs.warning(warning);
         }
         if let Some(r) = &versus_reference {
             outputs = r.metrics(outputs, "_vs_dense");
