@@ -32,6 +32,8 @@ struct Picture {
     file: String,
     /// The PNG drawn from the same figure, when `file` is its SVG.
     png: Option<String>,
+    /// Its size, when it is over [`LARGEST_PICTURE`] and left out (the page says so).
+    left_out: Option<u64>,
 }
 
 /// Pictures larger than this are left out of the report (it stays small enough to mail).
@@ -88,6 +90,8 @@ fn copy_pictures(out: &Path, stage: &str, result: &NodeResult, store: &Store) ->
             }
             let relative = format!("stages/{stage}/{port}/{name}");
             if file.bytes > LARGEST_PICTURE {
+                let (port, name) = (port.clone(), name.clone());
+                pictures.push(Picture { port, name, file: String::new(), png: None, left_out: Some(file.bytes) });
                 continue;
             }
             let copy = |relative: &str, file: &pipeline_cache::ObjectRef| {
@@ -104,7 +108,7 @@ fn copy_pictures(out: &Path, stage: &str, result: &NodeResult, store: &Store) ->
                 }
                 _ => None,
             };
-            pictures.push(Picture { port: port.clone(), name: name.clone(), file: relative, png });
+            pictures.push(Picture { port: port.clone(), name: name.clone(), file: relative, png, left_out: None });
         }
     }
     Ok(pictures)
@@ -291,7 +295,7 @@ fn html(summary: &Summary, layout: &str, stages: &[&StageRecord], pictures: &[Ve
             wall = s.wall_seconds.map_or(String::new(), number),
             cpu = s.cpu_seconds.map_or(String::new(), number),
             metrics = s.metrics.len(),
-            pictures = found.len(),
+            pictures = found.iter().filter(|p| p.left_out.is_none()).count(),
         );
     }
     page.push_str("</table><img src=\"stage-times.svg\" alt=\"wall time per stage\"></section>\n");
@@ -328,6 +332,18 @@ fn stage_section(page: &mut String, s: &StageRecord, pictures: &[Picture]) {
         page.push_str("</table>\n");
     }
     for p in pictures {
+        if let Some(bytes) = p.left_out {
+            let _ = writeln!(
+                page,
+                "<p class=\"note\">{port}/{name} ({mb:.1} MB) is left out: over the report's {limit} MB limit for a \
+                 picture. <code>pipeline export</code> writes it with the stage's other files.</p>",
+                port = escape(&p.port),
+                name = escape(&p.name),
+                mb = bytes as f64 / (1u64 << 20) as f64,
+                limit = LARGEST_PICTURE >> 20,
+            );
+            continue;
+        }
         let twin = p.png.as_ref().map_or(String::new(), |png| format!(" (<a href=\"{png}\">PNG</a>)"));
         let _ = writeln!(
             page,

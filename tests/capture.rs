@@ -50,8 +50,8 @@ fn a_replay_plays_the_angles_and_pairs_it_is_asked_for() {
     // with each light frame minus its own dark frame, so that the same frames must give the
     // same rates (the default, a dark model fitted to every dark frame of the angle, sees fewer
     // of them in a subset).
-    let text = format!(
-        "[stage.dense]\nkind = \"capture\"\ndevice = \"replay\"\ndataset = \"recorded\"\nangles_deg = [100.0]\npairs = [[440.0, 580.0]]\n\n[stage.merged]\nkind = \"hdr_merge\"\ninputs = {{ capture = \"dense\" }}\ndark = \"frame\"\n"
+    let text = String::from(
+        "[stage.dense]\nkind = \"capture\"\ndevice = \"replay\"\ndataset = \"recorded\"\nangles_deg = [100.0]\npairs = [[440.0, 580.0]]\n\n[stage.merged]\nkind = \"hdr_merge\"\ninputs = { capture = \"dense\" }\ndark = \"frame\"\n",
     );
     ws.write("subset.toml", &text);
     let replayed = events(&ok(&ws, &["run", "subset.toml", "--json"]));

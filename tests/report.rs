@@ -299,6 +299,27 @@ fn a_report_of_one_pipeline_shows_its_dag_stages_and_pictures() {
 }
 
 /// The text of every `<text>` element of an SVG file, trimmed and unescaped, in document order.
+/// A picture over the report's size limit is not copied, and the page says so (it was left out
+/// in silence).
+#[test]
+fn a_picture_too_large_for_the_report_is_named_not_dropped() {
+    let ws = Workspace::new();
+    ws.write("small.png", "not really a PNG, but a picture by its name");
+    // 33 MiB: over the 32 MiB limit.
+    std::fs::write(ws.path().join("big.png"), vec![7u8; 33 << 20]).unwrap();
+    ws.write(
+        "p.toml",
+        "[stage.small]\nkind = \"file\"\npath = \"small.png\"\n\n[stage.big]\nkind = \"file\"\npath = \"big.png\"\n",
+    );
+    let out = pipeline(&ws, &["report", "p.toml", "--out", "rep"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let page = std::fs::read_to_string(ws.path().join("rep/index.html")).unwrap();
+    assert!(page.contains("file/big.png (33.0 MB) is left out"), "{page}");
+    assert!(page.contains("alt=\"small: small.png\""), "the small one is shown: {page}");
+    assert!(!ws.path().join("rep/stages/big/file/big.png").exists());
+    assert!(ws.path().join("rep/stages/small/file/small.png").exists());
+}
+
 fn svg_texts(path: &Path) -> Vec<String> {
     let svg = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     svg.split("<text")

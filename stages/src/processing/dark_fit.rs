@@ -197,8 +197,8 @@ mod tests {
         let (darks, sensor) = frames(&[0.1, 0.1], 10, 1);
         let input: Vec<(f64, &[u16])> = darks.iter().map(|f| (0.1, f.as_slice())).collect();
         let fit = FittedDark::fit(&input, &sensor).unwrap();
-        for p in 0..10 {
-            let mean = (darks[0][p] as f64 + darks[1][p] as f64) / 2.0;
+        for (p, (&first, &second)) in darks[0].iter().zip(&darks[1]).enumerate() {
+            let mean = (first as f64 + second as f64) / 2.0;
             assert!((fit.level(p, 0.1) - mean).abs() < 1e-9, "pixel {p}: {} vs {mean}", fit.level(p, 0.1));
         }
         assert_eq!(fit.hot_pixels, 0);
