@@ -420,6 +420,13 @@ fn corpus() -> Vec<Case> {
             &["p.toml:", "width", "applies to the virtual device only"],
         )
         .product(),
+        // A PCA target that the chosen rule does not use is an error, not ignored.
+        case(
+            "a residual target without the energy rule",
+            "[stage.basis]\nkind = \"pca\"\ninputs = { samples = \"nowhere\" }\nresidual_target = 0.01\n",
+            &["p.toml:", "residual_target", "applies only with components = \"energy\""],
+        )
+        .product(),
         case(
             "a dataset for the virtual device",
             "[stage.dense]\nkind = \"capture\"\ndataset = \"recorded\"\n",
