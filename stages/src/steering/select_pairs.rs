@@ -216,15 +216,7 @@ impl<'a> Design<'a> {
             Some(&level) => 1.0 / level.max(crate::accuracy::SIGNAL_FLOOR * top).powi(2),
             None => 1.0,
         };
-        let mut output = faer::Mat::<f64>::zeros(k, k);
-        for r in 0..rows {
-            let (row, w) = (&basis[r * k..(r + 1) * k], weight(r));
-            for a in 0..k {
-                for b in 0..k {
-                    output[(a, b)] += w * row[a] * row[b];
-                }
-            }
-        }
+        let output = weighted_gram(k, (0..rows).map(|r| (&basis[r * k..(r + 1) * k], weight(r))));
         Design { basis, k, noise, output }
     }
 
@@ -237,20 +229,17 @@ impl<'a> Design<'a> {
         self.row(r).iter().map(|x| x * x).sum::<f64>() / self.noise[r]
     }
 
+    /// Of these rows, the one with the best signal-to-noise ratio (the earlier on a tie).
+    fn clearest(&self, rows: impl IntoIterator<Item = usize>) -> Option<usize> {
+        rows.into_iter().max_by(|&a, &b| self.snr(a).total_cmp(&self.snr(b)).then(b.cmp(&a)))
+    }
+
     /// trace((PᵀWP)⁻¹ · output): the reconstruction's noise variance summed over every pair,
     /// each relative to its level; ∞ when these pairs do not determine the coefficients.
     fn relative_noise(&self, selected: &[usize]) -> f64 {
         crate::linalg::deterministic();
         let k = self.k;
-        let mut information = faer::Mat::<f64>::zeros(k, k);
-        for &r in selected {
-            let (row, weight) = (self.row(r), 1.0 / self.noise[r]);
-            for a in 0..k {
-                for b in 0..k {
-                    information[(a, b)] += weight * row[a] * row[b];
-                }
-            }
-        }
+        let information = weighted_gram(k, selected.iter().map(|&r| (self.row(r), 1.0 / self.noise[r])));
         let Ok(eigen) = information.self_adjoint_eigen(faer::Side::Lower) else { return f64::INFINITY };
         let values: Vec<f64> = (0..k).map(|j| eigen.S()[j]).collect();
         let largest = values.iter().copied().fold(0.0, f64::max);
@@ -269,6 +258,19 @@ impl<'a> Design<'a> {
             })
             .sum()
     }
+}
+
+/// Σ w·rowᵀrow over the weighted rows (k × k).
+fn weighted_gram<'r>(k: usize, rows: impl Iterator<Item = (&'r [f64], f64)>) -> faer::Mat<f64> {
+    let mut gram = faer::Mat::<f64>::zeros(k, k);
+    for (row, weight) in rows {
+        for a in 0..k {
+            for b in 0..k {
+                gram[(a, b)] += weight * row[a] * row[b];
+            }
+        }
+    }
+    gram
 }
 
 /// (σ_max, σ_min) of the selected rows (σ_min over min(m, k) values; 0 if rank-deficient).
@@ -294,11 +296,8 @@ fn condition(rows: &[&[f64]]) -> f64 {
 fn first_by_largest_entry(design: &Design, candidates: &[usize]) -> Vec<(usize, Reason)> {
     let largest = |r: usize| design.row(r).iter().fold(0.0f64, |m, v| m.max(v.abs()));
     let top = candidates.iter().map(|&r| largest(r)).fold(0.0, f64::max);
-    let best = candidates
-        .iter()
-        .copied()
-        .filter(|&r| ties(largest(r), top))
-        .max_by(|&a, &b| design.snr(a).total_cmp(&design.snr(b)).then(b.cmp(&a)))
+    let best = design
+        .clearest(candidates.iter().copied().filter(|&r| ties(largest(r), top)))
         .expect("candidates are not empty");
     vec![(best, Reason::LargestEntry)]
 }
@@ -334,11 +333,7 @@ fn greedy(
             .collect();
         let best = scored.iter().map(|s| s.1).fold(f64::NEG_INFINITY, f64::max);
         let tied: Vec<usize> = scored.iter().filter(|s| ties(s.1, best)).map(|s| s.0).collect();
-        let pick = tied
-            .iter()
-            .copied()
-            .max_by(|&a, &b| design.snr(a).total_cmp(&design.snr(b)).then(b.cmp(&a)))
-            .expect("enough candidates");
+        let pick = design.clearest(tied.iter().copied()).expect("enough candidates");
         let reason = match (past_k, tied.len() > 1) {
             (true, _) => Reason::LeastRelativeNoise,
             (false, true) => Reason::TieBySignalToNoise,
@@ -372,10 +367,9 @@ fn qdeim(design: &Design, candidates: &[usize], m: usize) -> Vec<(usize, Reason)
             break;
         }
         let tied: Vec<usize> = norms.iter().filter(|n| ties(n.1, norm)).map(|n| n.0).collect();
-        let best = *tied
-            .iter()
-            .max_by(|&&a, &&b| design.snr(candidates[a]).total_cmp(&design.snr(candidates[b])).then(b.cmp(&a)))
-            .expect("a largest residual");
+        // Candidates are in row order, so the earlier row is the earlier candidate.
+        let row = design.clearest(tied.iter().map(|&i| candidates[i])).expect("a largest residual");
+        let best = candidates.iter().position(|&c| c == row).expect("a candidate");
         let reason = if tied.len() > 1 { Reason::TieBySignalToNoise } else { Reason::Method };
         chosen.push((candidates[best], reason));
         let norm = norms.iter().find(|n| n.0 == best).expect("listed").1;
