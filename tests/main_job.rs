@@ -80,10 +80,12 @@ fn capture_pipeline_runs_as_the_readme_says() {
     let value = |name: &str| calibrated[name].as_f64().unwrap();
     assert!(value("crosstalk_residual") < 0.02 && value("rel_rmse_diagonal") < 0.02, "{calibrated}");
     assert!(value("rel_rmse_fluorescence_far") < 0.05 && value("reciprocity_residual") < 0.05, "{calibrated}");
-    // Next to the diagonal (Stokes shift ≤ 40 nm): measured 13.2 % (99 % while the 380 → 400 nm
-    // leak, which has no diagonal pair of its own, was left in). What is left is the leak's
-    // residual where the reflectance bends inside the passbands (not yet rectified).
-    assert!(value("rel_rmse_fluorescence_near") < 0.16, "{calibrated}");
+    // Next to the diagonal (Stokes shift ≤ 40 nm): measured 3.6 % with bandpass rectification
+    // (13.2 % pair by pair; 99 % while the 380 → 400 nm leak was left in); diagonal 0.62 %, far
+    // 2.24 %, crosstalk residual 0.08 %. Margins: a quarter (the run is deterministic; the
+    // margin is for code changes that move the noise draws).
+    assert!(value("rel_rmse_fluorescence_near") < 0.045 && value("crosstalk_residual") < 0.002, "{calibrated}");
+    assert!(value("rel_rmse_diagonal") < 0.0078 && value("rel_rmse_fluorescence_far") < 0.028, "{calibrated}");
     assert_eq!(value("uncorrected_crosstalk_settings"), 0.0, "{calibrated}");
     let binned = &first["binned"]["metrics"];
     let dense_only = |name: &str| binned[name].as_f64().unwrap();
@@ -95,29 +97,33 @@ fn capture_pipeline_runs_as_the_readme_says() {
     );
     let basis = &first["basis"]["metrics"];
     assert!(basis["residual_energy"].as_f64().unwrap() < 1e-3, "{basis}");
-    // k against the noise: the samples' variance says 10⁻⁴ of the energy is noise; 2 components.
-    assert_eq!(basis["components"], 2.0, "{basis}");
+    // k against the noise, pair by pair (whitened): 3 components stand out (the residual-energy
+    // rule, 10⁻⁴ of the energy being noise, stops at 2 and costs the reconstruction half its far
+    // accuracy).
+    assert_eq!(basis["components"], 3.0, "{basis}");
+    assert_eq!(basis["components_noise_energy"], 2.0, "{basis}");
     assert!((5e-5..2e-4).contains(&basis["noise_energy"].as_f64().unwrap()), "{basis}");
     let select = &first["select"]["metrics"];
     assert_eq!(select["cond_p"].as_f64().map(|c| c < 10.0), Some(true), "{select}");
     assert_eq!(select["uncorrectable_leak_pairs_chosen"], 0.0, "{select}");
     assert_eq!(first["sparse"]["metrics"]["pairs"], 5.0, "the sparse capture measures the selected pairs");
-    // At the intermediate angle from 5 pairs, at ≥ 8× less acquisition time (measured 9.6×).
-    // PSNR per pair, each with its own peak (the field's definition): measured median 29.6 dB off
-    // the highlight, minimum 3.1 dB (540→560 nm, next to the diagonal: the filters' tails, not
-    // yet rectified), 29.9 dB on it. Pooled over pairs with the brightest pair's peak (what was
-    // quoted before, against targets of 45 and 22 dB): 52.0 and 72.2 dB. Margins: 1.5 dB for
-    // code changes (the run is deterministic).
+    // At the intermediate angle from 5 pairs, at ≥ 10× less acquisition time (measured 10.9×;
+    // 9.6× before). PSNR per pair, each with its own peak (the field's definition): measured
+    // median 31.1 dB off the highlight, 33.8 dB on it, minimum 11.0 dB (29.6 / 29.9 / 3.1 dB pair
+    // by pair with k = 2). Pooled over pairs with the brightest pair's peak (what was quoted
+    // before, against targets of 45 and 22 dB): 57.3 and 74.9 dB. Margins: 1.5 dB for code
+    // changes (the run is deterministic).
     let reconstructed = &first["reconstructed"]["metrics"];
     let r = |name: &str| reconstructed[name].as_f64().unwrap();
     assert_eq!(r("measured_pairs"), 5.0);
-    assert!(r("psnr_nonspecular_median_db") >= 28.0 && r("psnr_specular_median_db") >= 28.3, "{reconstructed}");
-    assert!(r("psnr_nonspecular_min_db") >= 1.5, "{reconstructed}");
-    assert!(r("psnr_nonspecular_pooled_db") >= 50.5 && r("psnr_specular_pooled_db") >= 70.7, "{reconstructed}");
-    assert!(r("acquisition_speedup") >= 8.0, "{reconstructed}");
-    // Measured 0.57 %, 4.6 % (far) and 13.3 % (near, 213 % with the 380 → 400 nm leak left in).
-    assert!(r("rel_rmse_diagonal") < 0.008 && r("rel_rmse_fluorescence_far") < 0.06, "{reconstructed}");
-    assert!(r("rel_rmse_fluorescence_near") < 0.16, "{reconstructed}");
+    assert!(r("psnr_nonspecular_median_db") >= 29.6 && r("psnr_specular_median_db") >= 32.3, "{reconstructed}");
+    assert!(r("psnr_nonspecular_min_db") >= 9.5, "{reconstructed}");
+    assert!(r("psnr_nonspecular_pooled_db") >= 55.8 && r("psnr_specular_pooled_db") >= 73.4, "{reconstructed}");
+    assert!(r("acquisition_speedup") >= 10.0, "{reconstructed}");
+    // Measured 0.56 % (diagonal), 2.3 % (far) and 2.3 % (near); pair by pair with k = 2: 0.57 %,
+    // 4.6 % and 13.3 % (213 % with the 380 → 400 nm leak left in). Margins: a quarter.
+    assert!(r("rel_rmse_diagonal") < 0.007 && r("rel_rmse_fluorescence_far") < 0.029, "{reconstructed}");
+    assert!(r("rel_rmse_fluorescence_near") < 0.029 && r("rel_rmse") < 0.007, "{reconstructed}");
     // The sparse angles fill the grid: off the highlight the full BRRDF is far better than the
     // dense angles alone.
     let brrdf = &first["brrdf"]["metrics"];
@@ -125,8 +131,8 @@ fn capture_pipeline_runs_as_the_readme_says() {
     assert!(full("filled_fraction") < 0.6, "{brrdf}");
     assert!(full("rel_rmse_nonhighlight") < dense_only("rel_rmse_nonhighlight") / 10.0, "{brrdf} vs {binned}");
     // The main job ends in pictures of the reconstructed material beside its analytic original
-    // (measured: ΔE2000 0.74 under daylight, 2.1 under UV light, where the spectral model is
-    // useless).
+    // (measured: ΔE2000 0.64 under daylight, 2.07 under UV light, where the spectral model is
+    // useless; 0.74 and 2.1 before the rectification).
     let daylight = &first["render_daylight"]["metrics"];
     let d = |name: &str| daylight[name].as_f64().unwrap();
     assert!(d("delta_e_mean_vs_analytic") < 1.5 && d("delta_e_mean_pca3") < 1.0, "{daylight}");

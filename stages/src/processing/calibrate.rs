@@ -22,6 +22,7 @@
 use crate::acquisition::geometry::{PixelSample, Setup};
 use crate::acquisition::materials::{self, dot, normalize, Vec3};
 use crate::acquisition::spectra::{self, Excitation, Spectrum};
+use crate::processing::bandpass;
 use crate::schema::calibration::CalibrationInfo;
 use crate::schema::dataset::SpectralData;
 use crate::schema::merge::{MergeInfo, Setting};
@@ -45,11 +46,21 @@ pub struct CalibrateParams {
     pub min_cosine: f64,
     /// Pixels per angle at which the truth is evaluated for the error metrics.
     pub truth_pixels: usize,
+    /// At angles where all 170 pairs were measured, undo the passbands' blur and leak with the
+    /// forward operator of the filter shapes (see `bandpass.rs`); elsewhere the leak is removed
+    /// (or recorded) pair by pair.
+    pub bandpass_rectification: bool,
 }
 
 impl Default for CalibrateParams {
     fn default() -> Self {
-        CalibrateParams { crosstalk_correction: true, reference_reflectance: 0.99, min_cosine: 0.1, truth_pixels: 400 }
+        CalibrateParams {
+            crosstalk_correction: true,
+            reference_reflectance: 0.99,
+            min_cosine: 0.1,
+            truth_pixels: 400,
+            bandpass_rectification: true,
+        }
     }
 }
 
@@ -101,18 +112,18 @@ impl StageKind for Calibrate {
         let shape = [sample.info.settings.len(), sample.info.setup.height, sample.info.setup.width];
         let (mut value, mut variance, mut valid) =
             (NpyWriter::create(ctx, &shape)?, NpyWriter::create(ctx, &shape)?, NpyWriter::create(ctx, &shape)?);
-        // Setting by setting, straight into the output: no calibrated array is held whole.
-        for (s, setting) in sample.info.settings.iter().enumerate() {
-            if ctx.cancelled() {
-                return Err(StageError::Cancelled);
-            }
-            let row = calibrated.setting(s, setting, &sample, &geometry, &references, &model, params)?;
+        let rectification = match params.bandpass_rectification {
+            true => Some(Rectification::new(&sample.info.settings, &angles, &references, &model, params)?),
+            false => None,
+        };
+        let context =
+            CalibrationInputs { sample: &sample, geometry: &geometry, references: &references, model: &model, params };
+        let rectified_angles = calibrated.rows(&context, rectification.as_ref(), ctx, |row| {
             value.write(&row.value)?;
             variance.write(&row.variance)?;
             valid.write(&row.valid)?;
-            sample.release_setting(s);
-            ctx.progress(s as u64 + 1, sample.info.settings.len() as u64);
-        }
+            Ok(())
+        })?;
         let artifact = calibrated.artifact(
             ctx,
             &sample,
@@ -130,7 +141,12 @@ impl StageKind for Calibrate {
         let reciprocity = reciprocity_residual(&calibrated, &values, &valids, &sample, &geometry, &angles, done);
         let mut outputs = Outputs::default()
             .metric("reciprocity_residual", reciprocity)
-            .metric("uncorrected_crosstalk_settings", calibrated.uncorrected as f64);
+            .metric("uncorrected_crosstalk_settings", calibrated.uncorrected as f64)
+            .metric("rectified_angles", rectified_angles as f64);
+        if let Some(r) = rectification.as_ref().filter(|_| rectified_angles > 0) {
+            // The most any rectified pair's noise grows (standard deviation, equal inputs).
+            outputs = outputs.metric("rectification_noise_gain", r.rectifier.noise_gain);
+        }
         match crate::accuracy::truth_material(sample.info.material.as_deref()) {
             Ok(Some(material)) => {
                 for (name, value) in truth_errors(
@@ -320,6 +336,15 @@ impl SpectralModel {
     }
 }
 
+/// What every setting's calibration reads.
+struct CalibrationInputs<'a, 'b> {
+    sample: &'a Merged<'b>,
+    geometry: &'a Geometry,
+    references: &'a BTreeMap<PairKey, f64>,
+    model: &'a SpectralModel,
+    params: &'a CalibrateParams,
+}
+
 /// The calibrated arrays, streamed and finished (settings × H × W).
 struct Arrays {
     value: FileData,
@@ -360,6 +385,53 @@ impl Calibrated {
         }
     }
 
+    /// Every setting's row, in setting order, into `emit`: straight into the output, so no
+    /// calibrated array is held whole. The settings of a rectified angle wait for each other (one
+    /// angle's worth when a capture groups its settings by angle, as captures do). Returns the
+    /// number of angles rectified.
+    fn rows(
+        &mut self,
+        c: &CalibrationInputs,
+        rectification: Option<&Rectification>,
+        ctx: &dyn Context,
+        mut emit: impl FnMut(Row) -> Result<(), StageError>,
+    ) -> Result<usize, StageError> {
+        let no_angles = vec![None; self.angle_index.iter().max().map_or(0, |a| a + 1)];
+        let complete = rectification.map_or(&no_angles, |r| &r.complete);
+        let (mut waiting, mut angle_rows) = (BTreeMap::<usize, Row>::new(), BTreeMap::<usize, Row>::new());
+        let mut written = 0;
+        let settings = &c.sample.info.settings;
+        for (s, setting) in settings.iter().enumerate() {
+            if ctx.cancelled() {
+                return Err(StageError::Cancelled);
+            }
+            let own_angle = complete[self.angle_index[s]].as_ref().filter(|angle| angle.contains(&s));
+            let row =
+                self.setting(s, setting, c.sample, c.geometry, c.references, c.model, c.params, own_angle.is_some())?;
+            c.sample.release_setting(s);
+            match (own_angle, rectification) {
+                (Some(angle), Some(r)) => {
+                    angle_rows.insert(s, row);
+                    if angle.iter().all(|x| angle_rows.contains_key(x)) {
+                        let inputs: Vec<Row> = angle.iter().map(|x| angle_rows.remove(x).expect("held")).collect();
+                        for (&x, row) in angle.iter().zip(r.rectifier_rows(&inputs)) {
+                            waiting.insert(x, row);
+                        }
+                    }
+                }
+                _ => {
+                    waiting.insert(s, row);
+                }
+            }
+            while let Some(row) = waiting.remove(&written) {
+                emit(row)?;
+                written += 1;
+            }
+            ctx.progress(s as u64 + 1, settings.len() as u64);
+        }
+        Ok(complete.iter().filter(|a| a.is_some()).count())
+    }
+
     #[allow(clippy::too_many_arguments)]
     fn setting(
         &mut self,
@@ -370,18 +442,14 @@ impl Calibrated {
         references: &BTreeMap<PairKey, f64>,
         model: &SpectralModel,
         params: &CalibrateParams,
+        raw: bool,
     ) -> Result<Row, StageError> {
         let diagonal = Setting { emission_nm: setting.excitation.wavelength(), ..setting.clone() };
         let (reflect_model, fluoresce_model) = model.integrals(setting.excitation, setting.emission_nm);
         let (diagonal_model, _) = model.integrals(setting.excitation, diagonal.emission_nm);
         let reference_diagonal = references.get(&pair_key(&diagonal)).copied();
         let has_diagonal = spectra::emission_bands().contains(&diagonal.emission_nm);
-        // Signal per unit R and unit cosθ_i for this excitation band, from the Spectralon; bands
-        // without a diagonal pair (λ_i below the lowest emission band) take the median over bands.
-        let per_unit = match reference_diagonal {
-            Some(level) => level / (params.reference_reflectance / std::f64::consts::PI) / diagonal_model,
-            None => median_per_unit(references, model, params)?,
-        };
+        let per_unit = per_unit_signal(setting, references, model, params)?;
         let is_diagonal = setting.emission_nm == diagonal.emission_nm;
         let scale = per_unit * if is_diagonal { reflect_model } else { fluoresce_model };
         // Reflection leaked through crosstalk can only be removed where the diagonal was measured.
@@ -400,7 +468,7 @@ impl Calibrated {
             let measured = references.contains_key(&pair_key(stand_in)) && references.contains_key(&pair_key(setting));
             measured.then(|| sample.info.settings.iter().position(|x| x == stand_in)).flatten()
         });
-        if leaks && params.crosstalk_correction && diagonal_index.is_none() {
+        if leaks && params.crosstalk_correction && diagonal_index.is_none() && !raw {
             self.uncorrected += 1;
         }
         // The leak, in signal units: m_io = a_io·R_io + ratio·m_ii (the Spectralon's off-diagonal
@@ -413,8 +481,9 @@ impl Calibrated {
             (None, Some(&level)) if diagonal_index.is_some() => references[&pair_key(setting)] / level,
             _ => reflect_model / diagonal_model,
         };
-        let corrected = !is_diagonal && params.crosstalk_correction && diagonal_index.is_some();
-        let ratio = if corrected { leak_ratio } else { 0.0 };
+        let corrected = !is_diagonal && params.crosstalk_correction && (diagonal_index.is_some() || raw);
+        // A raw row (for rectification) keeps its leak: the rectifier's solve removes it.
+        let ratio = if corrected && !raw { leak_ratio } else { 0.0 };
         // What stays in the value when the leak is not removed: c_io·R_ii with c_io in units of R,
         // recorded so that a reconstruction can model it. Only where R_ii is a pair of the grid.
         let leak = if !is_diagonal && !corrected && leaks && reference_diagonal.is_some() {
@@ -502,6 +571,105 @@ impl Calibrated {
             .with_data("wo.npy", wo?)
             .with_json("calibration.json", &info))
     }
+}
+
+/// Signal per unit R and unit cosθ_i for a setting's excitation band, from the Spectralon; bands
+/// without a diagonal pair (λ_i below the lowest emission band) take the median over bands.
+fn per_unit_signal(
+    setting: &Setting,
+    references: &BTreeMap<PairKey, f64>,
+    model: &SpectralModel,
+    params: &CalibrateParams,
+) -> Result<f64, StageError> {
+    let diagonal = Setting { emission_nm: setting.excitation.wavelength(), ..setting.clone() };
+    match references.get(&pair_key(&diagonal)) {
+        Some(level) => Ok(level
+            / (params.reference_reflectance / std::f64::consts::PI)
+            / model.integrals(setting.excitation, diagonal.emission_nm).0),
+        None => median_per_unit(references, model, params),
+    }
+}
+
+/// The bandpass rectifier of this calibration and the angles it applies to.
+struct Rectification {
+    rectifier: bandpass::Rectifier,
+    /// Per angle: the setting of each of the 170 pairs (in `spectra::all_pairs` order), where
+    /// all of them were measured there.
+    complete: Vec<Option<Vec<usize>>>,
+}
+
+impl Rectification {
+    fn new(
+        settings: &[Setting],
+        angles: &[f64],
+        references: &BTreeMap<PairKey, f64>,
+        model: &SpectralModel,
+        params: &CalibrateParams,
+    ) -> Result<Rectification, StageError> {
+        let pairs = spectra::all_pairs();
+        let complete = angles
+            .iter()
+            .map(|&angle| {
+                pairs
+                    .iter()
+                    .map(|p| {
+                        settings.iter().position(|s| {
+                            s.angle_deg == angle && s.excitation == p.excitation && s.emission_nm == p.emission
+                        })
+                    })
+                    .collect::<Option<Vec<usize>>>()
+            })
+            .collect();
+        let leak = pairs
+            .iter()
+            .map(|p| {
+                let setting = Setting { angle_deg: 0.0, excitation: p.excitation, emission_nm: p.emission };
+                pair_leak(&setting, references, model, params)
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let passbands = bandpass::Passbands {
+            excitation: spectra::excitation_bands().iter().map(|&nm| model.excitation(Excitation::Band(nm))).collect(),
+            response: spectra::emission_bands().iter().map(|&nm| model.response(nm)).collect(),
+        };
+        let rectifier = bandpass::Rectifier::new(&passbands, &leak)
+            .map_err(|message| StageError::Input { port: "radiance".into(), message })?;
+        Ok(Rectification { rectifier, complete })
+    }
+
+    /// The rectified rows of one angle's 170 pairs, from their raw rows (in pair order).
+    fn rectifier_rows(&self, raw: &[Row]) -> Vec<Row> {
+        let rectified = self.rectifier.apply(
+            &raw.iter().map(|r| r.value.as_slice()).collect::<Vec<_>>(),
+            &raw.iter().map(|r| r.variance.as_slice()).collect::<Vec<_>>(),
+            &raw.iter().map(|r| r.valid.as_slice()).collect::<Vec<_>>(),
+        );
+        rectified.into_iter().map(|(value, variance, valid)| Row { value, variance, valid }).collect()
+    }
+}
+
+/// The leak of an off-diagonal pair as the forward operator needs it: what the Spectralon
+/// measures there (it is nothing but leak), in units of R per unit reflectance (0 on the
+/// diagonal and without crosstalk correction).
+fn pair_leak(
+    setting: &Setting,
+    references: &BTreeMap<PairKey, f64>,
+    model: &SpectralModel,
+    params: &CalibrateParams,
+) -> Result<f64, StageError> {
+    let (reflect, fluoresce) = model.integrals(setting.excitation, setting.emission_nm);
+    if setting.emission_nm == setting.excitation.wavelength() {
+        return Ok(0.0);
+    }
+    let leak = if !params.crosstalk_correction {
+        0.0
+    } else {
+        let scale = per_unit_signal(setting, references, model, params)? * fluoresce;
+        match references.get(&pair_key(setting)) {
+            Some(level) => level / (scale * params.reference_reflectance / std::f64::consts::PI),
+            None => reflect / fluoresce,
+        }
+    };
+    Ok(leak)
 }
 
 /// The median over excitation bands of the reference's signal per unit R (for bands that have
@@ -766,8 +934,9 @@ mod tests {
         let mut c = Calibrated::new(&sample, &angles);
         let (mut values, mut valids) = (vec![], vec![]);
         for (s, setting) in sample.info.settings.clone().iter().enumerate() {
-            let row =
-                c.setting(s, setting, &sample, &geometry, &references, &model, &CalibrateParams::default()).unwrap();
+            let row = c
+                .setting(s, setting, &sample, &geometry, &references, &model, &CalibrateParams::default(), false)
+                .unwrap();
             values.extend(row.value);
             valids.extend(row.valid);
         }
@@ -805,8 +974,9 @@ mod tests {
         let mut c = Calibrated::new(&reference, &angles);
         let (mut value, mut valid) = (vec![], vec![]);
         for (s, setting) in reference.info.settings.iter().enumerate() {
-            let row =
-                c.setting(s, setting, &reference, &geometry, &references, &model, &CalibrateParams::default()).unwrap();
+            let row = c
+                .setting(s, setting, &reference, &geometry, &references, &model, &CalibrateParams::default(), false)
+                .unwrap();
             value.extend(row.value);
             valid.extend(row.valid);
         }
@@ -817,20 +987,101 @@ mod tests {
         assert!(values.iter().all(|v| (v / expected - 1.0).abs() < 1e-3), "{:?}", &values[..3]);
     }
 
-    /// Calibrated values of every setting (settings × pixels) and their validity.
+    /// Calibrated values of every setting (settings × pixels) and their validity, as the stage
+    /// computes them (rectified where `params` and the settings allow).
     fn calibrate(sample: &Merged, reference: &Merged, params: &CalibrateParams) -> (Calibrated, Vec<f32>, Vec<u8>) {
         let angles = distinct_angles(&sample.info.settings);
         let geometry = Geometry::new(sample.info.setup, &angles);
         let references = reference.pair_levels(0.1).unwrap();
         let model = SpectralModel::new(&sample.info.spectra);
+        let rectification = params
+            .bandpass_rectification
+            .then(|| Rectification::new(&sample.info.settings, &angles, &references, &model, params).unwrap());
         let mut c = Calibrated::new(sample, &angles);
         let (mut value, mut valid) = (vec![], vec![]);
-        for (s, setting) in sample.info.settings.iter().enumerate() {
-            let row = c.setting(s, setting, sample, &geometry, &references, &model, params).unwrap();
+        let inputs = CalibrationInputs { sample, geometry: &geometry, references: &references, model: &model, params };
+        c.rows(&inputs, rectification.as_ref(), &stage_api::TestContext, |row| {
             value.extend(row.value);
             valid.extend(row.valid);
-        }
+            Ok(())
+        })
+        .unwrap();
         (c, value, valid)
+    }
+
+    /// RMS error over RMS truth per class (diagonal, Stokes shift ≤ 40 nm, > 40 nm) of noise-free
+    /// calibrated values of all 170 pairs against `band_matrix_at` (the simulator integrates the
+    /// continuous spectra through the filters; the truth box-averages them: independent paths).
+    fn class_errors(material: &str, params: &CalibrateParams) -> [f64; 3] {
+        let setup = Setup::new(32, 32);
+        let pairs: Vec<(f64, f64)> =
+            spectra::all_pairs().iter().map(|p| (p.excitation.wavelength(), p.emission)).collect();
+        let reference = merged_pairs("spectralon", setup, &pairs);
+        let sample = merged_pairs(material, setup, &pairs);
+        let truth = materials::by_name(material).unwrap();
+        let (_, value, valid) = calibrate(&sample, &reference, params);
+        let pixels = Geometry::new(setup, &[60.0]).angle(0);
+        let (emission, excitation) = (spectra::emission_bands(), spectra::excitation_bands());
+        let (mut error, mut total) = ([0.0; 3], [0.0; 3]);
+        let mut diagonal_total = 0.0;
+        for p in 0..sample.pixels {
+            let Some(g) = pixels[p].filter(|g| g.wi[2] > 0.1 && g.wo[2] > 0.1) else { continue };
+            let r = truth.band_matrix_at(g.normal, g.wi, g.wo);
+            for (s, &(li, lo)) in pairs.iter().enumerate() {
+                let k = s * sample.pixels + p;
+                if valid[k] == 0 {
+                    continue;
+                }
+                let (o, i) = (
+                    emission.iter().position(|&x| x == lo).unwrap(),
+                    excitation.iter().position(|&x| x == li).unwrap(),
+                );
+                let class = if lo == li {
+                    0
+                } else if lo - li <= 40.0 {
+                    1
+                } else {
+                    2
+                };
+                error[class] += (value[k] as f64 - r[o][i]).powi(2);
+                total[class] += r[o][i].powi(2);
+                if class == 0 {
+                    diagonal_total += r[o][i].powi(2);
+                }
+            }
+        }
+        // Fluorescence classes against the reflection where they carry (almost) nothing.
+        [0, 1, 2].map(|c| (error[c] / total[c].max(1e-6 * diagonal_total)).sqrt())
+    }
+
+    /// Noise-free, all 170 pairs at one angle: rectification against the per-pair leak
+    /// correction. Measured (before → after; near = Stokes shift ≤ 40 nm): fluorescent yellow
+    /// near 12.8 % → 1.9 %, orange 23.1 % → 2.4 %, pink 8.3 % → 2.8 %, textile yellow 6.6 % →
+    /// 2.3 %, cerise 9.0 % → 3.8 %; diagonal 0.26–0.43 % → 0.08–0.36 %; far unchanged (the
+    /// fluorescence is not deconvolved). The optically brightened plastic does not gain (near
+    /// 7.9 % → 8.3 %, diagonal 0.70 % → 0.49 %): its reflectance climbs steeply just below 400
+    /// nm, where no diagonal pair exists and the basis's straight continuation is a guess. Bounds:
+    /// the measured values plus 20 % (nothing here is random).
+    #[test]
+    fn bandpass_rectification_removes_the_leak_where_reflectance_bends() {
+        let off = CalibrateParams { bandpass_rectification: false, ..CalibrateParams::default() };
+        let materials = [
+            ("fluorescent_yellow", 0.023),
+            ("fluorescent_orange", 0.029),
+            ("fluorescent_pink", 0.034),
+            ("measured_textile_yellow", 0.028),
+            ("measured_pigment_cerise", 0.046),
+        ];
+        for (material, near_bound) in materials {
+            let (before, after) = (class_errors(material, &off), class_errors(material, &CalibrateParams::default()));
+            let [diagonal, near, far] = after;
+            assert!(near < near_bound && near < 0.6 * before[1], "{material}: near {} → {near}", before[1]);
+            assert!(diagonal < 0.0045, "{material}: diagonal {} → {diagonal}", before[0]);
+            assert!((far / before[2] - 1.0).abs() < 0.02, "{material}: far {} → {far}", before[2]);
+        }
+        let plastic = "measured_brightened_plastic_ciba12";
+        let (before, after) = (class_errors(plastic, &off), class_errors(plastic, &CalibrateParams::default()));
+        assert!(after[1] < 0.1 && after[0] < 0.006, "{plastic}: {before:?} → {after:?}");
     }
 
     /// 380 nm has no diagonal pair; its leak into 380 → 400 nm is reflection near 390 nm, which

@@ -1,5 +1,6 @@
 //! Processing: from raw frames to the bispectral BRRDF — HDR merging, radiometric calibration, binning and resampling (with the diffusion fill of unmeasured bins).
 
+pub mod bandpass;
 pub mod binning;
 pub mod brrdf_figures;
 pub mod calibrate;

@@ -145,7 +145,7 @@ impl StageKind for Pca {
         let mean: Vec<f64> = (0..columns)
             .map(|c| (0..rows.len()).map(|r| transform(rows.value(r, c))).sum::<f64>() / rows.len() as f64)
             .collect();
-        let centred = CentredRows { rows: &rows, mean: &mean, saturated: params.saturated };
+        let centred = CentredRows { rows: &rows, mean: &mean, saturated: params.saturated, scale: None };
         let axes = principal_axes(&centred).map_err(|e| StageError::Failed(format!("PCA: {e}")))?;
         let (singular, vectors, route) = (axes.singular_values, axes.axes, axes.route);
         let residual = residual_energies(&singular);
@@ -153,12 +153,13 @@ impl StageKind for Pca {
         let total_energy: f64 = singular.iter().map(|s| s * s).sum();
         let noise_fraction =
             if total_energy > 0.0 { noise.iter().sum::<f64>() * rows.len() as f64 / total_energy } else { 0.0 };
+        let above_noise = components_above_noise(&rows, &mean, &noise, params.saturated, &residual)?;
         let chosen = match &params.components {
             Components::Count(k) => (*k).min(columns),
             Components::Named(rule) if rule == "energy" => {
                 components_for(&residual, params.residual_target.unwrap_or(DEFAULT_RESIDUAL_TARGET))
             }
-            Components::Named(_) => components_for_noise(&residual, noise_fraction),
+            Components::Named(_) => above_noise,
         };
         let basis: Vec<f64> = (0..columns * chosen).map(|i| vectors[(i / chosen, i % chosen)]).collect();
         let projection_error = projection_error(&rows, &mean, &basis, chosen, params.saturated);
@@ -188,7 +189,8 @@ impl StageKind for Pca {
             .metric("components", chosen as f64)
             .metric("components_1pct", components_for(&residual, 0.01) as f64)
             .metric("components_01pct", components_for(&residual, 0.001) as f64)
-            .metric("components_noise", components_for_noise(&residual, noise_fraction) as f64)
+            .metric("components_noise_energy", components_for_noise(&residual, noise_fraction) as f64)
+            .metric("components_above_noise", above_noise as f64)
             .metric("noise_energy", noise_fraction)
             .metric("residual_energy", residual[chosen])
             .metric("rows", row_count as f64)
@@ -302,6 +304,8 @@ struct CentredRows<'a> {
     rows: &'a SampleRows<'a>,
     mean: &'a [f64],
     saturated: bool,
+    /// Per column, a factor applied after centring (1/σ to whiten the noise), or none.
+    scale: Option<&'a [f64]>,
 }
 
 impl RowBlocks for CentredRows<'_> {
@@ -316,7 +320,7 @@ impl RowBlocks for CentredRows<'_> {
         for c in 0..self.mean.len() {
             for i in 0..block.nrows() {
                 let x = self.rows.value(start + i, c);
-                block[(i, c)] = forward(self.saturated, x) - self.mean[c];
+                block[(i, c)] = (forward(self.saturated, x) - self.mean[c]) * self.scale.map_or(1.0, |s| s[c]);
             }
         }
     }
@@ -380,6 +384,42 @@ pub fn components_for(residual: &[f64], target: f64) -> usize {
 pub fn components_for_noise(residual: &[f64], noise_fraction: f64) -> usize {
     let floor = (NOISE_MARGIN * noise_fraction).max(1e-12);
     residual.iter().position(|&r| r <= floor).unwrap_or(residual.len() - 1).max(1)
+}
+
+/// How far above the largest eigenvalue of pure noise a component must stand to count.
+const EIGENVALUE_MARGIN: f64 = 10.0;
+
+/// The components that stand out of the noise: the eigenvalues of the sample covariance with
+/// every pair whitened by its own noise (the merge's variance), against the largest eigenvalue
+/// white noise of unit variance reaches for this many rows and columns, (1 + √(p/n))²
+/// (Marchenko–Pastur), with [`EIGENVALUE_MARGIN`]. Whitening matters: a component is signal when
+/// it rises above the noise in its own direction, and the noise of a dim pair is far smaller
+/// than a bright one's, so a residual-energy rule (signal energy against all the noise energy)
+/// stops a component short on fluorescence that is small in energy and well above its noise.
+fn components_above_noise(
+    rows: &SampleRows,
+    mean: &[f64],
+    noise: &[f64],
+    saturated: bool,
+    residual: &[f64],
+) -> Result<usize, StageError> {
+    let largest = noise.iter().copied().fold(0.0, f64::max);
+    if largest <= 0.0 {
+        // Noise-free samples: down to rounding.
+        return Ok(components_for_noise(residual, 0.0));
+    }
+    let scale: Vec<f64> = noise.iter().map(|&v| 1.0 / v.max(1e-12 * largest).sqrt()).collect();
+    whitened_components(&CentredRows { rows, mean, saturated, scale: Some(&scale) })
+}
+
+/// The eigenvalues of a centred, noise-whitened matrix above [`EIGENVALUE_MARGIN`] times the
+/// Marchenko–Pastur edge (at least one component).
+fn whitened_components(whitened: &impl RowBlocks) -> Result<usize, StageError> {
+    let axes = principal_axes(whitened).map_err(|e| StageError::Failed(format!("PCA (whitened): {e}")))?;
+    let (n, p) = (whitened.rows() as f64, whitened.columns() as f64);
+    let edge = (1.0 + (p / n).sqrt()).powi(2);
+    let count = axes.singular_values.iter().take_while(|&&s| s * s / n > EIGENVALUE_MARGIN * edge).count();
+    Ok(count.max(1))
 }
 
 /// Relative RMSE of the rows projected onto the basis and mapped back to the original units.
@@ -448,6 +488,56 @@ mod tests {
         let residual = residual_energies(&s);
         assert!(residual[2] < 1e-20, "{residual:?}");
         assert!(residual[1] > 1e-3);
+    }
+
+    #[test]
+    fn a_component_small_in_energy_but_far_above_its_own_noise_counts() {
+        // 40 pairs with noise σ from 1 (bright) down to 10⁻³ (dim); one strong component on the
+        // bright pairs and one 10σ component on the 20 dimmest only (below all the noise energy).
+        use rand::SeedableRng;
+        use rand_distr::Distribution;
+        let (rows, columns) = (4000, 40);
+        let sigma: Vec<f64> = (0..columns).map(|c| 10f64.powf(-3.0 * c as f64 / (columns - 1) as f64)).collect();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let normal = rand_distr::Normal::new(0.0, 1.0).unwrap();
+        let mut data = faer::Mat::<f64>::zeros(rows, columns);
+        for r in 0..rows {
+            let (strong, weak): (f64, f64) = (normal.sample(&mut rng), normal.sample(&mut rng));
+            for c in 0..columns {
+                let signal = if c < 20 { 100.0 * strong } else { 10.0 * sigma[c] * weak };
+                data[(r, c)] = (signal + sigma[c] * normal.sample(&mut rng)) / sigma[c];
+            }
+        }
+        let whitened = Held(&data);
+        assert_eq!(whitened_components(&whitened).unwrap(), 2);
+        // The residual-energy rule on the same matrix (unwhitened) stops at 1.
+        let raw = faer::Mat::<f64>::from_fn(rows, columns, |r, c| data[(r, c)] * sigma[c]);
+        let singular: Vec<f64> = raw.thin_svd().unwrap().S().column_vector().iter().copied().collect();
+        let total: f64 = singular.iter().map(|s| s * s).sum();
+        let noise = rows as f64 * sigma.iter().map(|s| s * s).sum::<f64>() / total;
+        assert_eq!(components_for_noise(&residual_energies(&singular), noise), 1);
+        // Pure noise: one component (the rule never returns none).
+        let noise_only = faer::Mat::<f64>::from_fn(rows, columns, |_, _| normal.sample(&mut rng));
+        assert_eq!(whitened_components(&Held(&noise_only)).unwrap(), 1);
+    }
+
+    /// A held matrix as row blocks.
+    struct Held<'a>(&'a faer::Mat<f64>);
+
+    impl RowBlocks for Held<'_> {
+        fn rows(&self) -> usize {
+            self.0.nrows()
+        }
+        fn columns(&self) -> usize {
+            self.0.ncols()
+        }
+        fn fill(&self, start: usize, mut block: faer::MatMut<'_, f64>) {
+            for c in 0..self.0.ncols() {
+                for i in 0..block.nrows() {
+                    block[(i, c)] = self.0[(start + i, c)];
+                }
+            }
+        }
     }
 
     /// Noise of known σ on a matrix of known rank: the noise rule finds the rank, where an

@@ -197,6 +197,15 @@ impl StageKind for Reconstruct {
         if let Some(warning) = unknown_truth {
             outputs = outputs.warning(warning);
         }
+        let fewest = angles.iter().map(|a| a.measured).min().unwrap_or(0);
+        if fewest < basis.k {
+            outputs = outputs.warning(format!(
+                "an angle has {fewest} measured pairs for a basis of {} components: the reconstruction there is \
+                 the minimum-norm fit of what was measured, not the basis's answer; measure at least {} pairs \
+                 (select_pairs `pairs`) or set the basis's `components` to at most {fewest}",
+                basis.k, basis.k
+            ));
+        }
         if let Some(r) = &versus_reference {
             outputs = r.metrics(outputs, "_vs_dense");
         }
