@@ -109,16 +109,16 @@ fn capture_pipeline_runs_as_the_readme_says() {
     assert_eq!(first["sparse"]["metrics"]["pairs"], 5.0, "the sparse capture measures the selected pairs");
     // At the intermediate angle from 5 pairs, at ≥ 10× less acquisition time (measured 10.9×;
     // 9.6× before). PSNR per pair, each with its own peak (the field's definition): measured
-    // median 31.1 dB off the highlight, 33.8 dB on it, minimum 11.0 dB (29.6 / 29.9 / 3.1 dB pair
+    // median 33.5 dB off the highlight, 33.8 dB on it, minimum 11.0 dB (29.6 / 29.9 / 3.1 dB pair
     // by pair with k = 2). Pooled over pairs with the brightest pair's peak (what was quoted
-    // before, against targets of 45 and 22 dB): 57.3 and 74.9 dB. Margins: 1.5 dB for code
+    // before, against targets of 45 and 22 dB): 57.8 and 75.0 dB. Margins: 1.5 dB for code
     // changes (the run is deterministic).
     let reconstructed = &first["reconstructed"]["metrics"];
     let r = |name: &str| reconstructed[name].as_f64().unwrap();
     assert_eq!(r("measured_pairs"), 5.0);
-    assert!(r("psnr_nonspecular_median_db") >= 29.6 && r("psnr_specular_median_db") >= 32.3, "{reconstructed}");
+    assert!(r("psnr_nonspecular_median_db") >= 32.0 && r("psnr_specular_median_db") >= 32.3, "{reconstructed}");
     assert!(r("psnr_nonspecular_min_db") >= 9.5, "{reconstructed}");
-    assert!(r("psnr_nonspecular_pooled_db") >= 55.8 && r("psnr_specular_pooled_db") >= 73.4, "{reconstructed}");
+    assert!(r("psnr_nonspecular_pooled_db") >= 56.3 && r("psnr_specular_pooled_db") >= 73.5, "{reconstructed}");
     assert!(r("acquisition_speedup") >= 10.0, "{reconstructed}");
     // Measured 0.56 % (diagonal), 2.3 % (far) and 2.3 % (near); pair by pair with k = 2: 0.57 %,
     // 4.6 % and 13.3 % (213 % with the 380 → 400 nm leak left in). Margins: a quarter.

@@ -46,9 +46,10 @@ pub struct Passbands {
     pub response: Vec<Spectrum>,
 }
 
-/// F⁻¹ as sparse rows over the 170 pairs.
+/// F⁻¹ as sparse rows over the 170 pairs, and F itself (what an unrectified value is of R).
 pub struct Rectifier {
     rows: Vec<Vec<(usize, f64)>>,
+    forward: Mat<f64>,
     /// max over pairs of ‖F⁻¹ row‖₂: the noise gain for equal, independent input variances.
     pub noise_gain: f64,
 }
@@ -187,7 +188,12 @@ impl Rectifier {
             noise_gain = noise_gain.max(row.iter().map(|(_, w)| w * w).sum::<f64>().sqrt());
             rows.push(row);
         }
-        Ok(Rectifier { rows, noise_gain })
+        Ok(Rectifier { rows, forward: f, noise_gain })
+    }
+
+    /// Row `pair` of F as terms (unknown, weight): what that pair's unrectified value is of R.
+    pub fn forward_row(&self, pair: usize) -> Vec<(usize, f64)> {
+        (0..self.forward.ncols()).map(|c| (c, self.forward[(pair, c)])).filter(|(_, w)| w.abs() > 1e-9).collect()
     }
 
     /// Rectified value, variance and validity of each pair (outer index) at each pixel, from the

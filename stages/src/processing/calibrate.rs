@@ -369,6 +369,12 @@ struct Calibrated {
     without_diagonal: Vec<bool>,
     /// Settings whose crosstalk leak could not be removed (no diagonal pair at their angle).
     uncorrected: usize,
+    /// Per setting: rectified, and (where not) what its value is of R (`passband_response`).
+    rectified: Vec<bool>,
+    response: Vec<Vec<(usize, f64)>>,
+    /// Per setting: the pair whose diagonal removed its leak pair by pair (index into
+    /// `spectra::all_pairs`).
+    removed_with: Vec<Option<usize>>,
 }
 
 impl Calibrated {
@@ -382,6 +388,9 @@ impl Calibrated {
             leak: vec![],
             without_diagonal: vec![],
             uncorrected: 0,
+            rectified: vec![],
+            response: vec![],
+            removed_with: vec![],
         }
     }
 
@@ -409,6 +418,12 @@ impl Calibrated {
             let row =
                 self.setting(s, setting, c.sample, c.geometry, c.references, c.model, c.params, own_angle.is_some())?;
             c.sample.release_setting(s);
+            self.rectified.push(own_angle.is_some());
+            let response = match (own_angle, rectification) {
+                (None, Some(r)) => r.response(setting, self.removed_with[s]),
+                _ => vec![],
+            };
+            self.response.push(response);
             match (own_angle, rectification) {
                 (Some(angle), Some(r)) => {
                     angle_rows.insert(s, row);
@@ -484,6 +499,8 @@ impl Calibrated {
         let corrected = !is_diagonal && params.crosstalk_correction && (diagonal_index.is_some() || raw);
         // A raw row (for rectification) keeps its leak: the rectifier's solve removes it.
         let ratio = if corrected && !raw { leak_ratio } else { 0.0 };
+        let removed_with = diagonal_index.filter(|_| ratio > 1e-6).and_then(|d| pair_index(&sample.info.settings[d]));
+        self.removed_with.push(removed_with);
         // What stays in the value when the leak is not removed: c_io·R_ii with c_io in units of R,
         // recorded so that a reconstruction can model it. Only where R_ii is a pair of the grid.
         let leak = if !is_diagonal && !corrected && leaks && reference_diagonal.is_some() {
@@ -561,6 +578,8 @@ impl Calibrated {
             crosstalk_ratio: self.crosstalk.clone(),
             leak_coefficient: self.leak.clone(),
             leak_without_diagonal: self.without_diagonal.clone(),
+            rectified: self.rectified.clone(),
+            passband_response: self.response.clone(),
             acquisition_hours: sample.info.acquisition_hours,
         };
         Ok(Artifact::new("samples")
@@ -571,6 +590,11 @@ impl Calibrated {
             .with_data("wo.npy", wo?)
             .with_json("calibration.json", &info))
     }
+}
+
+/// The index of a setting's pair in `spectra::all_pairs` (none for an LED or a pair off the grid).
+fn pair_index(setting: &Setting) -> Option<usize> {
+    spectra::all_pairs().iter().position(|p| p.excitation == setting.excitation && p.emission == setting.emission_nm)
 }
 
 /// Signal per unit R and unit cosθ_i for a setting's excitation band, from the Spectralon; bands
@@ -593,6 +617,8 @@ fn per_unit_signal(
 /// The bandpass rectifier of this calibration and the angles it applies to.
 struct Rectification {
     rectifier: bandpass::Rectifier,
+    /// c_s of every pair (`pair_leak`).
+    leak: Vec<f64>,
     /// Per angle: the setting of each of the 170 pairs (in `spectra::all_pairs` order), where
     /// all of them were measured there.
     complete: Vec<Option<Vec<usize>>>,
@@ -633,7 +659,21 @@ impl Rectification {
         };
         let rectifier = bandpass::Rectifier::new(&passbands, &leak)
             .map_err(|message| StageError::Input { port: "radiance".into(), message })?;
-        Ok(Rectification { rectifier, complete })
+        Ok(Rectification { rectifier, leak, complete })
+    }
+
+    /// What a setting calibrated pair by pair holds of the rectified R (see
+    /// `CalibrationInfo::passband_response`): its row of F, less c times the diagonal's row where
+    /// the leak was removed with that diagonal (`removed_with`, a pair index).
+    fn response(&self, setting: &Setting, removed_with: Option<usize>) -> Vec<(usize, f64)> {
+        let Some(pair) = pair_index(setting) else { return vec![] };
+        let mut terms: BTreeMap<usize, f64> = self.rectifier.forward_row(pair).into_iter().collect();
+        if let Some(d) = removed_with {
+            for (unknown, w) in self.rectifier.forward_row(d) {
+                *terms.entry(unknown).or_insert(0.0) -= self.leak[pair] * w;
+            }
+        }
+        terms.into_iter().filter(|(_, w)| w.abs() > 1e-9).collect()
     }
 
     /// The rectified rows of one angle's 170 pairs, from their raw rows (in pair order).
@@ -803,6 +843,15 @@ fn truth_errors(
 ) -> Vec<(&'static str, f64)> {
     let emission = spectra::emission_bands();
     let excitation = spectra::excitation_bands();
+    // (emission row, excitation column) of each pair in `all_pairs` order.
+    let grid: Vec<(usize, usize)> = spectra::all_pairs()
+        .iter()
+        .map(|p| {
+            let o = emission.iter().position(|&x| x == p.emission).expect("grid");
+            let i = excitation.iter().position(|&x| x == p.excitation.wavelength()).expect("grid");
+            (o, i)
+        })
+        .collect();
     let (mut e_diag, mut t_diag, mut e_off, mut t_off, mut e_cross, mut t_cross) =
         (0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0f64);
     let (mut e_far, mut t_far) = (0.0f64, 0.0f64);
@@ -837,9 +886,18 @@ fn truth_errors(
                 }
                 let truth = truths[k][o][i];
                 let error = (values[idx] as f64 - truth).powi(2);
-                // Where the leak was recorded rather than removed, the value models R_io + c·R_ii.
-                let leaked = emission.iter().position(|&x| x == li).map_or(0.0, |d| c.leak[s] * truths[k][d][i]);
-                let modelled = truth + leaked;
+                // What the value claims to hold: its passband response of R where calibration
+                // recorded one, else R_io + c·R_ii where the leak was recorded rather than removed.
+                let modelled = match c.response.get(s).filter(|r| !r.is_empty()) {
+                    Some(terms) => terms
+                        .iter()
+                        .map(|&(pair, w)| {
+                            let (po, pi) = grid[pair];
+                            w * truths[k][po][pi]
+                        })
+                        .sum(),
+                    None => truth + emission.iter().position(|&x| x == li).map_or(0.0, |d| c.leak[s] * truths[k][d][i]),
+                };
                 (e_model, t_model) = (e_model + (values[idx] as f64 - modelled).powi(2), t_model + modelled * modelled);
                 if setting.emission_nm == li {
                     (e_diag, t_diag, n_diag) = (e_diag + error, t_diag + truth * truth, n_diag + 1);
@@ -876,8 +934,8 @@ fn truth_errors(
         // Error left in the pairs next to the diagonal, relative to the reflection that leaks
         // into them: what crosstalk correction has not removed.
         ("crosstalk_residual", ratio(e_cross, t_cross)),
-        // Against what the samples claim to hold: R, plus the recorded leak where it was left in
-        // (the accuracy a reconstruction that models the leak can build on).
+        // Against what the samples claim to hold: R, or its passband response, or R plus the
+        // recorded leak where it was left in (what a reconstruction that models it builds on).
         ("rel_rmse_as_recorded", ratio(e_model, t_model)),
     ]
 }

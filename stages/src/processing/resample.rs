@@ -339,6 +339,8 @@ mod tests {
             crosstalk_ratio: vec![],
             leak_coefficient: vec![],
             leak_without_diagonal: vec![],
+            rectified: vec![],
+            passband_response: vec![],
             acquisition_hours: None,
         };
         let n = value.len();

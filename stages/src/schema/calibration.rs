@@ -31,4 +31,15 @@ pub struct CalibrationInfo {
     /// Hours the capture took, when the dataset says.
     #[serde(default)]
     pub acquisition_hours: Option<f64>,
+    /// Per setting: its value is the bandpass-rectified R of its own pair (every pair was
+    /// measured at its angle; see `processing/bandpass.rs`).
+    #[serde(default)]
+    pub rectified: Vec<bool>,
+    /// Per setting not rectified: what its value is of the rectified R, as terms (index of a pair
+    /// in `spectra::all_pairs` order, weight): value = Σ weight·R[pair] — the passband-weighted
+    /// reflection and whatever leak was left in or removed pair by pair. Empty where the
+    /// value is R of the setting's own pair (rectified, LED settings, or no rectifier). When it
+    /// is given it supersedes `leak_coefficient`.
+    #[serde(default)]
+    pub passband_response: Vec<Vec<(usize, f64)>>,
 }

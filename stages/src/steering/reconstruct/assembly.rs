@@ -109,6 +109,15 @@ impl<'s, 'a> SamplesWriter<'s, 'a> {
                 flags => flags.iter().copied().chain(std::iter::repeat_n(false, added)).collect(),
             },
             acquisition_hours: dense.info.acquisition_hours.zip(sparse.info.acquisition_hours).map(|(a, b)| a + b),
+            // Reconstructed settings are R of their own pair in the basis's units.
+            rectified: match dense.info.rectified.as_slice() {
+                [] => vec![],
+                flags => flags.iter().copied().chain(std::iter::repeat_n(false, added)).collect(),
+            },
+            passband_response: match dense.info.passband_response.as_slice() {
+                [] => vec![],
+                terms => terms.iter().cloned().chain(std::iter::repeat_n(vec![], added)).collect(),
+            },
         };
         Ok(Artifact::new("samples")
             .with_data("value.npy", self.value.finish()?)

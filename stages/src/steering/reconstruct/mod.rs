@@ -53,7 +53,8 @@ pub struct ReconstructParams {
     pub regularization: Regularization,
     /// Threshold of the pseudo-inverse, relative to the largest singular value of P.
     pub rcond: f64,
-    /// Model the crosstalk leak calibration recorded in pairs whose diagonal was not measured.
+    /// Model what calibration recorded of each measured value: its passband response (where the
+    /// basis is rectified) or the crosstalk leak left in where the diagonal was not measured.
     pub model_crosstalk: bool,
     /// Pixels whose half vector is within this angle of the normal form the specular region of
     /// the PSNR metrics.
@@ -156,12 +157,14 @@ impl StageKind for Reconstruct {
         let mut truth = material.is_some().then(|| Comparer::new(params, evaluation_angle, &truth_at));
         let mut versus_reference = reference.is_some().then(|| Comparer::new(params, evaluation_angle, &reference_at));
         let mut output = SamplesWriter::create(ctx, &basis, &dense, &sparse)?;
+        // The basis was computed from the dense samples: rectified there, it is in rectified units.
+        let basis_rectified = dense.info.rectified.iter().any(|&r| r);
         let mut angles = vec![];
         for (a, &angle) in sparse.info.angles_deg.iter().enumerate() {
             if ctx.cancelled() {
                 return Err(StageError::Cancelled);
             }
-            let model = AngleModel::new(&basis, &sparse, a, params)?;
+            let model = AngleModel::new(&basis, &sparse, a, params, basis_rectified)?;
             let reconstructed = reconstruct_angle(&basis, &sparse, a, angle, &model);
             for comparer in truth.iter_mut().chain(versus_reference.iter_mut()) {
                 comparer.add(&basis, &sparse, a, &reconstructed);

@@ -16,9 +16,16 @@ const PIXEL_BLOCK: usize = 4096;
 pub(super) struct Measurement {
     pub setting: usize,
     pub row: usize,
-    /// The leak beyond the basis's: value = R_row + leak·R_diagonal.
-    pub leak: f64,
-    pub diagonal: Option<usize>,
+    /// What the value is of the basis's pairs: value = Σ weight·R[basis row]. `[(row, 1)]` for a
+    /// value that is its own pair's R; otherwise the passband response calibration recorded
+    /// (or, without one, R_row + c·R_diagonal for a leak left in beyond the basis's).
+    pub terms: Vec<(usize, f64)>,
+}
+
+impl Measurement {
+    fn is_plain(&self) -> bool {
+        self.terms.len() == 1 && self.terms[0] == (self.row, 1.0)
+    }
 }
 
 /// The solver of one sparse angle: G = B·P⁺ and offset = mean − G·mean_P, in the basis's space.
@@ -40,7 +47,9 @@ impl AngleModel {
         sparse: &Samples,
         angle: usize,
         params: &ReconstructParams,
+        basis_rectified: bool,
     ) -> Result<AngleModel, StageError> {
+        let pairs = crate::acquisition::spectra::all_pairs();
         let angle_deg = sparse.info.angles_deg[angle];
         let (mut measurements, mut unused_settings) = (vec![], 0);
         for (s, setting) in sparse.info.settings.iter().enumerate() {
@@ -54,6 +63,25 @@ impl AngleModel {
             let diagonal = basis.index_of(setting.excitation, setting.excitation.wavelength());
             let recorded = sparse.info.leak_coefficient.get(s).copied().unwrap_or(0.0);
             let leak = if params.model_crosstalk && diagonal.is_some() { recorded - basis.leak[row] } else { 0.0 };
+            // The passband response is in rectified units: it applies when the basis is too.
+            let response = sparse
+                .info
+                .passband_response
+                .get(s)
+                .filter(|r| !r.is_empty() && basis_rectified && params.model_crosstalk);
+            let response_terms: Option<Vec<(usize, f64)>> = response.and_then(|r| {
+                r.iter()
+                    .map(|&(pair, w)| {
+                        let p = pairs.get(pair)?;
+                        basis.index_of(p.excitation, p.emission).map(|row| (row, w))
+                    })
+                    .collect()
+            });
+            let terms = match (response_terms, diagonal) {
+                (Some(terms), _) => terms,
+                (None, Some(d)) if leak != 0.0 => vec![(row, 1.0), (d, leak)],
+                _ => vec![(row, 1.0)],
+            };
             let pixels = &sparse.valid[s * sparse.pixels..(s + 1) * sparse.pixels];
             if !pixels.contains(&1) {
                 return Err(StageError::Input {
@@ -65,7 +93,7 @@ impl AngleModel {
                     ),
                 });
             }
-            measurements.push(Measurement { setting: s, row, leak, diagonal });
+            measurements.push(Measurement { setting: s, row, terms });
         }
         if measurements.is_empty() {
             return Err(StageError::Input {
@@ -76,14 +104,11 @@ impl AngleModel {
             });
         }
         let effective = Mat::<f64>::from_fn(measurements.len(), basis.k, |j, l| {
-            let m = &measurements[j];
-            basis.row(m.row)[l] + m.diagonal.map_or(0.0, |d| m.leak * basis.row(d)[l])
+            measurements[j].terms.iter().map(|&(t, w)| w * basis.row(t)[l]).sum()
         });
-        let effective_mean: Vec<f64> = measurements
-            .iter()
-            .map(|m| basis.mean[m.row] + m.diagonal.map_or(0.0, |d| m.leak * basis.mean[d]))
-            .collect();
-        let nonlinear = basis.saturated && measurements.iter().any(|m| m.leak != 0.0);
+        let effective_mean: Vec<f64> =
+            measurements.iter().map(|m| m.terms.iter().map(|&(t, w)| w * basis.mean[t]).sum()).collect();
+        let nonlinear = basis.saturated && measurements.iter().any(|m| !m.is_plain());
         // The leak-free start of the nonlinear case uses P itself; the linear case is exact with
         // the leak rows.
         let start = if nonlinear {
@@ -398,7 +423,7 @@ fn solve_pixel(basis: &Basis, sparse: &Samples, model: &AngleModel, p: usize) ->
 }
 
 /// The saturated basis with leaking pairs: minimise Σ_j (sat(m_j) − sat(F_j(w)))² with
-/// F_j = desat(μ_j + B_j·w) + c_j·desat(μ_d + B_d·w), from the leak-free solution. Returns the
+/// F_j = Σ_t c_t·desat(μ_t + B_t·w) over the measurement's terms, from the leak-free solution. Returns the
 /// latent weights, the gain B·J⁺ at the solution (for the variance), and the iterations.
 fn gauss_newton(basis: &Basis, model: &AngleModel, transformed: &[f64]) -> (Option<Vec<f64>>, Option<Mat<f64>>, usize) {
     let k = basis.k;
@@ -413,14 +438,12 @@ fn gauss_newton(basis: &Basis, model: &AngleModel, transformed: &[f64]) -> (Opti
         let mut residual = vec![0.0; m];
         let mut jacobian = Mat::<f64>::zeros(m, k);
         for (j, x) in model.measurements.iter().enumerate() {
-            let y = basis.mean[x.row] + dot(basis.row(x.row), &w);
-            let (mut f, mut df): (f64, Vec<f64>) =
-                (desaturate(y), basis.row(x.row).iter().map(|b| b * basis.inverse_slope(y)).collect());
-            if let (Some(d), true) = (x.diagonal, x.leak != 0.0) {
-                let yd = basis.mean[d] + dot(basis.row(d), &w);
-                f += x.leak * desaturate(yd);
+            let (mut f, mut df) = (0.0, vec![0.0; k]);
+            for &(t, c) in &x.terms {
+                let y = basis.mean[t] + dot(basis.row(t), &w);
+                f += c * desaturate(y);
                 for (l, dl) in df.iter_mut().enumerate() {
-                    *dl += x.leak * basis.inverse_slope(yd) * basis.row(d)[l];
+                    *dl += c * basis.inverse_slope(y) * basis.row(t)[l];
                 }
             }
             residual[j] = transformed[j] - saturate(f);

@@ -72,27 +72,41 @@ impl Synthetic {
 
 /// Samples of the given pairs (basis rows) at the given angles; `leak[j]` adds c·R_ii.
 fn samples(basis: &Synthetic, angles: &[f64], first_angle: usize, rows: &[usize], leak: &[f64]) -> Artifact {
-    let (mut settings, mut angle_index, mut leaks, mut value) = (vec![], vec![], vec![], vec![]);
+    let terms: Vec<Vec<(usize, f64)>> = rows
+        .iter()
+        .zip(leak)
+        .map(|(&r, &c)| {
+            let pair = basis.pairs[r];
+            let diagonal = basis.row_of(pair.excitation.wavelength(), pair.excitation.wavelength());
+            std::iter::once((r, 1.0)).chain(diagonal.map(|d| (d, c))).collect()
+        })
+        .collect();
+    let mut info_and_arrays = samples_of_terms(basis, angles, first_angle, rows, &terms);
+    info_and_arrays.0.leak_coefficient = angles.iter().flat_map(|_| leak.iter().copied()).collect();
+    artifact_of(info_and_arrays)
+}
+
+/// Samples whose value at (angle, pixel) is Σ weight·truth(row) over each measured row's terms.
+fn samples_of_terms(
+    basis: &Synthetic,
+    angles: &[f64],
+    first_angle: usize,
+    rows: &[usize],
+    terms: &[Vec<(usize, f64)>],
+) -> (CalibrationInfo, Vec<f32>) {
+    let (mut settings, mut angle_index, mut value) = (vec![], vec![], vec![]);
     for (a, &angle) in angles.iter().enumerate() {
         for (j, &r) in rows.iter().enumerate() {
             let pair = basis.pairs[r];
             settings.push(Setting { angle_deg: angle, excitation: pair.excitation, emission_nm: pair.emission });
             angle_index.push(a);
-            leaks.push(leak[j]);
-            let diagonal = basis.row_of(pair.excitation.wavelength(), pair.excitation.wavelength());
-            value.extend((0..PIXELS).map(|p| {
-                let t = |row| basis.truth(first_angle + a, p, row);
-                (t(r) + diagonal.map_or(0.0, |d| leak[j] * t(d))) as f32
-            }));
+            value
+                .extend((0..PIXELS).map(|p| {
+                    terms[j].iter().map(|&(t, w)| w * basis.truth(first_angle + a, p, t)).sum::<f64>() as f32
+                }));
         }
     }
     let n = settings.len();
-    let directions: Vec<f32> = (0..angles.len() * PIXELS)
-        .flat_map(|i| {
-            let x = 0.1 * (i % PIXELS) as f32;
-            [x, 0.0, (1.0 - x * x).sqrt()]
-        })
-        .collect();
     let info = CalibrationInfo {
         units: String::new(),
         settings,
@@ -102,24 +116,50 @@ fn samples(basis: &Synthetic, angles: &[f64], first_angle: usize, rows: &[usize]
         material: None,
         scale: vec![1.0; n],
         crosstalk_ratio: vec![0.0; n],
-        leak_coefficient: leaks,
+        leak_coefficient: vec![0.0; n],
         leak_without_diagonal: vec![],
+        rectified: vec![],
+        passband_response: vec![],
         acquisition_hours: Some(angles.len() as f64 * rows.len() as f64 * 0.01),
     };
+    (info, value)
+}
+
+fn artifact_of((info, value): (CalibrationInfo, Vec<f32>)) -> Artifact {
+    let (n, angles) = (info.settings.len(), info.angles_deg.len());
+    let directions: Vec<f32> = (0..angles * PIXELS)
+        .flat_map(|i| {
+            let x = 0.1 * (i % PIXELS) as f32;
+            [x, 0.0, (1.0 - x * x).sqrt()]
+        })
+        .collect();
     Artifact::new("samples")
         .with_npy("value.npy", &Array::new(vec![n, 1, PIXELS], value))
         .with_npy("variance.npy", &Array::new(vec![n, 1, PIXELS], vec![1e-8f32; n * PIXELS]))
         .with_npy("valid.npy", &Array::new(vec![n, 1, PIXELS], vec![1u8; n * PIXELS]))
-        .with_npy("wi.npy", &Array::new(vec![angles.len(), 1, PIXELS, 3], directions.clone()))
-        .with_npy("wo.npy", &Array::new(vec![angles.len(), 1, PIXELS, 3], directions))
+        .with_npy("wi.npy", &Array::new(vec![angles, 1, PIXELS, 3], directions.clone()))
+        .with_npy("wo.npy", &Array::new(vec![angles, 1, PIXELS, 3], directions))
         .with_json("calibration.json", &info)
 }
 
 fn run(basis: &Synthetic, sparse: Artifact, params: &ReconstructParams) -> Result<Outputs, StageError> {
+    run_with_dense(basis, sparse, params, false)
+}
+
+/// As `run`, the dense samples flagged rectified (or not).
+fn run_with_dense(
+    basis: &Synthetic,
+    sparse: Artifact,
+    params: &ReconstructParams,
+    rectified: bool,
+) -> Result<Outputs, StageError> {
     let all: Vec<usize> = (0..basis.pairs.len()).collect();
+    let own: Vec<Vec<(usize, f64)>> = all.iter().map(|&r| vec![(r, 1.0)]).collect();
+    let mut dense = samples_of_terms(basis, &[40.0], 0, &all, &own);
+    dense.0.rectified = vec![rectified; all.len()];
     let mut inputs = Inputs::default();
     inputs.artifacts.insert("basis".into(), basis.artifact());
-    inputs.artifacts.insert("dense".into(), samples(basis, &[40.0], 0, &all, &vec![0.0; all.len()]));
+    inputs.artifacts.insert("dense".into(), artifact_of(dense));
     inputs.artifacts.insert("sparse".into(), sparse);
     Reconstruct::run(params, &inputs, &TestContext)
 }
@@ -170,6 +210,40 @@ fn crosstalk_leak_is_modelled_in_both_spaces_and_matters() {
         let naive =
             worst_error(&basis, &run(&basis, samples(&basis, &[60.0, 80.0], 1, &rows, &leak), &ignored).unwrap(), 2);
         assert!(naive > 100.0 * error.max(1e-9), "ignoring the leak costs accuracy: {naive} vs {error}");
+    }
+}
+
+/// Sparse values that are passband-weighted views of R (a diagonal blurred into its neighbours'
+/// reflectance, a fluorescent pair with a leak split over two diagonals): with the response
+/// recorded and a rectified basis, recovered exactly in both spaces; ignored, they cost accuracy;
+/// with a basis that is not rectified, the response does not apply.
+#[test]
+fn passband_responses_are_modelled_where_the_basis_is_rectified() {
+    for saturated in [false, true] {
+        let basis = Synthetic::new(3, saturated);
+        let d = |nm: f64| basis.row_of(nm, nm).unwrap();
+        let rows = [d(480.0), basis.row_of(420.0, 480.0).unwrap(), basis.row_of(500.0, 520.0).unwrap(), 120, 169];
+        let terms = vec![
+            vec![(d(460.0), 0.04), (d(480.0), 0.9), (d(500.0), 0.06)],
+            vec![(rows[1], 1.0)],
+            vec![(rows[2], 1.0), (d(500.0), 0.05), (d(520.0), 0.04)],
+            vec![(120, 1.0)],
+            vec![(169, 1.0)],
+        ];
+        let sparse = || {
+            let (mut info, value) = samples_of_terms(&basis, &[60.0, 80.0], 1, &rows, &terms);
+            info.passband_response = [&terms, &terms].into_iter().flatten().cloned().collect();
+            artifact_of((info, value))
+        };
+        let modelled = run_with_dense(&basis, sparse(), &ReconstructParams::default(), true).unwrap();
+        let error = worst_error(&basis, &modelled, 2);
+        assert!(error < 1e-5, "saturated = {saturated}: {error}");
+        let ignored = ReconstructParams { model_crosstalk: false, ..Default::default() };
+        let naive = worst_error(&basis, &run_with_dense(&basis, sparse(), &ignored, true).unwrap(), 2);
+        assert!(naive > 100.0 * error.max(1e-9), "ignoring the response costs accuracy: {naive} vs {error}");
+        let unrectified =
+            worst_error(&basis, &run_with_dense(&basis, sparse(), &ReconstructParams::default(), false).unwrap(), 2);
+        assert!((unrectified - naive).abs() < 1e-9, "an unrectified basis does not take it: {unrectified} vs {naive}");
     }
 }
 
