@@ -14,8 +14,12 @@ use std::process::Command;
 /// 96–128 MB with this design (tried in 32 MB steps; the margin covers allocator and
 /// thread-count variation). The whole-artifact design needed 96–128 MB for the merges and
 /// calibrations too at this size (their fixed cost dominates), but 576–640 MB for
-/// `reconstruct`, which held every reconstructed angle and encoded copies of the output.
-const HEAP_LIMIT_MB: u64 = 192;
+/// `reconstruct`, which held every reconstructed angle and encoded copies of the output. The
+/// limit counts reserved, not touched, memory: in debug builds the allocator's 64 MiB
+/// reservations made `sparse_calibrated` fail at 192 MB in two runs out of four (2026-12-18, once
+/// calibration built its bandpass rectifier), while alone it passes at 128 MB; 256 MB keeps the
+/// margin and stays far below the old design's 576–640 MB.
+const HEAP_LIMIT_MB: u64 = 256;
 
 fn main_job_at_64(store: &str, extra: &[&str]) -> Vec<String> {
     let mut args = common::main_job_args(store, &[]);

@@ -7,6 +7,7 @@ use crate::acquisition::devices::{
     RawFrame, Rig, SessionPlan, Turntable,
 };
 use crate::acquisition::geometry::Setup;
+use crate::acquisition::instrument::Instrument;
 use crate::acquisition::material_spec;
 use crate::acquisition::materials::{self, Material};
 use crate::acquisition::replay::ReplayRig;
@@ -76,6 +77,11 @@ pub struct CaptureParams {
     pub fault_fail_after_frames: u64,
     /// Write the ground truth (virtual device): `truth/rates.npy`.
     pub truth: bool,
+    /// The virtual rig's optics deviate from their datasheet as drawn from this seed (filter
+    /// centres ±2 nm, widths ±5 %, lamp and QE shapes ±3 %; see `instrument.rs`); the dataset
+    /// records the datasheet. Give the sample and the Spectralon capture the same seed: they are
+    /// the same instrument. None: exactly the datasheet.
+    pub instrument_seed: Option<u64>,
 }
 
 impl Default for CaptureParams {
@@ -98,6 +104,7 @@ impl Default for CaptureParams {
             fault_timeout_every: 0,
             fault_fail_after_frames: 0,
             truth: true,
+            instrument_seed: None,
         }
     }
 }
@@ -127,6 +134,7 @@ impl CaptureParams {
             ("fault_timeout_every", self.fault_timeout_every != d.fault_timeout_every),
             ("fault_fail_after_frames", self.fault_fail_after_frames != d.fault_fail_after_frames),
             ("truth", self.truth != d.truth),
+            ("instrument_seed", self.instrument_seed != d.instrument_seed),
         ];
         differs.into_iter().filter(|(_, differs)| *differs).map(|(name, _)| name).collect()
     }
@@ -498,7 +506,9 @@ fn capture_virtual(params: &CaptureParams, inputs: &Inputs, ctx: &dyn Context) -
     let setup = Setup::new(params.width, params.height);
     let faults =
         Faults { timeout_every: params.fault_timeout_every, fail_after_frames: params.fault_fail_after_frames };
-    let rig = VirtualRig::new(Simulator::new(material, setup, params.sensor, params.seed), faults);
+    let instrument = params.instrument_seed.map_or_else(Instrument::nominal, Instrument::deviating);
+    let rig =
+        VirtualRig::new(Simulator::with_instrument(material, setup, params.sensor, params.seed, instrument), faults);
     let (mut camera, mut excitation, mut emission, mut turntable) = rig.devices();
     let devices = Devices {
         camera: camera.id(),

@@ -5,6 +5,7 @@ pub mod capture;
 pub mod devices;
 pub mod geometry;
 pub mod import_reradiation;
+pub mod instrument;
 pub mod material_spec;
 pub mod materials;
 pub mod merl;

@@ -12,6 +12,7 @@ use crate::acquisition::devices::{
     Camera, DeviceError, EmissionFilter, ExcitationSource, MeterReading, RawFrame, Turntable,
 };
 use crate::acquisition::geometry::Setup;
+use crate::acquisition::instrument::Instrument;
 use crate::acquisition::materials::{AngularTerms, Layer, Material};
 use crate::acquisition::sensor::SensorModel;
 use crate::acquisition::spectra::{self, Excitation, Spectrum, GRID_LEN};
@@ -58,6 +59,8 @@ pub struct Simulator {
     pub setup: Setup,
     pub sensor: SensorModel,
     pub seed: u64,
+    /// The optics as built (datasheet or deviating from it).
+    pub instrument: Instrument,
     scale: f64,
     /// The pixel terms of the angle last asked for. One angle only: a session takes an angle's
     /// frames together, and keeping every angle grew memory by 12 MB per angle at 512².
@@ -91,6 +94,18 @@ fn layer_integrals(layer: &Layer, excitation: &Spectrum, response: &Spectrum) ->
 
 impl Simulator {
     pub fn new(material: Material, setup: Setup, sensor: SensorModel, seed: u64) -> Simulator {
+        Simulator::with_instrument(material, setup, sensor, seed, Instrument::nominal())
+    }
+
+    /// As `new`, with the given optics. The rate scale stays the datasheet's, so that a deviating
+    /// instrument is brighter or dimmer where its optics are.
+    pub fn with_instrument(
+        material: Material,
+        setup: Setup,
+        sensor: SensorModel,
+        seed: u64,
+        instrument: Instrument,
+    ) -> Simulator {
         let excitation = spectra::excitation_spectrum(Excitation::Band(560.0));
         let reference = excitation.times(&photon_response(560.0)).integral() * 0.99 / std::f64::consts::PI;
         Simulator {
@@ -98,6 +113,7 @@ impl Simulator {
             setup,
             sensor,
             seed,
+            instrument,
             scale: REFERENCE_RATE / reference,
             geometry: Mutex::new(None),
             spectral: Mutex::new(HashMap::new()),
@@ -136,8 +152,8 @@ impl Simulator {
         if let Some(cached) = self.spectral.lock().unwrap().get(&key) {
             return cached.clone();
         }
-        let e = spectra::excitation_spectrum(excitation);
-        let r = photon_response(emission_nm);
+        let e = self.instrument.excitation(excitation);
+        let r = self.instrument.response(emission_nm);
         let integrals = Arc::new(Integrals {
             flat: e.times(&r).integral(),
             layers: self.material.layers().iter().map(|(l, _)| layer_integrals(l, &e, &r)).collect(),

@@ -943,6 +943,7 @@ fn truth_errors(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::acquisition::instrument::Instrument;
     use crate::acquisition::sensor::SensorModel;
     use crate::acquisition::virtual_rig::Simulator;
 
@@ -953,7 +954,17 @@ mod tests {
 
     /// Noise-free merged (excitation, emission) pairs at one angle.
     fn merged_pairs(material: &str, setup: Setup, pairs: &[(f64, f64)]) -> Merged<'static> {
-        let sim = Simulator::new(materials::by_name(material).unwrap(), setup, SensorModel::default(), 1);
+        merged_pairs_with(material, setup, pairs, Instrument::nominal())
+    }
+
+    fn merged_pairs_with(
+        material: &str,
+        setup: Setup,
+        pairs: &[(f64, f64)],
+        instrument: Instrument,
+    ) -> Merged<'static> {
+        let library = materials::by_name(material).unwrap();
+        let sim = Simulator::with_instrument(library, setup, SensorModel::default(), 1, instrument);
         let settings: Vec<Setting> = pairs
             .iter()
             .map(|&(e, o)| Setting { angle_deg: 60.0, excitation: Excitation::Band(e), emission_nm: o })
@@ -1008,6 +1019,29 @@ mod tests {
             variance: m.variance.clone(),
             valid: m.valid.clone(),
             pixels: m.pixels,
+        }
+    }
+
+    /// The same, with the instrument off its datasheet (three draws; the dataset records the
+    /// datasheet). Measured noise-free, pair by pair → rectified: near-diagonal 13.5–13.8 % →
+    /// 6.4–11.6 % (fluorescent yellow), 23–29 % → 8.4–11.4 % (orange); diagonal 0.74–1.52 % →
+    /// 0.58–1.35 %; far 4.7–5.9 % either way, against 1.4–2.1 % on the datasheet rig: the
+    /// fluorescence scale ∫E·∫R/w comes from the nominal passbands, which the Spectralon's
+    /// diagonal cannot correct (it measures ∫E·R). That gap is what a self-calibration of the
+    /// passbands from the Spectralon's leak pattern would close; this test pins where it stands.
+    #[test]
+    fn a_deviating_instrument_keeps_the_rectification_gain_and_shows_the_datasheet_gap() {
+        let off = CalibrateParams { bandpass_rectification: false, ..CalibrateParams::default() };
+        for seed in [7, 8, 9] {
+            let instrument = Instrument::deviating(seed);
+            for material in ["fluorescent_yellow", "fluorescent_orange"] {
+                let before = class_errors_with(material, &off, &instrument);
+                let after = class_errors_with(material, &CalibrateParams::default(), &instrument);
+                let context = format!("seed {seed} {material}: {before:?} → {after:?}");
+                assert!(after[1] < 0.9 * before[1] && after[1] < 0.14, "{context}");
+                assert!(after[0] < before[0] && after[0] < 0.016, "{context}");
+                assert!((0.04..0.07).contains(&after[2]), "{context}");
+            }
         }
     }
 
@@ -1071,11 +1105,15 @@ mod tests {
     /// calibrated values of all 170 pairs against `band_matrix_at` (the simulator integrates the
     /// continuous spectra through the filters; the truth box-averages them: independent paths).
     fn class_errors(material: &str, params: &CalibrateParams) -> [f64; 3] {
+        class_errors_with(material, params, &Instrument::nominal())
+    }
+
+    fn class_errors_with(material: &str, params: &CalibrateParams, instrument: &Instrument) -> [f64; 3] {
         let setup = Setup::new(32, 32);
         let pairs: Vec<(f64, f64)> =
             spectra::all_pairs().iter().map(|p| (p.excitation.wavelength(), p.emission)).collect();
-        let reference = merged_pairs("spectralon", setup, &pairs);
-        let sample = merged_pairs(material, setup, &pairs);
+        let reference = merged_pairs_with("spectralon", setup, &pairs, instrument.clone());
+        let sample = merged_pairs_with(material, setup, &pairs, instrument.clone());
         let truth = materials::by_name(material).unwrap();
         let (_, value, valid) = calibrate(&sample, &reference, params);
         let pixels = Geometry::new(setup, &[60.0]).angle(0);
