@@ -128,7 +128,7 @@ fn basis_fractions(spectrum: &Spectrum, basis: &[Spectrum]) -> Vec<f64> {
 }
 
 /// (excitation band index, emission band index) of each of the 170 pairs.
-fn pair_indices() -> Vec<(usize, usize)> {
+pub fn pair_indices() -> Vec<(usize, usize)> {
     let (excitation, emission) = (spectra::excitation_bands(), spectra::emission_bands());
     spectra::all_pairs()
         .iter()

@@ -18,6 +18,11 @@
 //! band's diagonal pair (400 → 400 nm) was measured at the same angle, it stands in for the
 //! missing one (the Spectralon's ratio to it gives the leak); elsewhere the leak stays in, and
 //! `leak_without_diagonal` says so, so that selection can avoid the pair.
+//!
+//! Where every pair was measured at an angle, all of that is replaced by one solve per pixel:
+//! bandpass rectification (`bandpass.rs`), which also undoes the passbands' weighting of the
+//! reflectance. Elsewhere each setting records its `passband_response`, what its value is of the
+//! rectified R, for reconstruction to model.
 
 use crate::acquisition::geometry::{PixelSample, Setup};
 use crate::acquisition::materials::{self, dot, normalize, Vec3};
@@ -81,7 +86,7 @@ pub struct Calibrate;
 impl StageKind for Calibrate {
     const KIND: &'static str = "calibrate";
     const VERSION: u32 = 5;
-    const DESCRIPTION: &'static str = "Turns merged signal into calibrated bispectral samples with directions (Spectralon reference, crosstalk correction, reciprocity check).";
+    const DESCRIPTION: &'static str = "Turns merged signal into calibrated bispectral samples with directions (Spectralon reference, bandpass rectification where every pair was measured, crosstalk correction, reciprocity check).";
     type Params = CalibrateParams;
 
     fn inputs() -> Vec<Port> {
@@ -844,14 +849,7 @@ fn truth_errors(
     let emission = spectra::emission_bands();
     let excitation = spectra::excitation_bands();
     // (emission row, excitation column) of each pair in `all_pairs` order.
-    let grid: Vec<(usize, usize)> = spectra::all_pairs()
-        .iter()
-        .map(|p| {
-            let o = emission.iter().position(|&x| x == p.emission).expect("grid");
-            let i = excitation.iter().position(|&x| x == p.excitation.wavelength()).expect("grid");
-            (o, i)
-        })
-        .collect();
+    let grid: Vec<(usize, usize)> = bandpass::pair_indices().into_iter().map(|(i, o)| (o, i)).collect();
     let (mut e_diag, mut t_diag, mut e_off, mut t_off, mut e_cross, mut t_cross) =
         (0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0f64);
     let (mut e_far, mut t_far) = (0.0f64, 0.0f64);
