@@ -649,13 +649,24 @@ fn per_sphere_stats(map: &[f64], surface: &[i32], spheres: usize) -> Vec<[f64; 2
         .collect()
 }
 
+/// Every pixel's luminance Y: its emission bands weighted by the CIE ȳ band weights.
+pub fn luminance(image: &Image) -> Vec<f32> {
+    let weights = colour::band_xyz_weights();
+    image
+        .radiance
+        .iter()
+        .map(|r| (0..colour::EMISSION_BANDS).map(|o| r[o] * weights[o][1]).sum::<f64>() as f32)
+        .collect()
+}
+
 /// Median over object pixels of the standard error of luminance relative to luminance.
 pub fn relative_noise(image: &Image, mask: &[bool]) -> f64 {
     let weights = colour::band_xyz_weights();
+    let luminance = luminance(image);
     let mut ratios: Vec<f64> = (0..image.radiance.len())
         .filter(|&p| mask[p])
         .filter_map(|p| {
-            let y: f64 = (0..colour::EMISSION_BANDS).map(|o| image.radiance[p][o] * weights[o][1]).sum();
+            let y = luminance[p] as f64;
             // Bands are estimated from the same samples; the luminance variance is bounded by the
             // correlated sum of band standard errors.
             let se: f64 = (0..colour::EMISSION_BANDS).map(|o| image.variance[p][o].sqrt() * weights[o][1]).sum();

@@ -27,7 +27,7 @@ mod solver;
 #[cfg(test)]
 mod tests;
 
-pub use solver::{stabilized_pinv, LinearReconstruction, Pseudoinverse};
+pub use solver::{eq8_over_pixels, stabilized_pinv, LinearReconstruction, PairRows, PixelMeasurements, Pseudoinverse};
 
 use accounting::AcquisitionHours;
 use assembly::SamplesWriter;

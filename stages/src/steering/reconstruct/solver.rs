@@ -164,6 +164,11 @@ impl LinearReconstruction {
         Ok(LinearReconstruction { gain, offset, inverse })
     }
 
+    /// Eq. 8 at many pixels at once (see [`eq8_over_pixels`]).
+    pub fn apply_pixels(&self, input: &PixelMeasurements, out: PairRows) -> Vec<usize> {
+        eq8_over_pixels(&self.gain, &self.offset, input, out)
+    }
+
     pub fn apply(&self, measured: &[f64]) -> Vec<f64> {
         (0..self.offset.len())
             .map(|r| self.offset[r] + measured.iter().enumerate().map(|(j, m)| self.gain[(r, j)] * m).sum::<f64>())
@@ -300,12 +305,9 @@ fn solve_by_pixel(
     (iterations, invalid_inputs)
 }
 
-/// The linear, unsaturated case of Eq. 8 (the default): value = offset + G·m and variance =
-/// (G∘G)·σ², evaluated pair by pair (in parallel over pairs, each writing its own row of the
-/// output in place) over chunks of pixels, so that the inner loop runs over pixels with no
-/// reduction to reorder and the compiler vectorises it. The operations are those of
-/// `solve_pixel`, in the same order, so the results are bit-identical to it. Returns the pixels
-/// with some measured pair valid but not all (or a result that is not finite).
+/// The linear, unsaturated case of Eq. 8 (the default), by [`eq8_over_pixels`]: bit-identical
+/// to `solve_pixel`. Returns the pixels with some measured pair valid but not all (or a result
+/// that is not finite).
 fn solve_linear_by_pair(sparse: &Samples, angle: usize, model: &AngleModel, arrays: &mut AngleArrays) -> usize {
     let AngleArrays { value, variance, valid } = arrays;
     let pixels = sparse.pixels;
@@ -325,48 +327,11 @@ fn solve_linear_by_pair(sparse: &Samples, angle: usize, model: &AngleModel, arra
             variances[j][p] = var;
         }
     }
-    let not_finite: Vec<Vec<usize>> = value
-        .par_chunks_mut(pixels)
-        .zip(variance.par_chunks_mut(pixels))
-        .zip(valid.par_chunks_mut(pixels))
-        .enumerate()
-        .map(|(c, ((values, vars), valids))| {
-            let gain: Vec<f64> = (0..m).map(|j| model.gain[(c, j)]).collect();
-            // (1·g·1)² in `solve_pixel`: the same bits as g·g.
-            let gain_squared: Vec<f64> = gain.iter().map(|g| g * g).collect();
-            let mut not_finite = vec![];
-            const CHUNK: usize = 1024;
-            // Sums start at −0.0, as `Iterator::sum` does (x + −0.0 is x for every x, zeros too).
-            let (mut y, mut s2) = ([-0.0f64; CHUNK], [-0.0f64; CHUNK]);
-            for start in (0..pixels).step_by(CHUNK) {
-                let len = CHUNK.min(pixels - start);
-                y[..len].fill(-0.0);
-                s2[..len].fill(-0.0);
-                for j in 0..m {
-                    let (t, var) = (&measured[j][start..start + len], &variances[j][start..start + len]);
-                    for i in 0..len {
-                        y[i] += gain[j] * t[i];
-                        s2[i] += gain_squared[j] * var[i];
-                    }
-                }
-                for i in 0..len {
-                    let p = start + i;
-                    if usable[p] {
-                        let v = model.offset[c] + y[i];
-                        if !v.is_finite() {
-                            not_finite.push(p);
-                        }
-                        values[p] = v as f32;
-                        vars[p] = s2[i] as f32;
-                        valids[p] = 1;
-                    }
-                }
-            }
-            not_finite
-        })
-        .collect();
+    let input = PixelMeasurements { value: &measured, variance: &variances, usable: &usable };
+    let rows = PairRows { value: &mut value[..], variance: &mut variance[..], valid: &mut valid[..] };
+    let not_finite = eq8_over_pixels(&model.gain, &model.offset, &input, rows);
     // A pixel with any pair not finite is invalid in every pair, as in `solve_pixel`.
-    let mut dropped: Vec<usize> = not_finite.into_iter().flatten().collect();
+    let mut dropped = not_finite;
     dropped.sort_unstable();
     dropped.dedup();
     for &p in &dropped {
@@ -377,6 +342,169 @@ fn solve_linear_by_pair(sparse: &Samples, angle: usize, model: &AngleModel, arra
     }
     let unusable = (0..pixels).filter(|&p| !usable[p] && measured_somewhere[p] && has_geometry[p]).count();
     dropped.len() + unusable
+}
+
+/// Measurements at many pixels: row j of `value` and `variance` is measurement j at every pixel;
+/// `usable` marks the pixels where every measurement is valid and finite.
+pub struct PixelMeasurements<'a> {
+    pub value: &'a [Vec<f64>],
+    pub variance: &'a [Vec<f64>],
+    pub usable: &'a [bool],
+}
+
+/// Output rows, pairs × pixels; unusable pixels are written as invalid (0, ∞, 0).
+pub struct PairRows<'a> {
+    pub value: &'a mut [f32],
+    pub variance: &'a mut [f32],
+    pub valid: &'a mut [u8],
+}
+
+/// Pixels a worker solves together: its measurements (m × 2 × 8 KiB) stay in cache while it
+/// runs through every pair, so each input is read from memory once, not once per pair.
+const PIXEL_CHUNK: usize = 1024;
+
+/// Eq. 8 of the linear case over many pixels: value = offset + G·m and variance = (G∘G)·σ².
+/// Parallel over chunks of pixels; within a chunk, pair by pair, with the inner loop over pixels
+/// (no reduction to reorder, so it vectorises), in the order `solve_pixel` uses: the results are
+/// bit-identical to it and to any thread count. Returns the usable pixels whose value is not
+/// finite in some pair, in order (with repeats).
+pub fn eq8_over_pixels(gain: &Mat<f64>, offset: &[f64], input: &PixelMeasurements, out: PairRows) -> Vec<usize> {
+    let (pairs, m, pixels) = (offset.len(), gain.ncols(), input.usable.len());
+    if pixels == 0 {
+        return vec![];
+    }
+    let gains: Vec<Vec<f64>> = (0..pairs).map(|c| (0..m).map(|j| gain[(c, j)]).collect()).collect();
+    let mut chunks: Vec<Vec<(&mut [f32], &mut [f32], &mut [u8])>> =
+        (0..pixels.div_ceil(PIXEL_CHUNK)).map(|_| Vec::with_capacity(pairs)).collect();
+    let rows = out.value.chunks_mut(pixels).zip(out.variance.chunks_mut(pixels)).zip(out.valid.chunks_mut(pixels));
+    for ((values, variances), valid) in rows {
+        let pieces =
+            values.chunks_mut(PIXEL_CHUNK).zip(variances.chunks_mut(PIXEL_CHUNK)).zip(valid.chunks_mut(PIXEL_CHUNK));
+        for (chunk, ((v, s), ok)) in chunks.iter_mut().zip(pieces) {
+            chunk.push((v, s, ok));
+        }
+    }
+    chunks
+        .into_par_iter()
+        .enumerate()
+        .flat_map_iter(|(b, rows)| {
+            let start = b * PIXEL_CHUNK;
+            let len = PIXEL_CHUNK.min(pixels - start);
+            let values: Vec<&[f64]> = input.value.iter().map(|row| &row[start..start + len]).collect();
+            let variances: Vec<&[f64]> = input.variance.iter().map(|row| &row[start..start + len]).collect();
+            let usable = &input.usable[start..start + len];
+            let chunk = Chunk { values: &values, variances: &variances, usable, all_usable: !usable.contains(&false) };
+            let mut not_finite = vec![];
+            for (c, (value, variance, valid)) in rows.into_iter().enumerate() {
+                solve_pair_chunk(&chunk, &gains[c], offset[c], PairChunk { value, variance, valid }, &mut not_finite);
+            }
+            not_finite.into_iter().map(move |i| start + i)
+        })
+        .collect()
+}
+
+/// One chunk of pixels' measurements.
+struct Chunk<'a> {
+    values: &'a [&'a [f64]],
+    variances: &'a [&'a [f64]],
+    usable: &'a [bool],
+    all_usable: bool,
+}
+
+/// One pair's outputs over a chunk.
+struct PairChunk<'a> {
+    value: &'a mut [f32],
+    variance: &'a mut [f32],
+    valid: &'a mut [u8],
+}
+
+/// y += G·m and s2 += (G∘G)·σ² with the number of measurements a constant, so that the sum over
+/// measurements stays in registers and the loop over pixels vectorises (same order of operations
+/// as `accumulate_any`).
+#[inline(always)]
+fn accumulate_fixed<const M: usize>(chunk: &Chunk, gain: &[f64; M], y: &mut [f64], s2: &mut [f64]) {
+    let len = y.len();
+    let s2 = &mut s2[..len];
+    let values: [&[f64]; M] = std::array::from_fn(|j| &chunk.values[j][..len]);
+    let variances: [&[f64]; M] = std::array::from_fn(|j| &chunk.variances[j][..len]);
+    // (1·g·1)² in `solve_pixel`: the same bits as g·g.
+    let gain_squared: [f64; M] = std::array::from_fn(|j| gain[j] * gain[j]);
+    for i in 0..len {
+        let (mut sum, mut sum2) = (y[i], s2[i]);
+        for j in 0..M {
+            sum += gain[j] * values[j][i];
+            sum2 += gain_squared[j] * variances[j][i];
+        }
+        (y[i], s2[i]) = (sum, sum2);
+    }
+}
+
+#[inline(always)]
+fn accumulate_any(chunk: &Chunk, gain: &[f64], y: &mut [f64], s2: &mut [f64]) {
+    let len = y.len();
+    for (j, &g) in gain.iter().enumerate() {
+        let g2 = g * g;
+        let (t, var) = (&chunk.values[j][..len], &chunk.variances[j][..len]);
+        for i in 0..len {
+            y[i] += g * t[i];
+            s2[i] += g2 * var[i];
+        }
+    }
+}
+
+/// One pair over one chunk: every pixel is computed (loops over pixels with nothing to reorder,
+/// which vectorise), then the unusable ones are set back to invalid. Appends the usable pixels
+/// whose value is not finite (chunk offsets).
+fn solve_pair_chunk(chunk: &Chunk, gain: &[f64], offset: f64, out: PairChunk, not_finite: &mut Vec<usize>) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: this CPU has AVX2 (checked just above).
+        return unsafe { solve_pair_chunk_avx2(chunk, gain, offset, out, not_finite) };
+    }
+    solve_pair_chunk_portable(chunk, gain, offset, out, not_finite)
+}
+
+/// The same code compiled for AVX2's four f64 lanes. No FMA: a fused multiply–add rounds once,
+/// which would change the results' last bits between machines.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn solve_pair_chunk_avx2(chunk: &Chunk, gain: &[f64], offset: f64, out: PairChunk, not_finite: &mut Vec<usize>) {
+    solve_pair_chunk_portable(chunk, gain, offset, out, not_finite)
+}
+
+#[inline(always)]
+fn solve_pair_chunk_portable(chunk: &Chunk, gain: &[f64], offset: f64, out: PairChunk, not_finite: &mut Vec<usize>) {
+    let len = chunk.usable.len();
+    let (value, variance, valid) = (&mut out.value[..len], &mut out.variance[..len], &mut out.valid[..len]);
+    // Sums start at −0.0, as `Iterator::sum` does (x + −0.0 is x for every x, zeros too).
+    let (mut y, mut s2) = ([-0.0f64; PIXEL_CHUNK], [-0.0f64; PIXEL_CHUNK]);
+    let (y, s2) = (&mut y[..len], &mut s2[..len]);
+    macro_rules! fixed {
+        ($($m:literal)*) => {
+            match gain.len() {
+                $($m => accumulate_fixed::<$m>(chunk, gain.try_into().unwrap(), y, s2),)*
+                _ => accumulate_any(chunk, gain, y, s2),
+            }
+        };
+    }
+    fixed!(1 2 3 4 5 6 7 8);
+    for i in 0..len {
+        y[i] += offset;
+        value[i] = y[i] as f32;
+        variance[i] = s2[i] as f32;
+    }
+    valid.fill(1);
+    let finite = y.iter().fold(true, |all, v| all & v.is_finite());
+    if finite && chunk.all_usable {
+        return;
+    }
+    for i in 0..len {
+        if !chunk.usable[i] {
+            (value[i], variance[i], valid[i]) = (0.0, f32::INFINITY, 0);
+        } else if !y[i].is_finite() {
+            not_finite.push(i);
+        }
+    }
 }
 
 struct PixelResult {

@@ -354,3 +354,48 @@ fn the_intermediate_angle_is_the_interior_one_farthest_from_the_dense_angles() {
     assert_eq!(intermediate_angle(&[40.0, 110.0], &[0.0, 30.0, 50.0, 75.0, 100.0, 150.0]), 75.0);
     assert_eq!(intermediate_angle(&[40.0], &[0.0, 10.0, 90.0]), 10.0);
 }
+
+/// The pixel-block kernel against the plain sum written out here, over more pixels than one
+/// chunk, with unusable pixels, a value that overflows, and measurement counts both inside (5)
+/// and outside (12) the fixed-size specialisations.
+#[test]
+fn eq8_over_pixels_matches_the_plain_sum() {
+    let (pairs, pixels) = (7, 2500);
+    for m in [5, 12] {
+        let gain = Mat::<f64>::from_fn(pairs, m, |c, j| ((c * m + j) as f64 * 0.37).sin());
+        let offset: Vec<f64> = (0..pairs).map(|c| 0.1 * c as f64).collect();
+        let mut value: Vec<Vec<f64>> =
+            (0..m).map(|j| (0..pixels).map(|p| ((p * 3 + j) as f64 * 0.11).cos()).collect()).collect();
+        let variance: Vec<Vec<f64>> =
+            (0..m).map(|j| (0..pixels).map(|p| 1e-4 * (1 + (p + j) % 5) as f64).collect()).collect();
+        value[0][1700] = f64::INFINITY; // ±∞ or NaN (0·∞) in every pair
+        let usable: Vec<bool> = (0..pixels).map(|p| p % 97 != 3).collect();
+        let input = PixelMeasurements { value: &value, variance: &variance, usable: &usable };
+        let (mut v, mut s, mut ok) =
+            (vec![9f32; pairs * pixels], vec![9f32; pairs * pixels], vec![9u8; pairs * pixels]);
+        let not_finite =
+            eq8_over_pixels(&gain, &offset, &input, PairRows { value: &mut v, variance: &mut s, valid: &mut ok });
+        let mut expected_not_finite = vec![];
+        for c in 0..pairs {
+            for p in 0..pixels {
+                let at = c * pixels + p;
+                if !usable[p] {
+                    assert_eq!((v[at], s[at], ok[at]), (0.0, f32::INFINITY, 0), "pair {c}, pixel {p}");
+                    continue;
+                }
+                let y = offset[c] + (0..m).map(|j| gain[(c, j)] * value[j][p]).sum::<f64>();
+                let s2: f64 = (0..m).map(|j| gain[(c, j)] * gain[(c, j)] * variance[j][p]).sum();
+                if !y.is_finite() {
+                    expected_not_finite.push(p);
+                }
+                let bits = (v[at].to_bits(), s[at].to_bits(), ok[at]);
+                assert_eq!(bits, ((y as f32).to_bits(), (s2 as f32).to_bits(), 1), "m {m}, pair {c}, pixel {p}");
+            }
+        }
+        let (mut got, mut expected) = (not_finite, expected_not_finite);
+        got.sort_unstable();
+        expected.sort_unstable();
+        assert!(!expected.is_empty(), "the overflowing pixel must test the not-finite path");
+        assert_eq!(got, expected);
+    }
+}
