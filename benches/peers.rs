@@ -129,6 +129,19 @@ fn prepare_pca(dir: &Path) {
     write(dir.join("pca/matrix.npy"), vec![PCA_ROWS, PAIRS], rows);
 }
 
+/// The median time of five runs (the first also starts the thread pool), and the last result.
+fn median_of_5<T>(mut work: impl FnMut() -> T) -> (f64, T) {
+    let mut times = vec![];
+    let mut result = None;
+    for _ in 0..5 {
+        let start = Instant::now();
+        result = Some(work());
+        times.push(start.elapsed().as_secs_f64());
+    }
+    times.sort_by(f64::total_cmp);
+    (times[2], result.unwrap())
+}
+
 fn report(task: &str, seconds: f64, fields: serde_json::Value) {
     let mut line = serde_json::json!({ "task": task, "seconds": seconds });
     line.as_object_mut().unwrap().extend(fields.as_object().unwrap().clone());
@@ -143,20 +156,21 @@ fn merge(dir: &Path) {
     let sensor = SensorModel::default();
     let params = MergeParams { dark: DarkModel::Frame, ..Default::default() };
     let frame = |s: usize, k: usize| (s * exposures + k) * pixels..(s * exposures + k + 1) * pixels;
-    let start = Instant::now();
-    let merged: Vec<_> = (0..settings)
-        .map(|s| {
-            let series: Vec<Exposure> = (0..exposures)
-                .map(|k| Exposure {
-                    exposure_s: EXPOSURES_S[k],
-                    light: &light.data[frame(s, k)],
-                    dark: Some(&dark.data[frame(s, k)]),
-                })
-                .collect();
-            merge_series(&series, None, &sensor, &params, pixels).expect("merge")
-        })
-        .collect();
-    let seconds = start.elapsed().as_secs_f64();
+    let merge_all = || -> Vec<_> {
+        (0..settings)
+            .map(|s| {
+                let series: Vec<Exposure> = (0..exposures)
+                    .map(|k| Exposure {
+                        exposure_s: EXPOSURES_S[k],
+                        light: &light.data[frame(s, k)],
+                        dark: Some(&dark.data[frame(s, k)]),
+                    })
+                    .collect();
+                merge_series(&series, None, &sensor, &params, pixels).expect("merge")
+            })
+            .collect()
+    };
+    let (seconds, merged) = median_of_5(merge_all);
     let (mut error2, mut truth2) = (0.0f64, 0.0f64);
     for (s, m) in merged.iter().enumerate() {
         for p in 0..pixels {
@@ -168,7 +182,11 @@ fn merge(dir: &Path) {
         }
     }
     let samples = (settings * exposures * pixels) as f64;
-    report("merge", seconds, serde_json::json!({ "samples": samples, "rel_rmse": (error2 / truth2).sqrt() }));
+    report(
+        "merge",
+        seconds,
+        serde_json::json!({ "samples": samples, "rel_rmse": (error2 / truth2).sqrt(), "of_runs": 5 }),
+    );
 }
 
 fn pca_matrix(dir: &Path) -> Mat<f64> {
@@ -215,17 +233,12 @@ fn eq8(dir: &Path) {
     let input = PixelMeasurements { value: &value_rows, variance: &variance_rows, usable: &usable };
     let (mut values, mut variances, mut valid) =
         (vec![0f32; PAIRS * pixels], vec![0f32; PAIRS * pixels], vec![0u8; PAIRS * pixels]);
-    let mut times = vec![];
-    for _ in 0..5 {
-        let start = Instant::now();
+    let (seconds, ()) = median_of_5(|| {
         let rows = PairRows { value: &mut values, variance: &mut variances, valid: &mut valid };
-        let not_finite = eq8_over_pixels(&gain, &offset, &input, rows);
-        times.push(start.elapsed().as_secs_f64());
-        assert!(not_finite.is_empty());
-    }
-    times.sort_by(f64::total_cmp);
+        assert!(eq8_over_pixels(&gain, &offset, &input, rows).is_empty());
+    });
     write(dir.join("eq8/project_values.npy"), vec![PAIRS, pixels], values);
-    report("eq8", times[2], serde_json::json!({ "pixels": pixels, "of_runs": 5 }));
+    report("eq8", seconds, serde_json::json!({ "pixels": pixels, "of_runs": 5 }));
 }
 
 /// Eq. 8's inputs from the PCA matrix: its first components as the basis, five of its columns

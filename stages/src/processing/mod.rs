@@ -7,4 +7,5 @@ pub mod calibrate;
 pub mod dark_fit;
 pub mod diffusion;
 pub mod hdr_merge;
+pub mod merge_estimator;
 pub mod resample;
