@@ -19,6 +19,9 @@ pub struct Environment {
     texels: Vec<LightBands>,
     /// Cumulative texel weights, row-major (the last entry is the total).
     cdf: Vec<f64>,
+    /// The radiance of a map that is the same in every direction: it is sampled uniformly over
+    /// the sphere (its exact importance sampling) and looked up without trigonometry.
+    constant: Option<LightBands>,
 }
 
 impl Environment {
@@ -32,7 +35,8 @@ impl Environment {
             total += power.max(0.0) * theta.sin() * cell;
             cdf.push(total);
         }
-        Environment { width, height, texels, cdf }
+        let constant = texels.first().copied().filter(|first| texels.iter().all(|t| t == first));
+        Environment { width, height, texels, cdf, constant }
     }
 
     /// Evaluates `radiance` at every texel centre.
@@ -76,6 +80,9 @@ impl Environment {
     }
 
     pub fn radiance(&self, d: Vec3) -> &LightBands {
+        if let Some(constant) = &self.constant {
+            return constant;
+        }
         &self.texels[self.texel_of(d)]
     }
 
@@ -96,17 +103,17 @@ impl Environment {
 
     /// A direction and its density per steradian, or None for a black map. Half the samples
     /// follow band power × sinθ and half are uniform over the sphere (defensive sampling: a
-    /// point the sun does not reach still gets sky samples).
+    /// point the sun does not reach still gets sky samples); all of them for a constant map.
     pub fn sample(&self, u: [f64; 3]) -> Option<(Vec3, f64)> {
         let total = self.total_weight();
         if total <= 0.0 {
             return None;
         }
-        let d = if u[2] < DEFENSIVE_FRACTION {
+        let d = if u[2] < DEFENSIVE_FRACTION || self.constant.is_some() {
             let z = 1.0 - 2.0 * u[0];
             let r = (1.0 - z * z).max(0.0).sqrt();
-            let a = 2.0 * PI * u[1];
-            [r * a.cos(), z, r * a.sin()]
+            let (sin, cos) = (2.0 * PI * u[1]).sin_cos();
+            [r * cos, z, r * sin]
         } else {
             let target = u[0] * total;
             let index = self.cdf.partition_point(|&c| c <= target).min(self.texels.len() - 1);
@@ -127,6 +134,9 @@ impl Environment {
             return 0.0;
         }
         let uniform = 1.0 / (4.0 * PI);
+        if self.constant.is_some() {
+            return uniform;
+        }
         let index = self.texel_of(d);
         let weight = self.cdf[index] - if index == 0 { 0.0 } else { self.cdf[index - 1] };
         let sin = angles(d).0.sin();
@@ -301,6 +311,32 @@ mod tests {
             })
             .count();
         assert!(near_sun > 1_000, "{near_sun}");
+    }
+
+    /// A constant map is sampled uniformly over the sphere: density 1/4π, directions whose
+    /// moments are the sphere's (⟨d⟩ = 0, ⟨y²⟩ = 1/3), and one radiance everywhere; a map that
+    /// differs in one texel is not taken for constant.
+    #[test]
+    fn a_constant_map_is_sampled_uniformly() {
+        let bands = light_spectra::named("daylight_5600k").unwrap();
+        let env = Environment::uniform(bands);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let n = 200_000;
+        let (mut mean, mut y2) = ([0.0; 3], 0.0);
+        for _ in 0..n {
+            let (d, pdf) = env.sample([rng.random(), rng.random(), rng.random()]).unwrap();
+            assert_eq!(pdf, 1.0 / (4.0 * PI));
+            assert_eq!(env.radiance(d), &bands);
+            (0..3).for_each(|k| mean[k] += d[k] / n as f64);
+            y2 += d[1] * d[1] / n as f64;
+        }
+        // Standard errors: 1/√(3n) = 0.0013 for a mean, 0.00067 for ⟨y²⟩; 4σ margins.
+        assert!(mean.iter().all(|m| m.abs() < 0.0052), "{mean:?}");
+        assert!((y2 - 1.0 / 3.0).abs() < 0.0027, "{y2}");
+        let mut texels = vec![bands; 32];
+        texels[5][3] *= 2.0;
+        let varied = Environment::from_texels(8, 4, texels);
+        assert_ne!(varied.pdf([0.0, 1.0, 0.0]), 1.0 / (4.0 * PI));
     }
 
     #[test]
