@@ -168,7 +168,6 @@ def mitsuba_render(variant):
         })
 
     scenes = [scene(0), scene(1)]
-    mi.render(scenes[0])  # the LLVM variant compiles its kernel on the first render
 
     def run():
         mi.set_variant(variant)  # the runners alternate, and each variant has its own classes
@@ -261,6 +260,43 @@ def main_job(cli):
 
 
 # ---------------------------------------------------------------- driver
+def peers(work):
+    """Every in-Python peer by name. Each runs in a process of its own, as the project's side
+    does, so that no peer's idle thread pool (OpenBLAS and OpenCV spin for a while after a
+    call) competes with the other side's run."""
+    return {
+        "opencv_merge": lambda: opencv_merge(work),
+        "scipy_gesdd": lambda: scipy_pca(work)[0],
+        "numpy_eigh": lambda: scipy_pca(work)[1],
+        "numpy_eq8": lambda: numpy_eq8(work),
+        "mitsuba_scalar_spectral": lambda: mitsuba_render("scalar_spectral"),
+        "mitsuba_llvm_ad_spectral": lambda: mitsuba_render("llvm_ad_spectral"),
+    }
+
+
+def run_peer(name, work):
+    """One peer in this process: three runs (the first warms its thread pool and JIT), the
+    median time, arrays written beside the inputs."""
+    runner = peers(work)[name]()
+    results = [runner() for _ in range(3)]
+    result = results[-1]
+    result["seconds"] = median([r["seconds"] for r in results])
+    if "sigma" in result:
+        np.save(work / f"pca/{name}_sigma.npy", result.pop("sigma"))
+    if "values" in result:
+        np.save(work / "eq8/numpy_values.npy", result.pop("values"))
+    print(json.dumps(result, default=float))
+
+
+def peer_process(name, work):
+    def run():
+        out = subprocess.run([sys.executable, __file__, "--peer", name, "--work", str(work)],
+                             check=True, capture_output=True, text=True)
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    return run
+
+
 def alternate(rounds, runners):
     """Runs every runner once per round, in turn, and keeps every result."""
     results = {name: [] for name in runners}
@@ -278,12 +314,17 @@ def seconds(results):
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--work", type=Path, required=True, help="directory for the shared inputs")
-    parser.add_argument("--bench", required=True, help="the project's peers bench binary")
-    parser.add_argument("--cli", required=True, help="the project's `pipeline` binary")
+    parser.add_argument("--bench", help="the project's peers bench binary")
+    parser.add_argument("--cli", help="the project's `pipeline` binary")
+    parser.add_argument("--peer", help="run one peer in this process and print its JSON (the driver's own use)")
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--tasks", default="up_to_date,merge,pca,eq8,render,main_job")
     parser.add_argument("--json", type=Path, help="also write every measurement here")
     args = parser.parse_args()
+    if args.peer:
+        return run_peer(args.peer, args.work)
+    if not (args.bench and args.cli):
+        parser.error("--bench and --cli are needed (benches/peers/run passes them)")
     tasks = args.tasks.split(",")
     project = Project(args.bench, args.cli, args.work)
     if not (args.work / "merge/truth.npy").exists():
@@ -305,7 +346,7 @@ def main():
 
     if "merge" in tasks:
         print("HDR merge", file=sys.stderr)
-        r = raw["merge"] = alternate(args.rounds, {"project": lambda: project.task("merge"), "opencv": opencv_merge(args.work)})
+        r = raw["merge"] = alternate(args.rounds, {"project": lambda: project.task("merge"), "opencv": peer_process("opencv_merge", args.work)})
         p, o = r["project"], r["opencv"]
         ours_rate = p[0]["samples"] / seconds(p)
         peer_rate = o[0]["samples"] / seconds(o)
@@ -315,39 +356,36 @@ def main():
 
     if "pca" in tasks:
         print("PCA", file=sys.stderr)
-        gesdd, eigh = scipy_pca(args.work)
-        r = raw["pca"] = alternate(args.rounds, {"project": lambda: project.task("pca"), "gesdd": gesdd, "eigh": eigh})
+        r = raw["pca"] = alternate(args.rounds, {"project": lambda: project.task("pca"),
+                                                 "gesdd": peer_process("scipy_gesdd", args.work),
+                                                 "eigh": peer_process("numpy_eigh", args.work)})
         ours_sigma = np.load(args.work / "pca/project_sigma.npy")
-        reference = r["gesdd"][0]["sigma"]
+        reference = np.load(args.work / "pca/scipy_gesdd_sigma.npy")
         p, g, e = seconds(r["project"]), seconds(r["gesdd"]), seconds(r["eigh"])
         agree = sigma_agreement(ours_sigma, reference)
         row("PCA 262,144 × 170 (Gram route)", f"{p:.3f} s, σ within {agree:.1e} of gesdd", f"scipy gesdd {g:.2f} s", g, p, "s", False)
         row("same, against numpy AᵀA + eigh", f"{p:.3f} s", f"numpy {e:.3f} s", e, p, "s", False,
             f"the stage's accuracy bound picks `{r['project'][0]['stage_route']}` here ({median([x['stage_route_seconds'] for x in r['project']]):.2f} s)")
-        for x in r["gesdd"] + r["eigh"]:
-            x.pop("sigma")
 
     if "eq8" in tasks:
         print("Eq. 8", file=sys.stderr)
         ours_first = project.task("eq8")  # writes the inputs on first use
-        r = raw["eq8"] = alternate(args.rounds, {"project": lambda: project.task("eq8"), "numpy": numpy_eq8(args.work)})
+        r = raw["eq8"] = alternate(args.rounds, {"project": lambda: project.task("eq8"), "numpy": peer_process("numpy_eq8", args.work)})
         r["project"].insert(0, ours_first)
         pixels = ours_first["pixels"]
         p, n = seconds(r["project"]) / pixels * 1e9, seconds(r["numpy"]) / pixels * 1e9
         ours_values = np.load(args.work / "eq8/project_values.npy")
-        peer_values = r["numpy"][-1]["values"]
+        peer_values = np.load(args.work / "eq8/numpy_values.npy")
         difference = float(np.max(np.abs(ours_values - peer_values)) / np.max(np.abs(ours_values)))
         row("Eq. 8, 262,144 pixels, m = 5 → 170 pairs (value + variance)", f"{p:.0f} ns/pixel (f64 sums)",
             f"numpy float32 sgemm {n:.0f} ns/pixel", n, p, "", False, f"outputs agree to {difference:.1e} of the largest")
-        for x in r["numpy"]:
-            x.pop("values")
 
     if "render" in tasks:
         print("render", file=sys.stderr)
         runners = {"project": project_render(project)}
         variants = ["scalar_spectral"] + (["llvm_ad_spectral"] if os.environ.get("DRJIT_LIBLLVM_PATH") else [])
         for v in variants:
-            runners[v] = mitsuba_render(v)
+            runners[v] = peer_process(f"mitsuba_{v}", args.work)
         r = raw["render"] = alternate(args.rounds, runners)
 
         def describe(results):
