@@ -86,6 +86,11 @@ impl Environment {
         &self.texels[self.texel_of(d)]
     }
 
+    /// The radiance of a map that is the same in every direction.
+    pub fn constant(&self) -> Option<&LightBands> {
+        self.constant.as_ref()
+    }
+
     pub fn total_weight(&self) -> f64 {
         *self.cdf.last().unwrap_or(&0.0)
     }

@@ -154,7 +154,8 @@ fn shade(
     }
     let origin = vector::add(p, vector::scale(n, 1e-7 * (1.0 + vector::length(p))));
     let lobe = material.lobe;
-    for light in &scene.lights {
+    let environment_slot = scene.lights.len();
+    for (slot, light) in scene.lights.iter().enumerate() {
         match light {
             Light::Point { position, intensity } => {
                 let to = vector::sub(*position, origin);
@@ -162,7 +163,7 @@ fn shade(
                 let w = vector::scale(to, 1.0 / distance);
                 let wi = frame.to_local(w);
                 if wi[2] > 0.0 && scene.unoccluded(origin, w, distance) {
-                    material.reflect(n, wi, wo, intensity, wi[2] / (distance * distance), &mut out);
+                    material.reflect_from(slot, n, wi, wo, intensity, wi[2] / (distance * distance), &mut out);
                 }
             }
             Light::Area { quad, radiance } => {
@@ -175,7 +176,7 @@ fn shade(
                 if cos_light > 0.0 && wi[2] > 0.0 && scene.unoccluded(origin, w, distance) {
                     let light_pdf = distance * distance / (quad.area * cos_light);
                     let weight = light_pdf / (light_pdf + sampling::pdf(lobe, wo, wi));
-                    material.reflect(n, wi, wo, radiance, weight * wi[2] / light_pdf, &mut out);
+                    material.reflect_from(slot, n, wi, wo, radiance, weight * wi[2] / light_pdf, &mut out);
                 }
             }
         }
@@ -185,7 +186,7 @@ fn shade(
             let wi = frame.to_local(w);
             if wi[2] > 0.0 && scene.intersect(origin, w).is_none() {
                 let weight = env_pdf / (env_pdf + sampling::pdf(lobe, wo, wi));
-                material.reflect(n, wi, wo, env.radiance(w), weight * wi[2] / env_pdf, &mut out);
+                material.reflect_from(environment_slot, n, wi, wo, env.radiance(w), weight * wi[2] / env_pdf, &mut out);
             }
         }
     }
@@ -198,13 +199,21 @@ fn shade(
                     let cos_light = -vector::dot(w, quad.normal);
                     let light_pdf = t * t / (quad.area * cos_light);
                     let weight = lobe_pdf / (lobe_pdf + light_pdf);
-                    material.reflect(n, wi, wo, radiance, weight * wi[2] / lobe_pdf, &mut out);
+                    material.reflect_from(index, n, wi, wo, radiance, weight * wi[2] / lobe_pdf, &mut out);
                 }
             }
             None => {
                 if let Some(env) = &scene.environment {
                     let weight = lobe_pdf / (lobe_pdf + env.pdf(w));
-                    material.reflect(n, wi, wo, env.radiance(w), weight * wi[2] / lobe_pdf, &mut out);
+                    material.reflect_from(
+                        environment_slot,
+                        n,
+                        wi,
+                        wo,
+                        env.radiance(w),
+                        weight * wi[2] / lobe_pdf,
+                        &mut out,
+                    );
                 }
             }
             Some(Hit::Surface { .. }) => {}

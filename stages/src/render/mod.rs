@@ -317,8 +317,10 @@ impl<'a> Job<'a> {
         ctx: &dyn Context,
         progress: &Progress,
     ) -> Result<Rendered, StageError> {
-        let materials = self.surface_materials(&representations);
         let start = Instant::now();
+        let spectra = self.scene.fixed_light_spectra();
+        let representations: Vec<Representation> = representations.into_iter().map(|r| r.lit_by(&spectra)).collect();
+        let materials = self.surface_materials(&representations);
         let row_done = || {
             progress.row(ctx);
             !ctx.cancelled()

@@ -321,6 +321,12 @@ pub struct Representation {
     angular: Angular,
     /// maps[layer][coefficient].
     maps: Vec<Vec<SpectralMap>>,
+    /// `maps[0]` as one table (grids only).
+    contraction: Contraction,
+    /// By light slot (see `Scene::fixed_light_spectra`), a grid already contracted with that
+    /// light's spectrum: per cell the emission bands it reflects, so that a lookup blends 18
+    /// values per corner instead of every coefficient (170 for the bispectral grid).
+    lit: Vec<Option<Arc<Vec<f32>>>>,
     pub lobe: Lobe,
 }
 
@@ -366,7 +372,8 @@ impl Representation {
             Some(coat) => Lobe { glossy_fraction: 0.5, alpha: coat.alpha.max(0.005) },
             None => Lobe { glossy_fraction: 0.0, alpha: 1.0 },
         };
-        Ok(Representation { reduction, angular: Angular::Analytic(Arc::new(material.clone())), maps, lobe })
+        let angular = Angular::Analytic(Arc::new(material.clone()));
+        Ok(Representation { reduction, angular, maps, contraction: Contraction::default(), lit: vec![], lobe })
     }
 
     pub fn measured(
@@ -411,7 +418,9 @@ impl Representation {
                 coefficients,
                 values: Arc::new(values),
             },
+            contraction: Contraction::new(&maps),
             maps: vec![maps],
+            lit: vec![],
             lobe,
         }
     }
@@ -453,23 +462,64 @@ impl Representation {
                 }
             }
             Angular::Grid { parameterization, bins, coefficients, values } => {
-                let corners = binning::trilinear_corners(*bins, parameterization.coordinates(wi, wo));
                 let mut a = [0.0f64; 171];
-                let a = &mut a[..*coefficients];
-                for (cell, weight) in corners {
-                    if weight == 0.0 {
-                        continue;
-                    }
-                    let row = &values[cell * coefficients..(cell + 1) * coefficients];
-                    for (acc, &v) in a.iter_mut().zip(row) {
-                        *acc += weight * v as f64;
-                    }
-                }
+                let a = grid_coefficients(*parameterization, *bins, &values[..], wi, wo, &mut a[..*coefficients]);
                 for (c, &value) in a.iter().enumerate() {
                     if value != 0.0 {
                         visit(0, c, value);
                     }
                 }
+            }
+        }
+    }
+
+    /// The representation with its grid contracted, once per render, with every light whose
+    /// spectrum is fixed (`spectra` by light slot). Analytic representations are unchanged.
+    pub fn lit_by(mut self, spectra: &[Option<LightBands>]) -> Representation {
+        if let Angular::Grid { coefficients, values, .. } = &self.angular {
+            let contract = |light: &LightBands| {
+                let mut table = Vec::with_capacity(values.len() / coefficients * EMISSION_BANDS);
+                let mut a = [0.0f64; 171];
+                for row in values.chunks(*coefficients) {
+                    a.iter_mut().zip(row).for_each(|(a, &v)| *a = v as f64);
+                    let mut out = [0.0; EMISSION_BANDS];
+                    self.contraction.apply(&a[..*coefficients], 1.0, light, &mut out);
+                    table.extend(out.iter().map(|&v| v as f32));
+                }
+                Arc::new(table)
+            };
+            self.lit = spectra.iter().map(|s| s.as_ref().map(contract)).collect();
+        }
+        self
+    }
+
+    /// `reflect` for the light in `slot`: from the grid contracted with it where there is one.
+    #[inline]
+    pub fn reflect_from(
+        &self,
+        slot: usize,
+        surface_point: Vec3,
+        wi: Vec3,
+        wo: Vec3,
+        light: &LightBands,
+        weight: f64,
+        out: &mut Radiance,
+    ) {
+        let (Angular::Grid { parameterization, bins, .. }, Some(Some(table))) = (&self.angular, self.lit.get(slot))
+        else {
+            return self.reflect(surface_point, wi, wo, light, weight, out);
+        };
+        if wi[2] <= 0.0 || wo[2] <= 0.0 {
+            return;
+        }
+        for (cell, w) in binning::trilinear_corners(*bins, parameterization.coordinates(wi, wo)) {
+            if w == 0.0 {
+                continue;
+            }
+            let scale = weight * w;
+            let row = &table[cell * EMISSION_BANDS..(cell + 1) * EMISSION_BANDS];
+            for (o, &v) in out.iter_mut().zip(row) {
+                *o += scale * v as f64;
             }
         }
     }
@@ -485,7 +535,19 @@ impl Representation {
         weight: f64,
         out: &mut Radiance,
     ) {
-        self.coefficients_at(surface_point, wi, wo, |layer, c, a| self.maps[layer][c].apply(weight * a, light, out));
+        match &self.angular {
+            Angular::Grid { parameterization, bins, coefficients, values } => {
+                if wi[2] <= 0.0 || wo[2] <= 0.0 {
+                    return;
+                }
+                let mut a = [0.0f64; 171];
+                let a = grid_coefficients(*parameterization, *bins, &values[..], wi, wo, &mut a[..*coefficients]);
+                self.contraction.apply(a, weight, light, out);
+            }
+            Angular::Analytic(_) => self.coefficients_at(surface_point, wi, wo, |layer, c, a| {
+                self.maps[layer][c].apply(weight * a, light, out)
+            }),
+        }
     }
 
     /// R(ω_i, ω_o) averaged over the surface's layers by area (an analytic speckled material's
@@ -510,6 +572,73 @@ impl Representation {
         let mut m = [[0.0; EXCITATION_BANDS]; EMISSION_BANDS];
         self.coefficients_at(surface_point, wi, wo, |layer, c, a| self.maps[layer][c].add_to(a, &mut m));
         m
+    }
+}
+
+/// A grid's coefficients at a direction pair: the trilinear blend of its 8 corner cells.
+#[inline]
+fn grid_coefficients<'a>(
+    parameterization: Parameterization,
+    bins: usize,
+    values: &[f32],
+    wi: Vec3,
+    wo: Vec3,
+    a: &'a mut [f64],
+) -> &'a [f64] {
+    let coefficients = a.len();
+    for (cell, weight) in binning::trilinear_corners(bins, parameterization.coordinates(wi, wo)) {
+        if weight == 0.0 {
+            continue;
+        }
+        let row = &values[cell * coefficients..(cell + 1) * coefficients];
+        for (acc, &v) in a.iter_mut().zip(row) {
+            *acc += weight * v as f64;
+        }
+    }
+    a
+}
+
+/// Every map of a grid in one table, so that its coefficients (170 for the bispectral grid)
+/// contract with a light in one loop rather than one call each: per coefficient and output band
+/// a run of (input band, value) entries. The operations are `SpectralMap::apply`'s, in its order.
+#[derive(Debug, Clone, Default)]
+struct Contraction {
+    /// (coefficient, output band, entries start, entries end).
+    bands: Vec<(u16, u8, u32, u32)>,
+    entries: Vec<(u8, f64)>,
+}
+
+impl Contraction {
+    fn new(maps: &[SpectralMap]) -> Contraction {
+        let mut table = Contraction::default();
+        for (c, map) in maps.iter().enumerate() {
+            for &(o, i, v) in &map.entries {
+                let at = table.entries.len() as u32;
+                match table.bands.last_mut() {
+                    Some(band) if band.0 == c as u16 && band.1 == o => band.3 = at + 1,
+                    _ => table.bands.push((c as u16, o, at, at + 1)),
+                }
+                table.entries.push((i, v));
+            }
+        }
+        table
+    }
+
+    /// out += weight · Σ_c a_c · M_c · E (coefficients that are exactly 0 skipped, as
+    /// `coefficients_at` skips them).
+    #[inline]
+    fn apply(&self, a: &[f64], weight: f64, light: &LightBands, out: &mut Radiance) {
+        for &(c, o, start, end) in &self.bands {
+            let coefficient = a[c as usize];
+            if coefficient == 0.0 {
+                continue;
+            }
+            let mut sum = 0.0;
+            for &(i, v) in &self.entries[start as usize..end as usize] {
+                sum += v * light[i as usize];
+            }
+            out[o as usize] += weight * coefficient * sum;
+        }
     }
 }
 

@@ -329,6 +329,16 @@ impl Scene {
 
     /// Band-wise peak of every light (point, area, environment): which excitation bands the
     /// scene lights at all.
+    /// Each light's spectrum where it is one spectrum everywhere (point and area lights, a
+    /// constant environment), by light slot: the lights in order, then the environment.
+    pub fn fixed_light_spectra(&self) -> Vec<Option<LightBands>> {
+        let lights = self.lights.iter().map(|light| match light {
+            Light::Point { intensity, .. } => Some(*intensity),
+            Light::Area { radiance, .. } => Some(*radiance),
+        });
+        lights.chain(std::iter::once(self.environment.as_ref().and_then(|e| e.constant().copied()))).collect()
+    }
+
     pub fn light_peak(&self) -> LightBands {
         let mut peak = self.environment.as_ref().map_or([0.0; 18], Environment::peak_bands);
         for light in &self.lights {

@@ -426,3 +426,44 @@ fn the_budget_picks_cheap_models_where_they_suffice_and_keeps_them_within_it() {
     assert!(outputs.metrics["budget_delta_e_p95_max"] <= 1.0);
     assert!(outputs.metrics["budget_cost_ratio"] < 0.6, "{}", outputs.metrics["budget_cost_ratio"]);
 }
+
+/// A grid contracted with a fixed light once per render gives what contracting it at every
+/// lookup gives (to f32 rounding of the table), for the bispectral grid and a PCA one; a slot
+/// without a fixed spectrum falls back to the full contraction.
+#[test]
+fn a_grid_lit_by_a_fixed_light_reflects_as_the_full_contraction() {
+    let all = [true; EXCITATION_BANDS];
+    let binned = MeasuredBrrdf::from_material(
+        &materials::by_name("fluorescent_yellow").unwrap(),
+        16,
+        Parameterization::Rusinkiewicz,
+    );
+    let lobe = Lobe { glossy_fraction: 0.5, alpha: 0.05 };
+    let daylight = light_spectra::named("daylight_5600k").unwrap();
+    let uv = light_spectra::named("uv").unwrap();
+    for reduction in [Reduction::Bispectral, Reduction::Pca(3), Reduction::Rgb] {
+        let plain = Representation::measured(&binned, reduction, &all, lobe);
+        let lit = plain.clone().lit_by(&[Some(daylight), None, Some(uv)]);
+        for (slot, light) in [(0, daylight), (1, daylight), (2, uv)] {
+            for (theta_i, theta_o, phi) in [(10.0f64, 20.0f64, 30.0f64), (45.0, 45.0, 180.0), (70.0, 5.0, 90.0)] {
+                let wi = [theta_i.to_radians().sin(), 0.0, theta_i.to_radians().cos()];
+                let (t, p) = (theta_o.to_radians(), phi.to_radians());
+                let wo = [t.sin() * p.cos(), t.sin() * p.sin(), t.cos()];
+                let (mut expected, mut got) = ([0.0; EMISSION_BANDS], [0.0; EMISSION_BANDS]);
+                plain.reflect([0.0; 3], wi, wo, &light, 0.7, &mut expected);
+                lit.reflect_from(slot, [0.0; 3], wi, wo, &light, 0.7, &mut got);
+                let scale = expected.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+                assert!(scale > 0.0, "{reduction:?}: nothing reflected at {theta_i}/{theta_o}/{phi}");
+                for o in 0..EMISSION_BANDS {
+                    let tolerance = if slot == 1 { 0.0 } else { 1e-6 * scale };
+                    assert!(
+                        (got[o] - expected[o]).abs() <= tolerance,
+                        "{reduction:?} slot {slot} band {o}: {} against {}",
+                        got[o],
+                        expected[o]
+                    );
+                }
+            }
+        }
+    }
+}
