@@ -307,6 +307,17 @@ enum Angular {
     Grid { parameterization: Parameterization, bins: usize, coefficients: usize, values: Arc<Vec<f32>> },
 }
 
+/// Maps contracted with one fixed light spectrum.
+#[derive(Debug, Clone)]
+enum Lit {
+    /// Per grid cell the emission bands it reflects: a lookup blends 18 values per corner
+    /// instead of every coefficient (170 for the bispectral grid).
+    Grid(Arc<Vec<f32>>),
+    /// Per layer and coefficient, M_c·E: 18 values instead of the map's entries (up to 17 × 18).
+    /// The same sums as `SpectralMap::apply`, so the result is bit-identical.
+    Analytic(Vec<Vec<Radiance>>),
+}
+
 /// How the renderer importance-samples the material: a mixture of a cosine lobe and, with
 /// probability `glossy_fraction`, a GGX lobe of roughness `alpha` around the normal.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -323,10 +334,9 @@ pub struct Representation {
     maps: Vec<Vec<SpectralMap>>,
     /// `maps[0]` as one table (grids only).
     contraction: Contraction,
-    /// By light slot (see `Scene::fixed_light_spectra`), a grid already contracted with that
-    /// light's spectrum: per cell the emission bands it reflects, so that a lookup blends 18
-    /// values per corner instead of every coefficient (170 for the bispectral grid).
-    lit: Vec<Option<Arc<Vec<f32>>>>,
+    /// By light slot (see `Scene::fixed_light_spectra`), the maps already contracted with that
+    /// light's spectrum.
+    lit: Vec<Option<Lit>>,
     pub lobe: Lobe,
 }
 
@@ -476,8 +486,8 @@ impl Representation {
     /// The representation with its grid contracted, once per render, with every light whose
     /// spectrum is fixed (`spectra` by light slot). Analytic representations are unchanged.
     pub fn lit_by(mut self, spectra: &[Option<LightBands>]) -> Representation {
-        if let Angular::Grid { coefficients, values, .. } = &self.angular {
-            let contract = |light: &LightBands| {
+        let contract = |light: &LightBands| match &self.angular {
+            Angular::Grid { coefficients, values, .. } => {
                 let mut table = Vec::with_capacity(values.len() / coefficients * EMISSION_BANDS);
                 let mut a = [0.0f64; 171];
                 for row in values.chunks(*coefficients) {
@@ -486,10 +496,18 @@ impl Representation {
                     self.contraction.apply(&a[..*coefficients], 1.0, light, &mut out);
                     table.extend(out.iter().map(|&v| v as f32));
                 }
-                Arc::new(table)
-            };
-            self.lit = spectra.iter().map(|s| s.as_ref().map(contract)).collect();
-        }
+                Lit::Grid(Arc::new(table))
+            }
+            Angular::Analytic(_) => {
+                let contract_map = |map: &SpectralMap| {
+                    let mut out = [0.0; EMISSION_BANDS];
+                    map.apply(1.0, light, &mut out);
+                    out
+                };
+                Lit::Analytic(self.maps.iter().map(|layer| layer.iter().map(contract_map).collect()).collect())
+            }
+        };
+        self.lit = spectra.iter().map(|s| s.as_ref().map(contract)).collect();
         self
     }
 
@@ -505,22 +523,31 @@ impl Representation {
         weight: f64,
         out: &mut Radiance,
     ) {
-        let (Angular::Grid { parameterization, bins, .. }, Some(Some(table))) = (&self.angular, self.lit.get(slot))
-        else {
-            return self.reflect(surface_point, wi, wo, light, weight, out);
-        };
-        if wi[2] <= 0.0 || wo[2] <= 0.0 {
-            return;
-        }
-        for (cell, w) in binning::trilinear_corners(*bins, parameterization.coordinates(wi, wo)) {
-            if w == 0.0 {
-                continue;
+        match (&self.angular, self.lit.get(slot)) {
+            (Angular::Grid { parameterization, bins, .. }, Some(Some(Lit::Grid(table)))) => {
+                if wi[2] <= 0.0 || wo[2] <= 0.0 {
+                    return;
+                }
+                for (cell, w) in binning::trilinear_corners(*bins, parameterization.coordinates(wi, wo)) {
+                    if w == 0.0 {
+                        continue;
+                    }
+                    let scale = weight * w;
+                    let row = &table[cell * EMISSION_BANDS..(cell + 1) * EMISSION_BANDS];
+                    for (o, &v) in out.iter_mut().zip(row) {
+                        *o += scale * v as f64;
+                    }
+                }
             }
-            let scale = weight * w;
-            let row = &table[cell * EMISSION_BANDS..(cell + 1) * EMISSION_BANDS];
-            for (o, &v) in out.iter_mut().zip(row) {
-                *o += scale * v as f64;
+            (Angular::Analytic(_), Some(Some(Lit::Analytic(contracted)))) => {
+                self.coefficients_at(surface_point, wi, wo, |layer, c, a| {
+                    let scale = weight * a;
+                    for (o, &k) in out.iter_mut().zip(&contracted[layer][c]) {
+                        *o += scale * k;
+                    }
+                })
             }
+            _ => self.reflect(surface_point, wi, wo, light, weight, out),
         }
     }
 

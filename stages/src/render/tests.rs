@@ -427,11 +427,11 @@ fn the_budget_picks_cheap_models_where_they_suffice_and_keeps_them_within_it() {
     assert!(outputs.metrics["budget_cost_ratio"] < 0.6, "{}", outputs.metrics["budget_cost_ratio"]);
 }
 
-/// A grid contracted with a fixed light once per render gives what contracting it at every
-/// lookup gives (to f32 rounding of the table), for the bispectral grid and a PCA one; a slot
-/// without a fixed spectrum falls back to the full contraction.
+/// Maps contracted with a fixed light once per render give what contracting them at every
+/// lookup gives: to f32 rounding of the table for grids (bispectral, PCA, RGB), exactly for
+/// analytic materials; a slot without a fixed spectrum falls back to the full contraction.
 #[test]
-fn a_grid_lit_by_a_fixed_light_reflects_as_the_full_contraction() {
+fn maps_lit_by_a_fixed_light_reflect_as_the_full_contraction() {
     let all = [true; EXCITATION_BANDS];
     let binned = MeasuredBrrdf::from_material(
         &materials::by_name("fluorescent_yellow").unwrap(),
@@ -441,8 +441,16 @@ fn a_grid_lit_by_a_fixed_light_reflects_as_the_full_contraction() {
     let lobe = Lobe { glossy_fraction: 0.5, alpha: 0.05 };
     let daylight = light_spectra::named("daylight_5600k").unwrap();
     let uv = light_spectra::named("uv").unwrap();
-    for reduction in [Reduction::Bispectral, Reduction::Pca(3), Reduction::Rgb] {
-        let plain = Representation::measured(&binned, reduction, &all, lobe);
+    let yellow = materials::by_name("fluorescent_yellow").unwrap();
+    let cases = [Reduction::Bispectral, Reduction::Pca(3), Reduction::Rgb]
+        .map(|r| (r, Representation::measured(&binned, r, &all, lobe)))
+        .into_iter()
+        .chain(
+            [Reduction::Bispectral, Reduction::Rgb].map(|r| (r, Representation::analytic(&yellow, r, &all).unwrap())),
+        );
+    for (index, (reduction, plain)) in cases.enumerate() {
+        // Analytic maps contracted ahead give the same sums: the same bits.
+        let analytic = index >= 3;
         let lit = plain.clone().lit_by(&[Some(daylight), None, Some(uv)]);
         for (slot, light) in [(0, daylight), (1, daylight), (2, uv)] {
             for (theta_i, theta_o, phi) in [(10.0f64, 20.0f64, 30.0f64), (45.0, 45.0, 180.0), (70.0, 5.0, 90.0)] {
@@ -455,7 +463,7 @@ fn a_grid_lit_by_a_fixed_light_reflects_as_the_full_contraction() {
                 let scale = expected.iter().fold(0.0f64, |m, v| m.max(v.abs()));
                 assert!(scale > 0.0, "{reduction:?}: nothing reflected at {theta_i}/{theta_o}/{phi}");
                 for o in 0..EMISSION_BANDS {
-                    let tolerance = if slot == 1 { 0.0 } else { 1e-6 * scale };
+                    let tolerance = if slot == 1 || analytic { 0.0 } else { 1e-6 * scale };
                     assert!(
                         (got[o] - expected[o]).abs() <= tolerance,
                         "{reduction:?} slot {slot} band {o}: {} against {}",
