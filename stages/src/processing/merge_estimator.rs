@@ -264,13 +264,13 @@ fn merge_chunk_portable(
     out: ChunkOut,
 ) {
     let len = samples.len;
-    let (mut estimate, mut information, mut mean_inverse_time) = (vec![0.0; len], vec![0.0; len], vec![0.0; len]);
+    let mut estimate =
+        Estimate { rate: vec![0.0; len], information: vec![0.0; len], mean_inverse_time: vec![0.0; len] };
     match method {
-        Method::NoiseOptimal => {
-            noise_optimal(samples, constants, &mut estimate, &mut information, &mut mean_inverse_time)
-        }
-        Method::Hat => hat(samples, constants, &mut estimate, &mut information, &mut mean_inverse_time),
+        Method::NoiseOptimal => noise_optimal(samples, constants, &mut estimate),
+        Method::Hat => hat(samples, constants, &mut estimate),
     }
+    let Estimate { rate, information, mean_inverse_time } = estimate;
     let mut any_unsaturated = vec![false; len];
     for k in 0..constants.time.len() {
         let unsaturated = samples.exposure(k).2;
@@ -282,7 +282,7 @@ fn merge_chunk_portable(
         // With no unsaturated sample the pixel is invalid: its rate is the lower bound the
         // shortest exposure gives and its variance infinite.
         if any_unsaturated[i] {
-            out.radiance[i] = estimate[i] as f32;
+            out.radiance[i] = rate[i] as f32;
             out.variance[i] = (1.0 / information[i] + dark.at(i, mean_inverse_time[i])) as f32;
             out.valid[i] = 1;
         } else {
@@ -293,17 +293,21 @@ fn merge_chunk_portable(
     }
 }
 
-/// Inverse-variance weights w_k = t_k²/v_k(r), iterated from the pooled estimate Σs/Σt.
-/// Writes the rate, the information Σw (1/variance) and Σ(w/t)/Σw (for the dark error).
+/// What an estimator gives per pixel of a chunk.
+struct Estimate {
+    rate: Vec<f64>,
+    /// 1/variance.
+    information: Vec<f64>,
+    /// Σ(w/t)/Σw, for the error a fitted dark level adds.
+    mean_inverse_time: Vec<f64>,
+}
+
+/// Inverse-variance weights w_k = t_k²/v_k(r), iterated from the pooled estimate Σs/Σt; the
+/// information is Σw.
 #[inline(always)]
-fn noise_optimal(
-    samples: &ChunkSamples,
-    constants: &SeriesConstants,
-    rate: &mut [f64],
-    information: &mut [f64],
-    mean_inverse_time: &mut [f64],
-) {
+fn noise_optimal(samples: &ChunkSamples, constants: &SeriesConstants, estimate: &mut Estimate) {
     let len = samples.len;
+    let Estimate { rate, information, mean_inverse_time } = estimate;
     let (mut electrons, mut total_time) = (vec![0.0; len], vec![0.0; len]);
     for (k, &t) in constants.time.iter().enumerate() {
         let (estimate, _, unsaturated) = samples.exposure(k);
@@ -341,16 +345,10 @@ fn noise_optimal(
 }
 
 /// Debevec–Malik: weights from a hat over the DN range, the variance propagated through them.
-/// Writes the rate, 1/variance and Σ(w/t)/Σw.
 #[inline(always)]
-fn hat(
-    samples: &ChunkSamples,
-    constants: &SeriesConstants,
-    rate: &mut [f64],
-    information: &mut [f64],
-    mean_inverse_time: &mut [f64],
-) {
+fn hat(samples: &ChunkSamples, constants: &SeriesConstants, estimate: &mut Estimate) {
     let len = samples.len;
+    let Estimate { rate, information, mean_inverse_time } = estimate;
     let (low, high) = (constants.bias_dn, constants.saturated_dn);
     let middle = 0.5 * (low + high);
     let (mut numerator, mut denominator, mut variance, mut per_time) =
