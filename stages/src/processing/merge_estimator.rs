@@ -271,17 +271,11 @@ fn merge_chunk_portable(
         Method::Hat => hat(samples, constants, &mut estimate),
     }
     let Estimate { rate, information, mean_inverse_time } = estimate;
-    let mut any_unsaturated = vec![false; len];
-    for k in 0..constants.time.len() {
-        let unsaturated = samples.exposure(k).2;
-        for i in 0..len {
-            any_unsaturated[i] |= unsaturated[i];
-        }
-    }
     for i in 0..len {
-        // With no unsaturated sample the pixel is invalid: its rate is the lower bound the
-        // shortest exposure gives and its variance infinite.
-        if any_unsaturated[i] {
+        // Every unsaturated sample adds a positive weight to the information, so it is 0 (or
+        // 0/0 for the hat) exactly where no sample is unsaturated. Such a pixel is invalid: its
+        // rate is the lower bound the shortest exposure gives and its variance infinite.
+        if information[i] > 0.0 {
             out.radiance[i] = rate[i] as f32;
             out.variance[i] = (1.0 / information[i] + dark.at(i, mean_inverse_time[i])) as f32;
             out.valid[i] = 1;

@@ -164,11 +164,6 @@ impl LinearReconstruction {
         Ok(LinearReconstruction { gain, offset, inverse })
     }
 
-    /// Eq. 8 at many pixels at once (see [`eq8_over_pixels`]).
-    pub fn apply_pixels(&self, input: &PixelMeasurements, out: PairRows) -> Vec<usize> {
-        eq8_over_pixels(&self.gain, &self.offset, input, out)
-    }
-
     pub fn apply(&self, measured: &[f64]) -> Vec<f64> {
         (0..self.offset.len())
             .map(|r| self.offset[r] + measured.iter().enumerate().map(|(j, m)| self.gain[(r, j)] * m).sum::<f64>())
