@@ -483,8 +483,8 @@ impl Representation {
         }
     }
 
-    /// The representation with its grid contracted, once per render, with every light whose
-    /// spectrum is fixed (`spectra` by light slot). Analytic representations are unchanged.
+    /// The representation with its maps contracted, once per render, with every light whose
+    /// spectrum is fixed (`spectra` by light slot; None where the light has no single spectrum).
     pub fn lit_by(mut self, spectra: &[Option<LightBands>]) -> Representation {
         let contract = |light: &LightBands| match &self.angular {
             Angular::Grid { coefficients, values, .. } => {
@@ -511,7 +511,7 @@ impl Representation {
         self
     }
 
-    /// `reflect` for the light in `slot`: from the grid contracted with it where there is one.
+    /// `reflect` for the light in `slot`: from the maps contracted with it where there are some.
     #[inline]
     pub fn reflect_from(
         &self,
