@@ -326,6 +326,11 @@ def main():
     if not (args.bench and args.cli):
         parser.error("--bench and --cli are needed (benches/peers/run passes them)")
     tasks = args.tasks.split(",")
+    known = {"up_to_date", "merge", "pca", "eq8", "render", "main_job"}
+    if unknown := [t for t in tasks if t not in known]:
+        parser.error(f"unknown task(s) {', '.join(unknown)}: choose from {', '.join(sorted(known))}")
+    if args.rounds < 1:
+        parser.error("--rounds must be at least 1")
     project = Project(args.bench, args.cli, args.work)
     if not (args.work / "merge/truth.npy").exists():
         subprocess.run([args.bench, "prepare", str(args.work)], check=True)
