@@ -239,17 +239,19 @@ fn run(target: &Target, execution: &Execution, registry: &Registry) -> Result<Ex
     check_recompute_flags(&pipeline, execution)?;
     let store = open_store(target, &pipeline)?;
     let _store_lock = store.lock_store(false)?;
+    // A partial run keeps its own record, so it neither shrinks the full run's (which `plan`
+    // compares with and `gc` keeps) nor loses what it computed; and its own action index.
+    let record_id =
+        if execution.only.is_empty() { String::new() } else { format!("#only:{}", execution.only.join(",")) };
+    let run_id = keys::run_id(&pipeline.path, &record_id);
+    store.use_action_index(&run_id);
     let dag = Dag::from_pipeline(pipeline.clone());
     let options = run_options(execution);
     let reporter = Reporter::new(execution.json, kinds_of(&dag));
     let results = execute(&store, &dag, &pipeline, &options, execution, &reporter);
     tracing::debug!("executed at {:.1} ms", started.elapsed().as_secs_f64() * 1e3);
     let entries = dag.nodes.iter().zip(&results).map(|(n, r)| (n.label.clone(), n, r)).collect();
-    // A partial run keeps its own record, so it neither shrinks the full run's (which `plan`
-    // compares with and `gc` keeps) nor loses what it computed.
-    let record_id =
-        if execution.only.is_empty() { String::new() } else { format!("#only:{}", execution.only.join(",")) };
-    save_run_record(&store, &keys::run_id(&pipeline.path, &record_id), &pipeline.path, entries)?;
+    save_run_record(&store, &run_id, &pipeline.path, entries)?;
     tracing::debug!("recorded the run at {:.1} ms", started.elapsed().as_secs_f64() * 1e3);
     let summary = Summary::of(&results);
     let seconds = reporter.elapsed();

@@ -142,10 +142,18 @@ pub fn load(path: &Path, overrides: &[Override], registry: &Registry) -> Result<
             "check the path; pipelines live in `pipelines/`, e.g. `pipeline run pipelines/capture.toml`",
         )
     })?;
-    let file_source = SourceText::file(path.display().to_string(), text.clone());
-    DeTable::parse(&text).map_err(|e| syntax_error(&file_source, &e))?;
-    let (combined, lines) = with_overrides(&text, overrides);
-    let source = SourceText { name: file_source.name.clone(), text: Arc::new(combined), overrides: Arc::new(lines) };
+    let file_hash = pipeline_cache::hash_bytes(text.as_bytes());
+    let name = path.display().to_string();
+    let source = if overrides.is_empty() {
+        SourceText::file(name, text)
+    } else {
+        // The file alone first, so that its own syntax errors point into it, not into the
+        // combined text.
+        let file_source = SourceText::file(name, text);
+        DeTable::parse(&file_source.text).map_err(|e| syntax_error(&file_source, &e))?;
+        let (combined, lines) = with_overrides(&file_source.text, overrides);
+        SourceText { name: file_source.name, text: Arc::new(combined), overrides: Arc::new(lines) }
+    };
     let root = DeTable::parse(&source.text).map_err(|e| syntax_error(&source, &e))?;
     let dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
     let dir = if dir.as_os_str().is_empty() { PathBuf::from(".") } else { dir };
@@ -171,7 +179,7 @@ pub fn load(path: &Path, overrides: &[Override], registry: &Registry) -> Result<
         dir,
         name,
         store,
-        file_hash: pipeline_cache::hash_bytes(text.as_bytes()),
+        file_hash,
         source,
         stages,
         order,
@@ -181,9 +189,6 @@ pub fn load(path: &Path, overrides: &[Override], registry: &Registry) -> Result<
 
 /// The file's text with the overrides appended as a table, and where each override stands.
 fn with_overrides(text: &str, overrides: &[Override]) -> (String, Vec<OverrideLine>) {
-    if overrides.is_empty() {
-        return (text.to_string(), vec![]);
-    }
     let mut combined = format!("{text}\n\n# --set on the command line\n[{OVERRIDE_TABLE}]\n");
     let mut lines = vec![];
     for o in overrides {

@@ -350,7 +350,7 @@ impl Executor<'_> {
             }
         });
         let _ = file_cache.save();
-        self.store.save_verified();
+        self.store.save_stamp_caches();
         let mut results = schedule.results;
         self.skip_unfinished(&mut results);
         results

@@ -291,8 +291,12 @@ pub(crate) fn check_recompute_flags(pipeline: &Pipeline, execution: &Execution) 
     Ok(())
 }
 
+/// The last full run of a pipeline file; the store then serves action records through that
+/// run's index (`plan` and `check` look up every stage, as a run does).
 pub fn last_run(store: &Store, pipeline: &Pipeline) -> Result<Option<RunRecord>, Failure> {
-    Ok(store.get_run(&keys::run_id(&pipeline.path, ""))?)
+    let run_id = keys::run_id(&pipeline.path, "");
+    store.use_action_index(&run_id);
+    Ok(store.get_run(&run_id)?)
 }
 
 pub fn verdict_color(verdict: &Verdict) -> &'static str {

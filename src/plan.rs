@@ -170,7 +170,7 @@ pub fn evaluate(
         evaluations[n] = Some(evaluation);
     }
     let _ = file_cache.save();
-    store.save_verified();
+    store.save_stamp_caches();
     evaluations.into_iter().map(|e| e.expect("every node evaluated in order")).collect()
 }
 

@@ -7,6 +7,7 @@
 //! ```text
 //! objects/ab/cdef…        blobs and trees, by blake3 of their bytes
 //! actions/ab/cdef….json   action records, by stage key
+//! action-index/<id>.json  the records one pipeline file's last run used, in one file (a cache)
 //! captures/<key>/<seq>.json  capture records of source stages (pinned roots)
 //! runs/<id>.json          last run of each pipeline file (roots)
 //! locks/                  per-key lock files
@@ -16,6 +17,7 @@
 //! store.lock              shared by runs, exclusive for gc
 //! ```
 
+mod action_index;
 mod atomic;
 mod filecache;
 mod maintenance;
@@ -67,6 +69,10 @@ pub struct Store {
     /// Objects whose hash was checked, by the stamp they had then (`verified.json`): a cached
     /// result is trusted on a stat, and rehashed when the object's stamp moved.
     verified: std::sync::Arc<std::sync::OnceLock<verified::VerifiedStamps>>,
+    /// The action records of one pipeline file's last run (`use_action_index`), checked by stamp.
+    action_index: std::sync::Arc<std::sync::OnceLock<action_index::ActionIndex>>,
+    /// How many action records were read from their own files (the index saves these reads).
+    action_files_read: std::sync::Arc<std::sync::atomic::AtomicUsize>,
 }
 
 impl std::fmt::Debug for Store {
@@ -92,7 +98,12 @@ impl Store {
                 create_dir_durable(&path)?;
             }
         }
-        Ok(Store { root, verified: Default::default() })
+        Ok(Store {
+            root,
+            verified: Default::default(),
+            action_index: Default::default(),
+            action_files_read: Default::default(),
+        })
     }
 
     pub fn root(&self) -> &Path {
@@ -169,11 +180,14 @@ impl Store {
         Ok(())
     }
 
-    /// Writes the verification stamps learned in this process (a read-only store keeps its old
-    /// ones: they only save rehashing).
-    pub fn save_verified(&self) {
+    /// Writes the stamp caches learned in this process: verification stamps and the action index
+    /// (a read-only store keeps its old ones: they only save rehashing and reads).
+    pub fn save_stamp_caches(&self) {
         if let Some(cache) = self.verified.get() {
             let _ = cache.save();
+        }
+        if let Some(index) = self.action_index.get() {
+            let _ = index.save();
         }
     }
 
@@ -338,8 +352,50 @@ impl Store {
         write_json(&path, record)
     }
 
+    /// Serves action records through the index named `id` (one per pipeline file and run
+    /// subset) for the rest of this process; `save_stamp_caches` writes it back.
+    pub fn use_action_index(&self, id: &str) {
+        let name = format!("{}.json", &hash_bytes(id.as_bytes())[..32]);
+        let _ = self.action_index.set(action_index::ActionIndex::load(self.root.join("action-index").join(name)));
+    }
+
+    /// The action record of `key`: from the index when it holds the record for the file's
+    /// current stamp (a stat), else read from its file.
     pub fn get_action(&self, key: &str) -> Result<Option<ActionRecord>> {
-        read_json_opt(&self.action_path(key))
+        let path = self.action_path(key);
+        let Some(index) = self.action_index.get() else {
+            self.action_files_read.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            return read_json_opt(&path);
+        };
+        match fs::metadata(&path) {
+            Ok(metadata) => {
+                if let Some(record) = index.lookup(key, FileStamp::of(&metadata)) {
+                    return Ok(Some(record));
+                }
+            }
+            Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(None),
+            Err(e) => return Err(io_err(&path)(e)),
+        }
+        let started = filecache::now_ns();
+        let mut file = match File::open(&path) {
+            Ok(file) => file,
+            Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(None),
+            Err(e) => return Err(io_err(&path)(e)),
+        };
+        // The stamp of the file actually read (it may have been replaced since the stat).
+        let stamp = FileStamp::of(&file.metadata().map_err(io_err(&path))?);
+        let mut bytes = vec![];
+        io::Read::read_to_end(&mut file, &mut bytes).map_err(io_err(&path))?;
+        self.action_files_read.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let record: ActionRecord = serde_json::from_slice(&bytes)
+            .map_err(|e| StoreError::BadRecord { path: path.clone(), detail: e.to_string() })?;
+        index.learn(key, stamp, started, &bytes);
+        Ok(Some(record))
+    }
+
+    /// How many action records this process read from their own files (not from the index).
+    pub fn action_files_read(&self) -> usize {
+        self.action_files_read.load(std::sync::atomic::Ordering::Relaxed)
     }
 
     fn capture_dir(&self, key: &str) -> PathBuf {
@@ -582,6 +638,48 @@ mod tests {
         assert_eq!(second.sequence, 1);
         assert_eq!(store.all_captures().unwrap().len(), 2);
         assert_eq!(store.latest_capture(&"k".repeat(64)).unwrap().unwrap().action.stage, "second");
+    }
+
+    #[test]
+    fn the_action_index_serves_a_record_by_its_stamp_and_never_a_rewritten_or_removed_one() {
+        let dir = tempfile::tempdir().unwrap();
+        let key = "ab".repeat(32);
+        let record = sample_action(key.clone());
+        Store::open(dir.path()).unwrap().put_action(&record).unwrap();
+        // A record is trusted by its stamp only once it is a tick old, as a user's records are.
+        std::thread::sleep(std::time::Duration::from_nanos(TIMESTAMP_GRANULARITY_NS as u64 + 100_000_000));
+        let first = Store::open(dir.path()).unwrap();
+        first.use_action_index("p.toml");
+        assert_eq!(first.get_action(&key).unwrap(), Some(record.clone()));
+        assert_eq!(first.action_files_read(), 1, "nothing indexed yet: read from its file");
+        first.save_stamp_caches();
+
+        let second = Store::open(dir.path()).unwrap();
+        second.use_action_index("p.toml");
+        assert_eq!(second.get_action(&key).unwrap(), Some(record.clone()));
+        assert_eq!(second.action_files_read(), 0, "served from the index, by a stat");
+        // Rewritten (a `--force`, another process): read again, never the stale entry.
+        let mut rewritten = record.clone();
+        rewritten.stage = "rewritten".into();
+        second.put_action(&rewritten).unwrap();
+        assert_eq!(second.get_action(&key).unwrap().unwrap().stage, "rewritten");
+        assert_eq!(second.action_files_read(), 1);
+        // Removed: missing, whatever the index holds.
+        fs::remove_file(second.action_path(&key)).unwrap();
+        assert_eq!(second.get_action(&key).unwrap(), None);
+
+        // An unreadable index is no index; gc removes the indexes with the records they cache.
+        let index_dir = dir.path().join("action-index");
+        for entry in fs::read_dir(&index_dir).unwrap() {
+            fs::write(entry.unwrap().path(), b"{not json").unwrap();
+        }
+        second.put_action(&record).unwrap();
+        let third = Store::open(dir.path()).unwrap();
+        third.use_action_index("p.toml");
+        assert_eq!(third.get_action(&key).unwrap(), Some(record));
+        assert_eq!(third.action_files_read(), 1);
+        third.gc().unwrap();
+        assert!(!index_dir.exists());
     }
 
     pub(crate) fn sample_action(key: String) -> ActionRecord {
