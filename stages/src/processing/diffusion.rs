@@ -13,77 +13,272 @@ pub struct SolveReport {
 /// Fills `values` (n³, row-major) where `known` is false. Unknown cells with no path to a
 /// known one keep the mean of the known values (the Laplace equation does not determine them).
 pub fn fill(values: &mut [f64], known: &[bool], n: usize, tolerance: f64, max_iterations: usize) -> SolveReport {
-    let unknown: Vec<usize> = (0..values.len()).filter(|&i| !known[i]).collect();
-    let known_count = values.len() - unknown.len();
-    if unknown.is_empty() || known_count == 0 {
-        return SolveReport { iterations: 0, relative_residual: 0.0 };
+    fill_shared(&mut [values], known, n, tolerance, max_iterations)[0]
+}
+
+/// How many grids one solve carries side by side (two AVX2 registers of f64).
+pub const LANES: usize = 8;
+
+/// Fills several grids that share one mask `known`, as `fill` would one by one (the same
+/// operations in the same order for each grid, so the same bits), with the system built once
+/// and the grids carried as SIMD lanes through one conjugate-gradient loop: the neighbour
+/// lists are read once for all of them. A grid stops where its own solve would have.
+pub fn fill_shared(
+    grids: &mut [&mut [f64]],
+    known: &[bool],
+    n: usize,
+    tolerance: f64,
+    max_iterations: usize,
+) -> Vec<SolveReport> {
+    let system = System::new(known, n);
+    let mut reports = vec![];
+    for block in grids.chunks_mut(LANES) {
+        // As few lanes as the block needs: a lone grid is solved as a plain scalar loop.
+        reports.extend(match block.len() {
+            1 => system.solve::<1>(block, tolerance, max_iterations),
+            2 => system.solve::<2>(block, tolerance, max_iterations),
+            3 | 4 => system.solve::<4>(block, tolerance, max_iterations),
+            _ => system.solve::<LANES>(block, tolerance, max_iterations),
+        });
     }
-    let mean = (0..values.len()).filter(|&i| known[i]).map(|i| values[i]).sum::<f64>() / known_count as f64;
-    let mut slot = vec![usize::MAX; values.len()];
-    for (k, &cell) in unknown.iter().enumerate() {
-        slot[cell] = k;
-    }
-    // Per unknown: its degree, the unknown neighbours, and the sum of known neighbours (→ b).
-    let mut degree = vec![0.0; unknown.len()];
-    let mut neighbours: Vec<[u32; 6]> = vec![[u32::MAX; 6]; unknown.len()];
-    let mut b = vec![0.0; unknown.len()];
-    for (k, &cell) in unknown.iter().enumerate() {
-        let mut m = 0;
-        for neighbour in grid_neighbours(cell, n) {
-            degree[k] += 1.0;
-            if known[neighbour] {
-                b[k] += values[neighbour];
-            } else {
-                neighbours[k][m] = slot[neighbour] as u32;
-                m += 1;
+    reports
+}
+
+/// The restricted graph Laplacian of one mask: per unknown cell, its degree and its unknown
+/// neighbours.
+struct System {
+    unknown: Vec<usize>,
+    degree: Vec<f64>,
+    neighbours: Vec<[u32; 6]>,
+    /// Per unknown cell, its known neighbours (they make the right-hand side).
+    known_neighbours: Vec<[u32; 6]>,
+    known_cells: Vec<usize>,
+}
+
+impl System {
+    fn new(known: &[bool], n: usize) -> System {
+        let unknown: Vec<usize> = (0..known.len()).filter(|&i| !known[i]).collect();
+        let known_cells: Vec<usize> = (0..known.len()).filter(|&i| known[i]).collect();
+        let mut slot = vec![usize::MAX; known.len()];
+        for (k, &cell) in unknown.iter().enumerate() {
+            slot[cell] = k;
+        }
+        let mut degree = vec![0.0; unknown.len()];
+        let mut neighbours = vec![[u32::MAX; 6]; unknown.len()];
+        let mut known_neighbours = vec![[u32::MAX; 6]; unknown.len()];
+        for (k, &cell) in unknown.iter().enumerate() {
+            let (mut m, mut q) = (0, 0);
+            for neighbour in grid_neighbours(cell, n) {
+                degree[k] += 1.0;
+                if known[neighbour] {
+                    known_neighbours[k][q] = neighbour as u32;
+                    q += 1;
+                } else {
+                    neighbours[k][m] = slot[neighbour] as u32;
+                    m += 1;
+                }
             }
         }
+        System { unknown, degree, neighbours, known_neighbours, known_cells }
     }
-    let apply = |x: &[f64], out: &mut [f64]| {
+
+    #[inline(always)]
+    fn apply<const L: usize>(&self, x: &[[f64; L]], out: &mut [[f64; L]]) {
         for k in 0..x.len() {
-            let mut v = degree[k] * x[k];
-            for &j in neighbours[k].iter().take_while(|&&j| j != u32::MAX) {
-                v -= x[j as usize];
+            let mut v = [0.0; L];
+            for l in 0..L {
+                v[l] = self.degree[k] * x[k][l];
+            }
+            for &j in self.neighbours[k].iter().take_while(|&&j| j != u32::MAX) {
+                let xj = &x[j as usize];
+                for l in 0..L {
+                    v[l] -= xj[l];
+                }
             }
             out[k] = v;
         }
-    };
-    let mut x = vec![mean; unknown.len()];
-    let mut ax = vec![0.0; x.len()];
-    apply(&x, &mut ax);
-    let mut r: Vec<f64> = b.iter().zip(&ax).map(|(b, a)| b - a).collect();
-    let b_norm = b.iter().map(|v| v * v).sum::<f64>().sqrt().max(1e-300);
-    let mut z: Vec<f64> = r.iter().zip(&degree).map(|(r, d)| r / d).collect();
-    let mut p = z.clone();
-    let mut rz: f64 = r.iter().zip(&z).map(|(a, b)| a * b).sum();
-    let mut iterations = 0;
-    let mut residual = r.iter().map(|v| v * v).sum::<f64>().sqrt() / b_norm;
-    let mut ap = vec![0.0; x.len()];
-    while residual > tolerance && iterations < max_iterations && rz > 0.0 {
-        apply(&p, &mut ap);
-        let pap: f64 = p.iter().zip(&ap).map(|(a, b)| a * b).sum();
-        if pap <= 0.0 {
-            break;
-        }
-        let alpha = rz / pap;
-        for k in 0..x.len() {
-            x[k] += alpha * p[k];
-            r[k] -= alpha * ap[k];
-            z[k] = r[k] / degree[k];
-        }
-        let rz_next: f64 = r.iter().zip(&z).map(|(a, b)| a * b).sum();
-        let beta = rz_next / rz;
-        rz = rz_next;
-        for k in 0..x.len() {
-            p[k] = z[k] + beta * p[k];
-        }
-        iterations += 1;
-        residual = r.iter().map(|v| v * v).sum::<f64>().sqrt() / b_norm;
     }
-    for (k, &cell) in unknown.iter().enumerate() {
-        values[cell] = x[k];
+
+    /// `out = A x`, and per lane Σ_k x[k]·out[k] taken as it is made.
+    #[inline(always)]
+    fn apply_and_dot<const L: usize>(&self, x: &[[f64; L]], out: &mut [[f64; L]]) -> [f64; L] {
+        let mut dot = [-0.0; L];
+        for k in 0..x.len() {
+            let mut v = [0.0; L];
+            for l in 0..L {
+                v[l] = self.degree[k] * x[k][l];
+            }
+            for &j in self.neighbours[k].iter().take_while(|&&j| j != u32::MAX) {
+                let xj = &x[j as usize];
+                for l in 0..L {
+                    v[l] -= xj[l];
+                }
+            }
+            for l in 0..L {
+                dot[l] += x[k][l] * v[l];
+            }
+            out[k] = v;
+        }
+        dot
     }
-    SolveReport { iterations, relative_residual: residual }
+
+    /// Jacobi-preconditioned CG for up to `L` grids at once; a lane stops when its own
+    /// solve converges, runs out of iterations or breaks down.
+    fn solve<const L: usize>(
+        &self,
+        grids: &mut [&mut [f64]],
+        tolerance: f64,
+        max_iterations: usize,
+    ) -> Vec<SolveReport> {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: this CPU has AVX2 (checked just above).
+            return unsafe { self.solve_avx2::<L>(grids, tolerance, max_iterations) };
+        }
+        self.solve_portable::<L>(grids, tolerance, max_iterations)
+    }
+
+    /// The same code compiled for AVX2's four f64 lanes. No FMA: a fused multiply–add rounds
+    /// once, which would change the results' last bits between machines.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn solve_avx2<const L: usize>(
+        &self,
+        grids: &mut [&mut [f64]],
+        tolerance: f64,
+        max_iterations: usize,
+    ) -> Vec<SolveReport> {
+        self.solve_portable::<L>(grids, tolerance, max_iterations)
+    }
+
+    #[inline(always)]
+    fn solve_portable<const L: usize>(
+        &self,
+        grids: &mut [&mut [f64]],
+        tolerance: f64,
+        max_iterations: usize,
+    ) -> Vec<SolveReport> {
+        let lanes = grids.len();
+        let nothing = SolveReport { iterations: 0, relative_residual: 0.0 };
+        if self.unknown.is_empty() || self.known_cells.is_empty() {
+            return vec![nothing; lanes];
+        }
+        let count = self.unknown.len();
+        let mut mean = [0.0; L];
+        for (l, grid) in grids.iter().enumerate() {
+            mean[l] = self.known_cells.iter().map(|&i| grid[i]).sum::<f64>() / self.known_cells.len() as f64;
+        }
+        let mut b = vec![[0.0; L]; count];
+        for k in 0..count {
+            for &cell in self.known_neighbours[k].iter().take_while(|&&c| c != u32::MAX) {
+                for (l, grid) in grids.iter().enumerate() {
+                    b[k][l] += grid[cell as usize];
+                }
+            }
+        }
+        let mut x = vec![mean; count];
+        let mut ax = vec![[0.0; L]; count];
+        self.apply(&x, &mut ax);
+        let mut r = vec![[0.0; L]; count];
+        let mut p = vec![[0.0; L]; count];
+        for k in 0..count {
+            for l in 0..L {
+                r[k][l] = b[k][l] - ax[k][l];
+                p[k][l] = r[k][l] / self.degree[k];
+            }
+        }
+        let mut b_norm = sum_lanes(&b, &b);
+        for v in &mut b_norm {
+            *v = v.sqrt().max(1e-300);
+        }
+        let mut rz = sum_lanes(&r, &p);
+        let mut residual = sum_lanes(&r, &r);
+        for l in 0..L {
+            residual[l] = residual[l].sqrt() / b_norm[l];
+        }
+        let mut iterations = [0usize; L];
+        let mut reports = vec![SolveReport { iterations: 0, relative_residual: 0.0 }; lanes];
+        let mut active = [false; L];
+        let still_going = |l: usize, residual: &[f64; L], iterations: &[usize; L], rz: &[f64; L]| {
+            residual[l] > tolerance && iterations[l] < max_iterations && rz[l] > 0.0
+        };
+        // A lane that stops hands its x to its grid there and then; afterwards it is carried
+        // along without a branch (its numbers no longer matter), so the loops stay vector loops.
+        let unknown = &self.unknown;
+        let mut finish = |l: usize, x: &[[f64; L]], iterations: usize, residual: f64| {
+            for (k, &cell) in unknown.iter().enumerate() {
+                grids[l][cell] = x[k][l];
+            }
+            reports[l] = SolveReport { iterations, relative_residual: residual };
+        };
+        for l in 0..lanes {
+            active[l] = still_going(l, &residual, &iterations, &rz);
+            if !active[l] {
+                finish(l, &x, iterations[l], residual[l]);
+            }
+        }
+        let mut ap = vec![[0.0; L]; count];
+        // Three passes over the vectors per iteration (the sums taken in the passes that make
+        // their terms, in the same k order as separate sums would be; z = r/d recomputed
+        // where it is needed rather than stored: the same division gives the same bits).
+        while active.iter().any(|&a| a) {
+            let pap = self.apply_and_dot(&p, &mut ap);
+            for l in 0..L {
+                if active[l] && pap[l] <= 0.0 {
+                    active[l] = false;
+                    finish(l, &x, iterations[l], residual[l]);
+                }
+            }
+            let mut alpha = [0.0; L];
+            for l in 0..L {
+                alpha[l] = rz[l] / pap[l];
+            }
+            let (mut rz_next, mut squares) = ([-0.0; L], [-0.0; L]);
+            for k in 0..count {
+                let d = self.degree[k];
+                for l in 0..L {
+                    x[k][l] += alpha[l] * p[k][l];
+                    r[k][l] -= alpha[l] * ap[k][l];
+                    rz_next[l] += r[k][l] * (r[k][l] / d);
+                    squares[l] += r[k][l] * r[k][l];
+                }
+            }
+            let mut beta = [0.0; L];
+            for l in 0..L {
+                beta[l] = rz_next[l] / rz[l];
+            }
+            rz = rz_next;
+            for k in 0..count {
+                let d = self.degree[k];
+                for l in 0..L {
+                    p[k][l] = r[k][l] / d + beta[l] * p[k][l];
+                }
+            }
+            for l in 0..L {
+                if active[l] {
+                    iterations[l] += 1;
+                    residual[l] = squares[l].sqrt() / b_norm[l];
+                    if !still_going(l, &residual, &iterations, &rz) {
+                        active[l] = false;
+                        finish(l, &x, iterations[l], residual[l]);
+                    }
+                }
+            }
+        }
+        reports
+    }
+}
+
+/// Per lane, Σ_k a[k]·b[k], summed in k order from −0.0, as `Iterator::sum` over one grid is.
+#[inline(always)]
+fn sum_lanes<const L: usize>(a: &[[f64; L]], b: &[[f64; L]]) -> [f64; L] {
+    let mut sum = [-0.0; L];
+    for (a, b) in a.iter().zip(b) {
+        for l in 0..L {
+            sum[l] += a[l] * b[l];
+        }
+    }
+    sum
 }
 
 fn grid_neighbours(cell: usize, n: usize) -> impl Iterator<Item = usize> {
@@ -123,6 +318,34 @@ mod tests {
         assert!(report.iterations < 200, "CG, not thousands of sweeps: {report:?}");
         let worst = values.iter().zip(&exact).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
         assert!(worst < 1e-6, "{worst}");
+    }
+
+    #[test]
+    fn grids_solved_together_get_the_bits_each_gets_alone() {
+        // Eleven grids (a full block and a partial one) on one mask, converging after different
+        // numbers of iterations: a constant one at once, a rough one late.
+        let n = 12;
+        let known: Vec<bool> = (0..n * n * n).map(|i| i % 7 == 0 || i % 11 == 3).collect();
+        let grid = |g: usize| -> Vec<f64> {
+            (0..n * n * n)
+                .map(|i| match (known[i], g) {
+                    (false, _) => 0.0,
+                    (true, 0) => 2.5,
+                    (true, _) => ((i * (g + 3)) % 17) as f64 * 0.1 + g as f64 + (i as f64 * 0.37 * g as f64).sin(),
+                })
+                .collect()
+        };
+        let mut alone: Vec<Vec<f64>> = (0..11).map(grid).collect();
+        let alone_reports: Vec<SolveReport> = alone.iter_mut().map(|v| fill(v, &known, n, 1e-9, 400)).collect();
+        let mut together: Vec<Vec<f64>> = (0..11).map(grid).collect();
+        let mut slices: Vec<&mut [f64]> = together.iter_mut().map(|v| v.as_mut_slice()).collect();
+        let reports = fill_shared(&mut slices, &known, n, 1e-9, 400);
+        assert_eq!(reports, alone_reports);
+        let iterations: std::collections::BTreeSet<usize> = reports.iter().map(|r| r.iterations).collect();
+        assert!(iterations.len() > 2, "lanes stop at different iterations: {iterations:?}");
+        for (a, b) in alone.iter().zip(&together) {
+            assert!(a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits()));
+        }
     }
 
     #[test]

@@ -154,14 +154,7 @@ impl StageKind for Resample {
         });
         let mask: Vec<u8> = sums.iter().map(|&(_, w)| u8::from(w > 0.0)).collect();
         let mut tensor: Vec<f64> = sums.iter().map(|&(s, w)| if w > 0.0 { s / w } else { 0.0 }).collect();
-        let reports: Vec<diffusion::SolveReport> = tensor
-            .par_chunks_mut(cells)
-            .zip(mask.par_chunks(cells))
-            .map(|(grid, known)| {
-                let known: Vec<bool> = known.iter().map(|&m| m == 1).collect();
-                diffusion::fill(grid, &known, params.bins, params.tolerance, params.max_iterations)
-            })
-            .collect();
+        let reports = fill_holes(&mut tensor, &mask, cells, params);
         ctx.progress(1, 2);
         let iterations = reports.iter().map(|r| r.iterations).max().unwrap_or(0);
         let residual = reports.iter().map(|r| r.relative_residual).fold(0.0, f64::max);
@@ -234,6 +227,47 @@ impl StageKind for Resample {
         let artifact = artifact.with_data("brrdf.npy", write_array(ctx, &shape, &binned.tensor)?);
         Ok(outputs.with("brrdf", artifact))
     }
+}
+
+/// Fills every pair's unmeasured bins. Pairs measured at the same pixels share a mask (all of
+/// them, once reconstructed), so they are solved together, `LANES` at a time, each exactly as
+/// alone; the blocks run in parallel and the result does not depend on the thread count.
+fn fill_holes(tensor: &mut [f64], mask: &[u8], cells: usize, params: &ResampleParams) -> Vec<diffusion::SolveReport> {
+    let mut pairs_of_mask: Vec<(&[u8], Vec<usize>)> = vec![];
+    let mut group_of: std::collections::HashMap<&[u8], usize> = Default::default();
+    for (pair, known) in mask.chunks(cells).enumerate() {
+        let group = *group_of.entry(known).or_insert_with(|| {
+            pairs_of_mask.push((known, vec![]));
+            pairs_of_mask.len() - 1
+        });
+        pairs_of_mask[group].1.push(pair);
+    }
+    let mut grids: Vec<Option<&mut [f64]>> = tensor.chunks_mut(cells).map(Some).collect();
+    let mut tasks = vec![];
+    for (known, pairs) in &pairs_of_mask {
+        for block in pairs.chunks(diffusion::LANES) {
+            let block_grids: Vec<&mut [f64]> =
+                block.iter().map(|&p| grids[p].take().expect("each pair in one block")).collect();
+            tasks.push((*known, block, block_grids));
+        }
+    }
+    let solved: Vec<(&[usize], Vec<diffusion::SolveReport>)> = tasks
+        .into_par_iter()
+        .map(|(known, block, mut block_grids)| {
+            let known: Vec<bool> = known.iter().map(|&m| m == 1).collect();
+            (
+                block,
+                diffusion::fill_shared(&mut block_grids, &known, params.bins, params.tolerance, params.max_iterations),
+            )
+        })
+        .collect();
+    let mut reports = vec![diffusion::SolveReport { iterations: 0, relative_residual: 0.0 }; mask.len() / cells];
+    for (block, block_reports) in solved {
+        for (&pair, report) in block.iter().zip(block_reports) {
+            reports[pair] = report;
+        }
+    }
+    reports
 }
 
 /// Errors against the true per-band matrix at bin centres, for measured and for filled bins,
