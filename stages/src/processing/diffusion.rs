@@ -82,23 +82,6 @@ impl System {
         System { unknown, degree, neighbours, known_neighbours, known_cells }
     }
 
-    #[inline(always)]
-    fn apply<const L: usize>(&self, x: &[[f64; L]], out: &mut [[f64; L]]) {
-        for k in 0..x.len() {
-            let mut v = [0.0; L];
-            for l in 0..L {
-                v[l] = self.degree[k] * x[k][l];
-            }
-            for &j in self.neighbours[k].iter().take_while(|&&j| j != u32::MAX) {
-                let xj = &x[j as usize];
-                for l in 0..L {
-                    v[l] -= xj[l];
-                }
-            }
-            out[k] = v;
-        }
-    }
-
     /// `out = A x`, and per lane Σ_k x[k]·out[k] taken as it is made.
     #[inline(always)]
     fn apply_and_dot<const L: usize>(&self, x: &[[f64; L]], out: &mut [[f64; L]]) -> [f64; L] {
@@ -178,7 +161,7 @@ impl System {
         }
         let mut x = vec![mean; count];
         let mut ax = vec![[0.0; L]; count];
-        self.apply(&x, &mut ax);
+        self.apply_and_dot(&x, &mut ax); // its dot product is not needed here
         let mut r = vec![[0.0; L]; count];
         let mut p = vec![[0.0; L]; count];
         for k in 0..count {
