@@ -9,7 +9,7 @@
 //! concurrent runs (Slurm workers, two shells) need no coordination: whichever index is written
 //! last can only be stale, and a stale entry is never served.
 //!
-//! Entries are kept as raw JSON and parsed only when served, and the file holds only what this
+//! Entries are kept as raw JSON (in the loaded file's bytes) and parsed only when served, and the file holds only what this
 //! run used, so it stays the size of the pipeline, not of the store.
 
 use crate::filecache::{trusted, FileStamp};
@@ -20,18 +20,26 @@ use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Mutex;
 
-/// (size, mtime ns, ctime ns, inode, read-at ns, the record's JSON).
-type Packed = (u64, i64, i64, u64, i64, Box<RawValue>);
+/// (size, mtime ns, ctime ns, inode, read-at ns, the record's JSON), borrowed from the file's bytes.
+type Packed<'a> = (u64, i64, i64, u64, i64, &'a RawValue);
+
+/// Where an entry's record is: in the loaded file's bytes, or learned in this process.
+enum Json {
+    Loaded(std::ops::Range<usize>),
+    Learned(Box<RawValue>),
+}
 
 struct Entry {
     stamp: FileStamp,
     read_at_ns: i128,
-    record: Box<RawValue>,
+    record: Json,
     used: bool,
 }
 
 pub(crate) struct ActionIndex {
     path: PathBuf,
+    /// The index file as read; loaded entries point into it (no copy per record).
+    bytes: Vec<u8>,
     entries: Mutex<HashMap<String, Entry>>,
     /// Set when an entry was learned this run (a record read from its file).
     learned: AtomicBool,
@@ -40,28 +48,49 @@ pub(crate) struct ActionIndex {
 impl ActionIndex {
     /// Loads an index; a missing or unreadable one is empty (it only saves reads).
     pub(crate) fn load(path: PathBuf) -> ActionIndex {
-        let packed: HashMap<String, Packed> =
-            std::fs::read(&path).ok().and_then(|bytes| serde_json::from_slice(&bytes).ok()).unwrap_or_default();
+        let bytes = std::fs::read(&path).unwrap_or_default();
+        let entries = Self::parse(&bytes).unwrap_or_default();
+        ActionIndex { path, bytes, entries: Mutex::new(entries), learned: false.into() }
+    }
+
+    fn parse(bytes: &[u8]) -> Option<HashMap<String, Entry>> {
+        let packed: HashMap<String, Packed> = serde_json::from_slice(bytes).ok()?;
+        let base = bytes.as_ptr() as usize;
         let entries = packed
             .into_iter()
             .map(|(key, (size, mtime, ctime, inode, read_at, record))| {
+                let start = record.get().as_ptr() as usize - base;
                 let stamp = FileStamp { size, mtime_ns: mtime as i128, ctime_ns: ctime as i128, inode };
+                let record = Json::Loaded(start..start + record.get().len());
                 (key, Entry { stamp, read_at_ns: read_at as i128, record, used: false })
             })
             .collect();
-        ActionIndex { path, entries: Mutex::new(entries), learned: false.into() }
+        Some(entries)
+    }
+
+    fn json<'a>(&'a self, record: &'a Json) -> &'a str {
+        match record {
+            // The range was cut from this buffer at a parsed value's boundaries.
+            Json::Loaded(range) => std::str::from_utf8(&self.bytes[range.clone()]).unwrap_or("null"),
+            Json::Learned(raw) => raw.get(),
+        }
     }
 
     /// The record of `key` when the index holds it for a record file now stamped `stamp`.
     pub(crate) fn lookup(&self, key: &str, stamp: FileStamp) -> Option<ActionRecord> {
-        let raw = {
+        let range = {
             let mut entries = self.entries.lock().unwrap();
             let entry = entries.get_mut(key).filter(|e| trusted(e.stamp, e.read_at_ns, stamp))?;
             entry.used = true;
-            entry.record.get().to_string()
+            match &entry.record {
+                Json::Loaded(range) => range.clone(),
+                // Learned in this process: just read from its file, so rarely looked up again.
+                Json::Learned(raw) => return serde_json::from_str(raw.get()).ok(),
+            }
         };
-        // An entry that no longer parses (a record format change) is read from its file.
-        serde_json::from_str(&raw).ok()
+        // Parsed outside the lock, straight from the file's bytes. An entry that no longer
+        // parses (a record format change) is read from its file.
+        serde_json::from_slice(&self.bytes[range]).ok()
     }
 
     /// Remembers a record read from its file, stamped `stamp`, the read having begun at `read_at_ns`.
@@ -71,7 +100,7 @@ impl ActionIndex {
         else {
             return;
         };
-        let entry = Entry { stamp, read_at_ns, record, used: true };
+        let entry = Entry { stamp, read_at_ns, record: Json::Learned(record), used: true };
         self.entries.lock().unwrap().insert(key.to_string(), entry);
         self.learned.store(true, Ordering::Relaxed);
     }
@@ -84,12 +113,13 @@ impl ActionIndex {
         if !self.learned.load(Ordering::Relaxed) && !unused {
             return Ok(());
         }
-        let kept: BTreeMap<&String, (u64, i64, i64, u64, i64, &RawValue)> = entries
+        let kept: BTreeMap<&String, Packed> = entries
             .iter()
             .filter(|(_, e)| e.used)
-            .map(|(key, e)| {
+            .filter_map(|(key, e)| {
                 let s = e.stamp;
-                (key, (s.size, s.mtime_ns as i64, s.ctime_ns as i64, s.inode, e.read_at_ns as i64, &*e.record))
+                let record: &RawValue = serde_json::from_str(self.json(&e.record)).ok()?;
+                Some((key, (s.size, s.mtime_ns as i64, s.ctime_ns as i64, s.inode, e.read_at_ns as i64, record)))
             })
             .collect();
         if let Some(dir) = self.path.parent() {

@@ -467,10 +467,10 @@ impl Store {
     /// so it also works on a read-only store).
     pub fn put_run_if_changed(&self, run_id: &str, record: &RunRecord) -> Result<()> {
         let path = self.run_path(run_id);
-        let bytes = serde_json::to_vec(record).expect("records always serialize");
-        if fs::read(&path).is_ok_and(|old| old == bytes) {
+        if File::open(&path).is_ok_and(|old| same_bytes(old, record)) {
             return Ok(());
         }
+        let bytes = serde_json::to_vec(record).expect("records always serialize");
         create_dir_durable(path.parent().unwrap())?;
         write_atomic(&path, &bytes).map_err(io_err(&path))
     }
@@ -550,6 +550,37 @@ pub fn create_dir_durable(dir: &Path) -> Result<()> {
     sync_dir(parent).map_err(io_err(parent))
 }
 
+/// True when `value` serializes to exactly the bytes of `old`, compared as they are made (the
+/// no-op check's run record is a megabyte at 2,000 stages: neither copy is held whole).
+fn same_bytes(old: File, value: &impl serde::Serialize) -> bool {
+    struct Compare<R> {
+        old: R,
+        buffer: Vec<u8>,
+    }
+    impl<R: io::Read> io::Write for Compare<R> {
+        fn write(&mut self, new: &[u8]) -> io::Result<usize> {
+            self.buffer.resize(new.len(), 0);
+            self.old.read_exact(&mut self.buffer)?;
+            if self.buffer != new {
+                // Stops the serializer at the first difference.
+                return Err(io::Error::other("differs"));
+            }
+            Ok(new.len())
+        }
+        fn flush(&mut self) -> io::Result<()> {
+            Ok(())
+        }
+    }
+    let mut compare = Compare { old: io::BufReader::new(old), buffer: vec![] };
+    let mut writer = io::BufWriter::with_capacity(1 << 16, &mut compare);
+    if serde_json::to_writer(&mut writer, value).is_err() || io::Write::flush(&mut writer).is_err() {
+        return false;
+    }
+    drop(writer);
+    // The same prefix is not enough: the old file must end there too.
+    matches!(io::Read::read(&mut compare.old, &mut [0u8; 1]), Ok(0))
+}
+
 fn write_json<T: serde::Serialize>(path: &Path, value: &T) -> Result<()> {
     let dir = path.parent().unwrap();
     create_dir_durable(dir)?;
@@ -625,6 +656,29 @@ mod tests {
         }
         assert!(!store.blob_present(&r), "a corrupt object must leave the object directory");
         assert!(matches!(store.get_blob(&r), Err(StoreError::Missing { .. })));
+    }
+
+    #[test]
+    fn a_run_record_is_written_only_when_its_bytes_change() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path()).unwrap();
+        let mut record = RunRecord { pipeline_file: "p.toml".into(), stages: Default::default() };
+        store.put_run_if_changed("r", &record).unwrap();
+        let path = store.run_path("r");
+        let stamp = || FileStamp::of(&fs::metadata(&path).unwrap());
+        let written = stamp();
+        store.put_run_if_changed("r", &record).unwrap();
+        assert_eq!(stamp(), written, "the same bytes: not written again");
+        // A longer old file with the same prefix is a change, and so is a shorter one.
+        fs::write(&path, [serde_json::to_vec(&record).unwrap(), b" ".to_vec()].concat()).unwrap();
+        store.put_run_if_changed("r", &record).unwrap();
+        assert_eq!(fs::read(&path).unwrap(), serde_json::to_vec(&record).unwrap());
+        record.pipeline_file = "q.toml".into();
+        store.put_run_if_changed("r", &record).unwrap();
+        assert_eq!(store.get_run("r").unwrap().unwrap(), record);
+        fs::write(&path, b"{").unwrap();
+        store.put_run_if_changed("r", &record).unwrap();
+        assert_eq!(store.get_run("r").unwrap().unwrap(), record);
     }
 
     #[test]
