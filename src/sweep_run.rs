@@ -79,6 +79,12 @@ fn run(target: &Target, execution: &Execution, sweep: &Sweep, reporter: &Reporte
     let first = sweep.points[0].pipeline.clone();
     let store = open_store(target, &first)?;
     let _store_lock = store.lock_store(false)?;
+    let record_id = format!(
+        "#sweep{}",
+        if execution.only.is_empty() { String::new() } else { format!("#only:{}", execution.only.join(",")) }
+    );
+    let run_id = keys::run_id(&target.file, &record_id);
+    store.use_action_index(&run_id);
     let options = run_options(execution);
     let results = execute(&store, &sweep.dag, &first, &options, execution, reporter);
     let mut entries = vec![];
@@ -87,11 +93,7 @@ fn run(target: &Target, execution: &Execution, sweep: &Sweep, reporter: &Reporte
             entries.push((format!("point{i}/{}", point.pipeline.stages[s].name), &sweep.dag.nodes[n], &results[n]));
         }
     }
-    let record_id = format!(
-        "#sweep{}",
-        if execution.only.is_empty() { String::new() } else { format!("#only:{}", execution.only.join(",")) }
-    );
-    save_run_record(&store, &keys::run_id(&target.file, &record_id), &target.file, entries)?;
+    save_run_record(&store, &run_id, &target.file, entries)?;
     print_failures(&sweep.dag, &results, reporter);
     let summary = Summary::of(&results);
     Ok(Ran { results, summary, seconds: reporter.elapsed() })
