@@ -9,8 +9,8 @@
 //! concurrent runs (Slurm workers, two shells) need no coordination: whichever index is written
 //! last can only be stale, and a stale entry is never served.
 //!
-//! Entries are kept as raw JSON (in the loaded file's bytes) and parsed only when served, and the file holds only what this
-//! run used, so it stays the size of the pipeline, not of the store.
+//! Entries are kept as raw JSON (in the loaded file's bytes) and parsed only when served, and the
+//! file holds only what this run used, so it stays the size of the pipeline, not of the store.
 
 use crate::filecache::{trusted, FileStamp};
 use crate::ActionRecord;
@@ -68,11 +68,11 @@ impl ActionIndex {
         Some(entries)
     }
 
-    fn json<'a>(&'a self, record: &'a Json) -> &'a str {
+    fn json<'a>(&'a self, record: &'a Json) -> Option<&'a str> {
         match record {
             // The range was cut from this buffer at a parsed value's boundaries.
-            Json::Loaded(range) => std::str::from_utf8(&self.bytes[range.clone()]).unwrap_or("null"),
-            Json::Learned(raw) => raw.get(),
+            Json::Loaded(range) => std::str::from_utf8(&self.bytes[range.clone()]).ok(),
+            Json::Learned(raw) => Some(raw.get()),
         }
     }
 
@@ -118,7 +118,7 @@ impl ActionIndex {
             .filter(|(_, e)| e.used)
             .filter_map(|(key, e)| {
                 let s = e.stamp;
-                let record: &RawValue = serde_json::from_str(self.json(&e.record)).ok()?;
+                let record: &RawValue = serde_json::from_str(self.json(&e.record)?).ok()?;
                 Some((key, (s.size, s.mtime_ns as i64, s.ctime_ns as i64, s.inode, e.read_at_ns as i64, record)))
             })
             .collect();

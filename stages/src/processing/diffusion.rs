@@ -10,6 +10,11 @@ pub struct SolveReport {
     pub relative_residual: f64,
 }
 
+impl SolveReport {
+    /// No unknown cell, or no known one to diffuse from.
+    pub const NOTHING_TO_SOLVE: SolveReport = SolveReport { iterations: 0, relative_residual: 0.0 };
+}
+
 /// Fills `values` (n³, row-major) where `known` is false. Unknown cells with no path to a
 /// known one keep the mean of the known values (the Laplace equation does not determine them).
 pub fn fill(values: &mut [f64], known: &[bool], n: usize, tolerance: f64, max_iterations: usize) -> SolveReport {
@@ -142,9 +147,8 @@ impl System {
         max_iterations: usize,
     ) -> Vec<SolveReport> {
         let lanes = grids.len();
-        let nothing = SolveReport { iterations: 0, relative_residual: 0.0 };
         if self.unknown.is_empty() || self.known_cells.is_empty() {
-            return vec![nothing; lanes];
+            return vec![SolveReport::NOTHING_TO_SOLVE; lanes];
         }
         let count = self.unknown.len();
         let mut mean = [0.0; L];
@@ -180,7 +184,8 @@ impl System {
             residual[l] = residual[l].sqrt() / b_norm[l];
         }
         let mut iterations = [0usize; L];
-        let mut reports = vec![SolveReport { iterations: 0, relative_residual: 0.0 }; lanes];
+        // Every lane's report is written when the lane finishes.
+        let mut reports = vec![SolveReport::NOTHING_TO_SOLVE; lanes];
         let mut active = [false; L];
         let still_going = |l: usize, residual: &[f64; L], iterations: &[usize; L], rz: &[f64; L]| {
             residual[l] > tolerance && iterations[l] < max_iterations && rz[l] > 0.0

@@ -261,7 +261,7 @@ fn fill_holes(tensor: &mut [f64], mask: &[u8], cells: usize, params: &ResamplePa
             )
         })
         .collect();
-    let mut reports = vec![diffusion::SolveReport { iterations: 0, relative_residual: 0.0 }; mask.len() / cells];
+    let mut reports = vec![diffusion::SolveReport::NOTHING_TO_SOLVE; mask.len() / cells];
     for (block, block_reports) in solved {
         for (&pair, report) in block.iter().zip(block_reports) {
             reports[pair] = report;
