@@ -229,7 +229,7 @@ impl StageKind for Resample {
     }
 }
 
-/// Fills every pair's unmeasured bins. Pairs measured at the same pixels share a mask (all of
+/// Fills every pair's unmeasured bins. Pairs measured in the same bins share a mask (all of
 /// them, once reconstructed), so they are solved together, `LANES` at a time, each exactly as
 /// alone; the blocks run in parallel and the result does not depend on the thread count.
 fn fill_holes(tensor: &mut [f64], mask: &[u8], cells: usize, params: &ResampleParams) -> Vec<diffusion::SolveReport> {
