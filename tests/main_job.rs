@@ -91,10 +91,12 @@ fn capture_pipeline_runs_as_the_readme_says() {
     let dense_only = |name: &str| binned[name].as_f64().unwrap();
     assert!(dense_only("filled_fraction") > 0.9, "two angles leave most bins empty: {binned}");
     assert!(dense_only("solver_residual") <= 1e-6, "the fill converged: {binned}");
-    assert!(
-        dense_only("rel_rmse_measured") < dense_only("rel_rmse_filled"),
-        "measured bins beat filled ones: {binned}"
-    );
+    // The coat's highlight is a fitted GGX lobe with the bins holding the rest: measured 0.19 %
+    // off at θ_h < 10° where the turntable reached (78.8 % with bins alone: the lobe is narrower
+    // than a bin) and α = 0.0300 (the coat's 0.03). Margins: 3× on the error, 2 % on α.
+    assert_eq!(dense_only("highlight_lobe"), 1.0, "{binned}");
+    assert!(dense_only("rel_rmse_highlight_reached") < 0.006, "{binned}");
+    assert!((dense_only("highlight_alpha") / 0.03 - 1.0).abs() < 0.02, "{binned}");
     let basis = &first["basis"]["metrics"];
     assert!(basis["residual_energy"].as_f64().unwrap() < 1e-3, "{basis}");
     // k against the noise, pair by pair (whitened): 3 components stand out (the residual-energy
@@ -129,16 +131,22 @@ fn capture_pipeline_runs_as_the_readme_says() {
     let brrdf = &first["brrdf"]["metrics"];
     let full = |name: &str| brrdf[name].as_f64().unwrap();
     assert!(full("filled_fraction") < 0.6, "{brrdf}");
-    assert!(full("rel_rmse_nonhighlight") < dense_only("rel_rmse_nonhighlight") / 10.0, "{brrdf} vs {binned}");
+    assert!(full("rel_rmse_nonhighlight") < dense_only("rel_rmse_nonhighlight") / 5.0, "{brrdf} vs {binned}");
+    // With all 31 angles: measured 0.15 % in the highlight where reached (bins alone: 83.7 %),
+    // 0.13 % past the reach (the fitted lobe extrapolates; bins alone: 99.6 %), 0.67 % off it
+    // (0.94 %). Margins: 3× and a quarter.
+    assert!(full("rel_rmse_highlight_reached") < 0.0045 && full("rel_rmse_highlight") < 0.004, "{brrdf}");
+    assert!(full("rel_rmse_nonhighlight") < 0.0085, "{brrdf}");
     // The main job ends in pictures of the reconstructed material beside its analytic original
-    // (measured: ΔE2000 0.64 under daylight, 2.07 under UV light, where the spectral model is
-    // useless; 0.74 and 2.1 before the rectification).
+    // (measured: ΔE2000 0.23 under daylight, 1.83 under UV light, where the spectral model is
+    // useless; 0.63 and 2.07 with the highlight in bins, 0.74 and 2.1 before the rectification).
+    // Margins: a third.
     let daylight = &first["render_daylight"]["metrics"];
     let d = |name: &str| daylight[name].as_f64().unwrap();
-    assert!(d("delta_e_mean_vs_analytic") < 1.5 && d("delta_e_mean_pca3") < 1.0, "{daylight}");
+    assert!(d("delta_e_mean_vs_analytic") < 0.3 && d("delta_e_mean_pca3") < 1.0, "{daylight}");
     let uv = &first["render_uv"]["metrics"];
     let u = |name: &str| uv[name].as_f64().unwrap();
-    assert!(u("delta_e_mean_vs_analytic") < 4.0 && u("delta_e_mean_spectral") > 10.0, "{uv}");
+    assert!(u("delta_e_mean_vs_analytic") < 2.4 && u("delta_e_mean_spectral") > 10.0, "{uv}");
     assert!(u("budget_delta_e_p95_max") <= 1.0 && u("budget_cost_ratio") < 0.5, "{uv}");
     let second = run(&[]);
     for stage in [

@@ -76,6 +76,11 @@ impl Pair {
     pub fn label(&self) -> String {
         format!("{}→{} nm", self.excitation.label(), self.emission)
     }
+
+    /// Whether the pair preserves wavelength (where reflection, and the highlight, is).
+    pub fn is_diagonal(&self) -> bool {
+        self.excitation == Excitation::Band(self.emission)
+    }
 }
 
 pub fn grid_wavelength(index: usize) -> f64 {

@@ -7,6 +7,7 @@ use super::binning::{self, Parameterization};
 use crate::acquisition::materials::Material;
 use crate::acquisition::spectra::{self, Excitation, Pair};
 use crate::images::figure::{self, Drawn, HeatMap, Matrices, Scale};
+use crate::schema::brrdf::HighlightLobe;
 
 /// The binned tensor with what is needed to read it.
 pub struct View<'a> {
@@ -16,6 +17,8 @@ pub struct View<'a> {
     pub pairs: &'a [Pair],
     /// The analytic material it samples, when known.
     pub truth: Option<&'a Material>,
+    /// The fitted highlight lobe the grid is a residual of, if any.
+    pub lobe: Option<&'a HighlightLobe>,
     pub material_name: &'a str,
 }
 
@@ -32,6 +35,18 @@ const DECADES: f64 = 3.0;
 impl View<'_> {
     fn cells(&self) -> usize {
         self.bins.pow(3)
+    }
+
+    /// The BRRDF of pair `k` at a bin: the grid's value, plus the lobe at the bin's centre.
+    fn value(&self, k: usize, bin: usize) -> f64 {
+        let grid = self.tensor[k * self.cells() + bin] as f64;
+        match self.lobe {
+            Some(lobe) => {
+                let (wi, wo) = self.parameterization.directions(binning::bin_centre(bin, self.bins));
+                grid + if wi[2] > 0.0 && wo[2] > 0.0 { lobe.value(k, wi, wo) } else { 0.0 }
+            }
+            None => grid,
+        }
     }
 
     fn pair_index(&self, excitation: f64, emission: f64) -> Option<usize> {
@@ -67,7 +82,7 @@ impl View<'_> {
         let n = self.bins;
         let fixed = ((30.0 / 90.0) * n as f64) as usize;
         let bin = |a: usize, c: usize| (a * n + fixed.min(n - 1)) * n + c;
-        let measured: Vec<f64> = (0..n * n).map(|p| self.tensor[k * self.cells() + bin(p / n, p % n)] as f64).collect();
+        let measured: Vec<f64> = (0..n * n).map(|p| self.value(k, bin(p / n, p % n))).collect();
         let truth: Option<Vec<f64>> =
             self.truth.map(|m| (0..n * n).map(|p| self.truth_at(m, k, bin(p / n, p % n))).collect());
         let (a_name, b_name, c_name) = axis_names(self.parameterization);
@@ -112,7 +127,7 @@ impl View<'_> {
         for (k, pair) in self.pairs.iter().enumerate() {
             let (o, i) = band_indices(pair);
             let (r, c) = cell_of(o, i);
-            measured[r * columns + c] = self.tensor[k * self.cells() + bin] as f64;
+            measured[r * columns + c] = self.value(k, bin);
             if let (Some(t), Some(m)) = (truth.as_mut(), &truth_matrix) {
                 t[r * columns + c] = m[o][i];
             }
@@ -232,6 +247,7 @@ mod tests {
             parameterization: Parameterization::Rusinkiewicz,
             pairs: &pairs,
             truth: Some(&material),
+            lobe: None,
             material_name: "fluorescent_yellow",
         };
         let mut tensor = vec![0.0f32; pairs.len() * cells];

@@ -7,5 +7,6 @@ pub mod calibrate;
 pub mod dark_fit;
 pub mod diffusion;
 pub mod hdr_merge;
+pub mod highlight;
 pub mod merge_estimator;
 pub mod resample;

@@ -4,12 +4,14 @@
 use crate::acquisition::materials::{self, Vec3};
 use crate::acquisition::spectra::{self, Excitation, Pair};
 use crate::processing::binning::{self, Parameterization};
-use crate::processing::{brrdf_figures, diffusion};
-use crate::schema::brrdf::{BinnedBrrdf, ResampleInfo};
+use crate::processing::{brrdf_figures, diffusion, highlight};
+use crate::schema::brrdf::{BinnedBrrdf, HighlightLobe, ResampleInfo};
 use crate::schema::calibration::CalibrationInfo;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use stage_api::{Artifact, Context, Inputs, JobResources, Outputs, ParamError, Params, Port, StageError, StageKind};
+use stage_api::{
+    ArrayView, Artifact, Context, Inputs, JobResources, Outputs, ParamError, Params, Port, StageError, StageKind,
+};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -25,6 +27,19 @@ pub struct ResampleParams {
     /// Also write `merl.binary`: the wavelength-preserving part in linear sRGB, MERL layout
     /// (35 MB; for BRDF viewers).
     pub merl: bool,
+    /// How the highlight of the wavelength-preserving pairs is represented: `"lobe"` fits a GGX
+    /// coat lobe and bins only the residual, `"none"` bins everything, `"auto"` fits the lobe and
+    /// keeps it where it predicts held-out highlight samples better than the bins alone.
+    pub highlight: HighlightMode,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HighlightMode {
+    #[default]
+    Auto,
+    Lobe,
+    None,
 }
 
 impl Default for ResampleParams {
@@ -36,6 +51,7 @@ impl Default for ResampleParams {
             max_iterations: 20_000,
             truth_bins: 1500,
             merl: false,
+            highlight: HighlightMode::Auto,
         }
     }
 }
@@ -102,19 +118,8 @@ impl StageKind for Resample {
         }
         let pairs = spectra::all_pairs();
         let cells = params.bins.pow(3);
-        let direction =
-            |data: &[f32], k: usize| -> Vec3 { [data[k * 3] as f64, data[k * 3 + 1] as f64, data[k * 3 + 2] as f64] };
         // The bin of every pixel at every angle, once: it is the same for all the angle's pairs.
         // Angle by angle, giving back each angle's direction pages once binned.
-        let mut bin_of: Vec<u32> = Vec::with_capacity(angles * pixels);
-        for a in 0..angles {
-            bin_of.par_extend((a * pixels..(a + 1) * pixels).into_par_iter().map(|k| {
-                let coordinates = params.parameterization.coordinates(direction(&wi, k), direction(&wo, k));
-                binning::bin_of(coordinates, params.bins).map_or(u32::MAX, |b| b as u32)
-            }));
-            wi.release_rows(a..a + 1);
-            wo.release_rows(a..a + 1);
-        }
         let mut settings_of_pair = vec![vec![]; pairs.len()];
         for (s, setting) in info.settings.iter().enumerate() {
             let Excitation::Band(li) = setting.excitation else { continue };
@@ -124,10 +129,71 @@ impl StageKind for Resample {
                 settings_of_pair[pair].push(s);
             }
         }
+        let fit_highlight = params.highlight != HighlightMode::None
+            && pairs.iter().zip(&settings_of_pair).any(|(p, s)| p.is_diagonal() && !s.is_empty());
+        // The bin of every pixel at every angle, once: it is the same for all the angle's pairs;
+        // and, for the lobe fit, the pixels near the highlight. Angle by angle, giving back each
+        // angle's direction pages once done.
+        let mut bin_of: Vec<u32> = Vec::with_capacity(angles * pixels);
+        let mut sites_of_angle: Vec<Vec<(u32, highlight::Site)>> = vec![vec![]; angles];
+        let mut theta_d_reached = 0.0f64;
+        for a in 0..angles {
+            bin_of.par_extend((a * pixels..(a + 1) * pixels).into_par_iter().map(|k| {
+                let coordinates = params.parameterization.coordinates(direction(&wi, k), direction(&wo, k));
+                binning::bin_of(coordinates, params.bins).map_or(u32::MAX, |b| b as u32)
+            }));
+            theta_d_reached = theta_d_reached.max(max_theta_d(&wi, &wo, a * pixels..(a + 1) * pixels));
+            if fit_highlight {
+                sites_of_angle[a] = (0..pixels)
+                    .into_par_iter()
+                    .filter_map(|p| {
+                        let k = a * pixels + p;
+                        highlight::site(direction(&wi, k), direction(&wo, k)).map(|s| (p as u32, s))
+                    })
+                    .collect();
+            }
+            wi.release_rows(a..a + 1);
+            wo.release_rows(a..a + 1);
+        }
+        let views = SampleViews { info: &info, value: &value, variance: &variance, valid: &valid, wi: &wi, wo: &wo };
+        let lobe = if fit_highlight {
+            fit_lobe(&views, &pairs, &settings_of_pair, &sites_of_angle, &bin_of, params)?
+        } else {
+            LobeChoice::default()
+        };
+        if params.highlight == HighlightMode::Lobe && lobe.lobe.is_none() {
+            return Err(StageError::Input {
+                port: "samples".into(),
+                message: format!(
+                    "`highlight = \"lobe\"` needs samples of the wavelength-preserving pairs within {}° of the \
+                     half-vector peak, and these samples have none; use `highlight = \"auto\"` or `\"none\"`",
+                    highlight::FIT_REGION_DEG
+                ),
+            });
+        }
+        drop(sites_of_angle);
+        // The lobe's shape at every pixel, to subtract it before binning.
+        let lobe_shape: Vec<f64> = match &lobe.lobe {
+            Some(fitted) => {
+                let coat = fitted.coat();
+                let shape = (0..angles * pixels)
+                    .into_par_iter()
+                    .map(|k| coat.specular(direction(&wi, k), direction(&wo, k)))
+                    .collect();
+                wi.release_rows(0..angles);
+                wo.release_rows(0..angles);
+                shape
+            }
+            None => vec![],
+        };
+        let lobe_scale: Vec<f64> = match &lobe.lobe {
+            Some(fitted) => fitted.scale.clone(),
+            None => vec![0.0; pairs.len()],
+        };
         // Per pair: Σ v/σ², Σ 1/σ² per bin. Pairs own disjoint cells, so they are summed in
         // parallel, each in setting order (the result does not depend on the thread count).
         let mut sums = vec![(0.0f64, 0.0f64); pairs.len() * cells];
-        sums.par_chunks_mut(cells).zip(&settings_of_pair).for_each(|(grid, settings)| {
+        sums.par_chunks_mut(cells).zip(&settings_of_pair).zip(&lobe_scale).for_each(|((grid, settings), &scale)| {
             for &s in settings {
                 let a = info.angle_index[s];
                 let (values, variances, valids) = (value.rows(s..s + 1), variance.rows(s..s + 1), valid.rows(s..s + 1));
@@ -140,8 +206,8 @@ impl StageKind for Resample {
                     if !(v.is_finite() && var.is_finite()) {
                         continue;
                     }
-                    // A floor on σ² keeps a nearly noise-free sample from taking a bin alone.
-                    let weight = 1.0 / var.max(1e-12).max((1e-4 * v).powi(2));
+                    let weight = sample_weight(v, var);
+                    let v = if scale != 0.0 { v - scale * lobe_shape[a * pixels + p] } else { v };
                     let cell = &mut grid[bin as usize];
                     cell.0 += weight * v;
                     cell.1 += weight;
@@ -165,7 +231,23 @@ impl StageKind for Resample {
             .metric("filled_fraction", 1.0 - measured as f64 / mask.len() as f64)
             .metric("solver_iterations", iterations as f64)
             .metric("solver_residual", residual)
-            .metric("pairs_without_data", empty_pairs as f64);
+            .metric("pairs_without_data", empty_pairs as f64)
+            .metric("highlight_lobe", f64::from(u8::from(lobe.lobe.is_some())))
+            .metric("theta_d_reached_deg", theta_d_reached.to_degrees());
+        for (name, value) in [
+            ("highlight_holdout_rel_rmse_binned", lobe.holdout_binned),
+            ("highlight_holdout_rel_rmse_lobe", lobe.holdout_lobe),
+            ("highlight_lobe_explained", lobe.explained),
+            ("highlight_alpha", lobe.lobe.as_ref().map(|l| l.alpha)),
+            ("highlight_ior", lobe.lobe.as_ref().map(|l| l.ior)),
+        ] {
+            if let Some(value) = value {
+                outputs = outputs.metric(name, value);
+            }
+        }
+        if fit_highlight {
+            outputs = outputs.metric("highlight_fit_evaluations", lobe.fit_evaluations as f64);
+        }
         let material = match crate::accuracy::truth_material(info.material.as_deref()) {
             Ok(material) => material,
             Err(warning) => {
@@ -174,7 +256,12 @@ impl StageKind for Resample {
             }
         };
         if let Some(material) = &material {
-            for (name, v) in truth_errors(&tensor, &mask, &pairs, material, params) {
+            let reach = Reach { theta_d: theta_d_reached, lobe: lobe.lobe.as_ref() };
+            // A highlight part with no bins in it (nothing past the reach) is left out, not NaN.
+            let errors = truth_errors(&tensor, &mask, &pairs, material, params, &reach);
+            for (name, v) in
+                errors.into_iter().filter(|(name, v)| !(name.starts_with("rel_rmse_highlight_") && v.is_nan()))
+            {
                 outputs = outputs.metric(name, v);
             }
         }
@@ -184,6 +271,7 @@ impl StageKind for Resample {
             parameterization: params.parameterization,
             pairs: &pairs,
             truth: material.as_ref(),
+            lobe: lobe.lobe.as_ref(),
             material_name: match info.material.as_deref() {
                 Some(name) if name.starts_with('{') || name.contains(':') => "material from a file",
                 Some(name) => name,
@@ -209,6 +297,7 @@ impl StageKind for Resample {
             material: info.material.clone(),
             solver_iterations_max: iterations,
             solver_residual_max: residual,
+            highlight: lobe.lobe,
         };
         let shape = vec![pairs.len(), n, n, n];
         let binned = BinnedBrrdf { info: meta, tensor };
@@ -227,6 +316,208 @@ impl StageKind for Resample {
         let artifact = artifact.with_data("brrdf.npy", write_array(ctx, &shape, &binned.tensor)?);
         Ok(outputs.with("brrdf", artifact))
     }
+}
+
+/// The calibrated samples' arrays, as mapped views.
+struct SampleViews<'a> {
+    info: &'a CalibrationInfo,
+    value: &'a ArrayView<'a, f32>,
+    variance: &'a ArrayView<'a, f32>,
+    valid: &'a ArrayView<'a, u8>,
+    wi: &'a ArrayView<'a, f32>,
+    wo: &'a ArrayView<'a, f32>,
+}
+
+/// Inverse-variance weight of a sample. A floor on σ² keeps a nearly noise-free sample from
+/// taking a bin alone.
+fn sample_weight(v: f64, var: f64) -> f64 {
+    1.0 / var.max(1e-12).max((1e-4 * v).powi(2))
+}
+
+fn direction(data: &[f32], k: usize) -> Vec3 {
+    [data[k * 3] as f64, data[k * 3 + 1] as f64, data[k * 3 + 2] as f64]
+}
+
+/// The largest θ_d (radians) among the lit and seen pixels `range`: the part of the domain the
+/// turntable reached. Past it, nothing was measured.
+fn max_theta_d(wi: &[f32], wo: &[f32], range: std::ops::Range<usize>) -> f64 {
+    range
+        .into_par_iter()
+        .map(|k| {
+            let (i, o) = (direction(wi, k), direction(wo, k));
+            if i[2] <= 0.0 || o[2] <= 0.0 {
+                return 0.0;
+            }
+            Parameterization::Rusinkiewicz.coordinates(i, o)[1] * std::f64::consts::FRAC_PI_2
+        })
+        .reduce(|| 0.0, f64::max)
+}
+
+/// The highlight half-angle inside which the representations are compared and errors reported.
+const HIGHLIGHT_DEG: f64 = 10.0;
+
+/// What the lobe fit found and chose.
+#[derive(Debug, Default)]
+struct LobeChoice {
+    /// The lobe kept, with its scale per pair (all 170; zero off the diagonal).
+    lobe: Option<HighlightLobe>,
+    /// Held-out highlight samples' relative RMSE with the bins alone and with lobe + bins.
+    holdout_binned: Option<f64>,
+    holdout_lobe: Option<f64>,
+    fit_evaluations: usize,
+    /// Share of the highlight samples' base-only residual the lobe explains (1 − objective ratio).
+    explained: Option<f64>,
+}
+
+/// Fits the highlight lobe to the diagonal pairs' samples near the half-vector peak. With
+/// `highlight = "auto"` the fit is made first on half of the pixels (a checkerboard) and kept
+/// only if, on the other half's highlight samples, lobe + bin average predicts them better than
+/// the bin average alone; the kept lobe is then fitted again on all pixels.
+fn fit_lobe(
+    views: &SampleViews,
+    pairs: &[Pair],
+    settings_of_pair: &[Vec<usize>],
+    sites_of_angle: &[Vec<(u32, highlight::Site)>],
+    bin_of: &[u32],
+    params: &ResampleParams,
+) -> Result<LobeChoice, StageError> {
+    let diagonal: Vec<usize> = (0..pairs.len()).filter(|&k| pairs[k].is_diagonal()).collect();
+    let width = views.info.setup.width;
+    let held_out = |pixel: u32| (pixel as usize % width + pixel as usize / width) % 2 == 1;
+    let mut choice = LobeChoice::default();
+    let train = |keep: &dyn Fn(u32) -> bool| {
+        let (sites, samples) = lobe_samples(views, &diagonal, settings_of_pair, sites_of_angle, keep);
+        (highlight::fit(&sites, &samples, diagonal.len()), sites)
+    };
+    if params.highlight == HighlightMode::Auto {
+        let (Some(trial), _) = train(&|p| !held_out(p)) else { return Ok(choice) };
+        let (binned, with_lobe) =
+            holdout_errors(views, &diagonal, settings_of_pair, sites_of_angle, bin_of, &trial, &held_out);
+        choice.holdout_binned = binned;
+        choice.holdout_lobe = with_lobe;
+        choice.fit_evaluations += trial.evaluations;
+        match (binned, with_lobe) {
+            (Some(b), Some(l)) if l < b => {}
+            _ => return Ok(choice),
+        }
+    }
+    let (Some(fitted), _) = train(&|_| true) else { return Ok(choice) };
+    choice.fit_evaluations += fitted.evaluations;
+    choice.explained =
+        (fitted.objective_without_lobe > 0.0).then(|| 1.0 - fitted.objective / fitted.objective_without_lobe);
+    let mut scale = vec![0.0; pairs.len()];
+    for (j, &k) in diagonal.iter().enumerate() {
+        scale[k] = fitted.scale[j];
+    }
+    choice.lobe = Some(HighlightLobe { alpha: fitted.alpha, ior: fitted.ior, scale });
+    Ok(choice)
+}
+
+/// The fit's sites (pixels near the peak at every angle) and, per diagonal setting, its valid
+/// samples there from the pixels `keep` accepts.
+fn lobe_samples(
+    views: &SampleViews,
+    diagonal: &[usize],
+    settings_of_pair: &[Vec<usize>],
+    sites_of_angle: &[Vec<(u32, highlight::Site)>],
+    keep: &dyn Fn(u32) -> bool,
+) -> (Vec<highlight::Site>, Vec<highlight::SettingSamples>) {
+    let mut first_site = vec![0usize; sites_of_angle.len()];
+    let mut sites = vec![];
+    for (a, angle_sites) in sites_of_angle.iter().enumerate() {
+        first_site[a] = sites.len();
+        sites.extend(angle_sites.iter().map(|&(_, s)| s));
+    }
+    let mut settings = vec![];
+    for (j, &k) in diagonal.iter().enumerate() {
+        for &s in &settings_of_pair[k] {
+            let a = views.info.angle_index[s];
+            let (values, variances, valids) =
+                (views.value.rows(s..s + 1), views.variance.rows(s..s + 1), views.valid.rows(s..s + 1));
+            let samples = sites_of_angle[a]
+                .iter()
+                .enumerate()
+                .filter(|(_, &(pixel, _))| keep(pixel) && valids[pixel as usize] != 0)
+                .filter_map(|(n, &(pixel, _))| {
+                    let (v, var) = (values[pixel as usize] as f64, variances[pixel as usize] as f64);
+                    (v.is_finite() && var.is_finite()).then(|| ((first_site[a] + n) as u32, v, sample_weight(v, var)))
+                })
+                .collect();
+            settings.push(highlight::SettingSamples { pair: j, samples });
+        }
+    }
+    (sites, settings)
+}
+
+/// Relative RMSE over the held-out highlight samples (θ_h < 10°) of the diagonal pairs, predicted
+/// by their bin's average of the training pixels, without and with the trial lobe (bins without
+/// training samples are left out of both).
+fn holdout_errors(
+    views: &SampleViews,
+    diagonal: &[usize],
+    settings_of_pair: &[Vec<usize>],
+    sites_of_angle: &[Vec<(u32, highlight::Site)>],
+    bin_of: &[u32],
+    trial: &highlight::LobeFit,
+    held_out: &dyn Fn(u32) -> bool,
+) -> (Option<f64>, Option<f64>) {
+    let pixels = views.info.setup.width * views.info.setup.height;
+    let coat = trial.coat();
+    let highlight = HIGHLIGHT_DEG.to_radians();
+    // (diagonal pair, bin) → Σwv, Σw(v − lobe), Σw over the training pixels.
+    let mut bins: std::collections::HashMap<(usize, u32), [f64; 3]> = Default::default();
+    let mut tests = vec![];
+    for (j, &k) in diagonal.iter().enumerate() {
+        for &s in &settings_of_pair[k] {
+            let a = views.info.angle_index[s];
+            let (values, valids) = (views.value.rows(s..s + 1), views.valid.rows(s..s + 1));
+            for &(pixel, site) in &sites_of_angle[a] {
+                let p = pixel as usize;
+                let bin = bin_of[a * pixels + p];
+                if held_out(pixel) && site.theta_h < highlight && valids[p] != 0 && bin != u32::MAX {
+                    let v = values[p] as f64;
+                    if v.is_finite() {
+                        bins.insert((j, bin), [0.0; 3]);
+                        tests.push((j, bin, v, trial.scale[j] * coat.specular(site.wi, site.wo)));
+                    }
+                }
+            }
+        }
+    }
+    for (j, &k) in diagonal.iter().enumerate() {
+        for &s in &settings_of_pair[k] {
+            let a = views.info.angle_index[s];
+            let (values, variances, valids) =
+                (views.value.rows(s..s + 1), views.variance.rows(s..s + 1), views.valid.rows(s..s + 1));
+            for p in (0..pixels).filter(|&p| !held_out(p as u32) && valids[p] != 0) {
+                let Some(cell) = bins.get_mut(&(j, bin_of[a * pixels + p])) else { continue };
+                let (v, var) = (values[p] as f64, variances[p] as f64);
+                if !(v.is_finite() && var.is_finite()) {
+                    continue;
+                }
+                let w = sample_weight(v, var);
+                let lobe = trial.scale[j]
+                    * coat.specular(direction(views.wi, a * pixels + p), direction(views.wo, a * pixels + p));
+                cell[0] += w * v;
+                cell[1] += w * (v - lobe);
+                cell[2] += w;
+            }
+        }
+    }
+    let mut sums = [0.0f64; 3];
+    for (j, bin, v, lobe) in tests {
+        let cell = bins[&(j, bin)];
+        if cell[2] <= 0.0 {
+            continue;
+        }
+        sums[0] += (cell[0] / cell[2] - v).powi(2);
+        sums[1] += (lobe + cell[1] / cell[2] - v).powi(2);
+        sums[2] += v * v;
+    }
+    if sums[2] <= 0.0 {
+        return (None, None);
+    }
+    (Some((sums[0] / sums[2]).sqrt()), Some((sums[1] / sums[2]).sqrt()))
 }
 
 /// Fills every pair's unmeasured bins. Pairs measured in the same bins share a mask (all of
@@ -270,14 +561,23 @@ fn fill_holes(tensor: &mut [f64], mask: &[u8], cells: usize, params: &ResamplePa
     reports
 }
 
+/// What the truth comparison needs beyond the grid: the θ_d the turntable reached (radians) and
+/// the lobe the grid is a residual of.
+struct Reach<'a> {
+    theta_d: f64,
+    lobe: Option<&'a HighlightLobe>,
+}
+
 /// Errors against the true per-band matrix at bin centres, for measured and for filled bins,
-/// inside the highlight (θ_h < 10°) and outside it, weighted by (cosθ_i cosθ_o)².
+/// inside the highlight (θ_h < 10°) and outside it, weighted by (cosθ_i cosθ_o)²; the highlight
+/// also split at the largest θ_d the turntable reached (past it nothing was measured).
 fn truth_errors(
     tensor: &[f32],
     mask: &[u8],
     pairs: &[Pair],
     material: &materials::Material,
     params: &ResampleParams,
+    reach: &Reach,
 ) -> Vec<(&'static str, f64)> {
     let cells = params.bins.pow(3);
     let stride = (cells / params.truth_bins.max(1)).max(1);
@@ -286,16 +586,17 @@ fn truth_errors(
     let excitation = spectra::excitation_bands();
     // Pairs that were never measured are reported by `pairs_without_data`, not as error.
     let measured_pairs: Vec<bool> = mask.chunks(cells).map(|c| c.contains(&1)).collect();
-    let rows: Vec<[f64; 8]> = chosen
+    let rows: Vec<[f64; 12]> = chosen
         .par_iter()
         .map(|&bin| {
             let (wi, wo) = params.parameterization.directions(binning::bin_centre(bin, params.bins));
-            let mut acc = [0.0; 8];
+            let mut acc = [0.0; 12];
             if wi[2] <= 0.0 || wo[2] <= 0.0 {
                 return acc;
             }
-            let h = materials::normalize([wi[0] + wo[0], wi[1] + wo[1], wi[2] + wo[2]]);
-            let highlight = h[2] > 10f64.to_radians().cos();
+            let [root_theta_h, theta_d, _] = Parameterization::Rusinkiewicz.coordinates(wi, wo);
+            let highlight = root_theta_h * root_theta_h * 90.0 < HIGHLIGHT_DEG;
+            let reached = theta_d * std::f64::consts::FRAC_PI_2 <= reach.theta_d;
             let truth = material.band_matrix(wi, wo);
             // Cosine-weighted, as light reaches the camera: grazing bins, where f grows without
             // bound but contributes nothing, do not swamp the error.
@@ -303,28 +604,37 @@ fn truth_errors(
             for (k, pair) in pairs.iter().enumerate().filter(|(k, _)| measured_pairs[*k]) {
                 let o = emission.iter().position(|&e| e == pair.emission).unwrap();
                 let i = excitation.iter().position(|&e| e == pair.excitation.wavelength()).unwrap();
-                let (estimate, t) = (tensor[k * cells + bin] as f64, truth[o][i]);
+                let lobe = reach.lobe.map_or(0.0, |l| l.value(k, wi, wo));
+                let (estimate, t) = (tensor[k * cells + bin] as f64 + lobe, truth[o][i]);
+                let error = weight * (estimate - t).powi(2);
                 let slot = if mask[k * cells + bin] == 1 { 0 } else { 2 } + if highlight { 4 } else { 0 };
-                acc[slot] += weight * (estimate - t).powi(2);
+                acc[slot] += error;
                 acc[slot + 1] += weight * t * t;
+                if highlight {
+                    let part = if reached { 8 } else { 10 };
+                    acc[part] += error;
+                    acc[part + 1] += weight * t * t;
+                }
             }
             acc
         })
         .collect();
-    let mut total = [0.0; 8];
+    let mut total = [0.0; 12];
     for row in rows {
-        for k in 0..8 {
+        for k in 0..12 {
             total[k] += row[k];
         }
     }
     let ratio = |e: f64, t: f64| if t > 0.0 { (e / t).sqrt() } else { f64::NAN };
-    let everything: (f64, f64) = (total.iter().step_by(2).sum(), total.iter().skip(1).step_by(2).sum());
+    let everything: (f64, f64) = (total[..8].iter().step_by(2).sum(), total[..8].iter().skip(1).step_by(2).sum());
     vec![
         ("rel_rmse", ratio(everything.0, everything.1)),
         ("rel_rmse_measured", ratio(total[0] + total[4], total[1] + total[5])),
         ("rel_rmse_filled", ratio(total[2] + total[6], total[3] + total[7])),
         ("rel_rmse_highlight", ratio(total[4] + total[6], total[5] + total[7])),
         ("rel_rmse_nonhighlight", ratio(total[0] + total[2], total[1] + total[3])),
+        ("rel_rmse_highlight_reached", ratio(total[8], total[9])),
+        ("rel_rmse_highlight_unreached", ratio(total[10], total[11])),
     ]
 }
 
@@ -407,9 +717,59 @@ mod tests {
             .iter()
             .position(|p| p.emission == 640.0 && p.excitation == Excitation::Band(640.0))
             .unwrap();
+        // No highlight to fit: the held-out comparison keeps the bins alone.
+        assert_eq!(outputs.metrics["highlight_lobe"], 0.0, "{:?}", outputs.metrics);
+        assert!(brrdf.info.highlight.is_none());
         let rho = materials::by_name("spectralon").unwrap().base.diffuse.at(640.0);
         let looked_up = brrdf.lookup(pair, [0.3, 0.1, 0.95], [-0.5, 0.2, 0.84]);
         assert!((looked_up / (rho / std::f64::consts::PI) - 1.0).abs() < 0.01, "{looked_up}");
+    }
+
+    #[test]
+    fn a_glossy_highlight_is_resolved_by_the_fitted_lobe_and_not_by_bins() {
+        let truth = materials::by_name("glossy_blue").unwrap().coat.unwrap();
+        let params = |highlight| ResampleParams { bins: 32, highlight, ..Default::default() };
+        let binned = run(samples("glossy_blue", 200_000, &[460.0, 560.0]), params(HighlightMode::None));
+        let fitted = run(samples("glossy_blue", 200_000, &[460.0, 560.0]), params(HighlightMode::Auto));
+        let (b, f) = (&binned.metrics, &fitted.metrics);
+        // Measured: lobe + bins 3.2 % off at θ_h < 10°, α 1.2 % and the index 0.017 off (one
+        // setting spans every θ_d here, so the local base fits the body less well than at one
+        // turntable angle).
+        assert!(b["rel_rmse_highlight"] > 0.3, "{b:?}");
+        assert!(f["rel_rmse_highlight"] < 0.05, "{f:?}");
+        assert_eq!(f["highlight_lobe"], 1.0);
+        assert!((f["highlight_alpha"] / truth.alpha - 1.0).abs() < 0.025, "{f:?}");
+        assert!((f["highlight_ior"] - truth.ior).abs() < 0.03, "{f:?}");
+        assert!(f["highlight_holdout_rel_rmse_lobe"] < 0.5 * f["highlight_holdout_rel_rmse_binned"], "{f:?}");
+        // Off the highlight, no worse than the bins alone.
+        assert!(f["rel_rmse_nonhighlight"] <= b["rel_rmse_nonhighlight"] * 1.05, "{f:?} vs {b:?}");
+        // The lobe travels with the grid: lookups add it, and the file records it.
+        let brrdf = BinnedBrrdf::read(&fitted.artifacts["brrdf"]).unwrap();
+        let lobe = brrdf.info.highlight.as_ref().unwrap();
+        let pair = brrdf.info.pairs.iter().position(|p| p.emission == 460.0 && p.is_diagonal()).unwrap();
+        // Measured: 0.977 (460 nm) and 0.984 (560 nm).
+        assert!((lobe.scale[pair] - 1.0).abs() < 0.04, "{lobe:?}");
+        let (wi, wo) = ([0.2, 0.0, 0.98f64.sqrt()], [-0.2, 0.0, 0.98f64.sqrt()]);
+        let expected = materials::by_name("glossy_blue").unwrap().band_matrix_entry_reflective(wi, wo, 460.0);
+        assert!(
+            (brrdf.lookup(pair, wi, wo) / expected - 1.0).abs() < 0.02,
+            "{} vs {expected}",
+            brrdf.lookup(pair, wi, wo)
+        );
+    }
+
+    #[test]
+    fn a_lobe_asked_for_without_samples_near_the_peak_is_an_error_naming_the_choices() {
+        let mut inputs = Inputs::default();
+        // No wavelength-preserving pair at all: nothing to fit a highlight to.
+        let artifact = samples("spectralon", 2_000, &[]);
+        inputs.artifacts.insert("samples".into(), artifact);
+        let params = ResampleParams { bins: 8, highlight: HighlightMode::Lobe, ..Default::default() };
+        let error = Resample::run(&params, &inputs, &stage_api::TestContext).unwrap_err().to_string();
+        assert!(error.contains("highlight = \"lobe\"") && error.contains("\"auto\""), "{error}");
+        let params = ResampleParams { bins: 8, ..Default::default() };
+        let outputs = Resample::run(&params, &inputs, &stage_api::TestContext).unwrap();
+        assert_eq!(outputs.metrics["highlight_lobe"], 0.0);
     }
 
     #[test]
@@ -451,6 +811,7 @@ mod merl_tests {
             material: None,
             solver_iterations_max: 0,
             solver_residual_max: 0.0,
+            highlight: None,
         };
         let bytes = BinnedBrrdf { info, tensor }.merl();
         let (dims, values) = read_merl(&bytes);

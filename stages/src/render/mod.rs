@@ -48,9 +48,13 @@ pub struct RenderParams {
     /// If set: choose per sphere the cheapest representation whose ΔE2000 (95th percentile) stays
     /// within this budget, and render with it.
     pub budget_delta_e: Option<f64>,
-    /// GGX α of the importance-sampling lobe for measured materials (analytic ones use their coat).
-    pub sampling_alpha: f64,
+    /// GGX α of the importance-sampling lobe for measured materials (analytic ones use their
+    /// coat). Unset: the α of the binned BRRDF's fitted highlight lobe, or 0.05 without one.
+    pub sampling_alpha: Option<f64>,
 }
+
+/// The importance-sampling lobe's α for a measured material with no fitted highlight.
+const DEFAULT_SAMPLING_ALPHA: f64 = 0.05;
 
 impl Default for RenderParams {
     fn default() -> Self {
@@ -65,7 +69,7 @@ impl Default for RenderParams {
             lights: scene::default_lights(),
             compare: vec!["spectral".into(), "rgbxrgb".into(), "rgb".into()],
             budget_delta_e: None,
-            sampling_alpha: 0.05,
+            sampling_alpha: None,
         }
     }
 }
@@ -105,7 +109,7 @@ impl Params for RenderParams {
                 return Err(ParamError::new("budget_delta_e", "must be a positive ΔE2000, e.g. 1.0"));
             }
         }
-        if !(self.sampling_alpha > 0.0 && self.sampling_alpha <= 1.0) {
+        if self.sampling_alpha.is_some_and(|a| !(a > 0.0 && a <= 1.0)) {
             return Err(ParamError::new("sampling_alpha", "must be in (0, 1]"));
         }
         Ok(())
@@ -348,7 +352,8 @@ impl<'a> Job<'a> {
     }
 
     fn measured_lobe(&self) -> Lobe {
-        Lobe { glossy_fraction: 0.5, alpha: self.params.sampling_alpha }
+        let fitted = self.measured.as_ref().and_then(|m| m.highlight.as_ref()).map(|h| h.alpha.clamp(0.005, 1.0));
+        Lobe { glossy_fraction: 0.5, alpha: self.params.sampling_alpha.or(fitted).unwrap_or(DEFAULT_SAMPLING_ALPHA) }
     }
 
     /// Pixels whose centre sees a sphere (not the ground or the sky).
@@ -604,6 +609,7 @@ pub fn noise_free_brrdf(material: &Material, bins: usize) -> Artifact {
         material: Some(material.name.clone()),
         solver_iterations_max: 0,
         solver_residual_max: 0.0,
+        highlight: None,
     };
     Artifact::new("brrdf")
         .with_json("resample.json", &info)

@@ -19,11 +19,11 @@
 
 use super::colour::{EMISSION_BANDS, EXCITATION_BANDS};
 use super::light_spectra::{colour_group, LightBands};
-use crate::acquisition::materials::{Material, Vec3};
+use crate::acquisition::materials::{Coat, Material, Vec3};
 use crate::acquisition::spectra::{self, Excitation};
 use crate::linalg::principal_axes::{principal_axes, RowBlocks};
 use crate::processing::binning::{self, Parameterization};
-use crate::schema::brrdf::BinnedBrrdf;
+use crate::schema::brrdf::{BinnedBrrdf, HighlightLobe};
 use std::collections::BTreeMap;
 use std::sync::{Arc, OnceLock};
 
@@ -198,6 +198,8 @@ pub struct MeasuredBrrdf {
     /// [cell][pair], pairs in `spectra::all_pairs` order.
     pub values: Arc<Vec<f32>>,
     pub material: Option<String>,
+    /// The fitted highlight lobe the grid is a residual of (see `schema::brrdf`).
+    pub highlight: Option<HighlightLobe>,
     /// Mean and principal directions over pairs, computed once on first use.
     principal: Arc<OnceLock<PrincipalDirections>>,
 }
@@ -239,6 +241,7 @@ impl MeasuredBrrdf {
             bins: binned.info.bins,
             values: Arc::new(values),
             material: binned.info.material.clone(),
+            highlight: binned.info.highlight.clone(),
             principal: Arc::default(),
         })
     }
@@ -264,6 +267,7 @@ impl MeasuredBrrdf {
             bins,
             values: Arc::new(values),
             material: Some(material.name.clone()),
+            highlight: None,
             principal: Arc::default(),
         }
     }
@@ -303,16 +307,24 @@ fn unit_matrix(o: usize, i: usize) -> Matrix {
 enum Angular {
     /// Three coefficients per layer: coat highlight, diffuse, emission factors.
     Analytic(Arc<Material>),
-    /// `coefficients` trilinear grids, interleaved per cell.
-    Grid { parameterization: Parameterization, bins: usize, coefficients: usize, values: Arc<Vec<f32>> },
+    /// `coefficients` trilinear grids, interleaved per cell, and with a fitted highlight lobe one
+    /// more coefficient, the lobe's shape (its map is the last of `maps[0]`).
+    Grid {
+        parameterization: Parameterization,
+        bins: usize,
+        coefficients: usize,
+        values: Arc<Vec<f32>>,
+        lobe: Option<Coat>,
+    },
 }
 
 /// Maps contracted with one fixed light spectrum.
 #[derive(Debug, Clone)]
 enum Lit {
     /// Per grid cell the emission bands it reflects: a lookup blends 18 values per corner
-    /// instead of every coefficient (170 for the bispectral grid).
-    Grid(Arc<Vec<f32>>),
+    /// instead of every coefficient (170 for the bispectral grid); and the highlight lobe's map
+    /// applied to the light, if there is a lobe.
+    Grid(Arc<Vec<f32>>, Option<Radiance>),
     /// Per layer and coefficient, M_c·E: 18 values instead of the map's entries (up to 17 × 18).
     /// The same sums as `SpectralMap::apply`, so the result is bit-identical.
     Analytic(Vec<Vec<Radiance>>),
@@ -420,6 +432,14 @@ impl Representation {
             }
         };
         let coefficients = maps.len();
+        let mut maps = maps;
+        if let Some(highlight) = &brrdf.highlight {
+            let mut m = [[0.0; EXCITATION_BANDS]; EMISSION_BANDS];
+            for (p, &(o, i)) in pairs.iter().enumerate() {
+                m[o][i] += highlight.scale.get(p).copied().unwrap_or(0.0);
+            }
+            maps.push(SpectralMap::from_dense(&reduce(reduction, &m, excited)));
+        }
         Representation {
             reduction,
             angular: Angular::Grid {
@@ -427,6 +447,7 @@ impl Representation {
                 bins: brrdf.bins,
                 coefficients,
                 values: Arc::new(values),
+                lobe: brrdf.highlight.as_ref().map(HighlightLobe::coat),
             },
             contraction: Contraction::new(&maps),
             maps: vec![maps],
@@ -471,13 +492,16 @@ impl Representation {
                     }
                 }
             }
-            Angular::Grid { parameterization, bins, coefficients, values } => {
-                let mut a = [0.0f64; 171];
+            Angular::Grid { parameterization, bins, coefficients, values, lobe } => {
+                let mut a = [0.0f64; 172];
                 let a = grid_coefficients(*parameterization, *bins, &values[..], wi, wo, &mut a[..*coefficients]);
                 for (c, &value) in a.iter().enumerate() {
                     if value != 0.0 {
                         visit(0, c, value);
                     }
+                }
+                if let Some(coat) = lobe {
+                    visit(0, *coefficients, coat.specular(wi, wo));
                 }
             }
         }
@@ -487,16 +511,21 @@ impl Representation {
     /// spectrum is fixed (`spectra` by light slot; None where the light has no single spectrum).
     pub fn lit_by(mut self, spectra: &[Option<LightBands>]) -> Representation {
         let contract = |light: &LightBands| match &self.angular {
-            Angular::Grid { coefficients, values, .. } => {
+            Angular::Grid { coefficients, values, lobe, .. } => {
                 let mut table = Vec::with_capacity(values.len() / coefficients * EMISSION_BANDS);
-                let mut a = [0.0f64; 171];
+                let mut a = [0.0f64; 172];
                 for row in values.chunks(*coefficients) {
                     a.iter_mut().zip(row).for_each(|(a, &v)| *a = v as f64);
                     let mut out = [0.0; EMISSION_BANDS];
                     self.contraction.apply(&a[..*coefficients], 1.0, light, &mut out);
                     table.extend(out.iter().map(|&v| v as f32));
                 }
-                Lit::Grid(Arc::new(table))
+                let lobe = lobe.map(|_| {
+                    let mut out = [0.0; EMISSION_BANDS];
+                    self.maps[0][*coefficients].apply(1.0, light, &mut out);
+                    out
+                });
+                Lit::Grid(Arc::new(table), lobe)
             }
             Angular::Analytic(_) => {
                 let contract_map = |map: &SpectralMap| {
@@ -524,9 +553,15 @@ impl Representation {
         out: &mut Radiance,
     ) {
         match (&self.angular, self.lit.get(slot)) {
-            (Angular::Grid { parameterization, bins, .. }, Some(Some(Lit::Grid(table)))) => {
+            (Angular::Grid { parameterization, bins, lobe, .. }, Some(Some(Lit::Grid(table, lit_lobe)))) => {
                 if wi[2] <= 0.0 || wo[2] <= 0.0 {
                     return;
+                }
+                if let (Some(coat), Some(lit)) = (lobe, lit_lobe) {
+                    let scale = weight * coat.specular(wi, wo);
+                    for (o, &v) in out.iter_mut().zip(lit) {
+                        *o += scale * v;
+                    }
                 }
                 for (cell, w) in binning::trilinear_corners(*bins, parameterization.coordinates(wi, wo)) {
                     if w == 0.0 {
@@ -563,13 +598,20 @@ impl Representation {
         out: &mut Radiance,
     ) {
         match &self.angular {
-            Angular::Grid { parameterization, bins, coefficients, values } => {
+            Angular::Grid { parameterization, bins, coefficients, values, lobe } => {
                 if wi[2] <= 0.0 || wo[2] <= 0.0 {
                     return;
                 }
-                let mut a = [0.0f64; 171];
-                let a = grid_coefficients(*parameterization, *bins, &values[..], wi, wo, &mut a[..*coefficients]);
-                self.contraction.apply(a, weight, light, out);
+                let mut a = [0.0f64; 172];
+                grid_coefficients(*parameterization, *bins, &values[..], wi, wo, &mut a[..*coefficients]);
+                let used = match lobe {
+                    Some(coat) => {
+                        a[*coefficients] = coat.specular(wi, wo);
+                        *coefficients + 1
+                    }
+                    None => *coefficients,
+                };
+                self.contraction.apply(&a[..used], weight, light, out);
             }
             Angular::Analytic(_) => self.coefficients_at(surface_point, wi, wo, |layer, c, a| {
                 self.maps[layer][c].apply(weight * a, light, out)
@@ -652,11 +694,12 @@ impl Contraction {
     }
 
     /// out += weight · Σ_c a_c · M_c · E (coefficients that are exactly 0 skipped, as
-    /// `coefficients_at` skips them).
+    /// `coefficients_at` skips them); the maps past `a`'s length (a highlight lobe's, when only
+    /// the grid's coefficients are given) are left out.
     #[inline]
     fn apply(&self, a: &[f64], weight: f64, light: &LightBands, out: &mut Radiance) {
         for &(c, o, start, end) in &self.bands {
-            let coefficient = a[c as usize];
+            let Some(&coefficient) = a.get(c as usize) else { break };
             if coefficient == 0.0 {
                 continue;
             }
@@ -811,6 +854,44 @@ mod tests {
         // Restricting to the excited bands is exact for that light.
         let excited: [bool; EXCITATION_BANDS] = std::array::from_fn(|i| blue[i] > 0.0);
         assert_eq!(out(&reduce(Reduction::Restricted, &r, &excited), &blue), out(&r, &blue));
+    }
+
+    #[test]
+    fn a_fitted_highlight_lobe_adds_the_same_through_every_evaluation_path() {
+        let material = materials::by_name("fluorescent_yellow").unwrap();
+        let mut brrdf = MeasuredBrrdf::from_material(&material, 8, Parameterization::Rusinkiewicz);
+        let coat = Coat { ior: 1.5, alpha: 0.03 };
+        let pairs = pair_positions();
+        let scale: Vec<f64> =
+            pairs.iter().map(|&(o, i)| if i == diagonal(o) { 0.9 + 0.01 * o as f64 } else { 0.0 }).collect();
+        let without =
+            Representation::measured(&brrdf, Reduction::Bispectral, &ALL, Lobe { glossy_fraction: 0.5, alpha: 0.03 });
+        brrdf.highlight = Some(HighlightLobe { alpha: coat.alpha, ior: coat.ior, scale: scale.clone() });
+        let with =
+            Representation::measured(&brrdf, Reduction::Bispectral, &ALL, Lobe { glossy_fraction: 0.5, alpha: 0.03 });
+        // Near the peak, where the lobe (measured 4.7 sr⁻¹) is ~10× the body.
+        let (wi, wo) = (direction(30.0, 0.0), direction(30.5, 180.0));
+        let (a, b) = (without.matrix([0.0; 3], wi, wo), with.matrix([0.0; 3], wi, wo));
+        let lobe = coat.specular(wi, wo);
+        assert!(lobe > 1.0, "{lobe}");
+        for (p, &(o, i)) in pairs.iter().enumerate() {
+            assert!((b[o][i] - a[o][i] - scale[p] * lobe).abs() < 1e-9 * lobe, "[{o}][{i}]");
+        }
+        // The lit table and the general path agree, with and without the lobe.
+        let light: LightBands = std::array::from_fn(|i| 1.0 + 0.1 * i as f64);
+        let lit = with.clone().lit_by(&[Some(light)]);
+        let (mut general, mut contracted) = ([0.0; EMISSION_BANDS], [0.0; EMISSION_BANDS]);
+        with.reflect([0.0; 3], wi, wo, &light, 0.7, &mut general);
+        lit.reflect_from(0, [0.0; 3], wi, wo, &light, 0.7, &mut contracted);
+        for o in 0..EMISSION_BANDS {
+            let expected: f64 = (0..EXCITATION_BANDS).map(|i| 0.7 * b[o][i] * light[i]).sum();
+            assert!((general[o] - expected).abs() < 1e-9 * expected.abs().max(1.0), "{o}");
+            assert!(
+                (contracted[o] - expected).abs() < 1e-5 * expected.abs().max(1.0),
+                "{o}: {} vs {expected}",
+                contracted[o]
+            );
+        }
     }
 
     #[test]

@@ -1,7 +1,12 @@
 //! The binned bispectral BRRDF (brrdf.npy: pairs × n × n × n, sr⁻¹; mask.npy; resample.json),
 //! written by `resample`, read by `render`.
+//!
+//! Where `resample.json` carries a `highlight` lobe, the BRRDF is that lobe plus the grid:
+//! R(ω_i, ω_o) = scale[pair] · f_GGX(ω_i, ω_o; α, ior) + trilinear(brrdf.npy[pair]), with f_GGX
+//! the microfacet coat reflection D·G₁(ω_i)·G₁(ω_o)·F(ω_i·h)/(4 cosθ_i cosθ_o) (GGX D, Smith G₁,
+//! unpolarized dielectric Fresnel F). The grid alone is then the residual, not the BRRDF.
 
-use crate::acquisition::materials::Vec3;
+use crate::acquisition::materials::{Coat, Vec3};
 use crate::acquisition::spectra::{Excitation, Pair};
 use crate::processing::binning::{self, Parameterization};
 use rayon::prelude::*;
@@ -19,6 +24,34 @@ pub struct ResampleInfo {
     pub material: Option<String>,
     pub solver_iterations_max: usize,
     pub solver_residual_max: f64,
+    /// The fitted highlight lobe the grid is a residual of (None: the grid is the BRRDF).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub highlight: Option<HighlightLobe>,
+}
+
+/// An analytic microfacet highlight shared by the pairs with a nonzero `scale` (the diagonal).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HighlightLobe {
+    /// GGX α (the square of the perceptual roughness).
+    pub alpha: f64,
+    /// Refractive index of the dielectric whose Fresnel factor shapes the lobe over θ_d.
+    pub ior: f64,
+    /// Per pair (as in `pairs`), the lobe's weight: 1 is a perfectly clear, spectrally flat coat.
+    pub scale: Vec<f64>,
+}
+
+impl HighlightLobe {
+    pub fn coat(&self) -> Coat {
+        Coat { ior: self.ior, alpha: self.alpha }
+    }
+
+    /// The lobe of pair `pair` at (ω_i, ω_o), sr⁻¹.
+    pub fn value(&self, pair: usize, wi: Vec3, wo: Vec3) -> f64 {
+        match self.scale.get(pair) {
+            Some(&s) if s != 0.0 => s * self.coat().specular(wi, wo),
+            _ => 0.0,
+        }
+    }
 }
 
 /// The binned BRRDF as the renderer will use it: multilinear lookup per pair.
@@ -39,7 +72,8 @@ impl BinnedBrrdf {
         }
         let cells = self.info.bins.pow(3);
         let coordinates = self.info.parameterization.coordinates(wi, wo);
-        binning::trilinear(&self.tensor[pair * cells..(pair + 1) * cells], self.info.bins, coordinates)
+        let lobe = self.info.highlight.as_ref().map_or(0.0, |h| h.value(pair, wi, wo));
+        lobe + binning::trilinear(&self.tensor[pair * cells..(pair + 1) * cells], self.info.bins, coordinates)
     }
 }
 

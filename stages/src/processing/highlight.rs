@@ -1,0 +1,338 @@
+//! The highlight as an analytic lobe: a GGX microfacet coat reflection fitted to the samples of
+//! the wavelength-preserving pairs near the half-vector peak, so that the grid only has to hold
+//! what is smooth (the body reflection and the fluorescence) and the highlight is not smeared
+//! across bins (see `schema::brrdf::HighlightLobe` for the model).
+//!
+//! The fit is separable. For a given (α, ior) the lobe's shape L(ω_i, ω_o) is known; each
+//! wavelength pair has one weight s (the coat's reflectance relative to a clear dielectric) and
+//! each (pair, turntable angle) setting a local base c₀ + c₁θ_h² + c₂θ_h²cos2φ_d (the body
+//! reflection near the peak: even in cos φ_d by reciprocity, so without a linear term). The base
+//! is eliminated setting by setting (a 3×3 Schur complement), s pair by pair in closed form, and
+//! the remaining two nonlinear parameters are searched on a grid and refined by golden sections.
+
+use crate::acquisition::materials::{Coat, Vec3};
+use rayon::prelude::*;
+
+/// Where the lobe is fitted: half-vector angles below this, in degrees.
+pub const FIT_REGION_DEG: f64 = 15.0;
+
+/// Search ranges: GGX α from a mirror-like coat to a rough one, and dielectric indices.
+const ALPHA_RANGE: (f64, f64) = (0.002, 0.6);
+const IOR_RANGE: (f64, f64) = (1.2, 2.2);
+
+/// One pixel of one turntable angle near the highlight.
+#[derive(Debug, Clone, Copy)]
+pub struct Site {
+    pub wi: Vec3,
+    pub wo: Vec3,
+    pub theta_h: f64,
+    pub cos_2phi_d: f64,
+}
+
+/// What one setting (a pair at an angle) measured at its angle's sites.
+#[derive(Debug, Clone, Default)]
+pub struct SettingSamples {
+    /// Index of the pair among those fitted.
+    pub pair: usize,
+    /// (site, value, weight = 1/σ²).
+    pub samples: Vec<(u32, f64, f64)>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct LobeFit {
+    pub alpha: f64,
+    pub ior: f64,
+    /// Per fitted pair.
+    pub scale: Vec<f64>,
+    /// Weighted residual sum of squares at the optimum, and with no lobe at all.
+    pub objective: f64,
+    pub objective_without_lobe: f64,
+    pub evaluations: usize,
+}
+
+impl LobeFit {
+    pub fn coat(&self) -> Coat {
+        Coat { ior: self.ior, alpha: self.alpha }
+    }
+}
+
+/// Per setting: the lobe's normal-equation terms once the local base is eliminated.
+#[derive(Debug, Clone, Copy, Default)]
+struct Reduced {
+    ll: f64,
+    lv: f64,
+    vv: f64,
+}
+
+/// Fits the lobe; None when there are no samples or nothing to fit (every weight zero).
+pub fn fit(sites: &[Site], settings: &[SettingSamples], pairs: usize) -> Option<LobeFit> {
+    if settings.iter().all(|s| s.samples.is_empty()) {
+        return None;
+    }
+    let mut evaluations = 0;
+    let mut objective = |log_alpha: f64, ior: f64| {
+        evaluations += 1;
+        let coat = Coat { ior, alpha: log_alpha.exp() };
+        let (value, _) = evaluate(sites, settings, pairs, coat);
+        value
+    };
+    let (lo, hi) = (ALPHA_RANGE.0.ln(), ALPHA_RANGE.1.ln());
+    // A coarse grid first: the objective has one basin in α for a single lobe, but its floor is
+    // narrow for a sharp coat, so golden sections alone could miss it.
+    let mut best = (f64::INFINITY, lo, 1.5);
+    for a in 0..=24 {
+        let log_alpha = lo + (hi - lo) * a as f64 / 24.0;
+        for ior in [1.3, 1.5, 1.8] {
+            let value = objective(log_alpha, ior);
+            if value < best.0 {
+                best = (value, log_alpha, ior);
+            }
+        }
+    }
+    let (mut log_alpha, mut ior) = (best.1, best.2);
+    let step = (hi - lo) / 24.0;
+    for _ in 0..3 {
+        log_alpha = golden_section(|x| objective(x, ior), (log_alpha - step).max(lo), (log_alpha + step).min(hi), 1e-4);
+        ior = golden_section(|n| objective(log_alpha, n), IOR_RANGE.0, IOR_RANGE.1, 1e-4);
+    }
+    let coat = Coat { ior, alpha: log_alpha.exp() };
+    let (value, scale) = evaluate(sites, settings, pairs, coat);
+    let objective_without_lobe = reduce(sites, settings, &vec![0.0; sites.len()]).iter().map(|r| r.vv).sum();
+    Some(LobeFit {
+        alpha: coat.alpha,
+        ior: coat.ior,
+        scale,
+        objective: value,
+        objective_without_lobe,
+        evaluations: evaluations + 1,
+    })
+}
+
+/// The weighted residual sum of squares of the best weights and bases for one lobe shape, and
+/// those weights per pair.
+fn evaluate(sites: &[Site], settings: &[SettingSamples], pairs: usize, coat: Coat) -> (f64, Vec<f64>) {
+    let shape: Vec<f64> = sites.par_iter().map(|s| coat.specular(s.wi, s.wo)).collect();
+    let reduced = reduce(sites, settings, &shape);
+    let mut per_pair = vec![Reduced::default(); pairs];
+    for (setting, r) in settings.iter().zip(&reduced) {
+        let p = &mut per_pair[setting.pair];
+        p.ll += r.ll;
+        p.lv += r.lv;
+        p.vv += r.vv;
+    }
+    let mut total = 0.0;
+    let scale = per_pair
+        .iter()
+        .map(|p| {
+            let s = if p.ll > 0.0 { p.lv / p.ll } else { 0.0 };
+            total += p.vv - s * p.lv;
+            s
+        })
+        .collect();
+    (total, scale)
+}
+
+/// Every setting's normal-equation terms for the lobe after its local base is eliminated.
+fn reduce(sites: &[Site], settings: &[SettingSamples], shape: &[f64]) -> Vec<Reduced> {
+    settings
+        .par_iter()
+        .map(|setting| {
+            // Normal equations of [L, 1, θ_h², θ_h² cos2φ_d] against v, weighted.
+            let mut m = [[0.0f64; 4]; 4];
+            let mut rhs = [0.0f64; 4];
+            let mut vv = 0.0;
+            for &(site, v, w) in &setting.samples {
+                let s = &sites[site as usize];
+                let t2 = s.theta_h * s.theta_h;
+                let x = [shape[site as usize], 1.0, t2, t2 * s.cos_2phi_d];
+                for a in 0..4 {
+                    rhs[a] += w * x[a] * v;
+                    for b in 0..4 {
+                        m[a][b] += w * x[a] * x[b];
+                    }
+                }
+                vv += w * v * v;
+            }
+            let base = [[m[1][1], m[1][2], m[1][3]], [m[2][1], m[2][2], m[2][3]], [m[3][1], m[3][2], m[3][3]]];
+            let cross = [m[0][1], m[0][2], m[0][3]];
+            let base_rhs = [rhs[1], rhs[2], rhs[3]];
+            let (solve_cross, solve_rhs) = (solve3(base, cross), solve3(base, base_rhs));
+            let dot = |a: [f64; 3], b: [f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+            Reduced {
+                ll: (m[0][0] - dot(cross, solve_cross)).max(0.0),
+                lv: rhs[0] - dot(cross, solve_rhs),
+                vv: (vv - dot(base_rhs, solve_rhs)).max(0.0),
+            }
+        })
+        .collect()
+}
+
+/// x with A x = b for a symmetric positive semi-definite 3×3 A, by Gaussian elimination with
+/// partial pivoting on A + εI (a setting whose few samples share one θ_h leaves A singular; the
+/// ridge makes its base the minimum-norm one instead of NaN). Hand-written: three unknowns do
+/// not warrant a matrix library's set-up.
+fn solve3(a: [[f64; 3]; 3], b: [f64; 3]) -> [f64; 3] {
+    let ridge = 1e-12 * (a[0][0] + a[1][1] + a[2][2]).max(f64::MIN_POSITIVE);
+    let mut m = [[0.0; 4]; 3];
+    for r in 0..3 {
+        for c in 0..3 {
+            m[r][c] = a[r][c] + if r == c { ridge } else { 0.0 };
+        }
+        m[r][3] = b[r];
+    }
+    for col in 0..3 {
+        let pivot = (col..3).max_by(|&x, &y| m[x][col].abs().total_cmp(&m[y][col].abs())).unwrap();
+        m.swap(col, pivot);
+        if m[col][col].abs() < f64::MIN_POSITIVE {
+            continue;
+        }
+        for r in col + 1..3 {
+            let f = m[r][col] / m[col][col];
+            for c in col..4 {
+                m[r][c] -= f * m[col][c];
+            }
+        }
+    }
+    let mut x = [0.0; 3];
+    for r in (0..3).rev() {
+        if m[r][r].abs() < f64::MIN_POSITIVE {
+            continue;
+        }
+        let sum: f64 = (r + 1..3).map(|c| m[r][c] * x[c]).sum();
+        x[r] = (m[r][3] - sum) / m[r][r];
+    }
+    x
+}
+
+/// The minimum of a unimodal function on [a, b], to a bracket of `tolerance`.
+fn golden_section(mut f: impl FnMut(f64) -> f64, mut a: f64, mut b: f64, tolerance: f64) -> f64 {
+    let ratio = (5f64.sqrt() - 1.0) / 2.0;
+    let mut c = b - ratio * (b - a);
+    let mut d = a + ratio * (b - a);
+    let (mut fc, mut fd) = (f(c), f(d));
+    while b - a > tolerance {
+        if fc < fd {
+            b = d;
+            d = c;
+            fd = fc;
+            c = b - ratio * (b - a);
+            fc = f(c);
+        } else {
+            a = c;
+            c = d;
+            fc = fd;
+            d = a + ratio * (b - a);
+            fd = f(d);
+        }
+    }
+    (a + b) / 2.0
+}
+
+/// The site of a direction pair if its half vector is within the fit region.
+pub fn site(wi: Vec3, wo: Vec3) -> Option<Site> {
+    if wi[2] <= 0.0 || wo[2] <= 0.0 {
+        return None;
+    }
+    let [theta_h, _, phi_d] = super::binning::Parameterization::Rusinkiewicz.coordinates(wi, wo);
+    let theta_h = theta_h * theta_h * std::f64::consts::FRAC_PI_2;
+    if theta_h >= FIT_REGION_DEG.to_radians() {
+        return None;
+    }
+    Some(Site { wi, wo, theta_h, cos_2phi_d: (2.0 * std::f64::consts::PI * phi_d).cos() })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::acquisition::geometry::Setup;
+    use rand::{Rng, SeedableRng};
+
+    /// Sites and samples of a coated material seen by the rig at several turntable angles:
+    /// scale · lobe + a smooth body term, with relative noise `noise`.
+    fn rig_samples(coat: Coat, scales: &[f64], noise: f64) -> (Vec<Site>, Vec<SettingSamples>) {
+        let setup = Setup::new(96, 96);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let mut sites = vec![];
+        let mut settings = vec![];
+        for angle in [10.0, 40.0, 70.0, 100.0, 130.0] {
+            let first = sites.len();
+            for sample in setup.pixels(angle).into_iter().flatten() {
+                if let Some(s) = site(sample.wi, sample.wo) {
+                    sites.push(s);
+                }
+            }
+            for (pair, &scale) in scales.iter().enumerate() {
+                let body = 0.05 + 0.02 * pair as f64;
+                let samples = (first..sites.len())
+                    .map(|k| {
+                        let s = &sites[k];
+                        // A reciprocal body term, as every physical reflection is.
+                        let truth = scale * coat.specular(s.wi, s.wo) + body * (s.wi[2] * s.wo[2]).sqrt();
+                        let sigma = noise * truth;
+                        let v = truth + sigma * (rng.random::<f64>() - 0.5) * 12f64.sqrt();
+                        (k as u32, v, if sigma > 0.0 { 1.0 / (sigma * sigma) } else { 1.0 })
+                    })
+                    .collect();
+                settings.push(SettingSamples { pair, samples });
+            }
+        }
+        (sites, settings)
+    }
+
+    #[test]
+    fn a_known_ggx_lobe_is_recovered() {
+        let truth = Coat { ior: 1.5, alpha: 0.03 };
+        let scales = [1.0, 0.8, 1.1];
+        let (sites, settings) = rig_samples(truth, &scales, 0.0);
+        let fit = fit(&sites, &settings, scales.len()).unwrap();
+        assert!((fit.alpha / truth.alpha - 1.0).abs() < 0.02, "{fit:?}");
+        assert!((fit.ior - truth.ior).abs() < 0.05, "{fit:?}");
+        for (s, t) in fit.scale.iter().zip(scales) {
+            assert!((s / t - 1.0).abs() < 0.03, "{fit:?}");
+        }
+        assert!(fit.objective < 1e-3 * fit.objective_without_lobe, "{fit:?}");
+    }
+
+    #[test]
+    fn a_noisy_rough_lobe_is_recovered_within_its_noise() {
+        let truth = Coat { ior: 1.6, alpha: 0.15 };
+        let (sites, settings) = rig_samples(truth, &[1.0], 0.01);
+        let fit = fit(&sites, &settings, 1).unwrap();
+        assert!((fit.alpha / truth.alpha - 1.0).abs() < 0.1, "{fit:?}");
+        assert!((fit.scale[0] - 1.0).abs() < 0.15, "{fit:?}");
+    }
+
+    #[test]
+    fn a_matte_material_gets_a_lobe_that_explains_nothing() {
+        let (sites, settings) = rig_samples(Coat { ior: 1.5, alpha: 0.03 }, &[0.0, 0.0], 0.005);
+        let fit = fit(&sites, &settings, 2).unwrap();
+        // The lobe can only fit noise and the base's misfit: it leaves almost all the residual
+        // of a base alone (measured: 95 %), and what it adds at its peak is a few per cent of
+        // the body (measured: 6 %; a real coat's peak is 10–100× the body).
+        assert!(fit.objective > 0.9 * fit.objective_without_lobe, "{fit:?}");
+        let peak = fit.coat().specular([0.0, 0.0, 1.0], [0.0, 0.0, 1.0]);
+        for s in &fit.scale {
+            assert!((s * peak).abs() < 0.1 * 0.05, "{fit:?}: peak {}", s * peak);
+        }
+    }
+
+    #[test]
+    fn nothing_to_fit_is_none_and_degenerate_settings_stay_finite() {
+        assert!(fit(&[], &[], 1).is_none());
+        let site = site([0.1, 0.0, 0.995], [-0.1, 0.0, 0.995]).unwrap();
+        // One sample: the base's normal matrix is singular.
+        let settings = vec![SettingSamples { pair: 0, samples: vec![(0, 2.0, 1.0)] }];
+        let fit = fit(&[site], &settings, 1).unwrap();
+        assert!(fit.alpha.is_finite() && fit.ior.is_finite() && fit.scale[0].is_finite(), "{fit:?}");
+    }
+
+    #[test]
+    fn solve3_solves_and_survives_singular_systems() {
+        let x = solve3([[4.0, 1.0, 0.0], [1.0, 3.0, 1.0], [0.0, 1.0, 2.0]], [1.0, 2.0, 3.0]);
+        let residual = [4.0 * x[0] + x[1] - 1.0, x[0] + 3.0 * x[1] + x[2] - 2.0, x[1] + 2.0 * x[2] - 3.0];
+        // The ridge (10⁻¹² of the trace) shifts the solution by about that much.
+        assert!(residual.iter().all(|r| r.abs() < 1e-10), "{x:?}");
+        let y = solve3([[1.0, 1.0, 1.0], [1.0, 1.0, 1.0], [1.0, 1.0, 1.0]], [3.0, 3.0, 3.0]);
+        assert!(y.iter().all(|v| v.is_finite()), "{y:?}");
+    }
+}
