@@ -144,6 +144,11 @@ fn capture_pipeline_runs_as_the_readme_says() {
     let daylight = &first["render_daylight"]["metrics"];
     let d = |name: &str| daylight[name].as_f64().unwrap();
     assert!(d("delta_e_mean_vs_analytic") < 0.3 && d("delta_e_mean_pca3") < 1.0, "{daylight}");
+    // A small area light's reflection, importance-sampled by the fitted lobe: measured noise of
+    // the measured sphere's brightest pixels 0.084 (0.135 with a cosine-like α = 1), ΔE 0.205.
+    let highlight = &first["render_highlight"]["metrics"];
+    let h = |name: &str| highlight[name].as_f64().unwrap();
+    assert!(h("relative_noise_measured_highlight") < 0.11 && h("delta_e_mean_vs_analytic") < 0.27, "{highlight}");
     let uv = &first["render_uv"]["metrics"];
     let u = |name: &str| uv[name].as_f64().unwrap();
     assert!(u("delta_e_mean_vs_analytic") < 2.4 && u("delta_e_mean_spectral") > 10.0, "{uv}");
@@ -165,6 +170,7 @@ fn capture_pipeline_runs_as_the_readme_says() {
         "brrdf",
         "render_daylight",
         "render_uv",
+        "render_highlight",
     ] {
         assert_eq!(second[stage]["status"], "cached", "{stage}");
     }

@@ -500,6 +500,16 @@ impl<'a> Job<'a> {
         let total_seconds: f64 = reference.seconds + rendered.values().map(|r| r.seconds).sum::<f64>() + budget_seconds;
         let samples = (renders as f64) * (self.params.width * self.params.height * self.params.samples) as f64;
         let noise = relative_noise(&reference.image, &mask);
+        // The measured spheres' highlights, where the importance-sampling lobe matters.
+        let measured_spheres: Vec<bool> = reference
+            .image
+            .surface
+            .iter()
+            .map(|&s| s >= 0 && matches!(self.sources.get(s as usize), Some(MaterialSource::Measured)))
+            .collect();
+        let noise_highlight = measured_spheres
+            .contains(&true)
+            .then(|| relative_noise_of(&reference.image, &measured_spheres, BRIGHTEST_SHARE));
         summary.representations =
             std::iter::once(Reduction::Bispectral).chain(compare.iter().copied()).map(|r| r.name()).collect();
         summary.sheet_rows = summary.representations.clone();
@@ -524,6 +534,9 @@ impl<'a> Job<'a> {
             .with_json("render.json", &summary);
         for (name, bytes) in files {
             artifact = artifact.with_file(&name, bytes);
+        }
+        if let Some(noise) = noise_highlight {
+            outputs = outputs.metric("relative_noise_measured_highlight", noise);
         }
         Ok(outputs
             .metric("seconds_bispectral", reference.seconds)
@@ -657,6 +670,10 @@ fn per_sphere_stats(map: &[f64], surface: &[i32], spheres: usize) -> Vec<[f64; 2
         .collect()
 }
 
+/// The share of the measured spheres' pixels, the brightest, over which
+/// `relative_noise_measured_highlight` is taken (about 15 of the main job's 3,000).
+const BRIGHTEST_SHARE: f64 = 0.005;
+
 /// Every pixel's luminance Y: its emission bands weighted by the CIE ȳ band weights.
 pub fn luminance(image: &Image) -> Vec<f32> {
     let weights = colour::band_xyz_weights();
@@ -669,10 +686,21 @@ pub fn luminance(image: &Image) -> Vec<f32> {
 
 /// Median over object pixels of the standard error of luminance relative to luminance.
 pub fn relative_noise(image: &Image, mask: &[bool]) -> f64 {
+    relative_noise_of(image, mask, 1.0)
+}
+
+/// The same median over the brightest `share` of the object pixels (by luminance): where the
+/// highlights are, which the median over all pixels does not see.
+pub fn relative_noise_of(image: &Image, mask: &[bool], share: f64) -> f64 {
     let weights = colour::band_xyz_weights();
     let luminance = luminance(image);
-    let mut ratios: Vec<f64> = (0..image.radiance.len())
-        .filter(|&p| mask[p])
+    let mut object: Vec<usize> = (0..image.radiance.len()).filter(|&p| mask[p]).collect();
+    if share < 1.0 {
+        object.sort_by(|&a, &b| luminance[b].total_cmp(&luminance[a]));
+        object.truncate(((object.len() as f64 * share).ceil() as usize).max(1));
+    }
+    let mut ratios: Vec<f64> = object
+        .into_iter()
         .filter_map(|p| {
             let y = luminance[p] as f64;
             // Bands are estimated from the same samples; the luminance variance is bounded by the

@@ -475,3 +475,22 @@ fn maps_lit_by_a_fixed_light_reflect_as_the_full_contraction() {
         }
     }
 }
+
+#[test]
+fn the_brightest_pixels_noise_is_their_own_not_the_median_of_all() {
+    // 100 object pixels: 98 dim ones with 1 % relative error, 2 bright ones with 20 %.
+    let (mut radiance, mut variance) = (vec![], vec![]);
+    for p in 0..100 {
+        let (value, relative) = if p < 2 { (100.0, 0.2) } else { (1.0, 0.01) };
+        radiance.push([value; EMISSION_BANDS]);
+        variance.push([(value * relative) * (value * relative); EMISSION_BANDS]);
+    }
+    let image = integrator::Image { width: 100, height: 1, radiance, variance, surface: vec![0; 100] };
+    let mask = vec![true; 100];
+    assert!((relative_noise(&image, &mask) - 0.01).abs() < 1e-6);
+    let brightest = relative_noise_of(&image, &mask, 0.02);
+    // Luminance is f32: 10⁻⁶ of rounding.
+    assert!((brightest - 0.2).abs() < 1e-6, "{brightest}");
+    // An empty object has no noise figure, not a panic.
+    assert!(relative_noise_of(&image, &[false; 100], 0.02).is_nan());
+}
