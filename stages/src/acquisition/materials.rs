@@ -75,7 +75,13 @@ impl Coat {
         }
         let h = normalize([wi[0] + wo[0], wi[1] + wo[1], wi[2] + wo[2]]);
         let f = fresnel_dielectric(dot(wi, h), self.ior);
-        self.ggx_d(h[2]) * self.smith_g1(ci) * self.smith_g1(co) * f / (4.0 * ci * co)
+        self.microfacet(h[2], ci, co) * f / (4.0 * ci * co)
+    }
+
+    /// D(h)·G₁(ω_i)·G₁(ω_o): the part of `specular` that depends on α (not on the index), from
+    /// cosθ_h, cosθ_i and cosθ_o.
+    pub fn microfacet(&self, cos_h: f64, cos_i: f64, cos_o: f64) -> f64 {
+        self.ggx_d(cos_h) * self.smith_g1(cos_i) * self.smith_g1(cos_o)
     }
 
     /// (1 − F(θ_i))(1 − F(θ_o)): what passes the coat into the base and back out.

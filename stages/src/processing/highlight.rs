@@ -10,7 +10,7 @@
 //! is eliminated setting by setting (a 3×3 Schur complement), s pair by pair in closed form, and
 //! the remaining two nonlinear parameters are searched on a grid and refined by golden sections.
 
-use crate::acquisition::materials::{Coat, Vec3};
+use crate::acquisition::materials::{dot, fresnel_dielectric, normalize, Coat, Vec3};
 use rayon::prelude::*;
 
 /// Where the lobe is fitted: half-vector angles below this, in degrees.
@@ -27,6 +27,43 @@ pub struct Site {
     pub wo: Vec3,
     pub theta_h: f64,
     pub cos_2phi_d: f64,
+    /// cosθ_h and ω_i·h, for the lobe's shape without recomputing h.
+    cos_h: f64,
+    cos_d: f64,
+}
+
+impl Site {
+    /// The lobe's shape from its two factors: D·G₁·G₁ (α) and Fresnel (index).
+    fn shape(&self, microfacet: f64, fresnel: f64) -> f64 {
+        microfacet * fresnel / (4.0 * self.wi[2] * self.wo[2])
+    }
+}
+
+/// The two factors of the lobe's shape at every site, each recomputed only when its parameter
+/// changes: the search varies α and the index one at a time.
+struct ShapeFactors {
+    alpha: f64,
+    microfacet: Vec<f64>,
+    ior: f64,
+    fresnel: Vec<f64>,
+}
+
+impl ShapeFactors {
+    fn new() -> ShapeFactors {
+        ShapeFactors { alpha: f64::NAN, microfacet: vec![], ior: f64::NAN, fresnel: vec![] }
+    }
+
+    fn shape(&mut self, sites: &[Site], coat: Coat) -> Vec<f64> {
+        if coat.alpha.to_bits() != self.alpha.to_bits() {
+            self.microfacet = sites.par_iter().map(|s| coat.microfacet(s.cos_h, s.wi[2], s.wo[2])).collect();
+            self.alpha = coat.alpha;
+        }
+        if coat.ior.to_bits() != self.ior.to_bits() {
+            self.fresnel = sites.par_iter().map(|s| fresnel_dielectric(s.cos_d, coat.ior)).collect();
+            self.ior = coat.ior;
+        }
+        sites.iter().zip(self.microfacet.iter().zip(&self.fresnel)).map(|(s, (&m, &f))| s.shape(m, f)).collect()
+    }
 }
 
 /// What one setting (a pair at an angle) measured at its angle's sites.
@@ -69,20 +106,23 @@ pub fn fit(sites: &[Site], settings: &[SettingSamples], pairs: usize) -> Option<
     if settings.iter().all(|s| s.samples.is_empty()) {
         return None;
     }
+    let prepared = prepare(sites, settings);
+    let mut factors = ShapeFactors::new();
     let mut evaluations = 0;
     let mut objective = |log_alpha: f64, ior: f64| {
         evaluations += 1;
         let coat = Coat { ior, alpha: log_alpha.exp() };
-        let (value, _) = evaluate(sites, settings, pairs, coat);
-        value
+        let shape = factors.shape(sites, coat);
+        evaluate(sites, settings, &prepared, pairs, &shape).0
     };
     let (lo, hi) = (ALPHA_RANGE.0.ln(), ALPHA_RANGE.1.ln());
     // A coarse grid first: the objective has one basin in α for a single lobe, but its floor is
-    // narrow for a sharp coat, so golden sections alone could miss it.
+    // narrow for a sharp coat, so golden sections alone could miss it. Index-major, so that each
+    // index's Fresnel factors are computed once.
     let mut best = (f64::INFINITY, lo, 1.5);
-    for a in 0..=24 {
-        let log_alpha = lo + (hi - lo) * a as f64 / 24.0;
-        for ior in [1.3, 1.5, 1.8] {
+    for ior in [1.3, 1.5, 1.8] {
+        for a in 0..=24 {
+            let log_alpha = lo + (hi - lo) * a as f64 / 24.0;
             let value = objective(log_alpha, ior);
             if value < best.0 {
                 best = (value, log_alpha, ior);
@@ -96,8 +136,9 @@ pub fn fit(sites: &[Site], settings: &[SettingSamples], pairs: usize) -> Option<
         ior = golden_section(|n| objective(log_alpha, n), IOR_RANGE.0, IOR_RANGE.1, 1e-4);
     }
     let coat = Coat { ior, alpha: log_alpha.exp() };
-    let (value, scale) = evaluate(sites, settings, pairs, coat);
-    let objective_without_lobe = reduce(sites, settings, &vec![0.0; sites.len()]).iter().map(|r| r.vv).sum();
+    let shape = factors.shape(sites, coat);
+    let (value, scale) = evaluate(sites, settings, &prepared, pairs, &shape);
+    let objective_without_lobe = prepared.iter().map(|p| p.vv).sum();
     Some(LobeFit {
         alpha: coat.alpha,
         ior: coat.ior,
@@ -110,9 +151,14 @@ pub fn fit(sites: &[Site], settings: &[SettingSamples], pairs: usize) -> Option<
 
 /// The weighted residual sum of squares of the best weights and bases for one lobe shape, and
 /// those weights per pair.
-fn evaluate(sites: &[Site], settings: &[SettingSamples], pairs: usize, coat: Coat) -> (f64, Vec<f64>) {
-    let shape: Vec<f64> = sites.par_iter().map(|s| coat.specular(s.wi, s.wo)).collect();
-    let reduced = reduce(sites, settings, &shape);
+fn evaluate(
+    sites: &[Site],
+    settings: &[SettingSamples],
+    prepared: &[Prepared],
+    pairs: usize,
+    shape: &[f64],
+) -> (f64, Vec<f64>) {
+    let reduced = reduce(sites, settings, prepared, shape);
     let mut per_pair = vec![Reduced::default(); pairs];
     for (setting, r) in settings.iter().zip(&reduced) {
         let p = &mut per_pair[setting.pair];
@@ -132,36 +178,68 @@ fn evaluate(sites: &[Site], settings: &[SettingSamples], pairs: usize, coat: Coa
     (total, scale)
 }
 
-/// Every setting's normal-equation terms for the lobe after its local base is eliminated.
-fn reduce(sites: &[Site], settings: &[SettingSamples], shape: &[f64]) -> Vec<Reduced> {
+/// What of a setting's normal equations does not depend on the lobe's shape: the local base's
+/// 3×3 matrix, its right-hand side and solution, and the data's energy once the base is fitted.
+#[derive(Debug, Clone, Copy)]
+struct Prepared {
+    base: [[f64; 3]; 3],
+    solve_rhs: [f64; 3],
+    vv: f64,
+}
+
+/// The local base's regressors at a site: 1, θ_h², θ_h² cos 2φ_d.
+fn base_terms(site: &Site) -> [f64; 3] {
+    let t2 = site.theta_h * site.theta_h;
+    [1.0, t2, t2 * site.cos_2phi_d]
+}
+
+fn dot3(a: [f64; 3], b: [f64; 3]) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+/// Every setting's base part, once per fit.
+fn prepare(sites: &[Site], settings: &[SettingSamples]) -> Vec<Prepared> {
     settings
         .par_iter()
         .map(|setting| {
-            // Normal equations of [L, 1, θ_h², θ_h² cos2φ_d] against v, weighted.
-            let mut m = [[0.0f64; 4]; 4];
-            let mut rhs = [0.0f64; 4];
-            let mut vv = 0.0;
+            let (mut base, mut rhs, mut vv) = ([[0.0f64; 3]; 3], [0.0f64; 3], 0.0);
             for &(site, v, w) in &setting.samples {
-                let s = &sites[site as usize];
-                let t2 = s.theta_h * s.theta_h;
-                let x = [shape[site as usize], 1.0, t2, t2 * s.cos_2phi_d];
-                for a in 0..4 {
+                let x = base_terms(&sites[site as usize]);
+                for a in 0..3 {
                     rhs[a] += w * x[a] * v;
-                    for b in 0..4 {
-                        m[a][b] += w * x[a] * x[b];
+                    for b in 0..3 {
+                        base[a][b] += w * x[a] * x[b];
                     }
                 }
                 vv += w * v * v;
             }
-            let base = [[m[1][1], m[1][2], m[1][3]], [m[2][1], m[2][2], m[2][3]], [m[3][1], m[3][2], m[3][3]]];
-            let cross = [m[0][1], m[0][2], m[0][3]];
-            let base_rhs = [rhs[1], rhs[2], rhs[3]];
-            let (solve_cross, solve_rhs) = (solve3(base, cross), solve3(base, base_rhs));
-            let dot = |a: [f64; 3], b: [f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+            let solve_rhs = solve3(base, rhs);
+            Prepared { base, solve_rhs, vv: (vv - dot3(rhs, solve_rhs)).max(0.0) }
+        })
+        .collect()
+}
+
+/// Every setting's normal-equation terms for the lobe after its local base is eliminated (the
+/// Schur complement of the base in the normal equations of [L, base] against v).
+fn reduce(sites: &[Site], settings: &[SettingSamples], prepared: &[Prepared], shape: &[f64]) -> Vec<Reduced> {
+    settings
+        .par_iter()
+        .zip(prepared)
+        .map(|(setting, prepared)| {
+            let (mut ll, mut lv, mut cross) = (0.0, 0.0, [0.0f64; 3]);
+            for &(site, v, w) in &setting.samples {
+                let l = shape[site as usize];
+                let x = base_terms(&sites[site as usize]);
+                ll += w * l * l;
+                lv += w * l * v;
+                for a in 0..3 {
+                    cross[a] += w * l * x[a];
+                }
+            }
             Reduced {
-                ll: (m[0][0] - dot(cross, solve_cross)).max(0.0),
-                lv: rhs[0] - dot(cross, solve_rhs),
-                vv: (vv - dot(base_rhs, solve_rhs)).max(0.0),
+                ll: (ll - dot3(cross, solve3(prepared.base, cross))).max(0.0),
+                lv: lv - dot3(cross, prepared.solve_rhs),
+                vv: prepared.vv,
             }
         })
         .collect()
@@ -238,7 +316,15 @@ pub fn site(wi: Vec3, wo: Vec3) -> Option<Site> {
     if theta_h >= FIT_REGION_DEG.to_radians() {
         return None;
     }
-    Some(Site { wi, wo, theta_h, cos_2phi_d: (2.0 * std::f64::consts::PI * phi_d).cos() })
+    let h = normalize([wi[0] + wo[0], wi[1] + wo[1], wi[2] + wo[2]]);
+    Some(Site {
+        wi,
+        wo,
+        theta_h,
+        cos_2phi_d: (2.0 * std::f64::consts::PI * phi_d).cos(),
+        cos_h: h[2],
+        cos_d: dot(wi, h),
+    })
 }
 
 #[cfg(test)]

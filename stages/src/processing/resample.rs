@@ -172,13 +172,14 @@ impl StageKind for Resample {
             });
         }
         drop(sites_of_angle);
-        // The lobe's shape at every pixel, to subtract it before binning.
-        let lobe_shape: Vec<f64> = match &lobe.lobe {
+        // The lobe's shape at every pixel, to subtract it before binning (f32, as the samples
+        // are: 4 bytes per pixel and angle, 32 MB for 31 angles at 512²).
+        let lobe_shape: Vec<f32> = match &lobe.lobe {
             Some(fitted) => {
                 let coat = fitted.coat();
                 let shape = (0..angles * pixels)
                     .into_par_iter()
-                    .map(|k| coat.specular(direction(&wi, k), direction(&wo, k)))
+                    .map(|k| coat.specular(direction(&wi, k), direction(&wo, k)) as f32)
                     .collect();
                 wi.release_rows(0..angles);
                 wo.release_rows(0..angles);
@@ -207,7 +208,7 @@ impl StageKind for Resample {
                         continue;
                     }
                     let weight = sample_weight(v, var);
-                    let v = if scale != 0.0 { v - scale * lobe_shape[a * pixels + p] } else { v };
+                    let v = if scale != 0.0 { v - scale * lobe_shape[a * pixels + p] as f64 } else { v };
                     let cell = &mut grid[bin as usize];
                     cell.0 += weight * v;
                     cell.1 += weight;
