@@ -56,7 +56,8 @@ pub fn fresnel_dielectric(cos_incident: f64, ior: f64) -> f64 {
 }
 
 impl Coat {
-    fn ggx_d(&self, cos_h: f64) -> f64 {
+    /// The GGX normal distribution D at cosθ_h, sr⁻¹.
+    pub fn ggx_d(&self, cos_h: f64) -> f64 {
         let a2 = self.alpha * self.alpha;
         let d = cos_h * cos_h * (a2 - 1.0) + 1.0;
         a2 / (std::f64::consts::PI * d * d)
@@ -76,6 +77,11 @@ impl Coat {
         let h = normalize([wi[0] + wo[0], wi[1] + wo[1], wi[2] + wo[2]]);
         let f = fresnel_dielectric(dot(wi, h), self.ior);
         self.microfacet(h[2], ci, co) * f / (4.0 * ci * co)
+    }
+
+    /// G₁(ω_i)·G₁(ω_o): Smith's shadowing and masking for GGX, from cosθ_i and cosθ_o.
+    pub fn shadowing(&self, cos_i: f64, cos_o: f64) -> f64 {
+        self.smith_g1(cos_i) * self.smith_g1(cos_o)
     }
 
     /// D(h)·G₁(ω_i)·G₁(ω_o): the part of `specular` that depends on α (not on the index), from

@@ -11,6 +11,7 @@
 //! the remaining two nonlinear parameters are searched on a grid and refined by golden sections.
 
 use crate::acquisition::materials::{dot, fresnel_dielectric, normalize, Coat, Vec3};
+use crate::schema::brrdf::{HighlightLobe, DISTRIBUTION_MAX_DEG};
 use rayon::prelude::*;
 
 /// Where the lobe is fitted: half-vector angles below this, in degrees.
@@ -81,6 +82,9 @@ pub struct LobeFit {
     pub ior: f64,
     /// Per fitted pair.
     pub scale: Vec<f64>,
+    /// The measured normal distribution at the nodes of `HighlightLobe::distribution` (empty:
+    /// GGX fitted best).
+    pub distribution: Vec<f64>,
     /// Weighted residual sum of squares at the optimum, and with no lobe at all.
     pub objective: f64,
     pub objective_without_lobe: f64,
@@ -88,8 +92,13 @@ pub struct LobeFit {
 }
 
 impl LobeFit {
-    pub fn coat(&self) -> Coat {
-        Coat { ior: self.ior, alpha: self.alpha }
+    /// The lobe with its scales placed at `pairs` of `count` (zero elsewhere).
+    pub fn lobe(&self, pairs: &[usize], count: usize) -> HighlightLobe {
+        let mut scale = vec![0.0; count];
+        for (&k, &s) in pairs.iter().zip(&self.scale) {
+            scale[k] = s;
+        }
+        HighlightLobe { alpha: self.alpha, ior: self.ior, scale, distribution: self.distribution.clone() }
     }
 }
 
@@ -139,14 +148,195 @@ pub fn fit(sites: &[Site], settings: &[SettingSamples], pairs: usize) -> Option<
     let shape = factors.shape(sites, coat);
     let (value, scale) = evaluate(sites, settings, &prepared, pairs, &shape);
     let objective_without_lobe = prepared.iter().map(|p| p.vv).sum();
-    Some(LobeFit {
+    let fit = LobeFit {
         alpha: coat.alpha,
         ior: coat.ior,
         scale,
+        distribution: vec![],
         objective: value,
         objective_without_lobe,
         evaluations: evaluations + 1,
-    })
+    };
+    Some(fit)
+}
+
+/// The fit with GGX's D replaced by the distribution the data measure (see
+/// `refine_distribution`); the fit itself if that does not lower the objective.
+pub fn with_measured_distribution(sites: &[Site], settings: &[SettingSamples], pairs: usize, fit: &LobeFit) -> LobeFit {
+    let prepared = prepare(sites, settings);
+    let mut refined = fit.clone();
+    refine_distribution(sites, settings, &prepared, pairs, &mut refined);
+    refined
+}
+
+/// Nodes of the tabulated distribution.
+pub const DISTRIBUTION_NODES: usize = 33;
+
+/// Replaces GGX's D by the distribution the data measure (Dupuy & Jakob's idea: the material's
+/// own microfacet distribution), keeping α's shadowing: D is linear between nodes, so for fixed
+/// scales and index it is a linear least-squares problem (the local bases eliminated per setting
+/// as for the scales); for a fixed D the scales are closed-form and the index a golden section
+/// (GGX's misfit can push the index to the edge of its range, which the measured D undoes).
+/// Three alternations; nodes few samples constrain stay near GGX's values (a weak pull towards
+/// them, which also keeps the system regular). Kept only if it lowers the objective.
+fn refine_distribution(
+    sites: &[Site],
+    settings: &[SettingSamples],
+    prepared: &[Prepared],
+    pairs: usize,
+    fit: &mut LobeFit,
+) {
+    let nodes = DISTRIBUTION_NODES;
+    let coat = Coat { ior: fit.ior, alpha: fit.alpha };
+    let max = DISTRIBUTION_MAX_DEG.to_radians();
+    // Per site: the node below, the weight of the one above, and G₁G₁/(4 cosθ_i cosθ_o).
+    let hats: Vec<(usize, f64, f64)> = sites
+        .iter()
+        .map(|s| {
+            let x = (s.theta_h.min(max) / max).sqrt() * (nodes - 1) as f64;
+            let k = (x as usize).min(nodes - 2);
+            (k, x - k as f64, coat.shadowing(s.wi[2], s.wo[2]) / (4.0 * s.wi[2] * s.wo[2]))
+        })
+        .collect();
+    let prior: Vec<f64> =
+        (0..nodes).map(|k| coat.ggx_d((max * (k as f64 / (nodes - 1) as f64).powi(2)).cos())).collect();
+    let shape_of = |table: &[f64], ior: f64| -> Vec<f64> {
+        sites
+            .iter()
+            .zip(&hats)
+            .map(|(s, &(k, t, rest))| {
+                ((1.0 - t) * table[k] + t * table[k + 1]) * rest * fresnel_dielectric(s.cos_d, ior)
+            })
+            .collect()
+    };
+    let mut best = (fit.objective, fit.scale.clone(), vec![], fit.ior);
+    let (mut scale, mut ior) = (fit.scale.clone(), fit.ior);
+    for _ in 0..3 {
+        let fresnel: Vec<f64> = sites.iter().map(|s| fresnel_dielectric(s.cos_d, ior)).collect();
+        let regressors: Vec<(usize, f64, f64)> =
+            hats.iter().zip(&fresnel).map(|(&(k, t, rest), f)| (k, t, rest * f)).collect();
+        let Some(table) = solve_distribution(sites, settings, prepared, &regressors, &scale, &prior) else { break };
+        ior = golden_section(
+            |n| evaluate(sites, settings, prepared, pairs, &shape_of(&table, n)).0,
+            IOR_RANGE.0,
+            IOR_RANGE.1,
+            1e-3,
+        );
+        fit.evaluations += 20;
+        let (objective, new_scale) = evaluate(sites, settings, prepared, pairs, &shape_of(&table, ior));
+        if !(objective < best.0) {
+            break;
+        }
+        scale = new_scale.clone();
+        best = (objective, new_scale, table, ior);
+    }
+    if !best.2.is_empty() {
+        (fit.objective, fit.scale, fit.distribution, fit.ior) = best;
+    }
+}
+
+/// The distribution's nodes for fixed per-pair scales (None if the system cannot be solved).
+fn solve_distribution(
+    sites: &[Site],
+    settings: &[SettingSamples],
+    prepared: &[Prepared],
+    hats: &[(usize, f64, f64)],
+    scale: &[f64],
+    prior: &[f64],
+) -> Option<Vec<f64>> {
+    let nodes = prior.len();
+    let per_setting: Vec<(Vec<f64>, Vec<f64>)> = settings
+        .par_iter()
+        .zip(prepared)
+        .map(|(setting, prepared)| {
+            let s = scale[setting.pair];
+            // ΨᵀWΨ, ΨᵀWX, ΨᵀWv for Ψ the hat regressors times the scale, X the local base.
+            let mut psi_psi = vec![0.0; nodes * nodes];
+            let mut psi_x = vec![[0.0f64; 3]; nodes];
+            let mut psi_v = vec![0.0; nodes];
+            for &(site, v, w) in &setting.samples {
+                let (k, t, rest) = hats[site as usize];
+                let x = base_terms(&sites[site as usize]);
+                let entries = [(k, (1.0 - t) * rest * s), (k + 1, t * rest * s)];
+                for &(a, pa) in &entries {
+                    psi_v[a] += w * pa * v;
+                    for c in 0..3 {
+                        psi_x[a][c] += w * pa * x[c];
+                    }
+                    for &(b, pb) in &entries {
+                        psi_psi[a * nodes + b] += w * pa * pb;
+                    }
+                }
+            }
+            // Eliminate the base: A = ΨᵀWΨ − ΨᵀWX B⁻¹ XᵀWΨ, r = ΨᵀWv − ΨᵀWX B⁻¹ XᵀWv.
+            let solved: Vec<[f64; 3]> = psi_x.iter().map(|row| solve3(prepared.base, *row)).collect();
+            for a in 0..nodes {
+                psi_v[a] -= dot3(psi_x[a], prepared.solve_rhs);
+                for b in 0..nodes {
+                    psi_psi[a * nodes + b] -= dot3(psi_x[a], solved[b]);
+                }
+            }
+            (psi_psi, psi_v)
+        })
+        .collect();
+    let mut a = vec![0.0; nodes * nodes];
+    let mut r = vec![0.0; nodes];
+    for (psi_psi, psi_v) in &per_setting {
+        a.iter_mut().zip(psi_psi).for_each(|(x, y)| *x += y);
+        r.iter_mut().zip(psi_v).for_each(|(x, y)| *x += y);
+    }
+    // The pull towards GGX: 10⁻⁸ of a node's average information, enough to keep nodes no
+    // sample reaches at GGX's values. (Stronger pulls, 10⁻⁵ to 10⁻³, did not bring a sparsely
+    // sampled peak closer and spoilt a non-GGX lobe: 14 % → 22–57 % off.)
+    let mean_information = (0..nodes).map(|k| a[k * nodes + k]).sum::<f64>() / nodes as f64;
+    if !(mean_information > 0.0) {
+        return None;
+    }
+    let pull = 1e-8 * mean_information;
+    for k in 0..nodes {
+        a[k * nodes + k] += pull;
+        r[k] += pull * prior[k];
+    }
+    let table = solve_dense(a, r, nodes);
+    table.iter().all(|v| v.is_finite()).then_some(table)
+}
+
+/// x with A x = b (A n×n, row-major) by Gaussian elimination with partial pivoting; a zero
+/// pivot leaves its unknown at 0. Hand-written for the same reason as `solve3`.
+fn solve_dense(mut a: Vec<f64>, mut b: Vec<f64>, n: usize) -> Vec<f64> {
+    for col in 0..n {
+        let pivot = (col..n).max_by(|&x, &y| a[x * n + col].abs().total_cmp(&a[y * n + col].abs())).unwrap();
+        if pivot != col {
+            for c in 0..n {
+                a.swap(col * n + c, pivot * n + c);
+            }
+            b.swap(col, pivot);
+        }
+        let p = a[col * n + col];
+        if p.abs() < f64::MIN_POSITIVE {
+            continue;
+        }
+        for r in col + 1..n {
+            let f = a[r * n + col] / p;
+            if f == 0.0 {
+                continue;
+            }
+            for c in col..n {
+                a[r * n + c] -= f * a[col * n + c];
+            }
+            b[r] -= f * b[col];
+        }
+    }
+    let mut x = vec![0.0; n];
+    for r in (0..n).rev() {
+        let p = a[r * n + r];
+        if p.abs() < f64::MIN_POSITIVE {
+            continue;
+        }
+        let sum: f64 = (r + 1..n).map(|c| a[r * n + c] * x[c]).sum();
+        x[r] = (b[r] - sum) / p;
+    }
+    x
 }
 
 /// The weighted residual sum of squares of the best weights and bases for one lobe shape, and
@@ -396,7 +586,7 @@ mod tests {
         // of a base alone (measured: 95 %), and what it adds at its peak is a few per cent of
         // the body (measured: 6 %; a real coat's peak is 10–100× the body).
         assert!(fit.objective > 0.9 * fit.objective_without_lobe, "{fit:?}");
-        let peak = fit.coat().specular([0.0, 0.0, 1.0], [0.0, 0.0, 1.0]);
+        let peak = fit.lobe(&[], 0).shape([0.0, 0.0, 1.0], [0.0, 0.0, 1.0]);
         for s in &fit.scale {
             assert!((s * peak).abs() < 0.1 * 0.05, "{fit:?}: peak {}", s * peak);
         }

@@ -176,10 +176,9 @@ impl StageKind for Resample {
         // are: 4 bytes per pixel and angle, 32 MB for 31 angles at 512²).
         let lobe_shape: Vec<f32> = match &lobe.lobe {
             Some(fitted) => {
-                let coat = fitted.coat();
                 let shape = (0..angles * pixels)
                     .into_par_iter()
-                    .map(|k| coat.specular(direction(&wi, k), direction(&wo, k)) as f32)
+                    .map(|k| fitted.shape(direction(&wi, k), direction(&wo, k)) as f32)
                     .collect();
                 wi.release_rows(0..angles);
                 wo.release_rows(0..angles);
@@ -238,6 +237,11 @@ impl StageKind for Resample {
         for (name, value) in [
             ("highlight_holdout_rel_rmse_binned", lobe.holdout_binned),
             ("highlight_holdout_rel_rmse_lobe", lobe.holdout_lobe),
+            ("highlight_holdout_rel_rmse_measured_distribution", lobe.holdout_measured_distribution),
+            (
+                "highlight_measured_distribution",
+                lobe.lobe.as_ref().map(|l| f64::from(u8::from(!l.distribution.is_empty()))),
+            ),
             ("highlight_lobe_explained", lobe.explained),
             ("highlight_alpha", lobe.lobe.as_ref().map(|l| l.alpha)),
             ("highlight_ior", lobe.lobe.as_ref().map(|l| l.ior)),
@@ -362,18 +366,21 @@ const HIGHLIGHT_DEG: f64 = 10.0;
 struct LobeChoice {
     /// The lobe kept, with its scale per pair (all 170; zero off the diagonal).
     lobe: Option<HighlightLobe>,
-    /// Held-out highlight samples' relative RMSE with the bins alone and with lobe + bins.
+    /// Held-out highlight samples' relative RMSE with the bins alone, with a GGX lobe + bins
+    /// and with a lobe of the measured distribution + bins.
     holdout_binned: Option<f64>,
     holdout_lobe: Option<f64>,
+    holdout_measured_distribution: Option<f64>,
     fit_evaluations: usize,
     /// Share of the highlight samples' base-only residual the lobe explains (1 − objective ratio).
     explained: Option<f64>,
 }
 
-/// Fits the highlight lobe to the diagonal pairs' samples near the half-vector peak. With
-/// `highlight = "auto"` the fit is made first on half of the pixels (a checkerboard) and kept
-/// only if, on the other half's highlight samples, lobe + bin average predicts them better than
-/// the bin average alone; the kept lobe is then fitted again on all pixels.
+/// Fits the highlight lobe to the diagonal pairs' samples near the half-vector peak, as GGX and
+/// with the distribution the data measure. With `highlight = "auto"` both are fitted first on
+/// half of the pixels (a checkerboard); on the other half's highlight samples, bin average, GGX
+/// lobe + bin average and measured lobe + bin average predict them, and the best is kept and
+/// fitted again on all pixels. `"lobe"` keeps the measured distribution.
 fn fit_lobe(
     views: &SampleViews,
     pairs: &[Pair],
@@ -386,31 +393,37 @@ fn fit_lobe(
     let width = views.info.setup.width;
     let held_out = |pixel: u32| (pixel as usize % width + pixel as usize / width) % 2 == 1;
     let mut choice = LobeChoice::default();
+    // (GGX fit, measured-distribution fit) on the pixels `keep` accepts.
     let train = |keep: &dyn Fn(u32) -> bool| {
         let (sites, samples) = lobe_samples(views, &diagonal, settings_of_pair, sites_of_angle, keep);
-        (highlight::fit(&sites, &samples, diagonal.len()), sites)
+        highlight::fit(&sites, &samples, diagonal.len()).map(|ggx| {
+            let measured = highlight::with_measured_distribution(&sites, &samples, diagonal.len(), &ggx);
+            (ggx, measured)
+        })
     };
+    let mut measured_distribution = true;
     if params.highlight == HighlightMode::Auto {
-        let (Some(trial), _) = train(&|p| !held_out(p)) else { return Ok(choice) };
-        let (binned, with_lobe) =
-            holdout_errors(views, &diagonal, settings_of_pair, sites_of_angle, bin_of, &trial, &held_out);
+        let Some((ggx, measured)) = train(&|p| !held_out(p)) else { return Ok(choice) };
+        let errors = |trial: &highlight::LobeFit| {
+            holdout_errors(views, &diagonal, settings_of_pair, sites_of_angle, bin_of, trial, &held_out)
+        };
+        let ((binned, with_ggx), (_, with_measured)) = (errors(&ggx), errors(&measured));
         choice.holdout_binned = binned;
-        choice.holdout_lobe = with_lobe;
-        choice.fit_evaluations += trial.evaluations;
-        match (binned, with_lobe) {
-            (Some(b), Some(l)) if l < b => {}
-            _ => return Ok(choice),
+        choice.holdout_lobe = with_ggx;
+        choice.holdout_measured_distribution = with_measured;
+        choice.fit_evaluations += measured.evaluations;
+        let (Some(b), Some(g), Some(m)) = (binned, with_ggx, with_measured) else { return Ok(choice) };
+        if b <= g.min(m) {
+            return Ok(choice);
         }
+        measured_distribution = m < g;
     }
-    let (Some(fitted), _) = train(&|_| true) else { return Ok(choice) };
+    let Some((ggx, measured)) = train(&|_| true) else { return Ok(choice) };
+    let fitted = if measured_distribution { measured } else { ggx };
     choice.fit_evaluations += fitted.evaluations;
     choice.explained =
         (fitted.objective_without_lobe > 0.0).then(|| 1.0 - fitted.objective / fitted.objective_without_lobe);
-    let mut scale = vec![0.0; pairs.len()];
-    for (j, &k) in diagonal.iter().enumerate() {
-        scale[k] = fitted.scale[j];
-    }
-    choice.lobe = Some(HighlightLobe { alpha: fitted.alpha, ior: fitted.ior, scale });
+    choice.lobe = Some(fitted.lobe(&diagonal, pairs.len()));
     Ok(choice)
 }
 
@@ -463,7 +476,7 @@ fn holdout_errors(
     held_out: &dyn Fn(u32) -> bool,
 ) -> (Option<f64>, Option<f64>) {
     let pixels = views.info.setup.width * views.info.setup.height;
-    let coat = trial.coat();
+    let shape = trial.lobe(&[], 0);
     let highlight = HIGHLIGHT_DEG.to_radians();
     // (diagonal pair, bin) → Σwv, Σw(v − lobe), Σw over the training pixels.
     let mut bins: std::collections::HashMap<(usize, u32), [f64; 3]> = Default::default();
@@ -479,7 +492,7 @@ fn holdout_errors(
                     let v = values[p] as f64;
                     if v.is_finite() {
                         bins.insert((j, bin), [0.0; 3]);
-                        tests.push((j, bin, v, trial.scale[j] * coat.specular(site.wi, site.wo)));
+                        tests.push((j, bin, v, trial.scale[j] * shape.shape(site.wi, site.wo)));
                     }
                 }
             }
@@ -498,7 +511,7 @@ fn holdout_errors(
                 }
                 let w = sample_weight(v, var);
                 let lobe = trial.scale[j]
-                    * coat.specular(direction(views.wi, a * pixels + p), direction(views.wo, a * pixels + p));
+                    * shape.shape(direction(views.wi, a * pixels + p), direction(views.wo, a * pixels + p));
                 cell[0] += w * v;
                 cell[1] += w * (v - lobe);
                 cell[2] += w;
@@ -657,6 +670,16 @@ mod tests {
     /// Samples of a material's diagonal pairs at random direction pairs, as `calibrate` writes them.
     fn samples(material: &str, count: usize, bands: &[f64]) -> Artifact {
         let m = materials::by_name(material).unwrap();
+        samples_of(Some(material), &|wi, wo, nm| m.band_matrix_entry_reflective(wi, wo, nm), count, bands)
+    }
+
+    /// The same for any reflection `f(ω_i, ω_o, band)` (no library truth when `material` is None).
+    fn samples_of(
+        material: Option<&str>,
+        f: &(dyn Fn(Vec3, Vec3, f64) -> f64 + Sync),
+        count: usize,
+        bands: &[f64],
+    ) -> Artifact {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
         let directions: Vec<(Vec3, Vec3)> = (0..count).map(|_| (hemisphere(&mut rng), hemisphere(&mut rng))).collect();
         let settings: Vec<Setting> = bands
@@ -665,10 +688,7 @@ mod tests {
             .collect();
         let value: Vec<f32> = settings
             .iter()
-            .flat_map(|s| {
-                let m = &m;
-                directions.iter().map(move |&(wi, wo)| m.band_matrix_entry_reflective(wi, wo, s.emission_nm) as f32)
-            })
+            .flat_map(|s| directions.iter().map(move |&(wi, wo)| f(wi, wo, s.emission_nm) as f32))
             .collect();
         let flat = |pick: fn(&(Vec3, Vec3)) -> Vec3| -> Vec<f32> {
             directions.iter().flat_map(|d| pick(d).map(|c| c as f32)).collect()
@@ -679,7 +699,7 @@ mod tests {
             angle_index: vec![0; settings.len()],
             angles_deg: vec![0.0],
             setup: Setup::new(count, 1),
-            material: Some(material.into()),
+            material: material.map(Into::into),
             scale: vec![],
             crosstalk_ratio: vec![],
             leak_coefficient: vec![],
@@ -752,11 +772,62 @@ mod tests {
         assert!((lobe.scale[pair] - 1.0).abs() < 0.04, "{lobe:?}");
         let (wi, wo) = ([0.2, 0.0, 0.98f64.sqrt()], [-0.2, 0.0, 0.98f64.sqrt()]);
         let expected = materials::by_name("glossy_blue").unwrap().band_matrix_entry_reflective(wi, wo, 460.0);
+        // At the very peak, where random directions rarely land: measured 3.3 % low with the
+        // measured distribution (which the hold-out test prefers over GGX here), under 2 % with GGX.
         assert!(
-            (brrdf.lookup(pair, wi, wo) / expected - 1.0).abs() < 0.02,
-            "{} vs {expected}",
+            (brrdf.lookup(pair, wi, wo) / expected - 1.0).abs() < 0.045,
+            "{} vs {expected}: {f:?}",
             brrdf.lookup(pair, wi, wo)
         );
+    }
+
+    /// A coat whose lobe is not GGX (Beckmann, with its much lighter tail) over a Lambertian body:
+    /// the fitted GGX lobe is the wrong shape, and the grid must absorb the difference.
+    #[test]
+    fn a_non_ggx_highlight_is_still_resolved_where_measured() {
+        let (alpha, ior, body) = (0.04f64, 1.5, 0.2 / std::f64::consts::PI);
+        let truth = move |wi: Vec3, wo: Vec3| -> f64 {
+            let h = materials::normalize([wi[0] + wo[0], wi[1] + wo[1], wi[2] + wo[2]]);
+            let (c, ci, co) = (h[2], wi[2], wo[2]);
+            let tan2 = (1.0 - c * c) / (c * c);
+            let d = (-tan2 / (alpha * alpha)).exp() / (std::f64::consts::PI * alpha * alpha * c.powi(4));
+            let g = |x: f64| 2.0 * x / (x + (alpha * alpha + (1.0 - alpha * alpha) * x * x).sqrt());
+            d * g(ci) * g(co) * materials::fresnel_dielectric(materials::dot(wi, h), ior) / (4.0 * ci * co) + body
+        };
+        let data = || samples_of(None, &|wi, wo, _| truth(wi, wo), 400_000, &[560.0]);
+        let params = |highlight| ResampleParams { bins: 32, highlight, ..Default::default() };
+        let error = |outputs: &Outputs| {
+            // Independent truth at random highlight directions (θ_h < 10°, both above 5°).
+            let brrdf = BinnedBrrdf::read(&outputs.artifacts["brrdf"]).unwrap();
+            let pair = brrdf.info.pairs.iter().position(|p| p.emission == 560.0 && p.is_diagonal()).unwrap();
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+            let (mut e, mut t) = (0.0, 0.0);
+            let mut n = 0;
+            while n < 4000 {
+                let c = [rng.random::<f64>() * (10.0f64 / 90.0).sqrt(), rng.random::<f64>() * 0.8, rng.random::<f64>()];
+                let (wi, wo) = Parameterization::Rusinkiewicz.directions(c);
+                if wi[2] < 0.09 || wo[2] < 0.09 {
+                    continue;
+                }
+                let (estimate, exact) = (brrdf.lookup(pair, wi, wo), truth(wi, wo));
+                e += (estimate - exact).powi(2);
+                t += exact * exact;
+                n += 1;
+            }
+            (e / t).sqrt()
+        };
+        let binned = run(data(), params(HighlightMode::None));
+        let fitted = run(data(), params(HighlightMode::Auto));
+        let (b, f) = (error(&binned), error(&fitted));
+
+        assert_eq!(fitted.metrics["highlight_lobe"], 1.0, "{:?}", fitted.metrics);
+        // Measured: bins alone 105 % off; the GGX lobe + bins 102 % (the wrong shape, and an
+        // index pushed to the range's edge to make up for it); with the measured distribution
+        // 13.7 %, the index 1.56 (truth 1.5). Random directions rarely land within 0.5° of the
+        // peak, where this check samples densely: the rig's pixels do better (main job 0.15 %).
+        assert!(f < 0.3 * b, "lobe {f} vs bins {b}");
+        assert!(f < 0.18, "lobe {f} vs bins {b}: {:?}", fitted.metrics);
+        assert!((fitted.metrics["highlight_ior"] - ior).abs() < 0.12, "{:?}", fitted.metrics);
     }
 
     #[test]

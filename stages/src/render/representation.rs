@@ -19,7 +19,7 @@
 
 use super::colour::{EMISSION_BANDS, EXCITATION_BANDS};
 use super::light_spectra::{colour_group, LightBands};
-use crate::acquisition::materials::{Coat, Material, Vec3};
+use crate::acquisition::materials::{Material, Vec3};
 use crate::acquisition::spectra::{self, Excitation};
 use crate::linalg::principal_axes::{principal_axes, RowBlocks};
 use crate::processing::binning::{self, Parameterization};
@@ -314,7 +314,7 @@ enum Angular {
         bins: usize,
         coefficients: usize,
         values: Arc<Vec<f32>>,
-        lobe: Option<Coat>,
+        lobe: Option<Arc<HighlightLobe>>,
     },
 }
 
@@ -447,7 +447,7 @@ impl Representation {
                 bins: brrdf.bins,
                 coefficients,
                 values: Arc::new(values),
-                lobe: brrdf.highlight.as_ref().map(HighlightLobe::coat),
+                lobe: brrdf.highlight.clone().map(Arc::new),
             },
             contraction: Contraction::new(&maps),
             maps: vec![maps],
@@ -500,8 +500,8 @@ impl Representation {
                         visit(0, c, value);
                     }
                 }
-                if let Some(coat) = lobe {
-                    visit(0, *coefficients, coat.specular(wi, wo));
+                if let Some(lobe) = lobe {
+                    visit(0, *coefficients, lobe.shape(wi, wo));
                 }
             }
         }
@@ -520,7 +520,7 @@ impl Representation {
                     self.contraction.apply(&a[..*coefficients], 1.0, light, &mut out);
                     table.extend(out.iter().map(|&v| v as f32));
                 }
-                let lobe = lobe.map(|_| {
+                let lobe = lobe.as_ref().map(|_| {
                     let mut out = [0.0; EMISSION_BANDS];
                     self.maps[0][*coefficients].apply(1.0, light, &mut out);
                     out
@@ -557,8 +557,8 @@ impl Representation {
                 if wi[2] <= 0.0 || wo[2] <= 0.0 {
                     return;
                 }
-                if let (Some(coat), Some(lit)) = (lobe, lit_lobe) {
-                    let scale = weight * coat.specular(wi, wo);
+                if let (Some(lobe), Some(lit)) = (lobe, lit_lobe) {
+                    let scale = weight * lobe.shape(wi, wo);
                     for (o, &v) in out.iter_mut().zip(lit) {
                         *o += scale * v;
                     }
@@ -605,8 +605,8 @@ impl Representation {
                 let mut a = [0.0f64; 172];
                 grid_coefficients(*parameterization, *bins, &values[..], wi, wo, &mut a[..*coefficients]);
                 let used = match lobe {
-                    Some(coat) => {
-                        a[*coefficients] = coat.specular(wi, wo);
+                    Some(lobe) => {
+                        a[*coefficients] = lobe.shape(wi, wo);
                         *coefficients + 1
                     }
                     None => *coefficients,
@@ -860,13 +860,14 @@ mod tests {
     fn a_fitted_highlight_lobe_adds_the_same_through_every_evaluation_path() {
         let material = materials::by_name("fluorescent_yellow").unwrap();
         let mut brrdf = MeasuredBrrdf::from_material(&material, 8, Parameterization::Rusinkiewicz);
-        let coat = Coat { ior: 1.5, alpha: 0.03 };
+        let coat = crate::acquisition::materials::Coat { ior: 1.5, alpha: 0.03 };
         let pairs = pair_positions();
         let scale: Vec<f64> =
             pairs.iter().map(|&(o, i)| if i == diagonal(o) { 0.9 + 0.01 * o as f64 } else { 0.0 }).collect();
         let without =
             Representation::measured(&brrdf, Reduction::Bispectral, &ALL, Lobe { glossy_fraction: 0.5, alpha: 0.03 });
-        brrdf.highlight = Some(HighlightLobe { alpha: coat.alpha, ior: coat.ior, scale: scale.clone() });
+        brrdf.highlight =
+            Some(HighlightLobe { alpha: coat.alpha, ior: coat.ior, scale: scale.clone(), distribution: vec![] });
         let with =
             Representation::measured(&brrdf, Reduction::Bispectral, &ALL, Lobe { glossy_fraction: 0.5, alpha: 0.03 });
         // Near the peak, where the lobe (measured 4.7 sr⁻¹) is ~10× the body.

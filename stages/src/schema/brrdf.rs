@@ -2,11 +2,12 @@
 //! written by `resample`, read by `render`.
 //!
 //! Where `resample.json` carries a `highlight` lobe, the BRRDF is that lobe plus the grid:
-//! R(ω_i, ω_o) = scale[pair] · f_GGX(ω_i, ω_o; α, ior) + trilinear(brrdf.npy[pair]), with f_GGX
-//! the microfacet coat reflection D·G₁(ω_i)·G₁(ω_o)·F(ω_i·h)/(4 cosθ_i cosθ_o) (GGX D, Smith G₁,
-//! unpolarized dielectric Fresnel F). The grid alone is then the residual, not the BRRDF.
+//! R(ω_i, ω_o) = scale[pair] · f(ω_i, ω_o) + trilinear(brrdf.npy[pair]), with f the microfacet
+//! coat reflection D·G₁(ω_i)·G₁(ω_o)·F(ω_i·h)/(4 cosθ_i cosθ_o): D the tabulated `distribution`
+//! (GGX of `alpha` without one), Smith G₁ for GGX of `alpha`, unpolarized dielectric Fresnel F
+//! of `ior`. The grid alone is then the residual, not the BRRDF.
 
-use crate::acquisition::materials::{Coat, Vec3};
+use crate::acquisition::materials::{dot, fresnel_dielectric, normalize, Coat, Vec3};
 use crate::acquisition::spectra::{Excitation, Pair};
 use crate::processing::binning::{self, Parameterization};
 use rayon::prelude::*;
@@ -29,15 +30,25 @@ pub struct ResampleInfo {
     pub highlight: Option<HighlightLobe>,
 }
 
+/// θ_h up to which a lobe's tabulated distribution is defined; its nodes are uniform in
+/// √(θ_h / this), so they crowd at the peak.
+pub const DISTRIBUTION_MAX_DEG: f64 = 15.0;
+
 /// An analytic microfacet highlight shared by the pairs with a nonzero `scale` (the diagonal).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct HighlightLobe {
-    /// GGX α (the square of the perceptual roughness).
+    /// GGX α (the square of the perceptual roughness): of the shadowing term, and of the
+    /// distribution where no table is given.
     pub alpha: f64,
     /// Refractive index of the dielectric whose Fresnel factor shapes the lobe over θ_d.
     pub ior: f64,
     /// Per pair (as in `pairs`), the lobe's weight: 1 is a perfectly clear, spectrally flat coat.
     pub scale: Vec<f64>,
+    /// The measured normal distribution D (sr⁻¹) at nodes θ_h = max·(k/(n−1))², max =
+    /// `DISTRIBUTION_MAX_DEG`, linear between nodes; past max, GGX's tail scaled to meet the last
+    /// node. Empty: GGX.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub distribution: Vec<f64>,
 }
 
 impl HighlightLobe {
@@ -45,10 +56,38 @@ impl HighlightLobe {
         Coat { ior: self.ior, alpha: self.alpha }
     }
 
+    /// The normal distribution D at cosθ_h.
+    pub fn distribution_at(&self, cos_h: f64) -> f64 {
+        let coat = self.coat();
+        let nodes = self.distribution.len();
+        if nodes < 2 {
+            return coat.ggx_d(cos_h);
+        }
+        let (theta, max) = (cos_h.clamp(-1.0, 1.0).acos(), DISTRIBUTION_MAX_DEG.to_radians());
+        if theta >= max {
+            return coat.ggx_d(cos_h) * self.distribution[nodes - 1] / coat.ggx_d(max.cos());
+        }
+        let x = (theta / max).sqrt() * (nodes - 1) as f64;
+        let k = (x as usize).min(nodes - 2);
+        let t = x - k as f64;
+        (1.0 - t) * self.distribution[k] + t * self.distribution[k + 1]
+    }
+
+    /// The lobe's shape D·G₁·G₁·F/(4 cosθ_i cosθ_o) at (ω_i, ω_o), sr⁻¹, before a pair's scale.
+    pub fn shape(&self, wi: Vec3, wo: Vec3) -> f64 {
+        let (ci, co) = (wi[2], wo[2]);
+        if ci <= 0.0 || co <= 0.0 {
+            return 0.0;
+        }
+        let h = normalize([wi[0] + wo[0], wi[1] + wo[1], wi[2] + wo[2]]);
+        let f = fresnel_dielectric(dot(wi, h), self.ior);
+        self.distribution_at(h[2]) * self.coat().shadowing(ci, co) * f / (4.0 * ci * co)
+    }
+
     /// The lobe of pair `pair` at (ω_i, ω_o), sr⁻¹.
     pub fn value(&self, pair: usize, wi: Vec3, wo: Vec3) -> f64 {
         match self.scale.get(pair) {
-            Some(&s) if s != 0.0 => s * self.coat().specular(wi, wo),
+            Some(&s) if s != 0.0 => s * self.shape(wi, wo),
             _ => 0.0,
         }
     }
