@@ -9,6 +9,10 @@
 //! reflection near the peak: even in cos φ_d by reciprocity, so without a linear term). The base
 //! is eliminated setting by setting (a 3×3 Schur complement), s pair by pair in closed form, and
 //! the remaining two nonlinear parameters are searched on a grid and refined by golden sections.
+//!
+//! A coat need not be GGX: `with_measured_distribution` then replaces GGX's D by a table the
+//! data determine (linear in its nodes), alternating with the scales and the index. Which of
+//! the two (or neither) represents a material is decided by `resample` on held-out pixels.
 
 use crate::acquisition::materials::{dot, fresnel_dielectric, normalize, Coat, Vec3};
 use crate::schema::brrdf::{HighlightLobe, DISTRIBUTION_MAX_DEG};

@@ -27,9 +27,10 @@ pub struct ResampleParams {
     /// Also write `merl.binary`: the wavelength-preserving part in linear sRGB, MERL layout
     /// (35 MB; for BRDF viewers).
     pub merl: bool,
-    /// How the highlight of the wavelength-preserving pairs is represented: `"lobe"` fits a GGX
-    /// coat lobe and bins only the residual, `"none"` bins everything, `"auto"` fits the lobe and
-    /// keeps it where it predicts held-out highlight samples better than the bins alone.
+    /// How the highlight of the wavelength-preserving pairs is represented: `"lobe"` fits a
+    /// microfacet coat lobe (with the normal distribution the data measure) and bins only the
+    /// residual, `"none"` bins everything, `"auto"` keeps bins alone, a GGX lobe or the measured
+    /// one, whichever predicts held-out highlight samples best.
     pub highlight: HighlightMode,
 }
 
@@ -74,7 +75,7 @@ impl StageKind for Resample {
     const KIND: &'static str = "resample";
     const VERSION: u32 = 3;
     const DESCRIPTION: &'static str =
-        "Bins calibrated samples into an n³ grid per wavelength pair and fills empty bins by diffusion.";
+        "Bins calibrated samples into an n³ grid per wavelength pair and fills empty bins by diffusion; the coat's highlight can be a fitted microfacet lobe beside the grid.";
     type Params = ResampleParams;
 
     fn inputs() -> Vec<Port> {
@@ -84,7 +85,7 @@ impl StageKind for Resample {
         vec![Port::new(
             "brrdf",
             "brrdf",
-            "brrdf.npy (float32, 170 × n × n × n, sr⁻¹), mask.npy (uint8: 1 measured), resample.json, slice_*.png/.svg and reradiation_matrix.png/.svg (labelled pictures)",
+            "brrdf.npy (float32, 170 × n × n × n, sr⁻¹; the residual of resample.json's `highlight` lobe where it has one), mask.npy (uint8: 1 measured), resample.json, slice_*.png/.svg and reradiation_matrix.png/.svg (labelled pictures)",
         )]
     }
     fn job_resources(params: &ResampleParams) -> JobResources {
@@ -118,8 +119,6 @@ impl StageKind for Resample {
         }
         let pairs = spectra::all_pairs();
         let cells = params.bins.pow(3);
-        // The bin of every pixel at every angle, once: it is the same for all the angle's pairs.
-        // Angle by angle, giving back each angle's direction pages once binned.
         let mut settings_of_pair = vec![vec![]; pairs.len()];
         for (s, setting) in info.settings.iter().enumerate() {
             let Excitation::Band(li) = setting.excitation else { continue };
@@ -157,7 +156,7 @@ impl StageKind for Resample {
         }
         let views = SampleViews { info: &info, value: &value, variance: &variance, valid: &valid, wi: &wi, wo: &wo };
         let lobe = if fit_highlight {
-            fit_lobe(&views, &pairs, &settings_of_pair, &sites_of_angle, &bin_of, params)?
+            fit_lobe(&views, &pairs, &settings_of_pair, &sites_of_angle, &bin_of, params)
         } else {
             LobeChoice::default()
         };
@@ -388,7 +387,7 @@ fn fit_lobe(
     sites_of_angle: &[Vec<(u32, highlight::Site)>],
     bin_of: &[u32],
     params: &ResampleParams,
-) -> Result<LobeChoice, StageError> {
+) -> LobeChoice {
     let diagonal: Vec<usize> = (0..pairs.len()).filter(|&k| pairs[k].is_diagonal()).collect();
     let width = views.info.setup.width;
     let held_out = |pixel: u32| (pixel as usize % width + pixel as usize / width) % 2 == 1;
@@ -403,7 +402,7 @@ fn fit_lobe(
     };
     let mut measured_distribution = true;
     if params.highlight == HighlightMode::Auto {
-        let Some((ggx, measured)) = train(&|p| !held_out(p)) else { return Ok(choice) };
+        let Some((ggx, measured)) = train(&|p| !held_out(p)) else { return choice };
         let errors = |trial: &highlight::LobeFit| {
             holdout_errors(views, &diagonal, settings_of_pair, sites_of_angle, bin_of, trial, &held_out)
         };
@@ -412,19 +411,19 @@ fn fit_lobe(
         choice.holdout_lobe = with_ggx;
         choice.holdout_measured_distribution = with_measured;
         choice.fit_evaluations += measured.evaluations;
-        let (Some(b), Some(g), Some(m)) = (binned, with_ggx, with_measured) else { return Ok(choice) };
+        let (Some(b), Some(g), Some(m)) = (binned, with_ggx, with_measured) else { return choice };
         if b <= g.min(m) {
-            return Ok(choice);
+            return choice;
         }
         measured_distribution = m < g;
     }
-    let Some((ggx, measured)) = train(&|_| true) else { return Ok(choice) };
+    let Some((ggx, measured)) = train(&|_| true) else { return choice };
     let fitted = if measured_distribution { measured } else { ggx };
     choice.fit_evaluations += fitted.evaluations;
     choice.explained =
         (fitted.objective_without_lobe > 0.0).then(|| 1.0 - fitted.objective / fitted.objective_without_lobe);
     choice.lobe = Some(fitted.lobe(&diagonal, pairs.len()));
-    Ok(choice)
+    choice
 }
 
 /// The fit's sites (pixels near the peak at every angle) and, per diagonal setting, its valid
