@@ -356,6 +356,15 @@ impl<'a> Job<'a> {
         Lobe { glossy_fraction: 0.5, alpha: self.params.sampling_alpha.or(fitted).unwrap_or(DEFAULT_SAMPLING_ALPHA) }
     }
 
+    /// Pixels whose centre sees a sphere of the measured material.
+    fn measured_mask(&self, image: &Image) -> Vec<bool> {
+        image
+            .surface
+            .iter()
+            .map(|&s| s >= 0 && matches!(self.sources.get(s as usize), Some(MaterialSource::Measured)))
+            .collect()
+    }
+
     /// Pixels whose centre sees a sphere (not the ground or the sky).
     pub fn sphere_mask(&self, image: &Image) -> Vec<bool> {
         image.surface.iter().map(|&s| s >= 0 && (s as usize) < self.sphere_count()).collect()
@@ -475,13 +484,7 @@ impl<'a> Job<'a> {
         if let Some(assignment) = truth {
             let r = self.render(assignment, ctx, &progress)?;
             let map = output::delta_e_map(&reference.image, &r.image, exposure);
-            let measured_mask: Vec<bool> = reference
-                .image
-                .surface
-                .iter()
-                .map(|&s| s >= 0 && matches!(self.sources.get(s as usize), Some(MaterialSource::Measured)))
-                .collect();
-            let (mean, p95) = masked_stats(&map, &measured_mask);
+            let (mean, p95) = masked_stats(&map, &self.measured_mask(&reference.image));
             outputs = outputs.metric("delta_e_mean_vs_analytic", mean).metric("delta_e_p95_vs_analytic", p95);
             summary.vs_analytic = Some([mean, p95]);
             files.push(("analytic.png".into(), output::png(&r.image, exposure)));
@@ -501,12 +504,7 @@ impl<'a> Job<'a> {
         let samples = (renders as f64) * (self.params.width * self.params.height * self.params.samples) as f64;
         let noise = relative_noise(&reference.image, &mask);
         // The measured spheres' highlights, where the importance-sampling lobe matters.
-        let measured_spheres: Vec<bool> = reference
-            .image
-            .surface
-            .iter()
-            .map(|&s| s >= 0 && matches!(self.sources.get(s as usize), Some(MaterialSource::Measured)))
-            .collect();
+        let measured_spheres = self.measured_mask(&reference.image);
         let noise_highlight = measured_spheres
             .contains(&true)
             .then(|| relative_noise_of(&reference.image, &measured_spheres, BRIGHTEST_SHARE));
