@@ -68,10 +68,10 @@ fn the_main_job_under_slurm_gives_the_local_run_s_hashes() {
     let slurm = run(pipeline, &ws, &slurm_args.iter().map(String::as_str).collect::<Vec<_>>());
     assert!(slurm.status.success(), "{}", stderr(&slurm));
     let (local_hashes, remote) = (outputs(&local.stdout), outputs(&slurm.stdout));
-    assert_eq!(local_hashes.len(), 15);
+    assert_eq!(local_hashes.len(), 16);
     assert_eq!(local_hashes, remote, "every output hash must equal the local run's");
     let summary = events(&String::from_utf8_lossy(&slurm.stdout));
-    assert_eq!(summary["slurm"]["submitted"], 12, "the 12 pure stages are jobs; the 3 captures ran here");
+    assert_eq!(summary["slurm"]["submitted"], 13, "the 13 pure stages are jobs; the 3 captures ran here");
     // The merge's kind asks for 4 CPUs: clamped to the node's 2. Its memory comes from its input
     // (256 MB + 1.25 × 1.0 × the capture's MB), not from a fixed 8 GB.
     let script = std::fs::read_dir(ws.path().join("shared/slurm"))
@@ -90,7 +90,7 @@ fn the_main_job_under_slurm_gives_the_local_run_s_hashes() {
     // under Slurm submits nothing.
     let again = run(pipeline, &ws, &slurm_args.iter().map(String::as_str).collect::<Vec<_>>());
     let again = events(&String::from_utf8_lossy(&again.stdout));
-    assert_eq!(again["summary"]["cached"], 15);
+    assert_eq!(again["summary"]["cached"], 16);
     assert_eq!(again["slurm"]["submitted"], 0);
 }
 

@@ -37,7 +37,7 @@ fn every_output_of_the_main_job_is_the_same_on_one_thread_and_many() {
     };
     let serial = run("serial", "1", "1");
     let parallel = run("parallel", "2", "4");
-    assert_eq!(serial.len(), 15);
+    assert_eq!(serial.len(), 16);
     for (stage, outputs) in &serial {
         assert_eq!(outputs, &parallel[stage], "stage {stage} differs between 1 and 2 threads");
     }
