@@ -221,12 +221,14 @@ fn refine_distribution(
             hats.iter().zip(&fresnel).map(|(&(k, t, rest), f)| (k, t, rest * f)).collect();
         let Some(table) = solve_distribution(sites, settings, prepared, &regressors, &scale, &prior) else { break };
         ior = golden_section(
-            |n| evaluate(sites, settings, prepared, pairs, &shape_of(&table, n)).0,
+            |n| {
+                fit.evaluations += 1;
+                evaluate(sites, settings, prepared, pairs, &shape_of(&table, n)).0
+            },
             IOR_RANGE.0,
             IOR_RANGE.1,
             1e-3,
         );
-        fit.evaluations += 20;
         let (objective, new_scale) = evaluate(sites, settings, prepared, pairs, &shape_of(&table, ior));
         if !(objective < best.0) {
             break;
