@@ -82,10 +82,11 @@ fn capture_pipeline_runs_as_the_readme_says() {
     assert!(value("rel_rmse_fluorescence_far") < 0.05 && value("reciprocity_residual") < 0.05, "{calibrated}");
     // Next to the diagonal (Stokes shift ≤ 40 nm): measured 3.6 % with bandpass rectification
     // (13.2 % pair by pair; 99 % while the 380 → 400 nm leak was left in); diagonal 0.62 %, far
-    // 2.24 %, crosstalk residual 0.08 %. Margins: a quarter (the run is deterministic; the
-    // margin is for code changes that move the noise draws).
+    // 0.75 % with the fluorescence deconvolved too (2.24 % with the reflection alone), crosstalk
+    // residual 0.08 %. Margins: a quarter (the run is deterministic; the margin is for code
+    // changes that move the noise draws).
     assert!(value("rel_rmse_fluorescence_near") < 0.045 && value("crosstalk_residual") < 0.002, "{calibrated}");
-    assert!(value("rel_rmse_diagonal") < 0.0078 && value("rel_rmse_fluorescence_far") < 0.028, "{calibrated}");
+    assert!(value("rel_rmse_diagonal") < 0.0078 && value("rel_rmse_fluorescence_far") < 0.0094, "{calibrated}");
     assert_eq!(value("uncorrected_crosstalk_settings"), 0.0, "{calibrated}");
     let binned = &first["binned"]["metrics"];
     let dense_only = |name: &str| binned[name].as_f64().unwrap();
@@ -109,49 +110,51 @@ fn capture_pipeline_runs_as_the_readme_says() {
     assert_eq!(select["cond_p"].as_f64().map(|c| c < 10.0), Some(true), "{select}");
     assert_eq!(select["uncorrectable_leak_pairs_chosen"], 0.0, "{select}");
     assert_eq!(first["sparse"]["metrics"]["pairs"], 5.0, "the sparse capture measures the selected pairs");
-    // At the intermediate angle from 5 pairs, at ≥ 10× less acquisition time (measured 10.9×;
+    // At the intermediate angle from 5 pairs, at ≥ 11× less acquisition time (measured 11.4×;
     // 9.6× before). PSNR per pair, each with its own peak (the field's definition): measured
-    // median 33.5 dB off the highlight, 33.8 dB on it, minimum 11.0 dB (29.6 / 29.9 / 3.1 dB pair
-    // by pair with k = 2). Pooled over pairs with the brightest pair's peak (what was quoted
-    // before, against targets of 45 and 22 dB): 57.8 and 75.0 dB. Margins: 1.5 dB for code
-    // changes (the run is deterministic).
+    // median 47.8 dB off the highlight, 46.2 dB on it, minimum 25.9 dB (33.5 / 33.8 / 11.0 dB
+    // with the reflection alone rectified, 29.6 / 29.9 / 3.1 dB pair by pair with k = 2). Pooled
+    // over pairs with the brightest pair's peak (what was quoted before, against targets of 45
+    // and 22 dB): 59.8 and 75.9 dB. Margins: 1.5 dB for code changes (the run is deterministic).
     let reconstructed = &first["reconstructed"]["metrics"];
     let r = |name: &str| reconstructed[name].as_f64().unwrap();
     assert_eq!(r("measured_pairs"), 5.0);
-    assert!(r("psnr_nonspecular_median_db") >= 32.0 && r("psnr_specular_median_db") >= 32.3, "{reconstructed}");
-    assert!(r("psnr_nonspecular_min_db") >= 9.5, "{reconstructed}");
-    assert!(r("psnr_nonspecular_pooled_db") >= 56.3 && r("psnr_specular_pooled_db") >= 73.5, "{reconstructed}");
-    assert!(r("acquisition_speedup") >= 10.0, "{reconstructed}");
-    // Measured 0.56 % (diagonal), 2.3 % (far) and 2.3 % (near); pair by pair with k = 2: 0.57 %,
-    // 4.6 % and 13.3 % (213 % with the 380 → 400 nm leak left in). Margins: a quarter.
-    assert!(r("rel_rmse_diagonal") < 0.007 && r("rel_rmse_fluorescence_far") < 0.029, "{reconstructed}");
-    assert!(r("rel_rmse_fluorescence_near") < 0.029 && r("rel_rmse") < 0.007, "{reconstructed}");
+    assert!(r("psnr_nonspecular_median_db") >= 46.3 && r("psnr_specular_median_db") >= 44.7, "{reconstructed}");
+    assert!(r("psnr_nonspecular_min_db") >= 24.4, "{reconstructed}");
+    assert!(r("psnr_nonspecular_pooled_db") >= 58.3 && r("psnr_specular_pooled_db") >= 74.4, "{reconstructed}");
+    assert!(r("acquisition_speedup") >= 11.0, "{reconstructed}");
+    // Measured 0.58 % (diagonal), 0.51 % (far) and 1.55 % (near); with the reflection alone
+    // rectified 0.56 %, 2.3 % and 2.3 %; pair by pair with k = 2: 0.57 %, 4.6 % and 13.3 %
+    // (213 % with the 380 → 400 nm leak left in). Margins: a quarter.
+    assert!(r("rel_rmse_diagonal") < 0.0073 && r("rel_rmse_fluorescence_far") < 0.0064, "{reconstructed}");
+    assert!(r("rel_rmse_fluorescence_near") < 0.0194 && r("rel_rmse") < 0.0073, "{reconstructed}");
     // The sparse angles fill the grid: off the highlight the full BRRDF is far better than the
     // dense angles alone.
     let brrdf = &first["brrdf"]["metrics"];
     let full = |name: &str| brrdf[name].as_f64().unwrap();
     assert!(full("filled_fraction") < 0.6, "{brrdf}");
     assert!(full("rel_rmse_nonhighlight") < dense_only("rel_rmse_nonhighlight") / 5.0, "{brrdf} vs {binned}");
-    // With all 31 angles: measured 0.15 % in the highlight where reached (bins alone: 83.7 %),
-    // 0.13 % past the reach (the fitted lobe extrapolates; bins alone: 99.6 %), 0.67 % off it
-    // (0.94 %). Margins: 3× and a quarter.
+    // With all 31 angles: measured 0.14 % in the highlight where reached (bins alone: 83.7 %),
+    // 0.14 % past the reach (the fitted lobe extrapolates; bins alone: 99.6 %), 0.55 % off it
+    // (0.94 % with bins alone, 0.67 % with the reflection alone rectified). Margins: 3× and a
+    // quarter.
     assert!(full("rel_rmse_highlight_reached") < 0.0045 && full("rel_rmse_highlight") < 0.004, "{brrdf}");
-    assert!(full("rel_rmse_nonhighlight") < 0.0085, "{brrdf}");
+    assert!(full("rel_rmse_nonhighlight") < 0.0069, "{brrdf}");
     // The main job ends in pictures of the reconstructed material beside its analytic original
-    // (measured: ΔE2000 0.23 under daylight, 1.83 under UV light, where the spectral model is
-    // useless; 0.63 and 2.07 with the highlight in bins, 0.74 and 2.1 before the rectification).
-    // Margins: a third.
+    // (measured: ΔE2000 0.22 under daylight, 0.47 under UV light, where the spectral model is
+    // useless; 0.23 and 1.83 with the reflection alone rectified, 0.63 and 2.07 with the
+    // highlight in bins too, 0.74 and 2.1 before any rectification). Margins: a third.
     let daylight = &first["render_daylight"]["metrics"];
     let d = |name: &str| daylight[name].as_f64().unwrap();
     assert!(d("delta_e_mean_vs_analytic") < 0.3 && d("delta_e_mean_pca3") < 1.0, "{daylight}");
     // A small area light's reflection, importance-sampled by the fitted lobe: measured noise of
-    // the measured sphere's brightest pixels 0.084 (0.135 with a cosine-like α = 1), ΔE 0.205.
+    // the measured sphere's brightest pixels 0.084 (0.135 with a cosine-like α = 1), ΔE 0.19.
     let highlight = &first["render_highlight"]["metrics"];
     let h = |name: &str| highlight[name].as_f64().unwrap();
     assert!(h("relative_noise_measured_highlight") < 0.11 && h("delta_e_mean_vs_analytic") < 0.27, "{highlight}");
     let uv = &first["render_uv"]["metrics"];
     let u = |name: &str| uv[name].as_f64().unwrap();
-    assert!(u("delta_e_mean_vs_analytic") < 2.4 && u("delta_e_mean_spectral") > 10.0, "{uv}");
+    assert!(u("delta_e_mean_vs_analytic") < 0.62 && u("delta_e_mean_spectral") > 10.0, "{uv}");
     assert!(u("budget_delta_e_p95_max") <= 1.0 && u("budget_cost_ratio") < 0.5, "{uv}");
     let second = run(&[]);
     for stage in [

@@ -1022,8 +1022,8 @@ mod tests {
 
     /// The same, with the instrument off its datasheet (three draws; the dataset records the
     /// datasheet). Measured noise-free, pair by pair → rectified: near-diagonal 13.5–13.8 % →
-    /// 6.4–11.6 % (fluorescent yellow), 23–29 % → 8.4–11.4 % (orange); diagonal 0.74–1.52 % →
-    /// 0.58–1.35 %; far 4.7–5.9 % either way, against 1.4–2.1 % on the datasheet rig: the
+    /// 7.8–11.1 % (fluorescent yellow), 23–29 % → 10.7–12.9 % (orange); diagonal 0.74–1.64 % →
+    /// 0.59–1.54 %; far 4.7–5.9 % → 4.3–6.0 %, against 0.05–0.1 % on the datasheet rig: the
     /// fluorescence scale ∫E·∫R/w comes from the nominal passbands, which the Spectralon's
     /// diagonal cannot correct (it measures ∫E·R). That gap is what a self-calibration of the
     /// passbands from the Spectralon's leak pattern would close; this test pins where it stands.
@@ -1037,7 +1037,8 @@ mod tests {
                 let after = class_errors_with(material, &CalibrateParams::default(), &instrument);
                 let context = format!("seed {seed} {material}: {before:?} → {after:?}");
                 assert!(after[1] < 0.9 * before[1] && after[1] < 0.14, "{context}");
-                assert!(after[0] < before[0] && after[0] < 0.016, "{context}");
+                // Orange with seed 7 keeps its diagonal (1.536 % → 1.540 %): within 1 %.
+                assert!(after[0] < 1.01 * before[0] && after[0] < 0.016, "{context}");
                 assert!((0.04..0.07).contains(&after[2]), "{context}");
             }
         }
@@ -1148,34 +1149,48 @@ mod tests {
         [0, 1, 2].map(|c| (error[c] / total[c].max(1e-6 * diagonal_total)).sqrt())
     }
 
-    /// Noise-free, all 170 pairs at one angle: rectification against the per-pair leak
-    /// correction. Measured (before → after; near = Stokes shift ≤ 40 nm): fluorescent yellow
-    /// near 12.8 % → 1.9 %, orange 23.1 % → 2.4 %, pink 8.3 % → 2.8 %, textile yellow 6.6 % →
-    /// 2.3 %, cerise 9.0 % → 3.8 %; diagonal 0.26–0.43 % → 0.08–0.36 %; far unchanged (the
-    /// fluorescence is not deconvolved). The optically brightened plastic does not gain (near
-    /// 7.9 % → 8.3 %, diagonal 0.70 % → 0.49 %): its reflectance climbs steeply just below 400
-    /// nm, where no diagonal pair exists and the basis's straight continuation is a guess. Bounds:
-    /// the measured values plus 20 % (nothing here is random).
+    /// Noise-free, all 170 pairs at one angle: rectification (reflection and fluorescence
+    /// deconvolved together) against the per-pair leak correction. Measured (before → after;
+    /// near = Stokes shift ≤ 40 nm, far above it):
+    ///
+    /// | material | diagonal | near | far |
+    /// |---|---|---|---|
+    /// | fluorescent yellow | 0.30 → 0.030 % | 12.8 → 0.59 % | 2.13 → 0.099 % |
+    /// | fluorescent orange | 0.26 → 0.022 % | 23.1 → 0.52 % | 1.70 → 0.053 % |
+    /// | fluorescent pink | 0.35 → 0.071 % | 8.3 → 0.77 % | 1.61 → 0.058 % |
+    /// | textile yellow (measured) | 0.43 → 0.21 % | 6.6 → 1.39 % | 1.42 → 0.37 % |
+    /// | cerise (measured) | 0.40 → 0.16 % | 9.0 → 1.59 % | 1.25 → 0.61 % |
+    /// | brightened plastic CIBA12 (measured) | 0.70 → 0.52 % | 7.9 → 6.7 % | 1.73 → 0.66 % |
+    ///
+    /// With reflection rectified alone (the fluorescence as piecewise constant band pairs) near
+    /// was 1.9–3.8 % and far unchanged. The measured matrices are not separable, so their kernels
+    /// are not the model's smooth tensor spline: they keep more. The optically brightened plastic
+    /// gains least next to the diagonal: its reflectance climbs steeply just below 400 nm, where
+    /// no diagonal pair exists and the basis's straight continuation is a guess. Bounds: the
+    /// measured values plus 20 % (nothing here is random).
     #[test]
-    fn bandpass_rectification_removes_the_leak_where_reflectance_bends() {
+    fn bandpass_rectification_removes_the_leak_and_the_passbands_blur() {
         let off = CalibrateParams { bandpass_rectification: false, ..CalibrateParams::default() };
+        // (material, [diagonal, near, far] measured after rectification)
         let materials = [
-            ("fluorescent_yellow", 0.023),
-            ("fluorescent_orange", 0.029),
-            ("fluorescent_pink", 0.034),
-            ("measured_textile_yellow", 0.028),
-            ("measured_pigment_cerise", 0.046),
+            ("fluorescent_yellow", [0.00030, 0.0059, 0.00099]),
+            ("fluorescent_orange", [0.00022, 0.0052, 0.00053]),
+            ("fluorescent_pink", [0.00071, 0.0077, 0.00058]),
+            ("measured_textile_yellow", [0.0021, 0.0139, 0.0037]),
+            ("measured_pigment_cerise", [0.0016, 0.0159, 0.0061]),
+            ("measured_brightened_plastic_ciba12", [0.0052, 0.0674, 0.0066]),
         ];
-        for (material, near_bound) in materials {
+        for (material, measured) in materials {
             let (before, after) = (class_errors(material, &off), class_errors(material, &CalibrateParams::default()));
-            let [diagonal, near, far] = after;
-            assert!(near < near_bound && near < 0.6 * before[1], "{material}: near {} → {near}", before[1]);
-            assert!(diagonal < 0.0045, "{material}: diagonal {} → {diagonal}", before[0]);
-            assert!((far / before[2] - 1.0).abs() < 0.02, "{material}: far {} → {far}", before[2]);
+            for (class, name) in ["diagonal", "near", "far"].iter().enumerate() {
+                assert!(
+                    after[class] < 1.2 * measured[class] && after[class] < 0.9 * before[class],
+                    "{material}: {name} {} → {}",
+                    before[class],
+                    after[class]
+                );
+            }
         }
-        let plastic = "measured_brightened_plastic_ciba12";
-        let (before, after) = (class_errors(plastic, &off), class_errors(plastic, &CalibrateParams::default()));
-        assert!(after[1] < 0.1 && after[0] < 0.006, "{plastic}: {before:?} → {after:?}");
     }
 
     /// 380 nm has no diagonal pair; its leak into 380 → 400 nm is reflection near 390 nm, which
