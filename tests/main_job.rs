@@ -147,11 +147,16 @@ fn capture_pipeline_runs_as_the_readme_says() {
     let daylight = &first["render_daylight"]["metrics"];
     let d = |name: &str| daylight[name].as_f64().unwrap();
     assert!(d("delta_e_mean_vs_analytic") < 0.3 && d("delta_e_mean_pca3") < 1.0, "{daylight}");
+    // The highlight on its own (the measured sphere's brightest 0.5 % of pixels): measured 0.034
+    // (1.26 with the highlight in bins alone). Margin: a third.
+    assert!(d("delta_e_mean_vs_analytic_highlight") < 0.045, "{daylight}");
     // A small area light's reflection, importance-sampled by the fitted lobe: measured noise of
     // the measured sphere's brightest pixels 0.084 (0.135 with a cosine-like α = 1), ΔE 0.19.
     let highlight = &first["render_highlight"]["metrics"];
     let h = |name: &str| highlight[name].as_f64().unwrap();
     assert!(h("relative_noise_measured_highlight") < 0.11 && h("delta_e_mean_vs_analytic") < 0.27, "{highlight}");
+    // Its brightest pixels: measured ΔE 0.031 (0.70 with the highlight in bins alone).
+    assert!(h("delta_e_mean_vs_analytic_highlight") < 0.042, "{highlight}");
     let uv = &first["render_uv"]["metrics"];
     let u = |name: &str| uv[name].as_f64().unwrap();
     assert!(u("delta_e_mean_vs_analytic") < 0.62 && u("delta_e_mean_spectral") > 10.0, "{uv}");

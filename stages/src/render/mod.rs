@@ -484,8 +484,15 @@ impl<'a> Job<'a> {
         if let Some(assignment) = truth {
             let r = self.render(assignment, ctx, &progress)?;
             let map = output::delta_e_map(&reference.image, &r.image, exposure);
-            let (mean, p95) = masked_stats(&map, &self.measured_mask(&reference.image));
+            let measured = self.measured_mask(&reference.image);
+            let (mean, p95) = masked_stats(&map, &measured);
             outputs = outputs.metric("delta_e_mean_vs_analytic", mean).metric("delta_e_p95_vs_analytic", p95);
+            // The highlight on its own: the measured spheres' brightest pixels, as for the noise.
+            let highlight = brightest_of(&reference.image, &measured, BRIGHTEST_SHARE);
+            let (highlight_mean, highlight_p95) = masked_stats(&map, &highlight);
+            outputs = outputs
+                .metric("delta_e_mean_vs_analytic_highlight", highlight_mean)
+                .metric("delta_e_p95_vs_analytic_highlight", highlight_p95);
             summary.vs_analytic = Some([mean, p95]);
             files.push(("analytic.png".into(), output::png(&r.image, exposure)));
             analytic = Some((r.image, map, mean, p95));
@@ -669,7 +676,8 @@ fn per_sphere_stats(map: &[f64], surface: &[i32], spheres: usize) -> Vec<[f64; 2
 }
 
 /// The share of the measured spheres' pixels, the brightest, over which
-/// `relative_noise_measured_highlight` is taken (about 15 of the main job's 3,000).
+/// `relative_noise_measured_highlight` and `delta_e_*_vs_analytic_highlight` are taken (about
+/// 15 of the main job's 3,000).
 const BRIGHTEST_SHARE: f64 = 0.005;
 
 /// Every pixel's luminance Y: its emission bands weighted by the CIE ȳ band weights.
@@ -682,6 +690,22 @@ pub fn luminance(image: &Image) -> Vec<f32> {
         .collect()
 }
 
+/// The brightest `share` of the pixels in `mask` by luminance (at least one; all for a share of
+/// 1), as a mask: where the highlights are.
+pub fn brightest_of(image: &Image, mask: &[bool], share: f64) -> Vec<bool> {
+    let mut object: Vec<usize> = (0..image.radiance.len()).filter(|&p| mask[p]).collect();
+    if share < 1.0 {
+        let luminance = luminance(image);
+        object.sort_by(|&a, &b| luminance[b].total_cmp(&luminance[a]));
+        object.truncate(((object.len() as f64 * share).ceil() as usize).max(1));
+    }
+    let mut chosen = vec![false; image.radiance.len()];
+    for p in object {
+        chosen[p] = true;
+    }
+    chosen
+}
+
 /// Median over object pixels of the standard error of luminance relative to luminance.
 pub fn relative_noise(image: &Image, mask: &[bool]) -> f64 {
     relative_noise_of(image, mask, 1.0)
@@ -692,13 +716,9 @@ pub fn relative_noise(image: &Image, mask: &[bool]) -> f64 {
 pub fn relative_noise_of(image: &Image, mask: &[bool], share: f64) -> f64 {
     let weights = colour::band_xyz_weights();
     let luminance = luminance(image);
-    let mut object: Vec<usize> = (0..image.radiance.len()).filter(|&p| mask[p]).collect();
-    if share < 1.0 {
-        object.sort_by(|&a, &b| luminance[b].total_cmp(&luminance[a]));
-        object.truncate(((object.len() as f64 * share).ceil() as usize).max(1));
-    }
-    let mut ratios: Vec<f64> = object
-        .into_iter()
+    let brightest = brightest_of(image, mask, share);
+    let mut ratios: Vec<f64> = (0..image.radiance.len())
+        .filter(|&p| brightest[p])
         .filter_map(|p| {
             let y = luminance[p] as f64;
             // Bands are estimated from the same samples; the luminance variance is bounded by the
