@@ -14,6 +14,16 @@ const CENTRE_OFFSET_NM: f64 = 2.0;
 const WIDTH_ERROR: f64 = 0.05;
 const SHAPE_DRIFT: f64 = 0.03;
 
+/// One kind of deviation from the datasheet.
+#[cfg(test)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Deviation {
+    FilterCentres,
+    FilterWidths,
+    Lamp,
+    QuantumEfficiency,
+}
+
 /// The optics one virtual rig has.
 #[derive(Debug, Clone)]
 pub struct Instrument {
@@ -68,6 +78,31 @@ impl Instrument {
         let lamp = drift(spectra::xenon_lamp());
         let quantum_efficiency = drift(spectra::camera_quantum_efficiency());
         Instrument { filters, lamp, quantum_efficiency }
+    }
+
+    /// This instrument with only some of its deviations (the rest as the datasheet): which part
+    /// of a calibration error each one causes.
+    #[cfg(test)]
+    pub fn only(&self, part: Deviation) -> Instrument {
+        let nominal = Instrument::nominal();
+        let filters = self
+            .filters
+            .iter()
+            .map(|&(offset, width)| match part {
+                Deviation::FilterCentres => (offset, 1.0),
+                Deviation::FilterWidths => (0.0, width),
+                _ => (0.0, 1.0),
+            })
+            .collect();
+        Instrument {
+            filters,
+            lamp: if part == Deviation::Lamp { self.lamp.clone() } else { nominal.lamp },
+            quantum_efficiency: if part == Deviation::QuantumEfficiency {
+                self.quantum_efficiency.clone()
+            } else {
+                nominal.quantum_efficiency
+            },
+        }
     }
 
     /// The tunable filter set to `centre` nm (nominal), as built.

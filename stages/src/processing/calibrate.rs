@@ -1044,6 +1044,34 @@ mod tests {
         }
     }
 
+    /// Which deviation makes the far-fluorescence gap (noise-free, fluorescent yellow, seeds 7–9,
+    /// one deviation at a time). Measured far error: filter centres 3.9–6.6 %, filter widths
+    /// 1.4–2.8 %, QE shape 0.24–1.2 %, lamp shape 0.04–0.21 %; the centres also make the
+    /// diagonal's 0.6–1.3 % (the others leave it at 0.03 %). A filter's centre is where a band
+    /// measures, and the Spectralon's diagonal (same filter on both sides) cannot see it; its
+    /// leak into the next band can see only the difference between neighbouring centres. The
+    /// bounds are the measured ranges widened by a fifth.
+    #[test]
+    fn filter_centres_make_most_of_the_datasheet_gap() {
+        use crate::acquisition::instrument::Deviation;
+        let bounds = [
+            (Deviation::FilterCentres, 0.031..0.079),
+            (Deviation::FilterWidths, 0.011..0.034),
+            (Deviation::QuantumEfficiency, 0.0..0.015),
+            (Deviation::Lamp, 0.0..0.0026),
+        ];
+        for seed in [7, 8, 9] {
+            let instrument = Instrument::deviating(seed);
+            for (part, range) in bounds.clone() {
+                let [diagonal, _, far] =
+                    class_errors_with("fluorescent_yellow", &CalibrateParams::default(), &instrument.only(part));
+                assert!(range.contains(&far), "seed {seed} {part:?}: far {far}");
+                let diagonal_range = if part == Deviation::FilterCentres { 0.005..0.016 } else { 0.0..0.0005 };
+                assert!(diagonal_range.contains(&diagonal), "seed {seed} {part:?}: diagonal {diagonal}");
+            }
+        }
+    }
+
     #[test]
     fn reciprocity_validates_the_geometry() {
         let setup = Setup::new(96, 96);
