@@ -219,26 +219,41 @@ pub fn forward_operator(passbands: &Passbands, leak: &[f64]) -> Mat<f64> {
         if normalisation <= 0.0 {
             continue;
         }
-        for (k, e_k) in excitation_basis.iter().enumerate() {
-            // C(λ_o) = Σ_{λ_i < λ_o} E_i(λ_i)·e′_k(λ_i): the excitation side below the cut.
-            let mut below = 0.0;
-            let cumulative: Vec<f64> = source
-                .0
-                .iter()
-                .zip(&e_k.0)
-                .map(|(e, b)| {
-                    let before = below;
-                    below += e * b;
-                    before
-                })
-                .collect();
-            for (j, e_j) in emission_basis.iter().enumerate() {
-                let total: f64 = (0..response.0.len()).map(|l| response.0[l] * e_j.0[l] * cumulative[l]).sum();
-                f[(row, fluorescence_unknown(j, k))] += total / normalisation;
-            }
+        for (unknown, total) in below_cut_integrals(source, response, &emission_basis, &excitation_basis) {
+            f[(row, unknown)] += total / normalisation;
         }
     }
     f
+}
+
+/// ∫∫_{λ_o > λ_i} R_o(λ_o)·e_j(λ_o)·E_i(λ_i)·e′_k(λ_i) for every fluorescence unknown (j, k), on the
+/// 1 nm grid with the cut as the simulator draws it (λ_i strictly below λ_o).
+fn below_cut_integrals(
+    source: &Spectrum,
+    response: &Spectrum,
+    emission_basis: &[Spectrum],
+    excitation_basis: &[Spectrum],
+) -> Vec<(usize, f64)> {
+    let mut terms = Vec::with_capacity(emission_basis.len() * excitation_basis.len());
+    for (k, e_k) in excitation_basis.iter().enumerate() {
+        // C(λ_o) = Σ_{λ_i < λ_o} E_i(λ_i)·e′_k(λ_i): the excitation side below the cut.
+        let mut below = 0.0;
+        let cumulative: Vec<f64> = source
+            .0
+            .iter()
+            .zip(&e_k.0)
+            .map(|(e, b)| {
+                let before = below;
+                below += e * b;
+                before
+            })
+            .collect();
+        for (j, e_j) in emission_basis.iter().enumerate() {
+            let total: f64 = (0..response.0.len()).map(|l| response.0[l] * e_j.0[l] * cumulative[l]).sum();
+            terms.push((fluorescence_unknown(j, k), total));
+        }
+    }
+    terms
 }
 
 /// What the rectified values are of the unknowns (rows: pairs): an off-diagonal pair is its own
