@@ -42,9 +42,8 @@
 //! see the near edge of a neighbour, not its average. The smooth kernel takes it to 0.1 %.
 
 use crate::acquisition::spectra::{self, Spectrum};
-use faer::linalg::matmul::matmul;
 use faer::linalg::solvers::{DenseSolveCore, Solve};
-use faer::{Accum, Mat, Par};
+use faer::Mat;
 use rayon::prelude::*;
 
 /// At a pixel where some inputs are invalid, an output is valid (and computed from these terms)
@@ -53,7 +52,7 @@ use rayon::prelude::*;
 /// fall off geometrically, so this keeps two-thirds of the entries.
 const SPARSE_TOLERANCE: f64 = 1e-6;
 
-/// Pixels per block of the dense product (170 × 1024 f64 inputs: 1.4 MB, cache-sized).
+/// Pixels per block of the full map (170 × 1024 f64 inputs: 1.4 MB, cache-sized).
 const PIXEL_BLOCK: usize = 1024;
 
 /// The passband shapes: excitation E_i (lamp × filter, per excitation band) and emission
@@ -382,9 +381,8 @@ impl Rectifier {
     }
 
     /// Rectified value, variance and validity of each pair (outer index) at each pixel, from the
-    /// unrectified ones. Where every input is valid, the full map applies (one dense product
-    /// per block of pixels, each block sequential, so the sums do not depend on the thread
-    /// count); elsewhere a pixel's output is valid when every input of weight (`SPARSE_TOLERANCE`)
+    /// unrectified ones. Where every input is valid, the full map applies (per block of pixels,
+    /// each block summed in a fixed order, so the sums do not depend on the thread count); elsewhere a pixel's output is valid when every input of weight (`SPARSE_TOLERANCE`)
     /// is.
     pub fn apply(&self, value: &[&[f32]], variance: &[&[f32]], valid: &[&[u8]]) -> Vec<(Vec<f32>, Vec<f32>, Vec<u8>)> {
         let (n, pixels) = (self.rows.len(), value.first().map_or(0, |v| v.len()));
@@ -423,15 +421,30 @@ impl Rectifier {
             return;
         }
         let n = self.rows.len();
-        let gather = |arrays: &[&[f32]]| Mat::<f64>::from_fn(n, local.len(), |s, q| arrays[s][start + local[q]] as f64);
+        // Pair-major f64 copies of the block's inputs, then one row of the map at a time as a sum
+        // of scaled input rows: contiguous, vectorisable, in a fixed order. (faer's matrix product
+        // asked for 64 MiB at once in a debug build, past the heap limit `tests/memory.rs` holds
+        // calibration to; this loop is as fast on the main job: the stage takes 0.7–0.9 s.)
+        let gather = |arrays: &[&[f32]]| -> Vec<f64> {
+            (0..n).flat_map(|s| local.iter().map(move |&q| arrays[s][start + q] as f64)).collect()
+        };
         let (values, variances) = (gather(value), gather(variance));
-        let mut product = Mat::<f64>::zeros(n, local.len());
-        let mut spread = Mat::<f64>::zeros(n, local.len());
-        matmul(product.as_mut(), Accum::Replace, self.dense.as_ref(), values.as_ref(), 1.0, Par::Seq);
-        matmul(spread.as_mut(), Accum::Replace, self.squared.as_ref(), variances.as_ref(), 1.0, Par::Seq);
+        let width = local.len();
+        let mut sum = vec![0.0f64; width];
+        let mut spread = vec![0.0f64; width];
         for (r, (v, var, ok)) in slices.iter_mut().enumerate() {
+            sum.fill(0.0);
+            spread.fill(0.0);
+            for s in 0..n {
+                let (w, w2) = (self.dense[(r, s)], self.squared[(r, s)]);
+                let (input, input_variance) = (&values[s * width..][..width], &variances[s * width..][..width]);
+                for q in 0..width {
+                    sum[q] += w * input[q];
+                    spread[q] += w2 * input_variance[q];
+                }
+            }
             for (q, &p) in local.iter().enumerate() {
-                (v[p], var[p], ok[p]) = (product[(r, q)] as f32, spread[(r, q)] as f32, 1);
+                (v[p], var[p], ok[p]) = (sum[q] as f32, spread[q] as f32, 1);
             }
         }
     }
