@@ -399,9 +399,10 @@ impl Rectifier {
         per_block.into_par_iter().enumerate().for_each(|(b, mut slices)| {
             let start = b * PIXEL_BLOCK;
             let len = slices.first().map_or(0, |s| s.0.len());
-            let complete: Vec<usize> = (0..len).filter(|&q| (0..n).all(|s| valid[s][start + q] != 0)).collect();
+            let (complete, partial): (Vec<usize>, Vec<usize>) =
+                (0..len).partition(|&q| (0..n).all(|s| valid[s][start + q] != 0));
             self.apply_complete(value, variance, start, &complete, &mut slices);
-            for q in (0..len).filter(|&q| (0..n).any(|s| valid[s][start + q] == 0)) {
+            for q in partial {
                 self.apply_partial(value, variance, valid, start + q, q, &mut slices);
             }
         });
