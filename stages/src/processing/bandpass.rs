@@ -514,8 +514,9 @@ mod tests {
         assert!((predicted / direct - 1.0).abs() < 2e-3, "{predicted} vs {direct}");
     }
 
-    /// The map keeps the noise near what went in: measured 1.20 for equal, independent input
-    /// variances (1.06 with the reflection alone deconvolved).
+    /// The map keeps the noise near what went in: measured 1.21 for equal, independent input
+    /// variances at these leaks (1.22 on the main job; 1.06 there with the reflection alone
+    /// deconvolved).
     #[test]
     fn the_rectifying_map_gains_little_noise() {
         let leak = vec![0.1; 170];
