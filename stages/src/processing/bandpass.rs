@@ -423,9 +423,10 @@ impl Rectifier {
         }
         let n = self.rows.len();
         // Pair-major f64 copies of the block's inputs, then one row of the map at a time as a sum
-        // of scaled input rows: contiguous, vectorisable, in a fixed order. (faer's matrix product
-        // asked for 64 MiB at once in a debug build, past the heap limit `tests/memory.rs` holds
-        // calibration to; this loop is as fast on the main job: the stage takes 0.7–0.9 s.)
+        // of scaled input rows: contiguous, vectorisable, in a fixed order. (With faer's matrix
+        // product here, a debug build's calibration failed the heap limit `tests/memory.rs`
+        // holds it to, on one 64 MiB allocation; this loop is as fast on the main job: the stage
+        // takes 0.7–0.9 s.)
         let gather = |arrays: &[&[f32]]| -> Vec<f64> {
             (0..n).flat_map(|s| local.iter().map(move |&q| arrays[s][start + q] as f64)).collect()
         };
