@@ -11,14 +11,16 @@
 //!   stale (run `UPDATE_GOLDEN=1 cargo test --test code_keys` after a code change and commit it).
 
 mod common;
-use common::{copy_tree, events, main_job_args, stderr, Workspace};
+use common::{active_job_args, copy_tree, events, main_job_args, stderr, Workspace};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 /// Stage kind → the module that defines it (as `stages/src/lib.rs` registers them).
-const KIND_MODULES: [(&str, &str); 9] = [
+const KIND_MODULES: [(&str, &str); 11] = [
     ("calibrate", "processing::calibrate"),
     ("capture", "acquisition::capture"),
+    ("choose_angles", "steering::choose_angles"),
+    ("concat_samples", "processing::concat_samples"),
     ("hdr_merge", "processing::hdr_merge"),
     ("import_reradiation", "acquisition::import_reradiation"),
     ("pca", "steering::pca"),
@@ -106,6 +108,15 @@ fn an_embedded_data_table_rekeys_its_users() {
 
 #[test]
 fn every_kind_shows_its_fingerprint() {
+    // Every registered domain kind is in KIND_MODULES, so the granularity tests see it.
+    let listing = std::process::Command::new(env!("CARGO_BIN_EXE_pipeline")).arg("kinds").output().unwrap();
+    let registered: Vec<String> = String::from_utf8_lossy(&listing.stdout)
+        .lines()
+        .filter_map(|l| l.split_whitespace().next().map(String::from))
+        .filter(|k| k != "file" && k != "command")
+        .collect();
+    let listed: Vec<String> = KIND_MODULES.iter().map(|(k, _)| k.to_string()).collect();
+    assert_eq!(registered, listed, "add every registered kind to KIND_MODULES");
     for (kind, _) in KIND_MODULES.iter().chain(&[("file", "file_source")]) {
         let out = std::process::Command::new(env!("CARGO_BIN_EXE_pipeline")).args(["kinds", kind]).output().unwrap();
         let text = String::from_utf8_lossy(&out.stdout);
@@ -145,6 +156,9 @@ fn no_output_changes_without_its_code_or_version_changing() {
         ["run", reradiation.to_str().unwrap(), "--json", "--store", "store"].iter().map(|s| s.to_string()).collect();
     for (stage, entry) in run_stages(&ws, &args) {
         now.insert(format!("reradiation.{stage}"), entry);
+    }
+    for (stage, entry) in run_stages(&ws, &active_job_args("store")) {
+        now.insert(format!("active.{stage}"), entry);
     }
     let golden_path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/golden/kind_outputs.json");
     if std::env::var_os("UPDATE_GOLDEN").is_some() {

@@ -27,6 +27,8 @@ pub fn registry() -> Registry {
     }
     registry.add::<processing::calibrate::Calibrate>();
     registry.add::<acquisition::capture::Capture>();
+    registry.add::<steering::choose_angles::ChooseAngles>();
+    registry.add::<processing::concat_samples::ConcatSamples>();
     registry.add::<processing::hdr_merge::HdrMerge>();
     registry.add::<acquisition::import_reradiation::ImportReradiation>();
     registry.add::<steering::pca::Pca>();

@@ -176,6 +176,16 @@ pub fn main_job_args(store: &str, extra: &[&str]) -> Vec<String> {
     args
 }
 
+/// `pipelines/active.toml` (the chosen-angle rounds) at 32².
+pub fn active_job_args(store: &str) -> Vec<String> {
+    let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/active.toml");
+    let mut args: Vec<String> = ["run", file.to_str().unwrap(), "--json", "--store", store].map(String::from).to_vec();
+    for stage in ["dense", "spectralon", "sparse1", "sparse2", "sparse3", "sparse4"] {
+        args.extend(["--set".into(), format!("{stage}.width=32"), "--set".into(), format!("{stage}.height=32")]);
+    }
+    args
+}
+
 /// Copies a directory tree (files and folders).
 pub fn copy_tree(from: &Path, to: &Path) {
     std::fs::create_dir_all(to).unwrap();

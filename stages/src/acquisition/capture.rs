@@ -14,6 +14,7 @@ use crate::acquisition::replay::ReplayRig;
 use crate::acquisition::sensor::SensorModel;
 use crate::acquisition::spectra::{self, Excitation, Pair};
 use crate::acquisition::virtual_rig::{Faults, Simulator, VirtualRig};
+use crate::schema::angles::AnglePlan;
 use crate::schema::dataset::{self, Acquisition, Devices, FrameEntry, Manifest, SpectralData, Truth, TruthSetting};
 use serde::{Deserialize, Serialize};
 use stage_api::{
@@ -110,9 +111,23 @@ impl Default for CaptureParams {
 }
 
 impl CaptureParams {
+    /// The angles asked for: the `angles` input's plan (e.g. from choose_angles), else
+    /// `angles_deg`, else (None) the device's default. Both at once is an error.
+    fn asked_angles(&self, inputs: &Inputs) -> Result<Option<Vec<f64>>, StageError> {
+        let Some(artifact) = inputs.optional("angles") else { return Ok(self.angles_deg.clone()) };
+        if self.angles_deg.is_some() {
+            return Err(StageError::Input {
+                port: "angles".into(),
+                message: "the angles come from this input and from `angles_deg`: remove one".into(),
+            });
+        }
+        let plan: AnglePlan = artifact.json("angles.json")?;
+        Ok(Some(plan.angles_deg))
+    }
+
     /// The angles the virtual device measures.
-    fn virtual_angles(&self) -> Vec<f64> {
-        self.angles_deg.clone().unwrap_or_else(|| vec![20.0, 75.0, 130.0])
+    fn virtual_angles(&self, inputs: &Inputs) -> Result<Vec<f64>, StageError> {
+        Ok(self.asked_angles(inputs)?.unwrap_or_else(|| vec![20.0, 75.0, 130.0]))
     }
 
     /// The parameters of the virtual device that differ from their defaults: a replay cannot
@@ -265,6 +280,12 @@ impl StageKind for Capture {
         vec![
             Port::new("pairs", "pairs", "wavelength pairs to measure (e.g. from select_pairs); overrides `pairs`")
                 .optional(),
+            Port::new(
+                "angles",
+                "angles",
+                "turntable angles to measure (e.g. from choose_angles); instead of `angles_deg`",
+            )
+            .optional(),
             Port::new(
                 "material",
                 "file",
@@ -517,12 +538,13 @@ fn capture_virtual(params: &CaptureParams, inputs: &Inputs, ctx: &dyn Context) -
         turntable: turntable.id(),
     };
     let pairs = params.plan_pairs(inputs)?;
+    let angles = params.virtual_angles(inputs)?;
     let exposure = match &params.exposure {
         ExposureParam::Series(times) => ExposurePolicy::Explicit(times.clone()),
         ExposureParam::Named(_) => ExposurePolicy::Auto,
     };
     let plan = SessionPlan {
-        angles_deg: params.virtual_angles(),
+        angles_deg: angles.clone(),
         pairs: pairs.clone(),
         exposure,
         max_retries: params.max_retries,
@@ -553,11 +575,11 @@ fn capture_virtual(params: &CaptureParams, inputs: &Inputs, ctx: &dyn Context) -
     // The encoded frames move into the output; they are not copied.
     let mut files = std::mem::take(&mut session.recorder.files);
     if params.truth {
-        let (truth, rates) = truth_rates(&rig.simulator, &params.virtual_angles(), &pairs, &identity, ctx);
+        let (truth, rates) = truth_rates(&rig.simulator, &angles, &pairs, &identity, ctx);
         files.push((truth.rates_file.clone(), rates));
         manifest.truth = Some(truth);
     }
-    Ok(finish(manifest, files, &session.recorder, pairs.len(), params.virtual_angles().len()))
+    Ok(finish(manifest, files, &session.recorder, pairs.len(), angles.len()))
 }
 
 /// The sample's material and how records name it (see `material_spec::identity`): a library
@@ -679,9 +701,9 @@ fn replay(params: &CaptureParams, inputs: &Inputs, ctx: &dyn Context) -> Result<
     let loaded = std::sync::Arc::new(loaded);
     let rig = ReplayRig::new(loaded.clone());
     let (recorded_angles, recorded_pairs, mut series, darks) = ReplayRig::plan(&loaded);
-    let angles = match &params.angles_deg {
+    let angles = match params.asked_angles(inputs)? {
         None => recorded_angles,
-        Some(wanted) => subset(wanted, &recorded_angles, |a| format!("{a}°"))
+        Some(wanted) => subset(&wanted, &recorded_angles, |a| format!("{a}°"))
             .map_err(|message| StageError::Failed(format!("angles_deg: {message}")))?,
     };
     let pairs = match replay_pairs(params, inputs)? {

@@ -136,6 +136,11 @@ impl StageKind for Calibrate {
             &angles,
             Arrays { value: value.finish()?, variance: variance.finish()?, valid: valid.finish()? },
         )?;
+        if sample.info.settings.is_empty() {
+            return Ok(Outputs::default()
+                .with("samples", artifact)
+                .warning("the radiance holds no settings (a plan that chose no angles?): nothing calibrated"));
+        }
         // The metrics read the output back from the store's file (page cache, not a copy).
         let (values, valids) = (artifact.array::<f32>("value.npy")?, artifact.array::<u8>("valid.npy")?);
         // Each metric pass gives back a setting's pages of the output once it has read them.

@@ -183,6 +183,12 @@ impl StageKind for HdrMerge {
             .with_file("preview.png", preview.png)
             .with_file("preview.svg", preview.svg.into_bytes());
         let mut outputs = Outputs::default().with("radiance", artifact);
+        if series.is_empty() {
+            // A round whose plan chose no angles: an empty result, and no figures of nothing.
+            return Ok(
+                outputs.warning("the capture holds no light frames (a plan that chose no angles?): nothing merged")
+            );
+        }
         if params.dark == DarkModel::Fitted {
             outputs = outputs
                 .metric("dark_frames_fitted_min_per_angle", fitted_frames as f64)

@@ -4,6 +4,7 @@ pub mod bandpass;
 pub mod binning;
 pub mod brrdf_figures;
 pub mod calibrate;
+pub mod concat_samples;
 pub mod dark_fit;
 pub mod diffusion;
 pub mod hdr_merge;

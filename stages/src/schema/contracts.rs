@@ -2,7 +2,10 @@
 //! the files consumers read, their records parsing as the types above, and the arrays having the
 //! element type and the shapes those records imply. Only headers are read, never the data.
 
-use super::{basis::PcaInfo, brrdf::ResampleInfo, calibration::CalibrationInfo, dataset::Manifest, merge::MergeInfo};
+use super::{
+    angles::AnglePlan, basis::PcaInfo, brrdf::ResampleInfo, calibration::CalibrationInfo, dataset::Manifest,
+    merge::MergeInfo,
+};
 use stage_api::{npy, Artifact, ArtifactSchema, Element};
 
 /// Every domain artifact type that a stage (or a user's program) can produce for another.
@@ -38,6 +41,12 @@ pub fn artifact_schemas() -> Vec<ArtifactSchema> {
             required_files: &["pairs.json"],
             check: check_pairs,
             doc: "pairs.json: the wavelength pairs to measure",
+        },
+        ArtifactSchema {
+            artifact_type: "angles",
+            required_files: &["angles.json"],
+            check: check_angles,
+            doc: "angles.json: the turntable angles to capture next, and why",
         },
         ArtifactSchema {
             artifact_type: "brrdf",
@@ -115,6 +124,14 @@ fn check_basis(artifact: &Artifact) -> Result<(), String> {
 fn check_pairs(artifact: &Artifact) -> Result<(), String> {
     let _: crate::acquisition::capture::PairList = record(artifact, "pairs.json")?;
     Ok(())
+}
+
+fn check_angles(artifact: &Artifact) -> Result<(), String> {
+    let plan: AnglePlan = record(artifact, "angles.json")?;
+    match plan.angles_deg.iter().find(|a| !(0.0..=180.0).contains(*a)) {
+        Some(bad) => Err(format!("angles.json: angle {bad}° is outside the turntable's 0–180°")),
+        None => Ok(()),
+    }
 }
 
 fn check_brrdf(artifact: &Artifact) -> Result<(), String> {

@@ -2,6 +2,7 @@
 //! type, and the dataset format a capture writes and a replay reads. Producers and consumers both
 //! import them from here; neither owns them.
 
+pub mod angles;
 pub mod basis;
 pub mod brrdf;
 pub mod calibration;

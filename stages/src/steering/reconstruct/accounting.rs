@@ -14,9 +14,15 @@ pub(super) struct AcquisitionHours {
 }
 
 impl AcquisitionHours {
-    pub fn of(dense: &Samples, sparse: &Samples, reference: Option<&Reference>) -> Option<AcquisitionHours> {
+    /// `against_angles`: the angles of the dense capture to compare with (None: those measured).
+    pub fn of(
+        dense: &Samples,
+        sparse: &Samples,
+        reference: Option<&Reference>,
+        against_angles: Option<usize>,
+    ) -> Option<AcquisitionHours> {
         let (d, s) = (dense.info.acquisition_hours?, sparse.info.acquisition_hours?);
-        let all_angles = dense.info.angles_deg.len() + sparse.info.angles_deg.len();
+        let all_angles = against_angles.unwrap_or(dense.info.angles_deg.len() + sparse.info.angles_deg.len());
         let measured = reference
             .filter(|r| r.samples.info.angles_deg.len() == all_angles)
             .and_then(|r| r.samples.info.acquisition_hours);

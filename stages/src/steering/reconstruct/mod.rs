@@ -64,6 +64,11 @@ pub struct ReconstructParams {
     pub evaluation_angle_deg: Option<f64>,
     /// Pixels per region and angle at which the truth (or the reference) is compared.
     pub truth_pixels: usize,
+    /// The dense capture the speed-up is quoted against measures every pair at this many angles
+    /// (its hours: the dense angles' hours per angle times this). Unset: at the angles measured
+    /// here, dense and sparse. Set it when the angles were chosen (`choose_angles`), so that
+    /// fewer angles are not also a smaller baseline.
+    pub speedup_against_angles: Option<usize>,
 }
 
 impl Default for ReconstructParams {
@@ -75,6 +80,7 @@ impl Default for ReconstructParams {
             specular_cone_deg: 15.0,
             evaluation_angle_deg: None,
             truth_pixels: 300,
+            speedup_against_angles: None,
         }
     }
 }
@@ -89,6 +95,9 @@ impl Params for ReconstructParams {
         }
         if self.truth_pixels == 0 {
             return Err(ParamError::new("truth_pixels", "at least 1"));
+        }
+        if self.speedup_against_angles == Some(0) {
+            return Err(ParamError::new("speedup_against_angles", "at least 1 angle, or leave it out"));
         }
         Ok(())
     }
@@ -179,7 +188,7 @@ impl StageKind for Reconstruct {
         }
         let truth = truth.map(Comparer::finish);
         let versus_reference = versus_reference.map(Comparer::finish);
-        let hours = AcquisitionHours::of(&dense, &sparse, reference.as_ref());
+        let hours = AcquisitionHours::of(&dense, &sparse, reference.as_ref(), params.speedup_against_angles);
         let mut outputs = Outputs::default()
             .metric("components", basis.k as f64)
             .metric("measured_pairs", angles.iter().map(|a| a.measured).max().unwrap_or(0) as f64)

@@ -1,0 +1,233 @@
+#!/usr/bin/env python3
+"""Speed against error of chosen turntable angles (`choose_angles`) against a fixed grid.
+
+For each material: one dense angle (all 170 pairs at 40°) and the 5 selected pairs at sparse
+angles, either chosen round by round (4 per round) or on a uniform grid over 0–150° with as many
+angles. Every pipeline shares its dense, Spectralon, PCA and selection stages (and the active
+ones their earlier rounds) through the store, so each point adds only what it measures.
+
+    pipelines/scripts/angle_curve.py [--materials a,b] [--rounds 2,3,4,5] [--store DIR]
+
+prints a Markdown table: sparse angles, acquisition hours, speed-up against a 31-angle dense
+capture (its hours estimated from the dense angle's), and the truth errors of the final BRRDF
+(`brrdf`: off the highlight, and over every bin) and of the reconstruction. `--write-pipeline`
+writes pipelines/active.toml (4 rounds, fluorescent yellow) from the same template.
+"""
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+HEADER = """# Active acquisition (README "Choosing the angles"): one dense angle, then rounds that choose
+# where to measure the selected pairs next from what has been measured so far, and stop when the
+# predicted interpolation error across angles meets the target. Every round is cached: a rerun
+# re-acquires nothing. Written by pipelines/scripts/angle_curve.py --write-pipeline.
+
+[pipeline]
+name = "active"
+description = "Actively steered acquisition of {material}: 170 pairs at 1 angle, 5 pairs at angles chosen round by round"
+"""
+
+COMMON = """
+[stage.dense]
+kind = "capture"
+device = "virtual"
+material = "{material}"
+angles_deg = [40.0]
+pairs = "all"
+exposure = "auto"
+dark_frames = "per_session"
+width = 128
+height = 128
+seed = 1
+
+[stage.spectralon]
+kind = "capture"
+device = "virtual"
+material = "spectralon"
+angles_deg = [10.0]
+pairs = "all"
+dark_frames = "per_session"
+width = 128
+height = 128
+seed = 2
+
+[stage.merged]
+kind = "hdr_merge"
+inputs = {{ capture = "dense" }}
+method = "noise_optimal"
+dark = "fitted"
+
+[stage.spectralon_merged]
+kind = "hdr_merge"
+inputs = {{ capture = "spectralon" }}
+
+[stage.calibrated]
+kind = "calibrate"
+inputs = {{ radiance = "merged", reference = "spectralon_merged" }}
+crosstalk_correction = true
+
+[stage.basis]
+kind = "pca"
+inputs = {{ samples = "calibrated" }}
+components = "auto"
+saturated = false
+
+[stage.select]
+kind = "select_pairs"
+inputs = {{ basis = "basis" }}
+pairs = 5
+method = "greedy_cond"
+"""
+
+SPARSE = """
+[stage.{name}]
+kind = "capture"
+inputs = {{ pairs = "select"{angles_input} }}
+device = "virtual"
+material = "{material}"{angles_param}
+dark_frames = "per_session"
+width = 128
+height = 128
+seed = {seed}
+
+[stage.{name}_merged]
+kind = "hdr_merge"
+inputs = {{ capture = "{name}" }}
+
+[stage.{name}_calibrated]
+kind = "calibrate"
+inputs = {{ radiance = "{name}_merged", reference = "spectralon_merged" }}
+"""
+
+PLAN = """
+[stage.plan{r}]
+kind = "choose_angles"
+inputs = {{ dense = "calibrated", pairs = "select"{measured} }}
+range_deg = [0.0, 150.0]
+per_round = 4
+target_rel_rmse = 0.004
+"""
+
+TAIL = """
+[stage.reconstructed]
+kind = "reconstruct"
+inputs = {{ basis = "basis", dense = "calibrated", sparse = "{sparse}" }}
+regularization = "truncated_svd"
+rcond = 1e-3
+speedup_against_angles = 31
+
+[stage.brrdf]
+kind = "resample"
+inputs = {{ samples = "reconstructed" }}
+bins = 32
+parameterization = "rusinkiewicz"
+highlight = "auto"
+"""
+
+
+def active(material, rounds):
+    text = HEADER.format(material=material) + COMMON.format(material=material)
+    for r in range(1, rounds + 1):
+        measured = "" if r == 1 else ', measured = "%s"' % ("sparse1_calibrated" if r == 2 else "joined%d" % (r - 1))
+        text += PLAN.format(r=r, measured=measured)
+        text += SPARSE.format(
+            name="sparse%d" % r, material=material, seed=r + 2, angles_input=', angles = "plan%d"' % r, angles_param=""
+        )
+        if r >= 2:
+            previous = "sparse1_calibrated" if r == 2 else "joined%d" % (r - 1)
+            text += '\n[stage.joined%d]\nkind = "concat_samples"\ninputs = { a = "%s", b = "sparse%d_calibrated" }\n' % (
+                r,
+                previous,
+                r,
+            )
+    last = "sparse1_calibrated" if rounds == 1 else "joined%d" % rounds
+    return text + TAIL.format(sparse=last)
+
+
+def uniform_angles(count):
+    """count angles evenly over 0–150° on the 2.5° step, none at the dense 40°."""
+    angles = []
+    for i in range(count):
+        a = round(150.0 * i / (count - 1) / 2.5) * 2.5
+        if a == 40.0:
+            a += 2.5
+        angles.append(a)
+    return angles
+
+
+def fixed(material, count):
+    text = HEADER.format(material=material).replace('name = "active"', 'name = "fixed_grid"')
+    text += COMMON.format(material=material)
+    listed = "\nangles_deg = [%s]" % ", ".join("%.1f" % a for a in uniform_angles(count))
+    text += SPARSE.format(name="sparse", material=material, seed=3, angles_input="", angles_param=listed)
+    return text + TAIL.format(sparse="sparse_calibrated")
+
+
+def run(binary, store, text, directory, name):
+    path = os.path.join(directory, name + ".toml")
+    with open(path, "w") as f:
+        f.write(text)
+    out = subprocess.run([binary, "run", path, "--store", store, "--json"], capture_output=True, text=True)
+    if out.returncode != 0:
+        sys.exit("%s failed:\n%s" % (name, out.stderr[-3000:]))
+    metrics = {}
+    for line in out.stdout.splitlines():
+        record = json.loads(line)
+        if "stage" in record:
+            metrics[record["stage"]] = record.get("metrics", {})
+    return metrics
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--materials", default="fluorescent_yellow,white_paper,speckled")
+    parser.add_argument("--rounds", default="2,3,4,5,6")
+    parser.add_argument("--store", default=os.path.join(ROOT, "target", "angle_curve_store"))
+    parser.add_argument("--binary", default=os.path.join(ROOT, "target", "release", "pipeline"))
+    parser.add_argument("--write-pipeline", action="store_true")
+    args = parser.parse_args()
+    if args.write_pipeline:
+        with open(os.path.join(ROOT, "pipelines", "active.toml"), "w") as f:
+            f.write(active("fluorescent_yellow", 4))
+        return
+    if not os.path.exists(args.binary):
+        sys.exit("build the CLI first: cargo build --release")
+    rounds = [int(r) for r in args.rounds.split(",")]
+    print("| material | angles | sparse angles | hours | speed-up vs 31 dense | BRRDF off highlight | BRRDF all bins | reconstruction |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|")
+    with tempfile.TemporaryDirectory() as directory:
+        for material in args.materials.split(","):
+            for r in rounds:
+                for strategy in ("chosen", "fixed grid"):
+                    name = "%s_%s_%d" % (material, strategy.replace(" ", "_"), r)
+                    if strategy == "chosen":
+                        m = run(args.binary, args.store, active(material, r), directory, name)
+                        sparse = sum(m["plan%d" % i]["angles_chosen"] for i in range(1, r + 1))
+                    else:
+                        m = run(args.binary, args.store, fixed(material, 4 * r), directory, name)
+                        sparse = m["sparse"]["angles"]
+                    rec, brrdf = m["reconstructed"], m["brrdf"]
+                    print(
+                        "| %s | %s | %d | %.2f | %.1f× | %.2f %% | %.3f %% | %.2f %% |"
+                        % (
+                            material,
+                            strategy,
+                            sparse,
+                            rec["acquisition_hours_steered"],
+                            rec["acquisition_speedup"],
+                            100 * brrdf["rel_rmse_nonhighlight"],
+                            100 * brrdf["rel_rmse"],
+                            100 * rec["rel_rmse"],
+                        ),
+                        flush=True,
+                    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,40 @@
+//! `angles.json`: the turntable angles a planning stage (`choose_angles`) hands to a capture,
+//! with why each was chosen and the error it predicts, read by `capture` (input `angles`).
+
+use serde::{Deserialize, Serialize};
+
+/// What `angles.json` records.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AnglePlan {
+    /// The angles to capture next, degrees, in the order chosen (may be empty: the plan stopped).
+    pub angles_deg: Vec<f64>,
+    /// The angles already measured when the plan was made (dense and earlier rounds), sorted.
+    pub measured_deg: Vec<f64>,
+    /// The candidate range the plan covers, degrees.
+    pub range_deg: [f64; 2],
+    /// The predicted relative RMS error of interpolating across the turntable angle over the
+    /// range, with the angles measured so far (null while the data cannot estimate it).
+    pub predicted_rel_rmse_before: Option<f64>,
+    /// The target the plan stops at.
+    pub target_rel_rmse: f64,
+    /// One entry per angle chosen.
+    pub steps: Vec<AngleStep>,
+    /// The plan met its target, or nothing was left worth measuring: no further round is needed.
+    pub stopped: bool,
+    /// Why the plan ended where it did, in words.
+    pub why: String,
+}
+
+/// One chosen angle.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AngleStep {
+    pub angle_deg: f64,
+    /// The gap it splits, degrees (measured angles or range ends).
+    pub gap_deg: [f64; 2],
+    /// `"largest_predicted_error"` (the gap that contributes most to the predicted error) or
+    /// `"farthest_from_measured"` (while the data cannot yet estimate the error).
+    pub reason: String,
+    /// The predicted relative RMSE once this angle (and those before it) is measured, assuming
+    /// the curvature estimated so far; null while it cannot be estimated.
+    pub predicted_rel_rmse_after: Option<f64>,
+}

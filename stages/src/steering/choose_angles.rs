@@ -1,0 +1,606 @@
+//! `choose_angles`: which turntable angles to capture next (beyond Hullin et al. 2010, who fix a
+//! grid). Each angle α measures one slice θ_d ≈ α/2 of the isotropic BRRDF, and resampling fills
+//! the slices between measured ones by diffusion, which across θ_d is linear interpolation. So
+//! the error an unmeasured angle leaves is the interpolation error of the measured slices, and it
+//! can be estimated from the data itself:
+//!
+//! * **Curvature from what was measured.** Every measured slice with a measured neighbour on both
+//!   sides is predicted from them by linear interpolation (leave one out). The squared
+//!   discrepancy summed over the (θ_h, φ_d) cells the three share, minus what their propagated
+//!   variances alone would give, relative to the cells' summed squared level (relative RMSE as
+//!   the BRRDF's truth metrics define it), is the squared interpolation bias e² there; since
+//!   linear interpolation misses by ½·d₁·d₂·f″, κ = e / (½ d₁ d₂) estimates |f″| relative to the
+//!   signal. A gap between measured angles takes the larger κ of its two ends.
+//! * **Predicted error.** Over a gap of width h, linear interpolation leaves a mean squared
+//!   relative error κ²h⁴/120; beyond the outermost measured angle the fill holds the last slice,
+//!   which leaves s²L³/3 over a stretch L at relative slope s (from the two outermost slices).
+//!   The predicted relative RMSE is the root of their sum over the range's width.
+//! * **Choice.** Repeatedly split the gap contributing most (at its midpoint on the turntable's
+//!   step; a range end for an extrapolated stretch), which divides that gap's contribution by 16
+//!   under the curvature estimated so far, so the predicted error falls with every angle
+//!   chosen; stop at `per_round` angles, when the prediction meets `target_rel_rmse`, or when
+//!   every gap is narrower than twice `min_gap_deg`.
+//! * **Before the data can say.** With fewer than three slices, or none with neighbours on both
+//!   sides, nothing estimates the curvature: angles are then chosen farthest from every measured
+//!   one (range ends first), and `angles.json` says so.
+//!
+//! Only the pairs that every angle measures (`pairs`, e.g. from `select_pairs`) are compared, and
+//! cells within `highlight_deg` of the specular direction are left out: resample's fitted
+//! highlight lobe represents them, not the interpolation. A sequence of rounds (choose → capture
+//! → merge → calibrate → choose …, joined by `concat_samples`) is an ordinary DAG: every step is
+//! cached, and a rerun re-acquires nothing.
+
+use crate::acquisition::capture::PairList;
+use crate::acquisition::spectra::Pair;
+use crate::processing::binning::Parameterization;
+use crate::schema::angles::{AnglePlan, AngleStep};
+use crate::schema::calibration::CalibrationInfo;
+use serde::{Deserialize, Serialize};
+use stage_api::{Artifact, Context, Inputs, Outputs, ParamError, Params, Port, StageError, StageKind};
+
+/// θ_h (warped as resample warps it) × φ_d cells per pair in which slices are compared.
+const THETA_H_CELLS: usize = 16;
+const PHI_D_CELLS: usize = 8;
+const CELLS: usize = THETA_H_CELLS * PHI_D_CELLS;
+/// Pixels a cell needs in a slice to be compared.
+const MIN_PIXELS: u32 = 4;
+/// Cells three slices must share for a curvature estimate.
+const MIN_SHARED_CELLS: usize = 8;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ChooseAnglesParams {
+    /// The turntable angles that may be chosen: [lowest, highest], degrees.
+    pub range_deg: [f64; 2],
+    /// The turntable's step: chosen angles are multiples of it.
+    pub step_deg: f64,
+    /// No angle closer than this to one already measured (one θ_d bin of a 32³ table is 5.6° of α).
+    pub min_gap_deg: f64,
+    /// At most this many angles this round.
+    pub per_round: usize,
+    /// Stop when the predicted relative RMSE of the interpolation across angles is at most this.
+    pub target_rel_rmse: f64,
+    /// Cells whose half vector is within this of the normal are left out (the highlight lobe's).
+    pub highlight_deg: f64,
+}
+
+impl Default for ChooseAnglesParams {
+    fn default() -> Self {
+        ChooseAnglesParams {
+            range_deg: [0.0, 150.0],
+            step_deg: 2.5,
+            min_gap_deg: 5.0,
+            per_round: 4,
+            target_rel_rmse: 0.005,
+            highlight_deg: 5.0,
+        }
+    }
+}
+
+impl Params for ChooseAnglesParams {
+    fn validate(&self) -> Result<(), ParamError> {
+        let [lo, hi] = self.range_deg;
+        if !(lo.is_finite() && hi.is_finite() && 0.0 <= lo && lo < hi && hi <= 180.0) {
+            return Err(ParamError::new("range_deg", "give [lowest, highest] with 0 ≤ lowest < highest ≤ 180"));
+        }
+        if !(self.step_deg.is_finite() && self.step_deg > 0.0 && self.step_deg <= hi - lo) {
+            return Err(ParamError::new("step_deg", "a positive step no wider than the range"));
+        }
+        if !(self.min_gap_deg.is_finite() && self.min_gap_deg >= self.step_deg) {
+            return Err(ParamError::new("min_gap_deg", "at least one turntable step (`step_deg`)"));
+        }
+        if !(1..=180).contains(&self.per_round) {
+            return Err(ParamError::new("per_round", "between 1 and 180 angles"));
+        }
+        if !(self.target_rel_rmse.is_finite() && self.target_rel_rmse > 0.0) {
+            return Err(ParamError::new("target_rel_rmse", "a positive relative error, e.g. 0.005"));
+        }
+        if !(self.highlight_deg.is_finite() && (0.0..45.0).contains(&self.highlight_deg)) {
+            return Err(ParamError::new("highlight_deg", "between 0 and 45 degrees"));
+        }
+        Ok(())
+    }
+}
+
+/// One measured angle's slice: per pair × cell, the mean value, the variance of that mean, and
+/// the pixels it averages.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Slice {
+    pub angle_deg: f64,
+    pub mean: Vec<f64>,
+    pub variance: Vec<f64>,
+    pub pixels: Vec<u32>,
+}
+
+impl Slice {
+    fn usable(&self, c: usize) -> bool {
+        self.pixels[c] >= MIN_PIXELS && self.mean[c].is_finite() && self.variance[c].is_finite()
+    }
+}
+
+/// The squared difference d = Σ weight·y over the cells all `slices` share, less the noise
+/// variance the weights give, relative to the cells' mean squared level — relative RMSE² as the
+/// BRRDF's truth metrics define it (bright cells weigh more): (bias², shared cells).
+fn relative_bias_squared(slices: &[&Slice], weights: &[f64]) -> (f64, usize) {
+    let (mut excess, mut level, mut cells) = (0.0, 0.0, 0);
+    for c in 0..slices[0].mean.len() {
+        if !slices.iter().all(|s| s.usable(c)) {
+            continue;
+        }
+        let d: f64 = slices.iter().zip(weights).map(|(s, w)| w * s.mean[c]).sum();
+        let noise: f64 = slices.iter().zip(weights).map(|(s, w)| w * w * s.variance[c]).sum();
+        excess += d * d - noise;
+        level += slices.iter().map(|s| s.mean[c] * s.mean[c]).sum::<f64>() / slices.len() as f64;
+        cells += 1;
+    }
+    if cells == 0 || level <= 0.0 {
+        (0.0, 0)
+    } else {
+        ((excess / level).max(0.0), cells)
+    }
+}
+
+/// κ at each slice with a neighbour on both sides (relative curvature per degree²), else None.
+fn curvatures(slices: &[Slice]) -> Vec<Option<f64>> {
+    (0..slices.len())
+        .map(|j| {
+            if j == 0 || j + 1 == slices.len() {
+                return None;
+            }
+            let (a, b, c) = (&slices[j - 1], &slices[j], &slices[j + 1]);
+            let (d1, d2) = (b.angle_deg - a.angle_deg, c.angle_deg - b.angle_deg);
+            // b − (d2·a + d1·b)/(d1 + d2): the leave-one-out residual of linear interpolation.
+            let weights = [-d2 / (d1 + d2), 1.0, -d1 / (d1 + d2)];
+            let (bias2, shared) = relative_bias_squared(&[a, b, c], &weights);
+            (shared >= MIN_SHARED_CELLS).then(|| bias2.sqrt() / (0.5 * d1 * d2))
+        })
+        .collect()
+}
+
+/// Relative slope per degree between two slices, noise removed.
+fn slope(a: &Slice, b: &Slice) -> Option<f64> {
+    let (bias2, shared) = relative_bias_squared(&[a, b], &[-1.0, 1.0]);
+    (shared >= MIN_SHARED_CELLS).then(|| bias2.sqrt() / (b.angle_deg - a.angle_deg))
+}
+
+/// A stretch of the range and what it contributes to the predicted squared error (× width).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Gap {
+    from: f64,
+    to: f64,
+    kind: GapKind,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum GapKind {
+    /// Between two measured angles, with the relative curvature of its ends.
+    Between { curvature: f64 },
+    /// From a range end to the outermost measured angle, held by the fill: relative slope, and
+    /// the curvature an interpolated gap there would take once the end is measured.
+    Beyond { slope: f64, curvature: f64, end_is_low: bool },
+}
+
+impl Gap {
+    fn width(&self) -> f64 {
+        self.to - self.from
+    }
+    fn contribution(&self) -> f64 {
+        let h = self.width();
+        match self.kind {
+            GapKind::Between { curvature } => curvature * curvature * h.powi(5) / 120.0,
+            GapKind::Beyond { slope, .. } => slope * slope * h.powi(3) / 3.0,
+        }
+    }
+}
+
+/// The model of the interpolation error, once the data can estimate it.
+#[derive(Debug, Clone, PartialEq)]
+struct ErrorModel {
+    gaps: Vec<Gap>,
+    range: [f64; 2],
+}
+
+impl ErrorModel {
+    fn estimate(slices: &[Slice], range: [f64; 2]) -> Option<ErrorModel> {
+        let kappa = curvatures(slices);
+        let known: Vec<(usize, f64)> = kappa.iter().enumerate().filter_map(|(j, k)| k.map(|k| (j, k))).collect();
+        if known.is_empty() {
+            return None;
+        }
+        // A slice without its own estimate takes the nearest slice's that has one.
+        let at = |j: usize| known.iter().min_by_key(|(i, _)| i.abs_diff(j)).map(|&(_, k)| k).unwrap_or(0.0);
+        let n = slices.len();
+        let mut gaps = vec![];
+        let (first, last) = (slices[0].angle_deg, slices[n - 1].angle_deg);
+        if first > range[0] {
+            let slope = slope(&slices[0], &slices[1])?;
+            gaps.push(Gap {
+                from: range[0],
+                to: first,
+                kind: GapKind::Beyond { slope, curvature: at(0), end_is_low: true },
+            });
+        }
+        for j in 0..n - 1 {
+            let curvature = at(j).max(at(j + 1));
+            gaps.push(Gap {
+                from: slices[j].angle_deg,
+                to: slices[j + 1].angle_deg,
+                kind: GapKind::Between { curvature },
+            });
+        }
+        if last < range[1] {
+            let slope = slope(&slices[n - 2], &slices[n - 1])?;
+            let kind = GapKind::Beyond { slope, curvature: at(n - 1), end_is_low: false };
+            gaps.push(Gap { from: last, to: range[1], kind });
+        }
+        Some(ErrorModel { gaps, range })
+    }
+
+    fn predicted_rel_rmse(&self) -> f64 {
+        let total: f64 = self.gaps.iter().map(Gap::contribution).sum();
+        (total / (self.range[1] - self.range[0])).sqrt()
+    }
+
+    /// Measures one more angle in the gap contributing most that can take one: the angle, and
+    /// the gap it splits. None when no gap can.
+    fn split_worst(&mut self, params: &ChooseAnglesParams) -> Option<(f64, [f64; 2])> {
+        let mut order: Vec<usize> = (0..self.gaps.len()).collect();
+        order.sort_by(|&a, &b| self.gaps[b].contribution().total_cmp(&self.gaps[a].contribution()));
+        for g in order {
+            let gap = self.gaps[g];
+            if gap.contribution() <= 0.0 {
+                return None;
+            }
+            match gap.kind {
+                GapKind::Between { curvature } => {
+                    let middle = snap(0.5 * (gap.from + gap.to), params);
+                    if middle - gap.from < params.min_gap_deg || gap.to - middle < params.min_gap_deg {
+                        continue;
+                    }
+                    let halves = [
+                        Gap { from: gap.from, to: middle, kind: GapKind::Between { curvature } },
+                        Gap { from: middle, to: gap.to, kind: GapKind::Between { curvature } },
+                    ];
+                    self.gaps.splice(g..g + 1, halves);
+                    return Some((middle, [gap.from, gap.to]));
+                }
+                GapKind::Beyond { slope, curvature, end_is_low } => {
+                    if gap.width() < params.min_gap_deg {
+                        continue;
+                    }
+                    let end = if end_is_low { gap.from } else { gap.to };
+                    // Once its end is measured the stretch is interpolated; it can only gain.
+                    let interpolated = Gap { kind: GapKind::Between { curvature }, ..gap };
+                    let kept = if interpolated.contribution() <= gap.contribution() {
+                        interpolated
+                    } else {
+                        // The curvature estimate would predict more than holding the slice does:
+                        // keep the smaller, as a slope-only bound.
+                        let curvature = (slope * slope * 40.0 / gap.width().powi(2)).sqrt();
+                        Gap { kind: GapKind::Between { curvature }, ..gap }
+                    };
+                    self.gaps[g] = kept;
+                    return Some((end, [gap.from, gap.to]));
+                }
+            }
+        }
+        None
+    }
+}
+
+fn snap(angle: f64, params: &ChooseAnglesParams) -> f64 {
+    let steps = ((angle - params.range_deg[0]) / params.step_deg).round();
+    (params.range_deg[0] + steps * params.step_deg).clamp(params.range_deg[0], params.range_deg[1])
+}
+
+/// Before the data can estimate the error: the candidate farthest from every measured angle
+/// (lowest first among equals), if it is at least `min_gap_deg` away from all of them.
+fn farthest_from(measured: &[f64], params: &ChooseAnglesParams) -> Option<(f64, [f64; 2])> {
+    let [lo, hi] = params.range_deg;
+    let candidates = ((hi - lo) / params.step_deg).floor() as usize;
+    let distance = |a: f64| measured.iter().map(|m| (a - m).abs()).fold(f64::INFINITY, f64::min);
+    let (best, far) = (0..=candidates)
+        .map(|i| lo + i as f64 * params.step_deg)
+        .map(|a| (a, distance(a)))
+        .fold((f64::NAN, -1.0), |best, (a, d)| if d > best.1 { (a, d) } else { best });
+    if far < params.min_gap_deg {
+        return None;
+    }
+    let below = measured.iter().copied().filter(|m| *m < best).fold(lo, f64::max);
+    let above = measured.iter().copied().filter(|m| *m > best).fold(hi, f64::min);
+    Some((best, [below, above]))
+}
+
+/// The plan for this round from the measured slices (sorted by angle, distinct).
+pub fn plan(slices: &[Slice], params: &ChooseAnglesParams) -> AnglePlan {
+    let mut measured: Vec<f64> = slices.iter().map(|s| s.angle_deg).collect();
+    let mut model = ErrorModel::estimate(slices, params.range_deg);
+    let before = model.as_ref().map(ErrorModel::predicted_rel_rmse);
+    let mut steps = vec![];
+    let why = loop {
+        if let Some(predicted) = model.as_ref().map(ErrorModel::predicted_rel_rmse) {
+            if predicted <= params.target_rel_rmse {
+                break format!("predicted relative RMSE {predicted:.4} meets the target {}", params.target_rel_rmse);
+            }
+        }
+        if steps.len() == params.per_round {
+            break format!("{} angles chosen this round (`per_round`)", params.per_round);
+        }
+        let (chosen, reason) = match model.as_mut() {
+            Some(model) => (model.split_worst(params), "largest_predicted_error"),
+            None => (farthest_from(&measured, params), "farthest_from_measured"),
+        };
+        let Some((angle, gap)) = chosen else {
+            break format!("every gap is narrower than twice `min_gap_deg` ({}°)", params.min_gap_deg);
+        };
+        measured.push(angle);
+        let predicted_rel_rmse_after = model.as_ref().map(ErrorModel::predicted_rel_rmse);
+        steps.push(AngleStep { angle_deg: angle, gap_deg: gap, reason: reason.into(), predicted_rel_rmse_after });
+    };
+    let after = steps.last().and_then(|s| s.predicted_rel_rmse_after).or(before);
+    let met = after.is_some_and(|e| e <= params.target_rel_rmse);
+    let exhausted = steps.len() < params.per_round && !met;
+    measured.truncate(slices.len());
+    AnglePlan {
+        angles_deg: steps.iter().map(|s| s.angle_deg).collect(),
+        measured_deg: measured,
+        range_deg: params.range_deg,
+        predicted_rel_rmse_before: before,
+        target_rel_rmse: params.target_rel_rmse,
+        steps,
+        stopped: met || exhausted,
+        why,
+    }
+}
+
+/// The slices of the given pairs in one calibrated samples artifact, one per angle.
+fn slices_of(artifact: &Artifact, port: &str, pairs: &[Pair], highlight_deg: f64) -> Result<Vec<Slice>, StageError> {
+    let info: CalibrationInfo = artifact.json("calibration.json")?;
+    let (h, w) = (info.setup.height, info.setup.width);
+    let shape = [Some(info.settings.len()), Some(h), Some(w)];
+    let value = artifact.array_shaped::<f32>("value.npy", &shape)?;
+    let variance = artifact.array_shaped::<f32>("variance.npy", &shape)?;
+    let valid = artifact.array_shaped::<u8>("valid.npy", &shape)?;
+    let directions = [Some(info.angles_deg.len()), Some(h), Some(w), Some(3)];
+    let wi = artifact.array_shaped::<f32>("wi.npy", &directions)?;
+    let wo = artifact.array_shaped::<f32>("wo.npy", &directions)?;
+    let highlight = (highlight_deg / 90.0).sqrt();
+    let mut slices: Vec<Slice> = info
+        .angles_deg
+        .iter()
+        .map(|&angle_deg| Slice {
+            angle_deg,
+            mean: vec![0.0; pairs.len() * CELLS],
+            variance: vec![0.0; pairs.len() * CELLS],
+            pixels: vec![0; pairs.len() * CELLS],
+        })
+        .collect();
+    let mut measured = vec![vec![false; pairs.len()]; info.angles_deg.len()];
+    for (s, setting) in info.settings.iter().enumerate() {
+        let Some(p) =
+            pairs.iter().position(|p| p.excitation == setting.excitation && p.emission == setting.emission_nm)
+        else {
+            continue;
+        };
+        let a = info.angle_index[s];
+        measured[a][p] = true;
+        let (wi, wo) = (wi.rows(a..a + 1), wo.rows(a..a + 1));
+        let (v, var, ok) = (value.rows(s..s + 1), variance.rows(s..s + 1), valid.rows(s..s + 1));
+        let slice = &mut slices[a];
+        for px in 0..h * w {
+            if ok[px] == 0 {
+                continue;
+            }
+            let direction = |d: &[f32]| [d[3 * px] as f64, d[3 * px + 1] as f64, d[3 * px + 2] as f64];
+            let c = Parameterization::Rusinkiewicz.coordinates(direction(wi), direction(wo));
+            if c[0] < highlight || !c.iter().all(|x| x.is_finite()) {
+                continue;
+            }
+            let cell = (c[0] * THETA_H_CELLS as f64).min(THETA_H_CELLS as f64 - 1.0) as usize * PHI_D_CELLS
+                + (c[2] * PHI_D_CELLS as f64).min(PHI_D_CELLS as f64 - 1.0) as usize;
+            let i = p * CELLS + cell;
+            slice.mean[i] += v[px] as f64;
+            slice.variance[i] += var[px] as f64;
+            slice.pixels[i] += 1;
+        }
+        value.release_rows(s..s + 1);
+        variance.release_rows(s..s + 1);
+        valid.release_rows(s..s + 1);
+    }
+    if let Some((a, p)) = measured.iter().enumerate().find_map(|(a, m)| m.iter().position(|x| !x).map(|p| (a, p))) {
+        return Err(StageError::Input {
+            port: port.into(),
+            message: format!(
+                "angle {}° has no setting of pair {}, which every angle must measure to be compared: \
+                 connect the samples of the pairs in `pairs`",
+                info.angles_deg[a],
+                pairs[p].label()
+            ),
+        });
+    }
+    for slice in &mut slices {
+        for i in 0..slice.mean.len() {
+            let n = slice.pixels[i] as f64;
+            if n > 0.0 {
+                slice.mean[i] /= n;
+                slice.variance[i] /= n * n;
+            }
+        }
+    }
+    Ok(slices)
+}
+
+pub struct ChooseAngles;
+
+impl StageKind for ChooseAngles {
+    const KIND: &'static str = "choose_angles";
+    const VERSION: u32 = 1;
+    const DESCRIPTION: &'static str =
+        "Chooses the turntable angles to capture next where the measured slices predict the largest interpolation error.";
+    type Params = ChooseAnglesParams;
+
+    fn inputs() -> Vec<Port> {
+        vec![
+            Port::new("dense", "samples", "calibrated samples of the dense angles (every pair)"),
+            Port::new("pairs", "pairs", "the pairs every angle measures (from select_pairs)"),
+            Port::new("measured", "samples", "calibrated samples of the angles measured since (earlier rounds)")
+                .optional(),
+        ]
+    }
+    fn outputs() -> Vec<Port> {
+        vec![Port::new("angles", "angles", "angles.json: the angles to capture next, why, and the predicted error")]
+    }
+
+    fn run(params: &ChooseAnglesParams, inputs: &Inputs, _ctx: &dyn Context) -> Result<Outputs, StageError> {
+        let pairs: PairList = inputs.get("pairs")?.json("pairs.json")?;
+        let mut slices = slices_of(inputs.get("dense")?, "dense", &pairs.pairs, params.highlight_deg)?;
+        if let Some(measured) = inputs.optional("measured") {
+            slices.extend(slices_of(measured, "measured", &pairs.pairs, params.highlight_deg)?);
+        }
+        slices.sort_by(|a, b| a.angle_deg.total_cmp(&b.angle_deg));
+        if let Some(twice) = slices.windows(2).find(|w| w[0].angle_deg == w[1].angle_deg) {
+            return Err(StageError::Input {
+                port: "measured".into(),
+                message: format!("angle {}° is measured twice: connect each angle's samples once", twice[0].angle_deg),
+            });
+        }
+        let plan = plan(&slices, params);
+        let mut outputs = Outputs::default()
+            .with("angles", Artifact::new("angles").with_json("angles.json", &plan))
+            .metric("angles_chosen", plan.angles_deg.len() as f64)
+            .metric("angles_measured", plan.measured_deg.len() as f64)
+            .metric("stopped", if plan.stopped { 1.0 } else { 0.0 });
+        if let Some(before) = plan.predicted_rel_rmse_before {
+            outputs = outputs.metric("predicted_rel_rmse_before", before);
+        }
+        if let Some(after) = plan.steps.last().and_then(|s| s.predicted_rel_rmse_after) {
+            outputs = outputs.metric("predicted_rel_rmse_after", after);
+        }
+        Ok(outputs)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Slices of a profile f(α, cell) sampled without noise at the given angles.
+    fn slices(angles: &[f64], f: impl Fn(f64, usize) -> f64) -> Vec<Slice> {
+        angles
+            .iter()
+            .map(|&a| Slice {
+                angle_deg: a,
+                mean: (0..CELLS).map(|c| f(a, c)).collect(),
+                variance: vec![0.0; CELLS],
+                pixels: vec![100; CELLS],
+            })
+            .collect()
+    }
+
+    fn params() -> ChooseAnglesParams {
+        ChooseAnglesParams { per_round: 40, target_rel_rmse: 1e-9, ..Default::default() }
+    }
+
+    #[test]
+    fn the_curvature_of_a_parabola_is_recovered_from_three_slices() {
+        // f = 1 + q·(α − 60)²: relative to f(60) = 1 the curvature is exactly 2q.
+        let q = 1e-5;
+        let s = slices(&[50.0, 60.0, 75.0], |a, _| 1.0 + q * (a - 60.0).powi(2));
+        let kappa = curvatures(&s)[1].unwrap();
+        // The level is the RMS of the three slices, not f(60).
+        let level = ((1.0f64 + (1.0 + 100.0 * q).powi(2) + (1.0 + 225.0 * q).powi(2)) / 3.0).sqrt();
+        assert!((kappa - 2.0 * q / level).abs() < 1e-12 * q, "κ = {kappa}, expected {}", 2.0 * q / level);
+    }
+
+    #[test]
+    fn noise_alone_is_not_taken_for_curvature() {
+        // A flat profile under Gaussian noise of the variance each cell states, over 20 pairs'
+        // cells. Without the noise subtracted, κ would be √1.5·σ/(½·20·20) (the variance of
+        // b − (a + c)/2); with it, what is left is the sampling scatter of 2,560 squared
+        // residuals, a few per cent of that variance.
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        let sigma = 0.01;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let noise = Normal::new(0.0, sigma).unwrap();
+        let cells = 20 * CELLS;
+        let s: Vec<Slice> = [40.0, 60.0, 80.0]
+            .iter()
+            .map(|&a| Slice {
+                angle_deg: a,
+                mean: (0..cells).map(|_| 1.0 + noise.sample(&mut rng)).collect(),
+                variance: vec![sigma * sigma; cells],
+                pixels: vec![100; cells],
+            })
+            .collect();
+        let kappa = curvatures(&s)[1].unwrap();
+        let uncorrected = 1.5f64.sqrt() * sigma / 200.0;
+        // Measured 0.0 here (the scatter fell below the expected variance, clamped at 0); a
+        // 2σ scatter would leave √(0.056)·uncorrected = 0.24 of it.
+        assert!(kappa < 0.3 * uncorrected, "κ = {kappa}, {:.2} of the uncorrected {uncorrected}", kappa / uncorrected);
+    }
+
+    #[test]
+    fn predicted_error_falls_with_every_angle_chosen() {
+        // A profile curving hard at large angles (a Fresnel-like rise) and gently elsewhere.
+        let f = |a: f64, c: usize| 1.0 + 0.1 * (c % 7) as f64 + 0.3 * (a / 150.0).powi(6);
+        let s = slices(&[20.0, 40.0, 70.0, 110.0, 130.0], f);
+        let plan = plan(&s, &params());
+        let errors: Vec<f64> = plan.steps.iter().map(|s| s.predicted_rel_rmse_after.unwrap()).collect();
+        assert!(errors.len() >= 5, "only {} angles chosen", errors.len());
+        let before = plan.predicted_rel_rmse_before.unwrap();
+        assert!(errors[0] < before);
+        for w in errors.windows(2) {
+            assert!(w[1] <= w[0], "predicted error rose: {errors:?}");
+        }
+        // The steep end is refined first: the range end the fill would hold flat from 130°, then
+        // the widest gap where f bends (70–110°), never the flat low angles.
+        assert_eq!(plan.angles_deg[0], 150.0, "{:?}", plan.angles_deg);
+        let first: Vec<f64> = plan.angles_deg.iter().take(3).copied().collect();
+        assert!(first.iter().all(|a| *a > 70.0), "first angles {first:?} are not where f bends most");
+    }
+
+    #[test]
+    fn the_plan_stops_at_the_target_and_says_so() {
+        let f = |a: f64, _| 1.0 + 0.3 * (a / 150.0).powi(4);
+        let s = slices(&[0.0, 40.0, 80.0, 120.0, 150.0], f);
+        let before = plan(&s, &params()).predicted_rel_rmse_before.unwrap();
+        // A target above the present prediction: nothing to measure.
+        let done = plan(&s, &ChooseAnglesParams { target_rel_rmse: 1.01 * before, ..params() });
+        assert!(done.angles_deg.is_empty() && done.stopped, "{done:?}");
+        assert!(done.why.contains("meets the target"), "{}", done.why);
+        // A target a quarter of it: some angles, and the last prediction meets it.
+        let target = 0.25 * before;
+        let some = plan(&s, &ChooseAnglesParams { target_rel_rmse: target, ..params() });
+        let last = some.steps.last().unwrap().predicted_rel_rmse_after.unwrap();
+        assert!(last <= target && some.stopped, "{some:?}");
+        let previous = some.steps.iter().rev().nth(1).map_or(before, |s| s.predicted_rel_rmse_after.unwrap());
+        assert!(previous > target, "the plan went on past the target");
+    }
+
+    #[test]
+    fn without_enough_slices_the_angles_spread_out_from_what_was_measured() {
+        let s = slices(&[70.0], |_, _| 1.0);
+        let plan = plan(&s, &ChooseAnglesParams { per_round: 3, ..params() });
+        // 150° is 80° from 70°, 0° is 70°; then 110° (40° from both) beats 35°.
+        assert_eq!(plan.angles_deg, vec![150.0, 0.0, 110.0]);
+        assert!(plan
+            .steps
+            .iter()
+            .all(|s| s.reason == "farthest_from_measured" && s.predicted_rel_rmse_after.is_none()));
+        assert_eq!(plan.predicted_rel_rmse_before, None);
+        assert!(!plan.stopped);
+    }
+
+    #[test]
+    fn no_angle_is_chosen_closer_than_the_minimum_gap() {
+        let f = |a: f64, _| 1.0 + 0.5 * (a / 150.0).powi(3);
+        let angles: Vec<f64> = (0..=15).map(|i| i as f64 * 10.0).collect();
+        let plan = plan(&slices(&angles, f), &ChooseAnglesParams { min_gap_deg: 5.0, ..params() });
+        let mut all = angles.clone();
+        all.extend(&plan.angles_deg);
+        all.sort_by(f64::total_cmp);
+        assert!(all.windows(2).all(|w| w[1] - w[0] >= 5.0 - 1e-9), "{all:?}");
+        assert!(plan.stopped && plan.why.contains("narrower"), "{}", plan.why);
+    }
+}

@@ -1,0 +1,57 @@
+//! `pipelines/active.toml` end to end (at 32²): rounds of `choose_angles` → capture → merge →
+//! calibrate, joined by `concat_samples`, then reconstruction. What it must do: choose angles
+//! that were not measured, join every round's angles into the reconstruction, re-acquire nothing
+//! on a rerun, and stop (an empty round) when the target is met.
+
+mod common;
+use common::{active_job_args, events, stderr, Workspace};
+
+fn run(ws: &Workspace, extra: &[&str]) -> std::collections::BTreeMap<String, serde_json::Value> {
+    let mut args = active_job_args("store");
+    args.extend(extra.iter().map(|s| s.to_string()));
+    let out =
+        std::process::Command::new(env!("CARGO_BIN_EXE_pipeline")).args(&args).current_dir(ws.path()).output().unwrap();
+    assert!(out.status.success(), "{}", stderr(&out));
+    events(&String::from_utf8_lossy(&out.stdout))
+}
+
+fn metric(e: &std::collections::BTreeMap<String, serde_json::Value>, stage: &str, name: &str) -> f64 {
+    e[stage]["metrics"][name].as_f64().unwrap_or_else(|| panic!("{stage}.{name} missing: {}", e[stage]))
+}
+
+#[test]
+fn rounds_choose_new_angles_join_them_and_rerun_from_the_store() {
+    let ws = Workspace::new();
+    let first = run(&ws, &[]);
+    // Round 1 has one dense angle to go on: it spreads out; later rounds estimate the error.
+    assert_eq!(metric(&first, "plan1", "angles_chosen"), 4.0);
+    assert!(first["plan1"]["metrics"].get("predicted_rel_rmse_before").is_none());
+    let mut chosen = 0.0;
+    for r in 2..=4 {
+        let plan = format!("plan{r}");
+        let (before, after) =
+            (metric(&first, &plan, "predicted_rel_rmse_before"), metric(&first, &plan, "predicted_rel_rmse_after"));
+        assert!(after < before, "{plan}: predicted error {before} → {after} did not fall");
+        assert_eq!(metric(&first, &format!("sparse{r}"), "angles"), metric(&first, &plan, "angles_chosen"));
+        chosen += metric(&first, &plan, "angles_chosen");
+    }
+    // Every round's angles reach the reconstruction, none twice (concat_samples refuses repeats).
+    assert_eq!(metric(&first, "joined4", "angles"), 4.0 + chosen);
+    let speedup = metric(&first, "reconstructed", "acquisition_speedup");
+    // Measured 17.7–24× at 128² (README "Choosing the angles"): one dense angle, 16 sparse.
+    assert!(speedup > 15.0, "speed-up {speedup} against a 31-angle dense capture");
+    let again = run(&ws, &[]);
+    assert_eq!(again["summary"]["ran"], 0, "a rerun must re-acquire and recompute nothing: {}", again["summary"]);
+}
+
+#[test]
+fn a_plan_that_meets_its_target_captures_nothing_and_the_rest_still_runs() {
+    let ws = Workspace::new();
+    let e = run(&ws, &["--set", "plan2.target_rel_rmse=0.9"]);
+    assert_eq!(metric(&e, "plan2", "angles_chosen"), 0.0);
+    assert_eq!(metric(&e, "plan2", "stopped"), 1.0);
+    assert_eq!(metric(&e, "sparse2", "frames"), 0.0);
+    assert_eq!(metric(&e, "joined2", "angles"), 4.0, "the empty round adds no angle");
+    let warned = e["sparse2_calibrated"]["warnings"].to_string();
+    assert!(warned.contains("no settings"), "calibrating an empty round must say so: {warned}");
+}
