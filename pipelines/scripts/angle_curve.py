@@ -109,9 +109,7 @@ PLAN = """
 [stage.plan{r}]
 kind = "choose_angles"
 inputs = {{ dense = "calibrated", pairs = "select"{measured} }}
-range_deg = [0.0, 150.0]
-per_round = 4
-target_rel_rmse = 0.004
+{settings}
 """
 
 TAIL = """
@@ -131,11 +129,15 @@ highlight = "auto"
 """
 
 
+PLAN_SETTINGS = {"range_deg": "[0.0, 150.0]", "per_round": "4", "target_rel_rmse": "0.004"}
+
+
 def active(material, rounds):
     text = HEADER.format(material=material) + COMMON.format(material=material)
     for r in range(1, rounds + 1):
         measured = "" if r == 1 else ', measured = "%s"' % ("sparse1_calibrated" if r == 2 else "joined%d" % (r - 1))
-        text += PLAN.format(r=r, measured=measured)
+        settings = "\n".join("%s = %s" % kv for kv in PLAN_SETTINGS.items())
+        text += PLAN.format(r=r, measured=measured, settings=settings)
         text += SPARSE.format(
             name="sparse%d" % r, material=material, seed=r + 2, angles_input=', angles = "plan%d"' % r, angles_param=""
         )
@@ -191,7 +193,12 @@ def main():
     parser.add_argument("--store", default=os.path.join(ROOT, "target", "angle_curve_store"))
     parser.add_argument("--binary", default=os.path.join(ROOT, "target", "release", "pipeline"))
     parser.add_argument("--write-pipeline", action="store_true")
+    parser.add_argument("--plan", default="", help="choose_angles parameters, e.g. 'highlight_deg = 20.0; per_round = 2'")
+    parser.add_argument("--fixed", action=argparse.BooleanOptionalAction, default=True, help="also the fixed grids")
     args = parser.parse_args()
+    for setting in filter(None, (p.strip() for p in args.plan.split(";"))):
+        key, value = (x.strip() for x in setting.split("=", 1))
+        PLAN_SETTINGS[key] = value
     if args.write_pipeline:
         with open(os.path.join(ROOT, "pipelines", "active.toml"), "w") as f:
             f.write(active("fluorescent_yellow", 4))
@@ -204,7 +211,7 @@ def main():
     with tempfile.TemporaryDirectory() as directory:
         for material in args.materials.split(","):
             for r in rounds:
-                for strategy in ("chosen", "fixed grid"):
+                for strategy in ("chosen", "fixed grid") if args.fixed else ("chosen",):
                     name = "%s_%s_%d" % (material, strategy.replace(" ", "_"), r)
                     if strategy == "chosen":
                         m = run(args.binary, args.store, active(material, r), directory, name)

@@ -25,8 +25,10 @@
 //!   one (range ends first), and `angles.json` says so.
 //!
 //! Only the pairs that every angle measures (`pairs`, e.g. from `select_pairs`) are compared, and
-//! cells within `highlight_deg` of the specular direction are left out: resample's fitted
-//! highlight lobe represents them, not the interpolation. A sequence of rounds (choose → capture
+//! cells within `highlight_deg` (20°) of the specular direction are left out: resample's fitted
+//! highlight lobe represents them, not the interpolation. A gap's error weighs by the share of
+//! (θ_h, φ_d) cells the angles in it reach (from the rig's geometry: 0.9 near α = 0, 0.15 at
+//! 150°, where the limb stops θ_h at 90° − θ_d), as the BRRDF's error sums over its cells. A sequence of rounds (choose → capture
 //! → merge → calibrate → choose …, joined by `concat_samples`) is an ordinary DAG: every step is
 //! cached, and a rerun re-acquires nothing.
 
@@ -60,7 +62,9 @@ pub struct ChooseAnglesParams {
     pub per_round: usize,
     /// Stop when the predicted relative RMSE of the interpolation across angles is at most this.
     pub target_rel_rmse: f64,
-    /// Cells whose half vector is within this of the normal are left out (the highlight lobe's).
+    /// Cells whose half vector is within this of the normal are left out: resample's fitted lobe
+    /// represents the highlight, and its tail, not the interpolation, would set the error there
+    /// (a clear coat's GGX lobe of α = 0.03 still outshines the diffuse term at θ_h = 15°).
     pub highlight_deg: f64,
 }
 
@@ -72,7 +76,7 @@ impl Default for ChooseAnglesParams {
             min_gap_deg: 5.0,
             per_round: 4,
             target_rel_rmse: 0.005,
-            highlight_deg: 5.0,
+            highlight_deg: 20.0,
         }
     }
 }
@@ -193,15 +197,90 @@ impl Gap {
     }
 }
 
+/// The share of the (θ_h, φ_d) cells each candidate angle reaches (on the turntable's step from
+/// the range's low end): a gap's error weighs in the BRRDF's error by the cells it spans.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Coverage {
+    pub low_deg: f64,
+    pub step_deg: f64,
+    pub share: Vec<f64>,
+}
+
+impl Coverage {
+    /// Every angle reaches every cell (for models without geometry).
+    pub fn uniform(params: &ChooseAnglesParams) -> Coverage {
+        let n = ((params.range_deg[1] - params.range_deg[0]) / params.step_deg).floor() as usize + 1;
+        Coverage { low_deg: params.range_deg[0], step_deg: params.step_deg, share: vec![1.0; n] }
+    }
+
+    /// From the rig's geometry: the cells outside the highlight that at least `MIN_PIXELS` of
+    /// the sphere's pixels (sampled on a grid of at most 64 a side) reach at each candidate.
+    pub fn of_rig(setup: &crate::acquisition::geometry::Setup, params: &ChooseAnglesParams) -> Coverage {
+        let mut coverage = Coverage::uniform(params);
+        let stride = (setup.width.max(setup.height) / 64).max(1);
+        let highlight = (params.highlight_deg / 90.0).sqrt();
+        let scale = (stride * stride) as u32;
+        for (i, share) in coverage.share.iter_mut().enumerate() {
+            let angle = params.range_deg[0] + i as f64 * params.step_deg;
+            let mut pixels = vec![0u32; CELLS];
+            for v in (0..setup.height).step_by(stride) {
+                for u in (0..setup.width).step_by(stride) {
+                    let Some(sample) = setup.pixel(u, v, angle) else { continue };
+                    if sample.wi[2] <= 0.0 || sample.wo[2] <= 0.0 {
+                        continue;
+                    }
+                    let c = Parameterization::Rusinkiewicz.coordinates(sample.wi, sample.wo);
+                    if let Some(cell) = cell_of(c, highlight) {
+                        pixels[cell] += scale;
+                    }
+                }
+            }
+            // The cells wholly or partly outside the highlight.
+            let first_row = (highlight * THETA_H_CELLS as f64).floor() as usize;
+            let all = (THETA_H_CELLS - first_row) * PHI_D_CELLS;
+            let reached = pixels.iter().filter(|&&n| n >= MIN_PIXELS).count();
+            *share = reached as f64 / all as f64;
+        }
+        // At α = 0, θ_d = 0 and φ_d is undefined: that slice stands for every φ_d (its one strip
+        // of φ_d cells is an artefact of the coordinates), so it counts as the next candidate's.
+        if coverage.low_deg == 0.0 && coverage.share.len() > 1 {
+            coverage.share[0] = coverage.share[1];
+        }
+        coverage
+    }
+
+    /// The mean share over [from, to] (the candidates in it, and its ends).
+    fn mean_over(&self, from: f64, to: f64) -> f64 {
+        let at = |a: f64| {
+            let i = ((a - self.low_deg) / self.step_deg).round().max(0.0) as usize;
+            self.share[i.min(self.share.len() - 1)]
+        };
+        let inner =
+            (0..self.share.len()).map(|i| self.low_deg + i as f64 * self.step_deg).filter(|a| *a > from && *a < to);
+        let (sum, n) = inner.chain([from, to]).fold((0.0, 0), |(s, n), a| (s + at(a), n + 1));
+        sum / n as f64
+    }
+}
+
+/// The cell of unit-cube Rusinkiewicz coordinates, None within the highlight.
+fn cell_of(c: [f64; 3], highlight: f64) -> Option<usize> {
+    if c[0] < highlight || !c.iter().all(|x| x.is_finite()) {
+        return None;
+    }
+    let theta_h = (c[0] * THETA_H_CELLS as f64).min(THETA_H_CELLS as f64 - 1.0) as usize;
+    Some(theta_h * PHI_D_CELLS + (c[2] * PHI_D_CELLS as f64).min(PHI_D_CELLS as f64 - 1.0) as usize)
+}
+
 /// The model of the interpolation error, once the data can estimate it.
 #[derive(Debug, Clone, PartialEq)]
 struct ErrorModel {
     gaps: Vec<Gap>,
     range: [f64; 2],
+    coverage: Coverage,
 }
 
 impl ErrorModel {
-    fn estimate(slices: &[Slice], range: [f64; 2]) -> Option<ErrorModel> {
+    fn estimate(slices: &[Slice], range: [f64; 2], coverage: &Coverage) -> Option<ErrorModel> {
         let kappa = curvatures(slices);
         let known: Vec<(usize, f64)> = kappa.iter().enumerate().filter_map(|(j, k)| k.map(|k| (j, k))).collect();
         if known.is_empty() {
@@ -233,19 +312,29 @@ impl ErrorModel {
             let kind = GapKind::Beyond { slope, curvature: at(n - 1), end_is_low: false };
             gaps.push(Gap { from: last, to: range[1], kind });
         }
-        Some(ErrorModel { gaps, range })
+        Some(ErrorModel { gaps, range, coverage: coverage.clone() })
+    }
+
+    /// A gap's share of the squared error: its contribution per cell times the cells it spans.
+    fn weighted(&self, gap: &Gap) -> f64 {
+        gap.contribution() * self.coverage.mean_over(gap.from, gap.to)
     }
 
     fn predicted_rel_rmse(&self) -> f64 {
-        let total: f64 = self.gaps.iter().map(Gap::contribution).sum();
-        (total / (self.range[1] - self.range[0])).sqrt()
+        let total: f64 = self.gaps.iter().map(|g| self.weighted(g)).sum();
+        let cells: f64 = self.gaps.iter().map(|g| g.width() * self.coverage.mean_over(g.from, g.to)).sum();
+        if cells > 0.0 {
+            (total / cells).sqrt()
+        } else {
+            0.0
+        }
     }
 
     /// Measures one more angle in the gap contributing most that can take one: the angle, and
     /// the gap it splits. None when no gap can.
     fn split_worst(&mut self, params: &ChooseAnglesParams) -> Option<(f64, [f64; 2])> {
         let mut order: Vec<usize> = (0..self.gaps.len()).collect();
-        order.sort_by(|&a, &b| self.gaps[b].contribution().total_cmp(&self.gaps[a].contribution()));
+        order.sort_by(|&a, &b| self.weighted(&self.gaps[b]).total_cmp(&self.weighted(&self.gaps[a])));
         for g in order {
             let gap = self.gaps[g];
             if gap.contribution() <= 0.0 {
@@ -312,9 +401,9 @@ fn farthest_from(measured: &[f64], params: &ChooseAnglesParams) -> Option<(f64, 
 }
 
 /// The plan for this round from the measured slices (sorted by angle, distinct).
-pub fn plan(slices: &[Slice], params: &ChooseAnglesParams) -> AnglePlan {
+pub fn plan(slices: &[Slice], coverage: &Coverage, params: &ChooseAnglesParams) -> AnglePlan {
     let mut measured: Vec<f64> = slices.iter().map(|s| s.angle_deg).collect();
-    let mut model = ErrorModel::estimate(slices, params.range_deg);
+    let mut model = ErrorModel::estimate(slices, params.range_deg, coverage);
     let before = model.as_ref().map(ErrorModel::predicted_rel_rmse);
     let mut steps = vec![];
     let why = loop {
@@ -393,11 +482,7 @@ fn slices_of(artifact: &Artifact, port: &str, pairs: &[Pair], highlight_deg: f64
             }
             let direction = |d: &[f32]| [d[3 * px] as f64, d[3 * px + 1] as f64, d[3 * px + 2] as f64];
             let c = Parameterization::Rusinkiewicz.coordinates(direction(wi), direction(wo));
-            if c[0] < highlight || !c.iter().all(|x| x.is_finite()) {
-                continue;
-            }
-            let cell = (c[0] * THETA_H_CELLS as f64).min(THETA_H_CELLS as f64 - 1.0) as usize * PHI_D_CELLS
-                + (c[2] * PHI_D_CELLS as f64).min(PHI_D_CELLS as f64 - 1.0) as usize;
+            let Some(cell) = cell_of(c, highlight) else { continue };
             let i = p * CELLS + cell;
             slice.mean[i] += v[px] as f64;
             slice.variance[i] += var[px] as f64;
@@ -464,7 +549,8 @@ impl StageKind for ChooseAngles {
                 message: format!("angle {}° is measured twice: connect each angle's samples once", twice[0].angle_deg),
             });
         }
-        let plan = plan(&slices, params);
+        let setup = inputs.get("dense")?.json::<CalibrationInfo>("calibration.json")?.setup;
+        let plan = plan(&slices, &Coverage::of_rig(&setup, params), params);
         let mut outputs = Outputs::default()
             .with("angles", Artifact::new("angles").with_json("angles.json", &plan))
             .metric("angles_chosen", plan.angles_deg.len() as f64)
@@ -545,7 +631,7 @@ mod tests {
         // A profile curving hard at large angles (a Fresnel-like rise) and gently elsewhere.
         let f = |a: f64, c: usize| 1.0 + 0.1 * (c % 7) as f64 + 0.3 * (a / 150.0).powi(6);
         let s = slices(&[20.0, 40.0, 70.0, 110.0, 130.0], f);
-        let plan = plan(&s, &params());
+        let plan = plan(&s, &Coverage::uniform(&params()), &params());
         let errors: Vec<f64> = plan.steps.iter().map(|s| s.predicted_rel_rmse_after.unwrap()).collect();
         assert!(errors.len() >= 5, "only {} angles chosen", errors.len());
         let before = plan.predicted_rel_rmse_before.unwrap();
@@ -564,14 +650,15 @@ mod tests {
     fn the_plan_stops_at_the_target_and_says_so() {
         let f = |a: f64, _| 1.0 + 0.3 * (a / 150.0).powi(4);
         let s = slices(&[0.0, 40.0, 80.0, 120.0, 150.0], f);
-        let before = plan(&s, &params()).predicted_rel_rmse_before.unwrap();
+        let before = plan(&s, &Coverage::uniform(&params()), &params()).predicted_rel_rmse_before.unwrap();
         // A target above the present prediction: nothing to measure.
-        let done = plan(&s, &ChooseAnglesParams { target_rel_rmse: 1.01 * before, ..params() });
+        let done =
+            plan(&s, &Coverage::uniform(&params()), &ChooseAnglesParams { target_rel_rmse: 1.01 * before, ..params() });
         assert!(done.angles_deg.is_empty() && done.stopped, "{done:?}");
         assert!(done.why.contains("meets the target"), "{}", done.why);
         // A target a quarter of it: some angles, and the last prediction meets it.
         let target = 0.25 * before;
-        let some = plan(&s, &ChooseAnglesParams { target_rel_rmse: target, ..params() });
+        let some = plan(&s, &Coverage::uniform(&params()), &ChooseAnglesParams { target_rel_rmse: target, ..params() });
         let last = some.steps.last().unwrap().predicted_rel_rmse_after.unwrap();
         assert!(last <= target && some.stopped, "{some:?}");
         let previous = some.steps.iter().rev().nth(1).map_or(before, |s| s.predicted_rel_rmse_after.unwrap());
@@ -581,7 +668,7 @@ mod tests {
     #[test]
     fn without_enough_slices_the_angles_spread_out_from_what_was_measured() {
         let s = slices(&[70.0], |_, _| 1.0);
-        let plan = plan(&s, &ChooseAnglesParams { per_round: 3, ..params() });
+        let plan = plan(&s, &Coverage::uniform(&params()), &ChooseAnglesParams { per_round: 3, ..params() });
         // 150° is 80° from 70°, 0° is 70°; then 110° (40° from both) beats 35°.
         assert_eq!(plan.angles_deg, vec![150.0, 0.0, 110.0]);
         assert!(plan
@@ -593,10 +680,26 @@ mod tests {
     }
 
     #[test]
+    fn the_rig_reaches_fewer_cells_the_wider_light_and_camera_are_apart() {
+        // Near α = 0 the half vector sweeps the whole visible sphere; at 150° the limb stops it
+        // at θ_h ≤ 90° − θ_d = 15° (a little more: the camera is 600 mm away, not at infinity).
+        // Measured on 64², cells beyond the default 20° highlight: 1.00 at 2.5°, 0.14 at 150°.
+        let coverage = Coverage::of_rig(&crate::acquisition::geometry::Setup::new(64, 64), &params());
+        let (low, high) = (coverage.share[1], *coverage.share.last().unwrap());
+        assert!(low > 0.85 && high < 0.2 && high > 0.1, "share at 2.5°: {low}, at 150°: {high}");
+        assert_eq!(coverage.share[0], coverage.share[1], "α = 0 stands for every φ_d");
+        assert!(coverage.share.windows(2).filter(|w| w[1] > w[0] + 0.05).count() == 0, "{:?}", coverage.share);
+    }
+
+    #[test]
     fn no_angle_is_chosen_closer_than_the_minimum_gap() {
         let f = |a: f64, _| 1.0 + 0.5 * (a / 150.0).powi(3);
         let angles: Vec<f64> = (0..=15).map(|i| i as f64 * 10.0).collect();
-        let plan = plan(&slices(&angles, f), &ChooseAnglesParams { min_gap_deg: 5.0, ..params() });
+        let plan = plan(
+            &slices(&angles, f),
+            &Coverage::uniform(&params()),
+            &ChooseAnglesParams { min_gap_deg: 5.0, ..params() },
+        );
         let mut all = angles.clone();
         all.extend(&plan.angles_deg);
         all.sort_by(f64::total_cmp);
