@@ -45,6 +45,9 @@ pub fn plan(target: &Target, recapture: &[String], registry: &Registry) -> Resul
             kind,
             crate::plan::reasons_text(&e.reasons)
         );
+        if let Some(preview) = &e.preview {
+            println!("{:width$}  → {preview}", "");
+        }
     }
     let count = |v: Verdict| evaluations.iter().filter(|e| e.verdict == v).count();
     println!(

@@ -31,6 +31,8 @@ pub struct Evaluation {
     pub key: Option<String>,
     pub record: Option<ActionRecord>,
     pub reasons: Vec<Reason>,
+    /// What a stage that will run would do, as its kind says from its stored inputs.
+    pub preview: Option<String>,
 }
 
 /// Why a stage will run (or may): each difference from the last run of the same file, as
@@ -137,7 +139,7 @@ pub fn evaluate(
         }
         let evaluation = if !waiting_on.is_empty() {
             reasons.push(Reason::WaitsFor { stages: waiting_on });
-            Evaluation { verdict: Verdict::Depends, key: None, record: None, reasons }
+            Evaluation { verdict: Verdict::Depends, key: None, record: None, reasons, preview: None }
         } else {
             match node_key(node, &inputs, &file_cache) {
                 Err(message) => Evaluation {
@@ -145,6 +147,7 @@ pub fn evaluate(
                     key: None,
                     record: None,
                     reasons: vec![Reason::CannotKey { message }],
+                    preview: None,
                 },
                 Ok(keyed) => {
                     let recapture_asked = recapture.contains(&node.label);
@@ -154,6 +157,7 @@ pub fn evaluate(
                             key: Some(keyed.key),
                             record: Some(record),
                             reasons: vec![],
+                            preview: None,
                         },
                         None => {
                             if recapture_asked {
@@ -161,7 +165,14 @@ pub fn evaluate(
                                 reasons.insert(0, Reason::RecomputeAsked { source });
                             }
                             explain_miss(&mut reasons, node, previous, &inputs, &keyed);
-                            Evaluation { verdict: Verdict::WillRun, key: Some(keyed.key), record: None, reasons }
+                            let preview = preview(store, node, &inputs);
+                            Evaluation {
+                                verdict: Verdict::WillRun,
+                                key: Some(keyed.key),
+                                record: None,
+                                reasons,
+                                preview,
+                            }
                         }
                     }
                 }
@@ -172,6 +183,16 @@ pub fn evaluate(
     let _ = file_cache.save();
     store.save_stamp_caches();
     evaluations.into_iter().map(|e| e.expect("every node evaluated in order")).collect()
+}
+
+/// The kind's sentence about what it would do with its stored inputs (None if one cannot be read).
+fn preview(store: &Store, node: &crate::executor::Node, inputs: &[(String, ObjectRef)]) -> Option<String> {
+    let mut artifacts = BTreeMap::new();
+    for (port, object) in inputs {
+        artifacts.insert(port.clone(), crate::store_output::load_artifact(store, object).ok()?);
+    }
+    let stage = node.stage();
+    stage.kind.preview(&stage.params, &stage_api::Inputs { artifacts })
 }
 
 /// Differences of kind, version, code and parameters against the previous run.

@@ -55,3 +55,26 @@ fn a_plan_that_meets_its_target_captures_nothing_and_the_rest_still_runs() {
     let warned = e["sparse2_calibrated"]["warnings"].to_string();
     assert!(warned.contains("no settings"), "calibrating an empty round must say so: {warned}");
 }
+
+#[test]
+fn plan_says_what_the_next_capture_would_measure_and_why() {
+    let ws = Workspace::new();
+    let planned = run(&ws, &["--only", "plan2"]);
+    assert_eq!(metric(&planned, "plan2", "angles_chosen"), 4.0);
+    let mut args = active_job_args("store");
+    args[0] = "plan".into();
+    args.retain(|a| a != "--json");
+    let out =
+        std::process::Command::new(env!("CARGO_BIN_EXE_pipeline")).args(&args).current_dir(ws.path()).output().unwrap();
+    assert!(out.status.success(), "{}", stderr(&out));
+    let text = String::from_utf8_lossy(&out.stdout);
+    let lines: Vec<&str> = text.lines().collect();
+    let at = lines.iter().position(|l| l.starts_with("sparse2 ")).unwrap_or_else(|| panic!("{text}"));
+    assert!(lines[at].contains("will run"), "{}", lines[at]);
+    let preview = lines[at + 1].trim();
+    assert!(preview.starts_with("→ captures 5 pairs at 4 angles:"), "{preview}");
+    assert!(preview.contains("largest predicted error") && preview.contains("predicted relative RMSE"), "{preview}");
+    // Nothing measured yet for round 3: its capture waits, with nothing to preview.
+    let round3 = lines.iter().position(|l| l.starts_with("sparse3 ")).unwrap();
+    assert!(lines[round3].contains("may run") && !lines[round3 + 1].trim().starts_with('→'), "{}", lines[round3]);
+}

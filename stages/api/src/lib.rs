@@ -218,6 +218,11 @@ pub trait StageKind: Send + Sync + 'static {
 
     fn inputs() -> Vec<Port>;
     fn outputs() -> Vec<Port>;
+    /// What a run with these inputs would do, in a sentence for `pipeline plan` (e.g. a capture
+    /// naming the angles a planning stage chose and why); None: nothing beyond the reasons.
+    fn preview(_params: &Self::Params, _inputs: &Inputs) -> Option<String> {
+        None
+    }
     /// The input ports of a stage with these parameters (the kind's fixed ports unless it says
     /// otherwise).
     fn input_ports(_params: &Self::Params) -> Vec<Port> {

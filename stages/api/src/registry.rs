@@ -37,6 +37,8 @@ pub trait DynKind: Send + Sync {
     fn exclusive_resources(&self, params: &ParsedParams) -> Vec<String>;
     fn job_resources(&self, params: &ParsedParams) -> JobResources;
     fn run(&self, params: &ParsedParams, inputs: &Inputs, ctx: &dyn Context) -> Result<Outputs, StageError>;
+    /// See [`crate::StageKind::preview`].
+    fn preview(&self, params: &ParsedParams, inputs: &Inputs) -> Option<String>;
 }
 
 struct Adapter<K> {
@@ -87,6 +89,9 @@ impl<K: StageKind> DynKind for Adapter<K> {
     }
     fn params_json(&self, params: &ParsedParams) -> serde_json::Value {
         serde_json::to_value(Self::typed(params)).expect("params serialize")
+    }
+    fn preview(&self, params: &ParsedParams, inputs: &Inputs) -> Option<String> {
+        K::preview(Self::typed(params), inputs)
     }
     fn code_fingerprint(&self) -> &'static str {
         self.code

@@ -301,6 +301,14 @@ impl StageKind for Capture {
             "a recorded dataset: dataset.json, frames/*.png (16-bit raw), truth/rates.npy, preview.png",
         )]
     }
+    fn preview(params: &CaptureParams, inputs: &Inputs) -> Option<String> {
+        let plan: AnglePlan = inputs.optional("angles")?.json("angles.json").ok()?;
+        let pairs = params.plan_pairs(inputs).map(|p| p.len()).unwrap_or(0);
+        Some(match plan.angles_deg.len() {
+            0 => format!("captures {}", plan.summary()),
+            n => format!("captures {pairs} pairs at {n} angles: {}", plan.summary()),
+        })
+    }
     fn role(params: &CaptureParams) -> Role {
         // Both are code: the simulator's (and the replay's) fingerprint joins the device identity.
         match params.device {

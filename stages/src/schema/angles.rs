@@ -38,3 +38,27 @@ pub struct AngleStep {
     /// the curvature estimated so far; null while it cannot be estimated.
     pub predicted_rel_rmse_after: Option<f64>,
 }
+
+impl AnglePlan {
+    /// The plan in one sentence: each angle with the gap it splits and why, the predicted error
+    /// before and after, and why the plan ended there.
+    pub fn summary(&self) -> String {
+        if self.angles_deg.is_empty() {
+            return format!("nothing: the plan chose no angles ({})", self.why);
+        }
+        let steps: Vec<String> = self
+            .steps
+            .iter()
+            .map(|s| {
+                let why = s.reason.replace('_', " ");
+                format!("{}° ({why}, between {}° and {}°)", s.angle_deg, s.gap_deg[0], s.gap_deg[1])
+            })
+            .collect();
+        let predicted =
+            match (self.predicted_rel_rmse_before, self.steps.last().and_then(|s| s.predicted_rel_rmse_after)) {
+                (Some(before), Some(after)) => format!("; predicted relative RMSE {before:.4} → {after:.4}"),
+                _ => String::new(),
+            };
+        format!("{}{predicted}; {}", steps.join(", "), self.why)
+    }
+}
