@@ -151,3 +151,104 @@ fn copy_rows<T: Element>(
     }
     out.finish()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::acquisition::geometry::Setup;
+    use crate::acquisition::spectra::Excitation;
+    use crate::schema::merge::Setting;
+    use stage_api::npy::Array;
+
+    /// Calibrated samples of 2×2 pixels: one setting per (angle, band), values angle + band/1000.
+    fn samples(angles: &[f64], bands: &[f64], hours: Option<f64>) -> Artifact {
+        let settings: Vec<(usize, Setting)> = (0..angles.len())
+            .flat_map(|a| {
+                bands.iter().map(move |&nm| {
+                    (a, Setting { angle_deg: angles[a], excitation: Excitation::Band(nm), emission_nm: nm })
+                })
+            })
+            .collect();
+        let value: Vec<f32> =
+            settings.iter().flat_map(|(_, s)| [(s.angle_deg + s.emission_nm / 1000.0) as f32; 4]).collect();
+        let n = value.len();
+        let info = CalibrationInfo {
+            units: "sr⁻¹".into(),
+            settings: settings.iter().map(|(_, s)| s.clone()).collect(),
+            angle_index: settings.iter().map(|(a, _)| *a).collect(),
+            angles_deg: angles.to_vec(),
+            setup: Setup::new(2, 2),
+            material: Some("spectralon".into()),
+            scale: vec![1.0; settings.len()],
+            crosstalk_ratio: vec![],
+            leak_coefficient: vec![0.25; settings.len()],
+            leak_without_diagonal: vec![],
+            rectified: vec![true; settings.len()],
+            passband_response: vec![],
+            acquisition_hours: hours,
+        };
+        let directions: Vec<f32> = angles.iter().flat_map(|&a| [a as f32; 12]).collect();
+        Artifact::new("samples")
+            .with_npy("value.npy", &Array::new(vec![settings.len(), 2, 2], value))
+            .with_npy("variance.npy", &Array::new(vec![settings.len(), 2, 2], vec![1e-6f32; n]))
+            .with_npy("valid.npy", &Array::new(vec![settings.len(), 2, 2], vec![1u8; n]))
+            .with_npy("wi.npy", &Array::new(vec![angles.len(), 2, 2, 3], directions.clone()))
+            .with_npy("wo.npy", &Array::new(vec![angles.len(), 2, 2, 3], directions))
+            .with_json("calibration.json", &info)
+    }
+
+    fn join(parts: Vec<(&str, Artifact)>) -> Result<Outputs, StageError> {
+        let mut inputs = Inputs::default();
+        for (port, artifact) in parts {
+            inputs.artifacts.insert(port.into(), artifact);
+        }
+        ConcatSamples::run(&ConcatParams {}, &inputs, &stage_api::TestContext)
+    }
+
+    #[test]
+    fn settings_angles_and_arrays_are_appended_in_input_name_order() {
+        let out = join(vec![
+            ("b", samples(&[90.0], &[500.0], Some(0.5))),
+            ("a", samples(&[10.0, 30.0], &[500.0, 600.0], Some(1.0))),
+        ])
+        .unwrap();
+        let joined = &out.artifacts["samples"];
+        let info: CalibrationInfo = joined.json("calibration.json").unwrap();
+        assert_eq!(info.angles_deg, vec![10.0, 30.0, 90.0]);
+        assert_eq!(info.angle_index, vec![0, 0, 1, 1, 2]);
+        assert_eq!(info.acquisition_hours, Some(1.5));
+        // Lists one input left short are padded with what an absent entry means.
+        assert_eq!(info.crosstalk_ratio, vec![0.0; 5]);
+        assert_eq!(info.leak_coefficient, vec![0.25; 5]);
+        assert_eq!(info.passband_response.len(), 5);
+        let value = joined.npy::<f32>("value.npy").unwrap();
+        assert_eq!(value.shape, vec![5, 2, 2]);
+        let firsts: Vec<f32> = value.data.chunks(4).map(|c| c[0]).collect();
+        assert_eq!(firsts, vec![10.5, 10.6, 30.5, 30.6, 90.5]);
+        let wi = joined.npy::<f32>("wi.npy").unwrap();
+        assert_eq!((wi.shape.clone(), wi.data[12 * 2]), (vec![3, 2, 2, 3], 90.0));
+        assert_eq!(out.metrics["angles"], 3.0);
+    }
+
+    #[test]
+    fn an_empty_round_adds_nothing_and_unknown_hours_stay_unknown() {
+        let out =
+            join(vec![("a", samples(&[10.0], &[500.0], Some(1.0))), ("b", samples(&[], &[500.0], None))]).unwrap();
+        let info: CalibrationInfo = out.artifacts["samples"].json("calibration.json").unwrap();
+        assert_eq!((info.settings.len(), info.angles_deg.len(), info.acquisition_hours), (1, 1, None));
+    }
+
+    #[test]
+    fn an_angle_twice_another_rig_or_nothing_is_an_error_naming_the_input() {
+        let twice = join(vec![("a", samples(&[10.0], &[500.0], None)), ("b", samples(&[10.0], &[600.0], None))]);
+        let message = twice.unwrap_err().to_string();
+        assert!(message.contains("input `b`") && message.contains("10°"), "{message}");
+        let mut other = samples(&[20.0], &[500.0], None);
+        let mut info: CalibrationInfo = other.json("calibration.json").unwrap();
+        info.setup.focal_px *= 2.0;
+        other = other.with_json("calibration.json", &info);
+        let rig = join(vec![("a", samples(&[10.0], &[500.0], None)), ("b", other)]).unwrap_err().to_string();
+        assert!(rig.contains("input `b`") && rig.contains("camera setup"), "{rig}");
+        assert!(join(vec![]).unwrap_err().to_string().contains("nothing to join"));
+    }
+}
