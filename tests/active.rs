@@ -78,3 +78,45 @@ fn plan_says_what_the_next_capture_would_measure_and_why() {
     let round3 = lines.iter().position(|l| l.starts_with("sparse3 ")).unwrap();
     assert!(lines[round3].contains("may run") && !lines[round3 + 1].trim().starts_with('→'), "{}", lines[round3]);
 }
+
+/// A recorded dense dataset drives the choice as the virtual rig does: its replay at one angle is
+/// the dense part, and the capture fed by `choose_angles` replays the chosen subset of the
+/// recorded angles (candidates on the recorded 25° grid).
+#[test]
+fn a_replayed_dense_dataset_drives_the_choice_of_angles() {
+    let ws = Workspace::new();
+    let size = "width = 24\nheight = 24\ndark_frames = \"per_session\"\n";
+    ws.write(
+        "record.toml",
+        &format!(
+            "[stage.dense]\nkind = \"capture\"\nmaterial = \"fluorescent_pink\"\n\
+             angles_deg = [0.0, 25.0, 50.0, 75.0, 100.0, 125.0, 150.0]\n{size}"
+        ),
+    );
+    let recorded = common::pipeline(&ws, &["run", "record.toml"]);
+    assert!(recorded.status.success(), "{}", stderr(&recorded));
+    let exported = common::pipeline(&ws, &["export", "record.toml", "dense", "recorded"]);
+    assert!(exported.status.success(), "{}", stderr(&exported));
+    let replay = format!(
+        "[stage.dense]\nkind = \"capture\"\ndevice = \"replay\"\ndataset = \"recorded\"\nangles_deg = [50.0]\n\n\
+         [stage.spectralon]\nkind = \"capture\"\nmaterial = \"spectralon\"\nangles_deg = [10.0]\nseed = 2\n{size}\n\
+         [stage.merged]\nkind = \"hdr_merge\"\ninputs = {{ capture = \"dense\" }}\n\n\
+         [stage.spectralon_merged]\nkind = \"hdr_merge\"\ninputs = {{ capture = \"spectralon\" }}\n\n\
+         [stage.calibrated]\nkind = \"calibrate\"\ninputs = {{ radiance = \"merged\", reference = \"spectralon_merged\" }}\n\n\
+         [stage.basis]\nkind = \"pca\"\ninputs = {{ samples = \"calibrated\" }}\n\n\
+         [stage.select]\nkind = \"select_pairs\"\ninputs = {{ basis = \"basis\" }}\npairs = 3\n\n\
+         [stage.plan1]\nkind = \"choose_angles\"\ninputs = {{ dense = \"calibrated\", pairs = \"select\" }}\n\
+         step_deg = 25.0\nmin_gap_deg = 25.0\nper_round = 3\n\n\
+         [stage.sparse1]\nkind = \"capture\"\ndevice = \"replay\"\ndataset = \"recorded\"\n\
+         inputs = {{ pairs = \"select\", angles = \"plan1\" }}\n"
+    );
+    ws.write("replay.toml", &replay);
+    let out = common::pipeline(&ws, &["run", "replay.toml", "--json"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let e = events(&String::from_utf8_lossy(&out.stdout));
+    // One angle measured: the first round spreads out over the recorded grid.
+    assert_eq!(metric(&e, "plan1", "angles_chosen"), 3.0);
+    let (angles, pairs) = (metric(&e, "sparse1", "angles"), metric(&e, "sparse1", "pairs"));
+    assert_eq!((angles, pairs), (3.0, 3.0), "the replay plays the 3 chosen angles × 3 selected pairs");
+    assert!(metric(&e, "sparse1", "frames") > 0.0);
+}
