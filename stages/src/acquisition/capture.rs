@@ -122,6 +122,14 @@ impl CaptureParams {
             });
         }
         let plan: AnglePlan = artifact.json("angles.json")?;
+        let mut sorted = plan.angles_deg.clone();
+        sorted.sort_by(f64::total_cmp);
+        if let Some(twice) = sorted.windows(2).find(|w| w[0] == w[1]) {
+            return Err(StageError::Input {
+                port: "angles".into(),
+                message: format!("angles.json names {}° twice: each angle is measured once", twice[0]),
+            });
+        }
         Ok(Some(plan.angles_deg))
     }
 
@@ -862,6 +870,33 @@ mod tests {
             .filter(|f| f.record.kind == FrameKind::Light)
             .all(|f| f.record.emission_nm == 540.0));
         assert_eq!(manifest.truth.unwrap().settings.len(), 1);
+    }
+
+    #[test]
+    fn angles_come_from_the_plan_once_each_and_never_beside_angles_deg() {
+        let plan = |angles: Vec<f64>| {
+            let plan = AnglePlan {
+                angles_deg: angles,
+                measured_deg: vec![],
+                range_deg: [0.0, 150.0],
+                predicted_rel_rmse_before: None,
+                target_rel_rmse: 0.01,
+                steps: vec![],
+                stopped: false,
+                why: String::new(),
+            };
+            let mut inputs = Inputs::default();
+            inputs.artifacts.insert("angles".into(), Artifact::new("angles").with_json("angles.json", &plan));
+            inputs
+        };
+        let params = CaptureParams::default();
+        assert_eq!(params.virtual_angles(&plan(vec![95.0, 20.0])).unwrap(), vec![95.0, 20.0]);
+        let twice = params.virtual_angles(&plan(vec![20.0, 95.0, 20.0])).unwrap_err().to_string();
+        assert!(twice.contains("input `angles`") && twice.contains("20° twice"), "{twice}");
+        let both = CaptureParams { angles_deg: Some(vec![45.0]), ..Default::default() };
+        let message = both.virtual_angles(&plan(vec![95.0])).unwrap_err().to_string();
+        assert!(message.contains("`angles_deg`") && message.contains("remove one"), "{message}");
+        assert_eq!(params.virtual_angles(&Inputs::default()).unwrap(), vec![20.0, 75.0, 130.0]);
     }
 
     #[test]
