@@ -32,7 +32,7 @@ fn evaluated(
 }
 
 pub fn plan(target: &Target, recapture: &[String], registry: &Registry) -> Result<ExitCode, Failure> {
-    let (dag, evaluations, _) = evaluated(target, recapture, None, registry)?;
+    let (dag, evaluations, store) = evaluated(target, recapture, None, registry)?;
     let width = dag.nodes.iter().map(|n| n.label.len()).max().unwrap_or(5);
     let kind_width = dag.nodes.iter().map(|n| n.stage().kind.kind().len()).max().unwrap_or(4);
     for &n in &dag.order {
@@ -45,8 +45,10 @@ pub fn plan(target: &Target, recapture: &[String], registry: &Registry) -> Resul
             kind,
             crate::plan::reasons_text(&e.reasons)
         );
-        if let Some(preview) = &e.preview {
-            println!("{:width$}  → {preview}", "");
+        if e.verdict == Verdict::WillRun {
+            if let Some(preview) = crate::plan::preview(&store, &dag, &evaluations, n) {
+                println!("{:width$}  → {preview}", "");
+            }
         }
     }
     let count = |v: Verdict| evaluations.iter().filter(|e| e.verdict == v).count();

@@ -31,8 +31,6 @@ pub struct Evaluation {
     pub key: Option<String>,
     pub record: Option<ActionRecord>,
     pub reasons: Vec<Reason>,
-    /// What a stage that will run would do, as its kind says from its stored inputs.
-    pub preview: Option<String>,
 }
 
 /// Why a stage will run (or may): each difference from the last run of the same file, as
@@ -139,7 +137,7 @@ pub fn evaluate(
         }
         let evaluation = if !waiting_on.is_empty() {
             reasons.push(Reason::WaitsFor { stages: waiting_on });
-            Evaluation { verdict: Verdict::Depends, key: None, record: None, reasons, preview: None }
+            Evaluation { verdict: Verdict::Depends, key: None, record: None, reasons }
         } else {
             match node_key(node, &inputs, &file_cache) {
                 Err(message) => Evaluation {
@@ -147,7 +145,6 @@ pub fn evaluate(
                     key: None,
                     record: None,
                     reasons: vec![Reason::CannotKey { message }],
-                    preview: None,
                 },
                 Ok(keyed) => {
                     let recapture_asked = recapture.contains(&node.label);
@@ -157,7 +154,6 @@ pub fn evaluate(
                             key: Some(keyed.key),
                             record: Some(record),
                             reasons: vec![],
-                            preview: None,
                         },
                         None => {
                             if recapture_asked {
@@ -165,14 +161,7 @@ pub fn evaluate(
                                 reasons.insert(0, Reason::RecomputeAsked { source });
                             }
                             explain_miss(&mut reasons, node, previous, &inputs, &keyed);
-                            let preview = preview(store, node, &inputs);
-                            Evaluation {
-                                verdict: Verdict::WillRun,
-                                key: Some(keyed.key),
-                                record: None,
-                                reasons,
-                                preview,
-                            }
+                            Evaluation { verdict: Verdict::WillRun, key: Some(keyed.key), record: None, reasons }
                         }
                     }
                 }
@@ -185,10 +174,14 @@ pub fn evaluate(
     evaluations.into_iter().map(|e| e.expect("every node evaluated in order")).collect()
 }
 
-/// The kind's sentence about what it would do with its stored inputs (None if one cannot be read).
-fn preview(store: &Store, node: &crate::executor::Node, inputs: &[(String, ObjectRef)]) -> Option<String> {
+/// What node `n`, which will run, would do with its stored inputs, in its kind's words (`plan`
+/// only: the other commands that evaluate a DAG need no input loaded). None when the kind says
+/// nothing or an input is not stored.
+pub fn preview(store: &Store, dag: &Dag, evaluations: &[Evaluation], n: usize) -> Option<String> {
+    let node = &dag.nodes[n];
     let mut artifacts = BTreeMap::new();
-    for (port, object) in inputs {
+    for (port, d, from_port) in &node.deps {
+        let object = evaluations[*d].record.as_ref()?.outputs.get(from_port)?;
         artifacts.insert(port.clone(), crate::store_output::load_artifact(store, object).ok()?);
     }
     let stage = node.stage();

@@ -33,6 +33,7 @@
 //! cached, and a rerun re-acquires nothing.
 
 use crate::acquisition::capture::PairList;
+use crate::acquisition::geometry::Setup;
 use crate::acquisition::spectra::Pair;
 use crate::processing::binning::Parameterization;
 use crate::schema::angles::{AnglePlan, AngleStep};
@@ -44,6 +45,8 @@ use stage_api::{Artifact, Context, Inputs, Outputs, ParamError, Params, Port, St
 const THETA_H_CELLS: usize = 16;
 const PHI_D_CELLS: usize = 8;
 const CELLS: usize = THETA_H_CELLS * PHI_D_CELLS;
+// A pixel's cell is kept in a byte, u8::MAX meaning none.
+const _: () = assert!(CELLS < u8::MAX as usize);
 /// Pixels a cell needs in a slice to be compared.
 const MIN_PIXELS: u32 = 4;
 /// Cells three slices must share for a curvature estimate.
@@ -215,7 +218,7 @@ impl Coverage {
 
     /// From the rig's geometry: the cells outside the highlight that at least `MIN_PIXELS` of
     /// the sphere's pixels (sampled on a grid of at most 64 a side) reach at each candidate.
-    pub fn of_rig(setup: &crate::acquisition::geometry::Setup, params: &ChooseAnglesParams) -> Coverage {
+    pub fn of_rig(setup: &Setup, params: &ChooseAnglesParams) -> Coverage {
         let mut coverage = Coverage::uniform(params);
         let stride = (setup.width.max(setup.height) / 64).max(1);
         let highlight = (params.highlight_deg / 90.0).sqrt();
@@ -442,8 +445,14 @@ pub fn plan(slices: &[Slice], coverage: &Coverage, params: &ChooseAnglesParams) 
     }
 }
 
-/// The slices of the given pairs in one calibrated samples artifact, one per angle.
-fn slices_of(artifact: &Artifact, port: &str, pairs: &[Pair], highlight_deg: f64) -> Result<Vec<Slice>, StageError> {
+/// The slices of the given pairs in one calibrated samples artifact, one per angle, and the rig's
+/// setup.
+fn slices_of(
+    artifact: &Artifact,
+    port: &str,
+    pairs: &[Pair],
+    highlight_deg: f64,
+) -> Result<(Vec<Slice>, Setup), StageError> {
     let info: CalibrationInfo = artifact.json("calibration.json")?;
     let (h, w) = (info.setup.height, info.setup.width);
     let shape = [Some(info.settings.len()), Some(h), Some(w)];
@@ -465,6 +474,10 @@ fn slices_of(artifact: &Artifact, port: &str, pairs: &[Pair], highlight_deg: f64
         })
         .collect();
     let mut measured = vec![vec![false; pairs.len()]; info.angles_deg.len()];
+    // Each pixel's cell at the angle of the settings at hand (NO_CELL: none), computed once per
+    // angle: settings come angle by angle, and every pair at an angle shares its directions.
+    const NO_CELL: u8 = u8::MAX;
+    let mut cells: (Option<usize>, Vec<u8>) = (None, vec![]);
     for (s, setting) in info.settings.iter().enumerate() {
         let Some(p) =
             pairs.iter().position(|p| p.excitation == setting.excitation && p.emission == setting.emission_nm)
@@ -473,17 +486,22 @@ fn slices_of(artifact: &Artifact, port: &str, pairs: &[Pair], highlight_deg: f64
         };
         let a = info.angle_index[s];
         measured[a][p] = true;
-        let (wi, wo) = (wi.rows(a..a + 1), wo.rows(a..a + 1));
+        if cells.0 != Some(a) {
+            let (wi, wo) = (wi.rows(a..a + 1), wo.rows(a..a + 1));
+            let direction = |d: &[f32], px: usize| [d[3 * px] as f64, d[3 * px + 1] as f64, d[3 * px + 2] as f64];
+            let cell = |px| {
+                let c = Parameterization::Rusinkiewicz.coordinates(direction(wi, px), direction(wo, px));
+                cell_of(c, highlight).map_or(NO_CELL, |cell| cell as u8)
+            };
+            cells = (Some(a), (0..h * w).map(cell).collect());
+        }
         let (v, var, ok) = (value.rows(s..s + 1), variance.rows(s..s + 1), valid.rows(s..s + 1));
         let slice = &mut slices[a];
         for px in 0..h * w {
-            if ok[px] == 0 {
+            if ok[px] == 0 || cells.1[px] == NO_CELL {
                 continue;
             }
-            let direction = |d: &[f32]| [d[3 * px] as f64, d[3 * px + 1] as f64, d[3 * px + 2] as f64];
-            let c = Parameterization::Rusinkiewicz.coordinates(direction(wi), direction(wo));
-            let Some(cell) = cell_of(c, highlight) else { continue };
-            let i = p * CELLS + cell;
+            let i = p * CELLS + cells.1[px] as usize;
             slice.mean[i] += v[px] as f64;
             slice.variance[i] += var[px] as f64;
             slice.pixels[i] += 1;
@@ -512,7 +530,7 @@ fn slices_of(artifact: &Artifact, port: &str, pairs: &[Pair], highlight_deg: f64
             }
         }
     }
-    Ok(slices)
+    Ok((slices, info.setup))
 }
 
 pub struct ChooseAngles;
@@ -538,9 +556,9 @@ impl StageKind for ChooseAngles {
 
     fn run(params: &ChooseAnglesParams, inputs: &Inputs, _ctx: &dyn Context) -> Result<Outputs, StageError> {
         let pairs: PairList = inputs.get("pairs")?.json("pairs.json")?;
-        let mut slices = slices_of(inputs.get("dense")?, "dense", &pairs.pairs, params.highlight_deg)?;
+        let (mut slices, setup) = slices_of(inputs.get("dense")?, "dense", &pairs.pairs, params.highlight_deg)?;
         if let Some(measured) = inputs.optional("measured") {
-            slices.extend(slices_of(measured, "measured", &pairs.pairs, params.highlight_deg)?);
+            slices.extend(slices_of(measured, "measured", &pairs.pairs, params.highlight_deg)?.0);
         }
         slices.sort_by(|a, b| a.angle_deg.total_cmp(&b.angle_deg));
         if let Some(twice) = slices.windows(2).find(|w| w[0].angle_deg == w[1].angle_deg) {
@@ -549,7 +567,6 @@ impl StageKind for ChooseAngles {
                 message: format!("angle {}° is measured twice: connect each angle's samples once", twice[0].angle_deg),
             });
         }
-        let setup = inputs.get("dense")?.json::<CalibrationInfo>("calibration.json")?.setup;
         let plan = plan(&slices, &Coverage::of_rig(&setup, params), params);
         let mut outputs = Outputs::default()
             .with("angles", Artifact::new("angles").with_json("angles.json", &plan))
@@ -684,7 +701,7 @@ mod tests {
         // Near α = 0 the half vector sweeps the whole visible sphere; at 150° the limb stops it
         // at θ_h ≤ 90° − θ_d = 15° (a little more: the camera is 600 mm away, not at infinity).
         // Measured on 64², cells beyond the default 20° highlight: 1.00 at 2.5°, 0.14 at 150°.
-        let coverage = Coverage::of_rig(&crate::acquisition::geometry::Setup::new(64, 64), &params());
+        let coverage = Coverage::of_rig(&Setup::new(64, 64), &params());
         let (low, high) = (coverage.share[1], *coverage.share.last().unwrap());
         assert!(low > 0.85 && high < 0.2 && high > 0.1, "share at 2.5°: {low}, at 150°: {high}");
         assert_eq!(coverage.share[0], coverage.share[1], "α = 0 stands for every φ_d");
