@@ -480,15 +480,16 @@ impl<'a> Job<'a> {
             sheet.push((reduction, map));
             rendered.insert(reduction, r.image_only());
         }
+        // The measured spheres, and their brightest pixels: where the highlight is, for its ΔE
+        // and for the noise the importance-sampling lobe leaves there.
+        let measured = self.measured_mask(&reference.image);
+        let highlight = brightest_of(&reference.image, &measured, BRIGHTEST_SHARE);
         let mut analytic = None;
         if let Some(assignment) = truth {
             let r = self.render(assignment, ctx, &progress)?;
             let map = output::delta_e_map(&reference.image, &r.image, exposure);
-            let measured = self.measured_mask(&reference.image);
             let (mean, p95) = masked_stats(&map, &measured);
             outputs = outputs.metric("delta_e_mean_vs_analytic", mean).metric("delta_e_p95_vs_analytic", p95);
-            // The highlight on its own: the measured spheres' brightest pixels, as for the noise.
-            let highlight = brightest_of(&reference.image, &measured, BRIGHTEST_SHARE);
             let (highlight_mean, highlight_p95) = masked_stats(&map, &highlight);
             outputs = outputs
                 .metric("delta_e_mean_vs_analytic_highlight", highlight_mean)
@@ -510,11 +511,7 @@ impl<'a> Job<'a> {
         let total_seconds: f64 = reference.seconds + rendered.values().map(|r| r.seconds).sum::<f64>() + budget_seconds;
         let samples = (renders as f64) * (self.params.width * self.params.height * self.params.samples) as f64;
         let noise = relative_noise(&reference.image, &mask);
-        // The measured spheres' highlights, where the importance-sampling lobe matters.
-        let measured_spheres = self.measured_mask(&reference.image);
-        let noise_highlight = measured_spheres
-            .contains(&true)
-            .then(|| relative_noise_of(&reference.image, &measured_spheres, BRIGHTEST_SHARE));
+        let noise_highlight = measured.contains(&true).then(|| relative_noise(&reference.image, &highlight));
         summary.representations =
             std::iter::once(Reduction::Bispectral).chain(compare.iter().copied()).map(|r| r.name()).collect();
         summary.sheet_rows = summary.representations.clone();
@@ -706,19 +703,18 @@ pub fn brightest_of(image: &Image, mask: &[bool], share: f64) -> Vec<bool> {
     chosen
 }
 
-/// Median over object pixels of the standard error of luminance relative to luminance.
-pub fn relative_noise(image: &Image, mask: &[bool]) -> f64 {
-    relative_noise_of(image, mask, 1.0)
-}
-
 /// The same median over the brightest `share` of the object pixels (by luminance): where the
 /// highlights are, which the median over all pixels does not see.
 pub fn relative_noise_of(image: &Image, mask: &[bool], share: f64) -> f64 {
+    relative_noise(image, &brightest_of(image, mask, share))
+}
+
+/// Median over object pixels of the standard error of luminance relative to luminance.
+pub fn relative_noise(image: &Image, mask: &[bool]) -> f64 {
     let weights = colour::band_xyz_weights();
     let luminance = luminance(image);
-    let brightest = brightest_of(image, mask, share);
     let mut ratios: Vec<f64> = (0..image.radiance.len())
-        .filter(|&p| brightest[p])
+        .filter(|&p| mask[p])
         .filter_map(|p| {
             let y = luminance[p] as f64;
             // Bands are estimated from the same samples; the luminance variance is bounded by the

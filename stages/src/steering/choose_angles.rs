@@ -156,7 +156,7 @@ fn curvatures(slices: &[Slice]) -> Vec<Option<f64>> {
             }
             let (a, b, c) = (&slices[j - 1], &slices[j], &slices[j + 1]);
             let (d1, d2) = (b.angle_deg - a.angle_deg, c.angle_deg - b.angle_deg);
-            // b − (d2·a + d1·b)/(d1 + d2): the leave-one-out residual of linear interpolation.
+            // b − (d2·a + d1·c)/(d1 + d2): the leave-one-out residual of linear interpolation.
             let weights = [-d2 / (d1 + d2), 1.0, -d1 / (d1 + d2)];
             let (bias2, shared) = relative_bias_squared(&[a, b, c], &weights);
             (shared >= MIN_SHARED_CELLS).then(|| bias2.sqrt() / (0.5 * d1 * d2))
@@ -361,17 +361,10 @@ impl ErrorModel {
                         continue;
                     }
                     let end = if end_is_low { gap.from } else { gap.to };
-                    // Once its end is measured the stretch is interpolated; it can only gain.
-                    let interpolated = Gap { kind: GapKind::Between { curvature }, ..gap };
-                    let kept = if interpolated.contribution() <= gap.contribution() {
-                        interpolated
-                    } else {
-                        // The curvature estimate would predict more than holding the slice does:
-                        // keep the smaller, as a slope-only bound.
-                        let curvature = (slope * slope * 40.0 / gap.width().powi(2)).sqrt();
-                        Gap { kind: GapKind::Between { curvature }, ..gap }
-                    };
-                    self.gaps[g] = kept;
+                    // Once its end is measured the stretch is interpolated, which can only gain:
+                    // the curvature is capped where κ²h⁵/120 would exceed holding the slice's s²h³/3.
+                    let curvature = curvature.min(40f64.sqrt() * slope / gap.width());
+                    self.gaps[g] = Gap { kind: GapKind::Between { curvature }, ..gap };
                     return Some((end, [gap.from, gap.to]));
                 }
             }
@@ -405,10 +398,10 @@ fn farthest_from(measured: &[f64], params: &ChooseAnglesParams) -> Option<(f64, 
 
 /// The plan for this round from the measured slices (sorted by angle, distinct).
 pub fn plan(slices: &[Slice], coverage: &Coverage, params: &ChooseAnglesParams) -> AnglePlan {
-    let mut measured: Vec<f64> = slices.iter().map(|s| s.angle_deg).collect();
+    let measured: Vec<f64> = slices.iter().map(|s| s.angle_deg).collect();
     let mut model = ErrorModel::estimate(slices, params.range_deg, coverage);
     let before = model.as_ref().map(ErrorModel::predicted_rel_rmse);
-    let mut steps = vec![];
+    let mut steps: Vec<AngleStep> = vec![];
     let why = loop {
         if let Some(predicted) = model.as_ref().map(ErrorModel::predicted_rel_rmse) {
             if predicted <= params.target_rel_rmse {
@@ -420,19 +413,20 @@ pub fn plan(slices: &[Slice], coverage: &Coverage, params: &ChooseAnglesParams) 
         }
         let (chosen, reason) = match model.as_mut() {
             Some(model) => (model.split_worst(params), "largest_predicted_error"),
-            None => (farthest_from(&measured, params), "farthest_from_measured"),
+            None => {
+                let so_far: Vec<f64> = measured.iter().copied().chain(steps.iter().map(|s| s.angle_deg)).collect();
+                (farthest_from(&so_far, params), "farthest_from_measured")
+            }
         };
         let Some((angle, gap)) = chosen else {
             break format!("every gap is narrower than twice `min_gap_deg` ({}°)", params.min_gap_deg);
         };
-        measured.push(angle);
         let predicted_rel_rmse_after = model.as_ref().map(ErrorModel::predicted_rel_rmse);
         steps.push(AngleStep { angle_deg: angle, gap_deg: gap, reason: reason.into(), predicted_rel_rmse_after });
     };
     let after = steps.last().and_then(|s| s.predicted_rel_rmse_after).or(before);
     let met = after.is_some_and(|e| e <= params.target_rel_rmse);
     let exhausted = steps.len() < params.per_round && !met;
-    measured.truncate(slices.len());
     AnglePlan {
         angles_deg: steps.iter().map(|s| s.angle_deg).collect(),
         measured_deg: measured,
