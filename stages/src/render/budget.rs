@@ -10,6 +10,7 @@ use super::{masked_stats, metric_tag, Job, Progress, Rendered};
 use serde::Serialize;
 use stage_api::{Context, Outputs, StageError};
 use std::collections::BTreeMap;
+use std::time::Instant;
 
 /// Principal-component counts tried for measured materials.
 pub const PCA_COMPONENTS: std::ops::RangeInclusive<usize> = 1..=8;
@@ -44,9 +45,8 @@ pub struct Report {
     pub chosen_render: Rendered,
     pub reference_seconds: f64,
     pub candidate_seconds: Vec<(Reduction, f64)>,
-    /// Seconds spent rendering candidates that were not rendered before (for the stage's
-    /// samples per second).
-    pub fresh_seconds: f64,
+    /// Wall seconds of the chosen assignment's render (for the stage's samples per second).
+    pub chosen_wall_seconds: f64,
     pub final_p95: Vec<f64>,
     pub cost_ratio: f64,
 }
@@ -65,6 +65,8 @@ impl Report {
     }
 }
 
+/// Chooses per sphere the cheapest candidate within the budget; `rendered` holds a render of
+/// every candidate.
 pub fn choose(
     job: &Job,
     budget: f64,
@@ -78,30 +80,20 @@ pub fn choose(
     let sphere_mask = |k: usize| -> Vec<bool> { surface.iter().map(|&s| s == k as i32).collect() };
     let mut table = vec![];
     let mut candidate_seconds = vec![];
-    let mut fresh_seconds = 0.0;
     for reduction in candidates(job) {
-        // A candidate the stage did not render for its comparisons is rendered here, measured
-        // and dropped (an image per candidate, 9 MB each at 256 × 128, is not kept).
-        let fresh;
-        let r = match rendered.get(&reduction) {
-            Some(r) => r,
-            None => {
-                fresh = job.render(job.uniform_assignment(reduction), ctx, progress)?.image_only();
-                fresh_seconds += fresh.seconds;
-                &fresh
-            }
-        };
+        let r = rendered.get(&reduction).ok_or_else(|| {
+            StageError::Failed(format!("budget: the candidate {} was not rendered", reduction.name()))
+        })?;
         candidate_seconds.push((reduction, r.seconds));
         let map = super::output::delta_e_map(&r.image, &reference.image, exposure);
-        for k in 0..job.sphere_count() {
-            let Some(representation) = job.representation(k, reduction) else { continue };
+        // A sphere the reduction does not apply to was rendered bispectral: no row.
+        for (k, described) in r.described.iter().enumerate().filter(|(_, d)| d.reduction == reduction) {
             let (mean, p95) = masked_stats(&map, &sphere_mask(k));
-            table.push(row(k, &representation, mean, p95, budget));
+            table.push(row(k, described, mean, p95, budget));
         }
     }
-    for k in 0..job.sphere_count() {
-        let bispectral = job.representation(k, Reduction::Bispectral).expect("bispectral always applies");
-        table.push(row(k, &bispectral, 0.0, 0.0, budget));
+    for (k, bispectral) in reference.described.iter().enumerate() {
+        table.push(row(k, bispectral, 0.0, 0.0, budget));
     }
     let mut chosen = vec![];
     for k in 0..job.sphere_count() {
@@ -117,27 +109,29 @@ pub fn choose(
         chosen.push(job.representation(k, reduction).expect("it was built before"));
     }
     let cost_ratio =
-        chosen.iter().map(|r| r.cost()).sum::<f64>() / reference.representations.iter().map(|r| r.cost()).sum::<f64>();
+        chosen.iter().map(|r| r.cost()).sum::<f64>() / reference.described.iter().map(|r| r.cost).sum::<f64>();
+    let start = Instant::now();
     let chosen_render = job.render(chosen, ctx, progress)?;
+    let chosen_wall_seconds = start.elapsed().as_secs_f64();
     let map = super::output::delta_e_map(&chosen_render.image, &reference.image, exposure);
     let final_p95 = (0..job.sphere_count()).map(|k| masked_stats(&map, &sphere_mask(k)).1).collect();
     Ok(Report {
         table,
         chosen_render,
+        chosen_wall_seconds,
         reference_seconds: reference.seconds,
         candidate_seconds,
-        fresh_seconds,
         final_p95,
         cost_ratio,
     })
 }
 
-fn row(sphere: usize, representation: &super::Representation, mean: f64, p95: f64, budget: f64) -> Row {
+fn row(sphere: usize, described: &super::Described, mean: f64, p95: f64, budget: f64) -> Row {
     Row {
         sphere,
-        representation: representation.name(),
-        coefficients: representation.coefficients(),
-        cost: representation.cost(),
+        representation: described.name.clone(),
+        coefficients: described.coefficients,
+        cost: described.cost,
         delta_e_mean: mean,
         delta_e_p95: p95,
         // A sphere hidden from the camera has no pixels (NaN): any representation serves.

@@ -8,16 +8,24 @@
 //! the image does not depend on the thread count. Interreflection between surfaces is not
 //! traced: a convex object lit by its lights needs none (the white furnace holds exactly); the
 //! ground does not light the spheres.
+//!
+//! A sample is traced first — the camera ray, the light and lobe samples, the shadow rays, the
+//! balance-heuristic weights — into a list of contributions, and shaded after. What is traced
+//! depends on the materials only through each surface's sampling lobe, so one trace serves every
+//! assignment of materials that shares the lobes: `render_fused` shades one traced pixel with
+//! several assignments (the paper's comparison renders the same scene with up to a dozen
+//! representations), each image identical to what a render of that assignment alone gives.
 
 use super::colour::EMISSION_BANDS;
 use super::light_spectra::LightBands;
-use super::representation::{Radiance, Representation};
+use super::representation::{AngularWeights, Lobe, Radiance, Representation};
 use super::sampling;
 use super::scene::{Hit, Light, Scene};
 use super::vector::{self, Frame, Vec3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
+use std::time::Instant;
 
 /// A rendered image: mean band radiance per pixel, the variance of that mean (the square of the
 /// standard error), and what the pixel centre sees.
@@ -38,6 +46,15 @@ pub struct Settings {
     pub seed: u64,
 }
 
+/// Where the time of a fused render went, in CPU seconds summed over the worker threads.
+#[derive(Debug, Clone, Default)]
+pub struct FusedTiming {
+    /// Tracing, shared by every assignment.
+    pub tracing: f64,
+    /// Shading, per assignment.
+    pub shading: Vec<f64>,
+}
+
 /// Renders every pixel. `materials[k]` shades surface k. `row_done` is called once per row;
 /// returning false stops the render (cancellation), giving None.
 pub fn render(
@@ -46,28 +63,137 @@ pub fn render(
     settings: &Settings,
     row_done: &(dyn Fn() -> bool + Sync),
 ) -> Option<Image> {
-    let rows: Vec<Option<Vec<(Radiance, Radiance, i32)>>> = (0..settings.height)
+    render_fused(scene, &[materials], settings, row_done).map(|(mut images, _)| images.remove(0))
+}
+
+/// Renders the scene once per assignment (`assignments[a][k]` shades surface k in image a) from
+/// one trace. Every assignment must give each surface the same sampling lobe: the panic says so
+/// (callers group assignments by their lobes).
+pub fn render_fused(
+    scene: &Scene,
+    assignments: &[&[&Representation]],
+    settings: &Settings,
+    row_done: &(dyn Fn() -> bool + Sync),
+) -> Option<(Vec<Image>, FusedTiming)> {
+    let lobes = shared_lobes(assignments);
+    let classes = AngularClasses::of(assignments);
+    let rows: Vec<Option<Row>> = (0..settings.height)
         .into_par_iter()
         .map(|y| {
-            let row = (0..settings.width).map(|x| pixel(scene, materials, settings, x, y)).collect();
+            let row = render_row(scene, assignments, &lobes, &classes, settings, y);
             row_done().then_some(row)
         })
         .collect();
-    let mut image = Image {
+    let pixels = settings.width * settings.height;
+    let blank = || Image {
         width: settings.width,
         height: settings.height,
-        radiance: Vec::with_capacity(settings.width * settings.height),
-        variance: Vec::with_capacity(settings.width * settings.height),
-        surface: Vec::with_capacity(settings.width * settings.height),
+        radiance: Vec::with_capacity(pixels),
+        variance: Vec::with_capacity(pixels),
+        surface: Vec::with_capacity(pixels),
     };
+    let mut images: Vec<Image> = assignments.iter().map(|_| blank()).collect();
+    let mut timing = FusedTiming { tracing: 0.0, shading: vec![0.0; assignments.len()] };
     for row in rows {
-        for (mean, variance, surface) in row? {
-            image.radiance.push(mean);
-            image.variance.push(variance);
-            image.surface.push(surface);
+        let row = row?;
+        timing.tracing += row.tracing;
+        for (a, image) in images.iter_mut().enumerate() {
+            timing.shading[a] += row.shading[a];
+            image.radiance.extend(row.estimates[a].iter().map(|e| e.0));
+            image.variance.extend(row.estimates[a].iter().map(|e| e.1));
+            image.surface.extend_from_slice(&row.surface);
         }
     }
-    Some(image)
+    Some((images, timing))
+}
+
+/// Each surface's sampling lobe, which every assignment must share.
+fn shared_lobes(assignments: &[&[&Representation]]) -> Vec<Lobe> {
+    let first: Vec<Lobe> = assignments.first().map(|a| a.iter().map(|m| m.lobe).collect()).unwrap_or_default();
+    for assignment in assignments {
+        let lobes: Vec<Lobe> = assignment.iter().map(|m| m.lobe).collect();
+        assert_eq!(lobes, first, "render_fused: every assignment must sample each surface with the same lobe");
+    }
+    first
+}
+
+/// Per surface, the assignments' representations grouped by `Representation::same_angular`:
+/// each group's angular weights are looked up once per contribution.
+struct AngularClasses {
+    /// [surface]: one assignment per group, whose representation looks the weights up.
+    representatives: Vec<Vec<usize>>,
+    /// [assignment][surface]: the group of that assignment's representation.
+    class_of: Vec<Vec<usize>>,
+    /// Weights stored per contribution: the most groups any surface has.
+    stride: usize,
+    /// [surface]: the same representation in every assignment (the ground, usually): its
+    /// samples are shaded once for all.
+    invariant: Vec<bool>,
+}
+
+impl AngularClasses {
+    fn of(assignments: &[&[&Representation]]) -> AngularClasses {
+        let surfaces = assignments.first().map_or(0, |a| a.len());
+        let mut representatives: Vec<Vec<usize>> = vec![vec![]; surfaces];
+        let mut class_of = vec![vec![0; surfaces]; assignments.len()];
+        for (a, materials) in assignments.iter().enumerate() {
+            for (k, material) in materials.iter().enumerate() {
+                let group = representatives[k].iter().position(|&r| assignments[r][k].same_angular(material));
+                class_of[a][k] = group.unwrap_or_else(|| {
+                    representatives[k].push(a);
+                    representatives[k].len() - 1
+                });
+            }
+        }
+        let stride = representatives.iter().map(Vec::len).max().unwrap_or(0);
+        let invariant =
+            (0..surfaces).map(|k| assignments.iter().all(|a| std::ptr::eq(a[k], assignments[0][k]))).collect();
+        AngularClasses { representatives, class_of, stride, invariant }
+    }
+}
+
+/// One row of every image: per assignment, each pixel's (mean, variance of the mean).
+struct Row {
+    estimates: Vec<Vec<(Radiance, Radiance)>>,
+    surface: Vec<i32>,
+    tracing: f64,
+    shading: Vec<f64>,
+}
+
+fn render_row(
+    scene: &Scene,
+    assignments: &[&[&Representation]],
+    lobes: &[Lobe],
+    classes: &AngularClasses,
+    settings: &Settings,
+    y: usize,
+) -> Row {
+    let mut row = Row {
+        estimates: assignments.iter().map(|_| Vec::with_capacity(settings.width)).collect(),
+        surface: Vec::with_capacity(settings.width),
+        tracing: 0.0,
+        shading: vec![0.0; assignments.len()],
+    };
+    let mut traced = TracedPixel::default();
+    for x in 0..settings.width {
+        let start = Instant::now();
+        traced.trace(scene, lobes, settings, x, y);
+        traced.look_up(assignments, classes);
+        row.tracing += start.elapsed().as_secs_f64();
+        for (a, materials) in assignments.iter().enumerate() {
+            let start = Instant::now();
+            row.estimates[a].push(traced.estimate(
+                materials,
+                &classes.class_of[a],
+                classes.stride,
+                &classes.invariant,
+                settings.samples,
+            ));
+            row.shading[a] += start.elapsed().as_secs_f64();
+        }
+        row.surface.push(traced.surface);
+    }
+    row
 }
 
 fn pixel_stream(seed: u64, index: u64) -> ChaCha8Rng {
@@ -86,34 +212,161 @@ pub fn pixel(
     x: usize,
     y: usize,
 ) -> (Radiance, Radiance, i32) {
-    let mut rng = pixel_stream(settings.seed, (y * settings.width + x) as u64);
-    let mut sum = [0.0; EMISSION_BANDS];
-    let mut squares = [0.0; EMISSION_BANDS];
-    for _ in 0..settings.samples {
-        let d = scene.camera.direction(x as f64 + rng.random::<f64>(), y as f64 + rng.random::<f64>());
-        let l = radiance_along(scene, materials, scene.camera.position, d, &mut rng);
-        for o in 0..EMISSION_BANDS {
-            sum[o] += l[o];
-            squares[o] += l[o] * l[o];
+    let lobes: Vec<Lobe> = materials.iter().map(|m| m.lobe).collect();
+    let classes = AngularClasses::of(&[materials]);
+    let mut traced = TracedPixel::default();
+    traced.trace(scene, &lobes, settings, x, y);
+    traced.look_up(&[materials], &classes);
+    let (mean, variance) =
+        traced.estimate(materials, &classes.class_of[0], classes.stride, &classes.invariant, settings.samples);
+    (mean, variance, traced.surface)
+}
+
+/// One light's share at a surface point: what `Representation::reflect_from` is called with.
+struct Contribution<'s> {
+    slot: usize,
+    wi: Vec3,
+    light: &'s LightBands,
+    weight: f64,
+}
+
+/// What one camera sample reached.
+enum Sample<'s> {
+    /// A light seen directly (the environment or an area light), or nothing: `None`.
+    Seen(Option<&'s LightBands>),
+    /// Surface `index` with normal `n`, lit by `contributions[range]` of its pixel.
+    Surface { index: usize, n: Vec3, wo: Vec3, range: std::ops::Range<usize> },
+}
+
+/// Every camera sample of one pixel, traced and not yet shaded.
+#[derive(Default)]
+struct TracedPixel<'s> {
+    samples: Vec<Sample<'s>>,
+    contributions: Vec<Contribution<'s>>,
+    /// [contribution × stride + group]: the angular weights of each group of the surface.
+    weights: Vec<AngularWeights>,
+    /// [sample]: the radiance of samples on an invariant surface, shaded once.
+    shaded: Vec<Radiance>,
+    surface: i32,
+}
+
+impl<'s> TracedPixel<'s> {
+    fn trace(&mut self, scene: &'s Scene, lobes: &[Lobe], settings: &Settings, x: usize, y: usize) {
+        self.samples.clear();
+        self.contributions.clear();
+        let mut rng = pixel_stream(settings.seed, (y * settings.width + x) as u64);
+        for _ in 0..settings.samples {
+            let d = scene.camera.direction(x as f64 + rng.random::<f64>(), y as f64 + rng.random::<f64>());
+            let sample = trace_along(scene, lobes, scene.camera.position, d, &mut rng, &mut self.contributions);
+            self.samples.push(sample);
+        }
+        let centre = scene.camera.direction(x as f64 + 0.5, y as f64 + 0.5);
+        self.surface = match scene.intersect(scene.camera.position, centre) {
+            Some(Hit::Surface { index, .. }) => index as i32,
+            _ => -1,
+        };
+    }
+
+    /// The angular weights of every contribution, once per group of representations.
+    fn look_up(&mut self, assignments: &[&[&Representation]], classes: &AngularClasses) {
+        self.weights.clear();
+        self.shaded.clear();
+        for sample in &self.samples {
+            let Sample::Surface { index, n, wo, range } = sample else {
+                self.shaded.push([0.0; EMISSION_BANDS]);
+                continue;
+            };
+            if classes.invariant[*index] {
+                let material = assignments[0][*index];
+                let mut out = [0.0; EMISSION_BANDS];
+                for c in &self.contributions[range.clone()] {
+                    material.reflect_from(c.slot, *n, c.wi, *wo, c.light, c.weight, &mut out);
+                }
+                self.shaded.push(out);
+                // Its weights are not looked up again.
+                self.weights.extend((0..range.len() * classes.stride).map(|_| AngularWeights::Below));
+                continue;
+            }
+            self.shaded.push([0.0; EMISSION_BANDS]);
+            let groups = &classes.representatives[*index];
+            for c in &self.contributions[range.clone()] {
+                for j in 0..classes.stride {
+                    self.weights.push(match groups.get(j) {
+                        Some(&a) => assignments[a][*index].angular_weights(*n, c.wi, *wo),
+                        None => AngularWeights::Below,
+                    });
+                }
+            }
         }
     }
-    let n = settings.samples as f64;
-    let mean: Radiance = std::array::from_fn(|o| sum[o] / n);
-    let variance: Radiance =
-        std::array::from_fn(
-            |o| if n > 1.0 { ((squares[o] / n - mean[o] * mean[o]) / (n - 1.0)).max(0.0) } else { 0.0 },
-        );
-    let centre = scene.camera.direction(x as f64 + 0.5, y as f64 + 0.5);
-    let surface = match scene.intersect(scene.camera.position, centre) {
-        Some(Hit::Surface { index, .. }) => index as i32,
-        _ => -1,
-    };
-    (mean, variance, surface)
+
+    /// The pixel's mean and the variance of that mean under one assignment of materials, whose
+    /// representation of surface k is in angular group `class_of[k]`.
+    fn estimate(
+        &self,
+        materials: &[&Representation],
+        class_of: &[usize],
+        stride: usize,
+        invariant: &[bool],
+        samples: usize,
+    ) -> (Radiance, Radiance) {
+        let mut sum = [0.0; EMISSION_BANDS];
+        let mut squares = [0.0; EMISSION_BANDS];
+        let lookups = Lookups { contributions: &self.contributions, weights: &self.weights, class_of, stride };
+        for (sample, shaded) in self.samples.iter().zip(&self.shaded) {
+            let l = match sample {
+                Sample::Surface { index, .. } if invariant[*index] => *shaded,
+                _ => shade(sample, &lookups, materials),
+            };
+            for o in 0..EMISSION_BANDS {
+                sum[o] += l[o];
+                squares[o] += l[o] * l[o];
+            }
+        }
+        let n = samples as f64;
+        let mean: Radiance = std::array::from_fn(|o| sum[o] / n);
+        let variance: Radiance = std::array::from_fn(|o| {
+            if n > 1.0 {
+                ((squares[o] / n - mean[o] * mean[o]) / (n - 1.0)).max(0.0)
+            } else {
+                0.0
+            }
+        });
+        (mean, variance)
+    }
 }
 
 /// What the camera sees of a light spectrum (its emission bands).
 fn seen(bands: &LightBands) -> Radiance {
     std::array::from_fn(|o| bands[o + 1])
+}
+
+/// A traced pixel's contributions and their looked-up weights, as one assignment reads them.
+struct Lookups<'a, 's> {
+    contributions: &'a [Contribution<'s>],
+    weights: &'a [AngularWeights],
+    class_of: &'a [usize],
+    stride: usize,
+}
+
+/// One traced sample's radiance under an assignment of materials.
+fn shade(sample: &Sample, lookups: &Lookups, materials: &[&Representation]) -> Radiance {
+    match sample {
+        Sample::Seen(bands) => bands.map_or([0.0; EMISSION_BANDS], seen),
+        Sample::Surface { index, n, wo, range } => {
+            let material = materials[*index];
+            let group = lookups.class_of[*index];
+            let mut out = [0.0; EMISSION_BANDS];
+            for c in range.clone() {
+                let contribution = &lookups.contributions[c];
+                let weights = &lookups.weights[c * lookups.stride + group];
+                let (slot, wi, light, weight) =
+                    (contribution.slot, contribution.wi, contribution.light, contribution.weight);
+                material.reflect_weighted(weights, slot, *n, wi, *wo, light, weight, &mut out);
+            }
+            out
+        }
+    }
 }
 
 /// One sample of the radiance arriving at `origin` from direction `d`.
@@ -124,36 +377,63 @@ pub fn radiance_along(
     d: Vec3,
     rng: &mut ChaCha8Rng,
 ) -> Radiance {
+    let lobes: Vec<Lobe> = materials.iter().map(|m| m.lobe).collect();
+    let mut contributions = vec![];
+    let sample = trace_along(scene, &lobes, origin, d, rng, &mut contributions);
+    let Sample::Surface { index, n, wo, range } = &sample else {
+        let lookups = Lookups { contributions: &[], weights: &[], class_of: &[], stride: 0 };
+        return shade(&sample, &lookups, materials);
+    };
+    let weights: Vec<AngularWeights> =
+        contributions[range.clone()].iter().map(|c| materials[*index].angular_weights(*n, c.wi, *wo)).collect();
+    let class_of = vec![0; materials.len()];
+    let lookups = Lookups { contributions: &contributions, weights: &weights, class_of: &class_of, stride: 1 };
+    shade(&sample, &lookups, materials)
+}
+
+/// Traces one sample arriving at `origin` from direction `d`, its contributions appended.
+fn trace_along<'s>(
+    scene: &'s Scene,
+    lobes: &[Lobe],
+    origin: Vec3,
+    d: Vec3,
+    rng: &mut ChaCha8Rng,
+    contributions: &mut Vec<Contribution<'s>>,
+) -> Sample<'s> {
     match scene.intersect(origin, d) {
-        None => scene.environment.as_ref().map_or([0.0; EMISSION_BANDS], |env| seen(env.radiance(d))),
+        None => Sample::Seen(scene.environment.as_ref().map(|env| env.radiance(d))),
         Some(Hit::Emitter { index, .. }) => match &scene.lights[index] {
-            Light::Area { radiance, .. } => seen(radiance),
+            Light::Area { radiance, .. } => Sample::Seen(Some(radiance)),
             Light::Point { .. } => unreachable!("point lights are not hit"),
         },
         Some(Hit::Surface { index, t }) => {
             let (p, n) = scene.surface_point(index, origin, d, t);
-            shade(scene, materials[index], p, n, vector::scale(d, -1.0), rng)
+            let start = contributions.len();
+            let wo = trace_lights(scene, lobes[index], p, n, vector::scale(d, -1.0), rng, contributions);
+            Sample::Surface { index, n, wo, range: start..contributions.len() }
         }
     }
 }
 
-/// Direct lighting at a surface point seen from direction `to_viewer`.
-fn shade(
-    scene: &Scene,
-    material: &Representation,
+/// The light samples of direct lighting at a surface point seen from direction `to_viewer`,
+/// appended to `contributions`; returns the local ω_o. The balance heuristic needs the
+/// material's sampling lobe only.
+fn trace_lights<'s>(
+    scene: &'s Scene,
+    lobe: Lobe,
     p: Vec3,
     n: Vec3,
     to_viewer: Vec3,
     rng: &mut ChaCha8Rng,
-) -> Radiance {
-    let mut out = [0.0; EMISSION_BANDS];
+    contributions: &mut Vec<Contribution<'s>>,
+) -> Vec3 {
     let frame = Frame::around(n);
     let wo = frame.to_local(to_viewer);
     if wo[2] <= 0.0 {
-        return out;
+        return wo;
     }
+    let mut add = |slot, wi: Vec3, light, weight| contributions.push(Contribution { slot, wi, light, weight });
     let origin = vector::add(p, vector::scale(n, 1e-7 * (1.0 + vector::length(p))));
-    let lobe = material.lobe;
     let environment_slot = scene.lights.len();
     for (slot, light) in scene.lights.iter().enumerate() {
         match light {
@@ -163,7 +443,7 @@ fn shade(
                 let w = vector::scale(to, 1.0 / distance);
                 let wi = frame.to_local(w);
                 if wi[2] > 0.0 && scene.unoccluded(origin, w, distance) {
-                    material.reflect_from(slot, n, wi, wo, intensity, wi[2] / (distance * distance), &mut out);
+                    add(slot, wi, intensity, wi[2] / (distance * distance));
                 }
             }
             Light::Area { quad, radiance } => {
@@ -176,7 +456,7 @@ fn shade(
                 if cos_light > 0.0 && wi[2] > 0.0 && scene.unoccluded(origin, w, distance) {
                     let light_pdf = distance * distance / (quad.area * cos_light);
                     let weight = light_pdf / (light_pdf + sampling::pdf(lobe, wo, wi));
-                    material.reflect_from(slot, n, wi, wo, radiance, weight * wi[2] / light_pdf, &mut out);
+                    add(slot, wi, radiance, weight * wi[2] / light_pdf);
                 }
             }
         }
@@ -186,7 +466,7 @@ fn shade(
             let wi = frame.to_local(w);
             if wi[2] > 0.0 && scene.intersect(origin, w).is_none() {
                 let weight = env_pdf / (env_pdf + sampling::pdf(lobe, wo, wi));
-                material.reflect_from(environment_slot, n, wi, wo, env.radiance(w), weight * wi[2] / env_pdf, &mut out);
+                add(environment_slot, wi, env.radiance(w), weight * wi[2] / env_pdf);
             }
         }
     }
@@ -199,25 +479,17 @@ fn shade(
                     let cos_light = -vector::dot(w, quad.normal);
                     let light_pdf = t * t / (quad.area * cos_light);
                     let weight = lobe_pdf / (lobe_pdf + light_pdf);
-                    material.reflect_from(index, n, wi, wo, radiance, weight * wi[2] / lobe_pdf, &mut out);
+                    add(index, wi, radiance, weight * wi[2] / lobe_pdf);
                 }
             }
             None => {
                 if let Some(env) = &scene.environment {
                     let weight = lobe_pdf / (lobe_pdf + env.pdf(w));
-                    material.reflect_from(
-                        environment_slot,
-                        n,
-                        wi,
-                        wo,
-                        env.radiance(w),
-                        weight * wi[2] / lobe_pdf,
-                        &mut out,
-                    );
+                    add(environment_slot, wi, env.radiance(w), weight * wi[2] / lobe_pdf);
                 }
             }
             Some(Hit::Surface { .. }) => {}
         }
     }
-    out
+    wo
 }

@@ -22,6 +22,7 @@ use crate::acquisition::material_spec;
 use crate::acquisition::materials::{self, Material};
 use crate::schema::brrdf::BinnedBrrdf;
 use integrator::{Image, Settings};
+use rayon::prelude::*;
 use representation::{Lobe, MeasuredBrrdf, Reduction, Representation};
 use scene::{CameraParams, GroundParams, LightParams, Scene, SphereParams};
 use serde::{Deserialize, Serialize};
@@ -29,6 +30,7 @@ use stage_api::npy::Array;
 use stage_api::{Artifact, Context, Inputs, JobResources, Outputs, ParamError, Params, Port, StageError, StageKind};
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 use std::time::Instant;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -141,7 +143,8 @@ fn material_input(params: &RenderParams, inputs: &Inputs) -> Result<Option<Mater
 #[derive(Debug, Clone)]
 pub enum MaterialSource {
     Measured,
-    Analytic(Box<Material>),
+    /// Shared, so that its representations share their angular terms in a fused render.
+    Analytic(Arc<Material>),
 }
 
 impl MaterialSource {
@@ -151,11 +154,11 @@ impl MaterialSource {
         }
         if let Some(albedo) = name.strip_prefix("grey:") {
             return match albedo.parse::<f64>() {
-                Ok(a) if (0.0..=1.0).contains(&a) => Ok(MaterialSource::Analytic(Box::new(materials::grey(a)))),
+                Ok(a) if (0.0..=1.0).contains(&a) => Ok(MaterialSource::Analytic(Arc::new(materials::grey(a)))),
                 _ => Err(format!("`{name}`: the albedo after `grey:` must be a number from 0 to 1")),
             };
         }
-        materials::by_name(name).map(|m| MaterialSource::Analytic(Box::new(m))).ok_or_else(|| {
+        materials::by_name(name).map(|m| MaterialSource::Analytic(Arc::new(m))).ok_or_else(|| {
             format!(
                 "unknown material `{name}`; use `measured` (the brrdf input), `grey:<albedo>` or one of: {}",
                 materials::LIBRARY.join(", ")
@@ -218,8 +221,42 @@ pub struct Job<'a> {
 /// A finished render of one assignment of representations.
 pub struct Rendered {
     pub image: Image,
+    /// CPU seconds a render of this assignment alone takes: the tracing (shared in a fused
+    /// render) and its own shading, summed over the worker threads.
     pub seconds: f64,
     pub representations: Vec<Representation>,
+    /// What the representations were, kept when their tables are dropped.
+    pub described: Vec<Described>,
+}
+
+/// A representation's name and cost model, without its tables.
+#[derive(Debug, Clone)]
+pub struct Described {
+    pub reduction: Reduction,
+    pub name: String,
+    pub coefficients: usize,
+    pub cost: f64,
+}
+
+impl Described {
+    pub fn of(representation: &Representation) -> Described {
+        Described {
+            reduction: representation.reduction,
+            name: representation.name(),
+            coefficients: representation.coefficients(),
+            cost: representation.cost(),
+        }
+    }
+}
+
+/// The renders of several assignments, and what their passes cost.
+pub struct RenderedAll {
+    pub renders: Vec<Rendered>,
+    /// Traced passes: one per set of assignments sampled alike.
+    pub passes: usize,
+    pub wall_seconds: f64,
+    /// CPU seconds of tracing over all passes.
+    pub tracing_seconds: f64,
 }
 
 impl Rendered {
@@ -260,7 +297,7 @@ impl<'a> Job<'a> {
             .iter()
             .map(|s| match &from_file {
                 Some(material) if s.material == material_spec::FROM_INPUT => {
-                    Ok(MaterialSource::Analytic(Box::new(material.clone())))
+                    Ok(MaterialSource::Analytic(Arc::new(material.clone())))
                 }
                 _ => MaterialSource::parse(&s.material),
             })
@@ -287,7 +324,8 @@ impl<'a> Job<'a> {
         let excited = peak.map(|p| p > 1e-4 * strongest);
         let ground = match MaterialSource::parse(&params.ground.material).map_err(failed)? {
             MaterialSource::Analytic(m) if scene.ground.is_some() => {
-                Some(Representation::analytic(&m, Reduction::Bispectral, &excited).map_err(failed)?)
+                let ground = Representation::analytic(&m, Reduction::Bispectral, &excited).map_err(failed)?;
+                Some(ground.lit_by(&scene.fixed_light_spectra()))
             }
             _ => None,
         };
@@ -310,7 +348,7 @@ impl<'a> Job<'a> {
             MaterialSource::Measured => {
                 Some(Representation::measured(self.measured.as_ref()?, reduction, &self.excited, self.measured_lobe()))
             }
-            MaterialSource::Analytic(m) => Representation::analytic(m, reduction, &self.excited).ok(),
+            MaterialSource::Analytic(m) => Representation::analytic_shared(m, reduction, &self.excited).ok(),
         }
     }
 
@@ -321,17 +359,59 @@ impl<'a> Job<'a> {
         ctx: &dyn Context,
         progress: &Progress,
     ) -> Result<Rendered, StageError> {
+        let mut rendered = self.render_all(vec![representations], ctx, progress)?;
+        Ok(rendered.renders.remove(0))
+    }
+
+    /// Renders every assignment (one representation per sphere each), tracing once for all
+    /// assignments that sample the spheres alike (`integrator::render_fused`): the images are
+    /// those of separate renders, the time is not.
+    pub fn render_all(
+        &self,
+        assignments: Vec<Vec<Representation>>,
+        ctx: &dyn Context,
+        progress: &Progress,
+    ) -> Result<RenderedAll, StageError> {
         let start = Instant::now();
         let spectra = self.scene.fixed_light_spectra();
-        let representations: Vec<Representation> = representations.into_iter().map(|r| r.lit_by(&spectra)).collect();
-        let materials = self.surface_materials(&representations);
-        let row_done = || {
-            progress.row(ctx);
-            !ctx.cancelled()
-        };
-        let image =
-            integrator::render(&self.scene, &materials, &self.settings(), &row_done).ok_or(StageError::Cancelled)?;
-        Ok(Rendered { image, seconds: start.elapsed().as_secs_f64(), representations })
+        // Contracting a 32³ grid with a light takes tens of milliseconds: in parallel.
+        let assignments: Vec<Vec<Representation>> =
+            assignments.into_par_iter().map(|a| a.into_par_iter().map(|r| r.lit_by(&spectra)).collect()).collect();
+        let lobes = |a: &[Representation]| -> Vec<representation::Lobe> { a.iter().map(|r| r.lobe).collect() };
+        let mut groups: Vec<(Vec<representation::Lobe>, Vec<usize>)> = vec![];
+        for (a, assignment) in assignments.iter().enumerate() {
+            let key = lobes(assignment);
+            match groups.iter_mut().find(|(lobes, _)| *lobes == key) {
+                Some((_, members)) => members.push(a),
+                None => groups.push((key, vec![a])),
+            }
+        }
+        let mut renders: Vec<Option<Rendered>> = assignments.iter().map(|_| None).collect();
+        let mut tracing_seconds = 0.0;
+        let mut slots: Vec<Option<Vec<Representation>>> = assignments.into_iter().map(Some).collect();
+        for (_, members) in &groups {
+            let group: Vec<Vec<Representation>> =
+                members.iter().map(|&a| slots[a].take().expect("each assignment is in one group")).collect();
+            let materials: Vec<Vec<&Representation>> = group.iter().map(|a| self.surface_materials(a)).collect();
+            let materials: Vec<&[&Representation]> = materials.iter().map(|m| m.as_slice()).collect();
+            let row_done = || {
+                progress.rows(ctx, members.len() as u64);
+                !ctx.cancelled()
+            };
+            let (images, timing) = integrator::render_fused(&self.scene, &materials, &self.settings(), &row_done)
+                .ok_or(StageError::Cancelled)?;
+            tracing_seconds += timing.tracing;
+            for (((&a, image), representations), shading) in members.iter().zip(images).zip(group).zip(timing.shading) {
+                let described = representations.iter().map(Described::of).collect();
+                renders[a] = Some(Rendered { image, seconds: timing.tracing + shading, representations, described });
+            }
+        }
+        Ok(RenderedAll {
+            renders: renders.into_iter().map(|r| r.expect("every assignment rendered")).collect(),
+            passes: groups.len(),
+            wall_seconds: start.elapsed().as_secs_f64(),
+            tracing_seconds,
+        })
     }
 
     /// The material of every surface, indexed as the scene numbers them: the spheres' then the
@@ -449,11 +529,34 @@ impl<'a> Job<'a> {
             .collect::<Result<_, _>>()
             .map_err(StageError::Failed)?;
         let truth = self.analytic_truth();
-        let budget_renders = self.params.budget_delta_e.map_or(0, |_| budget::candidates(self).len() + 1);
-        let renders = 1 + compare.len() + usize::from(truth.is_some()) + budget_renders;
-        let progress = Progress::new(renders as u64 * self.params.height as u64);
+        // Every render the stage needs whose assignment is known before any is done, in one
+        // fused pass: the reference, the comparisons, the analytic original, the budget's
+        // candidates; the budget's choice is rendered after.
+        let candidates: Vec<Reduction> = match self.params.budget_delta_e {
+            Some(_) => budget::candidates(self).into_iter().filter(|c| !compare.contains(c)).collect(),
+            None => vec![],
+        };
+        let renders = 1 + compare.len() + usize::from(truth.is_some()) + candidates.len();
+        let chosen_renders = usize::from(self.params.budget_delta_e.is_some());
+        let progress = Progress::new((renders + chosen_renders) as u64 * self.params.height as u64);
+        let reductions: Vec<Reduction> = std::iter::once(Reduction::Bispectral)
+            .chain(compare.iter().copied())
+            .chain(candidates.iter().copied())
+            .collect();
+        let mut assignments: Vec<Vec<Representation>> =
+            reductions.par_iter().map(|&r| self.uniform_assignment(r)).collect();
+        let has_truth = truth.is_some();
+        assignments.extend(truth);
+        let all = self.render_all(assignments, ctx, &progress)?;
+        let (passes, mut wall_seconds, tracing_seconds) = (all.passes, all.wall_seconds, all.tracing_seconds);
+        let mut renders_left = all.renders.into_iter();
+        let reference = renders_left.next().expect("the reference is rendered");
+        // What is kept of the other renders: their images (their representations' tables are
+        // tens of megabytes each at 32³ bins).
+        let compared: Vec<Rendered> = renders_left.by_ref().take(compare.len()).map(Rendered::image_only).collect();
+        let fresh: Vec<Rendered> = renders_left.by_ref().take(candidates.len()).map(Rendered::image_only).collect();
+        let truth_render = if has_truth { renders_left.next().map(Rendered::image_only) } else { None };
 
-        let reference = self.render(self.uniform_assignment(Reduction::Bispectral), ctx, &progress)?;
         let exposure = output::exposure(&reference.image);
         let mut outputs = Outputs::default();
         let mut summary = Summary { exposure, ..Summary::default() };
@@ -461,8 +564,7 @@ impl<'a> Job<'a> {
         let mut sheet: Vec<(Reduction, Vec<f64>)> = vec![];
         let mut files: Vec<(String, Vec<u8>)> = vec![];
         let mask = self.sphere_mask(&reference.image);
-        for &reduction in &compare {
-            let r = self.render(self.uniform_assignment(reduction), ctx, &progress)?;
+        for (&reduction, r) in compare.iter().zip(compared) {
             let map = output::delta_e_map(&r.image, &reference.image, exposure);
             let (mean, p95) = masked_stats(&map, &mask);
             let tag = metric_tag(reduction);
@@ -478,15 +580,14 @@ impl<'a> Job<'a> {
             });
             files.push((format!("{}.png", file_tag(reduction)), output::png(&r.image, exposure)));
             sheet.push((reduction, map));
-            rendered.insert(reduction, r.image_only());
+            rendered.insert(reduction, r);
         }
         // The measured spheres, and their brightest pixels: where the highlight is, for its ΔE
         // and for the noise the importance-sampling lobe leaves there.
         let measured = self.measured_mask(&reference.image);
         let highlight = brightest_of(&reference.image, &measured, BRIGHTEST_SHARE);
         let mut analytic = None;
-        if let Some(assignment) = truth {
-            let r = self.render(assignment, ctx, &progress)?;
+        if let Some(r) = truth_render {
             let map = output::delta_e_map(&reference.image, &r.image, exposure);
             let (mean, p95) = masked_stats(&map, &measured);
             outputs = outputs.metric("delta_e_mean_vs_analytic", mean).metric("delta_e_p95_vs_analytic", p95);
@@ -498,18 +599,20 @@ impl<'a> Job<'a> {
             files.push(("analytic.png".into(), output::png(&r.image, exposure)));
             analytic = Some((r.image, map, mean, p95));
         }
-        let mut budget_seconds = 0.0;
+        let mut chosen_passes = 0;
         if let Some(budget_delta_e) = self.params.budget_delta_e {
+            rendered.extend(candidates.iter().copied().zip(fresh));
             let report = budget::choose(self, budget_delta_e, &reference, &rendered, ctx, &progress)?;
-            budget_seconds = report.fresh_seconds;
+            wall_seconds += report.chosen_wall_seconds;
+            chosen_passes = 1;
             outputs = report.metrics(outputs);
             files.push(("budget.png".into(), output::png(&report.chosen_render.image, exposure)));
             summary.budget = Some(report.table);
         }
 
         let figure = self.comparison_figure(&reference.image, &sheet, &rendered, analytic.as_ref(), exposure)?;
-        let total_seconds: f64 = reference.seconds + rendered.values().map(|r| r.seconds).sum::<f64>() + budget_seconds;
-        let samples = (renders as f64) * (self.params.width * self.params.height * self.params.samples) as f64;
+        let samples =
+            ((renders + chosen_renders) as f64) * (self.params.width * self.params.height * self.params.samples) as f64;
         let noise = relative_noise(&reference.image, &mask);
         let noise_highlight = measured.contains(&true).then(|| relative_noise(&reference.image, &highlight));
         summary.representations =
@@ -542,7 +645,9 @@ impl<'a> Job<'a> {
         }
         Ok(outputs
             .metric("seconds_bispectral", reference.seconds)
-            .metric("samples_per_second", samples / total_seconds.max(1e-9))
+            .metric("samples_per_second", samples / wall_seconds.max(1e-9))
+            .metric("render_passes", (passes + chosen_passes) as f64)
+            .metric("seconds_tracing", tracing_seconds)
             .metric("relative_noise", noise)
             .metric("exposure", exposure)
             .with("render", artifact))
@@ -577,7 +682,8 @@ impl<'a> Job<'a> {
     fn analytic_truth(&self) -> Option<Vec<Representation>> {
         let name = self.measured.as_ref()?.material.as_deref()?;
         let material = materials::by_name(name)?;
-        let mut truth = Representation::analytic(&material, Reduction::Bispectral, &self.excited).ok()?;
+        let mut truth =
+            Representation::analytic_shared(&Arc::new(material), Reduction::Bispectral, &self.excited).ok()?;
         // Sampled like the measured spheres, the two renders share their random directions: the
         // difference is the representation's, not Monte Carlo noise.
         truth.lobe = self.measured_lobe();
@@ -641,8 +747,9 @@ impl Progress {
     pub fn new(total: u64) -> Progress {
         Progress { done: AtomicU64::new(0), total }
     }
-    fn row(&self, ctx: &dyn Context) {
-        let done = self.done.fetch_add(1, Ordering::Relaxed) + 1;
+    /// `rows` more rows done (a fused pass finishes a row of each of its images at once).
+    fn rows(&self, ctx: &dyn Context, rows: u64) {
+        let done = self.done.fetch_add(rows, Ordering::Relaxed) + rows;
         ctx.progress(done.min(self.total), self.total);
     }
 }

@@ -24,6 +24,7 @@ use crate::acquisition::spectra::{self, Excitation};
 use crate::linalg::principal_axes::{principal_axes, RowBlocks};
 use crate::processing::binning::{self, Parameterization};
 use crate::schema::brrdf::{BinnedBrrdf, HighlightLobe};
+use rayon::prelude::*;
 use std::collections::BTreeMap;
 use std::sync::{Arc, OnceLock};
 
@@ -250,7 +251,6 @@ impl MeasuredBrrdf {
     /// centre (what a noise-free, complete measurement would give). Bin centres below the horizon
     /// take the value at 0.5° elevation, as `resample`'s diffusion fill extends measured bins.
     pub fn from_material(material: &Material, bins: usize, parameterization: Parameterization) -> MeasuredBrrdf {
-        use rayon::prelude::*;
         let pairs = pair_positions();
         let analytic = Representation::analytic(material, Reduction::Bispectral, &[true; EXCITATION_BANDS])
             .expect("bispectral applies to every analytic material");
@@ -330,6 +330,21 @@ enum Lit {
     Analytic(Vec<Vec<Radiance>>),
 }
 
+/// A lookup's direction-dependent part (`Representation::angular_weights`).
+#[derive(Debug, Clone, Copy)]
+pub enum AngularWeights {
+    /// A direction below the horizon: nothing is reflected.
+    Below,
+    Grid {
+        corners: [(usize, f64); 8],
+        lobe: Option<f64>,
+    },
+    Analytic {
+        layer: usize,
+        terms: [f64; 3],
+    },
+}
+
 /// How the renderer importance-samples the material: a mixture of a cosine lobe and, with
 /// probability `glossy_fraction`, a GGX lobe of roughness `alpha` around the normal.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -355,6 +370,16 @@ pub struct Representation {
 impl Representation {
     pub fn analytic(
         material: &Material,
+        reduction: Reduction,
+        excited: &[bool; EXCITATION_BANDS],
+    ) -> Result<Representation, String> {
+        Representation::analytic_shared(&Arc::new(material.clone()), reduction, excited)
+    }
+
+    /// `analytic` of a shared material: representations of one `Arc` share their angular
+    /// terms in a fused render (`same_angular`).
+    pub fn analytic_shared(
+        material: &Arc<Material>,
         reduction: Reduction,
         excited: &[bool; EXCITATION_BANDS],
     ) -> Result<Representation, String> {
@@ -394,7 +419,7 @@ impl Representation {
             Some(coat) => Lobe { glossy_fraction: 0.5, alpha: coat.alpha.max(0.005) },
             None => Lobe { glossy_fraction: 0.0, alpha: 1.0 },
         };
-        let angular = Angular::Analytic(Arc::new(material.clone()));
+        let angular = Angular::Analytic(Arc::clone(material));
         Ok(Representation { reduction, angular, maps, contraction: Contraction::default(), lit: vec![], lobe })
     }
 
@@ -552,18 +577,76 @@ impl Representation {
         weight: f64,
         out: &mut Radiance,
     ) {
-        match (&self.angular, self.lit.get(slot)) {
-            (Angular::Grid { parameterization, bins, lobe, .. }, Some(Some(Lit::Grid(table, lit_lobe)))) => {
-                if wi[2] <= 0.0 || wo[2] <= 0.0 {
-                    return;
+        if matches!(self.lit.get(slot), Some(Some(_))) {
+            let angular = self.angular_weights(surface_point, wi, wo);
+            self.reflect_weighted(&angular, slot, surface_point, wi, wo, light, weight, out);
+        } else {
+            self.reflect(surface_point, wi, wo, light, weight, out);
+        }
+    }
+
+    /// Whether two representations look up the same angular weights at every direction pair
+    /// (the same grid geometry and highlight lobe, or the same analytic material): one
+    /// `angular_weights` then serves both.
+    pub fn same_angular(&self, other: &Representation) -> bool {
+        match (&self.angular, &other.angular) {
+            (Angular::Analytic(a), Angular::Analytic(b)) => Arc::ptr_eq(a, b),
+            (
+                Angular::Grid { parameterization: pa, bins: ba, lobe: la, .. },
+                Angular::Grid { parameterization: pb, bins: bb, lobe: lb, .. },
+            ) => pa == pb && ba == bb && la == lb,
+            _ => false,
+        }
+    }
+
+    /// What a lookup at a direction pair computes before it touches the maps: the grid's
+    /// corners and the highlight lobe's shape, or the analytic layer and angular terms.
+    #[inline]
+    pub fn angular_weights(&self, surface_point: Vec3, wi: Vec3, wo: Vec3) -> AngularWeights {
+        if wi[2] <= 0.0 || wo[2] <= 0.0 {
+            return AngularWeights::Below;
+        }
+        match &self.angular {
+            Angular::Grid { parameterization, bins, lobe, .. } => AngularWeights::Grid {
+                corners: binning::trilinear_corners(*bins, parameterization.coordinates(wi, wo)),
+                lobe: lobe.as_ref().map(|lobe| lobe.shape(wi, wo)),
+            },
+            Angular::Analytic(material) => {
+                let layer = material.layer_at(surface_point);
+                let terms = material.angular_terms(layer, wi, wo);
+                AngularWeights::Analytic {
+                    layer: usize::from(!std::ptr::eq(layer, &material.base)),
+                    terms: [terms.specular, terms.diffuse, terms.emission],
                 }
-                if let (Some(lobe), Some(lit)) = (lobe, lit_lobe) {
-                    let scale = weight * lobe.shape(wi, wo);
+            }
+        }
+    }
+
+    /// `reflect_from` with the angular weights already looked up (by this representation or
+    /// one with `same_angular`).
+    #[inline]
+    #[allow(clippy::too_many_arguments)]
+    pub fn reflect_weighted(
+        &self,
+        angular: &AngularWeights,
+        slot: usize,
+        surface_point: Vec3,
+        wi: Vec3,
+        wo: Vec3,
+        light: &LightBands,
+        weight: f64,
+        out: &mut Radiance,
+    ) {
+        match (angular, self.lit.get(slot)) {
+            (AngularWeights::Below, _) => {}
+            (AngularWeights::Grid { corners, lobe }, Some(Some(Lit::Grid(table, lit_lobe)))) => {
+                if let (Some(shape), Some(lit)) = (lobe, lit_lobe) {
+                    let scale = weight * shape;
                     for (o, &v) in out.iter_mut().zip(lit) {
                         *o += scale * v;
                     }
                 }
-                for (cell, w) in binning::trilinear_corners(*bins, parameterization.coordinates(wi, wo)) {
+                for &(cell, w) in corners {
                     if w == 0.0 {
                         continue;
                     }
@@ -574,13 +657,15 @@ impl Representation {
                     }
                 }
             }
-            (Angular::Analytic(_), Some(Some(Lit::Analytic(contracted)))) => {
-                self.coefficients_at(surface_point, wi, wo, |layer, c, a| {
-                    let scale = weight * a;
-                    for (o, &k) in out.iter_mut().zip(&contracted[layer][c]) {
-                        *o += scale * k;
+            (AngularWeights::Analytic { layer, terms }, Some(Some(Lit::Analytic(contracted)))) => {
+                for (c, &a) in terms.iter().enumerate() {
+                    if a != 0.0 {
+                        let scale = weight * a;
+                        for (o, &k) in out.iter_mut().zip(&contracted[*layer][c]) {
+                            *o += scale * k;
+                        }
                     }
-                })
+                }
             }
             _ => self.reflect(surface_point, wi, wo, light, weight, out),
         }
@@ -771,13 +856,14 @@ fn principal_components(brrdf: &MeasuredBrrdf, k: usize) -> (Vec<SpectralMap>, V
     maps.extend(basis.iter().map(|b| to_map(b)));
     let width = maps.len();
     let mut values = vec![0.0f32; cells * width];
-    for cell in 0..cells {
+    // Cells are independent: in parallel, each written by one thread.
+    values.par_chunks_mut(width).enumerate().for_each(|(cell, out)| {
         let r = row(cell);
-        values[cell * width] = 1.0;
+        out[0] = 1.0;
         for (j, b) in basis.iter().enumerate() {
-            values[cell * width + 1 + j] = (0..n).map(|p| (r[p] as f64 - mean[p]) * b[p]).sum::<f64>() as f32;
+            out[1 + j] = (0..n).map(|p| (r[p] as f64 - mean[p]) * b[p]).sum::<f64>() as f32;
         }
-    }
+    });
     (maps, values)
 }
 

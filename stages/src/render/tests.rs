@@ -350,6 +350,59 @@ fn images_do_not_depend_on_the_thread_count() {
     assert_eq!(one.variance, two.variance);
 }
 
+#[test]
+fn a_fused_render_gives_each_assignment_the_image_of_its_own_render() {
+    // Measured and speckled spheres (two analytic layers), the ground (the same in every
+    // assignment), a point light, an area light the lobe samples can hit and a sky; the
+    // analytic original replaces the measured sphere in one assignment (its own angular group).
+    let area = LightParams::Area {
+        corner: [-1.0, 4.0, 1.0],
+        edge_u: [2.0, 0.0, 0.0],
+        edge_v: [0.0, 0.0, -2.0],
+        spectrum: "daylight_5600k".into(),
+        radiance: 3.0,
+    };
+    let mut p = params(
+        vec![sphere([0.0, 0.0, 0.0], "measured"), sphere([2.2, 0.0, 0.0], "speckled")],
+        vec![point([4.0, 5.0, 5.0], "uv", 40.0), area, uniform_sky("blue", 0.3)],
+    );
+    p.ground.enabled = true;
+    let inputs = inputs_with_brrdf("fluorescent_yellow", 8);
+    let job = Job::new(&p, &inputs).unwrap();
+    let mut assignments: Vec<Vec<Representation>> =
+        [Reduction::Bispectral, Reduction::Rgb, Reduction::Pca(2), Reduction::Spectral]
+            .map(|r| job.uniform_assignment(r))
+            .into();
+    assignments.push(job.analytic_truth().expect("the binned BRRDF names its material"));
+    let alone: Vec<Image> =
+        assignments.iter().map(|a| job.render(a.clone(), &TestContext, &Progress::new(1)).unwrap().image).collect();
+    let fused = job.render_all(assignments, &TestContext, &Progress::new(1)).unwrap();
+    assert_eq!(fused.passes, 1, "the analytic original is sampled like the measured sphere");
+    for (k, (one, fused)) in alone.iter().zip(&fused.renders).enumerate() {
+        assert!(one.radiance.iter().flatten().any(|&v| v > 0.0));
+        assert_eq!(one.radiance, fused.image.radiance, "assignment {k}");
+        assert_eq!(one.variance, fused.image.variance, "assignment {k}");
+        assert_eq!(one.surface, fused.image.surface, "assignment {k}");
+    }
+    // The assignments differ (else the comparison above proves nothing).
+    assert_ne!(alone[0].radiance, alone[1].radiance);
+    assert_ne!(alone[0].radiance, alone[4].radiance);
+}
+
+#[test]
+fn assignments_sampled_differently_are_rendered_in_passes_of_their_own() {
+    let p = params(vec![sphere([0.0, 0.0, 0.0], "measured")], vec![uniform_sky("daylight_5600k", 1.0)]);
+    let inputs = inputs_with_brrdf("fluorescent_yellow", 8);
+    let job = Job::new(&p, &inputs).unwrap();
+    let reference = job.uniform_assignment(Reduction::Bispectral);
+    let mut resampled = reference.clone();
+    resampled[0].lobe = Lobe { glossy_fraction: 0.0, alpha: 1.0 };
+    let alone = job.render(resampled.clone(), &TestContext, &Progress::new(1)).unwrap().image;
+    let fused = job.render_all(vec![reference, resampled], &TestContext, &Progress::new(1)).unwrap();
+    assert_eq!(fused.passes, 2);
+    assert_eq!(fused.renders[1].image.radiance, alone.radiance);
+}
+
 fn comparison_per_sphere(outputs: &stage_api::Outputs) -> serde_json::Value {
     outputs.artifacts["render"].json::<serde_json::Value>("render.json").unwrap()
 }
