@@ -447,12 +447,13 @@ impl Representation {
                 }
                 let groups: Vec<(SpectralMap, Vec<usize>)> = groups.into_values().collect();
                 let mut values = vec![0.0f32; cells * groups.len()];
-                for cell in 0..cells {
-                    let row = &brrdf.values[cell * pairs.len()..(cell + 1) * pairs.len()];
-                    for (g, (_, members)) in groups.iter().enumerate() {
-                        values[cell * groups.len() + g] = members.iter().map(|&p| row[p] as f64).sum::<f64>() as f32;
+                // Cells are independent: in parallel, each written by one thread.
+                let rows = brrdf.values.par_chunks(pairs.len());
+                values.par_chunks_mut(groups.len().max(1)).zip(rows).for_each(|(out, row)| {
+                    for (v, (_, members)) in out.iter_mut().zip(&groups) {
+                        *v = members.iter().map(|&p| row[p] as f64).sum::<f64>() as f32;
                     }
-                }
+                });
                 (groups.into_iter().map(|(m, _)| m).collect(), values)
             }
         };
@@ -537,14 +538,22 @@ impl Representation {
     pub fn lit_by(mut self, spectra: &[Option<LightBands>]) -> Representation {
         let contract = |light: &LightBands| match &self.angular {
             Angular::Grid { coefficients, values, lobe, .. } => {
-                let mut table = Vec::with_capacity(values.len() / coefficients * EMISSION_BANDS);
-                let mut a = [0.0f64; 172];
-                for row in values.chunks(*coefficients) {
-                    a.iter_mut().zip(row).for_each(|(a, &v)| *a = v as f64);
+                // Each band's sum over the light depends on the coefficient alone: taken once,
+                // then weighted per cell as `Contraction::apply` weights it (the same result).
+                let sums = self.contraction.band_sums(light);
+                let mut table = vec![0.0f32; values.len() / coefficients * EMISSION_BANDS];
+                table.par_chunks_mut(EMISSION_BANDS).zip(values.par_chunks(*coefficients)).for_each(|(cell, row)| {
                     let mut out = [0.0; EMISSION_BANDS];
-                    self.contraction.apply(&a[..*coefficients], 1.0, light, &mut out);
-                    table.extend(out.iter().map(|&v| v as f32));
-                }
+                    for &(c, o, sum) in &sums {
+                        let Some(&coefficient) = row.get(c as usize) else { break };
+                        let coefficient = coefficient as f64;
+                        if coefficient == 0.0 {
+                            continue;
+                        }
+                        out[o as usize] += 1.0 * coefficient * sum;
+                    }
+                    cell.iter_mut().zip(out).for_each(|(t, v)| *t = v as f32);
+                });
                 let lobe = lobe.as_ref().map(|_| {
                     let mut out = [0.0; EMISSION_BANDS];
                     self.maps[0][*coefficients].apply(1.0, light, &mut out);
@@ -776,6 +785,20 @@ impl Contraction {
             }
         }
         table
+    }
+
+    /// Per (coefficient, output band), in `apply`'s order, Σ_i M_c[o][i] · E_i.
+    fn band_sums(&self, light: &LightBands) -> Vec<(u16, u8, f64)> {
+        self.bands
+            .iter()
+            .map(|&(c, o, start, end)| {
+                let mut sum = 0.0;
+                for &(i, v) in &self.entries[start as usize..end as usize] {
+                    sum += v * light[i as usize];
+                }
+                (c, o, sum)
+            })
+            .collect()
     }
 
     /// out += weight · Σ_c a_c · M_c · E (coefficients that are exactly 0 skipped, as
