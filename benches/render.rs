@@ -68,6 +68,7 @@ fn main() {
         let base = *baseline.get_or_insert(all);
         println!("{label:<34} {one:>12.0} {all:>12.0} {:>7.2}x   ({:.2}x the analytic rate)", all / one, all / base);
     }
+    fused_against_separate(&inputs, cores);
     if std::env::args().any(|a| a == "--quick") {
         return;
     }
@@ -82,4 +83,49 @@ fn main() {
         let (seconds, achieved) = render(&Job::new(&params, &inputs).unwrap(), Reduction::Bispectral, cores);
         println!("{label:<34} {samples:>8} {seconds:>10.2} {:>9.2}%", achieved * 100.0);
     }
+}
+
+/// The paper's comparison (bispectral, PCA 1–3, spectral, RGB×RGB, RGB of the measured sphere):
+/// separate renders against one fused pass (`Job::render_all`), the same images (checked).
+fn fused_against_separate(inputs: &Inputs, cores: usize) {
+    let reductions = [
+        Reduction::Bispectral,
+        Reduction::Pca(1),
+        Reduction::Pca(2),
+        Reduction::Pca(3),
+        Reduction::Spectral,
+        Reduction::RgbXRgb,
+        Reduction::Rgb,
+    ];
+    let params = scene("measured", 256, 8);
+    let job = Job::new(&params, inputs).unwrap();
+    let assignments = || -> Vec<_> { reductions.iter().map(|&r| job.uniform_assignment(r)).collect() };
+    let separate = || {
+        let start = Instant::now();
+        let images: Vec<_> = assignments()
+            .into_iter()
+            .map(|a| job.render(a, &TestContext, &Progress::new(u64::MAX)).unwrap().image.radiance)
+            .collect();
+        (start.elapsed().as_secs_f64(), images)
+    };
+    let fused = || {
+        let start = Instant::now();
+        let all = job.render_all(assignments(), &TestContext, &Progress::new(u64::MAX)).unwrap();
+        (start.elapsed().as_secs_f64(), all.renders.into_iter().map(|r| r.image.radiance).collect::<Vec<_>>())
+    };
+    let (mut one, mut both) = (vec![], vec![]);
+    for _ in 0..3 {
+        let (a, images_a) = separate();
+        let (b, images_b) = fused();
+        assert!(images_a == images_b, "a fused render must give the separate renders' images");
+        one.push(a);
+        both.push(b);
+    }
+    let (one, both) = (median(one), median(both));
+    println!(
+        "\n{} representations of the measured sphere, 256², 8 samples per pixel, {cores} threads (median of 3, \
+         alternated):\n  separate renders {one:.2} s, one fused pass {both:.2} s: {:.2}x, images identical",
+        reductions.len(),
+        one / both
+    );
 }

@@ -4,6 +4,7 @@
 //! the words) and the PNG resvg draws from it with the shipped font.
 
 use super::svg::{Svg, TextStyle};
+use rayon::prelude::*;
 
 /// A figure in both forms: the SVG (vector, self-contained) and its PNG.
 pub struct Drawn {
@@ -258,8 +259,9 @@ pub fn log_tiles(
     quantity: &str,
 ) -> (Vec<Vec<u8>>, ColourBar) {
     let max = images.iter().flat_map(|i| i.iter()).filter(|v| v.is_finite()).fold(0.0f32, |m, &v| m.max(v)) as f64;
+    // Each tile's PNG on its own thread (a capture's preview encodes 145 of them).
     let tiles = images
-        .iter()
+        .par_iter()
         .map(|image| {
             let pixels: Vec<u8> = image
                 .iter()
