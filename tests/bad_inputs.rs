@@ -446,6 +446,18 @@ fn corpus() -> Vec<Case> {
         )
         .product(),
         case(
+            "an angle twice",
+            &SMALL_CAPTURE.replace("[30.0, 100.0]", "[30.0, 100.0, 30.0]"),
+            &["p.toml:", "angles_deg", "names 30° twice", "remove the repeat"],
+        )
+        .product(),
+        case(
+            "a pair twice",
+            &SMALL_CAPTURE.replace("[520.0, 600.0]]", "[520.0, 600.0], [440.0, 580.0]]"),
+            &["p.toml:", "names [440, 580] twice", "remove the repeat"],
+        )
+        .product(),
+        case(
             "led not on the wheel",
             &SMALL_CAPTURE.replace("width = 32", "leds_nm = [375.0]\nwidth = 32"),
             &["p.toml:", "no LED at 375 nm", "the wheel has"],

@@ -198,6 +198,16 @@ impl Params for CaptureParams {
         if self.angles_deg.as_ref().is_some_and(|a| a.is_empty() || a.iter().any(|a| !(0.0..=180.0).contains(a))) {
             return Err(ParamError::new("angles_deg", "give one or more turntable angles between 0 and 180 degrees"));
         }
+        if let Some(angles) = &self.angles_deg {
+            let mut sorted = angles.clone();
+            sorted.sort_by(f64::total_cmp);
+            if let Some(twice) = sorted.windows(2).find(|w| w[0] == w[1]) {
+                return Err(ParamError::new(
+                    "angles_deg",
+                    format!("names {}° twice: each angle is measured once; remove the repeat", twice[0]),
+                ));
+            }
+        }
         if !(8..=4096).contains(&self.width) || !(8..=4096).contains(&self.height) {
             return Err(ParamError::new("width", "image width and height must be between 8 and 4096 pixels"));
         }
@@ -215,6 +225,17 @@ impl Params for CaptureParams {
                             format!("[{excitation}, {emission}] is not a measurable pair: λ_i in 380..720, λ_o in 400..720 (20 nm steps), λ_o ≥ λ_i"),
                         ));
                     }
+                }
+                let mut sorted = list.clone();
+                sorted.sort_by(|a, b| a[0].total_cmp(&b[0]).then(a[1].total_cmp(&b[1])));
+                if let Some(twice) = sorted.windows(2).find(|w| w[0] == w[1]) {
+                    let [excitation, emission] = twice[0];
+                    return Err(ParamError::new(
+                        "pairs",
+                        format!(
+                            "names [{excitation}, {emission}] twice: each pair is measured once; remove the repeat"
+                        ),
+                    ));
                 }
             }
             _ => {}
