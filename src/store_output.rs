@@ -40,11 +40,21 @@ struct StoreSink {
     hasher: blake3::Hasher,
 }
 
+/// Writes of at least this many bytes are hashed on another thread while they are written
+/// (a stage's large arrays arrive in its 1 MiB buffer's chunks or larger).
+const HASH_BESIDE_WRITE: usize = 256 * 1024;
+
 impl Write for StoreSink {
     fn write(&mut self, bytes: &[u8]) -> io::Result<usize> {
-        let written = self.file.write(bytes)?;
-        self.hasher.update(&bytes[..written]);
-        Ok(written)
+        if bytes.len() < HASH_BESIDE_WRITE {
+            let written = self.file.write(bytes)?;
+            self.hasher.update(&bytes[..written]);
+            return Ok(written);
+        }
+        // The same bytes, the same order: the hash is the one a single thread computes.
+        let (file, hasher) = (&mut self.file, &mut self.hasher);
+        let (written, _) = rayon::join(|| file.write_all(bytes), || hasher.update(bytes));
+        written.map(|()| bytes.len())
     }
     fn flush(&mut self) -> io::Result<()> {
         self.file.flush()
@@ -76,4 +86,29 @@ pub fn create_output(store: &Store) -> io::Result<Box<dyn OutputSink>> {
     let path = stage_api::unique_temp_path(&dir);
     let file = std::fs::OpenOptions::new().write(true).create_new(true).open(&path)?;
     Ok(Box::new(StoreSink { file, path, hasher: blake3::Hasher::new() }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use stage_api::FileData;
+
+    #[test]
+    fn a_streamed_file_hashes_to_its_bytes_whatever_the_write_sizes() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path()).unwrap();
+        let mut sink = create_output(&store).unwrap();
+        // Small writes (hashed in line), large ones (hashed beside the write), and one exactly at
+        // the threshold, in an order that interleaves both paths.
+        let mut expected = blake3::Hasher::new();
+        for (k, size) in [17, HASH_BESIDE_WRITE, 3 << 20, 1, HASH_BESIDE_WRITE - 1, 5 << 20].into_iter().enumerate() {
+            let chunk: Vec<u8> = (0..size).map(|i| (i * 31 + k * 7) as u8).collect();
+            sink.write_all(&chunk).unwrap();
+            expected.update(&chunk);
+        }
+        let FileData::Written(file) = sink.finish().unwrap() else { panic!("a streamed output is a written file") };
+        let expected = expected.finalize().to_hex().to_string();
+        assert_eq!(file.hash.as_deref(), Some(expected.as_str()));
+        assert_eq!(blake3::hash(&std::fs::read(&file.path).unwrap()).to_hex().to_string(), expected);
+    }
 }
