@@ -18,7 +18,7 @@
 
 use super::colour::EMISSION_BANDS;
 use super::light_spectra::LightBands;
-use super::representation::{AngularWeights, Lobe, Radiance, Representation};
+use super::representation::{AngularWeights, Incoming, Lobe, Radiance, Representation};
 use super::sampling;
 use super::scene::{Hit, Light, Scene};
 use super::vector::{self, Frame, Vec3};
@@ -222,13 +222,8 @@ pub fn pixel(
     (mean, variance, traced.surface)
 }
 
-/// One light's share at a surface point: what `Representation::reflect_from` is called with.
-struct Contribution<'s> {
-    slot: usize,
-    wi: Vec3,
-    light: &'s LightBands,
-    weight: f64,
-}
+/// One light's share at a surface point, as `Representation::reflect_from` takes it.
+type Contribution<'s> = Incoming<'s>;
 
 /// What one camera sample reached.
 enum Sample<'s> {
@@ -280,7 +275,7 @@ impl<'s> TracedPixel<'s> {
                 let material = assignments[0][*index];
                 let mut out = [0.0; EMISSION_BANDS];
                 for c in &self.contributions[range.clone()] {
-                    material.reflect_from(c.slot, *n, c.wi, *wo, c.light, c.weight, &mut out);
+                    material.reflect_from(c, *n, *wo, &mut out);
                 }
                 self.shaded.push(out);
                 // Its weights are not looked up again.
@@ -358,11 +353,8 @@ fn shade(sample: &Sample, lookups: &Lookups, materials: &[&Representation]) -> R
             let group = lookups.class_of[*index];
             let mut out = [0.0; EMISSION_BANDS];
             for c in range.clone() {
-                let contribution = &lookups.contributions[c];
                 let weights = &lookups.weights[c * lookups.stride + group];
-                let (slot, wi, light, weight) =
-                    (contribution.slot, contribution.wi, contribution.light, contribution.weight);
-                material.reflect_weighted(weights, slot, *n, wi, *wo, light, weight, &mut out);
+                material.reflect_weighted(weights, &lookups.contributions[c], *n, *wo, &mut out);
             }
             out
         }
@@ -432,7 +424,7 @@ fn trace_lights<'s>(
     if wo[2] <= 0.0 {
         return wo;
     }
-    let mut add = |slot, wi: Vec3, light, weight| contributions.push(Contribution { slot, wi, light, weight });
+    let mut add = |slot, wi: Vec3, light, weight| contributions.push(Incoming { slot, wi, light, weight });
     let origin = vector::add(p, vector::scale(n, 1e-7 * (1.0 + vector::length(p))));
     let environment_slot = scene.lights.len();
     for (slot, light) in scene.lights.iter().enumerate() {

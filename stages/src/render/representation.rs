@@ -330,6 +330,17 @@ enum Lit {
     Analytic(Vec<Vec<Radiance>>),
 }
 
+/// Light arriving at a surface point from one direction: the light's slot (which picks its
+/// contracted maps), the local direction ω_i, the light's bands, and the estimator's weight
+/// (cosθ_i over the sampling density, times the balance heuristic's share).
+#[derive(Debug, Clone, Copy)]
+pub struct Incoming<'a> {
+    pub slot: usize,
+    pub wi: Vec3,
+    pub light: &'a LightBands,
+    pub weight: f64,
+}
+
 /// A lookup's direction-dependent part (`Representation::angular_weights`).
 #[derive(Debug, Clone, Copy)]
 pub enum AngularWeights {
@@ -574,23 +585,15 @@ impl Representation {
         self
     }
 
-    /// `reflect` for the light in `slot`: from the maps contracted with it where there are some.
+    /// `reflect` for light arriving as `incoming`: from the maps contracted with its light where
+    /// there are some.
     #[inline]
-    pub fn reflect_from(
-        &self,
-        slot: usize,
-        surface_point: Vec3,
-        wi: Vec3,
-        wo: Vec3,
-        light: &LightBands,
-        weight: f64,
-        out: &mut Radiance,
-    ) {
-        if matches!(self.lit.get(slot), Some(Some(_))) {
-            let angular = self.angular_weights(surface_point, wi, wo);
-            self.reflect_weighted(&angular, slot, surface_point, wi, wo, light, weight, out);
+    pub fn reflect_from(&self, incoming: &Incoming, surface_point: Vec3, wo: Vec3, out: &mut Radiance) {
+        if matches!(self.lit.get(incoming.slot), Some(Some(_))) {
+            let angular = self.angular_weights(surface_point, incoming.wi, wo);
+            self.reflect_weighted(&angular, incoming, surface_point, wo, out);
         } else {
-            self.reflect(surface_point, wi, wo, light, weight, out);
+            self.reflect(surface_point, incoming.wi, wo, incoming.light, incoming.weight, out);
         }
     }
 
@@ -634,18 +637,15 @@ impl Representation {
     /// `reflect_from` with the angular weights already looked up (by this representation or
     /// one with `same_angular`).
     #[inline]
-    #[allow(clippy::too_many_arguments)]
     pub fn reflect_weighted(
         &self,
         angular: &AngularWeights,
-        slot: usize,
+        incoming: &Incoming,
         surface_point: Vec3,
-        wi: Vec3,
         wo: Vec3,
-        light: &LightBands,
-        weight: f64,
         out: &mut Radiance,
     ) {
+        let &Incoming { slot, wi, light, weight } = incoming;
         match (angular, self.lit.get(slot)) {
             (AngularWeights::Below, _) => {}
             (AngularWeights::Grid { corners, lobe }, Some(Some(Lit::Grid(table, lit_lobe)))) => {
@@ -992,7 +992,7 @@ mod tests {
         let lit = with.clone().lit_by(&[Some(light)]);
         let (mut general, mut contracted) = ([0.0; EMISSION_BANDS], [0.0; EMISSION_BANDS]);
         with.reflect([0.0; 3], wi, wo, &light, 0.7, &mut general);
-        lit.reflect_from(0, [0.0; 3], wi, wo, &light, 0.7, &mut contracted);
+        lit.reflect_from(&Incoming { slot: 0, wi, light: &light, weight: 0.7 }, [0.0; 3], wo, &mut contracted);
         for o in 0..EMISSION_BANDS {
             let expected: f64 = (0..EXCITATION_BANDS).map(|i| 0.7 * b[o][i] * light[i]).sum();
             assert!((general[o] - expected).abs() < 1e-9 * expected.abs().max(1.0), "{o}");

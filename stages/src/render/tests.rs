@@ -512,7 +512,12 @@ fn maps_lit_by_a_fixed_light_reflect_as_the_full_contraction() {
                 let wo = [t.sin() * p.cos(), t.sin() * p.sin(), t.cos()];
                 let (mut expected, mut got) = ([0.0; EMISSION_BANDS], [0.0; EMISSION_BANDS]);
                 plain.reflect([0.0; 3], wi, wo, &light, 0.7, &mut expected);
-                lit.reflect_from(slot, [0.0; 3], wi, wo, &light, 0.7, &mut got);
+                lit.reflect_from(
+                    &representation::Incoming { slot, wi, light: &light, weight: 0.7 },
+                    [0.0; 3],
+                    wo,
+                    &mut got,
+                );
                 let scale = expected.iter().fold(0.0f64, |m, v| m.max(v.abs()));
                 assert!(scale > 0.0, "{reduction:?}: nothing reflected at {theta_i}/{theta_o}/{phi}");
                 for o in 0..EMISSION_BANDS {
