@@ -55,20 +55,10 @@ pub struct FusedTiming {
     pub shading: Vec<f64>,
 }
 
-/// Renders every pixel. `materials[k]` shades surface k. `row_done` is called once per row;
-/// returning false stops the render (cancellation), giving None.
-pub fn render(
-    scene: &Scene,
-    materials: &[&Representation],
-    settings: &Settings,
-    row_done: &(dyn Fn() -> bool + Sync),
-) -> Option<Image> {
-    render_fused(scene, &[materials], settings, row_done).map(|(mut images, _)| images.remove(0))
-}
-
 /// Renders the scene once per assignment (`assignments[a][k]` shades surface k in image a) from
 /// one trace. Every assignment must give each surface the same sampling lobe: the panic says so
-/// (callers group assignments by their lobes).
+/// (callers group assignments by their lobes). `row_done` is called once per row; returning
+/// false stops the render (cancellation), giving None.
 pub fn render_fused(
     scene: &Scene,
     assignments: &[&[&Representation]],
@@ -182,13 +172,7 @@ fn render_row(
         row.tracing += start.elapsed().as_secs_f64();
         for (a, materials) in assignments.iter().enumerate() {
             let start = Instant::now();
-            row.estimates[a].push(traced.estimate(
-                materials,
-                &classes.class_of[a],
-                classes.stride,
-                &classes.invariant,
-                settings.samples,
-            ));
+            row.estimates[a].push(traced.estimate(materials, classes, a, settings.samples));
             row.shading[a] += start.elapsed().as_secs_f64();
         }
         row.surface.push(traced.surface);
@@ -217,8 +201,7 @@ pub fn pixel(
     let mut traced = TracedPixel::default();
     traced.trace(scene, &lobes, settings, x, y);
     traced.look_up(&[materials], &classes);
-    let (mean, variance) =
-        traced.estimate(materials, &classes.class_of[0], classes.stride, &classes.invariant, settings.samples);
+    let (mean, variance) = traced.estimate(materials, &classes, 0, settings.samples);
     (mean, variance, traced.surface)
 }
 
@@ -295,22 +278,26 @@ impl<'s> TracedPixel<'s> {
         }
     }
 
-    /// The pixel's mean and the variance of that mean under one assignment of materials, whose
-    /// representation of surface k is in angular group `class_of[k]`.
+    /// The pixel's mean and the variance of that mean under assignment `a` of `classes`, whose
+    /// materials are `materials`.
     fn estimate(
         &self,
         materials: &[&Representation],
-        class_of: &[usize],
-        stride: usize,
-        invariant: &[bool],
+        classes: &AngularClasses,
+        a: usize,
         samples: usize,
     ) -> (Radiance, Radiance) {
         let mut sum = [0.0; EMISSION_BANDS];
         let mut squares = [0.0; EMISSION_BANDS];
-        let lookups = Lookups { contributions: &self.contributions, weights: &self.weights, class_of, stride };
+        let lookups = Lookups {
+            contributions: &self.contributions,
+            weights: &self.weights,
+            class_of: &classes.class_of[a],
+            stride: classes.stride,
+        };
         for (sample, shaded) in self.samples.iter().zip(&self.shaded) {
             let l = match sample {
-                Sample::Surface { index, .. } if invariant[*index] => *shaded,
+                Sample::Surface { index, .. } if classes.invariant[*index] => *shaded,
                 _ => shade(sample, &lookups, materials),
             };
             for o in 0..EMISSION_BANDS {
