@@ -519,13 +519,13 @@ impl Representation {
             return;
         }
         match &self.angular {
-            Angular::Analytic(material) => {
-                let layer = material.layer_at(surface_point);
-                let index = usize::from(!std::ptr::eq(layer, &material.base));
-                let terms = material.angular_terms(layer, wi, wo);
-                for (c, a) in [terms.specular, terms.diffuse, terms.emission].into_iter().enumerate() {
+            Angular::Analytic(_) => {
+                let AngularWeights::Analytic { layer, terms } = self.angular_weights(surface_point, wi, wo) else {
+                    return;
+                };
+                for (c, a) in terms.into_iter().enumerate() {
                     if a != 0.0 {
-                        visit(index, c, a);
+                        visit(layer, c, a);
                     }
                 }
             }
