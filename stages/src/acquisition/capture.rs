@@ -122,12 +122,10 @@ impl CaptureParams {
             });
         }
         let plan: AnglePlan = artifact.json("angles.json")?;
-        let mut sorted = plan.angles_deg.clone();
-        sorted.sort_by(f64::total_cmp);
-        if let Some(twice) = sorted.windows(2).find(|w| w[0] == w[1]) {
+        if let Some(twice) = first_repeat(&plan.angles_deg, f64::total_cmp) {
             return Err(StageError::Input {
                 port: "angles".into(),
-                message: format!("angles.json names {}° twice: each angle is measured once", twice[0]),
+                message: format!("angles.json names {twice}° twice: each angle is measured once"),
             });
         }
         Ok(Some(plan.angles_deg))
@@ -198,15 +196,11 @@ impl Params for CaptureParams {
         if self.angles_deg.as_ref().is_some_and(|a| a.is_empty() || a.iter().any(|a| !(0.0..=180.0).contains(a))) {
             return Err(ParamError::new("angles_deg", "give one or more turntable angles between 0 and 180 degrees"));
         }
-        if let Some(angles) = &self.angles_deg {
-            let mut sorted = angles.clone();
-            sorted.sort_by(f64::total_cmp);
-            if let Some(twice) = sorted.windows(2).find(|w| w[0] == w[1]) {
-                return Err(ParamError::new(
-                    "angles_deg",
-                    format!("names {}° twice: each angle is measured once; remove the repeat", twice[0]),
-                ));
-            }
+        if let Some(twice) = self.angles_deg.as_deref().and_then(|a| first_repeat(a, f64::total_cmp)) {
+            return Err(ParamError::new(
+                "angles_deg",
+                format!("names {twice}° twice: each angle is measured once; remove the repeat"),
+            ));
         }
         if !(8..=4096).contains(&self.width) || !(8..=4096).contains(&self.height) {
             return Err(ParamError::new("width", "image width and height must be between 8 and 4096 pixels"));
@@ -226,10 +220,8 @@ impl Params for CaptureParams {
                         ));
                     }
                 }
-                let mut sorted = list.clone();
-                sorted.sort_by(|a, b| a[0].total_cmp(&b[0]).then(a[1].total_cmp(&b[1])));
-                if let Some(twice) = sorted.windows(2).find(|w| w[0] == w[1]) {
-                    let [excitation, emission] = twice[0];
+                let lexical = |a: &[f64; 2], b: &[f64; 2]| a[0].total_cmp(&b[0]).then(a[1].total_cmp(&b[1]));
+                if let Some([excitation, emission]) = first_repeat(list, lexical) {
                     return Err(ParamError::new(
                         "pairs",
                         format!(
@@ -711,6 +703,13 @@ fn finish(
         .metric("pairs", pairs as f64)
         .metric("angles", angles as f64)
         .metric("exposures_per_pair", (frames - dark) as f64 / (pairs * angles).max(1) as f64)
+}
+
+/// The smallest value `values` holds more than once (in `order`), if any.
+fn first_repeat<T: Copy + PartialEq>(values: &[T], order: impl Fn(&T, &T) -> std::cmp::Ordering) -> Option<T> {
+    let mut sorted = values.to_vec();
+    sorted.sort_by(&order);
+    sorted.windows(2).find(|w| w[0] == w[1]).map(|w| w[0])
 }
 
 /// Writes the frames of a failed session as a dataset beside the pipeline, so nothing measured
