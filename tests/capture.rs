@@ -36,6 +36,66 @@ fn an_exported_capture_replays_to_the_same_output() {
     assert!(captured["merged"]["metrics"]["rel_rmse"].as_f64().unwrap() < 0.05);
 }
 
+/// Each light series' exposure times by (angle, excitation, emission), and the metering seconds
+/// its frames record.
+fn recorded_series(dir: &std::path::Path) -> std::collections::BTreeMap<String, (Vec<f64>, f64)> {
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("dataset.json")).unwrap()).unwrap();
+    let mut series = std::collections::BTreeMap::<String, (Vec<f64>, f64)>::new();
+    for frame in manifest["frames"].as_array().unwrap().iter().filter(|f| f["kind"] == "light") {
+        let key = format!("{}|{}|{}", frame["angle_deg"], frame["excitation"], frame["emission_nm"]);
+        let entry = series.entry(key).or_default();
+        entry.0.push(frame["exposure_s"].as_f64().unwrap());
+        entry.1 += frame["metering_s"].as_f64().unwrap_or(0.0);
+    }
+    series
+}
+
+/// Metering by timed, noisy test shots (`exposure = "test_shot"`) against the virtual camera's
+/// noise-free meter, on every pair at two angles: the brackets agree (on the main job 331 of 340
+/// series are identical, the rest one ladder step off at one end), the test shots' time is in
+/// the acquisition hours and in the dataset, and a replay of the dataset costs it again.
+#[test]
+fn test_shots_meter_as_the_noise_free_meter_does_and_their_time_is_counted_and_replayed() {
+    let ws = Workspace::new();
+    let all_pairs =
+        SMALL_CAPTURE.replace("pairs = [[440.0, 440.0], [440.0, 580.0], [520.0, 600.0]]", "pairs = \"all\"");
+    ws.write("capture.toml", &all_pairs);
+    let oracle = events(&ok(&ws, &["run", "capture.toml", "--json"]));
+    ok(&ws, &["export", "capture.toml", "dense", "oracle"]);
+    let test_shot = ["--set", "dense.exposure=\"test_shot\""];
+    let metered = events(&ok(&ws, &[&["run", "capture.toml", "--json"][..], &test_shot].concat()));
+    ok(&ws, &[&["export", "capture.toml", "dense", "metered"][..], &test_shot].concat());
+    let (by_oracle, by_shots) =
+        (recorded_series(&ws.path().join("oracle")), recorded_series(&ws.path().join("metered")));
+    assert_eq!(by_oracle.len(), 340);
+    let one_step = |a: f64, b: f64| (a / b).log2().abs() <= 1.0 + 1e-9;
+    let mut identical = 0;
+    for (key, (oracle_times, _)) in &by_oracle {
+        let (times, metering_s) = &by_shots[key];
+        identical += usize::from(times == oracle_times);
+        assert!(
+            one_step(times[0], oracle_times[0]) && one_step(*times.last().unwrap(), *oracle_times.last().unwrap()),
+            "{key}: {times:?} against the noise-free meter's {oracle_times:?}"
+        );
+        // At least one shot (1 ms + 1 s readout), at most four (1.024 s + 1 s each).
+        assert!((1.001..=4.0 * 2.024 + 1e-9).contains(metering_s), "{key}: {metering_s} s metering");
+    }
+    assert!(identical * 10 >= by_oracle.len() * 9, "{identical} of {} brackets identical", by_oracle.len());
+    let (m, o) = (&metered["dense"]["metrics"], &oracle["dense"]["metrics"]);
+    let metering_hours = m["metering_hours"].as_f64().unwrap();
+    let recorded_s: f64 = by_shots.values().map(|s| s.1).sum();
+    assert!((metering_hours * 3600.0 - recorded_s).abs() < 1e-6 * recorded_s, "{metering_hours} h, {recorded_s} s");
+    assert!(o.get("metering_hours").is_none(), "the noise-free meter costs nothing: {o}");
+    let without_metering = m["acquisition_hours"].as_f64().unwrap() - metering_hours;
+    let oracle_hours = o["acquisition_hours"].as_f64().unwrap();
+    assert!((without_metering / oracle_hours - 1.0).abs() < 0.05, "{without_metering} h against {oracle_hours} h");
+    ws.write("replay.toml", &replay_pipeline("metered"));
+    let replayed = events(&ok(&ws, &["run", "replay.toml", "--json"]));
+    assert_eq!(replayed["dense"]["outputs"], metered["dense"]["outputs"], "byte for byte, metering times included");
+    assert_eq!(replayed["dense"]["metrics"], metered["dense"]["metrics"]);
+}
+
 /// A recorded dataset reprocessed as if only some of its angles and pairs had been measured
 /// (the paper's experiment on a dense capture): the replay plays exactly that subset — its
 /// frames are the original's, its merge matches the original's on those settings, its hours are
@@ -252,6 +312,12 @@ fn duplicate_missing_dark_and_escaping_paths_are_named() {
     edit_manifest(&dir, |m| m["frames"][2]["file"] = serde_json::json!("../../etc/passwd"));
     let message = replay_failure(&ws);
     assert!(message.contains("frames[2]") && message.contains("leaves the dataset directory"), "{message}");
+
+    let ws = Workspace::new();
+    let dir = exported_dataset(&ws);
+    edit_manifest(&dir, |m| m["frames"][1]["metering_s"] = serde_json::json!(-2.0));
+    let message = replay_failure(&ws);
+    assert!(message.contains("frames[1]") && message.contains("metering -2 s is not a time"), "{message}");
 }
 
 #[test]

@@ -10,6 +10,7 @@ use crate::acquisition::geometry::Setup;
 use crate::acquisition::instrument::Instrument;
 use crate::acquisition::material_spec;
 use crate::acquisition::materials::{self, Material};
+use crate::acquisition::metering::TestShotMeter;
 use crate::acquisition::replay::ReplayRig;
 use crate::acquisition::sensor::SensorModel;
 use crate::acquisition::spectra::{self, Excitation, Pair};
@@ -39,7 +40,9 @@ pub enum PairsParam {
     List(Vec<[f64; 2]>),
 }
 
-/// `"auto"`, or an explicit exposure series in seconds used for every pair.
+/// `"auto"` (the camera's meter; the virtual one reads the noise-free scene at no time cost),
+/// `"test_shot"` (timed, noisy test exposures, counted in the acquisition time), or an explicit
+/// exposure series in seconds used for every pair.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(untagged)]
 pub enum ExposureParam {
@@ -239,8 +242,8 @@ impl Params for CaptureParams {
             ));
         }
         match &self.exposure {
-            ExposureParam::Named(name) if name != "auto" => {
-                return Err(ParamError::new("exposure", "write \"auto\" or a list of seconds"))
+            ExposureParam::Named(name) if name != "auto" && name != "test_shot" => {
+                return Err(ParamError::new("exposure", "write \"auto\", \"test_shot\" or a list of seconds"))
             }
             ExposureParam::Series(times)
                 if times.is_empty() || times.iter().any(|t| !(t.is_finite() && (1e-4..=60.0).contains(t))) =>
@@ -570,6 +573,11 @@ fn capture_virtual(params: &CaptureParams, inputs: &Inputs, ctx: &dyn Context) -
     let angles = params.virtual_angles(inputs)?;
     let exposure = match &params.exposure {
         ExposureParam::Series(times) => ExposurePolicy::Explicit(times.clone()),
+        ExposureParam::Named(name) if name == "test_shot" => ExposurePolicy::TestShot(TestShotMeter {
+            setup,
+            bias_dn: params.sensor.bias_dn,
+            clip_dn: params.sensor.saturation_dn(2.0),
+        }),
         ExposureParam::Named(_) => ExposurePolicy::Auto,
     };
     let plan = SessionPlan {
@@ -677,6 +685,7 @@ fn finish(
     let dark = manifest.frames.iter().filter(|f| f.record.kind == FrameKind::Dark).count();
     let hours = manifest.acquisition.hours;
     let exposure_hours = manifest.acquisition.exposure_hours;
+    let manifest_metering_s: f64 = manifest.frames.iter().map(|f| f.record.metering_s).sum();
     let manifest_bytes = serde_json::to_vec_pretty(&manifest).expect("manifest serializes");
     files.push((dataset::MANIFEST.into(), manifest_bytes.into()));
     match recorder.preview(angles) {
@@ -693,7 +702,8 @@ fn finish(
         artifact = artifact.with_data(&name, data);
     }
     let saturated_fraction = recorder.saturated_fraction();
-    Outputs::default()
+    let metering_hours = manifest_metering_s / 3600.0;
+    let outputs = Outputs::default()
         .with("capture", artifact)
         .metric("frames", frames as f64)
         .metric("dark_frames", dark as f64)
@@ -702,7 +712,13 @@ fn finish(
         .metric("saturated_fraction", saturated_fraction)
         .metric("pairs", pairs as f64)
         .metric("angles", angles as f64)
-        .metric("exposures_per_pair", (frames - dark) as f64 / (pairs * angles).max(1) as f64)
+        .metric("exposures_per_pair", (frames - dark) as f64 / (pairs * angles).max(1) as f64);
+    // Only a capture metered by test shots spent time metering.
+    if metering_hours > 0.0 {
+        outputs.metric("metering_hours", metering_hours)
+    } else {
+        outputs
+    }
 }
 
 /// The smallest value `values` holds more than once (in `order`), if any.

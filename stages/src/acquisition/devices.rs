@@ -2,6 +2,7 @@
 //! driver. A lab implements the four traits for its own drivers; the virtual gonioreflectometer
 //! and dataset replay implement the same traits.
 
+use crate::acquisition::metering::{ShotSequence, TestShotMeter};
 use crate::acquisition::spectra::{Excitation, Pair};
 use serde::{Deserialize, Serialize};
 
@@ -90,12 +91,23 @@ impl Default for Overheads {
 /// How exposure times are chosen for each wavelength pair.
 #[derive(Debug, Clone, PartialEq)]
 pub enum ExposurePolicy {
-    /// Meter the scene and bracket from the peak (just unsaturated) to the dim end (half full
-    /// scale, at most 16 s), in steps of 4×, from the ladder 1 ms · 2^k and 16 s.
+    /// Ask the camera's meter (the virtual camera reads the noise-free scene, at no time cost)
+    /// and bracket from the peak (just unsaturated) to the dim end (half full scale, at most
+    /// 16 s), in steps of 4×, from the ladder 1 ms · 2^k and 16 s.
     Auto,
+    /// Meter by timed, noisy test shots of the sample (see `metering.rs`), counted in the
+    /// acquisition time, and bracket from what they show as `Auto` does.
+    TestShot(TestShotMeter),
     Explicit(Vec<f64>),
     /// The series a recorded dataset holds, by [`series_key`].
-    Recorded(std::collections::BTreeMap<String, Vec<f64>>),
+    Recorded(std::collections::BTreeMap<String, RecordedSeries>),
+}
+
+/// One recorded series: its exposure times, and the seconds its metering took before it.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct RecordedSeries {
+    pub exposures_s: Vec<f64>,
+    pub metering_s: f64,
 }
 
 /// Identifies the exposure series of one pair at one angle.
@@ -144,6 +156,14 @@ pub struct FrameRecord {
     pub emission_nm: f64,
     pub exposure_s: f64,
     pub timestamp_s: f64,
+    /// Seconds the test shots metering this frame's series took before it (on a series' first
+    /// frame; absent when the series was not metered by test shots).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub metering_s: f64,
+}
+
+fn is_zero(seconds: &f64) -> bool {
+    *seconds == 0.0
 }
 
 /// When dark frames are taken: one per distinct exposure time at each angle, or once for the
@@ -191,7 +211,14 @@ pub fn run_session(
     record: &mut dyn FnMut(FrameRecord, RawFrame),
     progress: &mut dyn FnMut(u64, u64) -> bool,
 ) -> Result<Clock, SessionFailure> {
-    let mut session = Session { clock: Clock::default(), frames: 0, overheads, max_retries: plan.max_retries };
+    let mut session = Session {
+        clock: Clock::default(),
+        frames: 0,
+        overheads,
+        max_retries: plan.max_retries,
+        metering_s: 0.0,
+        last_test_shot: None,
+    };
     let total = (plan.angles_deg.len() * plan.pairs.len()) as u64;
     let mut done = 0;
     let mut last_excitation: Option<Excitation> = None;
@@ -199,6 +226,10 @@ pub fn run_session(
     for &angle in &plan.angles_deg {
         session.retry(|| rig.turntable.rotate_to(angle))?;
         session.clock.seconds += overheads.turntable_move_s;
+        let lit = match &plan.exposure {
+            ExposurePolicy::TestShot(meter) => meter.lit_pixels(angle),
+            _ => vec![],
+        };
         for pair in &plan.pairs {
             if last_excitation != Some(pair.excitation) {
                 session.retry(|| rig.excitation.select(pair.excitation))?;
@@ -212,8 +243,11 @@ pub fn run_session(
             let exposures = match &plan.exposure {
                 ExposurePolicy::Explicit(times) => times.clone(),
                 ExposurePolicy::Auto => auto_exposures(session.retry(|| rig.camera.meter())?, usable_dn),
+                ExposurePolicy::TestShot(meter) => {
+                    auto_exposures(session.meter(rig, meter, &lit, usable_dn)?, usable_dn)
+                }
                 ExposurePolicy::Recorded(series) => {
-                    series.get(&series_key(angle, pair)).cloned().ok_or_else(|| SessionFailure {
+                    let recorded = series.get(&series_key(angle, pair)).ok_or_else(|| SessionFailure {
                         error: DeviceError::Failed {
                             device: "dataset".into(),
                             message: format!(
@@ -221,7 +255,9 @@ pub fn run_session(
                             ),
                         },
                         frames_kept: session.frames,
-                    })?
+                    })?;
+                    session.count_metering(recorded.metering_s);
+                    recorded.exposures_s.clone()
                 }
             };
             for &t in &exposures {
@@ -254,6 +290,10 @@ struct Session<'o> {
     frames: usize,
     overheads: &'o Overheads,
     max_retries: u32,
+    /// Metering seconds not yet written into a frame record (the next frame's).
+    metering_s: f64,
+    /// The ladder step of the last test shot, where the next metering starts.
+    last_test_shot: Option<usize>,
 }
 
 impl Session<'_> {
@@ -269,6 +309,35 @@ impl Session<'_> {
                 Err(error) => return Err(SessionFailure { error, frames_kept: self.frames }),
             }
         }
+    }
+
+    /// Meters the current setting by test shots: each costs its exposure and a readout.
+    fn meter(
+        &mut self,
+        rig: &mut Rig,
+        meter: &TestShotMeter,
+        lit: &[bool],
+        usable_dn: f64,
+    ) -> Result<MeterReading, SessionFailure> {
+        let mut shots = self.last_test_shot.map_or_else(ShotSequence::default, ShotSequence::starting_at);
+        let mut seconds = 0.0;
+        loop {
+            let exposure_s = shots.exposure_s();
+            let frame = self.retry(|| rig.camera.expose(exposure_s))?;
+            seconds += exposure_s + self.overheads.readout_s;
+            if let Some(reading) = shots.observe(meter.stats(&frame, lit), usable_dn) {
+                self.last_test_shot = Some(shots.step());
+                self.count_metering(seconds);
+                return Ok(reading);
+            }
+        }
+    }
+
+    /// Adds a series' metering time (what a replay adds for the series, in the same sums, so a
+    /// replay's hours are the capture's to the bit).
+    fn count_metering(&mut self, seconds: f64) {
+        self.clock.seconds += seconds;
+        self.metering_s += seconds;
     }
 
     #[allow(clippy::too_many_arguments)]
@@ -293,6 +362,7 @@ impl Session<'_> {
             emission_nm,
             exposure_s,
             timestamp_s: frame.timestamp_s.unwrap_or(self.clock.seconds),
+            metering_s: std::mem::take(&mut self.metering_s),
         };
         self.frames += 1;
         record(metadata, frame);

@@ -9,6 +9,7 @@ pub mod instrument;
 pub mod material_spec;
 pub mod materials;
 pub mod merl;
+pub mod metering;
 pub mod replay;
 pub mod sensor;
 pub mod spectra;

@@ -3,7 +3,7 @@
 
 use crate::acquisition::devices::{
     series_key, Camera, DarkSchedule, DeviceError, EmissionFilter, ExcitationSource, FrameKind, MeterReading, RawFrame,
-    Turntable,
+    RecordedSeries, Turntable,
 };
 use crate::acquisition::spectra::{Excitation, Pair};
 use crate::schema::dataset::LoadedDataset;
@@ -73,8 +73,8 @@ impl ReplayRig {
 
     /// The angles, pairs and exposure series the dataset holds, in recorded order, and when its
     /// dark frames were taken.
-    pub fn plan(dataset: &LoadedDataset) -> (Vec<f64>, Vec<Pair>, BTreeMap<String, Vec<f64>>, DarkSchedule) {
-        let (mut angles, mut pairs, mut series) = (vec![], vec![], BTreeMap::<String, Vec<f64>>::new());
+    pub fn plan(dataset: &LoadedDataset) -> (Vec<f64>, Vec<Pair>, BTreeMap<String, RecordedSeries>, DarkSchedule) {
+        let (mut angles, mut pairs, mut series) = (vec![], vec![], BTreeMap::<String, RecordedSeries>::new());
         for entry in &dataset.manifest.frames {
             let r = &entry.record;
             if !angles.contains(&r.angle_deg) {
@@ -85,7 +85,9 @@ impl ReplayRig {
             if !pairs.contains(&pair) {
                 pairs.push(pair);
             }
-            series.entry(series_key(r.angle_deg, &pair)).or_default().push(r.exposure_s);
+            let recorded = series.entry(series_key(r.angle_deg, &pair)).or_default();
+            recorded.exposures_s.push(r.exposure_s);
+            recorded.metering_s += r.metering_s;
         }
         let mut dark_angles: Vec<f64> = vec![];
         for r in dataset.manifest.frames.iter().map(|e| &e.record).filter(|r| r.kind == FrameKind::Dark) {

@@ -283,6 +283,15 @@ fn check_dark_frames(manifest: &Manifest) -> Result<(), (usize, String)> {
         if !(r.exposure_s.is_finite() && r.exposure_s > 0.0) {
             return Err((n, format!("exposure {} s is not a positive time", r.exposure_s)));
         }
+        if !(r.metering_s.is_finite() && r.metering_s >= 0.0) {
+            return Err((
+                n,
+                format!(
+                    "metering {} s is not a time: write the seconds the test shots took, or leave it out",
+                    r.metering_s
+                ),
+            ));
+        }
     }
     Ok(())
 }
