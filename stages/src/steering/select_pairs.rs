@@ -18,10 +18,13 @@
 //! pairs holding only noise do not steer the choice). A pair whose crosstalk leak
 //! calibration cannot remove at a sparse angle (`leak_without_diagonal`: 380 → 400 nm, whose
 //! band has no diagonal pair) is taken only when the others are not enough. `selection.json` says why each
-//! pair was taken.
+//! pair was taken. `fluorescence_anchors` = a takes first the a far-fluorescence pairs with the
+//! best signal-to-noise ratio of their own level: on a coated sample whose fluorescence is weak,
+//! the paper's rule leans on two diagonal pairs, which a highlight makes decide every
+//! fluorescent pair (README "Anchoring the fluorescence").
 
 use crate::acquisition::capture::PairList;
-use crate::acquisition::spectra::{Excitation, Pair};
+use crate::acquisition::spectra::{self, Excitation, Pair};
 use crate::schema::basis::PcaInfo;
 use serde::{Deserialize, Serialize};
 use stage_api::{Artifact, Context, Inputs, Outputs, ParamError, Params, Port, StageError, StageKind};
@@ -43,11 +46,16 @@ pub struct SelectParams {
     pub method: Method,
     /// Pairs the setup cannot measure (e.g. an LED or a filter band that is missing): [λ_i, λ_o].
     pub unavailable: Vec<[f64; 2]>,
+    /// Take first this many far-fluorescence pairs (emission more than two bands above the
+    /// excitation: no reflection, no highlight, no crosstalk leak), those with the best
+    /// signal-to-noise ratio of their own level, then continue by the method (`greedy_cond`
+    /// and `max_sigma_min`; `qdeim` pivots on its own). README "Pair selection" says when it pays.
+    pub fluorescence_anchors: usize,
 }
 
 impl Default for SelectParams {
     fn default() -> Self {
-        SelectParams { pairs: 5, method: Method::GreedyCond, unavailable: vec![] }
+        SelectParams { pairs: 5, method: Method::GreedyCond, unavailable: vec![], fluorescence_anchors: 0 }
     }
 }
 
@@ -55,6 +63,15 @@ impl Params for SelectParams {
     fn validate(&self) -> Result<(), ParamError> {
         if !(1..=170).contains(&self.pairs) {
             return Err(ParamError::new("pairs", "between 1 and 170"));
+        }
+        if self.fluorescence_anchors > self.pairs {
+            return Err(ParamError::new("fluorescence_anchors", format!("at most `pairs` ({})", self.pairs)));
+        }
+        if self.fluorescence_anchors > 0 && self.method == Method::Qdeim {
+            return Err(ParamError::new(
+                "fluorescence_anchors",
+                "qdeim chooses every pair by its pivots: use greedy_cond or max_sigma_min with anchors, or 0",
+            ));
         }
         Ok(())
     }
@@ -80,6 +97,7 @@ pub struct Step {
 #[serde(rename_all = "snake_case")]
 pub enum Reason {
     LargestEntry,
+    FluorescenceAnchor,
     Method,
     TieBySignalToNoise,
     LeastRelativeNoise,
@@ -150,12 +168,28 @@ impl StageKind for SelectPairs {
         let candidates = if clean.len() >= params.pairs { clean } else { measurable.clone() };
         let avoided: Vec<Pair> =
             measurable.iter().filter(|r| !candidates.contains(r)).map(|&r| info.pairs[r]).collect();
+        let far = |r: usize| info.pairs[r].emission - info.pairs[r].excitation.wavelength() > 2.0 * spectra::BAND_WIDTH;
+        let level_snr = |r: usize| info.signal_rms.get(r).map_or(0.0, |level| level * level / design.noise[r]);
+        let mut clearest_far: Vec<usize> = candidates.iter().copied().filter(|&r| far(r)).collect();
+        clearest_far.sort_by(|&a, &b| level_snr(b).total_cmp(&level_snr(a)).then(a.cmp(&b)));
+        let anchors: Vec<(usize, Reason)> =
+            clearest_far.iter().take(params.fluorescence_anchors).map(|&r| (r, Reason::FluorescenceAnchor)).collect();
+        if anchors.len() < params.fluorescence_anchors {
+            return Err(StageError::Input {
+                port: "basis".into(),
+                message: format!(
+                    "fluorescence_anchors = {} but only {} far-fluorescence pairs can be measured: lower it",
+                    params.fluorescence_anchors,
+                    anchors.len()
+                ),
+            });
+        }
         let chosen = match params.method {
             Method::GreedyCond => {
-                let first = first_by_largest_entry(&design, &candidates);
+                let first = if anchors.is_empty() { first_by_largest_entry(&design, &candidates) } else { anchors };
                 greedy(&design, &candidates, params.pairs, first, |s| -condition(s))
             }
-            Method::MaxSigmaMin => greedy(&design, &candidates, params.pairs, vec![], |s| sigma_range(s).1),
+            Method::MaxSigmaMin => greedy(&design, &candidates, params.pairs, anchors, |s| sigma_range(s).1),
             Method::Qdeim => qdeim(&design, &candidates, params.pairs),
         };
         let steps: Vec<Step> = chosen
@@ -533,6 +567,47 @@ mod tests {
         let outputs = SelectPairs::run(params, &inputs, &TestContext)?;
         let pairs = &outputs.artifacts["pairs"];
         Ok((pairs.json::<PairList>("pairs.json")?.pairs, pairs.json("selection.json")?))
+    }
+
+    #[test]
+    fn far_fluorescence_anchors_are_taken_first_by_their_own_signal_to_noise() {
+        let pairs = spectra::all_pairs();
+        let n = pairs.len();
+        let far = |p: &Pair| p.emission - p.excitation.wavelength() > 2.0 * spectra::BAND_WIDTH;
+        // Levels: the diagonal bright, fluorescence dim, two far pairs clearer than the rest.
+        let mut artifact = basis_artifact(2, vec![false; n], vec![1.0; n]);
+        let mut info: PcaInfo = artifact.json("pca.json").unwrap();
+        info.signal_rms =
+            pairs.iter().map(|p| if p.emission == p.excitation.wavelength() { 10.0 } else { 0.1 }).collect();
+        let at = |excitation: f64, emission: f64| {
+            pairs.iter().position(|p| p.excitation.wavelength() == excitation && p.emission == emission).unwrap()
+        };
+        let (clear, clearer) = (at(380.0, 600.0), at(600.0, 700.0));
+        info.signal_rms[clear] = 0.5;
+        info.signal_rms[clearer] = 0.8;
+        artifact = artifact.with_json("pca.json", &info);
+        let params = SelectParams { pairs: 5, fluorescence_anchors: 2, ..SelectParams::default() };
+        let (chosen, record) = select(artifact.clone(), &params).unwrap();
+        assert_eq!(&chosen[..2], &[pairs[clearer], pairs[clear]], "{chosen:?}");
+        let reasons: Vec<&str> =
+            record["steps"].as_array().unwrap().iter().map(|s| s["reason"].as_str().unwrap()).collect();
+        assert_eq!(&reasons[..2], &["fluorescence_anchor", "fluorescence_anchor"]);
+        assert!(!reasons[2..].contains(&"fluorescence_anchor") && !reasons.contains(&"largest_entry"), "{reasons:?}");
+        // Without anchors the paper's rule starts from the largest entry.
+        let (_, plain) = select(artifact.clone(), &SelectParams::default()).unwrap();
+        assert_eq!(plain["steps"][0]["reason"], "largest_entry");
+        // More anchors than far pairs left measurable is an error naming the parameter.
+        let unavailable: Vec<[f64; 2]> =
+            pairs.iter().filter(|p| far(p)).skip(1).map(|p| [p.excitation.wavelength(), p.emission]).collect();
+        let params = SelectParams { pairs: 5, fluorescence_anchors: 2, unavailable, ..SelectParams::default() };
+        let message = select(artifact, &params).unwrap_err().to_string();
+        assert!(message.contains("fluorescence_anchors = 2 but only 1"), "{message}");
+        for bad in [
+            SelectParams { pairs: 3, fluorescence_anchors: 4, ..SelectParams::default() },
+            SelectParams { method: Method::Qdeim, fluorescence_anchors: 1, ..SelectParams::default() },
+        ] {
+            assert_eq!(bad.validate().unwrap_err().param, "fluorescence_anchors");
+        }
     }
 
     #[test]
