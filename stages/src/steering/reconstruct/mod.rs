@@ -26,6 +26,7 @@ mod inputs;
 mod solver;
 #[cfg(test)]
 mod tests;
+mod weighted;
 
 pub use solver::{eq8_over_pixels, stabilized_pinv, LinearReconstruction, PairRows, PixelMeasurements, Pseudoinverse};
 
@@ -56,6 +57,10 @@ pub struct ReconstructParams {
     /// Model what calibration recorded of each measured value: its passband response (where the
     /// basis is rectified) or the crosstalk leak left in where the diagonal was not measured.
     pub model_crosstalk: bool,
+    /// Unset: Eq. 8 as the paper has it, every measured pair alike. Set to ε: each pixel's fit
+    /// weighs its measurements by 1/(σ² + (ε·value)²), their merge variance plus a floor for what
+    /// the basis does not model (`weighted.rs`); linear bases only.
+    pub model_error: Option<f64>,
     /// Pixels whose half vector is within this angle of the normal form the specular region of
     /// the PSNR metrics.
     pub specular_cone_deg: f64,
@@ -77,6 +82,7 @@ impl Default for ReconstructParams {
             regularization: Regularization::TruncatedSvd,
             rcond: 1e-3,
             model_crosstalk: true,
+            model_error: None,
             specular_cone_deg: 15.0,
             evaluation_angle_deg: None,
             truth_pixels: 300,
@@ -92,6 +98,15 @@ impl Params for ReconstructParams {
         }
         if !(self.specular_cone_deg > 0.0 && self.specular_cone_deg < 90.0) {
             return Err(ParamError::new("specular_cone_deg", "an angle in (0, 90) degrees"));
+        }
+        if self.model_error.is_some_and(|e| !(e.is_finite() && (0.0..1.0).contains(&e))) {
+            return Err(ParamError::new("model_error", "a relative error in [0, 1), e.g. 0.01, or leave it out"));
+        }
+        if self.model_error.is_some() && self.regularization == Regularization::Tikhonov {
+            return Err(ParamError::new(
+                "model_error",
+                "the weighted fit needs no damping (it requires P of full rank): use regularization = \"truncated_svd\" or leave model_error out",
+            ));
         }
         if self.truth_pixels == 0 {
             return Err(ParamError::new("truth_pixels", "at least 1"));
@@ -136,6 +151,15 @@ impl StageKind for Reconstruct {
     fn run(params: &ReconstructParams, inputs: &Inputs, ctx: &dyn Context) -> Result<Outputs, StageError> {
         crate::linalg::deterministic();
         let basis = Basis::read(inputs.get("basis")?)?;
+        if params.model_error.is_some() && basis.saturated {
+            return Err(StageError::Input {
+                port: "basis".into(),
+                message: "model_error weighs the linear Eq. 8, and this basis is saturated (pca saturated = true): \
+                          leave model_error out, or use an unsaturated basis"
+                    .into(),
+            });
+        }
+        let weighting = params.model_error.map(|model_error| weighted::Weighting { model_error });
         let dense = Samples::read(inputs.get("dense")?, "dense")?;
         let sparse = Samples::read(inputs.get("sparse")?, "sparse")?;
         check_compatible(&dense, &sparse)?;
@@ -174,7 +198,17 @@ impl StageKind for Reconstruct {
                 return Err(StageError::Cancelled);
             }
             let model = AngleModel::new(&basis, &sparse, a, params, basis_rectified)?;
-            let reconstructed = reconstruct_angle(&basis, &sparse, a, angle, &model);
+            if weighting.is_some() && model.truncated > 0 {
+                return Err(StageError::Input {
+                    port: "sparse".into(),
+                    message: format!(
+                        "model_error weighs a full-rank P, and at {angle}° P needed {} of its {} directions truncated \
+                         (fewer well-conditioned pairs than components): measure more pairs, or leave model_error out",
+                        model.truncated, basis.k
+                    ),
+                });
+            }
+            let reconstructed = reconstruct_angle(&basis, &sparse, a, angle, &model, weighting.as_ref());
             for comparer in truth.iter_mut().chain(versus_reference.iter_mut()) {
                 comparer.add(&basis, &sparse, a, &reconstructed);
             }

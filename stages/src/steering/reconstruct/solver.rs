@@ -3,6 +3,7 @@
 //! a crosstalk leak.
 
 use super::inputs::{Basis, Samples};
+use super::weighted::{self, Weighting};
 use super::{ReconstructParams, Regularization};
 use crate::steering::pca::{desaturate, saturate, saturate_slope};
 use faer::Mat;
@@ -35,6 +36,10 @@ pub(super) struct AngleModel {
     pub offset: Vec<f64>,
     /// P⁺ (k × m), the start of the Gauss–Newton iterations.
     pub pinv: Mat<f64>,
+    /// P as each measurement sees the basis (m × k, leaks and passbands included) and its mean:
+    /// what the weighted solve (`weighted.rs`) fits per pixel.
+    pub effective: Mat<f64>,
+    pub effective_mean: Vec<f64>,
     pub nonlinear: bool,
     pub cond: f64,
     pub truncated: usize,
@@ -114,10 +119,10 @@ impl AngleModel {
         let start = if nonlinear {
             Mat::<f64>::from_fn(measurements.len(), basis.k, |j, l| basis.row(measurements[j].row)[l])
         } else {
-            effective
+            effective.clone()
         };
         let start_mean: Vec<f64> =
-            if nonlinear { measurements.iter().map(|m| basis.mean[m.row]).collect() } else { effective_mean };
+            if nonlinear { measurements.iter().map(|m| basis.mean[m.row]).collect() } else { effective_mean.clone() };
         let LinearReconstruction { gain, offset, inverse } = LinearReconstruction::new(
             &basis.matrix,
             &basis.mean,
@@ -131,6 +136,8 @@ impl AngleModel {
             gain,
             offset,
             pinv: inverse.pinv,
+            effective,
+            effective_mean,
             nonlinear,
             cond: inverse.cond,
             truncated: inverse.truncated,
@@ -222,6 +229,7 @@ pub(super) fn reconstruct_angle(
     angle: usize,
     angle_deg: f64,
     model: &AngleModel,
+    weighting: Option<&Weighting>,
 ) -> ReconstructedAngle {
     let n = basis.pairs.len();
     let pixels = sparse.pixels;
@@ -230,7 +238,9 @@ pub(super) fn reconstruct_angle(
         variance: vec![f32::INFINITY; n * pixels],
         valid: vec![0u8; n * pixels],
     };
-    let (iterations, invalid_inputs) = if !model.nonlinear && !basis.saturated {
+    let (iterations, invalid_inputs) = if let Some(weighting) = weighting {
+        (0, weighted::solve(basis, sparse, angle, model, weighting, &mut arrays))
+    } else if !model.nonlinear && !basis.saturated {
         (0, solve_linear_by_pair(sparse, angle, model, &mut arrays))
     } else {
         solve_by_pixel(basis, sparse, angle, model, &mut arrays)
@@ -249,10 +259,10 @@ pub(super) fn reconstruct_angle(
 }
 
 /// One angle's output, pairs × pixels, filled with "invalid" (0, ∞, 0) until solved.
-struct AngleArrays {
-    value: Vec<f32>,
-    variance: Vec<f32>,
-    valid: Vec<u8>,
+pub(super) struct AngleArrays {
+    pub value: Vec<f32>,
+    pub variance: Vec<f32>,
+    pub valid: Vec<u8>,
 }
 
 /// Every pixel by `solve_pixel` (the saturated case, with Gauss–Newton where leaks meet the

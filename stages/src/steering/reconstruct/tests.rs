@@ -399,3 +399,91 @@ fn eq8_over_pixels_matches_the_plain_sum() {
         assert_eq!(got, expected);
     }
 }
+
+/// The relative error of every pair but the measured ones at one pixel of the one sparse angle.
+fn pixel_error(basis: &Synthetic, outputs: &Outputs, p: usize, skip: &[usize]) -> f64 {
+    let samples = Samples::read(&outputs.artifacts["samples"], "samples").unwrap();
+    let n = basis.pairs.len();
+    (0..n)
+        .filter(|r| !skip.contains(r))
+        .map(|r| {
+            let s = n + r;
+            assert_eq!(samples.valid[s * PIXELS + p], 1);
+            (samples.value[s * PIXELS + p] as f64 - basis.truth(1, p, r)).abs() / basis.truth(1, p, r).abs().max(1e-3)
+        })
+        .fold(0.0, f64::max)
+}
+
+#[test]
+fn the_weighted_fit_recovers_the_basis_span_and_is_the_plain_fit_under_equal_weights() {
+    let basis = Synthetic::new(3, false);
+    let sparse = samples(&basis, &[60.0], 1, &MEASURED, &[0.0; 5]);
+    let plain = run(&basis, sparse.clone(), &ReconstructParams::default()).unwrap();
+    let weighted =
+        run(&basis, sparse.clone(), &ReconstructParams { model_error: Some(0.0), ..Default::default() }).unwrap();
+    assert!(worst_error(&basis, &weighted, 1) < 1e-5);
+    let (a, b) = (
+        Samples::read(&plain.artifacts["samples"], "samples").unwrap(),
+        Samples::read(&weighted.artifacts["samples"], "samples").unwrap(),
+    );
+    for (x, y) in a.value.iter().zip(b.value.iter()) {
+        assert!((x - y).abs() <= 1e-6 * x.abs().max(1e-3), "{x} against {y}");
+    }
+    for (x, y) in a.variance.iter().zip(b.variance.iter()) {
+        assert!((x - y).abs() <= 1e-4 * x.abs(), "variance {x} against {y}");
+    }
+    // A NaN sample invalidates its pixel only, as in the plain solve.
+    let mut value = sparse.npy::<f32>("value.npy").unwrap();
+    value.data[2 * PIXELS + 3] = f32::NAN;
+    let params = ReconstructParams { model_error: Some(0.01), ..Default::default() };
+    let outputs = run(&basis, sparse.with_npy("value.npy", &value), &params).unwrap();
+    assert_eq!(outputs.metrics["invalid_pixels"], 1.0);
+}
+
+/// A highlight the basis does not hold, on one measured pair at one pixel (50 times its value,
+/// its variance photon noise of that brightness): the plain fit carries it into every pair,
+/// the weighted one (variance plus a 1 % floor) counts that pair by its relative accuracy.
+#[test]
+fn a_highlight_the_basis_does_not_hold_is_weighed_by_its_relative_accuracy() {
+    let basis = Synthetic::new(3, false);
+    let sparse = samples(&basis, &[60.0], 1, &MEASURED, &[0.0; 5]);
+    let mut value = sparse.npy::<f32>("value.npy").unwrap();
+    let highlight = 3;
+    value.data[highlight] *= 51.0;
+    let variance = Array::new(value.shape.clone(), value.data.iter().map(|v| (1e-3 * v) * (1e-3 * v)).collect());
+    let sparse = sparse.with_npy("value.npy", &value).with_npy("variance.npy", &variance);
+    let plain =
+        pixel_error(&basis, &run(&basis, sparse.clone(), &ReconstructParams::default()).unwrap(), highlight, &MEASURED);
+    let params = ReconstructParams { model_error: Some(0.01), ..Default::default() };
+    let weighted = pixel_error(&basis, &run(&basis, sparse.clone(), &params).unwrap(), highlight, &MEASURED);
+    assert!(plain > 1.0, "the plain fit carries the highlight: {plain}");
+    assert!(weighted < plain / 100.0, "weighted {weighted} against plain {plain}");
+    // Every other pixel is exact either way.
+    assert!(pixel_error(&basis, &run(&basis, sparse, &params).unwrap(), 5, &[]) < 1e-5);
+}
+
+#[test]
+fn the_weighted_fit_refuses_what_it_cannot_honour() {
+    let bad = ReconstructParams { model_error: Some(-0.1), ..Default::default() };
+    assert_eq!(bad.validate().unwrap_err().param, "model_error");
+    let damped =
+        ReconstructParams { model_error: Some(0.01), regularization: Regularization::Tikhonov, ..Default::default() };
+    assert_eq!(damped.validate().unwrap_err().param, "model_error");
+    // Two nearly parallel rows: P needs truncation, which the weighted fit does not do.
+    let mut basis = Synthetic::new(2, false);
+    for c in 0..2 {
+        basis.b[77 * 2 + c] = basis.b[30 * 2 + c] * (1.0 + 1e-13 * c as f64);
+    }
+    let sparse = samples(&basis, &[60.0], 1, &[30, 77], &[0.0; 2]);
+    let message = run(&basis, sparse, &ReconstructParams { model_error: Some(0.01), ..Default::default() })
+        .unwrap_err()
+        .to_string();
+    assert!(message.contains("model_error") && message.contains("truncated"), "{message}");
+    // A saturated basis is solved by Gauss–Newton, not weighted.
+    let saturated = Synthetic::new(3, true);
+    let sparse = samples(&saturated, &[60.0], 1, &MEASURED, &[0.0; 5]);
+    let message = run(&saturated, sparse, &ReconstructParams { model_error: Some(0.01), ..Default::default() })
+        .unwrap_err()
+        .to_string();
+    assert!(message.contains("saturated"), "{message}");
+}
