@@ -137,7 +137,7 @@ mod tests {
     fn a_well_exposed_first_shot_is_the_only_one() {
         let mut shots = ShotSequence::default();
         assert_eq!(shots.exposure_s(), 0.016);
-        // 16× longer would clip (5,000 · 64 > 13,000): read at 16 ms.
+        // 16× longer would clip (5,000 · 16 > 13,000): read at 16 ms.
         let reading = shots.observe(stats(false, 5_000.0, 100.0), 13_000.0).expect("done after one shot");
         assert_eq!(reading.peak_dn_per_s, 5_000.0 / 0.016);
         assert_eq!(reading.dim_dn_per_s, 100.0 / 0.016);
