@@ -254,3 +254,38 @@ fn dense_and_components_pipelines_run() {
     assert!(standard["components_01pct"].as_f64().unwrap() <= 3.0, "{standard}");
     assert_eq!(components["saturated"]["status"], "ran");
 }
+
+/// `reconstructed.model_error` weighs each pixel's fit by its measurements' variance plus a
+/// relative model-error floor, so the coat's highlight no longer dictates the far fluorescence.
+/// On a measured Donaldson matrix at 32² (not the main job's material): measured far
+/// fluorescence 2.90 % plain and 0.75 % weighted, all pairs 0.84 % and 0.62 %. Margins: a
+/// third on the weighted error; the plain fit must stay at least twice as far off, or the
+/// option has stopped doing what README says.
+#[test]
+fn weighting_by_model_error_recovers_far_fluorescence_under_a_highlight() {
+    let ws = common::Workspace::new();
+    let file = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/capture.toml");
+    let store = ws.path().join("store");
+    let material = "\"measured_brightened_plastic_ciba12\"";
+    let mut sets: Vec<String> = ["dense", "spectralon", "sparse"]
+        .iter()
+        .flat_map(|s| [format!("{s}.width=32"), format!("{s}.height=32")])
+        .collect();
+    sets.extend(["dense", "sparse"].map(|s| format!("{s}.material={material}")));
+    let reconstruct = |extra: Option<&str>| {
+        let mut args = vec!["run", file.to_str().unwrap(), "--json", "--store", store.to_str().unwrap()];
+        args.extend(["--only", "reconstructed"]);
+        for s in sets.iter().map(String::as_str).chain(extra) {
+            args.extend(["--set", s]);
+        }
+        let out = Command::new(pipeline_binary()).args(&args).output().unwrap();
+        assert!(out.status.success(), "{}", common::stderr(&out));
+        common::events(&String::from_utf8_lossy(&out.stdout))["reconstructed"]["metrics"].clone()
+    };
+    let plain = reconstruct(None);
+    let weighted = reconstruct(Some("reconstructed.model_error=0.01"));
+    let far = |m: &serde_json::Value| m["rel_rmse_fluorescence_far"].as_f64().unwrap();
+    let all = |m: &serde_json::Value| m["rel_rmse"].as_f64().unwrap();
+    assert!(far(&weighted) < 0.010 && all(&weighted) < 0.0083, "{weighted}");
+    assert!(far(&plain) > 2.0 * far(&weighted) && all(&plain) > all(&weighted), "{plain} vs {weighted}");
+}
