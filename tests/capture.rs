@@ -320,6 +320,53 @@ fn duplicate_missing_dark_and_escaping_paths_are_named() {
     assert!(message.contains("frames[1]") && message.contains("metering -2 s is not a time"), "{message}");
 }
 
+/// `spectra = "measured"`: the dataset carries each filter setting's spectrometer reading beside
+/// the datasheet (and the measured lamp and QE in their place), a replay carries it on, and a damaged reading is named.
+#[test]
+fn filter_readings_are_recorded_replayed_and_checked() {
+    let ws = Workspace::new();
+    ws.write("capture.toml", SMALL_CAPTURE);
+    let measured = ["--set", "dense.spectra=\"measured\""];
+    ok(&ws, &[&["run", "capture.toml"][..], &measured].concat());
+    ok(&ws, &[&["export", "capture.toml", "dense", "recorded"][..], &measured].concat());
+    let dir = ws.path().join("recorded");
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("dataset.json")).unwrap()).unwrap();
+    let readings = &manifest["spectra"]["filter_transmission"];
+    assert_eq!(readings["resolution_fwhm_nm"], 1.5, "{readings}");
+    let filters = readings["filters"].as_array().unwrap();
+    assert_eq!(filters.len(), 18, "every setting from 380 to 720 nm");
+    let lamp = manifest["spectra"]["lamp"].as_array().unwrap().len();
+    assert!(filters.iter().all(|f| f["transmission"].as_array().unwrap().len() == lamp));
+    // The datasheet capture records none (and its dataset is what it was before).
+    ok(&ws, &["run", "capture.toml"]);
+    ok(&ws, &["export", "capture.toml", "dense", "datasheet"]);
+    let plain: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(ws.path().join("datasheet/dataset.json")).unwrap()).unwrap();
+    assert!(plain["spectra"].get("filter_transmission").is_none(), "{}", plain["spectra"]);
+    // A replay with a reading connected carries it to the merge unchanged.
+    ws.write("replay.toml", &replay_pipeline("recorded"));
+    let replayed = events(&ok(&ws, &["run", "replay.toml", "--json"]));
+    assert_eq!(replayed["merged"]["status"], "cached", "the replay is the capture, readings included");
+
+    edit_manifest(&dir, |m| {
+        m["spectra"]["filter_transmission"]["filters"][2]["transmission"].as_array_mut().unwrap().pop();
+    });
+    let message = replay_failure(&ws);
+    assert!(message.contains("spectra.filter_transmission: filters[2] (centre_nm 420)"), "{message}");
+    assert!(message.contains("460 transmission values, but the lamp has 461"), "{message}");
+    edit_manifest(&dir, |m| {
+        m["spectra"]["filter_transmission"]["filters"][2] = m["spectra"]["filter_transmission"]["filters"][1].clone();
+    });
+    assert!(replay_failure(&ws).contains("each filter setting is recorded once"));
+    edit_manifest(&dir, |m| {
+        m["spectra"]["filter_transmission"]["filters"][2]["centre_nm"] = serde_json::json!(420.0);
+        m["spectra"]["filter_transmission"]["resolution_fwhm_nm"] = serde_json::json!(5.0);
+    });
+    let message = replay_failure(&ws);
+    assert!(message.contains("resolution_fwhm_nm 5") && message.contains("finer spectrometer"), "{message}");
+}
+
 #[test]
 fn non_finite_truth_and_bad_json_are_named() {
     let ws = Workspace::new();

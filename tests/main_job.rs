@@ -289,3 +289,40 @@ fn weighting_by_model_error_recovers_far_fluorescence_under_a_highlight() {
     assert!(far(&weighted) < 0.010 && all(&weighted) < 0.0083, "{weighted}");
     assert!(far(&plain) > 2.0 * far(&weighted) && all(&plain) > all(&weighted), "{plain} vs {weighted}");
 }
+
+/// A rig off its datasheet (`instrument_seed = 7`) characterized before the session
+/// (`spectra = "measured"`): the main job at 32² gets back what the datasheet cost it. Measured,
+/// datasheet → measured: calibrated far fluorescence 4.32 → 0.87 %, near 9.1 → 2.2 %, diagonal
+/// 0.89 → 0.63 %; reconstructed far 4.29 → 0.80 %, per-pair PSNR off the highlight (median)
+/// 25.7 → 43.7 dB. Margins: a quarter on errors, 1.5 dB (the runs are deterministic; the margin
+/// is for code changes that move the noise draws).
+#[test]
+fn a_characterized_rig_closes_the_datasheet_gap_end_to_end() {
+    let ws = common::Workspace::new();
+    let file = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/capture.toml");
+    let store = ws.path().join("store");
+    let run = |spectra: &str| {
+        let mut args = vec!["run".to_string(), file.display().to_string(), "--json".into(), "--store".into()];
+        args.extend([store.display().to_string(), "--only".into(), "reconstructed".into()]);
+        for stage in ["dense", "spectralon", "sparse"] {
+            for set in ["width=32", "height=32", "instrument_seed=7", &format!("spectra=\"{spectra}\"")] {
+                args.extend(["--set".into(), format!("{stage}.{set}")]);
+            }
+        }
+        let out = Command::new(pipeline_binary()).args(&args).output().unwrap();
+        assert!(out.status.success(), "{}", common::stderr(&out));
+        common::events(&String::from_utf8_lossy(&out.stdout))
+    };
+    let (datasheet, measured) = (run("datasheet"), run("measured"));
+    type Events = std::collections::BTreeMap<String, serde_json::Value>;
+    let metric = |run: &Events, stage: &str, name: &str| run[stage]["metrics"][name].as_f64().unwrap();
+    let calibrated = |name: &str| metric(&measured, "calibrated", name);
+    assert!(calibrated("rel_rmse_fluorescence_far") < 0.011, "{}", measured["calibrated"]);
+    assert!(calibrated("rel_rmse_fluorescence_near") < 0.028, "{}", measured["calibrated"]);
+    assert!(calibrated("rel_rmse_diagonal") < 0.0079, "{}", measured["calibrated"]);
+    let far_datasheet = metric(&datasheet, "calibrated", "rel_rmse_fluorescence_far");
+    assert!(far_datasheet > 3.0 * calibrated("rel_rmse_fluorescence_far"), "{}", datasheet["calibrated"]);
+    let reconstructed = |name: &str| metric(&measured, "reconstructed", name);
+    assert!(reconstructed("rel_rmse_fluorescence_far") < 0.010, "{}", measured["reconstructed"]);
+    assert!(reconstructed("psnr_nonspecular_median_db") > 42.2, "{}", measured["reconstructed"]);
+}

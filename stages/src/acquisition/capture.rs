@@ -2,6 +2,7 @@
 //! recorded dataset) through the device traits, and outputs the raw frames with their metadata
 //! as a dataset (see `dataset.rs`), plus, for the virtual device, the ground truth.
 
+use crate::acquisition::characterization;
 use crate::acquisition::devices::{
     self, Camera, DarkSchedule, EmissionFilter, ExcitationSource, ExposurePolicy, FrameKind, FrameRecord, Overheads,
     RawFrame, Rig, SessionPlan, Turntable,
@@ -30,6 +31,17 @@ pub enum Device {
     #[default]
     Virtual,
     Replay,
+}
+
+/// What the dataset's `spectra` block holds: the datasheets, or the rig's optics as they were
+/// measured against calibrated references (`characterization.rs`): each filter setting's
+/// transmission beside the datasheet's filter model, the lamp and the QE.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SpectraRecord {
+    #[default]
+    Datasheet,
+    Measured,
 }
 
 /// `"all"` (the 170 pairs), or an explicit list of `[λ_i, λ_o]` in nm.
@@ -86,6 +98,11 @@ pub struct CaptureParams {
     /// records the datasheet. Give the sample and the Spectralon capture the same seed: they are
     /// the same instrument. None: exactly the datasheet.
     pub instrument_seed: Option<u64>,
+    /// `"measured"`: characterize the optics before the session (a spectrometer reads every
+    /// filter setting and the lamp, an EMVA 1288 measurement gives the QE) and record the
+    /// readings in the dataset's `spectra`, which calibration then uses instead of the
+    /// datasheets. Give the sample and the Spectralon capture the same.
+    pub spectra: SpectraRecord,
 }
 
 impl Default for CaptureParams {
@@ -109,6 +126,7 @@ impl Default for CaptureParams {
             fault_fail_after_frames: 0,
             truth: true,
             instrument_seed: None,
+            spectra: SpectraRecord::Datasheet,
         }
     }
 }
@@ -159,6 +177,7 @@ impl CaptureParams {
             ("fault_fail_after_frames", self.fault_fail_after_frames != d.fault_fail_after_frames),
             ("truth", self.truth != d.truth),
             ("instrument_seed", self.instrument_seed != d.instrument_seed),
+            ("spectra", self.spectra != d.spectra),
         ];
         differs.into_iter().filter(|(_, differs)| *differs).map(|(name, _)| name).collect()
     }
@@ -560,6 +579,11 @@ fn capture_virtual(params: &CaptureParams, inputs: &Inputs, ctx: &dyn Context) -
     let faults =
         Faults { timeout_every: params.fault_timeout_every, fail_after_frames: params.fault_fail_after_frames };
     let instrument = params.instrument_seed.map_or_else(Instrument::nominal, Instrument::deviating);
+    // The instrument's own characterization session: the same readings for every capture with it.
+    let spectral_data = match params.spectra {
+        SpectraRecord::Datasheet => SpectralData::of_virtual_rig(),
+        SpectraRecord::Measured => characterization::measured_spectra(&instrument, params.instrument_seed.unwrap_or(0)),
+    };
     let rig =
         VirtualRig::new(Simulator::with_instrument(material, setup, params.sensor, params.seed, instrument), faults);
     let (mut camera, mut excitation, mut emission, mut turntable) = rig.devices();
@@ -595,7 +619,7 @@ fn capture_virtual(params: &CaptureParams, inputs: &Inputs, ctx: &dyn Context) -
         devices: devices.clone(),
         setup,
         sensor: params.sensor,
-        spectra: SpectralData::of_virtual_rig(),
+        spectra: spectral_data.clone(),
         acquisition: Acquisition {
             hours: clock.seconds / 3600.0,
             exposure_hours: clock.exposure_seconds / 3600.0,

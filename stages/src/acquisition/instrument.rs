@@ -105,6 +105,16 @@ impl Instrument {
         }
     }
 
+    /// The lamp's spectral power at the sample, as built.
+    pub fn lamp(&self) -> &Spectrum {
+        &self.lamp
+    }
+
+    /// The camera's quantum efficiency, as built.
+    pub fn quantum_efficiency(&self) -> &Spectrum {
+        &self.quantum_efficiency
+    }
+
     /// The tunable filter set to `centre` nm (nominal), as built.
     pub fn filter(&self, centre: f64) -> Spectrum {
         let index = ((centre - 380.0) / spectra::BAND_WIDTH).round();

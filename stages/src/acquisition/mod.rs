@@ -2,6 +2,7 @@
 
 pub mod bfc;
 pub mod capture;
+pub mod characterization;
 pub mod devices;
 pub mod geometry;
 pub mod import_reradiation;

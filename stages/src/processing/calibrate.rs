@@ -24,6 +24,7 @@
 //! reflectance. Elsewhere each setting records its `passband_response`, what its value is of the
 //! rectified R, for reconstruction to model.
 
+use crate::acquisition::characterization;
 use crate::acquisition::geometry::{PixelSample, Setup};
 use crate::acquisition::materials::{self, dot, normalize, Vec3};
 use crate::acquisition::spectra::{self, Excitation, Spectrum};
@@ -109,7 +110,8 @@ impl StageKind for Calibrate {
     fn run(params: &CalibrateParams, inputs: &Inputs, ctx: &dyn Context) -> Result<Outputs, StageError> {
         let sample = Merged::read(inputs.get("radiance")?, "radiance")?;
         let reference = Merged::read(inputs.get("reference")?, "reference")?;
-        let model = SpectralModel::new(&sample.info.spectra);
+        let model = SpectralModel::new(&sample.info.spectra)
+            .map_err(|message| StageError::Input { port: "radiance".into(), message })?;
         let angles = distinct_angles(&sample.info.settings);
         let geometry = Geometry::new(sample.info.setup, &angles);
         let references = reference.pair_levels(params.min_cosine)?;
@@ -153,6 +155,19 @@ impl StageKind for Calibrate {
             .metric("reciprocity_residual", reciprocity)
             .metric("uncorrected_crosstalk_settings", calibrated.uncorrected as f64)
             .metric("rectified_angles", rectified_angles as f64);
+        if sample.info.spectra != reference.info.spectra {
+            let which = |m: &Merged| match m.info.spectra.filter_transmission {
+                Some(_) => "measured spectra",
+                None => "datasheet spectra",
+            };
+            outputs = outputs.warning(format!(
+                "the radiance records {} and the reference {}{}: calibration uses the radiance's; capture both \
+                 with the same `spectra` and instrument (one rig, one characterization)",
+                which(&sample),
+                which(&reference),
+                if which(&sample) == which(&reference) { ", which differ" } else { "" }
+            ));
+        }
         if let Some(r) = rectification.as_ref().filter(|_| rectified_angles > 0) {
             // The most any rectified pair's noise grows (standard deviation, equal inputs).
             outputs = outputs.metric("rectification_noise_gain", r.rectifier.noise_gain);
@@ -296,11 +311,16 @@ impl Geometry {
 struct SpectralModel {
     lamp: Spectrum,
     quantum_efficiency: Spectrum,
+    /// Each filter setting's measured shape (keyed by its nominal centre's bits), when the
+    /// dataset recorded them; otherwise the datasheet's shape.
+    measured_filters: Option<BTreeMap<u64, Spectrum>>,
     data: SpectralData,
 }
 
 impl SpectralModel {
-    fn new(data: &SpectralData) -> SpectralModel {
+    /// The model of a dataset's spectra; with measured filters, every excitation band (the 20 nm
+    /// grid from 380 nm, which the emission bands share) must be among them.
+    fn new(data: &SpectralData) -> Result<SpectralModel, String> {
         let resample = |values: &[f64]| {
             Spectrum::from_fn(|nm| {
                 let x = (nm - data.grid_start_nm) / data.grid_step_nm;
@@ -312,14 +332,39 @@ impl SpectralModel {
                 values[i as usize] * (1.0 - f) + values[i as usize + 1] * f
             })
         };
-        SpectralModel {
+        let measured_filters = match &data.filter_transmission {
+            None => None,
+            Some(readings) => {
+                let filters = &readings.filters;
+                let corrected =
+                    |t: &[f64]| characterization::without_slit_blur(t, readings.resolution_fwhm_nm, data.grid_step_nm);
+                let table: BTreeMap<u64, Spectrum> =
+                    filters.iter().map(|f| (f.centre_nm.to_bits(), resample(&corrected(&f.transmission)))).collect();
+                let recorded: Vec<String> = filters.iter().map(|f| f.centre_nm.to_string()).collect();
+                if let Some(missing) = spectra::excitation_bands().iter().find(|nm| !table.contains_key(&nm.to_bits()))
+                {
+                    return Err(format!(
+                        "the dataset's spectra.filter_transmission has no reading of the {missing} nm filter setting \
+                         (it has {}): record every setting from 380 to 720 nm, or remove filter_transmission to \
+                         calibrate with the datasheet's shape",
+                        recorded.join(", ")
+                    ));
+                }
+                Some(table)
+            }
+        };
+        Ok(SpectralModel {
             lamp: resample(&data.lamp),
             quantum_efficiency: resample(&data.camera_quantum_efficiency),
+            measured_filters,
             data: data.clone(),
-        }
+        })
     }
 
     fn filter(&self, nm: f64) -> Spectrum {
+        if let Some(measured) = self.measured_filters.as_ref().and_then(|table| table.get(&nm.to_bits())) {
+            return measured.clone();
+        }
         spectra::filter_shape(
             nm,
             self.data.filter_fwhm_nm,
@@ -1002,7 +1047,7 @@ mod tests {
         let angles = distinct_angles(&sample.info.settings);
         let geometry = Geometry::new(assumed, &angles);
         let references = reference.pair_levels(0.1).unwrap();
-        let model = SpectralModel::new(&sample.info.spectra);
+        let model = SpectralModel::new(&sample.info.spectra).unwrap();
         let mut c = Calibrated::new(&sample, &angles);
         let (mut values, mut valids) = (vec![], vec![]);
         for (s, setting) in sample.info.settings.clone().iter().enumerate() {
@@ -1077,6 +1122,35 @@ mod tests {
         }
     }
 
+    /// The rig characterized against absolute references (`spectra = "measured"`: filters and
+    /// lamp read by a spectrometer, QE measured) closes most of the datasheet gap, noise-free,
+    /// seeds 7–9. Measured far fluorescence, datasheet → measured: fluorescent yellow 4.3 / 4.9 /
+    /// 5.2 % → 0.43 / 0.62 / 0.58 % (diagonal 0.64 / 0.59 / 1.25 % → 0.035 / 0.075 / 0.090 %);
+    /// brightened plastic CIBA12 5.6 / 10.1 / 8.2 % → 1.43 / 1.46 / 1.15 %. What is left is the
+    /// readings' own error (a nominal rig read the same way: yellow 0.36–0.48 %, CIBA12
+    /// 0.69–1.02 %; read by its datasheet 0.10 % and 0.66 %). Bounds: the largest measured value
+    /// plus 20 % (nothing here is random).
+    #[test]
+    fn a_characterized_rig_closes_the_datasheet_gap() {
+        use crate::acquisition::characterization::measured_spectra;
+        let params = CalibrateParams::default();
+        for (material, far_bound, diagonal_bound) in
+            [("fluorescent_yellow", 0.0075, 0.0011), ("measured_brightened_plastic_ciba12", 0.0175, 0.009)]
+        {
+            for seed in [7, 8, 9] {
+                let instrument = Instrument::deviating(seed);
+                let [_, _, far_datasheet] = class_errors_with(material, &params, &instrument);
+                let read = measured_spectra(&instrument, seed);
+                let [diagonal, _, far] = class_errors_recorded(material, &params, &instrument, &read);
+                assert!(
+                    far < far_bound && far < far_datasheet / 3.0,
+                    "{material} seed {seed}: far {far_datasheet} → {far}"
+                );
+                assert!(diagonal < diagonal_bound, "{material} seed {seed}: diagonal {diagonal}");
+            }
+        }
+    }
+
     #[test]
     fn reciprocity_validates_the_geometry() {
         let setup = Setup::new(96, 96);
@@ -1087,12 +1161,38 @@ mod tests {
         assert!(wrong > 2.0 * right, "a 10 % focal-length error shows: {wrong} vs {right}");
     }
 
+    /// Measured filter readings replace the datasheet's shapes (the slit's blur taken out), and a
+    /// reading set that lacks a setting is refused by name.
+    #[test]
+    fn measured_filter_readings_stand_in_for_the_datasheet() {
+        use crate::acquisition::characterization::Characterization;
+        let instrument = Instrument::deviating(7);
+        let mut data = SpectralData::of_virtual_rig();
+        data.filter_transmission = Some(Characterization::new(7).filters(&instrument));
+        let model = SpectralModel::new(&data).unwrap();
+        let datasheet = SpectralModel::new(&SpectralData::of_virtual_rig()).unwrap();
+        // Relative L2 difference from the instrument's true shape, for the worst setting.
+        let off = |a: &Spectrum, b: &Spectrum| {
+            let d: f64 = a.0.iter().zip(&b.0).map(|(x, y)| (x - y).powi(2)).sum();
+            (d / b.0.iter().map(|y| y * y).sum::<f64>()).sqrt()
+        };
+        let worst = |m: &SpectralModel| {
+            spectra::excitation_bands().iter().map(|&c| off(&m.filter(c), &instrument.filter(c))).fold(0.0, f64::max)
+        };
+        // Measured: 0.63 % from the readings (the spectrometer's wavelength error and noise), 21.7 %
+        // from the datasheet (centres off by up to 2 nm).
+        assert!(worst(&model) < 0.01 && worst(&datasheet) > 0.15, "{} {}", worst(&model), worst(&datasheet));
+        data.filter_transmission.as_mut().unwrap().filters.retain(|f| f.centre_nm != 460.0);
+        let message = SpectralModel::new(&data).err().unwrap();
+        assert!(message.contains("no reading of the 460 nm filter setting"), "{message}");
+    }
+
     #[test]
     fn spectralon_rows_sum_to_its_reflectivity() {
         let setup = Setup::new(64, 64);
         let reference = merged("spectralon", setup);
         let references = reference.pair_levels(0.1).unwrap();
-        let model = SpectralModel::new(&reference.info.spectra);
+        let model = SpectralModel::new(&reference.info.spectra).unwrap();
         let angles = distinct_angles(&reference.info.settings);
         let geometry = Geometry::new(setup, &angles);
         let mut c = Calibrated::new(&reference, &angles);
@@ -1117,7 +1217,7 @@ mod tests {
         let angles = distinct_angles(&sample.info.settings);
         let geometry = Geometry::new(sample.info.setup, &angles);
         let references = reference.pair_levels(0.1).unwrap();
-        let model = SpectralModel::new(&sample.info.spectra);
+        let model = SpectralModel::new(&sample.info.spectra).unwrap();
         let rectification = params
             .bandpass_rectification
             .then(|| Rectification::new(&sample.info.settings, &angles, &references, &model, params).unwrap());
@@ -1141,11 +1241,23 @@ mod tests {
     }
 
     fn class_errors_with(material: &str, params: &CalibrateParams, instrument: &Instrument) -> [f64; 3] {
+        class_errors_recorded(material, params, instrument, &crate::schema::dataset::SpectralData::of_virtual_rig())
+    }
+
+    /// As `class_errors_with`, with the datasets recording `spectra` (e.g. filter readings).
+    fn class_errors_recorded(
+        material: &str,
+        params: &CalibrateParams,
+        instrument: &Instrument,
+        spectra_recorded: &SpectralData,
+    ) -> [f64; 3] {
         let setup = Setup::new(32, 32);
         let pairs: Vec<(f64, f64)> =
             spectra::all_pairs().iter().map(|p| (p.excitation.wavelength(), p.emission)).collect();
-        let reference = merged_pairs_with("spectralon", setup, &pairs, instrument.clone());
-        let sample = merged_pairs_with(material, setup, &pairs, instrument.clone());
+        let mut reference = merged_pairs_with("spectralon", setup, &pairs, instrument.clone());
+        let mut sample = merged_pairs_with(material, setup, &pairs, instrument.clone());
+        reference.info.spectra = spectra_recorded.clone();
+        sample.info.spectra = spectra_recorded.clone();
         let truth = materials::by_name(material).unwrap();
         let (_, value, valid) = calibrate(&sample, &reference, params);
         let pixels = Geometry::new(setup, &[60.0]).angle(0);

@@ -35,6 +35,31 @@ pub struct SpectralData {
     pub filter_crosstalk: f64,
     pub filter_peak_transmission: f64,
     pub leds_nm: Vec<f64>,
+    /// Each tunable-filter setting's transmission as measured (a lab's spectrometer readings; on
+    /// the same grid). When present, calibration uses these shapes instead of the datasheet's
+    /// FWHM, crosstalk and peak, which stay recorded beside them.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub filter_transmission: Option<FilterReadings>,
+}
+
+/// The tunable filters as a spectrometer read them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FilterReadings {
+    /// The spectrometer's resolution (FWHM of its slit function, taken as Gaussian): calibration
+    /// takes it out of every reading. 0 for readings already corrected.
+    pub resolution_fwhm_nm: f64,
+    pub filters: Vec<MeasuredFilter>,
+}
+
+/// Largest spectrometer resolution whose blur a first-order correction takes out of a 15 nm
+/// passband (the correction's error grows as the fourth power of the ratio: 10⁻³ here).
+pub const MAX_SPECTROMETER_FWHM_NM: f64 = 3.0;
+
+/// One tunable-filter setting, named by its nominal centre, as a spectrometer saw it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MeasuredFilter {
+    pub centre_nm: f64,
+    pub transmission: Vec<f64>,
 }
 
 impl SpectralData {
@@ -48,6 +73,7 @@ impl SpectralData {
             filter_crosstalk: spectra::FILTER_CROSSTALK,
             filter_peak_transmission: 0.6,
             leds_nm: spectra::led_wavelengths(),
+            filter_transmission: None,
         }
     }
 }
@@ -213,6 +239,42 @@ pub fn content_files(dir: &Path) -> Result<Vec<(String, std::path::PathBuf)>, Da
     Ok(files)
 }
 
+/// Measured filter shapes, when recorded: one per setting, on the lamp's grid, finite, with
+/// some transmission.
+fn check_measured_filters(spectra: &SpectralData) -> Result<(), String> {
+    let Some(readings) = &spectra.filter_transmission else { return Ok(()) };
+    let fwhm = readings.resolution_fwhm_nm;
+    if !(0.0..=MAX_SPECTROMETER_FWHM_NM).contains(&fwhm) {
+        return Err(format!(
+            "resolution_fwhm_nm {fwhm}: between 0 (readings already corrected) and {MAX_SPECTROMETER_FWHM_NM} nm, \
+             where correcting a 15 nm passband for the slit is reliable; read the filters with a finer spectrometer"
+        ));
+    }
+    let filters = &readings.filters;
+    let mut seen = Vec::new();
+    for (n, filter) in filters.iter().enumerate() {
+        let name = format!("filters[{n}] (centre_nm {})", filter.centre_nm);
+        if !filter.centre_nm.is_finite() || seen.contains(&filter.centre_nm.to_bits()) {
+            return Err(format!("{name}: each filter setting is recorded once, under a finite centre"));
+        }
+        seen.push(filter.centre_nm.to_bits());
+        if filter.transmission.len() != spectra.lamp.len() {
+            return Err(format!(
+                "{name}: {} transmission values, but the lamp has {} (one per grid step from grid_start_nm)",
+                filter.transmission.len(),
+                spectra.lamp.len()
+            ));
+        }
+        if let Some(k) = filter.transmission.iter().position(|t| !t.is_finite()) {
+            return Err(format!("{name}: transmission[{k}] is not a finite number"));
+        }
+        if filter.transmission.iter().all(|&t| t <= 0.0) {
+            return Err(format!("{name}: no transmission anywhere: a reading of a closed filter?"));
+        }
+    }
+    Ok(())
+}
+
 /// Reads and validates a dataset directory. Every problem names the file and entry.
 pub fn load(dir: &Path) -> Result<LoadedDataset, DatasetError> {
     let err = error_in(dir);
@@ -235,6 +297,8 @@ pub fn load(dir: &Path) -> Result<LoadedDataset, DatasetError> {
         frame_paths.push(path);
     }
     check_dark_frames(&manifest).map_err(|(n, m)| err(&format!("frames[{n}] ({})", manifest.frames[n].file), m))?;
+    check_measured_filters(&manifest.spectra)
+        .map_err(|m| err(&format!("{MANIFEST}: spectra.filter_transmission"), m))?;
     let mut truth_path = None;
     if let Some(truth) = &manifest.truth {
         let path = inside(dir, &truth.rates_file).map_err(|m| err("truth", m))?;
