@@ -121,6 +121,11 @@ fn capture_pipeline_runs_as_the_readme_says() {
     assert_eq!(r("measured_pairs"), 5.0);
     assert!(r("psnr_nonspecular_median_db") >= 46.3 && r("psnr_specular_median_db") >= 44.7, "{reconstructed}");
     assert!(r("psnr_nonspecular_min_db") >= 24.4, "{reconstructed}");
+    // At its noise ceiling (the PSNR the propagated variance alone leaves; measured 47.7 dB
+    // against 47.9): the main job is noise-limited, not biased. Margins 1.5 dB.
+    let ceiling = r("psnr_nonspecular_noise_ceiling_db");
+    assert!((46.2..49.2).contains(&ceiling), "{reconstructed}");
+    assert!((r("psnr_nonspecular_median_db") - ceiling).abs() < 1.5, "{reconstructed}");
     assert!(r("psnr_nonspecular_pooled_db") >= 58.3 && r("psnr_specular_pooled_db") >= 74.4, "{reconstructed}");
     assert!(r("acquisition_speedup") >= 11.0, "{reconstructed}");
     // Measured 0.58 % (diagonal), 0.51 % (far) and 1.55 % (near); with the reflection alone

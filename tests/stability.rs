@@ -52,10 +52,12 @@ fn sixty_four_cubed_bins_from_two_angles_converge_and_stay_finite() {
     let metrics = &events(&String::from_utf8_lossy(&out.stdout))["binned"]["metrics"];
     let m = |name: &str| metrics[name].as_f64().unwrap_or(f64::NAN);
     // Two angles of 32² pixels reach under 1 % of 64³ bins; the diffusion fill converges and the
-    // filled bins stay as accurate off the highlight as at 32³ within a factor of two.
+    // filled bins stay as accurate off the highlight as at 32³. Measured off the highlight 5.25 %
+    // at 64³ (5.68 % at 32³), the measured bins 0.94 % (1.10 %). Margins: a quarter (the run is
+    // deterministic; the margin is for code changes that move the noise draws).
     assert!(m("filled_fraction") > 0.99, "{metrics}");
     assert!(m("solver_residual") <= 1e-6, "{metrics}");
-    assert!(m("rel_rmse_nonhighlight").is_finite() && m("rel_rmse_nonhighlight") < 0.5, "{metrics}");
+    assert!(m("rel_rmse_nonhighlight") < 0.066 && m("rel_rmse_measured") < 0.012, "{metrics}");
 }
 
 const EXTREME_EXPOSURES: &str = r#"

@@ -24,20 +24,25 @@ use stage_api::Outputs;
 struct Errors {
     squared_error: f64,
     squared_truth: f64,
+    /// The estimates' propagated variances: the part of the squared error the measurement
+    /// noise alone accounts for.
+    variance: f64,
     count: usize,
     peak: f64,
 }
 
 impl Errors {
-    fn add(&mut self, estimate: f64, truth: f64) {
+    fn add(&mut self, estimate: f64, truth: f64, variance: f64) {
         self.squared_error += (estimate - truth).powi(2);
         self.squared_truth += truth * truth;
+        self.variance += variance;
         self.count += 1;
         self.peak = self.peak.max(truth.abs());
     }
     fn merge(&mut self, other: &Errors) {
         self.squared_error += other.squared_error;
         self.squared_truth += other.squared_truth;
+        self.variance += other.variance;
         self.count += other.count;
         self.peak = self.peak.max(other.peak);
     }
@@ -47,6 +52,14 @@ impl Errors {
             return f64::NAN;
         }
         10.0 * (self.peak * self.peak / (self.squared_error / self.count as f64)).log10()
+    }
+    /// The PSNR the measurement noise alone would leave: the peak over the mean propagated
+    /// variance (what an unbiased reconstruction from these measurements scores on average).
+    fn noise_ceiling_db(&self) -> f64 {
+        if self.count == 0 {
+            return f64::NAN;
+        }
+        10.0 * (self.peak * self.peak / (self.variance / self.count as f64)).log10()
     }
     /// Relative error of a fluorescence class, not reported where its RMS truth is below the
     /// signal floor of the reflection's (`reference`).
@@ -99,13 +112,12 @@ impl RegionErrors {
             self.0.iter().zip(pairs).filter(|(e, _)| carries_signal(e)).map(|(e, pair)| (e.psnr_db(), pair)).collect();
         let without_signal = pairs.len() - scored.len();
         scored.sort_by(|a, b| a.0.total_cmp(&b.0));
-        let median = match scored.len() {
-            0 => f64::NAN,
-            n if n % 2 == 1 => scored[n / 2].0,
-            n => 0.5 * (scored[n / 2 - 1].0 + scored[n / 2].0),
-        };
+        let mut ceilings: Vec<f64> =
+            self.0.iter().filter(|e| carries_signal(e)).map(Errors::noise_ceiling_db).collect();
+        ceilings.sort_by(f64::total_cmp);
         PairPsnr {
-            median_db: median,
+            median_db: median(&scored.iter().map(|s| s.0).collect::<Vec<_>>()),
+            noise_ceiling_median_db: median(&ceilings),
             min_db: scored.first().map_or(f64::NAN, |s| s.0),
             min_pair: scored.first().map(|s| s.1.label()),
             pairs_scored: scored.len(),
@@ -129,6 +141,15 @@ impl RegionErrors {
     }
 }
 
+/// The median of sorted values (NaN when there are none).
+fn median(sorted: &[f64]) -> f64 {
+    match sorted.len() {
+        0 => f64::NAN,
+        n if n % 2 == 1 => sorted[n / 2],
+        n => 0.5 * (sorted[n / 2 - 1] + sorted[n / 2]),
+    }
+}
+
 #[derive(Debug, Clone, Serialize)]
 struct PairScore {
     pair: String,
@@ -142,6 +163,8 @@ struct PairScore {
 #[derive(Debug, Clone, Serialize)]
 struct PairPsnr {
     median_db: f64,
+    /// Median over the same pairs of the PSNR their propagated noise alone would leave.
+    noise_ceiling_median_db: f64,
     min_db: f64,
     /// The pair with the lowest PSNR.
     min_pair: Option<String>,
@@ -188,6 +211,13 @@ impl Comparison {
         if let Some(e) = &self.evaluation {
             outputs = psnr(outputs, "specular", "", &e.psnr_specular);
             outputs = psnr(outputs, "nonspecular", "", &e.psnr_nonspecular);
+            if suffix.is_empty() {
+                // How much of the PSNR's shortfall is the measurements' noise (the same against a
+                // dense reference, so given once).
+                outputs = outputs
+                    .metric("psnr_specular_noise_ceiling_db", e.psnr_specular.noise_ceiling_median_db)
+                    .metric("psnr_nonspecular_noise_ceiling_db", e.psnr_nonspecular.noise_ceiling_median_db);
+            }
             outputs = outputs
                 .metric(&name("psnr_specular_pooled_db"), e.psnr_specular.pooled_db)
                 .metric(&name("psnr_nonspecular_pooled_db"), e.psnr_nonspecular.pooled_db);
@@ -271,15 +301,16 @@ impl<'t> Comparer<'t> {
                         continue;
                     }
                     let estimate = reconstructed.value[c * pixels + p] as f64;
-                    regions[region].0[c].add(estimate, truth[c]);
+                    let variance = reconstructed.variance[c * pixels + p] as f64;
+                    regions[region].0[c].add(estimate, truth[c], variance);
                     if pair.emission == pair.excitation.wavelength() {
-                        self.diagonal.add(estimate, truth[c]);
+                        self.diagonal.add(estimate, truth[c], variance);
                     } else {
-                        self.fluorescence.add(estimate, truth[c]);
+                        self.fluorescence.add(estimate, truth[c], variance);
                         if pair.emission - pair.excitation.wavelength() > 2.0 * spectra::BAND_WIDTH {
-                            self.fluorescence_far.add(estimate, truth[c]);
+                            self.fluorescence_far.add(estimate, truth[c], variance);
                         } else {
-                            self.fluorescence_near.add(estimate, truth[c]);
+                            self.fluorescence_near.add(estimate, truth[c], variance);
                         }
                     }
                 }
@@ -366,25 +397,28 @@ mod tests {
     /// Three pairs: a bright reflection with error 10⁻³ of its peak (60 dB), a dim fluorescent
     /// pair with the same absolute error (peak 0.01: 20 dB) and a pair whose truth is 10⁻²⁰.
     /// The pooled PSNR takes the bright peak (60 dB: the dim pair hidden); per pair, the median
-    /// of the two scored pairs is 40 dB and the minimum 20 dB at the dim pair.
+    /// of the two scored pairs is 40 dB and the minimum 20 dB at the dim pair. Their noise
+    /// ceilings (peak over propagated σ) are 60 and 40 dB.
     #[test]
     fn per_pair_psnr_shows_the_dim_pair_the_pooled_one_hides() {
         let pairs = [band(500.0, 500.0), band(450.0, 540.0), band(600.0, 780.0)];
         let mut region = RegionErrors::new(3);
         for (truth, error) in [(1.0, 1e-3), (-1.0, -1e-3), (0.5, 1e-3)] {
-            region.0[0].add(truth + error, truth);
+            region.0[0].add(truth + error, truth, 1e-6);
         }
         for (truth, error) in [(0.01, 1e-3), (0.0, -1e-3), (0.005, 1e-3)] {
-            region.0[1].add(truth + error, truth);
+            region.0[1].add(truth + error, truth, 1e-8);
         }
         for error in [1e-3, -1e-3, 1e-3] {
-            region.0[2].add(1e-20 + error, 1e-20);
+            region.0[2].add(1e-20 + error, 1e-20, 1e-6);
         }
         let psnr = region.psnr(&pairs, 1.0, true);
         assert!((psnr.min_db - 20.0).abs() < 1e-9 && (psnr.median_db - 40.0).abs() < 1e-9, "{psnr:?}");
         assert_eq!(psnr.min_pair.as_deref(), Some("450→540 nm"));
         assert_eq!((psnr.pairs_scored, psnr.pairs_without_signal), (2, 1));
         assert!((psnr.pooled_db - 60.0).abs() < 1e-9, "pooled over 9 samples of error 10⁻³: {psnr:?}");
+        // The noise alone: σ = 10⁻³ on the bright pair (60 dB), 10⁻⁴ on the dim one (40 dB).
+        assert!((psnr.noise_ceiling_median_db - 50.0).abs() < 1e-9, "{psnr:?}");
         assert!(
             psnr.by_pair[2].psnr_db < -300.0 && !psnr.by_pair[2].scored,
             "the signal-less pair is listed, not scored"
