@@ -488,6 +488,24 @@ fn calibration_removes_crosstalk_and_matches_the_truth() {
     assert_eq!(wi.shape, vec![1, 48, 48, 3]);
 }
 
+/// A sample captured with its optics measured and a Spectralon with the datasheet's: calibration
+/// uses the sample's and says the two differ; with both measured it says nothing.
+#[test]
+fn calibration_warns_when_sample_and_reference_record_different_spectra() {
+    let ws = Workspace::new();
+    ws.write("p.toml", CALIBRATION);
+    let warnings = |args: &[&str]| {
+        let run = events(&ok(&ws, &[&["run", "p.toml", "--json"][..], args].concat()));
+        run["calibrated"]["warnings"].as_array().cloned().unwrap_or_default()
+    };
+    let mixed = warnings(&["--set", "sample.spectra=\"measured\""]);
+    assert_eq!(mixed.len(), 1, "{mixed:?}");
+    let text = mixed[0].as_str().unwrap();
+    assert!(text.contains("the radiance records measured spectra and the reference datasheet spectra"), "{text}");
+    let both = warnings(&["--set", "sample.spectra=\"measured\"", "--set", "reference.spectra=\"measured\""]);
+    assert!(both.is_empty(), "{both:?}");
+}
+
 #[test]
 fn calibration_without_a_diagonal_reference_says_what_to_capture() {
     let ws = Workspace::new();
