@@ -17,7 +17,7 @@
 //! errors, and every sample carries noise. The virtual rig reads its own optics through that
 //! model; a lab writes its own readings into the dataset's `spectra` block.
 
-use crate::acquisition::instrument::Instrument;
+use crate::acquisition::instrument::{smooth_factor, Instrument};
 use crate::acquisition::spectra::{self, Spectrum};
 use crate::schema::dataset::{FilterReadings, MeasuredFilter, SpectralData};
 use rand::{Rng, SeedableRng};
@@ -48,8 +48,8 @@ impl Characterization {
     pub fn new(seed: u64) -> Characterization {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5bec_7a0e_u64);
         let wavelength_offset_nm = rng.random_range(-WAVELENGTH_ACCURACY_NM..=WAVELENGTH_ACCURACY_NM);
-        let spectrometer_response = smooth_error(&mut rng);
-        let photodiode_response = smooth_error(&mut rng);
+        let spectrometer_response = smooth_factor(&mut rng, RESPONSE_CALIBRATION, 2.0);
+        let photodiode_response = smooth_factor(&mut rng, RESPONSE_CALIBRATION, 2.0);
         Characterization { wavelength_offset_nm, spectrometer_response, photodiode_response, rng }
     }
 
@@ -117,18 +117,6 @@ impl Characterization {
             })
             .collect()
     }
-}
-
-/// A smooth relative error within ±`RESPONSE_CALIBRATION` over the grid: two slow sinusoids.
-fn smooth_error(rng: &mut rand_chacha::ChaCha8Rng) -> Spectrum {
-    let (a, b) = (rng.random_range(0.0..std::f64::consts::TAU), rng.random_range(0.0..std::f64::consts::TAU));
-    let (wa, wb) = (rng.random_range(-1.0..=1.0), rng.random_range(-1.0..=1.0));
-    Spectrum::from_fn(|nm| {
-        let t = (nm - spectra::GRID_START) / (spectra::GRID_END - spectra::GRID_START);
-        let shape =
-            0.5 * (wa * (std::f64::consts::TAU * t + a).sin() + wb * (2.0 * std::f64::consts::TAU * t + b).sin());
-        1.0 + RESPONSE_CALIBRATION * shape
-    })
 }
 
 /// The dataset's `spectra` block for `instrument` characterized in the session of `seed`: the

@@ -14,6 +14,20 @@ const CENTRE_OFFSET_NM: f64 = 2.0;
 const WIDTH_ERROR: f64 = 0.05;
 const SHAPE_DRIFT: f64 = 0.03;
 
+/// A smooth relative factor 1 + amplitude·shape over the grid, the shape two slow sinusoids
+/// with random phases and weights (one period over the grid, and `second_harmonic` periods),
+/// within ±amplitude: how a lamp's or a detector's spectral shape drifts from its nominal one.
+pub(crate) fn smooth_factor(rng: &mut rand_chacha::ChaCha8Rng, amplitude: f64, second_harmonic: f64) -> Spectrum {
+    let (a, b) = (rng.random_range(0.0..std::f64::consts::TAU), rng.random_range(0.0..std::f64::consts::TAU));
+    let (wa, wb) = (rng.random_range(-1.0..=1.0), rng.random_range(-1.0..=1.0));
+    Spectrum::from_fn(|nm| {
+        let t = (nm - spectra::GRID_START) / (spectra::GRID_END - spectra::GRID_START);
+        let tau = std::f64::consts::TAU;
+        let shape = 0.5 * (wa * (tau * t + a).sin() + wb * (second_harmonic * tau * t + b).sin());
+        1.0 + amplitude * shape
+    })
+}
+
 /// One kind of deviation from the datasheet.
 #[cfg(test)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -56,25 +70,7 @@ impl Instrument {
                 )
             })
             .collect();
-        let mut drift = |base: Spectrum| {
-            // Two slow sinusoids with random phases: a few per cent over the visible.
-            let (a, b) = (rng.random_range(0.0..std::f64::consts::TAU), rng.random_range(0.0..std::f64::consts::TAU));
-            let (wa, wb) = (rng.random_range(-1.0..=1.0), rng.random_range(-1.0..=1.0));
-            Spectrum(
-                base.0
-                    .iter()
-                    .enumerate()
-                    .map(|(k, v)| {
-                        let t = (spectra::grid_wavelength(k) - spectra::GRID_START)
-                            / (spectra::GRID_END - spectra::GRID_START);
-                        let shape = 0.5
-                            * (wa * (std::f64::consts::TAU * t + a).sin()
-                                + wb * (3.0 * std::f64::consts::TAU * t + b).sin());
-                        v * (1.0 + SHAPE_DRIFT * shape)
-                    })
-                    .collect(),
-            )
-        };
+        let mut drift = |base: Spectrum| base.times(&smooth_factor(&mut rng, SHAPE_DRIFT, 3.0));
         let lamp = drift(spectra::xenon_lamp());
         let quantum_efficiency = drift(spectra::camera_quantum_efficiency());
         Instrument { filters, lamp, quantum_efficiency }
