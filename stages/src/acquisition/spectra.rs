@@ -71,7 +71,19 @@ pub struct Pair {
     pub emission: f64,
 }
 
+/// Fluorescence whose Stokes shift exceeds two bands (40 nm): away from where the filters'
+/// passbands overlap the diagonal, so no reflection leaks into it. The near/far split of every
+/// fluorescence metric, and what `select_pairs` anchors on.
+pub fn is_far_fluorescence(excitation_nm: f64, emission_nm: f64) -> bool {
+    emission_nm - excitation_nm > 2.0 * BAND_WIDTH
+}
+
 impl Pair {
+    /// Fluorescence far from the diagonal ([`is_far_fluorescence`]).
+    pub fn is_far_fluorescence(&self) -> bool {
+        is_far_fluorescence(self.excitation.wavelength(), self.emission)
+    }
+
     /// "450→520 nm": excitation → emission, as figures and messages name a pair.
     pub fn label(&self) -> String {
         format!("{}→{} nm", self.excitation.label(), self.emission)

@@ -951,7 +951,7 @@ fn truth_errors(
                     (e_diag, t_diag, n_diag) = (e_diag + error, t_diag + truth * truth, n_diag + 1);
                 } else {
                     (e_off, t_off, n_off) = (e_off + error, t_off + truth * truth, n_off + 1);
-                    if setting.emission_nm - li > 2.0 * spectra::BAND_WIDTH {
+                    if spectra::is_far_fluorescence(li, setting.emission_nm) {
                         (e_far, t_far, n_far) = (e_far + error, t_far + truth * truth, n_far + 1);
                     } else {
                         (e_near, t_near, n_near) = (e_near + error, t_near + truth * truth, n_near + 1);

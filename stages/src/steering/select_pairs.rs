@@ -24,7 +24,7 @@
 //! fluorescent pair (README "Anchoring the fluorescence").
 
 use crate::acquisition::capture::PairList;
-use crate::acquisition::spectra::{self, Excitation, Pair};
+use crate::acquisition::spectra::{Excitation, Pair};
 use crate::schema::basis::PcaInfo;
 use serde::{Deserialize, Serialize};
 use stage_api::{Artifact, Context, Inputs, Outputs, ParamError, Params, Port, StageError, StageKind};
@@ -168,9 +168,9 @@ impl StageKind for SelectPairs {
         let candidates = if clean.len() >= params.pairs { clean } else { measurable.clone() };
         let avoided: Vec<Pair> =
             measurable.iter().filter(|r| !candidates.contains(r)).map(|&r| info.pairs[r]).collect();
-        let far = |r: usize| info.pairs[r].emission - info.pairs[r].excitation.wavelength() > 2.0 * spectra::BAND_WIDTH;
         let level_snr = |r: usize| info.signal_rms.get(r).map_or(0.0, |level| level * level / design.noise[r]);
-        let mut clearest_far: Vec<usize> = candidates.iter().copied().filter(|&r| far(r)).collect();
+        let mut clearest_far: Vec<usize> =
+            candidates.iter().copied().filter(|&r| info.pairs[r].is_far_fluorescence()).collect();
         clearest_far.sort_by(|&a, &b| level_snr(b).total_cmp(&level_snr(a)).then(a.cmp(&b)));
         let anchors: Vec<(usize, Reason)> =
             clearest_far.iter().take(params.fluorescence_anchors).map(|&r| (r, Reason::FluorescenceAnchor)).collect();

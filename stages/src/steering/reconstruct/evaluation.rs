@@ -307,7 +307,7 @@ impl<'t> Comparer<'t> {
                         self.diagonal.add(estimate, truth[c], variance);
                     } else {
                         self.fluorescence.add(estimate, truth[c], variance);
-                        if pair.emission - pair.excitation.wavelength() > 2.0 * spectra::BAND_WIDTH {
+                        if pair.is_far_fluorescence() {
                             self.fluorescence_far.add(estimate, truth[c], variance);
                         } else {
                             self.fluorescence_near.add(estimate, truth[c], variance);
