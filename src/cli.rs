@@ -263,5 +263,9 @@ fn run(target: &Target, execution: &Execution, registry: &Registry) -> Result<Ex
         "{}: {} ran, {} cached, {} failed, {} skipped in {:.2} s",
         pipeline.name, summary.ran, summary.cached, summary.failed, summary.skipped, seconds
     );
-    Ok(exit_code(&summary, &options))
+    let code = exit_code(&summary, &options);
+    // The process ends with this command: freeing every record and stage one by one is work
+    // the operating system does at once (2 ms of a 2,000-stage no-op check).
+    std::mem::forget((results, dag, pipeline));
+    Ok(code)
 }

@@ -159,7 +159,8 @@ pub fn load(path: &Path, overrides: &[Override], registry: &Registry) -> Result<
     let dir = if dir.as_os_str().is_empty() { PathBuf::from(".") } else { dir };
     // Absolute, so that file-cache entries and provenance do not depend on the working directory.
     let dir = std::fs::canonicalize(&dir).unwrap_or(dir);
-    let mut loader = Loader { source: &source, registry, overrides: BTreeMap::new(), dir: &dir };
+    let mut loader =
+        Loader { source: &source, registry, overrides: BTreeMap::new(), dir: &dir, param_names: Default::default() };
     let root = root.get_ref();
     loader.check_top_level(root)?;
     let (name, store) = loader.pipeline_table(root, path)?;
@@ -258,6 +259,8 @@ struct Loader<'a> {
     overrides: BTreeMap<String, (Range<usize>, Spanned<DeValue<'a>>)>,
     /// The pipeline file's directory (absolute), against which stages resolve their paths.
     dir: &'a Path,
+    /// Each kind's parameter names, from its defaults (made once per kind, not once per stage).
+    param_names: std::cell::RefCell<std::collections::HashMap<&'static str, std::rc::Rc<Vec<String>>>>,
 }
 
 fn entries<'t, 'i>(table: &'t Table<'i>) -> Vec<(&'t Spanned<toml::de::DeString<'i>>, &'t Spanned<DeValue<'i>>)> {
@@ -539,6 +542,15 @@ impl<'a> Loader<'a> {
         self.registry.names().map(|n| format!("`{n}`")).collect::<Vec<_>>().join(", ")
     }
 
+    fn param_names(&self, kind: &dyn DynKind) -> std::rc::Rc<Vec<String>> {
+        let mut names = self.param_names.borrow_mut();
+        let entry = names.entry(kind.kind()).or_insert_with(|| {
+            let defaults = kind.default_params();
+            std::rc::Rc::new(defaults.as_object().map(|o| o.keys().cloned().collect()).unwrap_or_default())
+        });
+        entry.clone()
+    }
+
     fn parse_params(
         &self,
         stage: &str,
@@ -546,8 +558,8 @@ impl<'a> Loader<'a> {
         params: Table<'a>,
         table_span: Range<usize>,
     ) -> Result<(ParsedParams, Option<Vec<ContentFile>>), ConfigError> {
-        let defaults = kind.default_params();
-        let known: Vec<&str> = defaults.as_object().map(|o| o.keys().map(String::as_str).collect()).unwrap_or_default();
+        let names = self.param_names(kind);
+        let known: Vec<&str> = names.iter().map(String::as_str).collect();
         for key in params.keys() {
             if !known.contains(&key.get_ref().as_ref()) {
                 return Err(self

@@ -17,16 +17,17 @@ pub struct StageNode<'a> {
 
 /// Returns the stages in dependency order, or an error naming every stage on a cycle.
 pub fn check_acyclic(source: &SourceText, stages: &[StageNode]) -> Result<Vec<usize>, ConfigError> {
-    let mut graph = DiGraph::<usize, ()>::new();
-    let nodes: Vec<_> = (0..stages.len()).map(|i| graph.add_node(i)).collect();
-    for (index, stage) in stages.iter().enumerate() {
-        for &from in &stage.inputs {
-            graph.add_edge(nodes[from], nodes[index], ());
-        }
-    }
     match stable_order(stages) {
         Some(order) => Ok(order),
         None => {
+            // Only a file with a cycle pays for the graph that names it.
+            let mut graph = DiGraph::<usize, ()>::new();
+            let nodes: Vec<_> = (0..stages.len()).map(|i| graph.add_node(i)).collect();
+            for (index, stage) in stages.iter().enumerate() {
+                for &from in &stage.inputs {
+                    graph.add_edge(nodes[from], nodes[index], ());
+                }
+            }
             let cycle = tarjan_scc(&graph)
                 .into_iter()
                 .find(|scc| scc.len() > 1 || graph.contains_edge(scc[0], scc[0]))

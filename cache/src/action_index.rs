@@ -1,5 +1,5 @@
 //! The action records one pipeline file's last run looked up, kept together in one file
-//! (`action-index/<id>.json`), so that its up-to-date check reads one file instead of one per
+//! (`action-index/<id>.jsonl`), so that its up-to-date check reads one file instead of one per
 //! stage (git's index, Bazel's action cache do the same).
 //!
 //! It is only a cache of `actions/`, never the truth: an entry is used while the record file has
@@ -9,24 +9,24 @@
 //! concurrent runs (Slurm workers, two shells) need no coordination: whichever index is written
 //! last can only be stale, and a stale entry is never served.
 //!
-//! Entries are kept as raw JSON (in the loaded file's bytes) and parsed only when served, and the
-//! file holds only what this run used, so it stays the size of the pipeline, not of the store.
+//! One JSON array per line, `["<key>",size,mtime_ns,ctime_ns,inode,read_at_ns,{record}]`
+//! (JSON Lines: `jq` and pandas read it). Loading splits each line at its first six commas and
+//! keeps the record as a range of the file's bytes, parsed only when served: no scan of the
+//! records' JSON (at 2,000 stages, 2 MB, that scan was most of the load). The file holds only
+//! what this run used, so it stays the size of the pipeline, not of the store.
 
 use crate::filecache::{trusted, FileStamp};
 use crate::ActionRecord;
-use serde_json::value::RawValue;
 use std::collections::{BTreeMap, HashMap};
+use std::io::Write;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Mutex;
 
-/// (size, mtime ns, ctime ns, inode, read-at ns, the record's JSON), borrowed from the file's bytes.
-type Packed<'a> = (u64, i64, i64, u64, i64, &'a RawValue);
-
 /// Where an entry's record is: in the loaded file's bytes, or learned in this process.
 enum Json {
     Loaded(std::ops::Range<usize>),
-    Learned(Box<RawValue>),
+    Learned(Vec<u8>),
 }
 
 struct Entry {
@@ -45,34 +45,57 @@ pub(crate) struct ActionIndex {
     learned: AtomicBool,
 }
 
+/// A key that is written between quotes as it is and ends at the line's first comma (stage keys
+/// are hex hashes; anything else is simply not indexed).
+fn is_plain_key(key: &str) -> bool {
+    key.bytes().all(|b| b.is_ascii_graphic() && !matches!(b, b'"' | b'\\' | b','))
+}
+
+/// One line's key, stamp, read-at time and the byte range of its record within the line, or
+/// `None` for a line this format did not write (it is then skipped: the index only saves reads).
+fn parse_line(line: &[u8]) -> Option<(&str, FileStamp, i128, std::ops::Range<usize>)> {
+    let body = line.strip_prefix(b"[")?.strip_suffix(b"]")?;
+    let mut fields = body.splitn(7, |&b| b == b',');
+    let key = std::str::from_utf8(fields.next()?.strip_prefix(b"\"")?.strip_suffix(b"\"")?).ok()?;
+    let mut number = || -> Option<i128> { std::str::from_utf8(fields.next()?).ok()?.parse().ok() };
+    let (size, mtime_ns, ctime_ns, inode, read_at_ns) = (number()?, number()?, number()?, number()?, number()?);
+    let record = fields.next()?;
+    if !(record.starts_with(b"{") && record.ends_with(b"}") && is_plain_key(key)) {
+        return None;
+    }
+    let stamp = FileStamp { size: u64::try_from(size).ok()?, mtime_ns, ctime_ns, inode: u64::try_from(inode).ok()? };
+    let start = record.as_ptr() as usize - line.as_ptr() as usize;
+    Some((key, stamp, read_at_ns, start..start + record.len()))
+}
+
 impl ActionIndex {
     /// Loads an index; a missing or unreadable one is empty (it only saves reads).
     pub(crate) fn load(path: PathBuf) -> ActionIndex {
         let bytes = std::fs::read(&path).unwrap_or_default();
-        let entries = Self::parse(&bytes).unwrap_or_default();
+        let entries = Self::parse(&bytes);
         ActionIndex { path, bytes, entries: Mutex::new(entries), learned: false.into() }
     }
 
-    fn parse(bytes: &[u8]) -> Option<HashMap<String, Entry>> {
-        let packed: HashMap<String, Packed> = serde_json::from_slice(bytes).ok()?;
+    fn parse(bytes: &[u8]) -> HashMap<String, Entry> {
         let base = bytes.as_ptr() as usize;
-        let entries = packed
-            .into_iter()
-            .map(|(key, (size, mtime, ctime, inode, read_at, record))| {
-                let start = record.get().as_ptr() as usize - base;
-                let stamp = FileStamp { size, mtime_ns: mtime as i128, ctime_ns: ctime as i128, inode };
-                let record = Json::Loaded(start..start + record.get().len());
-                (key, Entry { stamp, read_at_ns: read_at as i128, record, used: false })
-            })
-            .collect();
-        Some(entries)
+        let mut entries = HashMap::new();
+        let mut start = 0;
+        // memchr finds the line ends at memory speed (a byte-by-byte split took 2 ms at 2 MB).
+        for end in memchr::memchr_iter(b'\n', bytes).chain(std::iter::once(bytes.len())) {
+            let line = &bytes[start..end];
+            start = end + 1;
+            let Some((key, stamp, read_at_ns, range)) = parse_line(line) else { continue };
+            let offset = line.as_ptr() as usize - base;
+            let record = Json::Loaded(range.start + offset..range.end + offset);
+            entries.insert(key.to_string(), Entry { stamp, read_at_ns, record, used: false });
+        }
+        entries
     }
 
-    fn json<'a>(&'a self, record: &'a Json) -> Option<&'a str> {
+    fn json<'a>(&'a self, record: &'a Json) -> &'a [u8] {
         match record {
-            // The range was cut from this buffer at a parsed value's boundaries.
-            Json::Loaded(range) => std::str::from_utf8(&self.bytes[range.clone()]).ok(),
-            Json::Learned(raw) => Some(raw.get()),
+            Json::Loaded(range) => &self.bytes[range.clone()],
+            Json::Learned(bytes) => bytes,
         }
     }
 
@@ -85,22 +108,22 @@ impl ActionIndex {
             match &entry.record {
                 Json::Loaded(range) => range.clone(),
                 // Learned in this process: just read from its file, so rarely looked up again.
-                Json::Learned(raw) => return serde_json::from_str(raw.get()).ok(),
+                Json::Learned(bytes) => return serde_json::from_slice(bytes).ok(),
             }
         };
         // Parsed outside the lock, straight from the file's bytes. An entry that no longer
-        // parses (a record format change) is read from its file.
+        // parses (a record format change, a damaged line) is read from its file.
         serde_json::from_slice(&self.bytes[range]).ok()
     }
 
     /// Remembers a record read from its file, stamped `stamp`, the read having begun at `read_at_ns`.
+    /// Only a record that is one line of JSON object can be kept (what `put_action` writes).
     pub(crate) fn learn(&self, key: &str, stamp: FileStamp, read_at_ns: i128, bytes: &[u8]) {
-        let Ok(record) =
-            std::str::from_utf8(bytes).map_err(drop).and_then(|s| RawValue::from_string(s.into()).map_err(drop))
-        else {
+        let one_object = bytes.starts_with(b"{") && bytes.ends_with(b"}") && !bytes.contains(&b'\n');
+        if !one_object || !is_plain_key(key) {
             return;
-        };
-        let entry = Entry { stamp, read_at_ns, record: Json::Learned(record), used: true };
+        }
+        let entry = Entry { stamp, read_at_ns, record: Json::Learned(bytes.to_vec()), used: true };
         self.entries.lock().unwrap().insert(key.to_string(), entry);
         self.learned.store(true, Ordering::Relaxed);
     }
@@ -113,19 +136,17 @@ impl ActionIndex {
         if !self.learned.load(Ordering::Relaxed) && !unused {
             return Ok(());
         }
-        let kept: BTreeMap<&String, Packed> = entries
-            .iter()
-            .filter(|(_, e)| e.used)
-            .filter_map(|(key, e)| {
-                let s = e.stamp;
-                let record: &RawValue = serde_json::from_str(self.json(&e.record)?).ok()?;
-                Some((key, (s.size, s.mtime_ns as i64, s.ctime_ns as i64, s.inode, e.read_at_ns as i64, record)))
-            })
-            .collect();
+        let kept: BTreeMap<&String, &Entry> = entries.iter().filter(|(_, e)| e.used).collect();
+        let mut bytes = Vec::with_capacity(self.bytes.len());
+        for (key, e) in kept {
+            let s = e.stamp;
+            write!(bytes, "[\"{key}\",{},{},{},{},{},", s.size, s.mtime_ns, s.ctime_ns, s.inode, e.read_at_ns)?;
+            bytes.extend_from_slice(self.json(&e.record));
+            bytes.extend_from_slice(b"]\n");
+        }
         if let Some(dir) = self.path.parent() {
             crate::create_dir_durable(dir).map_err(|e| std::io::Error::other(e.to_string()))?;
         }
-        let bytes = serde_json::to_vec(&kept).expect("an index always serializes");
         crate::write_atomic(&self.path, &bytes)?;
         self.learned.store(false, Ordering::Relaxed);
         Ok(())
@@ -158,5 +179,37 @@ mod tests {
         index.save().unwrap();
         let loaded = ActionIndex::load(dir.path().join("index.json"));
         assert_eq!(loaded.lookup("k", stamp(written)).unwrap().key, "k");
+    }
+
+    #[test]
+    fn a_damaged_or_foreign_line_is_skipped_and_the_others_are_served() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("index.jsonl");
+        let written = 1_000 * TIMESTAMP_GRANULARITY_NS;
+        let read_at = written + 2 * TIMESTAMP_GRANULARITY_NS;
+        let index = ActionIndex::load(path.clone());
+        // A record whose strings hold commas, brackets and an escaped quote, as parameters may.
+        let mut record = crate::tests::sample_action("b".into());
+        record.stage = "a, [b] \"c\"".into();
+        index.learn("b", stamp(written), read_at, &serde_json::to_vec(&record).unwrap());
+        index.learn("c", stamp(written), read_at, &serde_json::to_vec(&record).unwrap());
+        assert!(!is_plain_key("a,b") && !is_plain_key("a\"b") && is_plain_key("ab12"));
+        index.learn("a,b", stamp(written), read_at, &serde_json::to_vec(&record).unwrap());
+        index.save().unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        assert_eq!(text.lines().count(), 2, "one line per plain key: {text}");
+        // Every line is a JSON array (jq, pandas): [key, size, mtime, ctime, inode, read-at, record].
+        for line in text.lines() {
+            let fields: Vec<serde_json::Value> = serde_json::from_str(line).unwrap();
+            assert_eq!(fields.len(), 7);
+            assert_eq!(fields[6]["stage"], "a, [b] \"c\"");
+        }
+        // A line cut short, a foreign line and a damaged record: skipped, or read from its file.
+        let damaged = text.replacen("\"stage\"", "\"stage\"::", 1);
+        std::fs::write(&path, format!("[\"x\",1,2\nnot json at all\n{damaged}")).unwrap();
+        let loaded = ActionIndex::load(path);
+        assert!(loaded.lookup("x", stamp(written)).is_none());
+        assert!(loaded.lookup("b", stamp(written)).is_none(), "its record no longer parses");
+        assert_eq!(loaded.lookup("c", stamp(written)).unwrap().stage, record.stage);
     }
 }

@@ -7,7 +7,7 @@
 //! ```text
 //! objects/ab/cdef…        blobs and trees, by blake3 of their bytes
 //! actions/ab/cdef….json   action records, by stage key
-//! action-index/<id>.json  the records one pipeline file's last run used, in one file (a cache)
+//! action-index/<id>.jsonl the records one pipeline file's last run used, in one file (a cache)
 //! captures/<key>/<seq>.json  capture records of source stages (pinned roots)
 //! runs/<id>.json          last run of each pipeline file (roots)
 //! locks/                  per-key lock files
@@ -71,6 +71,8 @@ pub struct Store {
     verified: std::sync::Arc<std::sync::OnceLock<verified::VerifiedStamps>>,
     /// The action records of one pipeline file's last run (`use_action_index`), checked by stamp.
     action_index: std::sync::Arc<std::sync::OnceLock<action_index::ActionIndex>>,
+    /// The file cache, loaded beside the action index for the run that will ask for it.
+    preloaded_file_cache: std::sync::Arc<std::sync::Mutex<Option<FileCache>>>,
     /// How many action records were read from their own files (the index saves these reads).
     action_files_read: std::sync::Arc<std::sync::atomic::AtomicUsize>,
 }
@@ -102,6 +104,7 @@ impl Store {
             root,
             verified: Default::default(),
             action_index: Default::default(),
+            preloaded_file_cache: Default::default(),
             action_files_read: Default::default(),
         })
     }
@@ -354,9 +357,17 @@ impl Store {
 
     /// Serves action records through the index named `id` (one per pipeline file and run
     /// subset) for the rest of this process; `save_stamp_caches` writes it back.
+    ///
+    /// A run consults three independent stamp caches (this index, the verification stamps and
+    /// the file cache); they are loaded side by side here, as the run will need all three.
     pub fn use_action_index(&self, id: &str) {
-        let name = format!("{}.json", &hash_bytes(id.as_bytes())[..32]);
-        let _ = self.action_index.set(action_index::ActionIndex::load(self.root.join("action-index").join(name)));
+        let name = format!("{}.jsonl", &hash_bytes(id.as_bytes())[..32]);
+        let path = self.root.join("action-index").join(name);
+        std::thread::scope(|scope| {
+            scope.spawn(|| self.verified_stamps());
+            scope.spawn(|| *self.preloaded_file_cache.lock().unwrap() = Some(self.load_file_cache()));
+            let _ = self.action_index.set(action_index::ActionIndex::load(path));
+        });
     }
 
     /// The action record of `key`: from the index when it holds the record for the file's
@@ -515,7 +526,12 @@ impl Store {
         Ok(LockGuard { _file: Some(file) })
     }
 
+    /// The file cache (`filecache.json`): the one `use_action_index` loaded, else read now.
     pub fn file_cache(&self) -> FileCache {
+        self.preloaded_file_cache.lock().unwrap().take().unwrap_or_else(|| self.load_file_cache())
+    }
+
+    fn load_file_cache(&self) -> FileCache {
         FileCache::load(self.root.join("filecache.json"))
     }
 }
