@@ -24,10 +24,19 @@ pub fn viridis(t: f64) -> [u8; 3] {
 
 /// 8-bit sRGB PNG from packed RGB bytes.
 pub fn encode_rgb_png(pixels: &[u8], width: usize, height: usize) -> Vec<u8> {
+    encode_png(pixels, width, height, png::ColorType::Rgb)
+}
+
+/// 8-bit PNG of packed pixels of `color` (RGB or RGBA), deflated at zlib level 1. The png
+/// crate's default (level 6) took 40 % of the main job's sparse capture on its preview's 145
+/// tiles (1.48 s → 0.90 s with level 1, for a 4 % larger capture artifact); its `Fast`
+/// (fdeflate) is no faster here and 23 % larger.
+pub fn encode_png(pixels: &[u8], width: usize, height: usize, color: png::ColorType) -> Vec<u8> {
     let mut out = Vec::new();
     let mut encoder = png::Encoder::new(&mut out, width as u32, height as u32);
-    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_color(color);
     encoder.set_depth(png::BitDepth::Eight);
+    encoder.set_deflate_compression(png::DeflateCompression::Level(1));
     let mut writer = encoder.write_header().expect("PNG header into memory");
     writer.write_image_data(pixels).expect("PNG data into memory");
     writer.finish().expect("PNG into memory");

@@ -27,7 +27,8 @@ pub fn png(svg: &str) -> Result<Vec<u8>, String> {
     let mut pixmap = resvg::tiny_skia::Pixmap::new(size.width(), size.height())
         .ok_or_else(|| format!("figure of {} × {} pixels cannot be drawn", size.width(), size.height()))?;
     resvg::render(&tree, resvg::tiny_skia::Transform::default(), &mut pixmap.as_mut());
-    pixmap.encode_png().map_err(|e| format!("figure PNG: {e}"))
+    let (width, height) = (pixmap.width() as usize, pixmap.height() as usize);
+    Ok(super::heatmap::encode_png(&pixmap.take_demultiplied(), width, height, png::ColorType::Rgba))
 }
 
 #[cfg(test)]
