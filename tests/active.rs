@@ -29,16 +29,24 @@ fn rounds_choose_new_angles_join_them_and_rerun_from_the_store() {
     let mut chosen = 0.0;
     for r in 2..=4 {
         let plan = format!("plan{r}");
-        let (before, after) =
-            (metric(&first, &plan, "predicted_rel_rmse_before"), metric(&first, &plan, "predicted_rel_rmse_after"));
+        let before = metric(&first, &plan, "predicted_rel_rmse_before");
+        if metric(&first, &plan, "angles_chosen") == 0.0 {
+            // A round may find the target already met (at 32² the fourth does: 13 angles in all,
+            // as at 128²), and then it must say so rather than choose.
+            assert!(r > 2, "{plan} chose nothing: {}", first[&plan]);
+            assert!(before <= 0.004 && metric(&first, &plan, "stopped") == 1.0, "{plan}: {}", first[&plan]);
+            continue;
+        }
+        let after = metric(&first, &plan, "predicted_rel_rmse_after");
         assert!(after < before, "{plan}: predicted error {before} → {after} did not fall");
         assert_eq!(metric(&first, &format!("sparse{r}"), "angles"), metric(&first, &plan, "angles_chosen"));
         chosen += metric(&first, &plan, "angles_chosen");
     }
+    assert!(chosen >= 8.0, "rounds 2–4 chose {chosen} angles");
     // Every round's angles reach the reconstruction, none twice (concat_samples refuses repeats).
     assert_eq!(metric(&first, "joined4", "angles"), 4.0 + chosen);
     let speedup = metric(&first, "reconstructed", "acquisition_speedup");
-    // Measured 17.7–24× at 128² (README "Choosing the angles"): one dense angle, 16 sparse.
+    // Measured 17.7–24× at 128² (README "Choosing the angles"): one dense angle, 13–16 sparse.
     assert!(speedup > 15.0, "speed-up {speedup} against a 31-angle dense capture");
     let again = run(&ws, &[]);
     assert_eq!(again["summary"]["ran"], 0, "a rerun must re-acquire and recompute nothing: {}", again["summary"]);

@@ -20,6 +20,12 @@
 //!   under the curvature estimated so far, so the predicted error falls with every angle
 //!   chosen; stop at `per_round` angles, when the prediction meets `target_rel_rmse`, or when
 //!   every gap is narrower than twice `min_gap_deg`.
+//! * **Bins, not a continuum.** The BRRDF table holds θ_d in `theta_d_bins` bins (resample's
+//!   `bins`), 180°/bins of α each, and interpolates only across bins no slice fell in. So a gap
+//!   whose bins all hold a measured slice contributes nothing, and a gap is split only at a step
+//!   in a bin neither end holds (the one nearest its midpoint): halving a gap inside one bin
+//!   refines nothing the table stores. Without this, the choice kept splitting the gaps where
+//!   the curvature was high below a bin's width and left bins elsewhere to interpolation.
 //! * **Before the data can say.** With fewer than three slices, or none with neighbours on both
 //!   sides, nothing estimates the curvature: angles are then chosen farthest from every measured
 //!   one (range ends first), and `angles.json` says so.
@@ -69,6 +75,11 @@ pub struct ChooseAnglesParams {
     /// represents the highlight, and its tail, not the interpolation, would set the error there
     /// (a clear coat's GGX lobe of α = 0.03 still outshines the diffuse term at θ_h = 15°).
     pub highlight_deg: f64,
+    /// The θ_d bins of the BRRDF table the angles feed (resample's `bins`; 0: none). A slice
+    /// θ_d = α/2 lands in one bin of 180°/bins of α, and the table interpolates only across
+    /// bins that hold no slice: so a gap whose bins are all measured leaves no interpolation
+    /// error, and an angle is chosen only in a bin no measured angle holds.
+    pub theta_d_bins: usize,
 }
 
 impl Default for ChooseAnglesParams {
@@ -80,6 +91,7 @@ impl Default for ChooseAnglesParams {
             per_round: 4,
             target_rel_rmse: 0.005,
             highlight_deg: 20.0,
+            theta_d_bins: 32,
         }
     }
 }
@@ -104,6 +116,9 @@ impl Params for ChooseAnglesParams {
         }
         if !(self.highlight_deg.is_finite() && (0.0..45.0).contains(&self.highlight_deg)) {
             return Err(ParamError::new("highlight_deg", "between 0 and 45 degrees"));
+        }
+        if self.theta_d_bins > 1024 {
+            return Err(ParamError::new("theta_d_bins", "resample's `bins` (at most 1024), or 0 for no bins"));
         }
         Ok(())
     }
@@ -187,10 +202,30 @@ enum GapKind {
     Beyond { slope: f64, curvature: f64, end_is_low: bool },
 }
 
+/// The θ_d bin (of `bins` over 0–90°) of the slice a turntable angle measures, θ_d = α/2.
+fn theta_d_bin(angle_deg: f64, bins: usize) -> usize {
+    ((angle_deg * bins as f64 / 180.0).floor().max(0.0) as usize).min(bins.saturating_sub(1))
+}
+
 impl Gap {
     fn width(&self) -> f64 {
         self.to - self.from
     }
+
+    /// True when the table interpolates nowhere across this gap: with θ_d bins, every bin it
+    /// spans holds a measured slice (a gap between measured angles in the same or adjacent
+    /// bins; a stretch beyond the outermost angle within that angle's bin).
+    fn covered(&self, bins: usize) -> bool {
+        if bins == 0 {
+            return false;
+        }
+        let (from, to) = (theta_d_bin(self.from, bins), theta_d_bin(self.to, bins));
+        match self.kind {
+            GapKind::Between { .. } => to <= from + 1,
+            GapKind::Beyond { .. } => to == from,
+        }
+    }
+
     fn contribution(&self) -> f64 {
         let h = self.width();
         match self.kind {
@@ -280,10 +315,12 @@ struct ErrorModel {
     gaps: Vec<Gap>,
     range: [f64; 2],
     coverage: Coverage,
+    /// `theta_d_bins`: covered gaps contribute nothing.
+    bins: usize,
 }
 
 impl ErrorModel {
-    fn estimate(slices: &[Slice], range: [f64; 2], coverage: &Coverage) -> Option<ErrorModel> {
+    fn estimate(slices: &[Slice], range: [f64; 2], coverage: &Coverage, bins: usize) -> Option<ErrorModel> {
         let kappa = curvatures(slices);
         let known: Vec<(usize, f64)> = kappa.iter().enumerate().filter_map(|(j, k)| k.map(|k| (j, k))).collect();
         if known.is_empty() {
@@ -315,11 +352,15 @@ impl ErrorModel {
             let kind = GapKind::Beyond { slope, curvature: at(n - 1), end_is_low: false };
             gaps.push(Gap { from: last, to: range[1], kind });
         }
-        Some(ErrorModel { gaps, range, coverage: coverage.clone() })
+        Some(ErrorModel { gaps, range, coverage: coverage.clone(), bins })
     }
 
-    /// A gap's share of the squared error: its contribution per cell times the cells it spans.
+    /// A gap's share of the squared error: its contribution per cell times the cells it spans
+    /// (none when its bins are all measured).
     fn weighted(&self, gap: &Gap) -> f64 {
+        if gap.covered(self.bins) {
+            return 0.0;
+        }
         gap.contribution() * self.coverage.mean_over(gap.from, gap.to)
     }
 
@@ -340,15 +381,12 @@ impl ErrorModel {
         order.sort_by(|&a, &b| self.weighted(&self.gaps[b]).total_cmp(&self.weighted(&self.gaps[a])));
         for g in order {
             let gap = self.gaps[g];
-            if gap.contribution() <= 0.0 {
+            if self.weighted(&gap) <= 0.0 {
                 return None;
             }
             match gap.kind {
                 GapKind::Between { curvature } => {
-                    let middle = snap(0.5 * (gap.from + gap.to), params);
-                    if middle - gap.from < params.min_gap_deg || gap.to - middle < params.min_gap_deg {
-                        continue;
-                    }
+                    let Some(middle) = split_point(&gap, params) else { continue };
                     let halves = [
                         Gap { from: gap.from, to: middle, kind: GapKind::Between { curvature } },
                         Gap { from: middle, to: gap.to, kind: GapKind::Between { curvature } },
@@ -371,6 +409,22 @@ impl ErrorModel {
         }
         None
     }
+}
+
+/// Where to measure inside a gap between two measured angles: the turntable step nearest its
+/// midpoint (the lower among equals) that is `min_gap_deg` from both ends and, with θ_d bins,
+/// in a bin neither end holds. None if no step qualifies.
+fn split_point(gap: &Gap, params: &ChooseAnglesParams) -> Option<f64> {
+    let bins = params.theta_d_bins;
+    let middle = 0.5 * (gap.from + gap.to);
+    let ends = [theta_d_bin(gap.from, bins), theta_d_bin(gap.to, bins)];
+    let steps = ((gap.to - gap.from) / params.step_deg).ceil() as i64;
+    let first = snap(gap.from, params);
+    (0..=steps)
+        .map(|i| first + i as f64 * params.step_deg)
+        .filter(|&a| a - gap.from >= params.min_gap_deg - 1e-9 && gap.to - a >= params.min_gap_deg - 1e-9)
+        .filter(|&a| bins == 0 || !ends.contains(&theta_d_bin(a, bins)))
+        .min_by(|a, b| (a - middle).abs().total_cmp(&(b - middle).abs()).then(a.total_cmp(b)))
 }
 
 fn snap(angle: f64, params: &ChooseAnglesParams) -> f64 {
@@ -399,7 +453,7 @@ fn farthest_from(measured: &[f64], params: &ChooseAnglesParams) -> Option<(f64, 
 /// The plan for this round from the measured slices (sorted by angle, distinct).
 pub fn plan(slices: &[Slice], coverage: &Coverage, params: &ChooseAnglesParams) -> AnglePlan {
     let measured: Vec<f64> = slices.iter().map(|s| s.angle_deg).collect();
-    let mut model = ErrorModel::estimate(slices, params.range_deg, coverage);
+    let mut model = ErrorModel::estimate(slices, params.range_deg, coverage, params.theta_d_bins);
     let before = model.as_ref().map(ErrorModel::predicted_rel_rmse);
     let mut steps: Vec<AngleStep> = vec![];
     let why = loop {
@@ -419,7 +473,14 @@ pub fn plan(slices: &[Slice], coverage: &Coverage, params: &ChooseAnglesParams) 
             }
         };
         let Some((angle, gap)) = chosen else {
-            break format!("every gap is narrower than twice `min_gap_deg` ({}°)", params.min_gap_deg);
+            break match params.theta_d_bins {
+                0 => format!("every gap is narrower than twice `min_gap_deg` ({}°)", params.min_gap_deg),
+                bins => format!(
+                    "no gap can take an angle: each is narrower than twice `min_gap_deg` ({}°) or has no \
+                     θ_d bin (of {bins}, `theta_d_bins`) left unmeasured",
+                    params.min_gap_deg
+                ),
+            };
         };
         let predicted_rel_rmse_after = model.as_ref().map(ErrorModel::predicted_rel_rmse);
         steps.push(AngleStep { angle_deg: angle, gap_deg: gap, reason: reason.into(), predicted_rel_rmse_after });
@@ -703,13 +764,43 @@ mod tests {
     }
 
     #[test]
+    fn angles_fill_empty_theta_d_bins_and_stop_when_every_reachable_bin_holds_one() {
+        // Curving hard at high angles: without bins the splits would crowd there.
+        let f = |a: f64, c: usize| 1.0 + 0.1 * (c % 5) as f64 + 0.5 * (a / 150.0).powi(8);
+        let measured = [0.0, 40.0, 80.0, 120.0, 150.0];
+        let params = ChooseAnglesParams { min_gap_deg: 2.5, ..params() };
+        let plan = plan(&slices(&measured, f), &Coverage::uniform(&params), &params);
+        let mut all: Vec<f64> = measured.iter().copied().chain(plan.angles_deg.iter().copied()).collect();
+        all.sort_by(f64::total_cmp);
+        let bins: Vec<usize> = all.iter().map(|&a| theta_d_bin(a, 32)).collect();
+        // One angle per bin, and every bin from 0° to 150° (bins 0–26 of 5.625° of α) holds one.
+        assert!(bins.windows(2).all(|w| w[1] > w[0]), "two angles share a bin: {all:?} → {bins:?}");
+        assert_eq!(bins, (0..=26).collect::<Vec<_>>(), "{all:?}");
+        // Nothing is left to interpolate, so the prediction is 0 and meets any target.
+        assert_eq!(plan.steps.last().unwrap().predicted_rel_rmse_after, Some(0.0));
+        assert!(plan.stopped && plan.why.contains("meets the target"), "{}", plan.why);
+        // The curved half is filled first.
+        assert!(plan.angles_deg.iter().take(3).all(|a| *a > 80.0), "{:?}", plan.angles_deg);
+        // Without bins the same plan keeps splitting below a bin's width.
+        let unbinned = super::plan(
+            &slices(&measured, f),
+            &Coverage::uniform(&params),
+            &ChooseAnglesParams { theta_d_bins: 0, ..params.clone() },
+        );
+        let mut crowded: Vec<usize> =
+            measured.iter().chain(&unbinned.angles_deg).map(|&a| theta_d_bin(a, 32)).collect();
+        crowded.sort_unstable();
+        assert!(crowded.windows(2).any(|w| w[0] == w[1]), "{:?}", unbinned.angles_deg);
+    }
+
+    #[test]
     fn no_angle_is_chosen_closer_than_the_minimum_gap() {
         let f = |a: f64, _| 1.0 + 0.5 * (a / 150.0).powi(3);
         let angles: Vec<f64> = (0..=15).map(|i| i as f64 * 10.0).collect();
         let plan = plan(
             &slices(&angles, f),
             &Coverage::uniform(&params()),
-            &ChooseAnglesParams { min_gap_deg: 5.0, ..params() },
+            &ChooseAnglesParams { min_gap_deg: 5.0, theta_d_bins: 0, ..params() },
         );
         let mut all = angles.clone();
         all.extend(&plan.angles_deg);
