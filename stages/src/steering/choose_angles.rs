@@ -117,8 +117,9 @@ impl Params for ChooseAnglesParams {
         if !(self.highlight_deg.is_finite() && (0.0..45.0).contains(&self.highlight_deg)) {
             return Err(ParamError::new("highlight_deg", "between 0 and 45 degrees"));
         }
-        if self.theta_d_bins > 1024 {
-            return Err(ParamError::new("theta_d_bins", "resample's `bins` (at most 1024), or 0 for no bins"));
+        if self.theta_d_bins == 1 || self.theta_d_bins > 1024 {
+            // One bin would hold every angle: nothing could ever be chosen.
+            return Err(ParamError::new("theta_d_bins", "resample's `bins` (2 to 1024), or 0 for no bins"));
         }
         Ok(())
     }
@@ -791,6 +792,17 @@ mod tests {
             measured.iter().chain(&unbinned.angles_deg).map(|&a| theta_d_bin(a, 32)).collect();
         crowded.sort_unstable();
         assert!(crowded.windows(2).any(|w| w[0] == w[1]), "{:?}", unbinned.angles_deg);
+    }
+
+    #[test]
+    fn a_bin_count_that_could_choose_nothing_is_refused() {
+        for bins in [1, 2000] {
+            let error = ChooseAnglesParams { theta_d_bins: bins, ..params() }.validate().unwrap_err();
+            assert_eq!(error.param, "theta_d_bins", "{bins}: {error:?}");
+        }
+        for bins in [0, 2, 32, 1024] {
+            assert!(ChooseAnglesParams { theta_d_bins: bins, ..params() }.validate().is_ok(), "{bins}");
+        }
     }
 
     #[test]
