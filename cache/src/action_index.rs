@@ -148,6 +148,11 @@ impl ActionIndex {
             crate::create_dir_durable(dir).map_err(|e| std::io::Error::other(e.to_string()))?;
         }
         crate::write_atomic(&self.path, &bytes)?;
+        // The same index in the format before JSON Lines (`<id>.json`) is never read again.
+        let earlier = self.path.with_extension("json");
+        if earlier != self.path {
+            let _ = std::fs::remove_file(earlier);
+        }
         self.learned.store(false, Ordering::Relaxed);
         Ok(())
     }
@@ -165,7 +170,7 @@ mod tests {
     #[test]
     fn an_entry_is_served_only_for_its_stamp_and_only_when_read_a_tick_after_its_last_change() {
         let dir = tempfile::tempdir().unwrap();
-        let index = ActionIndex::load(dir.path().join("index.json"));
+        let index = ActionIndex::load(dir.path().join("index.jsonl"));
         let record = serde_json::to_vec(&crate::tests::sample_action("k".into())).unwrap();
         let written = 1_000 * TIMESTAMP_GRANULARITY_NS;
         // Read within the tick of its last change: it could change again unseen, so not served.
@@ -175,9 +180,12 @@ mod tests {
         assert_eq!(index.lookup("k", stamp(written)).unwrap().key, "k");
         assert!(index.lookup("k", stamp(written + 1)).is_none(), "a moved stamp is a different file");
         assert!(index.lookup("other", stamp(written)).is_none());
-        // Saved and loaded, it keeps what this run used and serves it the same way.
+        // Saved and loaded, it keeps what this run used and serves it the same way; an index
+        // of the same name in the earlier format goes.
+        std::fs::write(dir.path().join("index.json"), b"{}").unwrap();
         index.save().unwrap();
-        let loaded = ActionIndex::load(dir.path().join("index.json"));
+        assert!(!dir.path().join("index.json").exists());
+        let loaded = ActionIndex::load(dir.path().join("index.jsonl"));
         assert_eq!(loaded.lookup("k", stamp(written)).unwrap().key, "k");
     }
 
