@@ -163,10 +163,23 @@ def uniform_angles(count):
     return angles
 
 
-def fixed(material, count):
+def bin_centre_angles(bins=32, top=150.0, dense=40.0):
+    """One angle per θ_d bin (θ_d = α/2, 180°/bins of α each) up to `top`, at the 2.5° step nearest
+    the bin's centre, leaving out the bin the dense angle holds."""
+    width = 180.0 / bins
+    angles = []
+    for b in range(int(top / width) + 1):
+        if int(dense / width) == b:
+            continue
+        angles.append(min(round((b + 0.5) * width / 2.5) * 2.5, top))
+    return angles
+
+
+def fixed(material, count, angles=None):
     text = HEADER.format(material=material).replace('name = "active"', 'name = "fixed_grid"')
     text += COMMON.format(material=material)
-    listed = "\nangles_deg = [%s]" % ", ".join("%.1f" % a for a in uniform_angles(count))
+    angles = uniform_angles(count) if angles is None else angles
+    listed = "\nangles_deg = [%s]" % ", ".join("%.1f" % a for a in angles)
     text += SPARSE.format(name="sparse", material=material, seed=3, angles_input="", angles_param=listed)
     return text + TAIL.format(sparse="sparse_calibrated")
 
@@ -195,6 +208,9 @@ def main():
     parser.add_argument("--write-pipeline", action="store_true")
     parser.add_argument("--plan", default="", help="choose_angles parameters, e.g. 'highlight_deg = 20.0; per_round = 2'")
     parser.add_argument("--fixed", action=argparse.BooleanOptionalAction, default=True, help="also the fixed grids")
+    parser.add_argument(
+        "--bin-centres", action="store_true", help="also one angle per θ_d bin of 32, at its centre, in one session"
+    )
     args = parser.parse_args()
     for setting in filter(None, (p.strip() for p in args.plan.split(";"))):
         key, value = (x.strip() for x in setting.split("=", 1))
@@ -209,6 +225,22 @@ def main():
     print("| material | angles | sparse angles | hours | speed-up vs 31 dense | BRRDF off highlight | BRRDF all bins | reconstruction |")
     print("|---|---|---:|---:|---:|---:|---:|---:|")
     with tempfile.TemporaryDirectory() as directory:
+        for material in args.materials.split(",") if args.bin_centres else []:
+            m = run(args.binary, args.store, fixed(material, 0, bin_centre_angles()), directory, material + "_centres")
+            rec, brrdf = m["reconstructed"], m["brrdf"]
+            print(
+                "| %s | bin centres | %d | %.2f | %.1f× | %.2f %% | %.3f %% | %.2f %% |"
+                % (
+                    material,
+                    m["sparse"]["angles"],
+                    rec["acquisition_hours_steered"],
+                    rec["acquisition_speedup"],
+                    100 * brrdf["rel_rmse_nonhighlight"],
+                    100 * brrdf["rel_rmse"],
+                    100 * rec["rel_rmse"],
+                ),
+                flush=True,
+            )
         for material in args.materials.split(","):
             for r in rounds:
                 for strategy in ("chosen", "fixed grid") if args.fixed else ("chosen",):
