@@ -227,20 +227,7 @@ def main():
     with tempfile.TemporaryDirectory() as directory:
         for material in args.materials.split(",") if args.bin_centres else []:
             m = run(args.binary, args.store, fixed(material, 0, bin_centre_angles()), directory, material + "_centres")
-            rec, brrdf = m["reconstructed"], m["brrdf"]
-            print(
-                "| %s | bin centres | %d | %.2f | %.1f× | %.2f %% | %.3f %% | %.2f %% |"
-                % (
-                    material,
-                    m["sparse"]["angles"],
-                    rec["acquisition_hours_steered"],
-                    rec["acquisition_speedup"],
-                    100 * brrdf["rel_rmse_nonhighlight"],
-                    100 * brrdf["rel_rmse"],
-                    100 * rec["rel_rmse"],
-                ),
-                flush=True,
-            )
+            print_row(material, "bin centres", m["sparse"]["angles"], m)
         for material in args.materials.split(","):
             for r in rounds:
                 for strategy in ("chosen", "fixed grid") if args.fixed else ("chosen",):
@@ -251,22 +238,25 @@ def main():
                     else:
                         m = run(args.binary, args.store, fixed(material, 4 * r), directory, name)
                         sparse = m["sparse"]["angles"]
-                    rec, brrdf = m["reconstructed"], m["brrdf"]
-                    print(
-                        "| %s | %s | %d | %.2f | %.1f× | %.2f %% | %.3f %% | %.2f %% |"
-                        % (
-                            material,
-                            strategy,
-                            sparse,
-                            rec["acquisition_hours_steered"],
-                            rec["acquisition_speedup"],
-                            100 * brrdf["rel_rmse_nonhighlight"],
-                            100 * brrdf["rel_rmse"],
-                            100 * rec["rel_rmse"],
-                        ),
-                        flush=True,
-                    )
+                    print_row(material, strategy, sparse, m)
 
+
+def print_row(material, strategy, sparse, m):
+    rec, brrdf = m["reconstructed"], m["brrdf"]
+    print(
+        "| %s | %s | %d | %.2f | %.1f× | %.2f %% | %.3f %% | %.2f %% |"
+        % (
+            material,
+            strategy,
+            sparse,
+            rec["acquisition_hours_steered"],
+            rec["acquisition_speedup"],
+            100 * brrdf["rel_rmse_nonhighlight"],
+            100 * brrdf["rel_rmse"],
+            100 * rec["rel_rmse"],
+        ),
+        flush=True,
+    )
 
 if __name__ == "__main__":
     main()
