@@ -265,7 +265,7 @@ fn run(target: &Target, execution: &Execution, registry: &Registry) -> Result<Ex
     );
     let code = exit_code(&summary, &options);
     // The process ends with this command: freeing every record and stage one by one is work
-    // the operating system does at once (2 ms of a 2,000-stage no-op check).
+    // the operating system does at once (about 2 % of a 2,000-stage no-op check's CPU).
     std::mem::forget((results, dag, pipeline));
     Ok(code)
 }

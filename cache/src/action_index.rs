@@ -12,7 +12,7 @@
 //! One JSON array per line, `["<key>",size,mtime_ns,ctime_ns,inode,read_at_ns,{record}]`
 //! (JSON Lines: `jq` and pandas read it). Loading splits each line at its first six commas and
 //! keeps the record as a range of the file's bytes, parsed only when served: no scan of the
-//! records' JSON (at 2,000 stages, 2 MB, that scan was most of the load). The file holds only
+//! records' JSON (2 MB at 2,000 stages, which serde had to scan to find each record's end). The file holds only
 //! what this run used, so it stays the size of the pipeline, not of the store.
 
 use crate::filecache::{trusted, FileStamp};
@@ -80,7 +80,7 @@ impl ActionIndex {
         let base = bytes.as_ptr() as usize;
         let mut entries = HashMap::new();
         let mut start = 0;
-        // memchr finds the line ends at memory speed (a byte-by-byte split took 2 ms at 2 MB).
+        // memchr finds the line ends at memory speed.
         for end in memchr::memchr_iter(b'\n', bytes).chain(std::iter::once(bytes.len())) {
             let line = &bytes[start..end];
             start = end + 1;

@@ -28,7 +28,7 @@ pub fn encode_rgb_png(pixels: &[u8], width: usize, height: usize) -> Vec<u8> {
 }
 
 /// 8-bit PNG of packed pixels of `color` (RGB or RGBA), deflated at zlib level 1. The png
-/// crate's default (level 6) took 40 % of the main job's sparse capture on its preview's 145
+/// crate's default (level 6) took 35 % of the main job's sparse capture on its preview's 145
 /// tiles (1.48 s → 0.90 s with level 1, for a 4 % larger capture artifact); its `Fast`
 /// (fdeflate) is no faster here and 23 % larger.
 pub fn encode_png(pixels: &[u8], width: usize, height: usize, color: png::ColorType) -> Vec<u8> {

@@ -24,8 +24,8 @@
 //!   `bins`), 180°/bins of α each, and interpolates only across bins no slice fell in. So a gap
 //!   whose bins all hold a measured slice contributes nothing, and a gap is split only at a step
 //!   in a bin neither end holds (the one nearest its midpoint): halving a gap inside one bin
-//!   refines nothing the table stores. Without this, the choice kept splitting the gaps where
-//!   the curvature was high below a bin's width and left bins elsewhere to interpolation.
+//!   refines nothing the table stores. Without this, the choice could put two angles in one bin
+//!   where the curvature was high while bins elsewhere stayed empty.
 //! * **Before the data can say.** With fewer than three slices, or none with neighbours on both
 //!   sides, nothing estimates the curvature: angles are then chosen farthest from every measured
 //!   one (range ends first), and `angles.json` says so.
