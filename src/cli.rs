@@ -9,7 +9,7 @@ use crate::invocation::{
 };
 use crate::report::{Reporter, Summary};
 use crate::sweep_run;
-use crate::{commands, keys};
+use crate::{commands, keys, run_stamp};
 use clap::{Parser, Subcommand};
 use stage_api::Registry;
 use std::path::PathBuf;
@@ -244,28 +244,71 @@ fn run(target: &Target, execution: &Execution, registry: &Registry) -> Result<Ex
     let record_id =
         if execution.only.is_empty() { String::new() } else { format!("#only:{}", execution.only.join(",")) };
     let run_id = keys::run_id(&pipeline.path, &record_id);
-    store.use_action_index(&run_id);
     let dag = Dag::from_pipeline(pipeline.clone());
     let options = run_options(execution);
     let reporter = Reporter::new(execution.json, kinds_of(&dag));
+    // A run that asks to compute something again, or runs elsewhere, is never a no-op.
+    let stampable = execution.executor == crate::invocation::ExecutorKind::Local
+        && execution.recapture.is_empty()
+        && execution.force.is_empty();
+    store.preload_stamp_caches();
+    let digest = stampable.then(|| run_stamp_digest(&store, &dag)).flatten();
+    let proven = digest.as_deref().and_then(|digest| run_stamp::check(&store, &run_id, &dag, digest));
+    tracing::debug!(
+        "run stamp {} at {:.1} ms",
+        if proven.is_some() { "holds" } else { "does not hold" },
+        started.elapsed().as_secs_f64() * 1e3
+    );
+    let verify = std::env::var_os(run_stamp::VERIFY_VARIABLE).is_some_and(|v| v == "1");
+    if let (Some(proven), false) = (&proven, verify) {
+        proven.report(&dag, &reporter);
+        let _ = store.file_cache().save();
+        store.save_stamp_caches();
+        let summary = Summary { cached: dag.nodes.len(), ..Summary::default() };
+        finish_run(&pipeline.name, &summary, &reporter, execution.json);
+        let code = exit_code(&summary, &options);
+        std::mem::forget((proven, dag, pipeline));
+        return Ok(code);
+    }
+    store.use_action_index(&run_id);
     let results = execute(&store, &dag, &pipeline, &options, execution, &reporter);
     tracing::debug!("executed at {:.1} ms", started.elapsed().as_secs_f64() * 1e3);
+    if let Some((stage, what)) = proven.as_ref().and_then(|p| p.disagreement(&dag, &results)) {
+        return Err(Failure::Runtime(format!(
+            "the run stamp of {} claimed every stage up to date, but for stage `{stage}` {what} (a bug: please report it)",
+            pipeline.path.display()
+        )));
+    }
     let entries = dag.nodes.iter().zip(&results).map(|(n, r)| (n.label.clone(), n, r)).collect();
     save_run_record(&store, &run_id, &pipeline.path, entries)?;
+    run_stamp::write(&store, &run_id, &dag, &results, digest.as_deref());
     tracing::debug!("recorded the run at {:.1} ms", started.elapsed().as_secs_f64() * 1e3);
     let summary = Summary::of(&results);
-    let seconds = reporter.elapsed();
-    if execution.json {
-        println!("{}", summary.json(seconds));
-    }
     print_failures(&dag, &results, &reporter);
-    eprintln!(
-        "{}: {} ran, {} cached, {} failed, {} skipped in {:.2} s",
-        pipeline.name, summary.ran, summary.cached, summary.failed, summary.skipped, seconds
-    );
+    finish_run(&pipeline.name, &summary, &reporter, execution.json);
     let code = exit_code(&summary, &options);
     // The process ends with this command: freeing every record and stage one by one is work
     // the operating system does at once (about 2 % of a 2,000-stage no-op check's CPU).
     std::mem::forget((results, dag, pipeline));
     Ok(code)
+}
+
+/// The digest a run stamp must match (see `run_stamp`); `None` when a stage's key cannot be
+/// computed (the ordinary path then reports why).
+fn run_stamp_digest(store: &pipeline_cache::Store, dag: &Dag) -> Option<String> {
+    let cache = store.file_cache();
+    let digest = run_stamp::digest(dag, &cache);
+    store.keep_file_cache(cache);
+    digest.ok()
+}
+
+fn finish_run(name: &str, summary: &Summary, reporter: &Reporter, json: bool) {
+    let seconds = reporter.elapsed();
+    if json {
+        println!("{}", summary.json(seconds));
+    }
+    eprintln!(
+        "{name}: {} ran, {} cached, {} failed, {} skipped in {:.2} s",
+        summary.ran, summary.cached, summary.failed, summary.skipped, seconds
+    );
 }

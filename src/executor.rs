@@ -6,7 +6,9 @@
 use crate::config::Pipeline;
 use crate::file_source;
 use crate::keys::{stage_key, KeyInputs};
-use pipeline_cache::{ActionRecord, FileCache, MetricValue, Metrics, ObjectRef, Provenance, Store, StoreError};
+use pipeline_cache::{
+    ActionRecord, FileCache, FileStamp, MetricValue, Metrics, ObjectRef, Provenance, Store, StoreError,
+};
 use serde::{Deserialize, Serialize};
 use stage_api::{Artifact, Context, Inputs, Role, StageError};
 use std::collections::{BTreeMap, BTreeSet};
@@ -124,6 +126,9 @@ pub struct NodeResult {
     pub seconds: f64,
     pub message: Option<String>,
     pub record: Option<ActionRecord>,
+    /// For a cached result, the stamp of the record it was read from (for a source, of its
+    /// capture directory) when that stamp proves the record: what a run stamp checks next time.
+    pub record_stamp: Option<FileStamp>,
 }
 
 impl NodeResult {
@@ -148,6 +153,7 @@ impl NodeResult {
             seconds: 0.0,
             message: Some(message),
             record: None,
+            record_stamp: None,
         }
     }
 }
@@ -166,7 +172,8 @@ pub struct RunContext {
 }
 
 enum Lookup {
-    Hit(Box<ActionRecord>),
+    /// The record, and the stamp that proves it (see `NodeResult::record_stamp`).
+    Hit(Box<ActionRecord>, Option<FileStamp>),
     Miss,
     Lost(String),
 }
@@ -412,7 +419,7 @@ impl Executor<'_> {
                     continue;
                 }
                 match lookup {
-                    Lookup::Hit(record) => self.finish(schedule, n, cached_result(*record)),
+                    Lookup::Hit(record, stamp) => self.finish(schedule, n, cached_result(*record, stamp)),
                     Lookup::Lost(message) => {
                         self.finish(schedule, n, NodeResult::without_output(Status::Failed, Some(key), message));
                         stop |= !self.options.keep_going;
@@ -503,8 +510,8 @@ impl Executor<'_> {
         };
         // Another process may have finished this key while we waited for the lock.
         if !recapture {
-            if let Lookup::Hit(record) = self.lookup(n, &key, false) {
-                return WorkerOutcome::Done(Box::new(cached_result(*record)));
+            if let Lookup::Hit(record, stamp) = self.lookup(n, &key, false) {
+                return WorkerOutcome::Done(Box::new(cached_result(*record, stamp)));
             }
         }
         let mut artifacts = BTreeMap::new();
@@ -657,6 +664,7 @@ impl Executor<'_> {
             seconds: wall_seconds,
             message: None,
             record: Some(record),
+            record_stamp: None,
         }
     }
 
@@ -761,9 +769,9 @@ pub fn node_key(node: &Node, inputs: &[(String, ObjectRef)], file_cache: &FileCa
 fn lookup(store: &Store, node: &Node, key: &str, recapture: bool) -> Lookup {
     match node.stage().role {
         _ if recapture => Lookup::Miss,
-        Role::Pure => match store.get_action(key) {
-            Ok(Some(record)) => match store.verify_outputs(&record) {
-                Ok(()) => Lookup::Hit(Box::new(record)),
+        Role::Pure => match store.get_action_proven(key) {
+            Ok(Some((record, stamp))) => match store.verify_outputs(&record) {
+                Ok(()) => Lookup::Hit(Box::new(record), stamp),
                 Err(e) => {
                     if matches!(e, StoreError::Corrupt { .. }) {
                         tracing::warn!("stage `{}`: {e}; computing it again", node.label);
@@ -777,9 +785,9 @@ fn lookup(store: &Store, node: &Node, key: &str, recapture: bool) -> Lookup {
                 Lookup::Miss
             }
         },
-        Role::Source { .. } => match store.latest_capture(key) {
-            Ok(Some(capture)) => match store.verify_outputs(&capture.action) {
-                Ok(()) => Lookup::Hit(Box::new(capture.action)),
+        Role::Source { .. } => match store.latest_capture_proven(key) {
+            Ok(Some((capture, stamp))) => match store.verify_outputs(&capture.action) {
+                Ok(()) => Lookup::Hit(Box::new(capture.action), stamp),
                 Err(e) => Lookup::Lost(format!(
                     "capture {} of stage `{}` is damaged in the store ({e}). A capture cannot be recomputed: \
                      capture again with `--recapture {}`, or restore the object from a backup of the store",
@@ -799,12 +807,12 @@ fn lookup(store: &Store, node: &Node, key: &str, recapture: bool) -> Lookup {
 /// Classifies a node without running anything (for `plan` and `graph`).
 pub fn is_cached(store: &Store, node: &Node, key: &str, recapture: bool) -> Option<ActionRecord> {
     match lookup(store, node, key, recapture) {
-        Lookup::Hit(record) => Some(*record),
+        Lookup::Hit(record, _) => Some(*record),
         _ => None,
     }
 }
 
-pub fn cached_result(record: ActionRecord) -> NodeResult {
+pub fn cached_result(record: ActionRecord, record_stamp: Option<FileStamp>) -> NodeResult {
     NodeResult {
         status: Status::Cached,
         key: Some(record.key.clone()),
@@ -814,6 +822,7 @@ pub fn cached_result(record: ActionRecord) -> NodeResult {
         seconds: 0.0,
         message: None,
         record: Some(record),
+        record_stamp,
     }
 }
 

@@ -19,6 +19,7 @@ pub mod plan;
 mod plots;
 pub mod records;
 pub mod report;
+pub mod run_stamp;
 pub mod slurm;
 mod slurm_request;
 pub mod store_output;

@@ -83,20 +83,39 @@ impl Observer for Reporter {
     }
 
     fn finished(&self, node: usize, label: &str, result: &NodeResult) {
-        if self.json {
-            let line = stage_event(label, &self.kinds[node], result).to_string();
-            let mut stdout = std::io::stdout().lock();
-            let _ = writeln!(stdout, "{line}");
-            let _ = stdout.flush();
-        }
+        let event = self.json.then(|| stage_event(label, &self.kinds[node], result).to_string());
         let text = match &result.message {
             Some(message) => format!("{} {label}: {message}", result.status.as_str()),
             None => format!("{} {label} ({:.2} s)", result.status.as_str(), result.seconds),
         };
-        // A stage's warnings come with its result whether it ran or was cached.
-        let warnings: Vec<String> =
-            result.warnings().iter().map(|w| format!("warning: stage `{label}`: {w}")).collect();
-        for warning in &warnings {
+        self.report(node, label, (result.status, result.seconds), &text, event.as_deref(), result.warnings());
+    }
+}
+
+impl Reporter {
+    /// Reports a stage a run stamp found up to date exactly as a cached result is reported:
+    /// `event` is the stage's JSON event as the run that wrote the stamp made it.
+    pub fn replay_cached(&self, node: usize, label: &str, event: &str, warnings: &[String]) {
+        let text = format!("cached {label} (0.00 s)");
+        self.report(node, label, (Status::Cached, 0.0), &text, self.json.then_some(event), warnings);
+    }
+
+    /// `(status, seconds)` of the result; `event` is printed when given (`--json`).
+    fn report(
+        &self,
+        node: usize,
+        label: &str,
+        (status, seconds): (Status, f64),
+        text: &str,
+        event: Option<&str>,
+        warnings: &[String],
+    ) {
+        if let Some(line) = event {
+            let mut stdout = std::io::stdout().lock();
+            let _ = writeln!(stdout, "{line}");
+            let _ = stdout.flush();
+        }
+        for warning in warnings.iter().map(|w| format!("warning: stage `{label}`: {w}")) {
             match &self.live {
                 Some(live) => live.multi.suspend(|| eprintln!("{warning}")),
                 None => tracing::warn!(stage = label, "{warning}"),
@@ -109,14 +128,14 @@ impl Observer for Reporter {
                     live.multi.remove(&bar);
                 }
                 live.overall.inc(1);
-                if result.status != Status::Cached {
+                if status != Status::Cached {
                     live.multi.suspend(|| eprintln!("{text}"));
                 }
             }
-            None => match result.status {
+            None => match status {
                 Status::Failed => tracing::error!(stage = label, "{text}"),
                 Status::Skipped => tracing::warn!(stage = label, "{text}"),
-                Status::Ran => tracing::info!(stage = label, seconds = result.seconds, "ran"),
+                Status::Ran => tracing::info!(stage = label, seconds, "ran"),
                 Status::Cached => tracing::debug!(stage = label, "cached"),
             },
         }

@@ -300,7 +300,7 @@ impl RemoteRunner for SlurmRunner<'_> {
         self.jobs.lock().unwrap().remove(&id);
         match self.store.get_action(key) {
             Ok(Some(record)) => {
-                let mut result = cached_result(record);
+                let mut result = cached_result(record, None);
                 result.status = Status::Ran;
                 result.seconds = started.elapsed().as_secs_f64();
                 result

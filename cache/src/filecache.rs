@@ -44,6 +44,13 @@ impl FileStamp {
     fn last_change_ns(&self) -> i128 {
         self.mtime_ns.max(self.ctime_ns)
     }
+
+    /// True when a file observed with this stamp at `observed_at_ns` (taken before the
+    /// observation) cannot change again without its stamp changing: a full tick had passed
+    /// since its last change.
+    pub fn settled_at(&self, observed_at_ns: i128) -> bool {
+        observed_at_ns > self.last_change_ns() + TIMESTAMP_GRANULARITY_NS
+    }
 }
 
 /// One file's hash and the stamp it was taken under, stored compactly as
@@ -82,7 +89,7 @@ impl Entry {
 /// A hash recorded under `recorded` at `hashed_at_ns` still holds for a file whose stamp is now
 /// `now`: the stamp is unchanged, and the hash was taken a full tick after the last change.
 pub(crate) fn trusted(recorded: FileStamp, hashed_at_ns: i128, now: FileStamp) -> bool {
-    recorded == now && hashed_at_ns > now.last_change_ns() + TIMESTAMP_GRANULARITY_NS
+    recorded == now && now.settled_at(hashed_at_ns)
 }
 
 /// Thread-safe: key computations and cache checks look it up from several threads at once.

@@ -10,6 +10,7 @@
 //! action-index/<id>.jsonl the records one pipeline file's last run used, in one file (a cache)
 //! captures/<key>/<seq>.json  capture records of source stages (pinned roots)
 //! runs/<id>.json          last run of each pipeline file (roots)
+//! run-stamps/<id>.jsonl   what a no-op run of that file found, with the stamps that prove it (a cache)
 //! locks/                  per-key lock files
 //! quarantine/             corrupt objects moved aside, for inspection
 //! filecache.json          (path, size, mtime, ctime, inode) -> hash, so unchanged inputs are not rehashed
@@ -22,10 +23,11 @@ mod atomic;
 mod filecache;
 mod maintenance;
 mod records;
+mod stat_at;
 mod verified;
 
 pub use atomic::{is_temp_name, sync_dir, write_atomic};
-pub use filecache::{hash_file, FileCache, FileStamp, TIMESTAMP_GRANULARITY_NS};
+pub use filecache::{hash_file, now_ns, FileCache, FileStamp, TIMESTAMP_GRANULARITY_NS};
 pub use maintenance::{FsckProblem, FsckReport, GcReport};
 pub use records::*;
 
@@ -75,6 +77,9 @@ pub struct Store {
     preloaded_file_cache: std::sync::Arc<std::sync::Mutex<Option<FileCache>>>,
     /// How many action records were read from their own files (the index saves these reads).
     action_files_read: std::sync::Arc<std::sync::atomic::AtomicUsize>,
+    /// `objects/` and `actions/`, statted through open handles (see `stat_at.rs`).
+    objects_dir: std::sync::Arc<stat_at::StatDir>,
+    actions_dir: std::sync::Arc<stat_at::StatDir>,
 }
 
 impl std::fmt::Debug for Store {
@@ -101,11 +106,13 @@ impl Store {
             }
         }
         Ok(Store {
-            root,
             verified: Default::default(),
             action_index: Default::default(),
             preloaded_file_cache: Default::default(),
             action_files_read: Default::default(),
+            objects_dir: std::sync::Arc::new(stat_at::StatDir::new(root.join("objects"))),
+            actions_dir: std::sync::Arc::new(stat_at::StatDir::new(root.join("actions"))),
+            root,
         })
     }
 
@@ -158,22 +165,20 @@ impl Store {
     /// Checks that an object is intact: a stat when its stamp is the one it had when last
     /// verified, else a rehash. A corrupt object is quarantined.
     pub fn verify_object(&self, reference: &ObjectRef) -> Result<()> {
-        let path = self.object_path(&reference.hash);
-        let metadata = match fs::metadata(&path) {
-            Ok(m) => m,
-            Err(e) if e.kind() == io::ErrorKind::NotFound => {
-                return Err(StoreError::Missing { hash: reference.hash.clone() })
-            }
-            Err(e) => return Err(io_err(&path)(e)),
+        let hash = &reference.hash;
+        let stamp = match self.objects_dir.stamp(&[hash.get(..2).unwrap_or(""), "/", hash.get(2..).unwrap_or("")]) {
+            Ok(Some(stamp)) => stamp,
+            Ok(None) => return Err(StoreError::Missing { hash: reference.hash.clone() }),
+            Err(e) => return Err(io_err(&self.object_path(hash))(e)),
         };
-        if metadata.len() != reference.bytes {
-            let detail = format!("{} bytes, expected {}", metadata.len(), reference.bytes);
+        if stamp.size != reference.bytes {
+            let detail = format!("{} bytes, expected {}", stamp.size, reference.bytes);
             return Err(self.quarantine(&reference.hash, detail));
         }
-        let stamp = FileStamp::of(&metadata);
         if self.verified_stamps().is_verified(&reference.hash, stamp) {
             return Ok(());
         }
+        let path = self.object_path(hash);
         let started = filecache::now_ns();
         let actual = hash_file(&path).map_err(io_err(&path))?;
         if actual != reference.hash {
@@ -364,28 +369,48 @@ impl Store {
         let name = format!("{}.jsonl", &hash_bytes(id.as_bytes())[..32]);
         let path = self.root.join("action-index").join(name);
         std::thread::scope(|scope| {
-            scope.spawn(|| self.verified_stamps());
-            scope.spawn(|| *self.preloaded_file_cache.lock().unwrap() = Some(self.load_file_cache()));
+            scope.spawn(|| self.preload_stamp_caches());
             let _ = self.action_index.set(action_index::ActionIndex::load(path));
+        });
+    }
+
+    /// Loads the verification stamps and the file cache side by side, unless loaded already.
+    pub fn preload_stamp_caches(&self) {
+        if self.verified.get().is_some() && self.preloaded_file_cache.lock().unwrap().is_some() {
+            return;
+        }
+        std::thread::scope(|scope| {
+            scope.spawn(|| self.verified_stamps());
+            let mut slot = self.preloaded_file_cache.lock().unwrap();
+            if slot.is_none() {
+                *slot = Some(self.load_file_cache());
+            }
         });
     }
 
     /// The action record of `key`: from the index when it holds the record for the file's
     /// current stamp (a stat), else read from its file.
     pub fn get_action(&self, key: &str) -> Result<Option<ActionRecord>> {
+        Ok(self.get_action_proven(key)?.map(|(record, _)| record))
+    }
+
+    /// [`get_action`](Self::get_action), with the record file's stamp when it proves the
+    /// content: the file was read under that stamp a full tick after its last change, so any
+    /// later change gives it another stamp (the file cache's rule). `None` for a racy read.
+    pub fn get_action_proven(&self, key: &str) -> Result<Option<(ActionRecord, Option<FileStamp>)>> {
         let path = self.action_path(key);
         let Some(index) = self.action_index.get() else {
             self.action_files_read.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-            return read_json_opt(&path);
+            return Ok(read_json_opt(&path)?.map(|record| (record, None)));
         };
-        match fs::metadata(&path) {
-            Ok(metadata) => {
-                if let Some(record) = index.lookup(key, FileStamp::of(&metadata)) {
-                    return Ok(Some(record));
+        match self.action_stamp(key)? {
+            Some(stamp) => {
+                // The index serves an entry only when it is trusted for this very stamp.
+                if let Some(record) = index.lookup(key, stamp) {
+                    return Ok(Some((record, Some(stamp))));
                 }
             }
-            Err(e) if e.kind() == io::ErrorKind::NotFound => return Ok(None),
-            Err(e) => return Err(io_err(&path)(e)),
+            None => return Ok(None),
         }
         let started = filecache::now_ns();
         let mut file = match File::open(&path) {
@@ -401,7 +426,14 @@ impl Store {
         let record: ActionRecord = serde_json::from_slice(&bytes)
             .map_err(|e| StoreError::BadRecord { path: path.clone(), detail: e.to_string() })?;
         index.learn(key, stamp, started, &bytes);
-        Ok(Some(record))
+        let proven = stamp.settled_at(started).then_some(stamp);
+        Ok(Some((record, proven)))
+    }
+
+    /// The current stamp of `key`'s action record file (`None`: there is none).
+    pub fn action_stamp(&self, key: &str) -> Result<Option<FileStamp>> {
+        let parts = [key.get(..2).unwrap_or(""), "/", key.get(2..).unwrap_or(""), ".json"];
+        self.actions_dir.stamp(&parts).map_err(io_err(&self.action_path(key)))
     }
 
     /// How many action records this process read from their own files (not from the index).
@@ -443,6 +475,22 @@ impl Store {
             Some(seq) => read_json_opt(&self.capture_dir(key).join(format!("{seq:06}.json"))),
             None => Ok(None),
         }
+    }
+
+    /// [`latest_capture`](Self::latest_capture), with the stamp of the key's capture directory
+    /// when it proves the answer: taken before the listing, a full tick after the directory's
+    /// last change, so a capture appended or moved aside since gives it another stamp (captures
+    /// are written by renaming into the directory, which changes it).
+    pub fn latest_capture_proven(&self, key: &str) -> Result<Option<(CaptureRecord, Option<FileStamp>)>> {
+        let before = filecache::now_ns();
+        let stamp = self.capture_dir_stamp(key)?;
+        let proven = stamp.filter(|s| s.settled_at(before));
+        Ok(self.latest_capture(key)?.map(|capture| (capture, proven)))
+    }
+
+    /// The current stamp of a source key's capture directory (`None`: it has no captures).
+    pub fn capture_dir_stamp(&self, key: &str) -> Result<Option<FileStamp>> {
+        stamp_of(&self.capture_dir(key))
     }
 
     /// Every capture of every source stage.
@@ -490,6 +538,32 @@ impl Store {
         read_json_opt(&self.run_path(run_id))
     }
 
+    /// The current stamp of a run record's file.
+    pub fn run_record_stamp(&self, run_id: &str) -> Result<Option<FileStamp>> {
+        stamp_of(&self.run_path(run_id))
+    }
+
+    fn run_stamp_path(&self, run_id: &str) -> PathBuf {
+        self.root.join("run-stamps").join(format!("{run_id}.jsonl"))
+    }
+
+    /// The bytes of a run's stamp (what the engine's `run_stamp` module wrote), if any.
+    pub fn read_run_stamp(&self, run_id: &str) -> Option<Vec<u8>> {
+        fs::read(self.run_stamp_path(run_id)).ok()
+    }
+
+    /// Writes a run's stamp atomically (a read-only store simply keeps none: it is a cache).
+    pub fn put_run_stamp(&self, run_id: &str, bytes: &[u8]) -> Result<()> {
+        let path = self.run_stamp_path(run_id);
+        create_dir_durable(path.parent().unwrap())?;
+        write_atomic(&path, bytes).map_err(io_err(&path))
+    }
+
+    /// Removes a run's stamp (a run that did not end with every stage up to date leaves none).
+    pub fn remove_run_stamp(&self, run_id: &str) {
+        let _ = fs::remove_file(self.run_stamp_path(run_id));
+    }
+
     pub fn all_runs(&self) -> Result<Vec<RunRecord>> {
         let mut out = vec![];
         for name in list_dir_names(&self.root.join("runs"))? {
@@ -529,6 +603,12 @@ impl Store {
     /// The file cache (`filecache.json`): the one `use_action_index` loaded, else read now.
     pub fn file_cache(&self) -> FileCache {
         self.preloaded_file_cache.lock().unwrap().take().unwrap_or_else(|| self.load_file_cache())
+    }
+
+    /// Hands a file cache back for the next [`file_cache`](Self::file_cache) (what it learned
+    /// is kept, and saved by whoever takes it last).
+    pub fn keep_file_cache(&self, cache: FileCache) {
+        *self.preloaded_file_cache.lock().unwrap() = Some(cache);
     }
 
     fn load_file_cache(&self) -> FileCache {
@@ -609,6 +689,15 @@ fn read_json_opt<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Option<T
         Ok(bytes) => serde_json::from_slice(&bytes)
             .map(Some)
             .map_err(|e| StoreError::BadRecord { path: path.to_path_buf(), detail: e.to_string() }),
+        Err(e) if e.kind() == io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(io_err(path)(e)),
+    }
+}
+
+/// A path's stamp, `None` when it does not exist.
+fn stamp_of(path: &Path) -> Result<Option<FileStamp>> {
+    match fs::metadata(path) {
+        Ok(metadata) => Ok(Some(FileStamp::of(&metadata))),
         Err(e) if e.kind() == io::ErrorKind::NotFound => Ok(None),
         Err(e) => Err(io_err(path)(e)),
     }

@@ -38,6 +38,8 @@ impl Workspace {
             .args(args)
             .current_dir(self.path())
             .env("PIPELINE_TESTKIT_LOG", self.path().join("runs.log"))
+            // Every run whose stamp holds is also run the ordinary way and must agree with it.
+            .env("PIPELINE_VERIFY_RUN_STAMP", "1")
             .env_remove("PIPELINE_STORE")
             .env_remove("RUST_LOG");
         command
@@ -76,6 +78,7 @@ pub fn pipeline(ws: &Workspace, args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_pipeline"))
         .args(args)
         .current_dir(ws.path())
+        .env("PIPELINE_VERIFY_RUN_STAMP", "1")
         .env_remove("PIPELINE_STORE")
         .output()
         .unwrap()

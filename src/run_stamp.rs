@@ -1,0 +1,237 @@
+//! Run stamps: what the last no-op run of a pipeline found, with the stamps that prove it still
+//! holds, so that the next no-op run can say "every stage up to date" by a stat per record and
+//! per object instead of reading and parsing every action record (ninja's log and git's index
+//! answer "nothing to do" the same way).
+//!
+//! A run stamp (`run-stamps/<run id>.jsonl` in the store) is written only by a run in which
+//! every stage was found cached, and it claims exactly that run's results. The next run takes
+//! them as its own only when all of this still holds:
+//!
+//! - **The keys are the same.** Every stage's key is computed with the code that computes real
+//!   keys ([`node_key`]), its inputs written as "output P of stage N" instead of their hashes;
+//!   the digest of those symbolic keys and the stage names covers everything a key covers
+//!   (kind, version, code fingerprint, parameters, device, the content of the files it reads,
+//!   through the file cache and its racy-entry rule) without a list that could forget a field.
+//!   The executable's stamp is in it too (a rebuilt tool may report differently).
+//! - **The records are the same**, so the inputs' hashes are: each action record file (each
+//!   source's capture directory) has the stamp it had when that run read it, and that stamp was
+//!   settled (read a full tick after its last change, so any later change moves it).
+//! - **The outputs are intact**: every object is verified as a cached result's are (a stat
+//!   against its verification stamp, a rehash when it moved).
+//! - **The run record is the one that run left** (its file's stamp), so nothing needs writing.
+//!
+//! Anything else (a different stamp, a missing record, a stale digest, an unreadable stamp file)
+//! sends the run down the ordinary path, which rewrites or removes the stamp. With
+//! `PIPELINE_VERIFY_RUN_STAMP=1` (the tests set it) a run whose stamp holds also takes the
+//! ordinary path and fails if the two disagree in any stage's key, status or report.
+
+use crate::executor::{node_key, Dag, NodeResult, Status};
+use crate::report::{stage_event, Reporter};
+use pipeline_cache::{FileCache, FileStamp, ObjectRef, Store};
+use serde::{Deserialize, Serialize};
+use serde_json::value::RawValue;
+use stage_api::Role;
+use std::io::Write;
+
+const FORMAT: u32 = 1;
+
+/// Set to check every stamp that holds against the ordinary path (see the module comment).
+pub const VERIFY_VARIABLE: &str = "PIPELINE_VERIFY_RUN_STAMP";
+
+#[derive(Serialize, Deserialize)]
+struct Header {
+    format: u32,
+    digest: String,
+    run_record: FileStamp,
+    stages: usize,
+}
+
+/// One stage's line: `[key, size, mtime_ns, ctime_ns, inode, [[object, bytes], …], [warning, …],
+/// {event}]`, the stamp being its record file's (a source's: its capture directory's).
+#[derive(Deserialize)]
+struct StageLine<'a>(
+    #[serde(borrow)] &'a str,
+    u64,
+    i64,
+    i64,
+    u64,
+    #[serde(borrow)] Vec<(&'a str, u64)>,
+    Vec<String>,
+    #[serde(borrow)] &'a RawValue,
+);
+
+impl StageLine<'_> {
+    fn stamp(&self) -> FileStamp {
+        FileStamp { size: self.1, mtime_ns: self.2 as i128, ctime_ns: self.3 as i128, inode: self.4 }
+    }
+}
+
+/// The digest of every stage's symbolic key (see the module comment), or why there is none.
+pub fn digest(dag: &Dag, file_cache: &FileCache) -> Result<String, String> {
+    use rayon::prelude::*;
+    let mut hasher = blake3::Hasher::new();
+    let executable = std::env::current_exe().and_then(std::fs::metadata).map_err(|e| e.to_string())?;
+    hasher.update(serde_json::to_string(&FileStamp::of(&executable)).expect("stamps serialize").as_bytes());
+    hasher.update(env!("CARGO_PKG_VERSION").as_bytes());
+    let keys: Vec<String> = dag
+        .nodes
+        .par_iter()
+        .map(|node| {
+            let symbolic: Vec<(String, ObjectRef)> = node
+                .deps
+                .iter()
+                .map(|(port, from, from_port)| {
+                    (port.clone(), ObjectRef { hash: format!("{from}:{from_port}"), bytes: 0 })
+                })
+                .collect();
+            node_key(node, &symbolic, file_cache).map(|keyed| keyed.key)
+        })
+        .collect::<Result<_, String>>()?;
+    for (node, key) in dag.nodes.iter().zip(&keys) {
+        for part in [node.label.as_str(), key] {
+            hasher.update(&(part.len() as u64).to_le_bytes());
+            hasher.update(part.as_bytes());
+        }
+    }
+    Ok(hasher.finalize().to_hex().to_string())
+}
+
+/// The results a stamp proves, to be reported as the run's own: per stage (in DAG node order)
+/// its key, JSON event and warnings.
+pub struct Proven {
+    bytes: Vec<u8>,
+    stages: Vec<ProvenStage>,
+}
+
+struct ProvenStage {
+    key: std::ops::Range<usize>,
+    event: std::ops::Range<usize>,
+    warnings: Vec<String>,
+}
+
+impl Proven {
+    fn text(&self, range: &std::ops::Range<usize>) -> &str {
+        std::str::from_utf8(&self.bytes[range.clone()]).expect("parsed as JSON")
+    }
+
+    /// Reports every stage as the ordinary path reports a cached one.
+    pub fn report(&self, dag: &Dag, reporter: &Reporter) {
+        for (n, (node, stage)) in dag.nodes.iter().zip(&self.stages).enumerate() {
+            reporter.replay_cached(n, &node.label, self.text(&stage.event), &stage.warnings);
+        }
+        reporter.finish();
+    }
+
+    /// Where the ordinary path's results differ from what the stamp claimed: (stage, what).
+    pub fn disagreement(&self, dag: &Dag, results: &[NodeResult]) -> Option<(String, String)> {
+        for ((node, result), stage) in dag.nodes.iter().zip(results).zip(&self.stages) {
+            let (key, claimed) = (self.text(&stage.key), self.text(&stage.event));
+            if result.status != Status::Cached {
+                return Some((node.label.clone(), format!("the ordinary path says {}", result.status.as_str())));
+            }
+            if result.key.as_deref() != Some(key) {
+                return Some((node.label.clone(), format!("key {:?}, the stamp says {key}", result.key)));
+            }
+            let event = stage_event(&node.label, node.stage().kind.kind(), result).to_string();
+            if event != claimed || result.warnings() != stage.warnings.as_slice() {
+                return Some((node.label.clone(), format!("event {event}, the stamp says {claimed}")));
+            }
+        }
+        None
+    }
+}
+
+/// The stamp's results when it still holds for this run (`digest` from [`digest`]), else
+/// `None` and the ordinary path decides.
+pub fn check(store: &Store, run_id: &str, dag: &Dag, digest: &str) -> Option<Proven> {
+    use rayon::prelude::*;
+    let bytes = store.read_run_stamp(run_id)?;
+    let mut lines = vec![];
+    let mut start = 0;
+    for end in memchr::memchr_iter(b'\n', &bytes) {
+        lines.push(start..end);
+        start = end + 1;
+    }
+    let header: Header = serde_json::from_slice(&bytes[lines.first()?.clone()]).ok()?;
+    let lines = lines.split_off(1);
+    let current_run_record = store.run_record_stamp(run_id).ok()??;
+    if header.format != FORMAT
+        || header.digest != digest
+        || header.stages != dag.nodes.len()
+        || lines.len() != dag.nodes.len()
+        || header.run_record != current_run_record
+    {
+        return None;
+    }
+    let base = bytes.as_ptr() as usize;
+    let within = |text: &str| text.as_ptr() as usize - base..text.as_ptr() as usize - base + text.len();
+    let holds = |n: usize| -> Option<ProvenStage> {
+        let line: StageLine = serde_json::from_slice(&bytes[lines[n].clone()]).ok()?;
+        // A damaged stamp names no paths outside the store.
+        (is_hash(line.0) && line.5.iter().all(|(hash, _)| is_hash(hash))).then_some(())?;
+        let current = match dag.nodes[n].stage().role {
+            Role::Pure => store.action_stamp(line.0),
+            Role::Source { .. } => store.capture_dir_stamp(line.0),
+        };
+        (current.ok()?? == line.stamp()).then_some(())?;
+        for &(hash, bytes) in &line.5 {
+            store.verify_object(&ObjectRef { hash: hash.to_string(), bytes }).ok()?;
+        }
+        Some(ProvenStage { key: within(line.0), event: within(line.7.get()), warnings: line.6 })
+    };
+    let stages = (0..dag.nodes.len()).into_par_iter().map(holds).collect::<Option<Vec<_>>>()?;
+    Some(Proven { bytes, stages })
+}
+
+fn is_hash(text: &str) -> bool {
+    text.len() == 64 && text.bytes().all(|b| b.is_ascii_hexdigit())
+}
+
+/// After an ordinary run: writes the stamp when every stage was found cached under a settled
+/// record stamp and the run record is settled, else removes any stamp (it could only be stale).
+pub fn write(store: &Store, run_id: &str, dag: &Dag, results: &[NodeResult], digest: Option<&str>) {
+    match digest.and_then(|digest| stamp_bytes(store, run_id, dag, results, digest)) {
+        Some(bytes) => {
+            if let Err(e) = store.put_run_stamp(run_id, &bytes) {
+                tracing::debug!("no run stamp written: {e}");
+            }
+        }
+        None => store.remove_run_stamp(run_id),
+    }
+}
+
+fn stamp_bytes(store: &Store, run_id: &str, dag: &Dag, results: &[NodeResult], digest: &str) -> Option<Vec<u8>> {
+    let run_record = store.run_record_stamp(run_id).ok()??;
+    if !run_record.settled_at(pipeline_cache::now_ns()) {
+        return None;
+    }
+    let header = Header { format: FORMAT, digest: digest.to_string(), run_record, stages: dag.nodes.len() };
+    let mut bytes = serde_json::to_vec(&header).expect("headers serialize");
+    bytes.push(b'\n');
+    for (node, result) in dag.nodes.iter().zip(results) {
+        let (Status::Cached, Some(key), Some(stamp), Some(record)) =
+            (result.status, &result.key, result.record_stamp, &result.record)
+        else {
+            return None;
+        };
+        let mut objects: Vec<(&str, u64)> = vec![];
+        for (port, tree) in &record.outputs {
+            objects.push((&tree.hash, tree.bytes));
+            // Records from before `output_files` existed are verified through their trees.
+            objects.extend(record.output_files.get(port)?.values().map(|f| (f.hash.as_str(), f.bytes)));
+        }
+        let event = stage_event(&node.label, node.stage().kind.kind(), result);
+        let line = serde_json::json!([
+            key,
+            stamp.size,
+            stamp.mtime_ns as i64,
+            stamp.ctime_ns as i64,
+            stamp.inode,
+            objects,
+            result.warnings(),
+            event
+        ]);
+        writeln!(bytes, "{line}").expect("writing to memory");
+    }
+    Some(bytes)
+}

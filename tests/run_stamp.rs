@@ -1,0 +1,177 @@
+//! Run stamps (`src/run_stamp.rs`): a no-op run is answered by the stamp the last no-op run
+//! left, and only while every stamp in it still holds. Each test changes one thing a stamp
+//! must notice and checks that the run went the ordinary way and did what that change needs;
+//! the helpers set `PIPELINE_VERIFY_RUN_STAMP=1`, so every run whose stamp holds is checked
+//! against the ordinary path too (here and in every other test that reruns a pipeline).
+
+mod common;
+use common::{events, status_of, stderr, Workspace};
+use std::time::Duration;
+
+const PIPELINE: &str = r#"
+[stage.start]
+kind = "number"
+value = 1.2
+tag = "start"
+
+[stage.total]
+kind = "add"
+inputs = { a = "start" }
+offset = 10
+tag = "total"
+
+[stage.data]
+kind = "file"
+path = "data.txt"
+
+[stage.reading]
+kind = "probe"
+sensor = "sensor.txt"
+tag = "reading"
+"#;
+
+/// Past the store's timestamp granularity (2 s), so what the last run wrote is settled and the
+/// next no-op run may write a stamp.
+fn settle() {
+    std::thread::sleep(Duration::from_millis(2_100));
+}
+
+/// Runs with the stamp's debug line; returns (stdout, whether the stamp held).
+fn run(ws: &Workspace, args: &[&str]) -> (String, bool) {
+    let out = ws.command(args).env("RUST_LOG", "pipeline::cli=debug").output().unwrap();
+    let err = stderr(&out);
+    assert!(out.status.success(), "{args:?}: {err}");
+    assert!(err.contains("run stamp"), "no stamp line: {err}");
+    (String::from_utf8(out.stdout).unwrap(), err.contains("run stamp holds"))
+}
+
+/// A workspace whose pipeline ran, then ran again once settled (writing the stamp), so that a
+/// third run is answered by the stamp.
+fn stamped() -> Workspace {
+    let ws = Workspace::new();
+    ws.write("p.toml", PIPELINE);
+    ws.write("data.txt", "abc");
+    ws.write("sensor.txt", "4.5");
+    let (_, held) = run(&ws, &["run", "p.toml"]);
+    assert!(!held, "a first run has no stamp");
+    settle();
+    let (_, held) = run(&ws, &["run", "p.toml"]);
+    assert!(!held, "the run that writes the stamp took the ordinary path");
+    let (_, held) = run(&ws, &["run", "p.toml"]);
+    assert!(held, "a settled no-op run is answered by its stamp");
+    ws.clear_log();
+    ws
+}
+
+#[test]
+fn the_stamp_reports_exactly_what_the_ordinary_path_reports() {
+    let ws = stamped();
+    let ordinary = ws.command(&["run", "p.toml", "--json"]).env("PIPELINE_VERIFY_RUN_STAMP", "1").output().unwrap();
+    let fast = ws.command(&["run", "p.toml", "--json"]).env_remove("PIPELINE_VERIFY_RUN_STAMP").output().unwrap();
+    assert!(ordinary.status.success() && fast.status.success(), "{}", stderr(&fast));
+    let (ordinary, fast) = (String::from_utf8(ordinary.stdout).unwrap(), String::from_utf8(fast.stdout).unwrap());
+    let (ordinary, fast) = (events(&ordinary), events(&fast));
+    for stage in ["start", "total", "data", "reading"] {
+        assert_eq!(status_of(&fast, stage), "cached");
+        assert_eq!(fast[stage], ordinary[stage], "stage {stage}");
+    }
+    assert_eq!(fast["total"]["metrics"]["sum"], 11.2);
+    assert_eq!(fast["summary"]["cached"], 4);
+    assert!(ws.log().is_empty(), "nothing ran: {:?}", ws.log());
+}
+
+#[test]
+fn an_input_file_a_parameter_or_the_subset_asked_for_changes_the_answer() {
+    let ws = stamped();
+    // Same size, new content: the file cache's stamp rules, through the digest.
+    ws.write("data.txt", "abd");
+    let (out, held) = run(&ws, &["run", "p.toml", "--json"]);
+    assert!(!held);
+    assert_eq!(status_of(&events(&out), "data"), "ran");
+    // A parameter given on the command line.
+    let (out, held) = run(&ws, &["run", "p.toml", "--json", "--set", "total.offset=11"]);
+    assert!(!held);
+    let events = events(&out);
+    assert_eq!(status_of(&events, "total"), "ran");
+    assert_eq!(events["total"]["metrics"]["sum"], 12.2);
+    // A subset has a stamp of its own, never the whole pipeline's.
+    let (out, held) = run(&ws, &["run", "p.toml", "--json", "--only", "start"]);
+    assert!(!held);
+    assert_eq!(events_count(&out), 1);
+}
+
+fn events_count(stdout: &str) -> usize {
+    events(stdout).keys().filter(|k| *k != "summary").count()
+}
+
+#[test]
+fn a_replaced_record_a_lost_object_or_a_new_capture_is_noticed() {
+    let ws = stamped();
+    // Another pipeline file with the same stages shares their records and captures.
+    ws.write("other.toml", PIPELINE);
+    // It replaces `total`'s record (`--force` writes a new file): this file's stamp names the old.
+    run(&ws, &["run", "other.toml", "--force", "total"]);
+    let (_, held) = run(&ws, &["run", "p.toml"]);
+    assert!(!held, "the replaced record has a new stamp");
+
+    // An object of `total` removed behind the store's back: recomputed, not reported cached.
+    settle();
+    run(&ws, &["run", "p.toml"]);
+    assert!(run(&ws, &["run", "p.toml"]).1);
+    ws.clear_log();
+    std::fs::remove_file(ws.object_of("p.toml", "total")).unwrap();
+    let (out, held) = run(&ws, &["run", "p.toml", "--json"]);
+    assert!(!held);
+    assert_eq!(status_of(&events(&out), "total"), "ran");
+    assert_eq!(ws.log(), vec!["total"]);
+
+    // A new capture of the source, taken by the other file: this file must use it.
+    settle();
+    run(&ws, &["run", "p.toml"]);
+    assert!(run(&ws, &["run", "p.toml"]).1);
+    ws.write("sensor.txt", "5.5");
+    run(&ws, &["run", "other.toml", "--recapture", "reading"]);
+    let (out, held) = run(&ws, &["run", "p.toml", "--json"]);
+    assert!(!held, "the capture directory changed");
+    assert_eq!(events(&out)["reading"]["metrics"]["value"], 5.5);
+}
+
+#[test]
+fn a_damaged_stamp_or_a_changed_run_record_sends_the_run_the_ordinary_way() {
+    let ws = stamped();
+    let stamps = ws.store().join("run-stamps");
+    let stamp = std::fs::read_dir(&stamps).unwrap().next().unwrap().unwrap().path();
+    let good = std::fs::read(&stamp).unwrap();
+    for damaged in [b"not json\n".to_vec(), good[..good.len() / 2].to_vec(), vec![]] {
+        std::fs::write(&stamp, &damaged).unwrap();
+        let (out, held) = run(&ws, &["run", "p.toml", "--json"]);
+        assert!(!held);
+        assert_eq!(events(&out)["summary"]["cached"], 4);
+    }
+    // The run record rewritten (another run of the same file did so): not the one it proves.
+    std::fs::write(&stamp, &good).unwrap();
+    assert!(run(&ws, &["run", "p.toml"]).1);
+    let runs = ws.store().join("runs");
+    let record = std::fs::read_dir(&runs).unwrap().next().unwrap().unwrap().path();
+    let bytes = std::fs::read(&record).unwrap();
+    std::fs::write(&record, &bytes).unwrap();
+    assert!(!run(&ws, &["run", "p.toml"]).1);
+    assert!(ws.log().is_empty(), "nothing needed computing: {:?}", ws.log());
+}
+
+#[test]
+fn the_verification_catches_a_stamp_that_lies() {
+    let ws = stamped();
+    let stamps = ws.store().join("run-stamps");
+    let stamp = std::fs::read_dir(&stamps).unwrap().next().unwrap().unwrap().path();
+    // Every stamp the check looks at still holds; only the reported metric is false.
+    let text = std::fs::read_to_string(&stamp).unwrap();
+    assert!(text.contains("\"sum\":11.2"), "{text}");
+    std::fs::write(&stamp, text.replace("\"sum\":11.2", "\"sum\":99.0")).unwrap();
+    let lied = ws.command(&["run", "p.toml", "--json"]).env_remove("PIPELINE_VERIFY_RUN_STAMP").output().unwrap();
+    assert_eq!(events(&String::from_utf8(lied.stdout).unwrap())["total"]["metrics"]["sum"], 99.0);
+    let verified = ws.run(&["run", "p.toml", "--json"]);
+    assert_eq!(verified.status.code(), Some(1), "{}", stderr(&verified));
+    let message = stderr(&verified);
+    assert!(message.contains("claimed every stage up to date") && message.contains("`total`"), "{message}");
+}
