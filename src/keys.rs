@@ -23,6 +23,57 @@ pub struct KeyInputs<'a> {
 }
 
 pub fn stage_key(k: &KeyInputs) -> String {
+    // The canonical JSON of the object in the module comment, written field by field in its
+    // sorted key order rather than built as a `Value` (no copy of the parameters; the no-op
+    // check computes a key per stage). `keys_are_the_canonical_json_of_their_parts` pins it.
+    let mut out = String::with_capacity(256 + 80 * k.inputs.len());
+    let mut fields = 0;
+    let mut field = |out: &mut String, name: &str| {
+        out.push_str(if fields == 0 { "{\"" } else { ",\"" });
+        out.push_str(name);
+        out.push_str("\":");
+        fields += 1;
+    };
+    if let Some(code) = k.code {
+        field(&mut out, "code");
+        push_json_string(&mut out, code);
+    }
+    if let Some(content) = k.content {
+        field(&mut out, "content");
+        push_json_string(&mut out, content);
+    }
+    if let Some(device) = k.device {
+        field(&mut out, "device");
+        push_json_string(&mut out, device);
+    }
+    field(&mut out, "inputs");
+    out.push('[');
+    for (i, (port, hash)) in k.inputs.iter().enumerate() {
+        out.push_str(if i == 0 { "[" } else { ",[" });
+        push_json_string(&mut out, port);
+        out.push(',');
+        push_json_string(&mut out, hash);
+        out.push(']');
+    }
+    out.push(']');
+    field(&mut out, "kind");
+    push_json_string(&mut out, k.kind);
+    field(&mut out, "params");
+    write_canonical(k.params, &mut out);
+    field(&mut out, "version");
+    out.push_str(&k.version.to_string());
+    out.push('}');
+    blake3::hash(out.as_bytes()).to_hex().to_string()
+}
+
+fn push_json_string(out: &mut String, text: &str) {
+    out.push_str(&serde_json::to_string(text).expect("a string serializes"));
+}
+
+/// The key as the module comment defines it, built as a JSON value (the reference
+/// [`stage_key`] is tested against).
+#[cfg(test)]
+fn stage_key_by_value(k: &KeyInputs) -> String {
     let mut object = serde_json::Map::new();
     object.insert("kind".into(), Value::from(k.kind));
     object.insert("version".into(), Value::from(k.version));
@@ -86,4 +137,33 @@ pub fn run_id(path: &std::path::Path, suffix: &str) -> String {
     let absolute = std::fs::canonicalize(path).unwrap_or_else(|_| path.to_path_buf());
     let text = format!("{}{suffix}", absolute.display());
     blake3::hash(text.as_bytes()).to_hex()[..32].to_string()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn keys_are_the_canonical_json_of_their_parts() {
+        let params = serde_json::json!({"b": [1, 2.5, -0.0, {"z": "q\"uote", "a": null}], "a": "ünï", "c": true});
+        let inputs = vec![("in\\put".to_string(), "ab".repeat(32)), ("second".to_string(), "cd".repeat(32))];
+        for device in [None, Some("rig-1")] {
+            for content in [None, Some("ef")] {
+                for code in [None, Some("0123")] {
+                    for inputs in [&inputs[..0], &inputs[..]] {
+                        let k = KeyInputs {
+                            kind: "kind \u{1}",
+                            version: 7,
+                            params: &params,
+                            inputs,
+                            device,
+                            content,
+                            code,
+                        };
+                        assert_eq!(stage_key(&k), stage_key_by_value(&k));
+                    }
+                }
+            }
+        }
+    }
 }

@@ -175,7 +175,7 @@ pub fn check(store: &Store, run_id: &str, dag: &Dag, digest: &str) -> Option<Pro
         };
         (current.ok()?? == line.stamp()).then_some(())?;
         for &(hash, bytes) in &line.5 {
-            store.verify_object(&ObjectRef { hash: hash.to_string(), bytes }).ok()?;
+            store.verify_stored(hash, bytes).ok()?;
         }
         Some(ProvenStage { key: within(line.0), event: within(line.7.get()), warnings: line.6 })
     };

@@ -175,3 +175,14 @@ fn the_verification_catches_a_stamp_that_lies() {
     let message = stderr(&verified);
     assert!(message.contains("claimed every stage up to date") && message.contains("`total`"), "{message}");
 }
+
+#[test]
+fn gc_removes_the_stamps_with_the_records_they_name() {
+    let ws = stamped();
+    assert!(ws.store().join("run-stamps").is_dir());
+    ws.ok(&["gc"]);
+    assert!(!ws.store().join("run-stamps").exists());
+    let (out, held) = run(&ws, &["run", "p.toml", "--json"]);
+    assert!(!held);
+    assert_eq!(events(&out)["summary"]["cached"], 4, "gc kept every output of the last run");
+}

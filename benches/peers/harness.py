@@ -222,8 +222,9 @@ def up_to_date(work, cli, stages=2000):
         subprocess.run(["make", "-s", "-j2"], cwd=root, check=True)
         subprocess.run([snakemake(), "--cores", "2", "--quiet", "all"], cwd=root, check=True, capture_output=True)
         subprocess.run([cli, "run", "p.toml", "--jobs", "2"], cwd=root, check=True, capture_output=True)
-        time.sleep(1.5)  # past the store's timestamp granularity, as a user's inputs are
-        # Once more: the store now trusts the stamps of what the first run wrote.
+        time.sleep(2.1)  # past the store's 2 s timestamp granularity, as a user's inputs are
+        # Once more: the store now trusts the stamps of what the first run wrote, and this
+        # no-op run leaves the run stamp the timed runs are answered by.
         subprocess.run([cli, "run", "p.toml", "--jobs", "2"], cwd=root, check=True, capture_output=True)
         (root / "built").write_text("")
 

@@ -165,26 +165,30 @@ impl Store {
     /// Checks that an object is intact: a stat when its stamp is the one it had when last
     /// verified, else a rehash. A corrupt object is quarantined.
     pub fn verify_object(&self, reference: &ObjectRef) -> Result<()> {
-        let hash = &reference.hash;
+        self.verify_stored(&reference.hash, reference.bytes)
+    }
+
+    /// [`verify_object`](Self::verify_object) of the object `hash` of `bytes` bytes.
+    pub fn verify_stored(&self, hash: &str, bytes: u64) -> Result<()> {
         let stamp = match self.objects_dir.stamp(&[hash.get(..2).unwrap_or(""), "/", hash.get(2..).unwrap_or("")]) {
             Ok(Some(stamp)) => stamp,
-            Ok(None) => return Err(StoreError::Missing { hash: reference.hash.clone() }),
+            Ok(None) => return Err(StoreError::Missing { hash: hash.to_string() }),
             Err(e) => return Err(io_err(&self.object_path(hash))(e)),
         };
-        if stamp.size != reference.bytes {
-            let detail = format!("{} bytes, expected {}", stamp.size, reference.bytes);
-            return Err(self.quarantine(&reference.hash, detail));
+        if stamp.size != bytes {
+            let detail = format!("{} bytes, expected {}", stamp.size, bytes);
+            return Err(self.quarantine(hash, detail));
         }
-        if self.verified_stamps().is_verified(&reference.hash, stamp) {
+        if self.verified_stamps().is_verified(hash, stamp) {
             return Ok(());
         }
         let path = self.object_path(hash);
         let started = filecache::now_ns();
         let actual = hash_file(&path).map_err(io_err(&path))?;
-        if actual != reference.hash {
-            return Err(self.quarantine(&reference.hash, format!("content hashes to {actual}")));
+        if actual != hash {
+            return Err(self.quarantine(hash, format!("content hashes to {actual}")));
         }
-        self.verified_stamps().record(&reference.hash, stamp, started);
+        self.verified_stamps().record(hash, stamp, started);
         Ok(())
     }
 

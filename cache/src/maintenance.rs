@@ -284,11 +284,13 @@ impl Store {
             fs::remove_file(&path).map_err(crate::io_err(&path))?;
             report.objects_removed += 1;
         }
-        // The action indexes are caches of records, some of which just went: they are rebuilt
-        // by the next run of each pipeline.
-        let index_dir = self.root.join("action-index");
-        if index_dir.is_dir() {
-            fs::remove_dir_all(&index_dir).map_err(crate::io_err(&index_dir))?;
+        // The action indexes and run stamps are caches of records, some of which just went:
+        // the next run of each pipeline rebuilds them.
+        for cache in ["action-index", "run-stamps"] {
+            let dir = self.root.join(cache);
+            if dir.is_dir() {
+                fs::remove_dir_all(&dir).map_err(crate::io_err(&dir))?;
+            }
         }
         report.temp_files_removed = self.remove_temp_files()?;
         report.lock_files_removed = self.remove_lock_files()?;
