@@ -13,8 +13,7 @@ static TEMP_COUNTER: AtomicU64 = AtomicU64::new(0);
 /// one, and a leftover from a crash is recognisable (it starts with `.tmp-`).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {
     let dir = path.parent().expect("store paths always have a parent directory");
-    let unique = TEMP_COUNTER.fetch_add(1, Ordering::Relaxed);
-    let temp = dir.join(format!(".tmp-{}-{}", std::process::id(), unique));
+    let temp = temp_path(dir);
     let result = (|| {
         let mut file = File::create(&temp)?;
         file.write_all(bytes)?;
@@ -27,6 +26,12 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> io::Result<()> {
         let _ = fs::remove_file(&temp);
     }
     result
+}
+
+/// A temporary file's path in `dir`, unique to this process and call (threads store at once).
+pub(crate) fn temp_path(dir: &Path) -> std::path::PathBuf {
+    let unique = TEMP_COUNTER.fetch_add(1, Ordering::Relaxed);
+    dir.join(format!(".tmp-{}-{}", std::process::id(), unique))
 }
 
 /// Makes a rename or unlink in `dir` durable.

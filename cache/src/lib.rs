@@ -254,15 +254,40 @@ impl Store {
         artifact_type: &str,
         files: impl IntoIterator<Item = (&'a String, Content<'a>)>,
     ) -> Result<(ObjectRef, Tree)> {
+        let files: Vec<(&String, Content)> = files.into_iter().collect();
         let mut tree = Tree { artifact_type: artifact_type.to_string(), files: Default::default() };
-        for (name, content) in files {
-            let reference = match content {
-                Content::Bytes(bytes) => self.put_blob(bytes)?,
-                Content::File { path, hash } => self.put_file(path, hash)?,
-            };
-            tree.files.insert(name.clone(), reference);
+        for ((name, _), reference) in files.iter().zip(self.put_contents(&files)?) {
+            tree.files.insert((*name).clone(), reference);
         }
         Ok((self.put_blob(&tree_bytes(&tree))?, tree))
+    }
+
+    /// Stores every file of an artifact, several at once: each store waits on its fsyncs (file
+    /// and directory), which the file system's journal commits together, so a capture of
+    /// hundreds of frames is not stored one fsync after another. The references come back in
+    /// the files' order, and the first error in that order is the one returned.
+    fn put_contents(&self, files: &[(&String, Content)]) -> Result<Vec<ObjectRef>> {
+        // Waiting on the disk, not the CPU: more writers than cores.
+        const WRITERS: usize = 8;
+        let put = |content: &Content| match *content {
+            Content::Bytes(bytes) => self.put_blob(bytes),
+            Content::File { path, hash } => self.put_file(path, hash),
+        };
+        if files.len() < 2 {
+            return files.iter().map(|(_, content)| put(content)).collect();
+        }
+        let next = std::sync::atomic::AtomicUsize::new(0);
+        let results: Vec<std::sync::OnceLock<Result<ObjectRef>>> = files.iter().map(|_| Default::default()).collect();
+        std::thread::scope(|scope| {
+            for _ in 0..WRITERS.min(files.len()) {
+                scope.spawn(|| loop {
+                    let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    let Some((_, content)) = files.get(i) else { break };
+                    let _ = results[i].set(put(content));
+                });
+            }
+        });
+        results.into_iter().map(|r| r.into_inner().expect("every file was stored by a writer")).collect()
     }
 
     /// Where streamed outputs are written before they are moved into `objects/` (the same file
@@ -300,7 +325,7 @@ impl Store {
             Ok(()) => {}
             // Not on the store's file system (a stage run outside the engine): copy, atomically.
             Err(e) if e.raw_os_error() == Some(libc::EXDEV) => {
-                let temp = dir.join(format!(".tmp-{}-copy", std::process::id()));
+                let temp = atomic::temp_path(dir);
                 let copied = fs::copy(path, &temp)
                     .and_then(|_| File::open(&temp)?.sync_all())
                     .and_then(|_| fs::rename(&temp, &target));
@@ -726,6 +751,32 @@ fn list_dir_names(dir: &Path) -> Result<Vec<String>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_tree_stored_by_several_writers_is_the_tree_stored_by_one() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path()).unwrap();
+        // 40 files, some with equal content (one object, stored by two writers at once).
+        let names: Vec<String> = (0..40).map(|i| format!("frame{i:03}.png")).collect();
+        let bodies: Vec<Vec<u8>> = (0..40).map(|i| format!("content {}", i % 25).into_bytes()).collect();
+        let files = names.iter().zip(&bodies).map(|(n, b)| (n, Content::Bytes(b)));
+        let (reference, tree) = store.put_tree("frames", files).unwrap();
+        for (name, body) in names.iter().zip(&bodies) {
+            assert_eq!(tree.files[name], ObjectRef { hash: hash_bytes(body), bytes: body.len() as u64 });
+            assert_eq!(&store.get_blob(&tree.files[name]).unwrap(), body);
+        }
+        assert_eq!(reference.hash, hash_bytes(&tree_bytes(&tree)));
+        assert_eq!(store.object_files().unwrap().len(), 26, "25 distinct files and the tree");
+        // The first failure in the files' order is the one reported.
+        let missing = [dir.path().join("gone-a"), dir.path().join("gone-b")];
+        let files = [
+            (&names[0], Content::Bytes(b"fine")),
+            (&names[1], Content::File { path: &missing[0], hash: None }),
+            (&names[2], Content::File { path: &missing[1], hash: None }),
+        ];
+        let error = store.put_tree("frames", files.iter().map(|(n, c)| (*n, *c))).unwrap_err().to_string();
+        assert!(error.contains("gone-a"), "{error}");
+    }
 
     #[test]
     fn a_finished_file_is_moved_in_by_its_hash_and_a_present_one_is_kept() {

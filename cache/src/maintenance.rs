@@ -224,7 +224,7 @@ impl Store {
         Ok(refs)
     }
 
-    fn object_files(&self) -> Result<Vec<(String, PathBuf)>> {
+    pub(crate) fn object_files(&self) -> Result<Vec<(String, PathBuf)>> {
         let mut out = vec![];
         let objects = self.root.join("objects");
         for prefix in list_dir_names(&objects)? {
