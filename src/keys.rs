@@ -146,7 +146,7 @@ mod tests {
     #[test]
     fn keys_are_the_canonical_json_of_their_parts() {
         let params = serde_json::json!({"b": [1, 2.5, -0.0, {"z": "q\"uote", "a": null}], "a": "ünï", "c": true});
-        let inputs = vec![("in\\put".to_string(), "ab".repeat(32)), ("second".to_string(), "cd".repeat(32))];
+        let inputs = [("in\\put".to_string(), "ab".repeat(32)), ("second".to_string(), "cd".repeat(32))];
         for device in [None, Some("rig-1")] {
             for content in [None, Some("ef")] {
                 for code in [None, Some("0123")] {
