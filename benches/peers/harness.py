@@ -221,12 +221,14 @@ def up_to_date(work, cli, stages=2000):
         )
         subprocess.run(["make", "-s", "-j2"], cwd=root, check=True)
         subprocess.run([snakemake(), "--cores", "2", "--quiet", "all"], cwd=root, check=True, capture_output=True)
-        subprocess.run([cli, "run", "p.toml", "--jobs", "2"], cwd=root, check=True, capture_output=True)
-        time.sleep(2.1)  # past the store's 2 s timestamp granularity, as a user's inputs are
-        # Once more: the store now trusts the stamps of what the first run wrote, and this
-        # no-op run leaves the run stamp the timed runs are answered by.
-        subprocess.run([cli, "run", "p.toml", "--jobs", "2"], cwd=root, check=True, capture_output=True)
         (root / "built").write_text("")
+    # Every time, since the directory outlives builds of the project: a rebuilt kind's code
+    # fingerprint reruns its stages here, untimed.
+    subprocess.run([cli, "run", "p.toml", "--jobs", "2"], cwd=root, check=True, capture_output=True)
+    time.sleep(2.1)  # past the store's 2 s timestamp granularity, as a user's inputs are
+    # Once more: the store now trusts the stamps of what the first run wrote, and this no-op
+    # run leaves the run stamp the timed runs are answered by.
+    subprocess.run([cli, "run", "p.toml", "--jobs", "2"], cwd=root, check=True, capture_output=True)
 
     def timed(command, ok=(0,)):
         def run():
