@@ -5,30 +5,16 @@
 //! against the ordinary path too (here and in every other test that reruns a pipeline).
 
 mod common;
-use common::{events, status_of, stderr, Workspace};
+use common::{events, status_of, stderr, Workspace, NUMBER_CHAIN};
 use std::time::Duration;
 
-const PIPELINE: &str = r#"
-[stage.start]
-kind = "number"
-value = 1.2
-tag = "start"
-
-[stage.total]
-kind = "add"
-inputs = { a = "start" }
-offset = 10
-tag = "total"
-
-[stage.data]
-kind = "file"
-path = "data.txt"
-
-[stage.reading]
-kind = "probe"
-sensor = "sensor.txt"
-tag = "reading"
-"#;
+/// The chain, a `file` stage and a source.
+fn pipeline_text() -> String {
+    format!(
+        "{NUMBER_CHAIN}\n[stage.data]\nkind = \"file\"\npath = \"data.txt\"\n\n\
+         [stage.reading]\nkind = \"probe\"\nsensor = \"sensor.txt\"\ntag = \"reading\"\n"
+    )
+}
 
 /// Past the store's timestamp granularity (2 s), so what the last run wrote is settled and the
 /// next no-op run may write a stamp.
@@ -45,11 +31,18 @@ fn run(ws: &Workspace, args: &[&str]) -> (String, bool) {
     (String::from_utf8(out.stdout).unwrap(), err.contains("run stamp holds"))
 }
 
+/// The one file in `dir` (a store directory this test wrote one file into).
+fn only_file_in(dir: &std::path::Path) -> std::path::PathBuf {
+    let files: Vec<_> = std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).collect();
+    assert_eq!(files.len(), 1, "{files:?}");
+    files.into_iter().next().unwrap()
+}
+
 /// A workspace whose pipeline ran, then ran again once settled (writing the stamp), so that a
 /// third run is answered by the stamp.
 fn stamped() -> Workspace {
     let ws = Workspace::new();
-    ws.write("p.toml", PIPELINE);
+    ws.write("p.toml", &pipeline_text());
     ws.write("data.txt", "abc");
     ws.write("sensor.txt", "4.5");
     let (_, held) = run(&ws, &["run", "p.toml"]);
@@ -108,7 +101,7 @@ fn events_count(stdout: &str) -> usize {
 fn a_replaced_record_a_lost_object_or_a_new_capture_is_noticed() {
     let ws = stamped();
     // Another pipeline file with the same stages shares their records and captures.
-    ws.write("other.toml", PIPELINE);
+    ws.write("other.toml", &pipeline_text());
     // It replaces `total`'s record (`--force` writes a new file): this file's stamp names the old.
     run(&ws, &["run", "other.toml", "--force", "total"]);
     let (_, held) = run(&ws, &["run", "p.toml"]);
@@ -139,8 +132,7 @@ fn a_replaced_record_a_lost_object_or_a_new_capture_is_noticed() {
 #[test]
 fn a_damaged_stamp_or_a_changed_run_record_sends_the_run_the_ordinary_way() {
     let ws = stamped();
-    let stamps = ws.store().join("run-stamps");
-    let stamp = std::fs::read_dir(&stamps).unwrap().next().unwrap().unwrap().path();
+    let stamp = only_file_in(&ws.store().join("run-stamps"));
     let good = std::fs::read(&stamp).unwrap();
     for damaged in [b"not json\n".to_vec(), good[..good.len() / 2].to_vec(), vec![]] {
         std::fs::write(&stamp, &damaged).unwrap();
@@ -151,8 +143,7 @@ fn a_damaged_stamp_or_a_changed_run_record_sends_the_run_the_ordinary_way() {
     // The run record rewritten (another run of the same file did so): not the one it proves.
     std::fs::write(&stamp, &good).unwrap();
     assert!(run(&ws, &["run", "p.toml"]).1);
-    let runs = ws.store().join("runs");
-    let record = std::fs::read_dir(&runs).unwrap().next().unwrap().unwrap().path();
+    let record = only_file_in(&ws.store().join("runs"));
     let bytes = std::fs::read(&record).unwrap();
     std::fs::write(&record, &bytes).unwrap();
     assert!(!run(&ws, &["run", "p.toml"]).1);
@@ -162,8 +153,7 @@ fn a_damaged_stamp_or_a_changed_run_record_sends_the_run_the_ordinary_way() {
 #[test]
 fn the_verification_catches_a_stamp_that_lies() {
     let ws = stamped();
-    let stamps = ws.store().join("run-stamps");
-    let stamp = std::fs::read_dir(&stamps).unwrap().next().unwrap().unwrap().path();
+    let stamp = only_file_in(&ws.store().join("run-stamps"));
     // Every stamp the check looks at still holds; only the reported metric is false.
     let text = std::fs::read_to_string(&stamp).unwrap();
     assert!(text.contains("\"sum\":11.2"), "{text}");

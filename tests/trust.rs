@@ -5,22 +5,13 @@
 //! corrupt result without a warning.
 
 mod common;
-use common::{events, pipeline, replay_pipeline, status_of, stderr, tree_snapshot, Workspace, SMALL_CAPTURE};
+use common::{
+    events, pipeline, replay_pipeline, status_of, stderr, tree_snapshot, Workspace, NUMBER_CHAIN, SMALL_CAPTURE,
+};
 use std::path::Path;
 use std::time::{Duration, SystemTime};
 
-const CHAIN: &str = r#"
-[stage.start]
-kind = "number"
-value = 1.2
-tag = "start"
-
-[stage.total]
-kind = "add"
-inputs = { a = "start" }
-offset = 10
-tag = "total"
-"#;
+const CHAIN: &str = NUMBER_CHAIN;
 
 fn set_mtime(path: &Path, mtime: SystemTime) {
     std::fs::File::options().write(true).open(path).unwrap().set_modified(mtime).unwrap();

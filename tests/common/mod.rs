@@ -4,6 +4,20 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+/// Two testkit stages: a number and a sum that reads it (the smallest chain with an input).
+pub const NUMBER_CHAIN: &str = r#"
+[stage.start]
+kind = "number"
+value = 1.2
+tag = "start"
+
+[stage.total]
+kind = "add"
+inputs = { a = "start" }
+offset = 10
+tag = "total"
+"#;
+
 pub fn testkit() -> &'static str {
     env!("CARGO_BIN_EXE_pipeline-testkit")
 }
