@@ -253,12 +253,20 @@ fn run(target: &Target, execution: &Execution, registry: &Registry) -> Result<Ex
         && execution.force.is_empty();
     store.preload_stamp_caches();
     let digest = stampable.then(|| run_stamp_digest(&store, &dag)).flatten();
-    let proven = digest.as_deref().and_then(|digest| run_stamp::check(&store, &run_id, &dag, digest));
-    tracing::debug!(
-        "run stamp {} at {:.1} ms",
-        if proven.is_some() { "holds" } else { "does not hold" },
-        started.elapsed().as_secs_f64() * 1e3
-    );
+    let proven = match digest.as_deref().map(|digest| run_stamp::check(&store, &run_id, &dag, digest)) {
+        Some(Ok(proven)) => {
+            tracing::debug!("run stamp holds at {:.1} ms", started.elapsed().as_secs_f64() * 1e3);
+            Some(proven)
+        }
+        Some(Err(why)) => {
+            tracing::debug!("run stamp does not hold: {why}");
+            None
+        }
+        None => {
+            tracing::debug!("run stamp not used: the run asks to compute again, runs on Slurm, or a key fails");
+            None
+        }
+    };
     let verify = std::env::var_os(run_stamp::VERIFY_VARIABLE).is_some_and(|v| v == "1");
     if let (Some(proven), false) = (&proven, verify) {
         proven.report(&dag, &reporter);

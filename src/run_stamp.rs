@@ -141,46 +141,82 @@ impl Proven {
     }
 }
 
-/// The stamp's results when it still holds for this run (`digest` from [`digest`]), else
-/// `None` and the ordinary path decides.
-pub fn check(store: &Store, run_id: &str, dag: &Dag, digest: &str) -> Option<Proven> {
+/// Why a stamp does not hold (said in the debug log, so a slow no-op run can be explained).
+#[derive(Debug, Clone, PartialEq)]
+pub enum Stale {
+    /// No stamp: the last run computed something, or failed, or none ran.
+    Missing,
+    /// The stamp's file does not parse (or is of another format).
+    Damaged,
+    /// A stage's key, name, inputs or the tool changed.
+    Digest,
+    /// The run record was written since (or is gone).
+    RunRecord,
+    /// A stage's record (a source's capture directory) changed or is gone.
+    Record(String),
+    /// An object of a stage is missing or changed.
+    Object(String),
+}
+
+impl std::fmt::Display for Stale {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Stale::Missing => write!(f, "there is no stamp"),
+            Stale::Damaged => write!(f, "the stamp is damaged"),
+            Stale::Digest => write!(f, "the stages' keys or the tool changed"),
+            Stale::RunRecord => write!(f, "the run record changed"),
+            Stale::Record(stage) => write!(f, "the record of stage `{stage}` changed"),
+            Stale::Object(stage) => write!(f, "an output of stage `{stage}` changed or is missing"),
+        }
+    }
+}
+
+/// The stamp's results when it still holds for this run (`digest` from [`digest`]), else why
+/// not, and the ordinary path decides.
+pub fn check(store: &Store, run_id: &str, dag: &Dag, digest: &str) -> Result<Proven, Stale> {
     use rayon::prelude::*;
-    let bytes = store.read_run_stamp(run_id)?;
+    let bytes = store.read_run_stamp(run_id).ok_or(Stale::Missing)?;
     let mut lines = vec![];
     let mut start = 0;
     for end in memchr::memchr_iter(b'\n', &bytes) {
         lines.push(start..end);
         start = end + 1;
     }
-    let header: Header = serde_json::from_slice(&bytes[lines.first()?.clone()]).ok()?;
+    let first = lines.first().ok_or(Stale::Damaged)?.clone();
+    let header: Header = serde_json::from_slice(&bytes[first]).map_err(|_| Stale::Damaged)?;
     let lines = lines.split_off(1);
-    let current_run_record = store.run_record_stamp(run_id).ok()??;
-    if header.format != FORMAT
-        || header.digest != digest
-        || header.stages != dag.nodes.len()
-        || lines.len() != dag.nodes.len()
-        || header.run_record != current_run_record
-    {
-        return None;
+    if header.format != FORMAT || header.stages != lines.len() {
+        return Err(Stale::Damaged);
+    }
+    if header.digest != digest || header.stages != dag.nodes.len() {
+        return Err(Stale::Digest);
+    }
+    if store.run_record_stamp(run_id).ok().flatten() != Some(header.run_record) {
+        return Err(Stale::RunRecord);
     }
     let base = bytes.as_ptr() as usize;
     let within = |text: &str| text.as_ptr() as usize - base..text.as_ptr() as usize - base + text.len();
-    let holds = |n: usize| -> Option<ProvenStage> {
-        let line: StageLine = serde_json::from_slice(&bytes[lines[n].clone()]).ok()?;
+    let holds = |n: usize| -> Result<ProvenStage, Stale> {
+        let line: StageLine = serde_json::from_slice(&bytes[lines[n].clone()]).map_err(|_| Stale::Damaged)?;
         // A damaged stamp names no paths outside the store.
-        (is_hash(line.0) && line.5.iter().all(|(hash, _)| is_hash(hash))).then_some(())?;
+        if !(is_hash(line.0) && line.5.iter().all(|(hash, _)| is_hash(hash))) {
+            return Err(Stale::Damaged);
+        }
+        let label = || dag.nodes[n].label.clone();
         let current = match dag.nodes[n].stage().role {
             Role::Pure => store.action_stamp(line.0),
             Role::Source { .. } => store.capture_dir_stamp(line.0),
         };
-        (current.ok()?? == line.stamp()).then_some(())?;
-        for &(hash, bytes) in &line.5 {
-            store.verify_stored(hash, bytes).ok()?;
+        if current.ok().flatten() != Some(line.stamp()) {
+            return Err(Stale::Record(label()));
         }
-        Some(ProvenStage { key: within(line.0), event: within(line.7.get()), warnings: line.6 })
+        for &(hash, bytes) in &line.5 {
+            store.verify_stored(hash, bytes).map_err(|_| Stale::Object(label()))?;
+        }
+        Ok(ProvenStage { key: within(line.0), event: within(line.7.get()), warnings: line.6 })
     };
-    let stages = (0..dag.nodes.len()).into_par_iter().map(holds).collect::<Option<Vec<_>>>()?;
-    Some(Proven { bytes, stages })
+    let stages = (0..dag.nodes.len()).into_par_iter().map(holds).collect::<Result<Vec<_>, Stale>>()?;
+    Ok(Proven { bytes, stages })
 }
 
 fn is_hash(text: &str) -> bool {

@@ -22,13 +22,28 @@ fn settle() {
     std::thread::sleep(Duration::from_millis(2_100));
 }
 
-/// Runs with the stamp's debug line; returns (stdout, whether the stamp held).
-fn run(ws: &Workspace, args: &[&str]) -> (String, bool) {
+const HOLDS: &str = "holds";
+const NO_STAMP: &str = "there is no stamp";
+const DIGEST: &str = "the stages' keys or the tool changed";
+
+/// Runs with the stamp's debug line; returns (stdout, "holds" or why the stamp does not hold).
+fn run(ws: &Workspace, args: &[&str]) -> (String, String) {
     let out = ws.command(args).env("RUST_LOG", "pipeline::cli=debug").output().unwrap();
     let err = stderr(&out);
     assert!(out.status.success(), "{args:?}: {err}");
-    assert!(err.contains("run stamp"), "no stamp line: {err}");
-    (String::from_utf8(out.stdout).unwrap(), err.contains("run stamp holds"))
+    let verdict = if err.contains("run stamp holds") {
+        HOLDS.to_string()
+    } else if err.contains("run stamp not used") {
+        "not used".to_string()
+    } else {
+        let line = err.lines().find(|l| l.contains("run stamp does not hold: ")).unwrap_or_else(|| panic!("{err}"));
+        line.split("run stamp does not hold: ").nth(1).unwrap().trim().to_string()
+    };
+    (String::from_utf8(out.stdout).unwrap(), verdict)
+}
+
+fn holds(ws: &Workspace) -> bool {
+    run(ws, &["run", "p.toml"]).1 == HOLDS
 }
 
 /// The one file in `dir` (a store directory this test wrote one file into).
@@ -45,13 +60,11 @@ fn stamped() -> Workspace {
     ws.write("p.toml", &pipeline_text());
     ws.write("data.txt", "abc");
     ws.write("sensor.txt", "4.5");
-    let (_, held) = run(&ws, &["run", "p.toml"]);
-    assert!(!held, "a first run has no stamp");
+    assert_eq!(run(&ws, &["run", "p.toml"]).1, NO_STAMP, "a first run has none");
     settle();
-    let (_, held) = run(&ws, &["run", "p.toml"]);
-    assert!(!held, "the run that writes the stamp took the ordinary path");
-    let (_, held) = run(&ws, &["run", "p.toml"]);
-    assert!(held, "a settled no-op run is answered by its stamp");
+    // The first run computed everything, so it left no stamp; this no-op run writes one.
+    assert_eq!(run(&ws, &["run", "p.toml"]).1, NO_STAMP);
+    assert!(holds(&ws), "a settled no-op run is answered by its stamp");
     ws.clear_log();
     ws
 }
@@ -74,23 +87,33 @@ fn the_stamp_reports_exactly_what_the_ordinary_path_reports() {
 }
 
 #[test]
-fn an_input_file_a_parameter_or_the_subset_asked_for_changes_the_answer() {
+fn an_input_file_changed_at_equal_size_changes_the_digest() {
     let ws = stamped();
     // Same size, new content: the file cache's stamp rules, through the digest.
     ws.write("data.txt", "abd");
-    let (out, held) = run(&ws, &["run", "p.toml", "--json"]);
-    assert!(!held);
+    let (out, why) = run(&ws, &["run", "p.toml", "--json"]);
+    assert_eq!(why, DIGEST);
     assert_eq!(status_of(&events(&out), "data"), "ran");
-    // A parameter given on the command line.
-    let (out, held) = run(&ws, &["run", "p.toml", "--json", "--set", "total.offset=11"]);
-    assert!(!held);
+}
+
+#[test]
+fn a_parameter_set_on_the_command_line_changes_the_digest() {
+    let ws = stamped();
+    let (out, why) = run(&ws, &["run", "p.toml", "--json", "--set", "total.offset=11"]);
+    assert_eq!(why, DIGEST);
     let events = events(&out);
     assert_eq!(status_of(&events, "total"), "ran");
     assert_eq!(events["total"]["metrics"]["sum"], 12.2);
-    // A subset has a stamp of its own, never the whole pipeline's.
-    let (out, held) = run(&ws, &["run", "p.toml", "--json", "--only", "start"]);
-    assert!(!held);
+}
+
+#[test]
+fn a_subset_has_a_stamp_of_its_own() {
+    let ws = stamped();
+    let (out, why) = run(&ws, &["run", "p.toml", "--json", "--only", "start"]);
+    assert_eq!(why, NO_STAMP, "never the whole pipeline's");
     assert_eq!(events_count(&out), 1);
+    // `--force` and `--recapture` never take a stamp.
+    assert_eq!(run(&ws, &["run", "p.toml", "--force", "total"]).1, "not used");
 }
 
 fn events_count(stdout: &str) -> usize {
@@ -104,28 +127,27 @@ fn a_replaced_record_a_lost_object_or_a_new_capture_is_noticed() {
     ws.write("other.toml", &pipeline_text());
     // It replaces `total`'s record (`--force` writes a new file): this file's stamp names the old.
     run(&ws, &["run", "other.toml", "--force", "total"]);
-    let (_, held) = run(&ws, &["run", "p.toml"]);
-    assert!(!held, "the replaced record has a new stamp");
+    assert_eq!(run(&ws, &["run", "p.toml"]).1, "the record of stage `total` changed");
 
     // An object of `total` removed behind the store's back: recomputed, not reported cached.
     settle();
     run(&ws, &["run", "p.toml"]);
-    assert!(run(&ws, &["run", "p.toml"]).1);
+    assert!(holds(&ws));
     ws.clear_log();
     std::fs::remove_file(ws.object_of("p.toml", "total")).unwrap();
-    let (out, held) = run(&ws, &["run", "p.toml", "--json"]);
-    assert!(!held);
+    let (out, why) = run(&ws, &["run", "p.toml", "--json"]);
+    assert_eq!(why, "an output of stage `total` changed or is missing");
     assert_eq!(status_of(&events(&out), "total"), "ran");
     assert_eq!(ws.log(), vec!["total"]);
 
     // A new capture of the source, taken by the other file: this file must use it.
     settle();
     run(&ws, &["run", "p.toml"]);
-    assert!(run(&ws, &["run", "p.toml"]).1);
+    assert!(holds(&ws));
     ws.write("sensor.txt", "5.5");
     run(&ws, &["run", "other.toml", "--recapture", "reading"]);
-    let (out, held) = run(&ws, &["run", "p.toml", "--json"]);
-    assert!(!held, "the capture directory changed");
+    let (out, why) = run(&ws, &["run", "p.toml", "--json"]);
+    assert_eq!(why, "the record of stage `reading` changed", "its capture directory");
     assert_eq!(events(&out)["reading"]["metrics"]["value"], 5.5);
 }
 
@@ -136,17 +158,17 @@ fn a_damaged_stamp_or_a_changed_run_record_sends_the_run_the_ordinary_way() {
     let good = std::fs::read(&stamp).unwrap();
     for damaged in [b"not json\n".to_vec(), good[..good.len() / 2].to_vec(), vec![]] {
         std::fs::write(&stamp, &damaged).unwrap();
-        let (out, held) = run(&ws, &["run", "p.toml", "--json"]);
-        assert!(!held);
+        let (out, why) = run(&ws, &["run", "p.toml", "--json"]);
+        assert_eq!(why, "the stamp is damaged");
         assert_eq!(events(&out)["summary"]["cached"], 4);
     }
     // The run record rewritten (another run of the same file did so): not the one it proves.
     std::fs::write(&stamp, &good).unwrap();
-    assert!(run(&ws, &["run", "p.toml"]).1);
+    assert!(holds(&ws));
     let record = only_file_in(&ws.store().join("runs"));
     let bytes = std::fs::read(&record).unwrap();
     std::fs::write(&record, &bytes).unwrap();
-    assert!(!run(&ws, &["run", "p.toml"]).1);
+    assert_eq!(run(&ws, &["run", "p.toml"]).1, "the run record changed");
     assert!(ws.log().is_empty(), "nothing needed computing: {:?}", ws.log());
 }
 
@@ -172,7 +194,7 @@ fn gc_removes_the_stamps_with_the_records_they_name() {
     assert!(ws.store().join("run-stamps").is_dir());
     ws.ok(&["gc"]);
     assert!(!ws.store().join("run-stamps").exists());
-    let (out, held) = run(&ws, &["run", "p.toml", "--json"]);
-    assert!(!held);
+    let (out, why) = run(&ws, &["run", "p.toml", "--json"]);
+    assert_eq!(why, NO_STAMP);
     assert_eq!(events(&out)["summary"]["cached"], 4, "gc kept every output of the last run");
 }
