@@ -41,6 +41,15 @@ impl FileStamp {
         }
     }
 
+    /// The stamp of the file at `path` now (symbolic links followed), `None` when there is none.
+    pub fn of_path(path: &Path) -> std::io::Result<Option<FileStamp>> {
+        match std::fs::metadata(path) {
+            Ok(metadata) => Ok(Some(FileStamp::of(&metadata))),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(e) => Err(e),
+        }
+    }
+
     fn last_change_ns(&self) -> i128 {
         self.mtime_ns.max(self.ctime_ns)
     }

@@ -725,11 +725,7 @@ fn read_json_opt<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Option<T
 
 /// A path's stamp, `None` when it does not exist.
 fn stamp_of(path: &Path) -> Result<Option<FileStamp>> {
-    match fs::metadata(path) {
-        Ok(metadata) => Ok(Some(FileStamp::of(&metadata))),
-        Err(e) if e.kind() == io::ErrorKind::NotFound => Ok(None),
-        Err(e) => Err(io_err(path)(e)),
-    }
+    FileStamp::of_path(path).map_err(io_err(path))
 }
 
 fn list_dir_names(dir: &Path) -> Result<Vec<String>> {

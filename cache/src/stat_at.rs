@@ -56,11 +56,7 @@ impl StatDir {
     }
 
     fn stamp_by_path(&self, parts: &[&str]) -> io::Result<Option<FileStamp>> {
-        match std::fs::metadata(self.path.join(parts.concat())) {
-            Ok(metadata) => Ok(Some(FileStamp::of(&metadata))),
-            Err(e) if e.kind() == io::ErrorKind::NotFound => Ok(None),
-            Err(e) => Err(e),
-        }
+        FileStamp::of_path(&self.path.join(parts.concat()))
     }
 }
 
