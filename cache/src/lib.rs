@@ -121,11 +121,11 @@ impl Store {
     }
 
     pub fn object_path(&self, hash: &str) -> PathBuf {
-        self.root.join("objects").join(&hash[..2]).join(&hash[2..])
+        self.root.join("objects").join(sharded(hash).concat())
     }
 
     fn action_path(&self, key: &str) -> PathBuf {
-        self.root.join("actions").join(&key[..2]).join(format!("{}.json", &key[2..]))
+        self.root.join("actions").join(format!("{}.json", sharded(key).concat()))
     }
 
     /// Stores `bytes` and returns its reference. An object already present is kept only once
@@ -170,7 +170,7 @@ impl Store {
 
     /// [`verify_object`](Self::verify_object) of the object `hash` of `bytes` bytes.
     pub fn verify_stored(&self, hash: &str, bytes: u64) -> Result<()> {
-        let stamp = match self.objects_dir.stamp(&[hash.get(..2).unwrap_or(""), "/", hash.get(2..).unwrap_or("")]) {
+        let stamp = match self.objects_dir.stamp(&sharded(hash)) {
             Ok(Some(stamp)) => stamp,
             Ok(None) => return Err(StoreError::Missing { hash: hash.to_string() }),
             Err(e) => return Err(io_err(&self.object_path(hash))(e)),
@@ -461,8 +461,8 @@ impl Store {
 
     /// The current stamp of `key`'s action record file (`None`: there is none).
     pub fn action_stamp(&self, key: &str) -> Result<Option<FileStamp>> {
-        let parts = [key.get(..2).unwrap_or(""), "/", key.get(2..).unwrap_or(""), ".json"];
-        self.actions_dir.stamp(&parts).map_err(io_err(&self.action_path(key)))
+        let [shard, slash, rest] = sharded(key);
+        self.actions_dir.stamp(&[shard, slash, rest, ".json"]).map_err(io_err(&self.action_path(key)))
     }
 
     /// How many action records this process read from their own files (not from the index).
@@ -721,6 +721,12 @@ fn read_json_opt<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Option<T
         Err(e) if e.kind() == io::ErrorKind::NotFound => Ok(None),
         Err(e) => Err(io_err(path)(e)),
     }
+}
+
+/// `ab/cdef…`: objects and action records are kept in a directory per first two characters of
+/// their name (a hash), the parts as `object_path`, `action_path` and the handle stats join them.
+fn sharded(name: &str) -> [&str; 3] {
+    [&name[..2], "/", &name[2..]]
 }
 
 /// A path's stamp, `None` when it does not exist.
