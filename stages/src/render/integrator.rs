@@ -67,31 +67,39 @@ pub fn render_fused(
 ) -> Option<(Vec<Image>, FusedTiming)> {
     let lobes = shared_lobes(assignments);
     let classes = AngularClasses::of(assignments);
-    let rows: Vec<Option<Row>> = (0..settings.height)
-        .into_par_iter()
-        .map(|y| {
-            let row = render_row(scene, assignments, &lobes, &classes, settings, y);
-            row_done().then_some(row)
-        })
-        .collect();
     let pixels = settings.width * settings.height;
     let blank = || Image {
         width: settings.width,
         height: settings.height,
-        radiance: Vec::with_capacity(pixels),
-        variance: Vec::with_capacity(pixels),
-        surface: Vec::with_capacity(pixels),
+        radiance: vec![[0.0; EMISSION_BANDS]; pixels],
+        variance: vec![[0.0; EMISSION_BANDS]; pixels],
+        surface: vec![-1; pixels],
     };
     let mut images: Vec<Image> = assignments.iter().map(|_| blank()).collect();
+    // Each row is written in place by the thread that renders it: no row buffers to copy.
+    let mut rows: Vec<RowOut> = (0..settings.height).map(|_| RowOut::default()).collect();
+    for image in &mut images {
+        let width = settings.width.max(1);
+        let parts = image.radiance.chunks_mut(width).zip(image.variance.chunks_mut(width));
+        for ((row, (radiance, variance)), surface) in rows.iter_mut().zip(parts).zip(image.surface.chunks_mut(width)) {
+            row.estimates.push((radiance, variance));
+            row.surface.push(surface);
+        }
+    }
+    let timings: Vec<Option<RowTiming>> = rows
+        .into_par_iter()
+        .enumerate()
+        .map(|(y, mut out)| {
+            let timing = render_row(scene, assignments, &lobes, &classes, settings, y, &mut out);
+            row_done().then_some(timing)
+        })
+        .collect();
     let mut timing = FusedTiming { tracing: 0.0, shading: vec![0.0; assignments.len()] };
-    for row in rows {
+    for row in timings {
         let row = row?;
         timing.tracing += row.tracing;
-        for (a, image) in images.iter_mut().enumerate() {
-            timing.shading[a] += row.shading[a];
-            image.radiance.extend(row.estimates[a].iter().map(|e| e.0));
-            image.variance.extend(row.estimates[a].iter().map(|e| e.1));
-            image.surface.extend_from_slice(&row.surface);
+        for (total, seconds) in timing.shading.iter_mut().zip(row.shading) {
+            *total += seconds;
         }
     }
     Some((images, timing))
@@ -143,9 +151,15 @@ impl AngularClasses {
 }
 
 /// One row of every image: per assignment, each pixel's (mean, variance of the mean).
-struct Row {
-    estimates: Vec<Vec<(Radiance, Radiance)>>,
-    surface: Vec<i32>,
+/// One row of every assignment's image, borrowed from the images: estimates per assignment,
+/// and the surface each pixel centre sees (the same in every image).
+#[derive(Default)]
+struct RowOut<'i> {
+    estimates: Vec<(&'i mut [Radiance], &'i mut [Radiance])>,
+    surface: Vec<&'i mut [i32]>,
+}
+
+struct RowTiming {
     tracing: f64,
     shading: Vec<f64>,
 }
@@ -157,27 +171,27 @@ fn render_row(
     classes: &AngularClasses,
     settings: &Settings,
     y: usize,
-) -> Row {
-    let mut row = Row {
-        estimates: assignments.iter().map(|_| Vec::with_capacity(settings.width)).collect(),
-        surface: Vec::with_capacity(settings.width),
-        tracing: 0.0,
-        shading: vec![0.0; assignments.len()],
-    };
+    out: &mut RowOut,
+) -> RowTiming {
+    let mut timing = RowTiming { tracing: 0.0, shading: vec![0.0; assignments.len()] };
     let mut traced = TracedPixel::default();
     for x in 0..settings.width {
         let start = Instant::now();
         traced.trace(scene, lobes, settings, x, y);
         traced.look_up(assignments, classes);
-        row.tracing += start.elapsed().as_secs_f64();
+        timing.tracing += start.elapsed().as_secs_f64();
         for (a, materials) in assignments.iter().enumerate() {
             let start = Instant::now();
-            row.estimates[a].push(traced.estimate(materials, classes, a, settings.samples));
-            row.shading[a] += start.elapsed().as_secs_f64();
+            let (mean, variance) = traced.estimate(materials, classes, a, settings.samples);
+            out.estimates[a].0[x] = mean;
+            out.estimates[a].1[x] = variance;
+            timing.shading[a] += start.elapsed().as_secs_f64();
         }
-        row.surface.push(traced.surface);
+        for surface in &mut out.surface {
+            surface[x] = traced.surface;
+        }
     }
-    row
+    timing
 }
 
 fn pixel_stream(seed: u64, index: u64) -> ChaCha8Rng {

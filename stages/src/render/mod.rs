@@ -543,6 +543,11 @@ impl<'a> Job<'a> {
             .chain(compare.iter().copied())
             .chain(candidates.iter().copied())
             .collect();
+        if let Some(measured) = &self.measured {
+            // The pca:k representations made next share one projection of the grid.
+            let most = reductions.iter().filter_map(|r| if let Reduction::Pca(k) = r { Some(*k) } else { None }).max();
+            measured.prepare_components(most.unwrap_or(0));
+        }
         let mut assignments: Vec<Vec<Representation>> =
             reductions.par_iter().map(|&r| self.uniform_assignment(r)).collect();
         let has_truth = truth.is_some();

@@ -203,6 +203,16 @@ pub struct MeasuredBrrdf {
     pub highlight: Option<HighlightLobe>,
     /// Mean and principal directions over pairs, computed once on first use.
     principal: Arc<OnceLock<PrincipalDirections>>,
+    /// Every cell's coefficients on the first principal components, when a caller asked for
+    /// them up front (`prepare_components`): each `pca:k` takes its first k from here.
+    projections: Arc<OnceLock<Projections>>,
+}
+
+/// [cell][component] coefficients on the first `components` principal directions.
+#[derive(Debug)]
+struct Projections {
+    components: usize,
+    values: Vec<f32>,
 }
 
 impl MeasuredBrrdf {
@@ -244,6 +254,7 @@ impl MeasuredBrrdf {
             material: binned.info.material.clone(),
             highlight: binned.info.highlight.clone(),
             principal: Arc::default(),
+            projections: Arc::default(),
         })
     }
 
@@ -269,7 +280,22 @@ impl MeasuredBrrdf {
             material: Some(material.name.clone()),
             highlight: None,
             principal: Arc::default(),
+            projections: Arc::default(),
         }
+    }
+
+    /// Projects every cell on the first `components` principal directions once, so that the
+    /// `pca:k` representations made after (up to that k) share the work instead of each
+    /// projecting the grid again. Call it before fanning out: it blocks while it computes.
+    pub fn prepare_components(&self, components: usize) {
+        if components == 0 {
+            return;
+        }
+        self.projections.get_or_init(|| {
+            let (mean, directions) = self.principal.get_or_init(|| principal_directions(self));
+            let basis = &directions[..components.min(directions.len())];
+            Projections { components: basis.len(), values: project_cells(self, mean, basis) }
+        });
     }
 }
 
@@ -864,8 +890,7 @@ impl RowBlocks for CentredCells<'_> {
 /// Mean + k principal components: a constant grid with the mean's map, and k coefficient grids.
 fn principal_components(brrdf: &MeasuredBrrdf, k: usize) -> (Vec<SpectralMap>, Vec<f32>) {
     let pairs = pair_positions();
-    let (n, cells) = (pairs.len(), brrdf.bins.pow(3));
-    let row = |cell: usize| &brrdf.values[cell * n..(cell + 1) * n];
+    let cells = brrdf.bins.pow(3);
     let (mean, directions) = brrdf.principal.get_or_init(|| principal_directions(brrdf));
     let basis = &directions[..k.min(directions.len())];
     let to_map = |weights: &[f64]| {
@@ -879,15 +904,38 @@ fn principal_components(brrdf: &MeasuredBrrdf, k: usize) -> (Vec<SpectralMap>, V
     maps.extend(basis.iter().map(|b| to_map(b)));
     let width = maps.len();
     let mut values = vec![0.0f32; cells * width];
+    let owned;
+    let (stride, coefficients) = match brrdf.projections.get() {
+        Some(p) if p.components >= basis.len() => (p.components, &p.values[..]),
+        _ => {
+            owned = project_cells(brrdf, mean, basis);
+            (basis.len(), &owned[..])
+        }
+    };
     // Cells are independent: in parallel, each written by one thread.
     values.par_chunks_mut(width).enumerate().for_each(|(cell, out)| {
-        let r = row(cell);
         out[0] = 1.0;
-        for (j, b) in basis.iter().enumerate() {
-            out[1 + j] = (0..n).map(|p| (r[p] as f64 - mean[p]) * b[p]).sum::<f64>() as f32;
-        }
+        out[1..].copy_from_slice(&coefficients[cell * stride..cell * stride + width - 1]);
     });
     (maps, values)
+}
+
+/// [cell][j]: each cell's mean-subtracted values on each direction of `basis`.
+fn project_cells(brrdf: &MeasuredBrrdf, mean: &[f64], basis: &[Vec<f64>]) -> Vec<f32> {
+    let n = mean.len();
+    let cells = brrdf.bins.pow(3);
+    let mut values = vec![0.0f32; cells * basis.len()];
+    if basis.is_empty() {
+        return values;
+    }
+    // Cells are independent: in parallel, each written by one thread.
+    values.par_chunks_mut(basis.len()).enumerate().for_each(|(cell, out)| {
+        let row = &brrdf.values[cell * n..(cell + 1) * n];
+        for (v, b) in out.iter_mut().zip(basis) {
+            *v = (0..n).map(|p| (row[p] as f64 - mean[p]) * b[p]).sum::<f64>() as f32;
+        }
+    });
+    values
 }
 
 #[cfg(test)]
@@ -1001,6 +1049,33 @@ mod tests {
                 "{o}: {} vs {expected}",
                 contracted[o]
             );
+        }
+    }
+
+    fn grid_values(rep: &Representation) -> Vec<f32> {
+        match &rep.angular {
+            Angular::Grid { values, .. } => values.as_ref().clone(),
+            Angular::Analytic(_) => panic!("a measured representation has a grid"),
+        }
+    }
+
+    #[test]
+    fn prepared_projections_give_the_same_pca_grids_as_projecting_each_alone() {
+        let material = materials::by_name("fluorescent_yellow").unwrap();
+        let lobe = Lobe { glossy_fraction: 0.5, alpha: 0.05 };
+        let alone = MeasuredBrrdf::from_material(&material, 6, Parameterization::Rusinkiewicz);
+        // A clone shares the caches: this one has its own.
+        let prepared = MeasuredBrrdf { projections: Arc::default(), principal: Arc::default(), ..alone.clone() };
+        prepared.prepare_components(5);
+        assert_eq!(prepared.projections.get().map(|p| p.components), Some(5));
+        assert!(alone.projections.get().is_none());
+        // k = 7 is more than was prepared: it projects on its own.
+        for k in [1, 3, 5, 7] {
+            let a = grid_values(&Representation::measured(&alone, Reduction::Pca(k), &ALL, lobe));
+            let b = grid_values(&Representation::measured(&prepared, Reduction::Pca(k), &ALL, lobe));
+            assert_eq!(a.len(), 6usize.pow(3) * (k + 1));
+            assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()), "pca:{k}");
+            assert!(a.iter().skip(1).step_by(k + 1).any(|&v| v != 0.0), "pca:{k} has a coefficient grid");
         }
     }
 
