@@ -3,6 +3,7 @@
 //! inputs, and checks the graph; every mistake becomes a [`ConfigError`] with a source span.
 
 use crate::diagnostics::{suggestion, ConfigError, OverrideLine, SourceText};
+use rayon::prelude::*;
 use stage_api::{ArtifactSchema, ContentFile, DynKind, JobResources, ParsedParams, Port, Registry, Role};
 use std::collections::BTreeMap;
 use std::ops::Range;
@@ -260,7 +261,7 @@ struct Loader<'a> {
     /// The pipeline file's directory (absolute), against which stages resolve their paths.
     dir: &'a Path,
     /// Each kind's parameter names, from its defaults (made once per kind, not once per stage).
-    param_names: std::cell::RefCell<std::collections::HashMap<&'static str, std::rc::Rc<Vec<String>>>>,
+    param_names: std::sync::Mutex<std::collections::HashMap<&'static str, Arc<Vec<String>>>>,
 }
 
 fn entries<'t, 'i>(table: &'t Table<'i>) -> Vec<(&'t Spanned<toml::de::DeString<'i>>, &'t Spanned<DeValue<'i>>)> {
@@ -354,12 +355,20 @@ impl<'a> Loader<'a> {
         let table = self.as_table(&root["stage"], "`stage` must hold `[stage.NAME]` tables")?;
         let declared: Vec<(&Spanned<toml::de::DeString>, &Spanned<DeValue>)> = entries(table);
         self.check_override_targets(&declared)?;
-        let mut stages = vec![];
-        let mut pending_inputs = vec![];
-        for (name, value) in &declared {
-            self.check_stage_name(name)?;
-            let body = self.as_table(value, &format!("stage `{}` must be a table", name.get_ref()))?;
-            let (stage, inputs) = self.stage(name, body)?;
+        // Stages are read side by side (each lists the files it reads: a stat each); the error
+        // reported is still the first in the file's order.
+        let read: Vec<Result<_, ConfigError>> = declared
+            .par_iter()
+            .map(|(name, value)| {
+                self.check_stage_name(name)?;
+                let body = self.as_table(value, &format!("stage `{}` must be a table", name.get_ref()))?;
+                self.stage(name, body)
+            })
+            .collect();
+        let mut stages = Vec::with_capacity(read.len());
+        let mut pending_inputs = Vec::with_capacity(read.len());
+        for result in read {
+            let (stage, inputs) = result?;
             stages.push(stage);
             pending_inputs.push(inputs);
         }
@@ -542,11 +551,11 @@ impl<'a> Loader<'a> {
         self.registry.names().map(|n| format!("`{n}`")).collect::<Vec<_>>().join(", ")
     }
 
-    fn param_names(&self, kind: &dyn DynKind) -> std::rc::Rc<Vec<String>> {
-        let mut names = self.param_names.borrow_mut();
+    fn param_names(&self, kind: &dyn DynKind) -> Arc<Vec<String>> {
+        let mut names = self.param_names.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
         let entry = names.entry(kind.kind()).or_insert_with(|| {
             let defaults = kind.default_params();
-            std::rc::Rc::new(defaults.as_object().map(|o| o.keys().cloned().collect()).unwrap_or_default())
+            Arc::new(defaults.as_object().map(|o| o.keys().cloned().collect()).unwrap_or_default())
         });
         entry.clone()
     }

@@ -139,3 +139,25 @@ fn bad_slurm_request() {
     check("slurm_unknown_field", &BASE.replace("offset = 2", "offset = 2\nslurm = { cpu = 4 }"), &[]);
     check("slurm_zero", BASE, &["--set", "three.slurm={ cpus = 0 }"]);
 }
+
+#[test]
+fn of_many_broken_stages_the_first_in_the_file_is_reported() {
+    // Stages are read in parallel; the error must still be the first in the file's order,
+    // whichever thread finishes first.
+    let mut text = String::from("[pipeline]\nname = \"many\"\n");
+    for i in 0..400 {
+        text.push_str(&format!("\n[stage.s{i}]\nkind = \"number\"\nvalue = 1.0\n"));
+        if i >= 137 {
+            text.push_str(&format!("wrong_{i} = 1\n"));
+        }
+    }
+    let ws = Workspace::new();
+    ws.write("many.toml", &text);
+    for _ in 0..5 {
+        let out = ws.run(&["run", "many.toml"]);
+        assert_eq!(out.status.code(), Some(2));
+        let rendered = common::stderr(&out);
+        assert!(rendered.contains("unknown parameter `wrong_137` for stage `s137`"), "{rendered}");
+        assert!(!rendered.contains("wrong_138"), "{rendered}");
+    }
+}
