@@ -12,6 +12,7 @@ pub mod processing;
 pub mod render;
 pub mod schema;
 pub mod steering;
+pub mod streaming_stores;
 
 use stage_api::Registry;
 

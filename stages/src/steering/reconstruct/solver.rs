@@ -6,6 +6,7 @@ use super::inputs::{Basis, Samples};
 use super::weighted::{self, Weighting};
 use super::{ReconstructParams, Regularization};
 use crate::steering::pca::{desaturate, saturate, saturate_slope};
+use crate::streaming_stores;
 use faer::Mat;
 use rayon::prelude::*;
 use stage_api::StageError;
@@ -403,6 +404,7 @@ pub fn eq8_over_pixels(gain: &Mat<f64>, offset: &[f64], input: &PixelMeasurement
             for (c, (value, variance, valid)) in rows.into_iter().enumerate() {
                 solve_pair_chunk(&chunk, &gains[c], offset[c], PairChunk { value, variance, valid }, &mut not_finite);
             }
+            streaming_stores::fence();
             not_finite.into_iter().map(move |i| start + i)
         })
         .collect()
@@ -462,10 +464,29 @@ fn accumulate_any(chunk: &Chunk, gain: &[f64], y: &mut [f64], s2: &mut [f64]) {
 /// whose value is not finite (chunk offsets).
 fn solve_pair_chunk(chunk: &Chunk, gain: &[f64], offset: f64, out: PairChunk, not_finite: &mut Vec<usize>) {
     #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx512f") {
+        // SAFETY: this CPU has AVX-512F (checked just above).
+        return unsafe { solve_pair_chunk_avx512(chunk, gain, offset, out, not_finite) };
+    }
+    #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: this CPU has AVX2 (checked just above).
         return unsafe { solve_pair_chunk_avx2(chunk, gain, offset, out, not_finite) };
     }
+    solve_pair_chunk_portable(chunk, gain, offset, out, not_finite)
+}
+
+/// The same code for AVX-512's eight f64 lanes (multiplies and adds apart, as for AVX2: the
+/// same bits on every machine).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn solve_pair_chunk_avx512(
+    chunk: &Chunk,
+    gain: &[f64],
+    offset: f64,
+    out: PairChunk,
+    not_finite: &mut Vec<usize>,
+) {
     solve_pair_chunk_portable(chunk, gain, offset, out, not_finite)
 }
 
@@ -493,23 +514,27 @@ fn solve_pair_chunk_portable(chunk: &Chunk, gain: &[f64], offset: f64, out: Pair
         };
     }
     fixed!(1 2 3 4 5 6 7 8);
+    // Assembled here, then streamed out: the rows are hundreds of megabytes, far past the cache.
+    let (mut v32, mut s32, mut ok) = ([0f32; PIXEL_CHUNK], [0f32; PIXEL_CHUNK], [1u8; PIXEL_CHUNK]);
+    let (v32, s32, ok) = (&mut v32[..len], &mut s32[..len], &mut ok[..len]);
     for i in 0..len {
         y[i] += offset;
-        value[i] = y[i] as f32;
-        variance[i] = s2[i] as f32;
+        v32[i] = y[i] as f32;
+        s32[i] = s2[i] as f32;
     }
-    valid.fill(1);
     let finite = y.iter().fold(true, |all, v| all & v.is_finite());
-    if finite && chunk.all_usable {
-        return;
-    }
-    for i in 0..len {
-        if !chunk.usable[i] {
-            (value[i], variance[i], valid[i]) = (0.0, f32::INFINITY, 0);
-        } else if !y[i].is_finite() {
-            not_finite.push(i);
+    if !(finite && chunk.all_usable) {
+        for i in 0..len {
+            if !chunk.usable[i] {
+                (v32[i], s32[i], ok[i]) = (0.0, f32::INFINITY, 0);
+            } else if !y[i].is_finite() {
+                not_finite.push(i);
+            }
         }
     }
+    streaming_stores::copy_f32(v32, value);
+    streaming_stores::copy_f32(s32, variance);
+    streaming_stores::copy_u8(ok, valid);
 }
 
 struct PixelResult {
