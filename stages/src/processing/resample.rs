@@ -406,7 +406,7 @@ fn fit_lobe(
         let errors = |trial: &highlight::LobeFit| {
             holdout_errors(views, &diagonal, settings_of_pair, sites_of_angle, bin_of, trial, &held_out)
         };
-        let ((binned, with_ggx), (_, with_measured)) = (errors(&ggx), errors(&measured));
+        let ((binned, with_ggx), (_, with_measured)) = rayon::join(|| errors(&ggx), || errors(&measured));
         choice.holdout_binned = binned;
         choice.holdout_lobe = with_ggx;
         choice.holdout_measured_distribution = with_measured;
@@ -417,8 +417,14 @@ fn fit_lobe(
         }
         measured_distribution = m < g;
     }
-    let Some((ggx, measured)) = train(&|_| true) else { return choice };
-    let fitted = if measured_distribution { measured } else { ggx };
+    // On all pixels only the lobe that was chosen is fitted.
+    let (sites, samples) = lobe_samples(views, &diagonal, settings_of_pair, sites_of_angle, &|_| true);
+    let Some(ggx) = highlight::fit(&sites, &samples, diagonal.len()) else { return choice };
+    let fitted = if measured_distribution {
+        highlight::with_measured_distribution(&sites, &samples, diagonal.len(), &ggx)
+    } else {
+        ggx
+    };
     choice.fit_evaluations += fitted.evaluations;
     choice.explained =
         (fitted.objective_without_lobe > 0.0).then(|| 1.0 - fitted.objective / fitted.objective_without_lobe);
