@@ -8,21 +8,16 @@
 
 /// `dst.copy_from_slice(src)`, streamed.
 pub fn copy_f32(src: &[f32], dst: &mut [f32]) {
-    assert_eq!(src.len(), dst.len(), "streaming copy of unequal lengths");
     #[cfg(target_arch = "x86_64")]
     {
-        use std::arch::x86_64::{_mm_loadu_ps, _mm_stream_ps};
-        const LANES: usize = 4;
-        let head = dst.as_ptr().align_offset(16).min(dst.len());
-        let body = (dst.len() - head) / LANES * LANES;
-        dst[..head].copy_from_slice(&src[..head]);
-        for k in (head..head + body).step_by(LANES) {
-            // SAFETY: k + LANES ≤ head + body ≤ len for both slices (equal lengths), and
-            // dst + k is 16-byte aligned (head aligns it; LANES f32 are 16 bytes). SSE is part
-            // of x86-64.
-            unsafe { _mm_stream_ps(dst.as_mut_ptr().add(k), _mm_loadu_ps(src.as_ptr().add(k))) };
+        /// SAFETY (caller): 4 floats readable at `src`, writable at `dst`, `dst` 16-byte aligned.
+        #[inline(always)]
+        unsafe fn store(src: *const f32, dst: *mut f32) {
+            use std::arch::x86_64::{_mm_loadu_ps, _mm_stream_ps};
+            // SAFETY: as the caller promises; SSE is part of x86-64.
+            unsafe { _mm_stream_ps(dst, _mm_loadu_ps(src)) }
         }
-        dst[head + body..].copy_from_slice(&src[head + body..]);
+        streamed(src, dst, store);
     }
     #[cfg(not(target_arch = "x86_64"))]
     dst.copy_from_slice(src);
@@ -30,26 +25,37 @@ pub fn copy_f32(src: &[f32], dst: &mut [f32]) {
 
 /// `dst.copy_from_slice(src)` for bytes, streamed.
 pub fn copy_u8(src: &[u8], dst: &mut [u8]) {
-    assert_eq!(src.len(), dst.len(), "streaming copy of unequal lengths");
     #[cfg(target_arch = "x86_64")]
     {
-        use std::arch::x86_64::{__m128i, _mm_loadu_si128, _mm_stream_si128};
-        const LANES: usize = 16;
-        let head = dst.as_ptr().align_offset(16).min(dst.len());
-        let body = (dst.len() - head) / LANES * LANES;
-        dst[..head].copy_from_slice(&src[..head]);
-        for k in (head..head + body).step_by(LANES) {
-            // SAFETY: as in `copy_f32`: in bounds, and dst + k is 16-byte aligned. Unaligned loads
-            // of 16 bytes from `src` are allowed.
-            unsafe {
-                let v = _mm_loadu_si128(src.as_ptr().add(k) as *const __m128i);
-                _mm_stream_si128(dst.as_mut_ptr().add(k) as *mut __m128i, v);
-            }
+        /// SAFETY (caller): 16 bytes readable at `src`, writable at `dst`, `dst` 16-byte aligned.
+        #[inline(always)]
+        unsafe fn store(src: *const u8, dst: *mut u8) {
+            use std::arch::x86_64::{__m128i, _mm_loadu_si128, _mm_stream_si128};
+            // SAFETY: as the caller promises (unaligned loads are allowed); SSE2 is part of x86-64.
+            unsafe { _mm_stream_si128(dst as *mut __m128i, _mm_loadu_si128(src as *const __m128i)) }
         }
-        dst[head + body..].copy_from_slice(&src[head + body..]);
+        streamed(src, dst, store);
     }
     #[cfg(not(target_arch = "x86_64"))]
     dst.copy_from_slice(src);
+}
+
+/// Copies the unaligned ends plainly and the 16-byte-aligned middle with `store`, which writes
+/// one 16-byte vector of `T`.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)] // so that `store`, a constant at each call, is inlined into the loop
+fn streamed<T: Copy>(src: &[T], dst: &mut [T], store: unsafe fn(*const T, *mut T)) {
+    assert_eq!(src.len(), dst.len(), "streaming copy of unequal lengths");
+    let lanes = 16 / std::mem::size_of::<T>();
+    let head = dst.as_ptr().align_offset(16).min(dst.len());
+    let body = (dst.len() - head) / lanes * lanes;
+    dst[..head].copy_from_slice(&src[..head]);
+    for k in (head..head + body).step_by(lanes) {
+        // SAFETY: k + lanes ≤ head + body ≤ len of both slices (equal lengths), and dst + k is
+        // 16-byte aligned (`head` aligns it, and `lanes` elements are 16 bytes).
+        unsafe { store(src.as_ptr().add(k), dst.as_mut_ptr().add(k)) };
+    }
+    dst[head + body..].copy_from_slice(&src[head + body..]);
 }
 
 /// Orders this thread's streaming stores before everything it does after (x86-64 `sfence`).
