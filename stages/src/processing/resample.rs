@@ -392,17 +392,19 @@ fn fit_lobe(
     let width = views.info.setup.width;
     let held_out = |pixel: u32| (pixel as usize % width + pixel as usize / width) % 2 == 1;
     let mut choice = LobeChoice::default();
-    // (GGX fit, measured-distribution fit) on the pixels `keep` accepts.
-    let train = |keep: &dyn Fn(u32) -> bool| {
+    // The GGX fit on the pixels `keep` accepts and, if asked, the measured-distribution fit
+    // from it.
+    let train = |keep: &dyn Fn(u32) -> bool, with_measured: bool| {
         let (sites, samples) = lobe_samples(views, &diagonal, settings_of_pair, sites_of_angle, keep);
         highlight::fit(&sites, &samples, diagonal.len()).map(|ggx| {
-            let measured = highlight::with_measured_distribution(&sites, &samples, diagonal.len(), &ggx);
+            let measured =
+                with_measured.then(|| highlight::with_measured_distribution(&sites, &samples, diagonal.len(), &ggx));
             (ggx, measured)
         })
     };
     let mut measured_distribution = true;
     if params.highlight == HighlightMode::Auto {
-        let Some((ggx, measured)) = train(&|p| !held_out(p)) else { return choice };
+        let Some((ggx, Some(measured))) = train(&|p| !held_out(p), true) else { return choice };
         let errors = |trial: &highlight::LobeFit| {
             holdout_errors(views, &diagonal, settings_of_pair, sites_of_angle, bin_of, trial, &held_out)
         };
@@ -418,13 +420,8 @@ fn fit_lobe(
         measured_distribution = m < g;
     }
     // On all pixels only the lobe that was chosen is fitted.
-    let (sites, samples) = lobe_samples(views, &diagonal, settings_of_pair, sites_of_angle, &|_| true);
-    let Some(ggx) = highlight::fit(&sites, &samples, diagonal.len()) else { return choice };
-    let fitted = if measured_distribution {
-        highlight::with_measured_distribution(&sites, &samples, diagonal.len(), &ggx)
-    } else {
-        ggx
-    };
+    let Some((ggx, measured)) = train(&|_| true, measured_distribution) else { return choice };
+    let fitted = measured.unwrap_or(ggx);
     choice.fit_evaluations += fitted.evaluations;
     choice.explained =
         (fitted.objective_without_lobe > 0.0).then(|| 1.0 - fitted.objective / fitted.objective_without_lobe);

@@ -78,8 +78,8 @@ pub fn render_fused(
     let mut images: Vec<Image> = assignments.iter().map(|_| blank()).collect();
     // Each row is written in place by the thread that renders it: no row buffers to copy.
     let mut rows: Vec<RowOut> = (0..settings.height).map(|_| RowOut::default()).collect();
+    let width = settings.width.max(1);
     for image in &mut images {
-        let width = settings.width.max(1);
         let parts = image.radiance.chunks_mut(width).zip(image.variance.chunks_mut(width));
         for ((row, (radiance, variance)), surface) in rows.iter_mut().zip(parts).zip(image.surface.chunks_mut(width)) {
             row.estimates.push((radiance, variance));
@@ -150,9 +150,8 @@ impl AngularClasses {
     }
 }
 
-/// One row of every image: per assignment, each pixel's (mean, variance of the mean).
-/// One row of every assignment's image, borrowed from the images: estimates per assignment,
-/// and the surface each pixel centre sees (the same in every image).
+/// One row of every assignment's image, borrowed from the images: per assignment, each pixel's
+/// (mean, variance of the mean); and the surface each pixel centre sees (the same in every image).
 #[derive(Default)]
 struct RowOut<'i> {
     estimates: Vec<(&'i mut [Radiance], &'i mut [Radiance])>,
