@@ -11,8 +11,6 @@ use common::{
 use std::path::Path;
 use std::time::{Duration, SystemTime};
 
-const CHAIN: &str = NUMBER_CHAIN;
-
 fn set_mtime(path: &Path, mtime: SystemTime) {
     std::fs::File::options().write(true).open(path).unwrap().set_modified(mtime).unwrap();
 }
@@ -86,7 +84,7 @@ fn a_rewrite_that_restores_size_and_mtime_is_seen() {
 #[test]
 fn a_flipped_byte_in_a_cached_result_is_healed_by_run() {
     let ws = Workspace::new();
-    ws.write("p.toml", CHAIN);
+    ws.write("p.toml", NUMBER_CHAIN);
     ws.ok(&["run", "p.toml"]);
     let object = ws.object_of("p.toml", "total");
     let good = std::fs::read(&object).unwrap();
@@ -106,7 +104,7 @@ fn a_flipped_byte_in_a_cached_result_is_healed_by_run() {
 #[test]
 fn a_write_never_reuses_an_unverified_object() {
     let ws = Workspace::new();
-    ws.write("p.toml", CHAIN);
+    ws.write("p.toml", NUMBER_CHAIN);
     ws.ok(&["run", "p.toml"]);
     let object = ws.object_of("p.toml", "start");
     let good = std::fs::read(&object).unwrap();
@@ -120,7 +118,7 @@ fn a_write_never_reuses_an_unverified_object() {
 #[test]
 fn check_finds_a_stale_result_and_force_replaces_it() {
     let ws = Workspace::new();
-    ws.write("p.toml", CHAIN);
+    ws.write("p.toml", NUMBER_CHAIN);
     ws.ok(&["run", "p.toml"]);
     let clean = ws.run(&["check", "p.toml"]);
     assert!(clean.status.success(), "{}", stderr(&clean));
@@ -170,7 +168,7 @@ fn force_and_recapture_are_refused_for_the_other_kind_of_stage() {
 #[test]
 fn gc_and_fsck_skip_damaged_records_and_repair_heals() {
     let ws = Workspace::new();
-    ws.write("p.toml", CHAIN);
+    ws.write("p.toml", NUMBER_CHAIN);
     ws.write("s.toml", "[stage.reading]\nkind = \"probe\"\nsensor = \"s.txt\"\n");
     ws.write("s.txt", "5");
     ws.ok(&["run", "p.toml"]);
@@ -229,7 +227,7 @@ fn a_read_only_store_that_is_fully_cached_runs() {
         return;
     }
     let ws = Workspace::new();
-    ws.write("p.toml", CHAIN);
+    ws.write("p.toml", NUMBER_CHAIN);
     ws.ok(&["run", "p.toml"]);
     let status = std::process::Command::new("chmod").args(["-R", "a+rX,go-w"]).arg(ws.path()).status().unwrap();
     assert!(status.success());
