@@ -27,26 +27,34 @@ fn rounds_choose_new_angles_join_them_and_rerun_from_the_store() {
     assert_eq!(metric(&first, "plan1", "angles_chosen"), 4.0);
     assert!(first["plan1"]["metrics"].get("predicted_rel_rmse_before").is_none());
     let mut chosen = 0.0;
-    for r in 2..=4 {
+    for r in 2..=7 {
         let plan = format!("plan{r}");
         let before = metric(&first, &plan, "predicted_rel_rmse_before");
         if metric(&first, &plan, "angles_chosen") == 0.0 {
-            // A round may find the target already met (at 32² the fourth does: 13 angles in all,
-            // as at 128²), and then it must say so rather than choose.
+            // A round may find the target already met, and then it must say so rather than choose.
             assert!(r > 2, "{plan} chose nothing: {}", first[&plan]);
-            assert!(before <= 0.004 && metric(&first, &plan, "stopped") == 1.0, "{plan}: {}", first[&plan]);
+            assert!(before <= 0.0019 && metric(&first, &plan, "stopped") == 1.0, "{plan}: {}", first[&plan]);
             continue;
         }
         let after = metric(&first, &plan, "predicted_rel_rmse_after");
-        assert!(after < before, "{plan}: predicted error {before} → {after} did not fall");
+        // While bins are empty the interpolation dominates and every round lowers the
+        // prediction; later a newly filled bin brings its own noise (measured at 32²: 0.00415 →
+        // 0.00419 in round 6, 0.0122 → 0.0051 in round 2).
+        if r <= 4 {
+            assert!(after < before, "{plan}: predicted error {before} → {after} did not fall");
+        }
         assert_eq!(metric(&first, &format!("sparse{r}"), "angles"), metric(&first, &plan, "angles_chosen"));
         chosen += metric(&first, &plan, "angles_chosen");
     }
-    assert!(chosen >= 8.0, "rounds 2–4 chose {chosen} angles");
+    assert!(chosen >= 20.0, "rounds 2–7 chose {chosen} angles");
+    let (start, end) =
+        (metric(&first, "plan2", "predicted_rel_rmse_before"), metric(&first, "plan7", "predicted_rel_rmse_after"));
+    assert!(end < 0.5 * start, "six rounds took the prediction from {start} only to {end}");
     // Every round's angles reach the reconstruction, none twice (concat_samples refuses repeats).
-    assert_eq!(metric(&first, "joined4", "angles"), 4.0 + chosen);
+    assert_eq!(metric(&first, "joined7", "angles"), 4.0 + chosen);
     let speedup = metric(&first, "reconstructed", "acquisition_speedup");
-    // Measured 17.7–24× at 128² (README "Choosing the angles"): one dense angle, 13–16 sparse.
+    // Measured 15.2× at 32² and 16.05× at 128² (README "Choosing the angles"): one dense angle,
+    // 28 sparse, in 7 rounds (each a capture session of its own).
     assert!(speedup > 15.0, "speed-up {speedup} against a 31-angle dense capture");
     let again = run(&ws, &[]);
     assert_eq!(again["summary"]["ran"], 0, "a rerun must re-acquire and recompute nothing: {}", again["summary"]);
@@ -127,4 +135,18 @@ fn a_replayed_dense_dataset_drives_the_choice_of_angles() {
     let (angles, pairs) = (metric(&e, "sparse1", "angles"), metric(&e, "sparse1", "pairs"));
     assert_eq!((angles, pairs), (3.0, 3.0), "the replay plays the 3 chosen angles × 3 selected pairs");
     assert!(metric(&e, "sparse1", "frames") > 0.0);
+}
+
+#[test]
+fn a_basis_without_theta_d_bins_is_refused_naming_what_to_change() {
+    // The basis models the noise of the table's θ_d bins; with `theta_d_bins = 0` there are none,
+    // so the input would be ignored: an error, not silence.
+    let ws = Workspace::new();
+    let mut args = active_job_args("store");
+    args.extend(["--only", "plan1", "--set", "plan1.theta_d_bins=0"].map(String::from));
+    let out =
+        std::process::Command::new(env!("CARGO_BIN_EXE_pipeline")).args(&args).current_dir(ws.path()).output().unwrap();
+    assert!(!out.status.success(), "a basis with theta_d_bins = 0 was accepted");
+    let text = stderr(&out);
+    assert!(text.contains("theta_d_bins") && text.contains("basis") && text.contains("plan1"), "{text}");
 }

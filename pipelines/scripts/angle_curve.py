@@ -6,12 +6,14 @@ angles, either chosen round by round (4 per round) or on a uniform grid over 0�
 angles. Every pipeline shares its dense, Spectralon, PCA and selection stages (and the active
 ones their earlier rounds) through the store, so each point adds only what it measures.
 
-    pipelines/scripts/angle_curve.py [--materials a,b] [--rounds 2,3,4,5] [--store DIR]
+    pipelines/scripts/angle_curve.py [--materials a,b] [--rounds 4,5,6,7] [--store DIR] [--no-noise]
 
 prints a Markdown table: sparse angles, acquisition hours, speed-up against a 31-angle dense
 capture (its hours estimated from the dense angle's), and the truth errors of the final BRRDF
 (`brrdf`: off the highlight, and over every bin) and of the reconstruction. `--write-pipeline`
-writes pipelines/active.toml (4 rounds, fluorescent yellow) from the same template.
+writes pipelines/active.toml (7 rounds, fluorescent yellow) from the same template. The plans
+get the PCA basis (`--no-noise`: not), so they model the reconstruction's noise in the table's
+bins and put second slices where it pays once every bin holds one.
 """
 
 import argparse
@@ -25,8 +27,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
 
 HEADER = """# Active acquisition (README "Choosing the angles"): one dense angle, then rounds that choose
 # where to measure the selected pairs next from what has been measured so far, and stop when the
-# predicted interpolation error across angles meets the target. Every round is cached: a rerun
-# re-acquires nothing. Written by pipelines/scripts/angle_curve.py --write-pipeline.
+# predicted error of the BRRDF's θ_d bins (interpolation across angles, and with the basis the
+# reconstruction's noise) meets the target. Every round is cached: a rerun re-acquires nothing.
+# Written by pipelines/scripts/angle_curve.py --write-pipeline.
 
 [pipeline]
 name = "active"
@@ -108,7 +111,7 @@ inputs = {{ radiance = "{name}_merged", reference = "spectralon_merged" }}
 PLAN = """
 [stage.plan{r}]
 kind = "choose_angles"
-inputs = {{ dense = "calibrated", pairs = "select"{measured} }}
+inputs = {{ dense = "calibrated", pairs = "select"{measured}{basis} }}
 {settings}
 """
 
@@ -129,7 +132,8 @@ highlight = "auto"
 """
 
 
-PLAN_SETTINGS = {"range_deg": "[0.0, 150.0]", "per_round": "4", "target_rel_rmse": "0.004"}
+PLAN_BASIS = [', basis = "basis"']
+PLAN_SETTINGS = {"range_deg": "[0.0, 150.0]", "per_round": "4", "min_gap_deg": "2.5", "target_rel_rmse": "0.0019"}
 
 
 def active(material, rounds):
@@ -137,7 +141,7 @@ def active(material, rounds):
     for r in range(1, rounds + 1):
         measured = "" if r == 1 else ', measured = "%s"' % ("sparse1_calibrated" if r == 2 else "joined%d" % (r - 1))
         settings = "\n".join("%s = %s" % kv for kv in PLAN_SETTINGS.items())
-        text += PLAN.format(r=r, measured=measured, settings=settings)
+        text += PLAN.format(r=r, measured=measured, settings=settings, basis=PLAN_BASIS[0])
         text += SPARSE.format(
             name="sparse%d" % r, material=material, seed=r + 2, angles_input=', angles = "plan%d"' % r, angles_param=""
         )
@@ -202,11 +206,17 @@ def run(binary, store, text, directory, name):
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--materials", default="fluorescent_yellow,white_paper,speckled")
-    parser.add_argument("--rounds", default="2,3,4,5,6")
+    parser.add_argument("--rounds", default="4,5,6,7")
     parser.add_argument("--store", default=os.path.join(ROOT, "target", "angle_curve_store"))
     parser.add_argument("--binary", default=os.path.join(ROOT, "target", "release", "pipeline"))
     parser.add_argument("--write-pipeline", action="store_true")
     parser.add_argument("--plan", default="", help="choose_angles parameters, e.g. 'highlight_deg = 20.0; per_round = 2'")
+    parser.add_argument(
+        "--noise",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="give the plans the basis, so they model the bins' reconstruction noise (--no-noise: the interpolation alone)",
+    )
     parser.add_argument("--fixed", action=argparse.BooleanOptionalAction, default=True, help="also the fixed grids")
     parser.add_argument(
         "--bin-centres", action="store_true", help="also one angle per θ_d bin of 32, at its centre, in one session"
@@ -215,9 +225,11 @@ def main():
     for setting in filter(None, (p.strip() for p in args.plan.split(";"))):
         key, value = (x.strip() for x in setting.split("=", 1))
         PLAN_SETTINGS[key] = value
+    if not args.noise:
+        PLAN_BASIS[0] = ""
     if args.write_pipeline:
         with open(os.path.join(ROOT, "pipelines", "active.toml"), "w") as f:
-            f.write(active("fluorescent_yellow", 4))
+            f.write(active("fluorescent_yellow", 7))
         return
     if not os.path.exists(args.binary):
         sys.exit("build the CLI first: cargo build --release")

@@ -197,7 +197,10 @@ pub fn main_job_args(store: &str, extra: &[&str]) -> Vec<String> {
 pub fn active_job_args(store: &str) -> Vec<String> {
     let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/active.toml");
     let mut args: Vec<String> = ["run", file.to_str().unwrap(), "--json", "--store", store].map(String::from).to_vec();
-    for stage in ["dense", "spectralon", "sparse1", "sparse2", "sparse3", "sparse4"] {
+    // Every capture of the file, however many rounds it has.
+    let pipeline: toml::Table = std::fs::read_to_string(&file).unwrap().parse().unwrap();
+    let stages = pipeline["stage"].as_table().unwrap();
+    for (stage, _) in stages.iter().filter(|(_, s)| s["kind"].as_str() == Some("capture")) {
         args.extend(["--set".into(), format!("{stage}.width=32"), "--set".into(), format!("{stage}.height=32")]);
     }
     args

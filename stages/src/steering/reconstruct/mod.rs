@@ -22,7 +22,7 @@
 mod accounting;
 mod assembly;
 mod evaluation;
-mod inputs;
+pub(crate) mod inputs;
 mod solver;
 #[cfg(test)]
 mod tests;

@@ -21,22 +21,39 @@
 //!   chosen; stop at `per_round` angles, when the prediction meets `target_rel_rmse`, or when
 //!   every gap is narrower than twice `min_gap_deg`.
 //! * **Bins, not a continuum.** The BRRDF table holds θ_d in `theta_d_bins` bins (resample's
-//!   `bins`), 180°/bins of α each, and interpolates only across bins no slice fell in. So a gap
-//!   whose bins all hold a measured slice contributes nothing, and a gap is split only at a step
-//!   in a bin neither end holds (the one nearest its midpoint): halving a gap inside one bin
-//!   refines nothing the table stores. Without this, the choice could put two angles in one bin
-//!   where the curvature was high while bins elsewhere stayed empty.
+//!   `bins`) and interpolates only across bins no slice fell in. So a gap whose bins all hold a
+//!   measured slice contributes nothing, and a gap is split only at a step in a bin neither end
+//!   holds (the one nearest its midpoint): halving a gap inside one bin refines nothing the table
+//!   stores.
+//! * **Where a slice lands.** With the camera and lamp at a finite distance a pixel's θ_d is not
+//!   α/2 (on the main rig 0.7° above it at α = 0, 1° at 150°). From the rig's geometry
+//!   (`Coverage`) each candidate has the bin its slice mostly falls in, the part that falls there
+//!   and where in the bin it lies; a split takes a step whose slice lies whole (90 %) in one bin,
+//!   within 0.3 of a bin of its centre, if one qualifies. A slice astride two bins gives each
+//!   fewer pixels, off its centre, where the table compares it.
+//! * **Weighed as the truth metrics weigh.** Errors are weighed by (cos θ_i cos θ_o)², as the
+//!   BRRDF's truth metrics weigh them (as light reaches the camera), and a stretch of angles by
+//!   the rig's coverage there times the measured slices' weighted energy per covered cell. Wide
+//!   angles reach fewer cells and grazing ones: at 150° a slice weighs a few hundred times less
+//!   than at 20°.
+//! * **The measured bins' own noise** (with the optional `basis` input, `noise.rs`). Each slice's
+//!   reconstructed noise in one bin of the table, (G∘G)·σ² of Eq. 8 relative to the level, adds
+//!   Σρ/n² per bin holding n slices. Once no gap can take an angle, a second slice goes into the
+//!   bin where it lowers the prediction most, and the plan stops when none does.
 //! * **Before the data can say.** With fewer than three slices, or none with neighbours on both
 //!   sides, nothing estimates the curvature: angles are then chosen farthest from every measured
-//!   one (range ends first), and `angles.json` says so.
+//!   one (range ends first: at a range end, the step in its bin that reaches most cells whole, so
+//!   2.5° rather than 0°, whose slice is one strip of φ_d), and `angles.json` says so.
 //!
 //! Only the pairs that every angle measures (`pairs`, e.g. from `select_pairs`) are compared, and
 //! cells within `highlight_deg` (20°) of the specular direction are left out: resample's fitted
-//! highlight lobe represents them, not the interpolation. A gap's error weighs by the share of
-//! (θ_h, φ_d) cells the angles in it reach (from the rig's geometry: 0.9 near α = 0, 0.15 at
-//! 150°, where the limb stops θ_h at 90° − θ_d), as the BRRDF's error sums over its cells. A sequence of rounds (choose → capture
+//! highlight lobe represents them, not the interpolation. A sequence of rounds (choose → capture
 //! → merge → calibrate → choose …, joined by `concat_samples`) is an ordinary DAG: every step is
 //! cached, and a rerun re-acquires nothing.
+
+mod noise;
+
+pub use noise::{Propagation, SliceNoise};
 
 use crate::acquisition::capture::PairList;
 use crate::acquisition::geometry::Setup;
@@ -44,6 +61,8 @@ use crate::acquisition::spectra::Pair;
 use crate::processing::binning::Parameterization;
 use crate::schema::angles::{AnglePlan, AngleStep};
 use crate::schema::calibration::CalibrationInfo;
+use crate::steering::reconstruct::inputs::Basis;
+use noise::BinNoise;
 use serde::{Deserialize, Serialize};
 use stage_api::{Artifact, Context, Inputs, Outputs, ParamError, Params, Port, StageError, StageKind};
 
@@ -126,34 +145,49 @@ impl Params for ChooseAnglesParams {
 }
 
 /// One measured angle's slice: per pair × cell, the mean value, the variance of that mean, and
-/// the pixels it averages.
+/// the pixels it averages; per cell, the weight the BRRDF's truth metrics give it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Slice {
     pub angle_deg: f64,
     pub mean: Vec<f64>,
     pub variance: Vec<f64>,
     pub pixels: Vec<u32>,
+    /// Per cell (not per pair): the mean (cos θ_i cos θ_o)² of its pixels. The BRRDF's errors
+    /// are weighed so, as light reaches the camera; grazing cells, where wide angles put most
+    /// of their pixels, count for little.
+    pub weight: Vec<f64>,
 }
 
 impl Slice {
     fn usable(&self, c: usize) -> bool {
         self.pixels[c] >= MIN_PIXELS && self.mean[c].is_finite() && self.variance[c].is_finite()
     }
+
+    /// Σ weight·mean² over the usable cells: how much this slice's θ_d weighs in the BRRDF's error.
+    fn energy(&self) -> f64 {
+        (0..self.mean.len())
+            .filter(|&c| self.usable(c))
+            .map(|c| self.weight[c % CELLS] * self.mean[c] * self.mean[c])
+            .sum()
+    }
 }
 
 /// The squared difference d = Σ weight·y over the cells all `slices` share, less the noise
 /// variance the weights give, relative to the cells' mean squared level — relative RMSE² as the
-/// BRRDF's truth metrics define it (bright cells weigh more): (bias², shared cells).
+/// BRRDF's truth metrics define it (bright cells weigh more, and each cell by its
+/// (cos θ_i cos θ_o)²): (bias², shared cells).
 fn relative_bias_squared(slices: &[&Slice], weights: &[f64]) -> (f64, usize) {
     let (mut excess, mut level, mut cells) = (0.0, 0.0, 0);
+    let count = slices.len() as f64;
     for c in 0..slices[0].mean.len() {
         if !slices.iter().all(|s| s.usable(c)) {
             continue;
         }
+        let cell_weight = slices.iter().map(|s| s.weight[c % CELLS]).sum::<f64>() / count;
         let d: f64 = slices.iter().zip(weights).map(|(s, w)| w * s.mean[c]).sum();
         let noise: f64 = slices.iter().zip(weights).map(|(s, w)| w * w * s.variance[c]).sum();
-        excess += d * d - noise;
-        level += slices.iter().map(|s| s.mean[c] * s.mean[c]).sum::<f64>() / slices.len() as f64;
+        excess += cell_weight * (d * d - noise);
+        level += cell_weight * slices.iter().map(|s| s.mean[c] * s.mean[c]).sum::<f64>() / count;
         cells += 1;
     }
     if cells == 0 || level <= 0.0 {
@@ -203,7 +237,8 @@ enum GapKind {
     Beyond { slope: f64, curvature: f64, end_is_low: bool },
 }
 
-/// The θ_d bin (of `bins` over 0–90°) of the slice a turntable angle measures, θ_d = α/2.
+/// The θ_d bin (of `bins` over 0–90°) of a slice at θ_d = α/2 (the nominal bin; `Coverage`
+/// knows where the rig's slices land).
 fn theta_d_bin(angle_deg: f64, bins: usize) -> usize {
     ((angle_deg * bins as f64 / 180.0).floor().max(0.0) as usize).min(bins.saturating_sub(1))
 }
@@ -216,11 +251,11 @@ impl Gap {
     /// True when the table interpolates nowhere across this gap: with θ_d bins, every bin it
     /// spans holds a measured slice (a gap between measured angles in the same or adjacent
     /// bins; a stretch beyond the outermost angle within that angle's bin).
-    fn covered(&self, bins: usize) -> bool {
-        if bins == 0 {
+    fn covered(&self, coverage: &Coverage) -> bool {
+        if coverage.bins == 0 {
             return false;
         }
-        let (from, to) = (theta_d_bin(self.from, bins), theta_d_bin(self.to, bins));
+        let (from, to) = (coverage.bin_of(self.from), coverage.bin_of(self.to));
         match self.kind {
             GapKind::Between { .. } => to <= from + 1,
             GapKind::Beyond { .. } => to == from,
@@ -236,32 +271,63 @@ impl Gap {
     }
 }
 
-/// The share of the (θ_h, φ_d) cells each candidate angle reaches (on the turntable's step from
-/// the range's low end): a gap's error weighs in the BRRDF's error by the cells it spans.
+/// Per candidate angle (on the turntable's step from the range's low end): the share of the
+/// (θ_h, φ_d) cells it reaches, as a gap's error weighs in the BRRDF's error by the cells it
+/// spans; and the θ_d bin its slice lands in.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Coverage {
     pub low_deg: f64,
     pub step_deg: f64,
     pub share: Vec<f64>,
+    /// `theta_d_bins` (0: none).
+    pub bins: usize,
+    /// The θ_d bin holding most of each candidate's slice. With the camera and lamp at a finite
+    /// distance a pixel's θ_d is not α/2: on the main rig it is 0.7° above at α = 0 and 1° above
+    /// at 150°, where that is a third of a bin, so the slice at 95° lands in the bin of 97.5°
+    /// and the one at 150° past the last bin α/2 would give.
+    pub home: Vec<usize>,
+    /// The part of each candidate's slice (weighted as `home`) inside its home bin. A slice
+    /// astride two bins gives each fewer pixels, away from its centre.
+    pub purity: Vec<f64>,
+    /// Where in its home bin each candidate's slice lies: the weighted mean θ_d of its pixels
+    /// there less the bin's centre, in bins. The table compares a bin at its centre, so a slice
+    /// off it carries the slope across the bin.
+    pub offset: Vec<f64>,
 }
 
 impl Coverage {
-    /// Every angle reaches every cell (for models without geometry).
+    /// Every angle reaches every cell, and its slice lies at θ_d = α/2 (for models without
+    /// geometry).
     pub fn uniform(params: &ChooseAnglesParams) -> Coverage {
         let n = ((params.range_deg[1] - params.range_deg[0]) / params.step_deg).floor() as usize + 1;
-        Coverage { low_deg: params.range_deg[0], step_deg: params.step_deg, share: vec![1.0; n] }
+        let bins = params.theta_d_bins;
+        let home = (0..n).map(|i| theta_d_bin(params.range_deg[0] + i as f64 * params.step_deg, bins)).collect();
+        Coverage {
+            low_deg: params.range_deg[0],
+            step_deg: params.step_deg,
+            share: vec![1.0; n],
+            bins,
+            home,
+            purity: vec![1.0; n],
+            offset: vec![0.0; n],
+        }
     }
 
     /// From the rig's geometry: the cells outside the highlight that at least `MIN_PIXELS` of
-    /// the sphere's pixels (sampled on a grid of at most 64 a side) reach at each candidate.
+    /// the sphere's pixels (sampled on a grid of at most 64 a side) reach at each candidate, and
+    /// the θ_d bin that holds the largest (cos θ_i cos θ_o)²-weighted part of those pixels.
     pub fn of_rig(setup: &Setup, params: &ChooseAnglesParams) -> Coverage {
         let mut coverage = Coverage::uniform(params);
         let stride = (setup.width.max(setup.height) / 64).max(1);
         let highlight = (params.highlight_deg / 90.0).sqrt();
         let scale = (stride * stride) as u32;
-        for (i, share) in coverage.share.iter_mut().enumerate() {
+        let bins = params.theta_d_bins;
+        let candidates = coverage.share.iter_mut().zip(coverage.home.iter_mut()).zip(coverage.purity.iter_mut());
+        for (i, (((share, home), purity), offset)) in candidates.zip(coverage.offset.iter_mut()).enumerate() {
             let angle = params.range_deg[0] + i as f64 * params.step_deg;
             let mut pixels = vec![0u32; CELLS];
+            let mut in_bin = vec![0.0f64; bins];
+            let mut theta_d_sum = vec![0.0f64; bins];
             for v in (0..setup.height).step_by(stride) {
                 for u in (0..setup.width).step_by(stride) {
                     let Some(sample) = setup.pixel(u, v, angle) else { continue };
@@ -271,8 +337,20 @@ impl Coverage {
                     let c = Parameterization::Rusinkiewicz.coordinates(sample.wi, sample.wo);
                     if let Some(cell) = cell_of(c, highlight) {
                         pixels[cell] += scale;
+                        if bins > 0 {
+                            let b = ((c[1] * bins as f64) as usize).min(bins - 1);
+                            let w = (sample.wi[2] * sample.wo[2]).powi(2);
+                            in_bin[b] += w;
+                            theta_d_sum[b] += w * (c[1] * bins as f64 - (b as f64 + 0.5));
+                        }
                     }
                 }
+            }
+            if let Some((b, w)) = in_bin.iter().enumerate().filter(|(_, w)| **w > 0.0).max_by(|x, y| x.1.total_cmp(y.1))
+            {
+                *home = b;
+                *purity = w / in_bin.iter().sum::<f64>();
+                *offset = theta_d_sum[b] / w;
             }
             // The cells wholly or partly outside the highlight.
             let first_row = (highlight * THETA_H_CELLS as f64).floor() as usize;
@@ -280,23 +358,129 @@ impl Coverage {
             let reached = pixels.iter().filter(|&&n| n >= MIN_PIXELS).count();
             *share = reached as f64 / all as f64;
         }
-        // At α = 0, θ_d = 0 and φ_d is undefined: that slice stands for every φ_d (its one strip
-        // of φ_d cells is an artefact of the coordinates), so it counts as the next candidate's.
-        if coverage.low_deg == 0.0 && coverage.share.len() > 1 {
-            coverage.share[0] = coverage.share[1];
-        }
+        // At α = 0, θ_d = 0 and φ_d is undefined: the slice falls on one strip of φ_d, and the
+        // table takes it for no more (measured: it filled 5 % of its bin's weight, 2.5° fills all).
         coverage
     }
 
-    /// The mean share over [from, to] (the candidates in it, and its ends).
-    fn mean_over(&self, from: f64, to: f64) -> f64 {
-        let at = |a: f64| {
-            let i = ((a - self.low_deg) / self.step_deg).round().max(0.0) as usize;
-            self.share[i.min(self.share.len() - 1)]
+    /// This coverage for a table of `bins` θ_d bins: itself if it was computed for them, else
+    /// with the slices placed at θ_d = α/2.
+    fn for_bins(&self, bins: usize) -> Coverage {
+        if bins == self.bins {
+            return self.clone();
+        }
+        let n = self.share.len();
+        let home = (0..n).map(|i| theta_d_bin(self.low_deg + i as f64 * self.step_deg, bins)).collect();
+        Coverage { bins, home, purity: vec![1.0; n], offset: vec![0.0; n], ..self.clone() }
+    }
+
+    /// The candidate nearest `angle_deg`.
+    fn index(&self, angle_deg: f64) -> usize {
+        let i = ((angle_deg - self.low_deg) / self.step_deg).round().max(0.0) as usize;
+        i.min(self.share.len() - 1)
+    }
+
+    /// The share at the candidate nearest `angle_deg`.
+    fn at(&self, angle_deg: f64) -> f64 {
+        self.share[self.index(angle_deg)]
+    }
+
+    fn purity_at(&self, angle_deg: f64) -> f64 {
+        self.purity[self.index(angle_deg)]
+    }
+
+    fn offset_at(&self, angle_deg: f64) -> f64 {
+        self.offset[self.index(angle_deg)]
+    }
+
+    /// The θ_d bin a slice at `angle_deg` lands in: the nearest candidate's, or α/2's outside
+    /// the candidates.
+    fn bin_of(&self, angle_deg: f64) -> usize {
+        let last = self.low_deg + (self.share.len() - 1) as f64 * self.step_deg;
+        if angle_deg < self.low_deg - 0.5 * self.step_deg || angle_deg > last + 0.5 * self.step_deg {
+            return theta_d_bin(angle_deg, self.bins);
+        }
+        self.home[self.index(angle_deg)]
+    }
+
+    /// Instead of `angle`: of the candidates whose slices land in its bin and lie `min_gap_deg`
+    /// from every angle `taken`, the one reaching most cells whole (share × purity), the nearest
+    /// `angle` among equals — at a range end, 2.5° rather than 0°, whose slice is one strip.
+    fn best_in_bin(&self, angle: f64, taken: &[f64], params: &ChooseAnglesParams) -> f64 {
+        if self.bins == 0 {
+            return angle;
+        }
+        let bin = self.bin_of(angle);
+        (0..self.share.len())
+            .filter(|&i| self.home[i] == bin)
+            .map(|i| (i, self.low_deg + i as f64 * self.step_deg))
+            .filter(|&(_, a)| taken.iter().all(|t| (t - a).abs() >= params.min_gap_deg - 1e-9))
+            .map(|(i, a)| (a, self.share[i] * self.purity[i]))
+            .max_by(|x, y| x.1.total_cmp(&y.1).then((y.0 - angle).abs().total_cmp(&(x.0 - angle).abs())))
+            .map_or(angle, |(a, _)| a)
+    }
+
+    /// The candidate angles whose slices land in bin `b`, and the stretch of the turntable they
+    /// stand for ([first − step/2, last + step/2] within the candidates' range); None if none.
+    fn span_of(&self, b: usize) -> Option<(Vec<f64>, [f64; 2])> {
+        let angles: Vec<f64> = (0..self.share.len())
+            .filter(|&i| self.home[i] == b)
+            .map(|i| self.low_deg + i as f64 * self.step_deg)
+            .collect();
+        let (first, last) = (*angles.first()?, *angles.last()?);
+        let top = self.low_deg + (self.share.len() - 1) as f64 * self.step_deg;
+        let span = [(first - 0.5 * self.step_deg).max(self.low_deg), (last + 0.5 * self.step_deg).min(top)];
+        Some((angles, span))
+    }
+
+    /// The candidates strictly inside (from, to), and its ends.
+    fn points(&self, from: f64, to: f64) -> impl Iterator<Item = f64> + '_ {
+        let inner = (0..self.share.len())
+            .map(|i| self.low_deg + i as f64 * self.step_deg)
+            .filter(move |a| *a > from && *a < to);
+        inner.chain([from, to])
+    }
+}
+
+/// How much each turntable angle weighs in the BRRDF's error: the rig's coverage there times the
+/// measured slices' energy per covered cell (Σ (cos θ_i cos θ_o)²·value², piecewise linear
+/// between measured angles, held beyond the outermost). Wide angles reach fewer cells, and the
+/// cells they reach are grazing: at 150° a slice weighs a few hundred times less than at 20°.
+#[derive(Debug, Clone, PartialEq)]
+pub(super) struct Density {
+    coverage: Coverage,
+    /// (angle, energy per covered share), sorted by angle; empty: 1 everywhere.
+    per_share: Vec<(f64, f64)>,
+}
+
+impl Density {
+    fn new(slices: &[Slice], coverage: &Coverage) -> Density {
+        let per_share: Vec<(f64, f64)> = slices
+            .iter()
+            .map(|s| (s.angle_deg, s.energy() / coverage.at(s.angle_deg).max(1e-3)))
+            .filter(|(_, e)| e.is_finite())
+            .collect();
+        let usable = per_share.iter().any(|(_, e)| *e > 0.0);
+        Density { coverage: coverage.clone(), per_share: if usable { per_share } else { vec![] } }
+    }
+
+    fn at(&self, angle_deg: f64) -> f64 {
+        let e = &self.per_share;
+        let per_share = match e.iter().position(|(a, _)| *a >= angle_deg) {
+            _ if e.is_empty() => 1.0,
+            Some(0) => e[0].1,
+            None => e[e.len() - 1].1,
+            Some(i) => {
+                let ((a0, e0), (a1, e1)) = (e[i - 1], e[i]);
+                e0 + (e1 - e0) * (angle_deg - a0) / (a1 - a0)
+            }
         };
-        let inner =
-            (0..self.share.len()).map(|i| self.low_deg + i as f64 * self.step_deg).filter(|a| *a > from && *a < to);
-        let (sum, n) = inner.chain([from, to]).fold((0.0, 0), |(s, n), a| (s + at(a), n + 1));
+        self.coverage.at(angle_deg) * per_share
+    }
+
+    /// The mean over [from, to] (the candidates in it, and its ends).
+    fn mean_over(&self, from: f64, to: f64) -> f64 {
+        let (sum, n) = self.coverage.points(from, to).fold((0.0, 0), |(s, n), a| (s + self.at(a), n + 1));
         sum / n as f64
     }
 }
@@ -310,18 +494,22 @@ fn cell_of(c: [f64; 3], highlight: f64) -> Option<usize> {
     Some(theta_h * PHI_D_CELLS + (c[2] * PHI_D_CELLS as f64).min(PHI_D_CELLS as f64 - 1.0) as usize)
 }
 
-/// The model of the interpolation error, once the data can estimate it.
+/// The model of the interpolation error, once the data can estimate it, and of the measured
+/// bins' noise when a basis says how the reconstruction propagates it.
 #[derive(Debug, Clone, PartialEq)]
 struct ErrorModel {
     gaps: Vec<Gap>,
     range: [f64; 2],
-    coverage: Coverage,
+    density: Density,
     /// `theta_d_bins`: covered gaps contribute nothing.
     bins: usize,
+    noise: Option<BinNoise>,
+    /// Every angle measured or chosen so far.
+    angles: Vec<f64>,
 }
 
 impl ErrorModel {
-    fn estimate(slices: &[Slice], range: [f64; 2], coverage: &Coverage, bins: usize) -> Option<ErrorModel> {
+    fn estimate(slices: &[Slice], range: [f64; 2], density: &Density, bins: usize) -> Option<ErrorModel> {
         let kappa = curvatures(slices);
         let known: Vec<(usize, f64)> = kappa.iter().enumerate().filter_map(|(j, k)| k.map(|k| (j, k))).collect();
         if known.is_empty() {
@@ -353,21 +541,23 @@ impl ErrorModel {
             let kind = GapKind::Beyond { slope, curvature: at(n - 1), end_is_low: false };
             gaps.push(Gap { from: last, to: range[1], kind });
         }
-        Some(ErrorModel { gaps, range, coverage: coverage.clone(), bins })
+        let angles = slices.iter().map(|s| s.angle_deg).collect();
+        Some(ErrorModel { gaps, range, density: density.clone(), bins, noise: None, angles })
     }
 
     /// A gap's share of the squared error: its contribution per cell times the cells it spans
     /// (none when its bins are all measured).
     fn weighted(&self, gap: &Gap) -> f64 {
-        if gap.covered(self.bins) {
+        if gap.covered(&self.density.coverage) {
             return 0.0;
         }
-        gap.contribution() * self.coverage.mean_over(gap.from, gap.to)
+        gap.contribution() * self.density.mean_over(gap.from, gap.to)
     }
 
     fn predicted_rel_rmse(&self) -> f64 {
-        let total: f64 = self.gaps.iter().map(|g| self.weighted(g)).sum();
-        let cells: f64 = self.gaps.iter().map(|g| g.width() * self.coverage.mean_over(g.from, g.to)).sum();
+        let noise = self.noise.as_ref().map_or(0.0, |n| n.contribution(&self.density));
+        let total: f64 = self.gaps.iter().map(|g| self.weighted(g)).sum::<f64>() + noise;
+        let cells: f64 = self.gaps.iter().map(|g| g.width() * self.density.mean_over(g.from, g.to)).sum();
         if cells > 0.0 {
             (total / cells).sqrt()
         } else {
@@ -387,45 +577,130 @@ impl ErrorModel {
             }
             match gap.kind {
                 GapKind::Between { curvature } => {
-                    let Some(middle) = split_point(&gap, params) else { continue };
+                    let Some(middle) = split_point(&gap, params, &self.density.coverage) else { continue };
                     let halves = [
                         Gap { from: gap.from, to: middle, kind: GapKind::Between { curvature } },
                         Gap { from: middle, to: gap.to, kind: GapKind::Between { curvature } },
                     ];
                     self.gaps.splice(g..g + 1, halves);
+                    self.measured(middle);
                     return Some((middle, [gap.from, gap.to]));
                 }
                 GapKind::Beyond { slope, curvature, end_is_low } => {
                     if gap.width() < params.min_gap_deg {
                         continue;
                     }
-                    let end = if end_is_low { gap.from } else { gap.to };
+                    let (end, inner) = if end_is_low { (gap.from, gap.to) } else { (gap.to, gap.from) };
+                    let end = self.density.coverage.best_in_bin(end, &[inner], params);
                     // Once its end is measured the stretch is interpolated, which can only gain:
                     // the curvature is capped where κ²h⁵/120 would exceed holding the slice's s²h³/3.
-                    let curvature = curvature.min(40f64.sqrt() * slope / gap.width());
-                    self.gaps[g] = Gap { kind: GapKind::Between { curvature }, ..gap };
+                    let (from, to) = if end_is_low { (end, gap.to) } else { (gap.from, end) };
+                    let curvature = curvature.min(40f64.sqrt() * slope / (to - from));
+                    let between = Gap { from, to, kind: GapKind::Between { curvature } };
+                    // What is left beyond the chosen angle lies in its bin: held, not interpolated.
+                    let rest = if end_is_low { Gap { to: end, ..gap } } else { Gap { from: end, ..gap } };
+                    let parts = match (rest.width() > 0.0, end_is_low) {
+                        (false, _) => vec![between],
+                        (true, true) => vec![rest, between],
+                        (true, false) => vec![between, rest],
+                    };
+                    self.gaps.splice(g..g + 1, parts);
+                    self.measured(end);
                     return Some((end, [gap.from, gap.to]));
                 }
             }
         }
         None
     }
+
+    /// Records a newly chosen angle (its bin takes one more slice's noise).
+    fn measured(&mut self, angle: f64) {
+        if let Some(noise) = self.noise.as_mut() {
+            noise.add(angle, &self.density.coverage);
+        }
+        self.angles.push(angle);
+    }
+
+    /// A repeat: `angle` falls in a bin that holds a slice, inside a gap the table does not
+    /// interpolate across; that gap splits in two, and the bin's noise takes one more slice.
+    /// Returns the gap it fell in.
+    fn insert_repeat(&mut self, angle: f64) -> [f64; 2] {
+        let [lo, hi] = self.range;
+        let angle = angle.clamp(lo, hi);
+        let g = self.gaps.iter().position(|g| g.from <= angle && angle <= g.to).unwrap_or(0);
+        let gap = self.gaps[g];
+        if let GapKind::Between { .. } = gap.kind {
+            if gap.from < angle && angle < gap.to {
+                self.gaps.splice(g..g + 1, [Gap { to: angle, ..gap }, Gap { from: angle, ..gap }]);
+            }
+        }
+        self.measured(angle);
+        [gap.from, gap.to]
+    }
+
+    fn far_enough(&self, angle: f64, params: &ChooseAnglesParams) -> bool {
+        let [lo, hi] = self.range;
+        (lo - 1e-9..=hi + 1e-9).contains(&angle)
+            && self.angles.iter().all(|a| (a - angle).abs() >= params.min_gap_deg - 1e-9)
+    }
+
+    /// Once no gap can take an angle (every reachable bin holds a slice, as far as `min_gap_deg`
+    /// and the bins allow), the noise modelled: in each measured bin the step that brings the mean
+    /// of its slices nearest the bin's centre (by `Coverage::offset`), and of those the one that
+    /// lowers the predicted noise most. None when none does.
+    fn best_repeat(&self, params: &ChooseAnglesParams) -> Option<f64> {
+        self.noise.as_ref()?;
+        let coverage = &self.density.coverage;
+        let mut candidates: Vec<f64> = vec![];
+        for b in 0..self.bins {
+            let Some((steps, _)) = coverage.span_of(b) else { continue };
+            let held: Vec<f64> = self.angles.iter().copied().filter(|&a| coverage.bin_of(a) == b).collect();
+            if held.is_empty() {
+                continue;
+            }
+            // The step that brings the mean of the bin's slices nearest its centre.
+            let held_offset: f64 = held.iter().map(|&h| coverage.offset_at(h)).sum();
+            let balancing = steps
+                .into_iter()
+                .filter(|&a| self.far_enough(a, params))
+                .map(|a| (a, ((held_offset + coverage.offset_at(a)) / (held.len() + 1) as f64).abs()))
+                .min_by(|x, y| x.1.total_cmp(&y.1).then(x.0.total_cmp(&y.0)));
+            candidates.extend(balancing.map(|(a, _)| a));
+        }
+        let now = self.predicted_rel_rmse();
+        candidates
+            .into_iter()
+            .map(|a| {
+                let mut next = self.clone();
+                next.insert_repeat(a);
+                (a, next.predicted_rel_rmse())
+            })
+            .filter(|(_, after)| *after < now * (1.0 - 1e-9))
+            .min_by(|x, y| x.1.total_cmp(&y.1).then(x.0.total_cmp(&y.0)))
+            .map(|(a, _)| a)
+    }
 }
 
 /// Where to measure inside a gap between two measured angles: the turntable step nearest its
 /// midpoint (the lower among equals) that is `min_gap_deg` from both ends and, with θ_d bins,
 /// in a bin neither end holds. None if no step qualifies.
-fn split_point(gap: &Gap, params: &ChooseAnglesParams) -> Option<f64> {
+fn split_point(gap: &Gap, params: &ChooseAnglesParams, coverage: &Coverage) -> Option<f64> {
     let bins = params.theta_d_bins;
     let middle = 0.5 * (gap.from + gap.to);
-    let ends = [theta_d_bin(gap.from, bins), theta_d_bin(gap.to, bins)];
+    let ends = [coverage.bin_of(gap.from), coverage.bin_of(gap.to)];
     let steps = ((gap.to - gap.from) / params.step_deg).ceil() as i64;
     let first = snap(gap.from, params);
     (0..=steps)
         .map(|i| first + i as f64 * params.step_deg)
         .filter(|&a| a - gap.from >= params.min_gap_deg - 1e-9 && gap.to - a >= params.min_gap_deg - 1e-9)
-        .filter(|&a| bins == 0 || !ends.contains(&theta_d_bin(a, bins)))
-        .min_by(|a, b| (a - middle).abs().total_cmp(&(b - middle).abs()).then(a.total_cmp(b)))
+        .filter(|&a| bins == 0 || !ends.contains(&coverage.bin_of(a)))
+        // Whole slices first (at least 90 % in one bin) near their bin's centre (within 0.3 of a
+        // bin), then the nearest the midpoint.
+        .map(|a| (a, (coverage.purity_at(a) < 0.9, coverage.offset_at(a).abs() > 0.3)))
+        .min_by(|x, y| {
+            x.1.cmp(&y.1).then((x.0 - middle).abs().total_cmp(&(y.0 - middle).abs())).then(x.0.total_cmp(&y.0))
+        })
+        .map(|(a, _)| a)
 }
 
 fn snap(angle: f64, params: &ChooseAnglesParams) -> f64 {
@@ -451,10 +726,21 @@ fn farthest_from(measured: &[f64], params: &ChooseAnglesParams) -> Option<(f64, 
     Some((best, [below, above]))
 }
 
-/// The plan for this round from the measured slices (sorted by angle, distinct).
-pub fn plan(slices: &[Slice], coverage: &Coverage, params: &ChooseAnglesParams) -> AnglePlan {
+/// The plan for this round from the measured slices (sorted by angle, distinct), with each
+/// slice's noise when a basis gives it (`theta_d_bins` > 0).
+pub fn plan(
+    slices: &[Slice],
+    coverage: &Coverage,
+    noise: Option<&[SliceNoise]>,
+    params: &ChooseAnglesParams,
+) -> AnglePlan {
     let measured: Vec<f64> = slices.iter().map(|s| s.angle_deg).collect();
-    let mut model = ErrorModel::estimate(slices, params.range_deg, coverage, params.theta_d_bins);
+    let coverage = &coverage.for_bins(params.theta_d_bins);
+    let density = Density::new(slices, coverage);
+    let mut model = ErrorModel::estimate(slices, params.range_deg, &density, params.theta_d_bins).map(|mut m| {
+        m.noise = noise.filter(|_| params.theta_d_bins > 0).map(|n| BinNoise::new(slices, n, coverage));
+        m
+    });
     let before = model.as_ref().map(ErrorModel::predicted_rel_rmse);
     let mut steps: Vec<AngleStep> = vec![];
     let why = loop {
@@ -467,13 +753,28 @@ pub fn plan(slices: &[Slice], coverage: &Coverage, params: &ChooseAnglesParams) 
             break format!("{} angles chosen this round (`per_round`)", params.per_round);
         }
         let (chosen, reason) = match model.as_mut() {
-            Some(model) => (model.split_worst(params), "largest_predicted_error"),
+            Some(model) => match model.split_worst(params) {
+                Some(split) => (Some(split), "largest_predicted_error"),
+                None => match model.best_repeat(params) {
+                    Some(angle) => (Some((angle, model.insert_repeat(angle))), "repeat_in_measured_bin"),
+                    None if model.noise.is_some() => (None, "no_gain"),
+                    None => (None, "largest_predicted_error"),
+                },
+            },
             None => {
                 let so_far: Vec<f64> = measured.iter().copied().chain(steps.iter().map(|s| s.angle_deg)).collect();
-                (farthest_from(&so_far, params), "farthest_from_measured")
+                let farthest = farthest_from(&so_far, params)
+                    .map(|(angle, gap)| (density.coverage.best_in_bin(angle, &so_far, params), gap));
+                (farthest, "farthest_from_measured")
             }
         };
         let Some((angle, gap)) = chosen else {
+            if reason == "no_gain" {
+                break format!(
+                    "no angle `min_gap_deg` ({}°) from the measured ones lowers the predicted error further",
+                    params.min_gap_deg
+                );
+            }
             break match params.theta_d_bins {
                 0 => format!("every gap is narrower than twice `min_gap_deg` ({}°)", params.min_gap_deg),
                 bins => format!(
@@ -527,6 +828,7 @@ fn slices_of(
             mean: vec![0.0; pairs.len() * CELLS],
             variance: vec![0.0; pairs.len() * CELLS],
             pixels: vec![0; pairs.len() * CELLS],
+            weight: vec![0.0; CELLS],
         })
         .collect();
     let mut measured = vec![vec![false; pairs.len()]; info.angles_deg.len()];
@@ -550,6 +852,16 @@ fn slices_of(
                 cell_of(c, highlight).map_or(NO_CELL, |cell| cell as u8)
             };
             cells = (Some(a), (0..h * w).map(cell).collect());
+            // The cells' mean (cos θ_i cos θ_o)² over every pixel the sphere puts there.
+            let mut counts = [0u32; CELLS];
+            for px in (0..h * w).filter(|&px| cells.1[px] != NO_CELL) {
+                let cell = cells.1[px] as usize;
+                slices[a].weight[cell] += (wi[3 * px + 2] as f64 * wo[3 * px + 2] as f64).powi(2);
+                counts[cell] += 1;
+            }
+            for (weight, n) in slices[a].weight.iter_mut().zip(counts) {
+                *weight /= n.max(1) as f64;
+            }
         }
         let (v, var, ok) = (value.rows(s..s + 1), variance.rows(s..s + 1), valid.rows(s..s + 1));
         let slice = &mut slices[a];
@@ -604,6 +916,13 @@ impl StageKind for ChooseAngles {
             Port::new("pairs", "pairs", "the pairs every angle measures (from select_pairs)"),
             Port::new("measured", "samples", "calibrated samples of the angles measured since (earlier rounds)")
                 .optional(),
+            Port::new(
+                "basis",
+                "basis",
+                "the PCA basis `reconstruct` uses: the prediction then holds the reconstruction's noise in the \
+                 measured bins, which a second slice in a bin averages down",
+            )
+            .optional(),
         ]
     }
     fn outputs() -> Vec<Port> {
@@ -613,22 +932,48 @@ impl StageKind for ChooseAngles {
     fn run(params: &ChooseAnglesParams, inputs: &Inputs, _ctx: &dyn Context) -> Result<Outputs, StageError> {
         let pairs: PairList = inputs.get("pairs")?.json("pairs.json")?;
         let (mut slices, setup) = slices_of(inputs.get("dense")?, "dense", &pairs.pairs, params.highlight_deg)?;
+        let dense_angles: Vec<f64> = slices.iter().map(|s| s.angle_deg).collect();
         if let Some(measured) = inputs.optional("measured") {
             slices.extend(slices_of(measured, "measured", &pairs.pairs, params.highlight_deg)?.0);
         }
         slices.sort_by(|a, b| a.angle_deg.total_cmp(&b.angle_deg));
+        let propagation = match inputs.optional("basis") {
+            Some(_) if params.theta_d_bins == 0 => {
+                return Err(StageError::Input {
+                    port: "basis".into(),
+                    message: "the basis sets the noise of the table's θ_d bins, and `theta_d_bins = 0` has none: \
+                              set `theta_d_bins` to resample's `bins`, or leave `basis` out"
+                        .into(),
+                })
+            }
+            Some(basis) => Some(Propagation::new(Basis::read(basis)?, &pairs.pairs)?),
+            None => None,
+        };
+        let noise: Option<Vec<SliceNoise>> = propagation.as_ref().map(|p| {
+            slices.iter().map(|s| p.noise(s, params.theta_d_bins, dense_angles.contains(&s.angle_deg))).collect()
+        });
         if let Some(twice) = slices.windows(2).find(|w| w[0].angle_deg == w[1].angle_deg) {
             return Err(StageError::Input {
                 port: "measured".into(),
                 message: format!("angle {}° is measured twice: connect each angle's samples once", twice[0].angle_deg),
             });
         }
-        let plan = plan(&slices, &Coverage::of_rig(&setup, params), params);
+        let plan = plan(&slices, &Coverage::of_rig(&setup, params), noise.as_deref(), params);
         let mut outputs = Outputs::default()
             .with("angles", Artifact::new("angles").with_json("angles.json", &plan))
             .metric("angles_chosen", plan.angles_deg.len() as f64)
             .metric("angles_measured", plan.measured_deg.len() as f64)
-            .metric("stopped", if plan.stopped { 1.0 } else { 0.0 });
+            .metric("stopped", if plan.stopped { 1.0 } else { 0.0 })
+            .metric(
+                "repeats_chosen",
+                plan.steps.iter().filter(|s| s.reason == "repeat_in_measured_bin").count() as f64,
+            );
+        if let Some(noise) = &noise {
+            // The median sparse slice's reconstructed noise (relative RMS in one bin).
+            let mut rho: Vec<f64> = noise.iter().map(|n| n.reconstructed).collect();
+            rho.sort_by(f64::total_cmp);
+            outputs = outputs.metric("bin_noise_rel_rms", rho[rho.len() / 2].sqrt());
+        }
         if let Some(before) = plan.predicted_rel_rmse_before {
             outputs = outputs.metric("predicted_rel_rmse_before", before);
         }
@@ -652,6 +997,7 @@ mod tests {
                 mean: (0..CELLS).map(|c| f(a, c)).collect(),
                 variance: vec![0.0; CELLS],
                 pixels: vec![100; CELLS],
+                weight: vec![1.0; CELLS],
             })
             .collect()
     }
@@ -690,6 +1036,7 @@ mod tests {
                 mean: (0..cells).map(|_| 1.0 + noise.sample(&mut rng)).collect(),
                 variance: vec![sigma * sigma; cells],
                 pixels: vec![100; cells],
+                weight: vec![1.0; CELLS],
             })
             .collect();
         let kappa = curvatures(&s)[1].unwrap();
@@ -704,7 +1051,7 @@ mod tests {
         // A profile curving hard at large angles (a Fresnel-like rise) and gently elsewhere.
         let f = |a: f64, c: usize| 1.0 + 0.1 * (c % 7) as f64 + 0.3 * (a / 150.0).powi(6);
         let s = slices(&[20.0, 40.0, 70.0, 110.0, 130.0], f);
-        let plan = plan(&s, &Coverage::uniform(&params()), &params());
+        let plan = plan(&s, &Coverage::uniform(&params()), None, &params());
         let errors: Vec<f64> = plan.steps.iter().map(|s| s.predicted_rel_rmse_after.unwrap()).collect();
         assert!(errors.len() >= 5, "only {} angles chosen", errors.len());
         let before = plan.predicted_rel_rmse_before.unwrap();
@@ -723,15 +1070,20 @@ mod tests {
     fn the_plan_stops_at_the_target_and_says_so() {
         let f = |a: f64, _| 1.0 + 0.3 * (a / 150.0).powi(4);
         let s = slices(&[0.0, 40.0, 80.0, 120.0, 150.0], f);
-        let before = plan(&s, &Coverage::uniform(&params()), &params()).predicted_rel_rmse_before.unwrap();
+        let before = plan(&s, &Coverage::uniform(&params()), None, &params()).predicted_rel_rmse_before.unwrap();
         // A target above the present prediction: nothing to measure.
-        let done =
-            plan(&s, &Coverage::uniform(&params()), &ChooseAnglesParams { target_rel_rmse: 1.01 * before, ..params() });
+        let done = plan(
+            &s,
+            &Coverage::uniform(&params()),
+            None,
+            &ChooseAnglesParams { target_rel_rmse: 1.01 * before, ..params() },
+        );
         assert!(done.angles_deg.is_empty() && done.stopped, "{done:?}");
         assert!(done.why.contains("meets the target"), "{}", done.why);
         // A target a quarter of it: some angles, and the last prediction meets it.
         let target = 0.25 * before;
-        let some = plan(&s, &Coverage::uniform(&params()), &ChooseAnglesParams { target_rel_rmse: target, ..params() });
+        let some =
+            plan(&s, &Coverage::uniform(&params()), None, &ChooseAnglesParams { target_rel_rmse: target, ..params() });
         let last = some.steps.last().unwrap().predicted_rel_rmse_after.unwrap();
         assert!(last <= target && some.stopped, "{some:?}");
         let previous = some.steps.iter().rev().nth(1).map_or(before, |s| s.predicted_rel_rmse_after.unwrap());
@@ -741,7 +1093,7 @@ mod tests {
     #[test]
     fn without_enough_slices_the_angles_spread_out_from_what_was_measured() {
         let s = slices(&[70.0], |_, _| 1.0);
-        let plan = plan(&s, &Coverage::uniform(&params()), &ChooseAnglesParams { per_round: 3, ..params() });
+        let plan = plan(&s, &Coverage::uniform(&params()), None, &ChooseAnglesParams { per_round: 3, ..params() });
         // 150° is 80° from 70°, 0° is 70°; then 110° (40° from both) beats 35°.
         assert_eq!(plan.angles_deg, vec![150.0, 0.0, 110.0]);
         assert!(plan
@@ -760,8 +1112,30 @@ mod tests {
         let coverage = Coverage::of_rig(&Setup::new(64, 64), &params());
         let (low, high) = (coverage.share[1], *coverage.share.last().unwrap());
         assert!(low > 0.85 && high < 0.2 && high > 0.1, "share at 2.5°: {low}, at 150°: {high}");
-        assert_eq!(coverage.share[0], coverage.share[1], "α = 0 stands for every φ_d");
-        assert!(coverage.share.windows(2).filter(|w| w[1] > w[0] + 0.05).count() == 0, "{:?}", coverage.share);
+        // At α = 0 the slice is one strip of φ_d (θ_d = 0 leaves φ_d undefined).
+        assert!(coverage.share[0] < 0.5 * coverage.share[1], "share at 0°: {}", coverage.share[0]);
+        let rest = &coverage.share[1..];
+        assert!(rest.windows(2).filter(|w| w[1] > w[0] + 0.05).count() == 0, "{:?}", coverage.share);
+    }
+
+    #[test]
+    fn the_rig_s_slices_land_where_its_geometry_puts_them_not_at_half_the_angle() {
+        // Measured independently from a 128² capture's own wi/wo arrays (numpy, the 60 angles of
+        // a 2.5° grid): the weighted mean θ_d is 0.68° at α = 0, 48.16° at 95° (bin 17, where
+        // α/2 gives 16), 75.98° at 150° (bin 27, 73 % of it); 22.5° lies 56/44 across bins 4
+        // and 3, 25° wholly in bin 4, 45° 70/30 in bins 8 and 7.
+        let coverage = Coverage::of_rig(&Setup::new(64, 64), &params());
+        let at = |a: f64| coverage.index(a);
+        for (angle, bin) in [(2.5, 0), (25.0, 4), (47.5, 8), (95.0, 17), (122.5, 22), (145.0, 26), (150.0, 27)] {
+            assert_eq!(coverage.home[at(angle)], bin, "{angle}°: {:?}", coverage.home);
+        }
+        for (angle, low, high) in [(22.5, 0.45, 0.7), (25.0, 0.95, 1.0), (45.0, 0.6, 0.8), (150.0, 0.6, 0.85)] {
+            let purity = coverage.purity[at(angle)];
+            assert!(purity >= low && purity <= high, "{angle}°: purity {purity}");
+        }
+        // 95° lies in the low part of bin 17 (48.16° against its centre 49.2°: −0.37 of a bin).
+        let offset = coverage.offset[at(95.0)];
+        assert!((-0.55..-0.2).contains(&offset), "offset at 95°: {offset}");
     }
 
     #[test]
@@ -770,7 +1144,7 @@ mod tests {
         let f = |a: f64, c: usize| 1.0 + 0.1 * (c % 5) as f64 + 0.5 * (a / 150.0).powi(8);
         let measured = [0.0, 40.0, 80.0, 120.0, 150.0];
         let params = ChooseAnglesParams { min_gap_deg: 2.5, ..params() };
-        let plan = plan(&slices(&measured, f), &Coverage::uniform(&params), &params);
+        let plan = plan(&slices(&measured, f), &Coverage::uniform(&params), None, &params);
         let mut all: Vec<f64> = measured.iter().copied().chain(plan.angles_deg.iter().copied()).collect();
         all.sort_by(f64::total_cmp);
         let bins: Vec<usize> = all.iter().map(|&a| theta_d_bin(a, 32)).collect();
@@ -786,12 +1160,101 @@ mod tests {
         let unbinned = super::plan(
             &slices(&measured, f),
             &Coverage::uniform(&params),
+            None,
             &ChooseAnglesParams { theta_d_bins: 0, ..params.clone() },
         );
         let mut crowded: Vec<usize> =
             measured.iter().chain(&unbinned.angles_deg).map(|&a| theta_d_bin(a, 32)).collect();
         crowded.sort_unstable();
         assert!(crowded.windows(2).any(|w| w[0] == w[1]), "{:?}", unbinned.angles_deg);
+    }
+
+    #[test]
+    fn eq8_noise_is_propagated_as_the_basis_combines_the_measurements() {
+        // A one-component basis in which every pair is the same (B = [1, 1, 1]ᵀ, mean 0), two of
+        // its pairs measured with the same level 1 and variance v: P⁺ = [½, ½], so every pair is
+        // reconstructed as the mean of the two, with variance v/2. A comparison cell holds 8 of a
+        // 32³ table's (θ_h, φ_d) bins, so a bin averages 8 times fewer pixels.
+        use crate::acquisition::spectra::all_pairs;
+        let pairs: Vec<Pair> = all_pairs().into_iter().take(3).collect();
+        let basis = Basis {
+            pairs: pairs.clone(),
+            mean: vec![0.0; 3],
+            rows: vec![1.0; 3],
+            matrix: faer::Mat::from_fn(3, 1, |_, _| 1.0),
+            k: 1,
+            saturated: false,
+            leak: vec![0.0; 3],
+        };
+        let propagation = Propagation::new(basis, &pairs[..2]).unwrap();
+        let v = 3e-6;
+        let slice = Slice {
+            angle_deg: 40.0,
+            mean: vec![1.0; 2 * CELLS],
+            variance: vec![v; 2 * CELLS],
+            pixels: vec![100; 2 * CELLS],
+            weight: vec![0.5; CELLS],
+        };
+        let noise = propagation.noise(&slice, 32, false);
+        assert!((noise.direct - 8.0 * v).abs() < 1e-12 * v, "{noise:?}");
+        assert!((noise.reconstructed - 4.0 * v).abs() < 1e-12 * v, "{noise:?}");
+        // A pair the basis does not hold is refused, naming it.
+        let other = all_pairs()[5];
+        let basis = Basis {
+            pairs: pairs.clone(),
+            mean: vec![0.0; 3],
+            rows: vec![1.0; 3],
+            matrix: faer::Mat::from_fn(3, 1, |_, _| 1.0),
+            k: 1,
+            saturated: false,
+            leak: vec![0.0; 3],
+        };
+        let error = Propagation::new(basis, &[other]).err().expect("an unknown pair");
+        assert!(error.to_string().contains(&other.label()), "{error}");
+    }
+
+    #[test]
+    fn once_every_bin_holds_a_slice_repeats_go_where_the_noise_weighs_most() {
+        // One slice per θ_d bin (the step nearest each bin's centre), flat: nothing to
+        // interpolate. Every bin's relative noise is q except bin 22's, 100 q. The prediction
+        // is then √(Σ_b w_b ρ_b / 150) over the stretches w_b of turntable angle each bin stands
+        // for (candidates on the 2.5° step, ±1.25°), and bin 22 (α in [123.75°, 129.375°):
+        // candidates 125° and 127.5°) stands for w = 5°. A second slice there halves its term.
+        let centres: Vec<f64> =
+            (0..27).map(|b| ((b as f64 + 0.5) * 5.625 / 2.5).round() * 2.5).map(|a: f64| a.min(150.0)).collect();
+        let params = ChooseAnglesParams { min_gap_deg: 2.5, per_round: 3, ..params() };
+        let s = slices(&centres, |_, _| 1.0);
+        let (q, loud) = (1e-6, 1e-4);
+        let noise: Vec<SliceNoise> = centres
+            .iter()
+            .map(|&a| {
+                let rho = if theta_d_bin(a, 32) == 22 { loud } else { q };
+                SliceNoise { direct: rho, reconstructed: rho, dense: false }
+            })
+            .collect();
+        let plan = plan(&s, &Coverage::uniform(&params), Some(&noise), &params);
+        let before = plan.predicted_rel_rmse_before.unwrap();
+        let expected = ((q * 145.0 + loud * 5.0) / 150.0).sqrt();
+        assert!((before - expected).abs() < 1e-12, "before {before}, expected {expected}");
+        assert!(plan.steps.iter().all(|s| s.reason == "repeat_in_measured_bin"), "{plan:?}");
+        assert_eq!(theta_d_bin(plan.angles_deg[0], 32), 22, "{:?}", plan.angles_deg);
+        let after = plan.steps[0].predicted_rel_rmse_after.unwrap();
+        let expected = ((q * 145.0 + loud * 5.0 / 2.0) / 150.0).sqrt();
+        assert!((after - expected).abs() < 1e-12, "after {after}, expected {expected}");
+        let errors: Vec<f64> = plan.steps.iter().map(|s| s.predicted_rel_rmse_after.unwrap()).collect();
+        assert!(errors.windows(2).all(|w| w[1] < w[0]), "{errors:?}");
+        // Without the noise nothing is left to choose: every bin is measured.
+        let quiet = super::plan(&s, &Coverage::uniform(&params), None, &params);
+        assert!(quiet.angles_deg.is_empty(), "{quiet:?}");
+    }
+
+    #[test]
+    fn the_range_ends_are_measured_where_their_slices_fill_a_bin() {
+        // α = 0 gives one strip of φ_d; 2.5° lands in the same bin and reaches every cell.
+        let params = ChooseAnglesParams { per_round: 2, ..params() };
+        let coverage = Coverage::of_rig(&Setup::new(64, 64), &params);
+        let plan = plan(&slices(&[70.0], |_, _| 1.0), &coverage, None, &params);
+        assert_eq!(plan.angles_deg, vec![150.0, 2.5], "{plan:?}");
     }
 
     #[test]
@@ -812,6 +1275,7 @@ mod tests {
         let plan = plan(
             &slices(&angles, f),
             &Coverage::uniform(&params()),
+            None,
             &ChooseAnglesParams { min_gap_deg: 5.0, theta_d_bins: 0, ..params() },
         );
         let mut all = angles.clone();
