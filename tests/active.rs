@@ -29,6 +29,8 @@ fn rounds_choose_new_angles_join_them_and_rerun_from_the_store() {
     let mut chosen = 0.0;
     for r in 2..=7 {
         let plan = format!("plan{r}");
+        // (Between rounds the prediction may rise: each round re-estimates the curvature from
+        // what the last one measured.)
         let before = metric(&first, &plan, "predicted_rel_rmse_before");
         if metric(&first, &plan, "angles_chosen") == 0.0 {
             // A round may find the target already met, and then it must say so rather than choose.
@@ -37,12 +39,7 @@ fn rounds_choose_new_angles_join_them_and_rerun_from_the_store() {
             continue;
         }
         let after = metric(&first, &plan, "predicted_rel_rmse_after");
-        // While bins are empty the interpolation dominates and every round lowers the
-        // prediction; later a newly filled bin brings its own noise (measured at 32²: 0.00415 →
-        // 0.00419 in round 6, 0.0122 → 0.0051 in round 2).
-        if r <= 4 {
-            assert!(after < before, "{plan}: predicted error {before} → {after} did not fall");
-        }
+        assert!(after < before, "{plan}: predicted error {before} → {after} did not fall");
         assert_eq!(metric(&first, &format!("sparse{r}"), "angles"), metric(&first, &plan, "angles_chosen"));
         chosen += metric(&first, &plan, "angles_chosen");
     }

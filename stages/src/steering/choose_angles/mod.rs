@@ -1177,7 +1177,7 @@ mod tests {
         // 32³ table's (θ_h, φ_d) bins, so a bin averages 8 times fewer pixels.
         use crate::acquisition::spectra::all_pairs;
         let pairs: Vec<Pair> = all_pairs().into_iter().take(3).collect();
-        let basis = Basis {
+        let basis = || Basis {
             pairs: pairs.clone(),
             mean: vec![0.0; 3],
             rows: vec![1.0; 3],
@@ -1186,7 +1186,7 @@ mod tests {
             saturated: false,
             leak: vec![0.0; 3],
         };
-        let propagation = Propagation::new(basis, &pairs[..2]).unwrap();
+        let propagation = Propagation::new(basis(), &pairs[..2]).unwrap();
         let v = 3e-6;
         let slice = Slice {
             angle_deg: 40.0,
@@ -1200,16 +1200,7 @@ mod tests {
         assert!((noise.reconstructed - 4.0 * v).abs() < 1e-12 * v, "{noise:?}");
         // A pair the basis does not hold is refused, naming it.
         let other = all_pairs()[5];
-        let basis = Basis {
-            pairs: pairs.clone(),
-            mean: vec![0.0; 3],
-            rows: vec![1.0; 3],
-            matrix: faer::Mat::from_fn(3, 1, |_, _| 1.0),
-            k: 1,
-            saturated: false,
-            leak: vec![0.0; 3],
-        };
-        let error = Propagation::new(basis, &[other]).err().expect("an unknown pair");
+        let error = Propagation::new(basis(), &[other]).err().expect("an unknown pair");
         assert!(error.to_string().contains(&other.label()), "{error}");
     }
 
@@ -1246,6 +1237,28 @@ mod tests {
         // Without the noise nothing is left to choose: every bin is measured.
         let quiet = super::plan(&s, &Coverage::uniform(&params), None, &params);
         assert!(quiet.angles_deg.is_empty(), "{quiet:?}");
+    }
+
+    #[test]
+    fn with_the_noise_modelled_the_prediction_still_falls_with_every_angle() {
+        // Curving hard at large angles, five slices of differing noise: splits fill the empty
+        // bins first, then repeats average the noisiest down; no step may raise the prediction.
+        let f = |a: f64, c: usize| 1.0 + 0.1 * (c % 7) as f64 + 0.3 * (a / 150.0).powi(6);
+        let measured = [20.0, 40.0, 70.0, 110.0, 130.0];
+        let params = ChooseAnglesParams { min_gap_deg: 2.5, per_round: 60, ..params() };
+        let noise: Vec<SliceNoise> = [4e-6, 1e-6, 9e-6, 2e-6, 3e-5]
+            .iter()
+            .map(|&rho| SliceNoise { direct: rho, reconstructed: rho, dense: false })
+            .collect();
+        let plan = plan(&slices(&measured, f), &Coverage::uniform(&params), Some(&noise), &params);
+        let errors: Vec<f64> = plan.steps.iter().map(|s| s.predicted_rel_rmse_after.unwrap()).collect();
+        let before = plan.predicted_rel_rmse_before.unwrap();
+        assert!(errors[0] <= before, "{before} → {errors:?}");
+        assert!(errors.windows(2).all(|w| w[1] <= w[0]), "the prediction rose: {errors:?}");
+        let reasons: Vec<&str> = plan.steps.iter().map(|s| s.reason.as_str()).collect();
+        let first_repeat = reasons.iter().position(|r| *r == "repeat_in_measured_bin").expect("no repeat");
+        assert!(first_repeat > 0 && reasons[..first_repeat].iter().all(|r| *r == "largest_predicted_error"));
+        assert!(plan.stopped, "{}", plan.why);
     }
 
     #[test]

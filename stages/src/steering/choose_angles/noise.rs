@@ -111,20 +111,21 @@ impl Propagation {
 /// The noise the measured θ_d bins hold, and what each new slice would add.
 #[derive(Debug, Clone, PartialEq)]
 pub(super) struct BinNoise {
-    /// Per bin: the summed ρ of its slices, and how many.
-    held: Vec<(f64, usize)>,
-    /// Each measured angle with its reconstructed ρ: a new slice is predicted to bring the
-    /// nearest one's.
+    /// Per bin: the summed ρ of its slices, how many, and the largest.
+    held: Vec<(f64, usize, f64)>,
+    /// Each angle measured or chosen with its reconstructed ρ: a new slice is predicted to bring
+    /// the nearest one's.
     known: Vec<(f64, f64)>,
 }
 
 impl BinNoise {
     pub fn new(slices: &[Slice], noise: &[SliceNoise], coverage: &Coverage) -> BinNoise {
-        let mut held = vec![(0.0, 0); coverage.bins];
+        let mut held = vec![(0.0, 0, 0.0f64); coverage.bins];
         for (slice, n) in slices.iter().zip(noise) {
             let b = coverage.bin_of(slice.angle_deg);
             held[b].0 += n.held();
             held[b].1 += 1;
+            held[b].2 = held[b].2.max(n.held());
         }
         let known = slices.iter().zip(noise).map(|(s, n)| (s.angle_deg, n.reconstructed)).collect();
         BinNoise { held, known }
@@ -140,31 +141,35 @@ impl BinNoise {
         let b = coverage.bin_of(angle_deg);
         self.held[b].0 += rho;
         self.held[b].1 += 1;
+        self.held[b].2 = self.held[b].2.max(rho);
+        self.known.push((angle_deg, rho));
     }
 
     /// Σ over the bins of ∫ density × the bin's noise over the stretch of turntable angles
-    /// whose slices land in it. A measured bin holds Σρ / n² of its n slices; an empty one the
-    /// fill's: between measured bins A and B it interpolates linearly, (1 − t)·A + t·B, whose
-    /// variance averages (ρ_A + ρ_B)/3 over the stretch; beyond the outermost it holds that bin.
+    /// whose slices land in it. A measured bin holds Σρ / n² of its n slices. An empty one is
+    /// taken as noisy as the noisiest slice of the measured bins either side: a linear fill
+    /// would average its neighbours' noise down to (ρ_A + ρ_B)/3, but the truth says a filled
+    /// bin errs more than a measured one (0.83 against 0.5 % with 24 grid angles), and so
+    /// measuring a bin never raises the prediction.
     pub fn contribution(&self, density: &Density) -> f64 {
-        let measured: Vec<(usize, f64)> = self
+        let measured: Vec<(usize, f64, f64)> = self
             .held
             .iter()
             .enumerate()
-            .filter(|(_, (_, n))| *n > 0)
-            .map(|(b, &(sum, n))| (b, sum / (n * n) as f64))
+            .filter(|(_, (_, n, _))| *n > 0)
+            .map(|(b, &(sum, n, worst))| (b, sum / (n * n) as f64, worst))
             .collect();
         if measured.is_empty() {
             return 0.0;
         }
         (0..self.held.len())
             .map(|b| {
-                let below = measured.iter().rev().find(|(m, _)| *m <= b);
-                let above = measured.iter().find(|(m, _)| *m >= b);
+                let below = measured.iter().rev().find(|(m, _, _)| *m <= b);
+                let above = measured.iter().find(|(m, _, _)| *m >= b);
                 let rho = match (below, above) {
-                    (Some(&(m, rho)), _) if m == b => rho,
-                    (Some(&(_, a)), Some(&(_, c))) => (a + c) / 3.0,
-                    (Some(&(_, rho)), None) | (None, Some(&(_, rho))) => rho,
+                    (Some(&(m, rho, _)), _) if m == b => rho,
+                    (Some(&(_, _, a)), Some(&(_, _, c))) => a.max(c),
+                    (Some(&(_, _, worst)), None) | (None, Some(&(_, _, worst))) => worst,
                     (None, None) => 0.0,
                 };
                 match density.coverage.span_of(b) {
