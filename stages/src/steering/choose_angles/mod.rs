@@ -500,16 +500,15 @@ fn cell_of(c: [f64; 3], highlight: f64) -> Option<usize> {
 struct ErrorModel {
     gaps: Vec<Gap>,
     range: [f64; 2],
+    /// Also where slices land (`density.coverage`, for `theta_d_bins`).
     density: Density,
-    /// `theta_d_bins`: covered gaps contribute nothing.
-    bins: usize,
     noise: Option<BinNoise>,
     /// Every angle measured or chosen so far.
     angles: Vec<f64>,
 }
 
 impl ErrorModel {
-    fn estimate(slices: &[Slice], range: [f64; 2], density: &Density, bins: usize) -> Option<ErrorModel> {
+    fn estimate(slices: &[Slice], range: [f64; 2], density: &Density) -> Option<ErrorModel> {
         let kappa = curvatures(slices);
         let known: Vec<(usize, f64)> = kappa.iter().enumerate().filter_map(|(j, k)| k.map(|k| (j, k))).collect();
         if known.is_empty() {
@@ -542,7 +541,7 @@ impl ErrorModel {
             gaps.push(Gap { from: last, to: range[1], kind });
         }
         let angles = slices.iter().map(|s| s.angle_deg).collect();
-        Some(ErrorModel { gaps, range, density: density.clone(), bins, noise: None, angles })
+        Some(ErrorModel { gaps, range, density: density.clone(), noise: None, angles })
     }
 
     /// A gap's share of the squared error: its contribution per cell times the cells it spans
@@ -652,7 +651,7 @@ impl ErrorModel {
         self.noise.as_ref()?;
         let coverage = &self.density.coverage;
         let mut candidates: Vec<f64> = vec![];
-        for b in 0..self.bins {
+        for b in 0..coverage.bins {
             let Some((steps, _)) = coverage.span_of(b) else { continue };
             let held: Vec<f64> = self.angles.iter().copied().filter(|&a| coverage.bin_of(a) == b).collect();
             if held.is_empty() {
@@ -737,7 +736,7 @@ pub fn plan(
     let measured: Vec<f64> = slices.iter().map(|s| s.angle_deg).collect();
     let coverage = &coverage.for_bins(params.theta_d_bins);
     let density = Density::new(slices, coverage);
-    let mut model = ErrorModel::estimate(slices, params.range_deg, &density, params.theta_d_bins).map(|mut m| {
+    let mut model = ErrorModel::estimate(slices, params.range_deg, &density).map(|mut m| {
         m.noise = noise.filter(|_| params.theta_d_bins > 0).map(|n| BinNoise::new(slices, n, coverage));
         m
     });
