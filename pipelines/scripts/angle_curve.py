@@ -115,6 +115,40 @@ inputs = {{ dense = "calibrated", pairs = "select"{measured}{basis} }}
 {settings}
 """
 
+# The dense 31-angle capture of `pipelines/dense.toml`, for `--vs-dense`: the final BRRDF is then
+# also compared with the dense capture's (resample's `reference` input, `*_vs_reference`).
+DENSE31 = """
+[stage.dense31]
+kind = "capture"
+device = "virtual"
+material = "{material}"
+angles_deg = [{angles}]
+pairs = "all"
+exposure = "auto"
+dark_frames = "per_session"
+width = 128
+height = 128
+seed = 1
+
+[stage.dense31_merged]
+kind = "hdr_merge"
+inputs = {{ capture = "dense31" }}
+method = "noise_optimal"
+dark = "fitted"
+
+[stage.dense31_calibrated]
+kind = "calibrate"
+inputs = {{ radiance = "dense31_merged", reference = "spectralon_merged" }}
+crosstalk_correction = true
+
+[stage.dense31_brrdf]
+kind = "resample"
+inputs = {{ samples = "dense31_calibrated" }}
+bins = 32
+parameterization = "rusinkiewicz"
+"""
+VS_DENSE = [False]
+
 TAIL = """
 [stage.reconstructed]
 kind = "reconstruct"
@@ -125,7 +159,7 @@ speedup_against_angles = 31
 
 [stage.brrdf]
 kind = "resample"
-inputs = {{ samples = "reconstructed" }}
+inputs = {{ samples = "reconstructed"{reference} }}
 bins = 32
 parameterization = "rusinkiewicz"
 highlight = "auto"
@@ -153,7 +187,17 @@ def active(material, rounds):
                 r,
             )
     last = "sparse1_calibrated" if rounds == 1 else "joined%d" % rounds
-    return text + TAIL.format(sparse=last)
+    return text + tail(material, last)
+
+
+def tail(material, sparse):
+    """Reconstruction and resampling, with the dense capture as the BRRDF's reference if asked."""
+    if not VS_DENSE[0]:
+        return TAIL.format(sparse=sparse, reference="")
+    angles = ", ".join("%.1f" % (5.0 * i) for i in range(31))
+    return DENSE31.format(material=material, angles=angles) + TAIL.format(
+        sparse=sparse, reference=', reference = "dense31_brrdf"'
+    )
 
 
 def uniform_angles(count):
@@ -185,7 +229,7 @@ def fixed(material, count, angles=None):
     angles = uniform_angles(count) if angles is None else angles
     listed = "\nangles_deg = [%s]" % ", ".join("%.1f" % a for a in angles)
     text += SPARSE.format(name="sparse", material=material, seed=3, angles_input="", angles_param=listed)
-    return text + TAIL.format(sparse="sparse_calibrated")
+    return text + tail(material, "sparse_calibrated")
 
 
 def run(binary, store, text, directory, name):
@@ -217,6 +261,11 @@ def main():
         default=True,
         help="give the plans the basis, so they model the bins' reconstruction noise (--no-noise: the interpolation alone)",
     )
+    parser.add_argument(
+        "--vs-dense",
+        action="store_true",
+        help="also capture the dense 31-angle reference (dense.toml) and compare each BRRDF with it",
+    )
     parser.add_argument("--fixed", action=argparse.BooleanOptionalAction, default=True, help="also the fixed grids")
     parser.add_argument(
         "--bin-centres", action="store_true", help="also one angle per θ_d bin of 32, at its centre, in one session"
@@ -227,6 +276,7 @@ def main():
         PLAN_SETTINGS[key] = value
     if not args.noise:
         PLAN_BASIS[0] = ""
+    VS_DENSE[0] = args.vs_dense
     if args.write_pipeline:
         with open(os.path.join(ROOT, "pipelines", "active.toml"), "w") as f:
             f.write(active("fluorescent_yellow", 7))
@@ -234,8 +284,11 @@ def main():
     if not os.path.exists(args.binary):
         sys.exit("build the CLI first: cargo build --release")
     rounds = [int(r) for r in args.rounds.split(",")]
-    print("| material | angles | sparse angles | hours | speed-up vs 31 dense | BRRDF off highlight | BRRDF all bins | reconstruction |")
-    print("|---|---|---:|---:|---:|---:|---:|---:|")
+    print(
+        "| material | angles | sparse angles | hours | speed-up vs 31 dense | BRRDF off highlight | BRRDF all bins "
+        "| reconstruction | off highlight vs the dense capture |"
+    )
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
     with tempfile.TemporaryDirectory() as directory:
         for material in args.materials.split(",") if args.bin_centres else []:
             m = run(args.binary, args.store, fixed(material, 0, bin_centre_angles()), directory, material + "_centres")
@@ -256,7 +309,7 @@ def main():
 def print_row(material, strategy, sparse, m):
     rec, brrdf = m["reconstructed"], m["brrdf"]
     print(
-        "| %s | %s | %d | %.2f | %.1f× | %.2f %% | %.3f %% | %.2f %% |"
+        "| %s | %s | %d | %.2f | %.1f× | %.2f %% | %.3f %% | %.2f %% | %s |"
         % (
             material,
             strategy,
@@ -266,6 +319,9 @@ def print_row(material, strategy, sparse, m):
             100 * brrdf["rel_rmse_nonhighlight"],
             100 * brrdf["rel_rmse"],
             100 * rec["rel_rmse"],
+            "%.2f %%" % (100 * brrdf["rel_rmse_nonhighlight_vs_reference"])
+            if "rel_rmse_nonhighlight_vs_reference" in brrdf
+            else "",
         ),
         flush=True,
     )

@@ -1,7 +1,7 @@
 //! `resample`: bins calibrated samples of every wavelength pair into an n×n×n angular grid with
 //! variance-weighted averaging, and fills the bins no sample reached by diffusion.
 
-use crate::acquisition::materials::{self, Vec3};
+use crate::acquisition::materials::Vec3;
 use crate::acquisition::spectra::{self, Excitation, Pair};
 use crate::processing::binning::{self, Parameterization};
 use crate::processing::{brrdf_figures, diffusion, highlight};
@@ -79,7 +79,16 @@ impl StageKind for Resample {
     type Params = ResampleParams;
 
     fn inputs() -> Vec<Port> {
-        vec![Port::new("samples", "samples", "calibrated samples (from calibrate)")]
+        vec![
+            Port::new("samples", "samples", "calibrated samples (from calibrate)"),
+            Port::new(
+                "reference",
+                "brrdf",
+                "another capture's BRRDF (e.g. a dense one) to compare with at the bin centres: the \
+                 `*_vs_reference` errors, as the truth errors are defined",
+            )
+            .optional(),
+        ]
     }
     fn outputs() -> Vec<Port> {
         vec![Port::new(
@@ -259,14 +268,38 @@ impl StageKind for Resample {
                 None
             }
         };
+        let reach = Reach { theta_d: theta_d_reached, lobe: lobe.lobe.as_ref() };
+        // A highlight part with no bins in it (nothing past the reach) is left out, not NaN.
+        let kept = |(name, v): &(&str, f64)| !(name.starts_with("rel_rmse_highlight_") && v.is_nan());
         if let Some(material) = &material {
-            let reach = Reach { theta_d: theta_d_reached, lobe: lobe.lobe.as_ref() };
-            // A highlight part with no bins in it (nothing past the reach) is left out, not NaN.
-            let errors = truth_errors(&tensor, &mask, &pairs, material, params, &reach);
-            for (name, v) in
-                errors.into_iter().filter(|(name, v)| !(name.starts_with("rel_rmse_highlight_") && v.is_nan()))
-            {
+            let emission = spectra::emission_bands();
+            let excitation = spectra::excitation_bands();
+            let index: Vec<(usize, usize)> = pairs
+                .iter()
+                .map(|pair| {
+                    let o = emission.iter().position(|&e| e == pair.emission).unwrap();
+                    (o, excitation.iter().position(|&e| e == pair.excitation.wavelength()).unwrap())
+                })
+                .collect();
+            let truth = |_: usize, wi: Vec3, wo: Vec3| {
+                let matrix = material.band_matrix(wi, wo);
+                index.iter().map(|&(o, i)| matrix[o][i]).collect()
+            };
+            for (name, v) in truth_errors(&tensor, &mask, &truth, params, &reach).into_iter().filter(kept) {
                 outputs = outputs.metric(name, v);
+            }
+        }
+        if let Some(reference) = inputs.optional("reference") {
+            let reference = BinnedBrrdf::read(reference)?;
+            check_reference(&reference.info, params, &pairs)?;
+            let cells = params.bins.pow(3);
+            let lobe = reference.info.highlight.as_ref();
+            let values = |bin: usize, wi: Vec3, wo: Vec3| {
+                let at = |k: usize| reference.tensor[k * cells + bin] as f64 + lobe.map_or(0.0, |l| l.value(k, wi, wo));
+                (0..pairs.len()).map(at).collect()
+            };
+            for (name, v) in truth_errors(&tensor, &mask, &values, params, &reach).into_iter().filter(kept) {
+                outputs = outputs.metric(&format!("{name}_vs_reference"), v);
             }
         }
         let view = brrdf_figures::View {
@@ -587,19 +620,40 @@ struct Reach<'a> {
 /// Errors against the true per-band matrix at bin centres, for measured and for filled bins,
 /// inside the highlight (θ_h < 10°) and outside it, weighted by (cosθ_i cosθ_o)²; the highlight
 /// also split at the largest θ_d the turntable reached (past it nothing was measured).
+/// A reference BRRDF must be binned as this one is, over the same pairs.
+fn check_reference(reference: &ResampleInfo, params: &ResampleParams, pairs: &[Pair]) -> Result<(), StageError> {
+    let differs = if reference.bins != params.bins || reference.parameterization != params.parameterization {
+        Some(format!(
+            "it has {}³ {:?} bins where this stage has {}³ {:?}",
+            reference.bins, reference.parameterization, params.bins, params.parameterization
+        ))
+    } else if reference.pairs != pairs {
+        Some(format!("it holds {} pairs, this stage {}, or in another order", reference.pairs.len(), pairs.len()))
+    } else {
+        None
+    };
+    match differs {
+        Some(why) => Err(StageError::Input {
+            port: "reference".into(),
+            message: format!("{why}: resample the reference with the same `bins` and `parameterization`"),
+        }),
+        None => Ok(()),
+    }
+}
+
+/// Relative RMS errors of the table (plus the lobe) at the bin centres against `truth` (per bin
+/// index and directions, the value of every pair), cosine-weighted, split by measured / filled
+/// and by the highlight.
 fn truth_errors(
     tensor: &[f32],
     mask: &[u8],
-    pairs: &[Pair],
-    material: &materials::Material,
+    truth: &(dyn Fn(usize, Vec3, Vec3) -> Vec<f64> + Sync),
     params: &ResampleParams,
     reach: &Reach,
 ) -> Vec<(&'static str, f64)> {
     let cells = params.bins.pow(3);
     let stride = (cells / params.truth_bins.max(1)).max(1);
     let chosen: Vec<usize> = (0..cells).step_by(stride).collect();
-    let emission = spectra::emission_bands();
-    let excitation = spectra::excitation_bands();
     // Pairs that were never measured are reported by `pairs_without_data`, not as error.
     let measured_pairs: Vec<bool> = mask.chunks(cells).map(|c| c.contains(&1)).collect();
     let rows: Vec<[f64; 12]> = chosen
@@ -613,15 +667,13 @@ fn truth_errors(
             let [root_theta_h, theta_d, _] = Parameterization::Rusinkiewicz.coordinates(wi, wo);
             let highlight = root_theta_h * root_theta_h * 90.0 < HIGHLIGHT_DEG;
             let reached = theta_d * std::f64::consts::FRAC_PI_2 <= reach.theta_d;
-            let truth = material.band_matrix(wi, wo);
+            let truth = truth(bin, wi, wo);
             // Cosine-weighted, as light reaches the camera: grazing bins, where f grows without
             // bound but contributes nothing, do not swamp the error.
             let weight = (wi[2] * wo[2]).powi(2);
-            for (k, pair) in pairs.iter().enumerate().filter(|(k, _)| measured_pairs[*k]) {
-                let o = emission.iter().position(|&e| e == pair.emission).unwrap();
-                let i = excitation.iter().position(|&e| e == pair.excitation.wavelength()).unwrap();
+            for (k, &t) in truth.iter().enumerate().filter(|(k, _)| measured_pairs[*k]) {
                 let lobe = reach.lobe.map_or(0.0, |l| l.value(k, wi, wo));
-                let (estimate, t) = (tensor[k * cells + bin] as f64 + lobe, truth[o][i]);
+                let estimate = tensor[k * cells + bin] as f64 + lobe;
                 let error = weight * (estimate - t).powi(2);
                 let slot = if mask[k * cells + bin] == 1 { 0 } else { 2 } + if highlight { 4 } else { 0 };
                 acc[slot] += error;
@@ -658,6 +710,7 @@ fn truth_errors(
 mod tests {
     use super::*;
     use crate::acquisition::geometry::Setup;
+    use crate::acquisition::materials;
     use crate::schema::calibration::CalibrationInfo;
     use crate::schema::merge::Setting;
     use rand::{Rng, SeedableRng};
@@ -746,6 +799,55 @@ mod tests {
         let rho = materials::by_name("spectralon").unwrap().base.diffuse.at(640.0);
         let looked_up = brrdf.lookup(pair, [0.3, 0.1, 0.95], [-0.5, 0.2, 0.84]);
         assert!((looked_up / (rho / std::f64::consts::PI) - 1.0).abs() < 0.01, "{looked_up}");
+    }
+
+    #[test]
+    fn a_reference_brrdf_is_compared_as_the_truth_is() {
+        let params = ResampleParams { bins: 16, ..Default::default() };
+        let with = |reference: Option<Artifact>, params: &ResampleParams| {
+            let mut inputs = Inputs::default();
+            inputs.artifacts.insert("samples".into(), samples("glossy_blue", 50_000, &[460.0, 560.0]));
+            if let Some(reference) = reference {
+                inputs.artifacts.insert("reference".into(), reference);
+            }
+            Resample::run(params, &inputs, &stage_api::TestContext)
+        };
+        let own = with(None, &params).unwrap();
+        let table = BinnedBrrdf::read(&own.artifacts["brrdf"]).unwrap();
+        // The truth written as a table of its values at the bin centres (no lobe): compared
+        // against it, the table scores what the truth metrics score.
+        let material = materials::by_name("glossy_blue").unwrap();
+        let (cells, emission, excitation) = (16usize.pow(3), spectra::emission_bands(), spectra::excitation_bands());
+        let mut tensor = vec![0f32; table.info.pairs.len() * cells];
+        for bin in 0..cells {
+            let (wi, wo) = params.parameterization.directions(binning::bin_centre(bin, 16));
+            if wi[2] <= 0.0 || wo[2] <= 0.0 {
+                continue;
+            }
+            let m = material.band_matrix(wi, wo);
+            for (k, pair) in table.info.pairs.iter().enumerate() {
+                let o = emission.iter().position(|&e| e == pair.emission).unwrap();
+                let i = excitation.iter().position(|&e| e == pair.excitation.wavelength()).unwrap();
+                tensor[k * cells + bin] = m[o][i] as f32;
+            }
+        }
+        let truth_table = Artifact::new("brrdf")
+            .with_json("resample.json", &ResampleInfo { highlight: None, ..table.info.clone() })
+            .with_npy("brrdf.npy", &Array::new(vec![table.info.pairs.len(), 16, 16, 16], tensor));
+        let compared = with(Some(truth_table), &params).unwrap();
+        for name in ["rel_rmse", "rel_rmse_nonhighlight", "rel_rmse_measured", "rel_rmse_filled", "rel_rmse_highlight"]
+        {
+            let (truth, reference) = (compared.metrics[name], compared.metrics[&format!("{name}_vs_reference")]);
+            // The table holds the truth in f32: 1e-7 relative at each bin.
+            assert!((reference / truth - 1.0).abs() < 1e-4, "{name}: {reference} against the truth's {truth}");
+        }
+        // Against itself, lobe and all: nothing.
+        let itself = with(Some(own.artifacts["brrdf"].clone()), &params).unwrap();
+        assert_eq!(itself.metrics["rel_rmse_vs_reference"], 0.0, "{:?}", itself.metrics);
+        // A reference binned otherwise is refused, saying what to change.
+        let other = with(None, &ResampleParams { bins: 8, ..Default::default() }).unwrap();
+        let error = with(Some(other.artifacts["brrdf"].clone()), &params).unwrap_err().to_string();
+        assert!(error.contains("reference") && error.contains("bins"), "{error}");
     }
 
     #[test]
