@@ -906,7 +906,7 @@ impl StageKind for ChooseAngles {
     const KIND: &'static str = "choose_angles";
     const VERSION: u32 = 1;
     const DESCRIPTION: &'static str =
-        "Chooses the turntable angles to capture next where the measured slices predict the largest interpolation error.";
+        "Chooses the turntable angles to capture next where the measured slices predict the largest error of the BRRDF's θ_d bins (interpolation, and with a basis the reconstruction's noise).";
     type Params = ChooseAnglesParams;
 
     fn inputs() -> Vec<Port> {
