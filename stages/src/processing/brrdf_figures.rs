@@ -178,7 +178,7 @@ fn panels(measured: Vec<f64>, truth: Option<Vec<f64>>, rows: usize, columns: usi
 }
 
 /// (emission row, excitation column) of a pair in the 17 × 18 band matrix.
-fn band_indices(pair: &Pair) -> (usize, usize) {
+pub(crate) fn band_indices(pair: &Pair) -> (usize, usize) {
     let o = ((pair.emission - 400.0) / spectra::BAND_WIDTH).round() as usize;
     let i = ((pair.excitation.wavelength() - 380.0) / spectra::BAND_WIDTH).round() as usize;
     (o, i)
@@ -221,6 +221,12 @@ mod tests {
         let (o, i) = band_indices(&pair);
         assert_eq!(spectra::emission_bands()[o], 540.0);
         assert_eq!(spectra::excitation_bands()[i], 440.0);
+        // Every pair of the grid (resample's truth errors index the band matrix this way).
+        for pair in spectra::all_pairs() {
+            let (o, i) = band_indices(&pair);
+            assert_eq!(spectra::emission_bands()[o], pair.emission, "{}", pair.label());
+            assert_eq!(spectra::excitation_bands()[i], pair.excitation.wavelength(), "{}", pair.label());
+        }
     }
 
     #[test]

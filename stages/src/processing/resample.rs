@@ -272,15 +272,7 @@ impl StageKind for Resample {
         // A highlight part with no bins in it (nothing past the reach) is left out, not NaN.
         let kept = |(name, v): &(&str, f64)| !(name.starts_with("rel_rmse_highlight_") && v.is_nan());
         if let Some(material) = &material {
-            let emission = spectra::emission_bands();
-            let excitation = spectra::excitation_bands();
-            let index: Vec<(usize, usize)> = pairs
-                .iter()
-                .map(|pair| {
-                    let o = emission.iter().position(|&e| e == pair.emission).unwrap();
-                    (o, excitation.iter().position(|&e| e == pair.excitation.wavelength()).unwrap())
-                })
-                .collect();
+            let index: Vec<(usize, usize)> = pairs.iter().map(brrdf_figures::band_indices).collect();
             let truth = |_: usize, wi: Vec3, wo: Vec3| {
                 let matrix = material.band_matrix(wi, wo);
                 index.iter().map(|&(o, i)| matrix[o][i]).collect()
@@ -617,9 +609,6 @@ struct Reach<'a> {
     lobe: Option<&'a HighlightLobe>,
 }
 
-/// Errors against the true per-band matrix at bin centres, for measured and for filled bins,
-/// inside the highlight (θ_h < 10°) and outside it, weighted by (cosθ_i cosθ_o)²; the highlight
-/// also split at the largest θ_d the turntable reached (past it nothing was measured).
 /// A reference BRRDF must be binned as this one is, over the same pairs.
 fn check_reference(reference: &ResampleInfo, params: &ResampleParams, pairs: &[Pair]) -> Result<(), StageError> {
     let differs = if reference.bins != params.bins || reference.parameterization != params.parameterization {
@@ -641,9 +630,11 @@ fn check_reference(reference: &ResampleInfo, params: &ResampleParams, pairs: &[P
     }
 }
 
-/// Relative RMS errors of the table (plus the lobe) at the bin centres against `truth` (per bin
-/// index and directions, the value of every pair), cosine-weighted, split by measured / filled
-/// and by the highlight.
+/// Errors of the table (plus the lobe) at bin centres against `truth` (per bin index and
+/// directions, the value of every pair: the true per-band matrix, or a reference BRRDF), for
+/// measured and for filled bins, inside the highlight (θ_h < 10°) and outside it, weighted by
+/// (cosθ_i cosθ_o)²; the highlight also split at the largest θ_d the turntable reached (past it
+/// nothing was measured).
 fn truth_errors(
     tensor: &[f32],
     mask: &[u8],
@@ -817,7 +808,7 @@ mod tests {
         // The truth written as a table of its values at the bin centres (no lobe): compared
         // against it, the table scores what the truth metrics score.
         let material = materials::by_name("glossy_blue").unwrap();
-        let (cells, emission, excitation) = (16usize.pow(3), spectra::emission_bands(), spectra::excitation_bands());
+        let cells = 16usize.pow(3);
         let mut tensor = vec![0f32; table.info.pairs.len() * cells];
         for bin in 0..cells {
             let (wi, wo) = params.parameterization.directions(binning::bin_centre(bin, 16));
@@ -826,8 +817,7 @@ mod tests {
             }
             let m = material.band_matrix(wi, wo);
             for (k, pair) in table.info.pairs.iter().enumerate() {
-                let o = emission.iter().position(|&e| e == pair.emission).unwrap();
-                let i = excitation.iter().position(|&e| e == pair.excitation.wavelength()).unwrap();
+                let (o, i) = brrdf_figures::band_indices(pair);
                 tensor[k * cells + bin] = m[o][i] as f32;
             }
         }

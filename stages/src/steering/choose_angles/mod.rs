@@ -300,17 +300,16 @@ impl Coverage {
     /// geometry).
     pub fn uniform(params: &ChooseAnglesParams) -> Coverage {
         let n = ((params.range_deg[1] - params.range_deg[0]) / params.step_deg).floor() as usize + 1;
-        let bins = params.theta_d_bins;
-        let home = (0..n).map(|i| theta_d_bin(params.range_deg[0] + i as f64 * params.step_deg, bins)).collect();
-        Coverage {
+        let candidates = Coverage {
             low_deg: params.range_deg[0],
             step_deg: params.step_deg,
             share: vec![1.0; n],
-            bins,
-            home,
-            purity: vec![1.0; n],
-            offset: vec![0.0; n],
-        }
+            bins: 0,
+            home: vec![],
+            purity: vec![],
+            offset: vec![],
+        };
+        candidates.for_bins(params.theta_d_bins)
     }
 
     /// From the rig's geometry: the cells outside the highlight that at least `MIN_PIXELS` of
@@ -366,12 +365,17 @@ impl Coverage {
     /// This coverage for a table of `bins` θ_d bins: itself if it was computed for them, else
     /// with the slices placed at θ_d = α/2.
     fn for_bins(&self, bins: usize) -> Coverage {
-        if bins == self.bins {
+        if bins == self.bins && self.home.len() == self.share.len() {
             return self.clone();
         }
         let n = self.share.len();
-        let home = (0..n).map(|i| theta_d_bin(self.low_deg + i as f64 * self.step_deg, bins)).collect();
+        let home = (0..n).map(|i| theta_d_bin(self.candidate(i), bins)).collect();
         Coverage { bins, home, purity: vec![1.0; n], offset: vec![0.0; n], ..self.clone() }
+    }
+
+    /// Candidate `i`'s turntable angle.
+    fn candidate(&self, i: usize) -> f64 {
+        self.low_deg + i as f64 * self.step_deg
     }
 
     /// The candidate nearest `angle_deg`.
@@ -396,7 +400,7 @@ impl Coverage {
     /// The θ_d bin a slice at `angle_deg` lands in: the nearest candidate's, or α/2's outside
     /// the candidates.
     fn bin_of(&self, angle_deg: f64) -> usize {
-        let last = self.low_deg + (self.share.len() - 1) as f64 * self.step_deg;
+        let last = self.candidate(self.share.len() - 1);
         if angle_deg < self.low_deg - 0.5 * self.step_deg || angle_deg > last + 0.5 * self.step_deg {
             return theta_d_bin(angle_deg, self.bins);
         }
@@ -413,7 +417,7 @@ impl Coverage {
         let bin = self.bin_of(angle);
         (0..self.share.len())
             .filter(|&i| self.home[i] == bin)
-            .map(|i| (i, self.low_deg + i as f64 * self.step_deg))
+            .map(|i| (i, self.candidate(i)))
             .filter(|&(_, a)| taken.iter().all(|t| (t - a).abs() >= params.min_gap_deg - 1e-9))
             .map(|(i, a)| (a, self.share[i] * self.purity[i]))
             .max_by(|x, y| x.1.total_cmp(&y.1).then((y.0 - angle).abs().total_cmp(&(x.0 - angle).abs())))
@@ -423,21 +427,17 @@ impl Coverage {
     /// The candidate angles whose slices land in bin `b`, and the stretch of the turntable they
     /// stand for ([first − step/2, last + step/2] within the candidates' range); None if none.
     fn span_of(&self, b: usize) -> Option<(Vec<f64>, [f64; 2])> {
-        let angles: Vec<f64> = (0..self.share.len())
-            .filter(|&i| self.home[i] == b)
-            .map(|i| self.low_deg + i as f64 * self.step_deg)
-            .collect();
+        let angles: Vec<f64> =
+            (0..self.share.len()).filter(|&i| self.home[i] == b).map(|i| self.candidate(i)).collect();
         let (first, last) = (*angles.first()?, *angles.last()?);
-        let top = self.low_deg + (self.share.len() - 1) as f64 * self.step_deg;
+        let top = self.candidate(self.share.len() - 1);
         let span = [(first - 0.5 * self.step_deg).max(self.low_deg), (last + 0.5 * self.step_deg).min(top)];
         Some((angles, span))
     }
 
     /// The candidates strictly inside (from, to), and its ends.
     fn points(&self, from: f64, to: f64) -> impl Iterator<Item = f64> + '_ {
-        let inner = (0..self.share.len())
-            .map(|i| self.low_deg + i as f64 * self.step_deg)
-            .filter(move |a| *a > from && *a < to);
+        let inner = (0..self.share.len()).map(|i| self.candidate(i)).filter(move |a| *a > from && *a < to);
         inner.chain([from, to])
     }
 }
@@ -756,7 +756,6 @@ pub fn plan(
                 Some(split) => (Some(split), "largest_predicted_error"),
                 None => match model.best_repeat(params) {
                     Some(angle) => (Some((angle, model.insert_repeat(angle))), "repeat_in_measured_bin"),
-                    None if model.noise.is_some() => (None, "no_gain"),
                     None => (None, "largest_predicted_error"),
                 },
             },
@@ -768,7 +767,8 @@ pub fn plan(
             }
         };
         let Some((angle, gap)) = chosen else {
-            if reason == "no_gain" {
+            // With the noise modelled, repeats are what is left once no gap can take an angle.
+            if model.as_ref().is_some_and(|m| m.noise.is_some()) {
                 break format!(
                     "no angle `min_gap_deg` ({}°) from the measured ones lowers the predicted error further",
                     params.min_gap_deg
