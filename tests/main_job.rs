@@ -88,6 +88,12 @@ fn capture_pipeline_runs_as_the_readme_says() {
     assert!(value("rel_rmse_fluorescence_near") < 0.045 && value("crosstalk_residual") < 0.002, "{calibrated}");
     assert!(value("rel_rmse_diagonal") < 0.0078 && value("rel_rmse_fluorescence_far") < 0.0094, "{calibrated}");
     assert_eq!(value("uncorrected_crosstalk_settings"), 0.0, "{calibrated}");
+    // Band by band off the highlight, each band against its own level (measured: the worst 1.01 %
+    // at 440 nm, the median 0.58 %, all bands pooled 0.57 %). Same margins.
+    assert_eq!(value("diagonal_bands_scored"), 17.0, "{calibrated}");
+    assert!(value("rel_rmse_diagonal_band_max_nonspecular") < 0.0127, "{calibrated}");
+    assert!(value("rel_rmse_diagonal_band_median_nonspecular") < 0.0073, "{calibrated}");
+    assert!(value("rel_rmse_diagonal_nonspecular") < 0.0072, "{calibrated}");
     let binned = &first["binned"]["metrics"];
     let dense_only = |name: &str| binned[name].as_f64().unwrap();
     assert!(dense_only("filled_fraction") > 0.9, "two angles leave most bins empty: {binned}");

@@ -884,6 +884,46 @@ fn interpolate_at_normal(setup: &Setup, n: Vec3, values: &[f32], valid: &[u8]) -
     Some(total)
 }
 
+/// Pixels whose half vector lies within this of the normal are the highlight (as
+/// `reconstruct`'s default `specular_cone_deg`), left out of the per-band diagonal errors.
+const SPECULAR_CONE_DEG: f64 = 15.0;
+
+/// One diagonal band's error sums off the highlight.
+#[derive(Debug, Clone, Copy, Default)]
+struct BandErrors {
+    squared_error: f64,
+    squared_truth: f64,
+    count: usize,
+}
+
+/// The diagonal band by band, off the highlight: each band's relative RMSE against its own
+/// level, as a spectrophotometer's accuracy is stated per wavelength. Pooled over bands and
+/// pixels, the error is the brightest bands' and the highlight's: on the cerise pigment a band
+/// 5 % off hid under a pooled 0.76 %. Bands whose RMS truth is under the signal floor of the
+/// brightest band's are not scored.
+fn diagonal_band_metrics(bands: &[BandErrors], emission: &[f64]) -> Vec<(&'static str, f64)> {
+    let rms = |b: &BandErrors| if b.count > 0 { (b.squared_truth / b.count as f64).sqrt() } else { 0.0 };
+    let brightest = bands.iter().map(rms).fold(0.0, f64::max);
+    let mut scored: Vec<(f64, f64)> = bands
+        .iter()
+        .zip(emission)
+        .filter(|(b, _)| b.count > 0 && brightest > 0.0 && rms(b) >= crate::accuracy::SIGNAL_FLOOR * brightest)
+        .map(|(b, &nm)| ((b.squared_error / b.squared_truth).sqrt(), nm))
+        .collect();
+    scored.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let pooled = bands.iter().fold((0.0, 0.0), |(e, t), b| (e + b.squared_error, t + b.squared_truth));
+    let Some(&(worst, worst_nm)) = scored.last() else { return vec![] };
+    let middle = scored.len() / 2;
+    let median = if scored.len() % 2 == 1 { scored[middle].0 } else { 0.5 * (scored[middle - 1].0 + scored[middle].0) };
+    vec![
+        ("rel_rmse_diagonal_nonspecular", (pooled.0 / pooled.1).sqrt()),
+        ("rel_rmse_diagonal_band_median_nonspecular", median),
+        ("rel_rmse_diagonal_band_max_nonspecular", worst),
+        ("diagonal_band_max_nm", worst_nm),
+        ("diagonal_bands_scored", scored.len() as f64),
+    ]
+}
+
 /// Errors against `band_matrix` of the true material at a deterministic subset of pixels.
 #[allow(clippy::too_many_arguments)]
 fn truth_errors(
@@ -907,6 +947,8 @@ fn truth_errors(
     // Samples per class, so a class's RMS truth can be held against the diagonal's.
     let (mut n_diag, mut n_off, mut n_near, mut n_far) = (0usize, 0usize, 0usize, 0usize);
     let (mut e_model, mut t_model) = (0.0f64, 0.0f64);
+    let mut diagonal_bands = vec![BandErrors::default(); emission.len()];
+    let cone = SPECULAR_CONE_DEG.to_radians().cos();
     for a in 0..geometry.angles() {
         let pixels = geometry.angle(a);
         let lit: Vec<usize> =
@@ -918,6 +960,13 @@ fn truth_errors(
             .map(|&p| {
                 let g = pixels[p].unwrap();
                 material.band_matrix_at(g.normal, g.wi, g.wo)
+            })
+            .collect();
+        let off_highlight: Vec<bool> = chosen
+            .iter()
+            .map(|&p| {
+                let g = pixels[p].unwrap();
+                normalize([g.wi[0] + g.wo[0], g.wi[1] + g.wo[1], g.wi[2] + g.wo[2]])[2] < cone
             })
             .collect();
         for (s, setting) in sample.info.settings.iter().enumerate() {
@@ -949,6 +998,12 @@ fn truth_errors(
                 (e_model, t_model) = (e_model + (values[idx] as f64 - modelled).powi(2), t_model + modelled * modelled);
                 if setting.emission_nm == li {
                     (e_diag, t_diag, n_diag) = (e_diag + error, t_diag + truth * truth, n_diag + 1);
+                    if off_highlight[k] {
+                        let band = &mut diagonal_bands[o];
+                        (band.squared_error, band.squared_truth) =
+                            (band.squared_error + error, band.squared_truth + truth * truth);
+                        band.count += 1;
+                    }
                 } else {
                     (e_off, t_off, n_off) = (e_off + error, t_off + truth * truth, n_off + 1);
                     if spectra::is_far_fluorescence(li, setting.emission_nm) {
@@ -971,7 +1026,7 @@ fn truth_errors(
     // there, its relative error is noise over nothing, and not reported.
     let reflection_rms = if n_diag > 0 { (t_diag / n_diag as f64).sqrt() } else { 0.0 };
     let fluorescence = |e: f64, t: f64, n: usize| crate::accuracy::relative_rmse(e, t, n, reflection_rms);
-    vec![
+    let mut metrics = vec![
         ("rel_rmse", ratio(e_diag + e_off, t_diag + t_off)),
         ("rel_rmse_diagonal", ratio(e_diag, t_diag)),
         ("rel_rmse_fluorescence", fluorescence(e_off, t_off, n_off)),
@@ -985,7 +1040,9 @@ fn truth_errors(
         // Against what the samples claim to hold: R, or its passband response, or R plus the
         // recorded leak where it was left in (what a reconstruction that models it builds on).
         ("rel_rmse_as_recorded", ratio(e_model, t_model)),
-    ]
+    ];
+    metrics.extend(diagonal_band_metrics(&diagonal_bands, &emission));
+    metrics
 }
 
 #[cfg(test)]
@@ -1187,6 +1244,28 @@ mod tests {
         assert!(message.contains("no reading of the 460 nm filter setting"), "{message}");
     }
 
+    /// A dim band 5 % off hides under a pooled error of the bright ones; per band it is the
+    /// worst, named by its wavelength. A band with (almost) no signal is not scored.
+    #[test]
+    fn a_dim_band_off_by_five_percent_is_the_worst_band_not_a_pooled_fraction() {
+        let emission = spectra::emission_bands();
+        let band = |level: f64, relative_error: f64| BandErrors {
+            squared_error: 100.0 * (level * relative_error).powi(2),
+            squared_truth: 100.0 * level * level,
+            count: 100,
+        };
+        let mut bands: Vec<BandErrors> = emission.iter().map(|_| band(0.8, 0.005)).collect();
+        bands[9] = band(0.04, 0.05);
+        bands[16] = band(1e-6, 0.9);
+        let metrics: BTreeMap<&str, f64> = diagonal_band_metrics(&bands, &emission).into_iter().collect();
+        assert!((metrics["rel_rmse_diagonal_nonspecular"] - 0.005).abs() < 1e-4, "{metrics:?}");
+        assert!((metrics["rel_rmse_diagonal_band_max_nonspecular"] - 0.05).abs() < 1e-12, "{metrics:?}");
+        assert_eq!(metrics["diagonal_band_max_nm"], emission[9]);
+        assert!((metrics["rel_rmse_diagonal_band_median_nonspecular"] - 0.005).abs() < 1e-12, "{metrics:?}");
+        assert_eq!(metrics["diagonal_bands_scored"], 16.0);
+        assert!(diagonal_band_metrics(&vec![BandErrors::default(); 17], &emission).is_empty());
+    }
+
     #[test]
     fn spectralon_rows_sum_to_its_reflectivity() {
         let setup = Setup::new(64, 64);
@@ -1231,6 +1310,73 @@ mod tests {
         })
         .unwrap();
         (c, value, valid)
+    }
+
+    /// Noise-free, all pairs at 60°: each diagonal band's relative RMSE off the highlight, as the
+    /// stage's `rel_rmse_diagonal_band_*` metrics score it, against `band_matrix_at`.
+    fn diagonal_band_errors(material: &str, params: &CalibrateParams) -> Vec<(f64, f64)> {
+        let setup = Setup::new(32, 32);
+        let pairs: Vec<(f64, f64)> =
+            spectra::all_pairs().iter().map(|p| (p.excitation.wavelength(), p.emission)).collect();
+        let reference = merged_pairs_with("spectralon", setup, &pairs, Instrument::nominal());
+        let sample = merged_pairs_with(material, setup, &pairs, Instrument::nominal());
+        let truth = materials::by_name(material).unwrap();
+        let (_, value, valid) = calibrate(&sample, &reference, params);
+        let pixels = Geometry::new(setup, &[60.0]).angle(0);
+        let emission = spectra::emission_bands();
+        let cone = SPECULAR_CONE_DEG.to_radians().cos();
+        let mut bands = vec![BandErrors::default(); emission.len()];
+        for p in 0..sample.pixels {
+            let Some(g) = pixels[p].filter(|g| g.wi[2] > 0.1 && g.wo[2] > 0.1) else { continue };
+            if normalize([g.wi[0] + g.wo[0], g.wi[1] + g.wo[1], g.wi[2] + g.wo[2]])[2] >= cone {
+                continue;
+            }
+            let r = truth.band_matrix_at(g.normal, g.wi, g.wo);
+            for (s, &(li, lo)) in pairs.iter().enumerate() {
+                let k = s * sample.pixels + p;
+                if li != lo || valid[k] == 0 {
+                    continue;
+                }
+                let o = emission.iter().position(|&x| x == lo).unwrap();
+                let i = spectra::excitation_bands().iter().position(|&x| x == li).unwrap();
+                bands[o].squared_error += (value[k] as f64 - r[o][i]).powi(2);
+                bands[o].squared_truth += r[o][i].powi(2);
+                bands[o].count += 1;
+            }
+        }
+        emission.iter().zip(&bands).map(|(&nm, b)| (nm, (b.squared_error / b.squared_truth).sqrt())).collect()
+    }
+
+    /// What pooling hides: noise-free, the rectified diagonal of the cerise pigment is 0.16 %
+    /// off pooled over its pixels and bands, but its 560 nm band is 5.7 % off the highlight,
+    /// next to the absorption edge (reflectance 0.03 at 570 nm, 0.42 at 600 nm), which one
+    /// smooth value per 20 nm band cannot follow: a piecewise-linear or blended reflectance
+    /// basis did no better (5.0–9.1 %), and pair by pair the band is 1.3 % off (worst 1.65 %, at
+    /// 520 nm). Measured worst bands, rectified (pair by pair): fluorescent yellow 0.82 % at
+    /// 440 nm (1.23 % at 480), CIBA12 7.8 % at 400 nm (3.65 % at 420: the brightener's
+    /// reflectance climbs steeply below 400 nm, where no band measures it), textile yellow
+    /// 2.1 % at 400 nm (4.6 %). Bounds: the measured values plus 20 % (nothing here is random).
+    #[test]
+    fn band_by_band_the_diagonal_shows_what_pooling_hides() {
+        let worst = |material: &str, rectified: bool| {
+            let params = CalibrateParams { bandpass_rectification: rectified, ..CalibrateParams::default() };
+            diagonal_band_errors(material, &params).into_iter().fold((0.0, 0.0), |a, b| if b.1 > a.1 { b } else { a })
+        };
+        let cerise = worst("measured_pigment_cerise", true);
+        assert_eq!(cerise.0, 560.0, "{cerise:?}");
+        assert!(cerise.1 < 0.068, "{cerise:?}");
+        assert!(class_errors("measured_pigment_cerise", &CalibrateParams::default())[0] < 0.05 * cerise.1);
+        for (material, rectified, measured) in [
+            ("fluorescent_yellow", true, 0.0082),
+            ("fluorescent_yellow", false, 0.0123),
+            ("measured_pigment_cerise", false, 0.0165),
+            ("measured_brightened_plastic_ciba12", true, 0.078),
+            ("measured_textile_yellow", true, 0.0213),
+            ("measured_textile_yellow", false, 0.0464),
+        ] {
+            let (nm, error) = worst(material, rectified);
+            assert!(error < 1.2 * measured, "{material} (rectified: {rectified}): {error} at {nm} nm");
+        }
     }
 
     /// RMS error over RMS truth per class (diagonal, Stokes shift ≤ 40 nm, > 40 nm) of noise-free
