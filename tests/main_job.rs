@@ -151,6 +151,12 @@ fn capture_pipeline_runs_as_the_readme_says() {
     // quarter.
     assert!(full("rel_rmse_highlight_reached") < 0.0045 && full("rel_rmse_highlight") < 0.004, "{brrdf}");
     assert!(full("rel_rmse_nonhighlight") < 0.0069, "{brrdf}");
+    // Pair by pair off the highlight (each against its own level): measured median 1.45 %, the
+    // worst 7.2 % at 540 → 560 nm (fluorescence next to the diagonal), 65 pairs carrying signal.
+    // Pooled, the bright reflection sets the 0.55 %. Margins: a quarter.
+    assert_eq!(full("nonhighlight_pairs_scored"), 65.0, "{brrdf}");
+    assert!(full("rel_rmse_nonhighlight_pair_median") < 0.0181, "{brrdf}");
+    assert!(full("rel_rmse_nonhighlight_pair_max") < 0.09, "{brrdf}");
     // The main job ends in pictures of the reconstructed material beside its analytic original
     // (measured: ΔE2000 0.22 under daylight, 0.47 under UV light, where the spectral model is
     // useless; 0.23 and 1.83 with the reflection alone rectified, 0.63 and 2.07 with the

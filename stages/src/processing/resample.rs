@@ -145,14 +145,14 @@ impl StageKind for Resample {
         let mut bin_of: Vec<u32> = Vec::with_capacity(angles * pixels);
         let mut sites_of_angle: Vec<Vec<(u32, highlight::Site)>> = vec![vec![]; angles];
         let mut theta_d_reached = 0.0f64;
-        for a in 0..angles {
+        for (a, sites) in sites_of_angle.iter_mut().enumerate() {
             bin_of.par_extend((a * pixels..(a + 1) * pixels).into_par_iter().map(|k| {
                 let coordinates = params.parameterization.coordinates(direction(&wi, k), direction(&wo, k));
                 binning::bin_of(coordinates, params.bins).map_or(u32::MAX, |b| b as u32)
             }));
             theta_d_reached = theta_d_reached.max(max_theta_d(&wi, &wo, a * pixels..(a + 1) * pixels));
             if fit_highlight {
-                sites_of_angle[a] = (0..pixels)
+                *sites = (0..pixels)
                     .into_par_iter()
                     .filter_map(|p| {
                         let k = a * pixels + p;
@@ -277,7 +277,7 @@ impl StageKind for Resample {
                 let matrix = material.band_matrix(wi, wo);
                 index.iter().map(|&(o, i)| matrix[o][i]).collect()
             };
-            for (name, v) in truth_errors(&tensor, &mask, &truth, params, &reach).into_iter().filter(kept) {
+            for (name, v) in truth_errors(&tensor, &mask, &truth, params, &reach, &pairs).into_iter().filter(kept) {
                 outputs = outputs.metric(name, v);
             }
         }
@@ -290,7 +290,7 @@ impl StageKind for Resample {
                 let at = |k: usize| reference.tensor[k * cells + bin] as f64 + lobe.map_or(0.0, |l| l.value(k, wi, wo));
                 (0..pairs.len()).map(at).collect()
             };
-            for (name, v) in truth_errors(&tensor, &mask, &values, params, &reach).into_iter().filter(kept) {
+            for (name, v) in truth_errors(&tensor, &mask, &values, params, &reach, &pairs).into_iter().filter(kept) {
                 outputs = outputs.metric(&format!("{name}_vs_reference"), v);
             }
         }
@@ -641,19 +641,23 @@ fn truth_errors(
     truth: &(dyn Fn(usize, Vec3, Vec3) -> Vec<f64> + Sync),
     params: &ResampleParams,
     reach: &Reach,
+    pairs: &[Pair],
 ) -> Vec<(&'static str, f64)> {
     let cells = params.bins.pow(3);
     let stride = (cells / params.truth_bins.max(1)).max(1);
     let chosen: Vec<usize> = (0..cells).step_by(stride).collect();
     // Pairs that were never measured are reported by `pairs_without_data`, not as error.
     let measured_pairs: Vec<bool> = mask.chunks(cells).map(|c| c.contains(&1)).collect();
-    let rows: Vec<[f64; 12]> = chosen
+    let pair_count = measured_pairs.len();
+    let rows: Vec<([f64; 12], Vec<[f64; 2]>)> = chosen
         .par_iter()
         .map(|&bin| {
             let (wi, wo) = params.parameterization.directions(binning::bin_centre(bin, params.bins));
             let mut acc = [0.0; 12];
+            // Per pair off the highlight: (weighted squared error, weighted squared truth).
+            let mut by_pair = vec![[0.0; 2]; pair_count];
             if wi[2] <= 0.0 || wo[2] <= 0.0 {
-                return acc;
+                return (acc, by_pair);
             }
             let [root_theta_h, theta_d, _] = Parameterization::Rusinkiewicz.coordinates(wi, wo);
             let highlight = root_theta_h * root_theta_h * 90.0 < HIGHLIGHT_DEG;
@@ -673,20 +677,28 @@ fn truth_errors(
                     let part = if reached { 8 } else { 10 };
                     acc[part] += error;
                     acc[part + 1] += weight * t * t;
+                } else {
+                    by_pair[k][0] += error;
+                    by_pair[k][1] += weight * t * t;
                 }
             }
-            acc
+            (acc, by_pair)
         })
         .collect();
     let mut total = [0.0; 12];
-    for row in rows {
+    let mut pair_totals = vec![[0.0; 2]; pair_count];
+    for (row, by_pair) in rows {
         for k in 0..12 {
             total[k] += row[k];
+        }
+        for (sum, part) in pair_totals.iter_mut().zip(&by_pair) {
+            sum[0] += part[0];
+            sum[1] += part[1];
         }
     }
     let ratio = |e: f64, t: f64| if t > 0.0 { (e / t).sqrt() } else { f64::NAN };
     let everything: (f64, f64) = (total[..8].iter().step_by(2).sum(), total[..8].iter().skip(1).step_by(2).sum());
-    vec![
+    let mut metrics = vec![
         ("rel_rmse", ratio(everything.0, everything.1)),
         ("rel_rmse_measured", ratio(total[0] + total[4], total[1] + total[5])),
         ("rel_rmse_filled", ratio(total[2] + total[6], total[3] + total[7])),
@@ -694,6 +706,34 @@ fn truth_errors(
         ("rel_rmse_nonhighlight", ratio(total[0] + total[2], total[1] + total[3])),
         ("rel_rmse_highlight_reached", ratio(total[8], total[9])),
         ("rel_rmse_highlight_unreached", ratio(total[10], total[11])),
+    ];
+    metrics.extend(pair_metrics(&pair_totals, pairs));
+    metrics
+}
+
+/// Off the highlight, pair by pair, each against its own (cosine-weighted) level: the median and
+/// the worst pair, and which. Pooled, the error is the bright reflection's; a fluorescent pair a
+/// thousand times dimmer counts a millionth as much. Pairs under the signal floor of the
+/// brightest are not scored (their relative error is noise over nothing).
+fn pair_metrics(totals: &[[f64; 2]], pairs: &[Pair]) -> Vec<(&'static str, f64)> {
+    let brightest = totals.iter().map(|t| t[1]).fold(0.0, f64::max);
+    let floor = (crate::accuracy::SIGNAL_FLOOR).powi(2) * brightest;
+    let mut scored: Vec<(f64, &Pair)> = totals
+        .iter()
+        .zip(pairs)
+        .filter(|(t, _)| brightest > 0.0 && t[1] > 0.0 && t[1] >= floor)
+        .map(|(t, pair)| ((t[0] / t[1]).sqrt(), pair))
+        .collect();
+    scored.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let Some(&(worst, pair)) = scored.last() else { return vec![] };
+    let middle = scored.len() / 2;
+    let median = if scored.len() % 2 == 1 { scored[middle].0 } else { 0.5 * (scored[middle - 1].0 + scored[middle].0) };
+    vec![
+        ("rel_rmse_nonhighlight_pair_median", median),
+        ("rel_rmse_nonhighlight_pair_max", worst),
+        ("nonhighlight_pair_max_excitation_nm", pair.excitation.wavelength()),
+        ("nonhighlight_pair_max_emission_nm", pair.emission),
+        ("nonhighlight_pairs_scored", scored.len() as f64),
     ]
 }
 
@@ -838,6 +878,25 @@ mod tests {
         let other = with(None, &ResampleParams { bins: 8, ..Default::default() }).unwrap();
         let error = with(Some(other.artifacts["brrdf"].clone()), &params).unwrap_err().to_string();
         assert!(error.contains("reference") && error.contains("bins"), "{error}");
+    }
+
+    /// A pair a hundred times dimmer and 10 % off hides in the pooled error, not pair by pair;
+    /// a pair under the signal floor is not scored.
+    #[test]
+    fn pair_by_pair_a_dim_pair_off_by_ten_percent_is_the_worst() {
+        let pairs = crate::acquisition::spectra::all_pairs()[..4].to_vec();
+        let pair = |level: f64, relative_error: f64| [(level * relative_error).powi(2), level * level];
+        let totals = [pair(1.0, 0.005), pair(0.9, 0.004), pair(0.01, 0.1), pair(1e-4, 3.0)];
+        let metrics: std::collections::BTreeMap<&str, f64> = pair_metrics(&totals, &pairs).into_iter().collect();
+        assert!((metrics["rel_rmse_nonhighlight_pair_max"] - 0.1).abs() < 1e-12, "{metrics:?}");
+        assert_eq!(metrics["nonhighlight_pair_max_excitation_nm"], pairs[2].excitation.wavelength());
+        assert_eq!(metrics["nonhighlight_pair_max_emission_nm"], pairs[2].emission);
+        assert!((metrics["rel_rmse_nonhighlight_pair_median"] - 0.005).abs() < 1e-12, "{metrics:?}");
+        assert_eq!(metrics["nonhighlight_pairs_scored"], 3.0);
+        let pooled =
+            (totals[..3].iter().map(|t| t[0]).sum::<f64>() / totals[..3].iter().map(|t| t[1]).sum::<f64>()).sqrt();
+        assert!(pooled < 0.005, "pooled {pooled}");
+        assert!(pair_metrics(&[[0.0; 2]; 4], &pairs).is_empty());
     }
 
     #[test]
