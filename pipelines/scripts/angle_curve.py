@@ -10,7 +10,8 @@ ones their earlier rounds) through the store, so each point adds only what it me
 
 prints a Markdown table: sparse angles, acquisition hours, speed-up against a 31-angle dense
 capture (its hours estimated from the dense angle's), and the truth errors of the final BRRDF
-(`brrdf`: off the highlight, and over every bin) and of the reconstruction. `--write-pipeline`
+(`brrdf`: off the highlight, and over every bin; off the highlight pair by pair, the median and
+the worst pair) and of the reconstruction. `--write-pipeline`
 writes pipelines/active.toml (7 rounds, fluorescent yellow) from the same template. The plans
 get the PCA basis (`--no-noise`: not), so they model the reconstruction's noise in the table's
 bins and put second slices where it pays once every bin holds one.
@@ -286,9 +287,9 @@ def main():
     rounds = [int(r) for r in args.rounds.split(",")]
     print(
         "| material | angles | sparse angles | hours | speed-up vs 31 dense | BRRDF off highlight | BRRDF all bins "
-        "| reconstruction | off highlight vs the dense capture |"
+        "| per pair off highlight, median / worst | reconstruction | off highlight vs the dense capture |"
     )
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     with tempfile.TemporaryDirectory() as directory:
         for material in args.materials.split(",") if args.bin_centres else []:
             m = run(args.binary, args.store, fixed(material, 0, bin_centre_angles()), directory, material + "_centres")
@@ -309,7 +310,7 @@ def main():
 def print_row(material, strategy, sparse, m):
     rec, brrdf = m["reconstructed"], m["brrdf"]
     print(
-        "| %s | %s | %d | %.2f | %.1f× | %.2f %% | %.3f %% | %.2f %% | %s |"
+        "| %s | %s | %d | %.2f | %.1f× | %.2f %% | %.3f %% | %.2f / %.1f %% | %.2f %% | %s |"
         % (
             material,
             strategy,
@@ -318,6 +319,8 @@ def print_row(material, strategy, sparse, m):
             rec["acquisition_speedup"],
             100 * brrdf["rel_rmse_nonhighlight"],
             100 * brrdf["rel_rmse"],
+            100 * brrdf["rel_rmse_nonhighlight_pair_median"],
+            100 * brrdf["rel_rmse_nonhighlight_pair_max"],
             100 * rec["rel_rmse"],
             "%.2f %%" % (100 * brrdf["rel_rmse_nonhighlight_vs_reference"])
             if "rel_rmse_nonhighlight_vs_reference" in brrdf
