@@ -6,6 +6,16 @@
 /// no fluorescence next to the diagonal); it is not reported (NaN, shown as null).
 pub const SIGNAL_FLOOR: f64 = 1e-3;
 
+/// The median of sorted values (NaN when there are none): the middle one, or the mean of the
+/// middle two.
+pub fn median_of_sorted(sorted: &[f64]) -> f64 {
+    match sorted.len() {
+        0 => f64::NAN,
+        n if n % 2 == 1 => sorted[n / 2],
+        n => 0.5 * (sorted[n / 2 - 1] + sorted[n / 2]),
+    }
+}
+
 /// √(Σ error² / Σ truth²) of `count` samples, NaN where their RMS truth is below
 /// [`SIGNAL_FLOOR`] × `reference_rms` (or zero).
 pub fn relative_rmse(error2: f64, truth2: f64, count: usize, reference_rms: f64) -> f64 {

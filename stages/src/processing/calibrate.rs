@@ -913,8 +913,7 @@ fn diagonal_band_metrics(bands: &[BandErrors], emission: &[f64]) -> Vec<(&'stati
     scored.sort_by(|a, b| a.0.total_cmp(&b.0));
     let pooled = bands.iter().fold((0.0, 0.0), |(e, t), b| (e + b.squared_error, t + b.squared_truth));
     let Some(&(worst, worst_nm)) = scored.last() else { return vec![] };
-    let middle = scored.len() / 2;
-    let median = if scored.len() % 2 == 1 { scored[middle].0 } else { 0.5 * (scored[middle - 1].0 + scored[middle].0) };
+    let median = crate::accuracy::median_of_sorted(&scored.iter().map(|s| s.0).collect::<Vec<_>>());
     vec![
         ("rel_rmse_diagonal_nonspecular", (pooled.0 / pooled.1).sqrt()),
         ("rel_rmse_diagonal_band_median_nonspecular", median),

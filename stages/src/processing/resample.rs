@@ -726,8 +726,7 @@ fn pair_metrics(totals: &[[f64; 2]], pairs: &[Pair]) -> Vec<(&'static str, f64)>
         .collect();
     scored.sort_by(|a, b| a.0.total_cmp(&b.0));
     let Some(&(worst, pair)) = scored.last() else { return vec![] };
-    let middle = scored.len() / 2;
-    let median = if scored.len() % 2 == 1 { scored[middle].0 } else { 0.5 * (scored[middle - 1].0 + scored[middle].0) };
+    let median = crate::accuracy::median_of_sorted(&scored.iter().map(|s| s.0).collect::<Vec<_>>());
     vec![
         ("rel_rmse_nonhighlight_pair_median", median),
         ("rel_rmse_nonhighlight_pair_max", worst),

@@ -13,7 +13,7 @@
 use super::inputs::{Basis, Samples};
 use super::solver::ReconstructedAngle;
 use super::ReconstructParams;
-use crate::accuracy::SIGNAL_FLOOR;
+use crate::accuracy::{median_of_sorted as median, SIGNAL_FLOOR};
 use crate::acquisition::spectra::{self, Excitation, Pair};
 use rayon::prelude::*;
 use serde::Serialize;
@@ -138,15 +138,6 @@ impl RegionErrors {
                 vec![]
             },
         }
-    }
-}
-
-/// The median of sorted values (NaN when there are none).
-fn median(sorted: &[f64]) -> f64 {
-    match sorted.len() {
-        0 => f64::NAN,
-        n if n % 2 == 1 => sorted[n / 2],
-        n => 0.5 * (sorted[n / 2 - 1] + sorted[n / 2]),
     }
 }
 
