@@ -134,6 +134,12 @@ fn capture_pipeline_runs_as_the_readme_says() {
     assert!((r("psnr_nonspecular_median_db") - ceiling).abs() < 1.5, "{reconstructed}");
     assert!(r("psnr_nonspecular_pooled_db") >= 58.3 && r("psnr_specular_pooled_db") >= 74.4, "{reconstructed}");
     assert!(r("acquisition_speedup") >= 11.0, "{reconstructed}");
+    // Pair by pair off the highlight, over every sparse angle, each pair against its own level:
+    // measured median 0.50 % (the pooled 0.58 % is the highlight's), the worst 5.9 % at
+    // 540 → 560 nm (fluorescence 0.2 % of the reflection leaking into it). Margins: a quarter.
+    assert!(r("rel_rmse_nonspecular_pair_median") < 0.0062, "{reconstructed}");
+    assert!(r("rel_rmse_nonspecular_pair_max") < 0.074, "{reconstructed}");
+    assert_eq!(r("nonspecular_pair_max_excitation_nm"), 540.0, "{reconstructed}");
     // Measured 0.58 % (diagonal), 0.51 % (far) and 1.55 % (near); with the reflection alone
     // rectified 0.56 %, 2.3 % and 2.3 %; pair by pair with k = 2: 0.57 %, 4.6 % and 13.3 %
     // (213 % with the 380 → 400 nm leak left in). Margins: a quarter.

@@ -100,6 +100,26 @@ impl RegionErrors {
         self.0.iter().map(|e| e.peak).fold(0.0, f64::max)
     }
 
+    /// Each pair's relative RMSE against its own level, over the pairs whose RMS truth reaches
+    /// [`SIGNAL_FLOOR`] of the brightest pair's: the median, the worst and which. Pooled, the
+    /// bright reflection sets `rel_rmse`; here a fluorescent pair counts as much.
+    fn rel_rmse_by_pair(&self, pairs: &[Pair]) -> PairRelative {
+        let rms = |e: &Errors| if e.count > 0 { (e.squared_truth / e.count as f64).sqrt() } else { 0.0 };
+        let brightest = self.0.iter().map(rms).fold(0.0, f64::max);
+        let mut scored: Vec<(f64, &Pair)> = self
+            .0
+            .iter()
+            .zip(pairs)
+            .filter(|(e, _)| brightest > 0.0 && e.squared_truth > 0.0 && rms(e) >= SIGNAL_FLOOR * brightest)
+            .map(|(e, pair)| (e.rel_rmse(), pair))
+            .collect();
+        scored.sort_by(|a, b| a.0.total_cmp(&b.0));
+        PairRelative {
+            median: median(&scored.iter().map(|s| s.0).collect::<Vec<_>>()),
+            worst: scored.last().map(|&(e, pair)| (e, *pair)),
+        }
+    }
+
     /// Per-pair PSNR over the pairs that carry signal: a peak here of at least [`SIGNAL_FLOOR`]
     /// times `reference` (the brightest pair off the highlight, so both regions score the same
     /// kind of pair). A pair whose truth is (nearly) zero has no peak to speak of; its PSNR would
@@ -167,6 +187,13 @@ struct PairPsnr {
     by_pair: Vec<PairScore>,
 }
 
+/// Relative RMSE pair by pair: the median over the pairs carrying signal, and the worst.
+#[derive(Debug, Clone, Copy, Default)]
+struct PairRelative {
+    median: f64,
+    worst: Option<(f64, Pair)>,
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub(super) struct AngleErrors {
     angle_deg: f64,
@@ -182,6 +209,8 @@ pub(super) struct Comparison {
     evaluation: Option<AngleErrors>,
     /// Over every sparse angle, pair by pair: specular and non-specular.
     all: (PairPsnr, PairPsnr),
+    /// Off the highlight over every sparse angle, pair by pair.
+    nonspecular_by_pair: PairRelative,
     all_pooled: Errors,
     diagonal: Errors,
     fluorescence: Errors,
@@ -215,6 +244,13 @@ impl Comparison {
         }
         outputs = psnr(outputs, "specular", "_all_angles", &self.all.0);
         outputs = psnr(outputs, "nonspecular", "_all_angles", &self.all.1);
+        if let Some((worst, pair)) = &self.nonspecular_by_pair.worst {
+            outputs = outputs
+                .metric(&name("rel_rmse_nonspecular_pair_median"), self.nonspecular_by_pair.median)
+                .metric(&name("rel_rmse_nonspecular_pair_max"), *worst)
+                .metric(&name("nonspecular_pair_max_excitation_nm"), pair.excitation.wavelength())
+                .metric(&name("nonspecular_pair_max_emission_nm"), pair.emission);
+        }
         outputs
             .metric(&name("rel_rmse"), self.all_pooled.rel_rmse())
             .metric(&name("rel_rmse_diagonal"), self.diagonal.rel_rmse())
@@ -342,6 +378,7 @@ impl<'t> Comparer<'t> {
                 specular.psnr(&self.pairs, nonspecular.brightest_peak(), true),
                 nonspecular.psnr(&self.pairs, nonspecular.brightest_peak(), true),
             ),
+            nonspecular_by_pair: nonspecular.rel_rmse_by_pair(&self.pairs),
             all_pooled,
             diagonal: self.diagonal,
             fluorescence: self.fluorescence,
@@ -417,5 +454,14 @@ mod tests {
         // A region with no sample: no PSNR, not a perfect one.
         let empty = RegionErrors::new(3).psnr(&pairs, 0.0, false);
         assert!(empty.median_db.is_nan() && empty.min_db.is_nan() && empty.min_pair.is_none());
+        // Relative RMSE pair by pair: 10⁻³ over an RMS truth of √(2.25/3) on the bright pair,
+        // over √(1.25·10⁻⁴/3) on the dim one (15.5 %, the worst); the signal-less pair not scored.
+        let relative = region.rel_rmse_by_pair(&pairs);
+        let (worst, pair) = relative.worst.unwrap();
+        assert_eq!(pair, pairs[1]);
+        assert!((worst - (3e-6 / 1.25e-4f64).sqrt()).abs() < 1e-12, "{relative:?}");
+        let bright = (3e-6 / 2.25f64).sqrt();
+        assert!((relative.median - 0.5 * (bright + worst)).abs() < 1e-12, "{relative:?}");
+        assert!(RegionErrors::new(3).rel_rmse_by_pair(&pairs).worst.is_none());
     }
 }
