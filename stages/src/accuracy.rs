@@ -16,6 +16,57 @@ pub fn median_of_sorted(sorted: &[f64]) -> f64 {
     }
 }
 
+/// Error sums of one class of samples (a band, a pair).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct ClassErrors {
+    pub squared_error: f64,
+    pub squared_truth: f64,
+    pub count: usize,
+}
+
+impl ClassErrors {
+    pub fn add(&mut self, squared_error: f64, squared_truth: f64) {
+        self.squared_error += squared_error;
+        self.squared_truth += squared_truth;
+        self.count += 1;
+    }
+
+    fn rms_truth(&self) -> f64 {
+        if self.count > 0 {
+            (self.squared_truth / self.count as f64).sqrt()
+        } else {
+            0.0
+        }
+    }
+}
+
+/// Classes scored one by one, each against its own level: the median and the worst relative
+/// RMSE, which class is worst, and how many were scored.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ByClass {
+    pub median: f64,
+    pub worst: f64,
+    pub worst_index: usize,
+    pub scored: usize,
+}
+
+/// Each class's relative RMSE, over the classes whose RMS truth reaches [`SIGNAL_FLOOR`] of the
+/// brightest class's (below, the relative error is noise over nothing). Pooled, the brightest
+/// classes set the error; here a dim one counts as much. None when no class carries signal.
+pub fn by_class(classes: &[ClassErrors]) -> Option<ByClass> {
+    let brightest = classes.iter().map(ClassErrors::rms_truth).fold(0.0, f64::max);
+    let mut scored: Vec<(f64, usize)> = classes
+        .iter()
+        .enumerate()
+        .filter(|(_, c)| brightest > 0.0 && c.squared_truth > 0.0 && c.rms_truth() >= SIGNAL_FLOOR * brightest)
+        .map(|(k, c)| ((c.squared_error / c.squared_truth).sqrt(), k))
+        .collect();
+    scored.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let &(worst, worst_index) = scored.last()?;
+    let median = median_of_sorted(&scored.iter().map(|s| s.0).collect::<Vec<_>>());
+    Some(ByClass { median, worst, worst_index, scored: scored.len() })
+}
+
 /// √(Σ error² / Σ truth²) of `count` samples, NaN where their RMS truth is below
 /// [`SIGNAL_FLOOR`] × `reference_rms` (or zero).
 pub fn relative_rmse(error2: f64, truth2: f64, count: usize, reference_rms: f64) -> f64 {
@@ -60,5 +111,23 @@ mod tests {
         // RMS truth 10⁻³·⁵ of the reference: below the floor.
         assert!(relative_rmse(1e-8, 10.0 * 1e-7, 10, 1.0).is_nan());
         assert!(relative_rmse(1e-8, 0.0, 10, 1.0).is_nan() && relative_rmse(0.0, 0.0, 0, 0.0).is_nan());
+    }
+
+    /// Classes of different sample counts are held to the floor by their RMS truth; nothing to
+    /// score is None, not a perfect score; a NaN error (a bug upstream) is the worst, not hidden.
+    #[test]
+    fn classes_are_scored_against_their_own_level() {
+        let class = |rms: f64, relative_error: f64, count: usize| ClassErrors {
+            squared_error: count as f64 * (rms * relative_error).powi(2),
+            squared_truth: count as f64 * rms * rms,
+            count,
+        };
+        let classes = [class(1.0, 0.01, 4), class(0.1, 0.03, 400), class(0.002, 0.02, 9), class(5e-4, 0.5, 4)];
+        let scored = by_class(&classes).unwrap();
+        assert_eq!((scored.scored, scored.worst_index), (3, 1), "{scored:?}");
+        assert!((scored.worst - 0.03).abs() < 1e-12 && (scored.median - 0.02).abs() < 1e-12, "{scored:?}");
+        assert!(by_class(&[]).is_none() && by_class(&[ClassErrors::default(); 3]).is_none());
+        let broken = [class(1.0, 0.01, 4), ClassErrors { squared_error: f64::NAN, ..class(1.0, 0.0, 4) }];
+        assert!(by_class(&broken).unwrap().worst.is_nan());
     }
 }

@@ -24,6 +24,7 @@
 //! reflectance. Elsewhere each setting records its `passband_response`, what its value is of the
 //! rectified R, for reconstruction to model.
 
+use crate::accuracy::ClassErrors;
 use crate::acquisition::characterization;
 use crate::acquisition::geometry::{PixelSample, Setup};
 use crate::acquisition::materials::{self, dot, normalize, Vec3};
@@ -888,38 +889,19 @@ fn interpolate_at_normal(setup: &Setup, n: Vec3, values: &[f32], valid: &[u8]) -
 /// `reconstruct`'s default `specular_cone_deg`), left out of the per-band diagonal errors.
 const SPECULAR_CONE_DEG: f64 = 15.0;
 
-/// One diagonal band's error sums off the highlight.
-#[derive(Debug, Clone, Copy, Default)]
-struct BandErrors {
-    squared_error: f64,
-    squared_truth: f64,
-    count: usize,
-}
-
 /// The diagonal band by band, off the highlight: each band's relative RMSE against its own
 /// level, as a spectrophotometer's accuracy is stated per wavelength. Pooled over bands and
 /// pixels, the error is the brightest bands' and the highlight's: on the cerise pigment a band
-/// 5 % off hid under a pooled 0.76 %. Bands whose RMS truth is under the signal floor of the
-/// brightest band's are not scored.
-fn diagonal_band_metrics(bands: &[BandErrors], emission: &[f64]) -> Vec<(&'static str, f64)> {
-    let rms = |b: &BandErrors| if b.count > 0 { (b.squared_truth / b.count as f64).sqrt() } else { 0.0 };
-    let brightest = bands.iter().map(rms).fold(0.0, f64::max);
-    let mut scored: Vec<(f64, f64)> = bands
-        .iter()
-        .zip(emission)
-        .filter(|(b, _)| b.count > 0 && brightest > 0.0 && rms(b) >= crate::accuracy::SIGNAL_FLOOR * brightest)
-        .map(|(b, &nm)| ((b.squared_error / b.squared_truth).sqrt(), nm))
-        .collect();
-    scored.sort_by(|a, b| a.0.total_cmp(&b.0));
+/// 5 % off hid under a pooled 0.76 %.
+fn diagonal_band_metrics(bands: &[ClassErrors], emission: &[f64]) -> Vec<(&'static str, f64)> {
+    let Some(by_band) = crate::accuracy::by_class(bands) else { return vec![] };
     let pooled = bands.iter().fold((0.0, 0.0), |(e, t), b| (e + b.squared_error, t + b.squared_truth));
-    let Some(&(worst, worst_nm)) = scored.last() else { return vec![] };
-    let median = crate::accuracy::median_of_sorted(&scored.iter().map(|s| s.0).collect::<Vec<_>>());
     vec![
         ("rel_rmse_diagonal_nonspecular", (pooled.0 / pooled.1).sqrt()),
-        ("rel_rmse_diagonal_band_median_nonspecular", median),
-        ("rel_rmse_diagonal_band_max_nonspecular", worst),
-        ("diagonal_band_max_nm", worst_nm),
-        ("diagonal_bands_scored", scored.len() as f64),
+        ("rel_rmse_diagonal_band_median_nonspecular", by_band.median),
+        ("rel_rmse_diagonal_band_max_nonspecular", by_band.worst),
+        ("diagonal_band_max_nm", emission[by_band.worst_index]),
+        ("diagonal_bands_scored", by_band.scored as f64),
     ]
 }
 
@@ -946,7 +928,7 @@ fn truth_errors(
     // Samples per class, so a class's RMS truth can be held against the diagonal's.
     let (mut n_diag, mut n_off, mut n_near, mut n_far) = (0usize, 0usize, 0usize, 0usize);
     let (mut e_model, mut t_model) = (0.0f64, 0.0f64);
-    let mut diagonal_bands = vec![BandErrors::default(); emission.len()];
+    let mut diagonal_bands = vec![ClassErrors::default(); emission.len()];
     let cone = SPECULAR_CONE_DEG.to_radians().cos();
     for a in 0..geometry.angles() {
         let pixels = geometry.angle(a);
@@ -998,10 +980,7 @@ fn truth_errors(
                 if setting.emission_nm == li {
                     (e_diag, t_diag, n_diag) = (e_diag + error, t_diag + truth * truth, n_diag + 1);
                     if off_highlight[k] {
-                        let band = &mut diagonal_bands[o];
-                        (band.squared_error, band.squared_truth) =
-                            (band.squared_error + error, band.squared_truth + truth * truth);
-                        band.count += 1;
+                        diagonal_bands[o].add(error, truth * truth);
                     }
                 } else {
                     (e_off, t_off, n_off) = (e_off + error, t_off + truth * truth, n_off + 1);
@@ -1248,12 +1227,12 @@ mod tests {
     #[test]
     fn a_dim_band_off_by_five_percent_is_the_worst_band_not_a_pooled_fraction() {
         let emission = spectra::emission_bands();
-        let band = |level: f64, relative_error: f64| BandErrors {
+        let band = |level: f64, relative_error: f64| ClassErrors {
             squared_error: 100.0 * (level * relative_error).powi(2),
             squared_truth: 100.0 * level * level,
             count: 100,
         };
-        let mut bands: Vec<BandErrors> = emission.iter().map(|_| band(0.8, 0.005)).collect();
+        let mut bands: Vec<ClassErrors> = emission.iter().map(|_| band(0.8, 0.005)).collect();
         bands[9] = band(0.04, 0.05);
         bands[16] = band(1e-6, 0.9);
         let metrics: BTreeMap<&str, f64> = diagonal_band_metrics(&bands, &emission).into_iter().collect();
@@ -1262,7 +1241,7 @@ mod tests {
         assert_eq!(metrics["diagonal_band_max_nm"], emission[9]);
         assert!((metrics["rel_rmse_diagonal_band_median_nonspecular"] - 0.005).abs() < 1e-12, "{metrics:?}");
         assert_eq!(metrics["diagonal_bands_scored"], 16.0);
-        assert!(diagonal_band_metrics(&vec![BandErrors::default(); 17], &emission).is_empty());
+        assert!(diagonal_band_metrics(&vec![ClassErrors::default(); 17], &emission).is_empty());
     }
 
     #[test]
@@ -1324,7 +1303,7 @@ mod tests {
         let pixels = Geometry::new(setup, &[60.0]).angle(0);
         let emission = spectra::emission_bands();
         let cone = SPECULAR_CONE_DEG.to_radians().cos();
-        let mut bands = vec![BandErrors::default(); emission.len()];
+        let mut bands = vec![ClassErrors::default(); emission.len()];
         for p in 0..sample.pixels {
             let Some(g) = pixels[p].filter(|g| g.wi[2] > 0.1 && g.wo[2] > 0.1) else { continue };
             if normalize([g.wi[0] + g.wo[0], g.wi[1] + g.wo[1], g.wi[2] + g.wo[2]])[2] >= cone {
@@ -1338,9 +1317,7 @@ mod tests {
                 }
                 let o = emission.iter().position(|&x| x == lo).unwrap();
                 let i = spectra::excitation_bands().iter().position(|&x| x == li).unwrap();
-                bands[o].squared_error += (value[k] as f64 - r[o][i]).powi(2);
-                bands[o].squared_truth += r[o][i].powi(2);
-                bands[o].count += 1;
+                bands[o].add((value[k] as f64 - r[o][i]).powi(2), r[o][i].powi(2));
             }
         }
         emission.iter().zip(&bands).map(|(&nm, b)| (nm, (b.squared_error / b.squared_truth).sqrt())).collect()

@@ -1,6 +1,7 @@
 //! `resample`: bins calibrated samples of every wavelength pair into an n×n×n angular grid with
 //! variance-weighted averaging, and fills the bins no sample reached by diffusion.
 
+use crate::accuracy::ClassErrors;
 use crate::acquisition::materials::Vec3;
 use crate::acquisition::spectra::{self, Excitation, Pair};
 use crate::processing::binning::{self, Parameterization};
@@ -649,13 +650,13 @@ fn truth_errors(
     // Pairs that were never measured are reported by `pairs_without_data`, not as error.
     let measured_pairs: Vec<bool> = mask.chunks(cells).map(|c| c.contains(&1)).collect();
     let pair_count = measured_pairs.len();
-    let rows: Vec<([f64; 12], Vec<[f64; 2]>)> = chosen
+    let rows: Vec<([f64; 12], Vec<ClassErrors>)> = chosen
         .par_iter()
         .map(|&bin| {
             let (wi, wo) = params.parameterization.directions(binning::bin_centre(bin, params.bins));
             let mut acc = [0.0; 12];
-            // Per pair off the highlight: (weighted squared error, weighted squared truth).
-            let mut by_pair = vec![[0.0; 2]; pair_count];
+            // Per pair off the highlight, weighted.
+            let mut by_pair = vec![ClassErrors::default(); pair_count];
             if wi[2] <= 0.0 || wo[2] <= 0.0 {
                 return (acc, by_pair);
             }
@@ -678,22 +679,22 @@ fn truth_errors(
                     acc[part] += error;
                     acc[part + 1] += weight * t * t;
                 } else {
-                    by_pair[k][0] += error;
-                    by_pair[k][1] += weight * t * t;
+                    by_pair[k].add(error, weight * t * t);
                 }
             }
             (acc, by_pair)
         })
         .collect();
     let mut total = [0.0; 12];
-    let mut pair_totals = vec![[0.0; 2]; pair_count];
+    let mut pair_totals = vec![ClassErrors::default(); pair_count];
     for (row, by_pair) in rows {
         for k in 0..12 {
             total[k] += row[k];
         }
         for (sum, part) in pair_totals.iter_mut().zip(&by_pair) {
-            sum[0] += part[0];
-            sum[1] += part[1];
+            sum.squared_error += part.squared_error;
+            sum.squared_truth += part.squared_truth;
+            sum.count += part.count;
         }
     }
     let ratio = |e: f64, t: f64| if t > 0.0 { (e / t).sqrt() } else { f64::NAN };
@@ -713,26 +714,16 @@ fn truth_errors(
 
 /// Off the highlight, pair by pair, each against its own (cosine-weighted) level: the median and
 /// the worst pair, and which. Pooled, the error is the bright reflection's; a fluorescent pair a
-/// thousand times dimmer counts a millionth as much. Pairs under the signal floor of the
-/// brightest are not scored (their relative error is noise over nothing).
-fn pair_metrics(totals: &[[f64; 2]], pairs: &[Pair]) -> Vec<(&'static str, f64)> {
-    let brightest = totals.iter().map(|t| t[1]).fold(0.0, f64::max);
-    let floor = (crate::accuracy::SIGNAL_FLOOR).powi(2) * brightest;
-    let mut scored: Vec<(f64, &Pair)> = totals
-        .iter()
-        .zip(pairs)
-        .filter(|(t, _)| brightest > 0.0 && t[1] > 0.0 && t[1] >= floor)
-        .map(|(t, pair)| ((t[0] / t[1]).sqrt(), pair))
-        .collect();
-    scored.sort_by(|a, b| a.0.total_cmp(&b.0));
-    let Some(&(worst, pair)) = scored.last() else { return vec![] };
-    let median = crate::accuracy::median_of_sorted(&scored.iter().map(|s| s.0).collect::<Vec<_>>());
+/// thousand times dimmer counts a millionth as much.
+fn pair_metrics(totals: &[ClassErrors], pairs: &[Pair]) -> Vec<(&'static str, f64)> {
+    let Some(by_pair) = crate::accuracy::by_class(totals) else { return vec![] };
+    let worst = &pairs[by_pair.worst_index];
     vec![
-        ("rel_rmse_nonhighlight_pair_median", median),
-        ("rel_rmse_nonhighlight_pair_max", worst),
-        ("nonhighlight_pair_max_excitation_nm", pair.excitation.wavelength()),
-        ("nonhighlight_pair_max_emission_nm", pair.emission),
-        ("nonhighlight_pairs_scored", scored.len() as f64),
+        ("rel_rmse_nonhighlight_pair_median", by_pair.median),
+        ("rel_rmse_nonhighlight_pair_max", by_pair.worst),
+        ("nonhighlight_pair_max_excitation_nm", worst.excitation.wavelength()),
+        ("nonhighlight_pair_max_emission_nm", worst.emission),
+        ("nonhighlight_pairs_scored", by_pair.scored as f64),
     ]
 }
 
@@ -884,7 +875,11 @@ mod tests {
     #[test]
     fn pair_by_pair_a_dim_pair_off_by_ten_percent_is_the_worst() {
         let pairs = crate::acquisition::spectra::all_pairs()[..4].to_vec();
-        let pair = |level: f64, relative_error: f64| [(level * relative_error).powi(2), level * level];
+        let pair = |level: f64, relative_error: f64| ClassErrors {
+            squared_error: (level * relative_error).powi(2),
+            squared_truth: level * level,
+            count: 1,
+        };
         let totals = [pair(1.0, 0.005), pair(0.9, 0.004), pair(0.01, 0.1), pair(1e-4, 3.0)];
         let metrics: std::collections::BTreeMap<&str, f64> = pair_metrics(&totals, &pairs).into_iter().collect();
         assert!((metrics["rel_rmse_nonhighlight_pair_max"] - 0.1).abs() < 1e-12, "{metrics:?}");
@@ -892,10 +887,11 @@ mod tests {
         assert_eq!(metrics["nonhighlight_pair_max_emission_nm"], pairs[2].emission);
         assert!((metrics["rel_rmse_nonhighlight_pair_median"] - 0.005).abs() < 1e-12, "{metrics:?}");
         assert_eq!(metrics["nonhighlight_pairs_scored"], 3.0);
-        let pooled =
-            (totals[..3].iter().map(|t| t[0]).sum::<f64>() / totals[..3].iter().map(|t| t[1]).sum::<f64>()).sqrt();
+        let pooled = (totals[..3].iter().map(|t| t.squared_error).sum::<f64>()
+            / totals[..3].iter().map(|t| t.squared_truth).sum::<f64>())
+        .sqrt();
         assert!(pooled < 0.005, "pooled {pooled}");
-        assert!(pair_metrics(&[[0.0; 2]; 4], &pairs).is_empty());
+        assert!(pair_metrics(&[ClassErrors::default(); 4], &pairs).is_empty());
     }
 
     #[test]

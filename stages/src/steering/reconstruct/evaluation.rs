@@ -13,7 +13,7 @@
 use super::inputs::{Basis, Samples};
 use super::solver::ReconstructedAngle;
 use super::ReconstructParams;
-use crate::accuracy::{median_of_sorted as median, SIGNAL_FLOOR};
+use crate::accuracy::{median_of_sorted as median, ClassErrors, SIGNAL_FLOOR};
 use crate::acquisition::spectra::{self, Excitation, Pair};
 use rayon::prelude::*;
 use serde::Serialize;
@@ -100,23 +100,20 @@ impl RegionErrors {
         self.0.iter().map(|e| e.peak).fold(0.0, f64::max)
     }
 
-    /// Each pair's relative RMSE against its own level, over the pairs whose RMS truth reaches
-    /// [`SIGNAL_FLOOR`] of the brightest pair's: the median, the worst and which. Pooled, the
-    /// bright reflection sets `rel_rmse`; here a fluorescent pair counts as much.
+    /// Each pair's relative RMSE against its own level (see [`crate::accuracy::by_class`]): the
+    /// median, the worst and which. Pooled, the bright reflection sets `rel_rmse`; here a
+    /// fluorescent pair counts as much.
     fn rel_rmse_by_pair(&self, pairs: &[Pair]) -> PairRelative {
-        let rms = |e: &Errors| if e.count > 0 { (e.squared_truth / e.count as f64).sqrt() } else { 0.0 };
-        let brightest = self.0.iter().map(rms).fold(0.0, f64::max);
-        let mut scored: Vec<(f64, &Pair)> = self
+        let classes: Vec<ClassErrors> = self
             .0
             .iter()
-            .zip(pairs)
-            .filter(|(e, _)| brightest > 0.0 && e.squared_truth > 0.0 && rms(e) >= SIGNAL_FLOOR * brightest)
-            .map(|(e, pair)| (e.rel_rmse(), pair))
+            .map(|e| ClassErrors { squared_error: e.squared_error, squared_truth: e.squared_truth, count: e.count })
             .collect();
-        scored.sort_by(|a, b| a.0.total_cmp(&b.0));
-        PairRelative {
-            median: median(&scored.iter().map(|s| s.0).collect::<Vec<_>>()),
-            worst: scored.last().map(|&(e, pair)| (e, *pair)),
+        match crate::accuracy::by_class(&classes) {
+            Some(by_pair) => {
+                PairRelative { median: by_pair.median, worst: Some((by_pair.worst, pairs[by_pair.worst_index])) }
+            }
+            None => PairRelative { median: f64::NAN, worst: None },
         }
     }
 
