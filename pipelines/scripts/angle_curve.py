@@ -37,19 +37,38 @@ name = "active"
 description = "Actively steered acquisition of {material}: 170 pairs at 1 angle, 5 pairs at angles chosen round by round"
 """
 
-COMMON = """
-[stage.dense]
+# Every pair at some angles, merged and calibrated as `pipelines/dense.toml` does: the one dense
+# angle of every pipeline here, and the dense 31-angle reference of `--vs-dense`.
+DENSE_CAPTURE = """
+[stage.{name}]
 kind = "capture"
 device = "virtual"
 material = "{material}"
-angles_deg = [40.0]
+angles_deg = [{angles}]
 pairs = "all"
 exposure = "auto"
 dark_frames = "per_session"
 width = 128
 height = 128
 seed = 1
+"""
 
+DENSE_MERGE = """
+[stage.{name}]
+kind = "hdr_merge"
+inputs = {{ capture = "{capture}" }}
+method = "noise_optimal"
+dark = "fitted"
+"""
+
+DENSE_CALIBRATE = """
+[stage.{name}]
+kind = "calibrate"
+inputs = {{ radiance = "{radiance}", reference = "spectralon_merged" }}
+crosstalk_correction = true
+"""
+
+SPECTRALON = """
 [stage.spectralon]
 kind = "capture"
 device = "virtual"
@@ -60,22 +79,15 @@ dark_frames = "per_session"
 width = 128
 height = 128
 seed = 2
+"""
 
-[stage.merged]
-kind = "hdr_merge"
-inputs = {{ capture = "dense" }}
-method = "noise_optimal"
-dark = "fitted"
-
+SPECTRALON_MERGE = """
 [stage.spectralon_merged]
 kind = "hdr_merge"
 inputs = {{ capture = "spectralon" }}
+"""
 
-[stage.calibrated]
-kind = "calibrate"
-inputs = {{ radiance = "merged", reference = "spectralon_merged" }}
-crosstalk_correction = true
-
+BASIS_AND_SELECTION = """
 [stage.basis]
 kind = "pca"
 inputs = {{ samples = "calibrated" }}
@@ -88,6 +100,15 @@ inputs = {{ basis = "basis" }}
 pairs = 5
 method = "greedy_cond"
 """
+
+COMMON = (
+    DENSE_CAPTURE.replace("{name}", "dense").replace("{angles}", "40.0")
+    + SPECTRALON
+    + DENSE_MERGE.replace("{name}", "merged").replace("{capture}", "dense")
+    + SPECTRALON_MERGE
+    + DENSE_CALIBRATE.replace("{name}", "calibrated").replace("{radiance}", "merged")
+    + BASIS_AND_SELECTION
+)
 
 SPARSE = """
 [stage.{name}]
@@ -118,36 +139,18 @@ inputs = {{ dense = "calibrated", pairs = "select"{measured}{basis} }}
 
 # The dense 31-angle capture of `pipelines/dense.toml`, for `--vs-dense`: the final BRRDF is then
 # also compared with the dense capture's (resample's `reference` input, `*_vs_reference`).
-DENSE31 = """
-[stage.dense31]
-kind = "capture"
-device = "virtual"
-material = "{material}"
-angles_deg = [{angles}]
-pairs = "all"
-exposure = "auto"
-dark_frames = "per_session"
-width = 128
-height = 128
-seed = 1
-
-[stage.dense31_merged]
-kind = "hdr_merge"
-inputs = {{ capture = "dense31" }}
-method = "noise_optimal"
-dark = "fitted"
-
-[stage.dense31_calibrated]
-kind = "calibrate"
-inputs = {{ radiance = "dense31_merged", reference = "spectralon_merged" }}
-crosstalk_correction = true
-
+DENSE31 = (
+    DENSE_CAPTURE.replace("{name}", "dense31")
+    + DENSE_MERGE.replace("{name}", "dense31_merged").replace("{capture}", "dense31")
+    + DENSE_CALIBRATE.replace("{name}", "dense31_calibrated").replace("{radiance}", "dense31_merged")
+    + """
 [stage.dense31_brrdf]
 kind = "resample"
 inputs = {{ samples = "dense31_calibrated" }}
 bins = 32
 parameterization = "rusinkiewicz"
 """
+)
 VS_DENSE = [False]
 
 TAIL = """
