@@ -53,7 +53,16 @@ impl Write for StoreSink {
         }
         // The same bytes, the same order: the hash is the one a single thread computes.
         let (file, hasher) = (&mut self.file, &mut self.hasher);
-        let (written, _) = rayon::join(|| file.write_all(bytes), || hasher.update(bytes));
+        let written = if rayon::current_thread_index().is_some() {
+            rayon::join(|| file.write_all(bytes), || hasher.update(bytes)).0
+        } else {
+            // Outside the pool (a stage's own writer thread, beside its solver) a join would
+            // wait for the pool's work to finish first.
+            std::thread::scope(|scope| {
+                scope.spawn(|| hasher.update(bytes));
+                file.write_all(bytes)
+            })
+        };
         written.map(|()| bytes.len())
     }
     fn flush(&mut self) -> io::Result<()> {
@@ -95,6 +104,13 @@ mod tests {
 
     #[test]
     fn a_streamed_file_hashes_to_its_bytes_whatever_the_write_sizes() {
+        // Written from a thread of its own (large writes hashed on a scoped thread) and from the
+        // pool (hashed by a join).
+        streamed_file_hashes_to_its_bytes();
+        rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap().install(streamed_file_hashes_to_its_bytes);
+    }
+
+    fn streamed_file_hashes_to_its_bytes() {
         let dir = tempfile::tempdir().unwrap();
         let store = Store::open(dir.path()).unwrap();
         let mut sink = create_output(&store).unwrap();

@@ -31,11 +31,11 @@ mod weighted;
 pub use solver::{eq8_over_pixels, stabilized_pinv, LinearReconstruction, PairRows, PixelMeasurements, Pseudoinverse};
 
 use accounting::AcquisitionHours;
-use assembly::SamplesWriter;
+use assembly::{write_beside, SamplesWriter};
 use evaluation::{entry, intermediate_angle, Comparer};
 use inputs::{check_compatible, Basis, Reference, Samples};
 use serde::{Deserialize, Serialize};
-use solver::{reconstruct_angle, AngleModel};
+use solver::{reconstruct_angle, AngleModel, ReconstructedAngle};
 use stage_api::{Context, Inputs, JobResources, Outputs, ParamError, Params, Port, StageError, StageKind};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -144,7 +144,8 @@ impl StageKind for Reconstruct {
         )]
     }
     fn job_resources(_: &ReconstructParams) -> JobResources {
-        // One angle's output (every pair) is held at a time, on top of the mapped inputs.
+        // One angle's output (every pair) is held at a time, on top of the mapped inputs (two when
+        // they are small: see WRITE_BESIDE_UP_TO_BYTES).
         JobResources { cpus: 2, memory_mb: 256, memory_per_input_mb: MEMORY_PER_INPUT_MB, time_limit_minutes: 30 }
     }
 
@@ -189,37 +190,46 @@ impl StageKind for Reconstruct {
         };
         let mut truth = material.is_some().then(|| Comparer::new(params, evaluation_angle, &truth_at));
         let mut versus_reference = reference.is_some().then(|| Comparer::new(params, evaluation_angle, &reference_at));
-        let mut output = SamplesWriter::create(ctx, &basis, &dense, &sparse)?;
+        let output = SamplesWriter::create(ctx, &basis, &dense, &sparse)?;
         // The basis was computed from the dense samples: rectified there, it is in rectified units.
         let basis_rectified = dense.info.rectified.iter().any(|&r| r);
-        let mut angles = vec![];
-        for (a, &angle) in sparse.info.angles_deg.iter().enumerate() {
-            if ctx.cancelled() {
-                return Err(StageError::Cancelled);
+        let append = |output: &mut SamplesWriter, (a, reconstructed): (usize, ReconstructedAngle)| {
+            output.append(a, &reconstructed).map(|()| (a, reconstructed))
+        };
+        let angle_bytes = basis.pairs.len() * sparse.pixels * (4 + 4 + 1);
+        let (angles, output) = write_beside(output, angle_bytes <= WRITE_BESIDE_UP_TO_BYTES, append, |handover| {
+            let mut angles = vec![];
+            for (a, &angle) in sparse.info.angles_deg.iter().enumerate() {
+                if ctx.cancelled() {
+                    return Err(StageError::Cancelled);
+                }
+                let model = AngleModel::new(&basis, &sparse, a, params, basis_rectified)?;
+                if weighting.is_some() && model.truncated > 0 {
+                    return Err(StageError::Input {
+                        port: "sparse".into(),
+                        message: format!(
+                            "model_error weighs a full-rank P, and at {angle}° P needed {} of its {} directions \
+                             truncated (fewer well-conditioned pairs than components): measure more pairs, or leave \
+                             model_error out",
+                            model.truncated, basis.k
+                        ),
+                    });
+                }
+                let recycled = handover.recycled().map(|(_, written)| written.into_arrays());
+                let reconstructed = reconstruct_angle(&basis, &sparse, a, angle, &model, weighting.as_ref(), recycled);
+                for comparer in truth.iter_mut().chain(versus_reference.iter_mut()) {
+                    comparer.add(&basis, &sparse, a, &reconstructed);
+                }
+                sparse.release_angle(a);
+                if let Some(reference) = &reference {
+                    reference.release_angle(a);
+                }
+                angles.push(reconstructed.summary.clone());
+                handover.send((a, reconstructed))?;
+                ctx.progress(a as u64 + 1, sparse.info.angles_deg.len() as u64);
             }
-            let model = AngleModel::new(&basis, &sparse, a, params, basis_rectified)?;
-            if weighting.is_some() && model.truncated > 0 {
-                return Err(StageError::Input {
-                    port: "sparse".into(),
-                    message: format!(
-                        "model_error weighs a full-rank P, and at {angle}° P needed {} of its {} directions truncated \
-                         (fewer well-conditioned pairs than components): measure more pairs, or leave model_error out",
-                        model.truncated, basis.k
-                    ),
-                });
-            }
-            let reconstructed = reconstruct_angle(&basis, &sparse, a, angle, &model, weighting.as_ref());
-            for comparer in truth.iter_mut().chain(versus_reference.iter_mut()) {
-                comparer.add(&basis, &sparse, a, &reconstructed);
-            }
-            output.append(a, &reconstructed)?;
-            sparse.release_angle(a);
-            if let Some(reference) = &reference {
-                reference.release_angle(a);
-            }
-            angles.push(reconstructed.summary);
-            ctx.progress(a as u64 + 1, sparse.info.angles_deg.len() as u64);
-        }
+            Ok(angles)
+        })?;
         let truth = truth.map(Comparer::finish);
         let versus_reference = versus_reference.map(Comparer::finish);
         let hours = AcquisitionHours::of(&dense, &sparse, reference.as_ref(), params.speedup_against_angles);
@@ -273,6 +283,13 @@ impl StageKind for Reconstruct {
         Ok(outputs.with("samples", artifact))
     }
 }
+
+/// An angle's output up to this size is written on a thread of its own while the next angle is
+/// reconstructed; larger ones are written in line. Measured, cold: the 128² main job's
+/// reconstruction (25 MB per angle) took 1.04–1.26 s instead of 0.99–2.78 s (median 1.07
+/// against 1.72); at 512² (401 MB per angle) the kernel's reclaim of page cache set the pace
+/// either way (21–23 s against 19–25 s) and the second angle held cost 400 MB of peak memory.
+const WRITE_BESIDE_UP_TO_BYTES: usize = 64 << 20;
 
 /// Peak memory per MB of input (README "Running on a Slurm cluster"): one angle's output and
 /// the pages of the mapped inputs being read.

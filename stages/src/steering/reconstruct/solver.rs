@@ -231,14 +231,9 @@ pub(super) fn reconstruct_angle(
     angle_deg: f64,
     model: &AngleModel,
     weighting: Option<&Weighting>,
+    recycled: Option<AngleArrays>,
 ) -> ReconstructedAngle {
-    let n = basis.pairs.len();
-    let pixels = sparse.pixels;
-    let mut arrays = AngleArrays {
-        value: vec![0f32; n * pixels],
-        variance: vec![f32::INFINITY; n * pixels],
-        valid: vec![0u8; n * pixels],
-    };
+    let mut arrays = AngleArrays::invalid(basis.pairs.len() * sparse.pixels, recycled);
     let (iterations, invalid_inputs) = if let Some(weighting) = weighting {
         (0, weighted::solve(basis, sparse, angle, model, weighting, &mut arrays))
     } else if !model.nonlinear && !basis.saturated {
@@ -264,6 +259,30 @@ pub(super) struct AngleArrays {
     pub value: Vec<f32>,
     pub variance: Vec<f32>,
     pub valid: Vec<u8>,
+}
+
+impl AngleArrays {
+    /// `len` invalid entries, in the arrays of an angle already written when given: refilling
+    /// pages the process has is far cheaper than fresh ones (401 MB per angle at 512², each
+    /// fresh page zeroed by the kernel first).
+    pub fn invalid(len: usize, recycled: Option<AngleArrays>) -> AngleArrays {
+        match recycled {
+            Some(mut arrays) if arrays.value.len() == len => {
+                arrays.value.fill(0.0);
+                arrays.variance.fill(f32::INFINITY);
+                arrays.valid.fill(0);
+                arrays
+            }
+            _ => AngleArrays { value: vec![0f32; len], variance: vec![f32::INFINITY; len], valid: vec![0u8; len] },
+        }
+    }
+}
+
+impl ReconstructedAngle {
+    /// The arrays, to be filled again for another angle.
+    pub fn into_arrays(self) -> AngleArrays {
+        AngleArrays { value: self.value, variance: self.variance, valid: self.valid }
+    }
 }
 
 /// Every pixel by `solve_pixel` (the saturated case, with Gauss–Newton where leaks meet the
@@ -629,6 +648,7 @@ fn dot(a: &[f64], b: &[f64]) -> f64 {
 }
 
 /// What is kept of a reconstructed angle once its arrays are written.
+#[derive(Clone)]
 pub(super) struct AngleSummary {
     pub angle_deg: f64,
     pub measured: usize,
