@@ -68,8 +68,7 @@ pub(super) fn write_beside<W: Send, T: Send, R>(
         });
         let produced = {
             // A closed channel means the writer failed: its error is the one returned below.
-            let mut send =
-                |item| sender.send(item).map_err(|_| StageError::Failed("the output writer stopped".into()));
+            let mut send = |item| sender.send(item).map_err(|_| StageError::Failed("the output writer stopped".into()));
             produce(&mut Handover { send: &mut send, written: written_items })
         };
         drop(sender);
