@@ -265,12 +265,12 @@ impl Camera for VirtualCamera {
         if lit.is_empty() {
             return Ok(MeterReading { peak_dn_per_s: 0.0, dim_dn_per_s: 0.0 });
         }
-        lit.sort_by(f32::total_cmp);
+        // The brightest pixel and the 10th percentile: order statistics, not a sort.
+        let peak = lit.iter().copied().max_by(f32::total_cmp).unwrap();
+        let rank = lit.len() / 10;
+        let dim = *lit.select_nth_unstable_by(rank, f32::total_cmp).1;
         let gain = self.rig.sensor.gain_e_per_dn;
-        Ok(MeterReading {
-            peak_dn_per_s: *lit.last().unwrap() as f64 / gain,
-            dim_dn_per_s: lit[lit.len() / 10] as f64 / gain,
-        })
+        Ok(MeterReading { peak_dn_per_s: peak as f64 / gain, dim_dn_per_s: dim as f64 / gain })
     }
 }
 
