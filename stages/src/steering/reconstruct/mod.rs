@@ -288,7 +288,8 @@ impl StageKind for Reconstruct {
 /// reconstructed; larger ones are written in line. Measured, cold: the 128² main job's
 /// reconstruction (25 MB per angle) took 1.04–1.26 s instead of 0.99–2.78 s (median 1.07
 /// against 1.72); at 512² (401 MB per angle) the kernel's reclaim of page cache set the pace
-/// either way (21–23 s against 19–25 s) and the second angle held cost 400 MB of peak memory.
+/// either way (21–23 s against 19–25 s) and the second angle held cost 400 MB of peak memory; at
+/// 256² (100 MB) 8 rounds were inconclusive (median 3.5 against 4.4 s, faster in 5, 100 MB more).
 const WRITE_BESIDE_UP_TO_BYTES: usize = 64 << 20;
 
 /// Peak memory per MB of input (README "Running on a Slurm cluster"): one angle's output and
