@@ -31,6 +31,13 @@ impl ClassErrors {
         self.count += 1;
     }
 
+    /// Adds another part's sums (of the same class).
+    pub fn merge(&mut self, other: &ClassErrors) {
+        self.squared_error += other.squared_error;
+        self.squared_truth += other.squared_truth;
+        self.count += other.count;
+    }
+
     fn rms_truth(&self) -> f64 {
         if self.count > 0 {
             (self.squared_truth / self.count as f64).sqrt()

@@ -692,9 +692,7 @@ fn truth_errors(
             total[k] += row[k];
         }
         for (sum, part) in pair_totals.iter_mut().zip(&by_pair) {
-            sum.squared_error += part.squared_error;
-            sum.squared_truth += part.squared_truth;
-            sum.count += part.count;
+            sum.merge(part);
         }
     }
     let ratio = |e: f64, t: f64| if t > 0.0 { (e / t).sqrt() } else { f64::NAN };

@@ -133,9 +133,9 @@ impl<'s, 'a> SamplesWriter<'s, 'a> {
             });
             self.angle_index.push(dense_angles + a);
         }
-        self.value.write(&reconstructed.value)?;
-        self.variance.write(&reconstructed.variance)?;
-        self.valid.write(&reconstructed.valid)
+        self.value.write(&reconstructed.arrays.value)?;
+        self.variance.write(&reconstructed.arrays.variance)?;
+        self.valid.write(&reconstructed.arrays.valid)
     }
 
     /// Closes the arrays and writes the directions and `calibration.json`.

@@ -304,7 +304,7 @@ impl<'t> Comparer<'t> {
     /// Adds sparse angle `a`.
     pub fn add(&mut self, basis: &Basis, sparse: &Samples, a: usize, reconstructed: &ReconstructedAngle) {
         let pixels = sparse.pixels;
-        let valid = |p: usize| reconstructed.valid[p] == 1;
+        let valid = |p: usize| reconstructed.arrays.valid[p] == 1;
         let half_cosine = |p: usize| {
             let (wi, wo) = (sparse.wi(a, p), sparse.wo(a, p));
             let h = [wi[0] + wo[0], wi[1] + wo[1], wi[2] + wo[2]];
@@ -324,8 +324,8 @@ impl<'t> Comparer<'t> {
                     if !truth[c].is_finite() {
                         continue;
                     }
-                    let estimate = reconstructed.value[c * pixels + p] as f64;
-                    let variance = reconstructed.variance[c * pixels + p] as f64;
+                    let estimate = reconstructed.arrays.value[c * pixels + p] as f64;
+                    let variance = reconstructed.arrays.variance[c * pixels + p] as f64;
                     regions[region].0[c].add(estimate, truth[c], variance);
                     if pair.emission == pair.excitation.wavelength() {
                         self.diagonal.add(estimate, truth[c], variance);

@@ -215,7 +215,7 @@ impl StageKind for Reconstruct {
                         ),
                     });
                 }
-                let recycled = handover.recycled().map(|(_, written)| written.into_arrays());
+                let recycled = handover.recycled().map(|(_, written)| written.arrays);
                 let reconstructed = reconstruct_angle(&basis, &sparse, a, angle, &model, weighting.as_ref(), recycled);
                 for comparer in truth.iter_mut().chain(versus_reference.iter_mut()) {
                     comparer.add(&basis, &sparse, a, &reconstructed);

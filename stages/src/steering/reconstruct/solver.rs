@@ -218,10 +218,7 @@ pub fn stabilized_pinv(p: &Mat<f64>, regularization: Regularization, rcond: f64)
 /// Every basis pair at every pixel of one sparse angle.
 pub(super) struct ReconstructedAngle {
     pub summary: AngleSummary,
-    /// pairs × pixels.
-    pub value: Vec<f32>,
-    pub variance: Vec<f32>,
-    pub valid: Vec<u8>,
+    pub arrays: AngleArrays,
 }
 
 pub(super) fn reconstruct_angle(
@@ -250,11 +247,10 @@ pub(super) fn reconstruct_angle(
         invalid_inputs,
         unused_settings: model.unused_settings,
     };
-    let AngleArrays { value, variance, valid } = arrays;
-    ReconstructedAngle { summary, value, variance, valid }
+    ReconstructedAngle { summary, arrays }
 }
 
-/// One angle's output, pairs × pixels, filled with "invalid" (0, ∞, 0) until solved.
+/// One angle's output, pairs × pixels (pair-major), filled with "invalid" (0, ∞, 0) until solved.
 pub(super) struct AngleArrays {
     pub value: Vec<f32>,
     pub variance: Vec<f32>,
@@ -275,13 +271,6 @@ impl AngleArrays {
             }
             _ => AngleArrays { value: vec![0f32; len], variance: vec![f32::INFINITY; len], valid: vec![0u8; len] },
         }
-    }
-}
-
-impl ReconstructedAngle {
-    /// The arrays, to be filled again for another angle.
-    pub fn into_arrays(self) -> AngleArrays {
-        AngleArrays { value: self.value, variance: self.variance, valid: self.valid }
     }
 }
 
