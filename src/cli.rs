@@ -232,6 +232,11 @@ fn exec(target: &Target, stage: &str, key: Option<String>, registry: &Registry) 
 fn run(target: &Target, execution: &Execution, registry: &Registry) -> Result<ExitCode, Failure> {
     check_executor(execution)?;
     let started = std::time::Instant::now();
+    // The store's stamp caches are read beside the parse, which keeps one core (of two) busy;
+    // they are used only if the store turns out to be where they were read from (the pipeline
+    // file may name another).
+    let likely_store = store_dir(target.store.as_deref(), None);
+    let stamp_caches = std::thread::spawn(move || pipeline_cache::StampCaches::read(likely_store));
     let full = load(target, registry)?;
     check_stage_names(&full, &execution.only, "--only")?;
     let pipeline = Arc::new(full.restricted_to(&execution.only));
@@ -239,6 +244,11 @@ fn run(target: &Target, execution: &Execution, registry: &Registry) -> Result<Ex
     check_recompute_flags(&pipeline, execution)?;
     let store = open_store(target, &pipeline)?;
     let _store_lock = store.lock_store(false)?;
+    if let Ok(caches) = stamp_caches.join() {
+        if !store.adopt_stamp_caches(caches) {
+            tracing::debug!("the stamp caches read beside the parse are another directory's");
+        }
+    }
     // A partial run keeps its own record, so it neither shrinks the full run's (which `plan`
     // compares with and `gc` keeps) nor loses what it computed; and its own action index.
     let record_id =
@@ -253,7 +263,7 @@ fn run(target: &Target, execution: &Execution, registry: &Registry) -> Result<Ex
         && execution.force.is_empty();
     store.preload_stamp_caches();
     let digest = stampable.then(|| run_stamp_digest(&store, &dag)).flatten();
-    let proven = match digest.as_deref().map(|digest| run_stamp::check(&store, &run_id, &dag, digest)) {
+    let proven = match digest.as_deref().map(|digest| run_stamp::check(&store, &run_id, &dag, digest, execution.json)) {
         Some(Ok(proven)) => {
             tracing::debug!("run stamp holds at {:.1} ms", started.elapsed().as_secs_f64() * 1e3);
             Some(proven)

@@ -33,7 +33,8 @@ use serde_json::value::RawValue;
 use stage_api::Role;
 use std::io::Write;
 
-const FORMAT: u32 = 1;
+/// 2: the event follows its line's array after a tab, unparsed unless `--json` prints it.
+const FORMAT: u32 = 2;
 
 /// Set to check every stamp that holds against the ordinary path (see the module comment).
 pub const VERIFY_VARIABLE: &str = "PIPELINE_VERIFY_RUN_STAMP";
@@ -46,19 +47,12 @@ struct Header {
     stages: usize,
 }
 
-/// One stage's line: `[key, size, mtime_ns, ctime_ns, inode, [[object, bytes], …], [warning, …],
-/// {event}]`, the stamp being its record file's (a source's: its capture directory's).
+/// One stage's line: `[key, size, mtime_ns, ctime_ns, inode, [[object, bytes], …], [warning, …]]`,
+/// a tab, and its JSON event; the stamp is its record file's (a source's: its capture
+/// directory's). The event is most of the line and is only printed, so it is kept as text
+/// (checked as JSON only when `--json` prints it; JSON text holds no raw tab).
 #[derive(Deserialize)]
-struct StageLine<'a>(
-    #[serde(borrow)] &'a str,
-    u64,
-    i64,
-    i64,
-    u64,
-    #[serde(borrow)] Vec<(&'a str, u64)>,
-    Vec<String>,
-    #[serde(borrow)] &'a RawValue,
-);
+struct StageLine<'a>(#[serde(borrow)] &'a str, u64, i64, i64, u64, #[serde(borrow)] Vec<(&'a str, u64)>, Vec<String>);
 
 impl StageLine<'_> {
     fn stamp(&self) -> FileStamp {
@@ -99,7 +93,7 @@ pub fn digest(dag: &Dag, file_cache: &FileCache) -> Result<String, String> {
 /// The results a stamp proves, to be reported as the run's own: per stage (in DAG node order)
 /// its key, JSON event and warnings.
 pub struct Proven {
-    bytes: Vec<u8>,
+    text: String,
     stages: Vec<ProvenStage>,
 }
 
@@ -111,7 +105,7 @@ struct ProvenStage {
 
 impl Proven {
     fn text(&self, range: &std::ops::Range<usize>) -> &str {
-        std::str::from_utf8(&self.bytes[range.clone()]).expect("parsed as JSON")
+        &self.text[range.clone()]
     }
 
     /// Reports every stage as the ordinary path reports a cached one.
@@ -173,17 +167,18 @@ impl std::fmt::Display for Stale {
 
 /// The stamp's results when it still holds for this run (`digest` from [`digest`]), else why
 /// not, and the ordinary path decides.
-pub fn check(store: &Store, run_id: &str, dag: &Dag, digest: &str) -> Result<Proven, Stale> {
+pub fn check(store: &Store, run_id: &str, dag: &Dag, digest: &str, print_events: bool) -> Result<Proven, Stale> {
     use rayon::prelude::*;
-    let bytes = store.read_run_stamp(run_id).ok_or(Stale::Missing)?;
+    // Checked as UTF-8 once, so that no line or event is checked again.
+    let text = String::from_utf8(store.read_run_stamp(run_id).ok_or(Stale::Missing)?).map_err(|_| Stale::Damaged)?;
     let mut lines = vec![];
     let mut start = 0;
-    for end in memchr::memchr_iter(b'\n', &bytes) {
+    for end in memchr::memchr_iter(b'\n', text.as_bytes()) {
         lines.push(start..end);
         start = end + 1;
     }
     let first = lines.first().ok_or(Stale::Damaged)?.clone();
-    let header: Header = serde_json::from_slice(&bytes[first]).map_err(|_| Stale::Damaged)?;
+    let header: Header = serde_json::from_str(&text[first]).map_err(|_| Stale::Damaged)?;
     let lines = lines.split_off(1);
     if header.format != FORMAT || header.stages != lines.len() {
         return Err(Stale::Damaged);
@@ -194,10 +189,14 @@ pub fn check(store: &Store, run_id: &str, dag: &Dag, digest: &str) -> Result<Pro
     if store.run_record_stamp(run_id).ok().flatten() != Some(header.run_record) {
         return Err(Stale::RunRecord);
     }
-    let base = bytes.as_ptr() as usize;
-    let within = |text: &str| text.as_ptr() as usize - base..text.as_ptr() as usize - base + text.len();
+    let base = text.as_ptr() as usize;
+    let within = |part: &str| part.as_ptr() as usize - base..part.as_ptr() as usize - base + part.len();
     let holds = |n: usize| -> Result<ProvenStage, Stale> {
-        let line: StageLine = serde_json::from_slice(&bytes[lines[n].clone()]).map_err(|_| Stale::Damaged)?;
+        let (array, event) = text[lines[n].clone()].split_once('\t').ok_or(Stale::Damaged)?;
+        let line: StageLine = serde_json::from_str(array).map_err(|_| Stale::Damaged)?;
+        if print_events && serde_json::from_str::<&RawValue>(event).is_err() {
+            return Err(Stale::Damaged);
+        }
         // A damaged stamp names no paths outside the store.
         if !(is_hash(line.0) && line.5.iter().all(|(hash, _)| is_hash(hash))) {
             return Err(Stale::Damaged);
@@ -213,10 +212,10 @@ pub fn check(store: &Store, run_id: &str, dag: &Dag, digest: &str) -> Result<Pro
         for &(hash, bytes) in &line.5 {
             store.verify_stored(hash, bytes).map_err(|_| Stale::Object(label()))?;
         }
-        Ok(ProvenStage { key: within(line.0), event: within(line.7.get()), warnings: line.6 })
+        Ok(ProvenStage { key: within(line.0), event: within(event), warnings: line.6 })
     };
     let stages = (0..dag.nodes.len()).into_par_iter().map(holds).collect::<Result<Vec<_>, Stale>>()?;
-    Ok(Proven { bytes, stages })
+    Ok(Proven { text, stages })
 }
 
 fn is_hash(text: &str) -> bool {
@@ -264,10 +263,9 @@ fn stamp_bytes(store: &Store, run_id: &str, dag: &Dag, results: &[NodeResult], d
             stamp.ctime_ns as i64,
             stamp.inode,
             objects,
-            result.warnings(),
-            event
+            result.warnings()
         ]);
-        writeln!(bytes, "{line}").expect("writing to memory");
+        writeln!(bytes, "{line}\t{event}").expect("writing to memory");
     }
     Some(bytes)
 }

@@ -162,6 +162,17 @@ fn a_damaged_stamp_or_a_changed_run_record_sends_the_run_the_ordinary_way() {
         assert_eq!(why, "the stamp is damaged");
         assert_eq!(events(&out)["summary"]["cached"], 4);
     }
+    // A broken event is only printed by `--json`: damaged for it, unread without it.
+    let text = String::from_utf8(good.clone()).unwrap();
+    assert_eq!(text.matches("\t{").count(), 4, "each stage's event follows a tab: {text}");
+    std::fs::write(&stamp, text.replacen("\t{", "\t{\"broken", 1)).unwrap();
+    // (Unverified: the verification would compare the broken event with the ordinary path's.)
+    let mut quiet = ws.command(&["run", "p.toml"]);
+    let quiet = quiet.env("RUST_LOG", "pipeline::cli=debug").env_remove("PIPELINE_VERIFY_RUN_STAMP").output().unwrap();
+    assert!(stderr(&quiet).contains("run stamp holds"), "unparsed when nothing prints them: {}", stderr(&quiet));
+    let (out, why) = run(&ws, &["run", "p.toml", "--json"]);
+    assert_eq!(why, "the stamp is damaged");
+    assert_eq!(events(&out)["summary"]["cached"], 4);
     // The run record rewritten (another run of the same file did so): not the one it proves.
     std::fs::write(&stamp, &good).unwrap();
     assert!(holds(&ws));

@@ -15,7 +15,9 @@ use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::io::Read;
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
+use std::sync::RwLock;
+
+type Entries = std::collections::HashMap<String, Entry, foldhash::fast::RandomState>;
 
 /// The coarsest file timestamp tick this cache allows for: ext3 and HFS+ keep whole seconds,
 /// FAT two; kernels stamp files from a coarse clock even on nanosecond file systems.
@@ -104,7 +106,9 @@ pub(crate) fn trusted(recorded: FileStamp, hashed_at_ns: i128, now: FileStamp) -
 /// Thread-safe: key computations and cache checks look it up from several threads at once.
 pub struct FileCache {
     path: PathBuf,
-    entries: Mutex<BTreeMap<String, Entry>>,
+    /// Read-locked by lookups (every stage's key, side by side), write-locked by a rehash.
+    /// Hashed, not ordered: paths share long prefixes, which every ordered comparison rescans.
+    entries: RwLock<Entries>,
     dirty: std::sync::atomic::AtomicBool,
 }
 
@@ -131,13 +135,13 @@ impl FileCache {
     /// Loads the cache; an unreadable cache is treated as empty (it only saves work).
     pub fn load(path: PathBuf) -> FileCache {
         let entries = std::fs::read(&path).ok().and_then(|b| serde_json::from_slice(&b).ok()).unwrap_or_default();
-        FileCache { path, entries: Mutex::new(entries), dirty: false.into() }
+        FileCache { path, entries: RwLock::new(entries), dirty: false.into() }
     }
 
     /// The remembered hash of `file`, if its stamp is unchanged and was taken a tick after its
     /// last change.
     pub fn lookup(&self, file: &Path, stamp: FileStamp) -> Option<String> {
-        let entries = self.entries.lock().unwrap();
+        let entries = self.entries.read().unwrap();
         let entry = entries.get(file.to_str()?)?;
         entry.trusted_for(stamp).then(|| entry.hash.clone())
     }
@@ -145,7 +149,7 @@ impl FileCache {
     /// Remembers `hash` for `file` as read at `hashed_at_ns` (taken before reading).
     pub fn insert(&self, file: &Path, stamp: FileStamp, hash: String, hashed_at_ns: i128) {
         if let Some(name) = file.to_str() {
-            self.entries.lock().unwrap().insert(name.to_string(), Entry { stamp, hash, hashed_at_ns });
+            self.entries.write().unwrap().insert(name.to_string(), Entry { stamp, hash, hashed_at_ns });
             self.dirty.store(true, std::sync::atomic::Ordering::Relaxed);
         }
     }
@@ -167,7 +171,10 @@ impl FileCache {
     /// read-only store keeps its old cache.
     pub fn save(&self) -> std::io::Result<()> {
         if self.dirty.swap(false, std::sync::atomic::Ordering::Relaxed) {
-            let bytes = serde_json::to_vec(&*self.entries.lock().unwrap()).expect("file cache serializes");
+            // Sorted, so that equal caches are equal files.
+            let entries = self.entries.read().unwrap();
+            let sorted: BTreeMap<&String, &Entry> = entries.iter().collect();
+            let bytes = serde_json::to_vec(&sorted).expect("file cache serializes");
             crate::write_atomic(&self.path, &bytes)?;
         }
         Ok(())

@@ -65,6 +65,26 @@ pub fn hash_bytes(bytes: &[u8]) -> String {
     blake3::hash(bytes).to_hex().to_string()
 }
 
+/// A store's verification stamps and file cache, read without opening the store (nothing is
+/// created or locked: both are hints that every use checks against a file's stamp), so that a
+/// command can read them while it parses its pipeline file on a core that would otherwise wait,
+/// and hand them over with [`Store::adopt_stamp_caches`].
+pub struct StampCaches {
+    root: PathBuf,
+    verified: verified::VerifiedStamps,
+    file_cache: FileCache,
+}
+
+impl StampCaches {
+    /// Reads both caches of the store at `root` (missing or unreadable ones are empty).
+    pub fn read(root: impl Into<PathBuf>) -> StampCaches {
+        let root = root.into();
+        let verified = verified::VerifiedStamps::load(root.join("verified.json"));
+        let file_cache = FileCache::load(root.join("filecache.json"));
+        StampCaches { root, verified, file_cache }
+    }
+}
+
 #[derive(Clone)]
 pub struct Store {
     root: PathBuf,
@@ -403,6 +423,20 @@ impl Store {
         });
     }
 
+    /// Takes stamp caches read before the store was opened, when they were read from this
+    /// store (`false`, and nothing taken, for another directory).
+    pub fn adopt_stamp_caches(&self, caches: StampCaches) -> bool {
+        if caches.root != self.root {
+            return false;
+        }
+        let _ = self.verified.set(caches.verified);
+        let mut slot = self.preloaded_file_cache.lock().unwrap();
+        if slot.is_none() {
+            *slot = Some(caches.file_cache);
+        }
+        true
+    }
+
     /// Loads the verification stamps and the file cache side by side, unless loaded already.
     pub fn preload_stamp_caches(&self) {
         if self.verified.get().is_some() && self.preloaded_file_cache.lock().unwrap().is_some() {
@@ -462,7 +496,8 @@ impl Store {
     /// The current stamp of `key`'s action record file (`None`: there is none).
     pub fn action_stamp(&self, key: &str) -> Result<Option<FileStamp>> {
         let [shard, slash, rest] = sharded(key);
-        self.actions_dir.stamp(&[shard, slash, rest, ".json"]).map_err(io_err(&self.action_path(key)))
+        // The path is built only for an error: the no-op check calls this for every stage.
+        self.actions_dir.stamp(&[shard, slash, rest, ".json"]).map_err(|e| io_err(&self.action_path(key))(e))
     }
 
     /// How many action records this process read from their own files (not from the index).
@@ -854,6 +889,30 @@ mod tests {
         assert_eq!(second.sequence, 1);
         assert_eq!(store.all_captures().unwrap().len(), 2);
         assert_eq!(store.latest_capture(&"k".repeat(64)).unwrap().unwrap().action.stage, "second");
+    }
+
+    #[test]
+    fn stamp_caches_read_before_a_store_opens_are_taken_only_by_that_store() {
+        let dir = tempfile::tempdir().unwrap();
+        let (root, other_root) = (dir.path().join("store"), dir.path().join("other"));
+        let file = dir.path().join("input.txt");
+        let stamp = FileStamp { size: 1, mtime_ns: 1_000, ctime_ns: 1_000, inode: 7 };
+        let hash = "ab".repeat(32);
+        let seeding = Store::open(&root).unwrap().file_cache();
+        seeding.insert(&file, stamp, hash.clone(), 1_000 + 10 * TIMESTAMP_GRANULARITY_NS);
+        seeding.save().unwrap();
+
+        let other = Store::open(&other_root).unwrap();
+        assert!(!other.adopt_stamp_caches(StampCaches::read(&root)));
+        assert_eq!(other.file_cache().lookup(&file, stamp), None, "another store's cache is not taken");
+
+        let own = Store::open(&root).unwrap();
+        let read_before = StampCaches::read(&root);
+        // Emptied after the read: what the store serves is what was read, not a second load.
+        fs::write(root.join("filecache.json"), b"{}").unwrap();
+        assert!(own.adopt_stamp_caches(read_before));
+        own.preload_stamp_caches();
+        assert_eq!(own.file_cache().lookup(&file, stamp), Some(hash));
     }
 
     #[test]

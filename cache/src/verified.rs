@@ -6,17 +6,22 @@
 //! for every run, and at 2,000 stages it holds 4,000 objects.
 
 use crate::filecache::{trusted, FileStamp};
-use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Mutex;
+use std::sync::RwLock;
 
 /// (size, mtime ns, ctime ns, inode, hashed-at ns).
 type Stamped = (u64, i64, i64, u64, i64);
 
+/// Keyed by content hashes, which are uniform already: a fast hasher instead of SipHash (the
+/// no-op check looks up two objects per stage, and loading inserts thousands).
+type Entries = std::collections::HashMap<String, Stamped, foldhash::fast::RandomState>;
+
 pub struct VerifiedStamps {
     path: PathBuf,
-    entries: Mutex<HashMap<String, Stamped>>,
+    /// Read by every stage's check at once (a no-op run checks thousands side by side), written
+    /// only after a rehash.
+    entries: RwLock<Entries>,
     dirty: AtomicBool,
 }
 
@@ -32,12 +37,12 @@ impl VerifiedStamps {
     /// Loads the stamps; an unreadable file is treated as empty (it only saves rehashing).
     pub fn load(path: PathBuf) -> VerifiedStamps {
         let entries = std::fs::read(&path).ok().and_then(|b| serde_json::from_slice(&b).ok()).unwrap_or_default();
-        VerifiedStamps { path, entries: Mutex::new(entries), dirty: false.into() }
+        VerifiedStamps { path, entries: RwLock::new(entries), dirty: false.into() }
     }
 
     /// True when the object `hash` was verified under `stamp`, a tick after its last change.
     pub fn is_verified(&self, hash: &str, stamp: FileStamp) -> bool {
-        let entries = self.entries.lock().unwrap();
+        let entries = self.entries.read().unwrap();
         entries.get(hash).is_some_and(|&s| {
             let (recorded, hashed_at) = unpack(s);
             trusted(recorded, hashed_at, stamp)
@@ -45,14 +50,14 @@ impl VerifiedStamps {
     }
 
     pub fn record(&self, hash: &str, stamp: FileStamp, hashed_at_ns: i128) {
-        self.entries.lock().unwrap().insert(hash.to_string(), pack(stamp, hashed_at_ns));
+        self.entries.write().unwrap().insert(hash.to_string(), pack(stamp, hashed_at_ns));
         self.dirty.store(true, Ordering::Relaxed);
     }
 
     /// Writes the stamps back if they changed (a read-only store keeps its old ones).
     pub fn save(&self) -> std::io::Result<()> {
         if self.dirty.swap(false, Ordering::Relaxed) {
-            let entries = self.entries.lock().unwrap();
+            let entries = self.entries.read().unwrap();
             let sorted: std::collections::BTreeMap<&String, &Stamped> = entries.iter().collect();
             crate::write_atomic(&self.path, &serde_json::to_vec(&sorted).expect("stamps serialize"))?;
         }
