@@ -139,6 +139,7 @@ pub fn main_with(domain: Registry, args: impl IntoIterator<Item = std::ffi::OsSt
     // Like other Unix tools, end quietly when the reader of stdout goes away (`| head`).
     // SAFETY: restoring the default disposition of SIGPIPE before any thread starts.
     unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
+    crate::pages::use_small_pages();
     let cli = match Cli::try_parse_from(args) {
         Ok(cli) => cli,
         Err(e) => {

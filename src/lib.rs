@@ -14,6 +14,7 @@ pub mod graph;
 pub mod html_report;
 pub mod invocation;
 pub mod keys;
+pub mod pages;
 pub mod pipeline_report;
 pub mod plan;
 mod plots;

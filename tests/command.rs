@@ -131,6 +131,34 @@ fn a_shell_stage_writes_its_outputs_and_extra_files_in_a_declared_output_are_kep
     assert!(left.is_empty(), "the sandbox is removed after the run: {left:?}");
 }
 
+/// The engine runs with transparent huge pages off (`src/pages.rs`); the programs it starts get
+/// the system's policy back, whatever it is.
+#[test]
+fn a_program_gets_the_systems_huge_page_policy_not_the_engines() {
+    let own = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    let Some(own) = own.lines().find(|l| l.starts_with("THP_enabled:")).map(|l| l.trim().to_string()) else {
+        eprintln!("skipped: this kernel's /proc/PID/status has no THP_enabled line");
+        return;
+    };
+    let ws = workspace(
+        r#"
+[pipeline]
+name = "pages"
+
+[stage.pages]
+kind = "command"
+shell = "grep THP_enabled /proc/self/status > \"$PIPELINE_OUTPUT_PAGES/child.txt\"; grep THP_enabled /proc/$PPID/status > \"$PIPELINE_OUTPUT_PAGES/engine.txt\""
+outputs = ["pages"]
+"#,
+    );
+    ws.ok(&["run", "p.toml"]);
+    let out = ws.path().join("export");
+    ws.ok(&["export", "p.toml", "pages", out.to_str().unwrap()]);
+    let read = |name: &str| std::fs::read_to_string(out.join("pages").join(name)).unwrap().trim().replace('\t', " ");
+    assert_eq!(read("child.txt"), own.replace('\t', " "), "the program sees the system's policy");
+    assert_eq!(read("engine.txt"), "THP_enabled: 0", "the engine itself runs without huge pages");
+}
+
 #[test]
 fn anything_under_outputs_that_no_output_declares_is_an_error() {
     let ws = workspace(&SHELL_PIPELINE.replace("echo counted\"", "echo stray > \\\"$PIPELINE_OUTPUTS/stray.txt\\\"\""));

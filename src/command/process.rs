@@ -59,6 +59,13 @@ pub fn run(
         command.env(variable("PIPELINE_OUTPUT_", &port), sandbox.output_dir(&port));
     }
     command.envs(&params.env);
+    // SAFETY: the hook makes one system call between fork and exec (see `pages`).
+    unsafe {
+        command.pre_exec(|| {
+            crate::pages::restore_default_in_child();
+            Ok(())
+        });
+    }
     let mut child = command.spawn().map_err(|e| failed(format!("cannot start {}: {e}", program.display())))?;
     let group = child.id() as i32;
     let (done, exited) = mpsc::channel();
