@@ -264,7 +264,9 @@ fn run(target: &Target, execution: &Execution, registry: &Registry) -> Result<Ex
         && execution.force.is_empty();
     store.preload_stamp_caches();
     let digest = stampable.then(|| run_stamp_digest(&store, &dag)).flatten();
-    let proven = match digest.as_deref().map(|digest| run_stamp::check(&store, &run_id, &dag, digest, execution.json)) {
+    let verify = std::env::var_os(run_stamp::VERIFY_VARIABLE).is_some_and(|v| v == "1");
+    let with_events = execution.json || verify;
+    let proven = match digest.as_deref().map(|digest| run_stamp::check(&store, &run_id, &dag, digest, with_events)) {
         Some(Ok(proven)) => {
             tracing::debug!("run stamp holds at {:.1} ms", started.elapsed().as_secs_f64() * 1e3);
             Some(proven)
@@ -278,7 +280,6 @@ fn run(target: &Target, execution: &Execution, registry: &Registry) -> Result<Ex
             None
         }
     };
-    let verify = std::env::var_os(run_stamp::VERIFY_VARIABLE).is_some_and(|v| v == "1");
     if let (Some(proven), false) = (&proven, verify) {
         proven.report(&dag, &reporter);
         let _ = store.file_cache().save();

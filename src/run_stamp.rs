@@ -33,8 +33,9 @@ use serde_json::value::RawValue;
 use stage_api::Role;
 use std::io::Write;
 
-/// 2: the event follows its line's array after a tab, unparsed unless `--json` prints it.
-const FORMAT: u32 = 2;
+/// 3: every stage's line, then every stage's event, so that a run that prints no event reads
+/// only the lines (`lines_bytes` of them after the header).
+const FORMAT: u32 = 3;
 
 /// Set to check every stamp that holds against the ordinary path (see the module comment).
 pub const VERIFY_VARIABLE: &str = "PIPELINE_VERIFY_RUN_STAMP";
@@ -45,12 +46,12 @@ struct Header {
     digest: String,
     run_record: FileStamp,
     stages: usize,
+    lines_bytes: usize,
 }
 
 /// One stage's line: `[key, size, mtime_ns, ctime_ns, inode, [[object, bytes], …], [warning, …]]`,
-/// a tab, and its JSON event; the stamp is its record file's (a source's: its capture
-/// directory's). The event is most of the line and is only printed, so it is kept as text
-/// (checked as JSON only when `--json` prints it; JSON text holds no raw tab).
+/// the stamp being its record file's (a source's: its capture directory's). Its JSON event is
+/// the line of the same number in the events section: most of the file, and only printed.
 #[derive(Deserialize)]
 struct StageLine<'a>(#[serde(borrow)] &'a str, u64, i64, i64, u64, #[serde(borrow)] Vec<(&'a str, u64)>, Vec<String>);
 
@@ -91,35 +92,45 @@ pub fn digest(dag: &Dag, file_cache: &FileCache) -> Result<String, String> {
 }
 
 /// The results a stamp proves, to be reported as the run's own: per stage (in DAG node order)
-/// its key, JSON event and warnings.
+/// its key, JSON event (read only when asked for) and warnings.
 pub struct Proven {
-    text: String,
+    lines: String,
+    events: Option<String>,
     stages: Vec<ProvenStage>,
 }
 
 struct ProvenStage {
     key: std::ops::Range<usize>,
-    event: std::ops::Range<usize>,
+    event: Option<std::ops::Range<usize>>,
     warnings: Vec<String>,
 }
 
 impl Proven {
-    fn text(&self, range: &std::ops::Range<usize>) -> &str {
-        &self.text[range.clone()]
+    fn key(&self, stage: &ProvenStage) -> &str {
+        &self.lines[stage.key.clone()]
+    }
+
+    /// The stage's event, empty when the events were not read (nothing prints them then).
+    fn event(&self, stage: &ProvenStage) -> &str {
+        match (&self.events, &stage.event) {
+            (Some(events), Some(range)) => &events[range.clone()],
+            _ => "",
+        }
     }
 
     /// Reports every stage as the ordinary path reports a cached one.
     pub fn report(&self, dag: &Dag, reporter: &Reporter) {
         for (n, (node, stage)) in dag.nodes.iter().zip(&self.stages).enumerate() {
-            reporter.replay_cached(n, &node.label, self.text(&stage.event), &stage.warnings);
+            reporter.replay_cached(n, &node.label, self.event(stage), &stage.warnings);
         }
         reporter.finish();
     }
 
     /// Where the ordinary path's results differ from what the stamp claimed: (stage, what).
+    /// Needs the events (`check` with `with_events`).
     pub fn disagreement(&self, dag: &Dag, results: &[NodeResult]) -> Option<(String, String)> {
         for ((node, result), stage) in dag.nodes.iter().zip(results).zip(&self.stages) {
-            let (key, claimed) = (self.text(&stage.key), self.text(&stage.event));
+            let (key, claimed) = (self.key(stage), self.event(stage));
             if result.status != Status::Cached {
                 return Some((node.label.clone(), format!("the ordinary path says {}", result.status.as_str())));
             }
@@ -166,37 +177,32 @@ impl std::fmt::Display for Stale {
 }
 
 /// The stamp's results when it still holds for this run (`digest` from [`digest`]), else why
-/// not, and the ordinary path decides.
-pub fn check(store: &Store, run_id: &str, dag: &Dag, digest: &str, print_events: bool) -> Result<Proven, Stale> {
+/// not, and the ordinary path decides. `with_events`: read the stages' events too (`--json`
+/// prints them, the verification compares them); otherwise only the lines before them are read.
+pub fn check(store: &Store, run_id: &str, dag: &Dag, digest: &str, with_events: bool) -> Result<Proven, Stale> {
     use rayon::prelude::*;
-    // Checked as UTF-8 once, so that no line or event is checked again.
-    let text = String::from_utf8(store.read_run_stamp(run_id).ok_or(Stale::Missing)?).map_err(|_| Stale::Damaged)?;
-    let mut lines = vec![];
-    let mut start = 0;
-    for end in memchr::memchr_iter(b'\n', text.as_bytes()) {
-        lines.push(start..end);
-        start = end + 1;
-    }
-    let first = lines.first().ok_or(Stale::Damaged)?.clone();
-    let header: Header = serde_json::from_str(&text[first]).map_err(|_| Stale::Damaged)?;
-    let lines = lines.split_off(1);
-    if header.format != FORMAT || header.stages != lines.len() {
-        return Err(Stale::Damaged);
-    }
+    let (header, lines, events) = read_stamp(store, run_id, with_events)?;
     if header.digest != digest || header.stages != dag.nodes.len() {
         return Err(Stale::Digest);
     }
     if store.run_record_stamp(run_id).ok().flatten() != Some(header.run_record) {
         return Err(Stale::RunRecord);
     }
-    let base = text.as_ptr() as usize;
+    let stage_lines = line_ranges(&lines, header.stages)?;
+    let event_ranges = match &events {
+        Some(events) => {
+            let ranges = line_ranges(events, header.stages)?;
+            if ranges.iter().any(|r| serde_json::from_str::<&RawValue>(&events[r.clone()]).is_err()) {
+                return Err(Stale::Damaged);
+            }
+            Some(ranges)
+        }
+        None => None,
+    };
+    let base = lines.as_ptr() as usize;
     let within = |part: &str| part.as_ptr() as usize - base..part.as_ptr() as usize - base + part.len();
     let holds = |n: usize| -> Result<ProvenStage, Stale> {
-        let (array, event) = text[lines[n].clone()].split_once('\t').ok_or(Stale::Damaged)?;
-        let line: StageLine = serde_json::from_str(array).map_err(|_| Stale::Damaged)?;
-        if print_events && serde_json::from_str::<&RawValue>(event).is_err() {
-            return Err(Stale::Damaged);
-        }
+        let line: StageLine = serde_json::from_str(&lines[stage_lines[n].clone()]).map_err(|_| Stale::Damaged)?;
         // A damaged stamp names no paths outside the store.
         if !(is_hash(line.0) && line.5.iter().all(|(hash, _)| is_hash(hash))) {
             return Err(Stale::Damaged);
@@ -212,10 +218,54 @@ pub fn check(store: &Store, run_id: &str, dag: &Dag, digest: &str, print_events:
         for &(hash, bytes) in &line.5 {
             store.verify_stored(hash, bytes).map_err(|_| Stale::Object(label()))?;
         }
-        Ok(ProvenStage { key: within(line.0), event: within(event), warnings: line.6 })
+        let event = event_ranges.as_ref().map(|ranges| ranges[n].clone());
+        Ok(ProvenStage { key: within(line.0), event, warnings: line.6 })
     };
     let stages = (0..dag.nodes.len()).into_par_iter().map(holds).collect::<Result<Vec<_>, Stale>>()?;
-    Ok(Proven { text, stages })
+    Ok(Proven { lines, events, stages })
+}
+
+/// The stamp's header, its stage lines, and its events when asked for (each part read as UTF-8
+/// once; the events, most of the file, are not read at all otherwise).
+fn read_stamp(store: &Store, run_id: &str, with_events: bool) -> Result<(Header, String, Option<String>), Stale> {
+    use std::io::{BufRead, Read};
+    let file = store.open_run_stamp(run_id).ok_or(Stale::Missing)?;
+    let length = file.metadata().map_err(|_| Stale::Damaged)?.len() as usize;
+    let mut reader = std::io::BufReader::new(file);
+    let mut first = String::new();
+    reader.read_line(&mut first).map_err(|_| Stale::Damaged)?;
+    let header: Header = serde_json::from_str(first.trim_end()).map_err(|_| Stale::Damaged)?;
+    if header.format != FORMAT || header.lines_bytes > length {
+        return Err(Stale::Damaged);
+    }
+    let mut lines = String::with_capacity(header.lines_bytes);
+    (&mut reader).take(header.lines_bytes as u64).read_to_string(&mut lines).map_err(|_| Stale::Damaged)?;
+    if lines.len() != header.lines_bytes {
+        return Err(Stale::Damaged);
+    }
+    let events = match with_events {
+        true => {
+            let mut events = String::with_capacity(length - header.lines_bytes);
+            reader.read_to_string(&mut events).map_err(|_| Stale::Damaged)?;
+            Some(events)
+        }
+        false => None,
+    };
+    Ok((header, lines, events))
+}
+
+/// The ranges of `text`'s lines, which must be exactly `count`, each ended by a newline.
+fn line_ranges(text: &str, count: usize) -> Result<Vec<std::ops::Range<usize>>, Stale> {
+    let mut ranges = Vec::with_capacity(count);
+    let mut start = 0;
+    for end in memchr::memchr_iter(b'\n', text.as_bytes()) {
+        ranges.push(start..end);
+        start = end + 1;
+    }
+    if ranges.len() != count || start != text.len() {
+        return Err(Stale::Damaged);
+    }
+    Ok(ranges)
 }
 
 fn is_hash(text: &str) -> bool {
@@ -240,9 +290,7 @@ fn stamp_bytes(store: &Store, run_id: &str, dag: &Dag, results: &[NodeResult], d
     if !run_record.settled_at(pipeline_cache::now_ns()) {
         return None;
     }
-    let header = Header { format: FORMAT, digest: digest.to_string(), run_record, stages: dag.nodes.len() };
-    let mut bytes = serde_json::to_vec(&header).expect("headers serialize");
-    bytes.push(b'\n');
+    let (mut lines, mut events) = (vec![], vec![]);
     for (node, result) in dag.nodes.iter().zip(results) {
         let (Status::Cached, Some(key), Some(stamp), Some(record)) =
             (result.status, &result.key, result.record_stamp, &result.record)
@@ -265,7 +313,14 @@ fn stamp_bytes(store: &Store, run_id: &str, dag: &Dag, results: &[NodeResult], d
             objects,
             result.warnings()
         ]);
-        writeln!(bytes, "{line}\t{event}").expect("writing to memory");
+        writeln!(lines, "{line}").expect("writing to memory");
+        writeln!(events, "{event}").expect("writing to memory");
     }
+    let stages = dag.nodes.len();
+    let header = Header { format: FORMAT, digest: digest.to_string(), run_record, stages, lines_bytes: lines.len() };
+    let mut bytes = serde_json::to_vec(&header).expect("headers serialize");
+    bytes.push(b'\n');
+    bytes.extend_from_slice(&lines);
+    bytes.extend_from_slice(&events);
     Some(bytes)
 }

@@ -164,8 +164,11 @@ fn a_damaged_stamp_or_a_changed_run_record_sends_the_run_the_ordinary_way() {
     }
     // A broken event is only printed by `--json`: damaged for it, unread without it.
     let text = String::from_utf8(good.clone()).unwrap();
-    assert_eq!(text.matches("\t{").count(), 4, "each stage's event follows a tab: {text}");
-    std::fs::write(&stamp, text.replacen("\t{", "\t{\"broken", 1)).unwrap();
+    let mut lines: Vec<&str> = text.lines().collect();
+    assert_eq!(lines.len(), 1 + 4 + 4, "a header, each stage's line, then each stage's event: {text}");
+    let broken = format!("{{\"broken{}", lines[5]);
+    lines[5] = &broken;
+    std::fs::write(&stamp, lines.join("\n") + "\n").unwrap();
     // (Unverified: the verification would compare the broken event with the ordinary path's.)
     let mut quiet = ws.command(&["run", "p.toml"]);
     let quiet = quiet.env("RUST_LOG", "pipeline::cli=debug").env_remove("PIPELINE_VERIFY_RUN_STAMP").output().unwrap();

@@ -611,9 +611,9 @@ impl Store {
         self.root.join("run-stamps").join(format!("{run_id}.jsonl"))
     }
 
-    /// The bytes of a run's stamp (what the engine's `run_stamp` module wrote), if any.
-    pub fn read_run_stamp(&self, run_id: &str) -> Option<Vec<u8>> {
-        fs::read(self.run_stamp_path(run_id)).ok()
+    /// A run's stamp (what the engine's `run_stamp` module wrote), open for reading, if any.
+    pub fn open_run_stamp(&self, run_id: &str) -> Option<File> {
+        File::open(self.run_stamp_path(run_id)).ok()
     }
 
     /// Writes a run's stamp atomically (a read-only store simply keeps none: it is a cache).
