@@ -5,10 +5,11 @@
 //! common on cloud machines) pays for that on every fresh region. A 2,000-stage no-op check uses
 //! about 7 MB but touched 24 MB in twelve huge pages; `perf` put a fifth of its samples in that
 //! zeroing, and more right after another program had run (the harness's condition, and a
-//! user's). Measured on 2026-12-24 on the 2-core machine, alternated: that no-op check 40 ms
-//! with small pages against 63 ms with huge ones, right after Snakemake had run (make: 18.5 ms);
-//! run back to back 46 against 40 ms, with huge pages bimodal (33–79 ms). The main job cold:
-//! 12.6–15.1 s against 13.2–16.0 s, system time 3.2–4.0 against 4.8–6.4 s.
+//! user's). Measured on 2026-12-24 on the 2-core machine, alternated: that no-op check 41 ms
+//! with small pages against 71 ms with huge ones, right after Snakemake had run (make: 17.9 ms);
+//! run back to back 43 against 37 ms (3,000 small-page faults then cost more than twelve warm
+//! huge pages). The main job cold, 7 rounds: median 14.2 against 15.1 s, system time 3.2–4.4
+//! against 4.8–6.4 s (README, "Memory: artifacts on disk").
 //!
 //! The setting is the process's (every thread) and children inherit it, so programs that
 //! `command` stages start get the system's default back ([`restore_default_in_child`]).

@@ -79,8 +79,12 @@ impl StampCaches {
     /// Reads both caches of the store at `root` (missing or unreadable ones are empty).
     pub fn read(root: impl Into<PathBuf>) -> StampCaches {
         let root = root.into();
-        let verified = verified::VerifiedStamps::load(root.join("verified.json"));
-        let file_cache = FileCache::load(root.join("filecache.json"));
+        // Side by side: two files, two parses.
+        let (verified, file_cache) = std::thread::scope(|scope| {
+            let verified = scope.spawn(|| verified::VerifiedStamps::load(root.join("verified.json")));
+            let file_cache = FileCache::load(root.join("filecache.json"));
+            (verified.join().expect("loading stamps never panics: a bad file is an empty cache"), file_cache)
+        });
         StampCaches { root, verified, file_cache }
     }
 }
@@ -442,13 +446,7 @@ impl Store {
         if self.verified.get().is_some() && self.preloaded_file_cache.lock().unwrap().is_some() {
             return;
         }
-        std::thread::scope(|scope| {
-            scope.spawn(|| self.verified_stamps());
-            let mut slot = self.preloaded_file_cache.lock().unwrap();
-            if slot.is_none() {
-                *slot = Some(self.load_file_cache());
-            }
-        });
+        self.adopt_stamp_caches(StampCaches::read(&self.root));
     }
 
     /// The action record of `key`: from the index when it holds the record for the file's
