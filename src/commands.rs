@@ -211,6 +211,10 @@ pub fn gc(store_dir: &Path, unpin: &[String]) -> Result<ExitCode, Failure> {
         report.lock_files_removed,
         report.objects_kept
     );
+    println!(
+        "pruned {} verification stamps of removed objects and {} file-cache entries of files gone or changed",
+        report.stamps_removed, report.file_cache_entries_removed
+    );
     Ok(ExitCode::SUCCESS)
 }
 

@@ -166,6 +166,20 @@ impl FileCache {
         Ok(hash)
     }
 
+    /// Drops the entries that can never be trusted again: files that are gone, or whose stamp
+    /// moved since they were hashed (their next hash replaces the entry anyway). Returns how
+    /// many went.
+    pub fn prune_stale(&self) -> usize {
+        let mut entries = self.entries.write().unwrap();
+        let before = entries.len();
+        entries.retain(|path, entry| FileStamp::of_path(Path::new(path)).ok().flatten() == Some(entry.stamp));
+        let removed = before - entries.len();
+        if removed > 0 {
+            self.dirty.store(true, std::sync::atomic::Ordering::Relaxed);
+        }
+        removed
+    }
+
     /// Writes the cache back if it changed. Concurrent runs may overwrite each other's additions;
     /// that costs a rehash, never a wrong result, because a stale entry fails the stamp check. A
     /// read-only store keeps its old cache.

@@ -39,6 +39,10 @@ pub struct GcReport {
     /// True when objects were kept because a capture record was unreadable (its objects cannot
     /// be told apart from garbage, and a capture must never be lost).
     pub objects_kept_for_bad_capture: bool,
+    /// Verification stamps of objects no longer in the store.
+    pub stamps_removed: usize,
+    /// File-cache entries of files that are gone or changed since they were hashed.
+    pub file_cache_entries_removed: usize,
 }
 
 /// Who refers to a set of objects.
@@ -275,9 +279,11 @@ impl Store {
         }
         report.bad_records = references.bad;
         report.objects_kept_for_bad_capture = references.bad_captures > 0;
+        let mut kept = BTreeSet::new();
         for (hash, path) in self.object_files()? {
             if live.contains(&hash) || report.objects_kept_for_bad_capture {
                 report.objects_kept += 1;
+                kept.insert(hash);
                 continue;
             }
             report.bytes_removed += fs::metadata(&path).map(|m| m.len()).unwrap_or(0);
@@ -294,7 +300,23 @@ impl Store {
         }
         report.temp_files_removed = self.remove_temp_files()?;
         report.lock_files_removed = self.remove_lock_files()?;
+        (report.stamps_removed, report.file_cache_entries_removed) = self.prune_stamp_caches(&kept)?;
         Ok(report)
+    }
+
+    /// The stamp caches gain an entry for every object ever verified and every file ever hashed,
+    /// and every run loads them whole: gc keeps what can still be used, so that they follow
+    /// what the store holds, not its history.
+    fn prune_stamp_caches(&self, objects: &BTreeSet<String>) -> Result<(usize, usize)> {
+        let stamps = self.verified_stamps();
+        let stamps_removed = stamps.retain(|hash| objects.contains(hash));
+        let path = self.root.join("verified.json");
+        stamps.save().map_err(crate::io_err(&path))?;
+        let file_cache = self.file_cache();
+        let entries_removed = file_cache.prune_stale();
+        let path = self.root.join("filecache.json");
+        file_cache.save().map_err(crate::io_err(&path))?;
+        Ok((stamps_removed, entries_removed))
     }
 
     /// Per-key lock files of finished runs (under gc's exclusive lock no run holds one).
@@ -389,6 +411,33 @@ mod tests {
         store.unpin_captures(&"1".repeat(64)).unwrap();
         store.gc().unwrap();
         assert!(!store.blob_present(&captured), "an unpinned capture is collected");
+    }
+
+    #[test]
+    fn gc_prunes_the_stamp_caches_to_what_can_still_be_used() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path().join("store");
+        let store = Store::open(&root).unwrap();
+        let garbage = store.put_blob(b"garbage").unwrap();
+        store.save_stamp_caches();
+        let (kept_file, gone_file) = (dir.path().join("kept.txt"), dir.path().join("gone.txt"));
+        let file_cache = store.file_cache();
+        for file in [&kept_file, &gone_file] {
+            fs::write(file, file.to_str().unwrap()).unwrap();
+            file_cache.hash(file, &fs::metadata(file).unwrap()).unwrap();
+        }
+        file_cache.save().unwrap();
+        fs::remove_file(&gone_file).unwrap();
+        let read = |name: &str| fs::read_to_string(root.join(name)).unwrap();
+        assert!(read("verified.json").contains(&garbage.hash), "put_blob verified it");
+
+        let report = Store::open(&root).unwrap().gc().unwrap();
+        assert_eq!((report.objects_removed, report.stamps_removed, report.file_cache_entries_removed), (1, 1, 1));
+        assert!(!read("verified.json").contains(&garbage.hash));
+        let files = read("filecache.json");
+        assert!(files.contains("kept.txt") && !files.contains("gone.txt"), "{files}");
+        let again = Store::open(&root).unwrap().gc().unwrap();
+        assert_eq!((again.stamps_removed, again.file_cache_entries_removed), (0, 0), "nothing left to prune");
     }
 
     #[test]

@@ -54,6 +54,19 @@ impl VerifiedStamps {
         self.dirty.store(true, Ordering::Relaxed);
     }
 
+    /// Keeps only the stamps of objects for which `keep` holds (gc, after removing objects);
+    /// returns how many went.
+    pub fn retain(&self, keep: impl Fn(&str) -> bool) -> usize {
+        let mut entries = self.entries.write().unwrap();
+        let before = entries.len();
+        entries.retain(|hash, _| keep(hash));
+        let removed = before - entries.len();
+        if removed > 0 {
+            self.dirty.store(true, Ordering::Relaxed);
+        }
+        removed
+    }
+
     /// Writes the stamps back if they changed (a read-only store keeps its old ones).
     pub fn save(&self) -> std::io::Result<()> {
         if self.dirty.swap(false, Ordering::Relaxed) {
