@@ -108,7 +108,8 @@ enum Command {
         /// Destination directory (created if needed).
         dir: PathBuf,
     },
-    /// Remove objects that no root reaches (the last run of every pipeline, every capture).
+    /// Remove objects that no root reaches (the last run of every pipeline, every capture), and
+    /// prune the stamp caches of removed objects and of files gone or changed.
     Gc {
         /// Store directory [default: ./.pipeline].
         #[arg(long, env = "PIPELINE_STORE")]
