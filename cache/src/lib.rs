@@ -65,6 +65,10 @@ pub fn hash_bytes(bytes: &[u8]) -> String {
     blake3::hash(bytes).to_hex().to_string()
 }
 
+/// The store's two stamp caches (see the layout above), named once for every reader and gc.
+const VERIFIED_STAMPS_FILE: &str = "verified.json";
+const FILE_CACHE_FILE: &str = "filecache.json";
+
 /// A store's verification stamps and file cache, read without opening the store (nothing is
 /// created or locked: both are hints that every use checks against a file's stamp), so that a
 /// command can read them while it parses its pipeline file on a core that would otherwise wait,
@@ -81,8 +85,8 @@ impl StampCaches {
         let root = root.into();
         // Side by side: two files, two parses.
         let (verified, file_cache) = std::thread::scope(|scope| {
-            let verified = scope.spawn(|| verified::VerifiedStamps::load(root.join("verified.json")));
-            let file_cache = FileCache::load(root.join("filecache.json"));
+            let verified = scope.spawn(|| verified::VerifiedStamps::load(root.join(VERIFIED_STAMPS_FILE)));
+            let file_cache = FileCache::load(root.join(FILE_CACHE_FILE));
             (verified.join().expect("loading stamps never panics: a bad file is an empty cache"), file_cache)
         });
         StampCaches { root, verified, file_cache }
@@ -177,7 +181,7 @@ impl Store {
     }
 
     fn verified_stamps(&self) -> &verified::VerifiedStamps {
-        self.verified.get_or_init(|| verified::VerifiedStamps::load(self.root.join("verified.json")))
+        self.verified.get_or_init(|| verified::VerifiedStamps::load(self.root.join(VERIFIED_STAMPS_FILE)))
     }
 
     fn remember_verified(&self, path: &Path, hash: &str, hashed_at_ns: i128) {
@@ -674,7 +678,7 @@ impl Store {
     }
 
     fn load_file_cache(&self) -> FileCache {
-        FileCache::load(self.root.join("filecache.json"))
+        FileCache::load(self.root.join(FILE_CACHE_FILE))
     }
 }
 

@@ -310,11 +310,11 @@ impl Store {
     fn prune_stamp_caches(&self, objects: &BTreeSet<String>) -> Result<(usize, usize)> {
         let stamps = self.verified_stamps();
         let stamps_removed = stamps.retain(|hash| objects.contains(hash));
-        let path = self.root.join("verified.json");
+        let path = self.root.join(crate::VERIFIED_STAMPS_FILE);
         stamps.save().map_err(crate::io_err(&path))?;
         let file_cache = self.file_cache();
         let entries_removed = file_cache.prune_stale();
-        let path = self.root.join("filecache.json");
+        let path = self.root.join(crate::FILE_CACHE_FILE);
         file_cache.save().map_err(crate::io_err(&path))?;
         Ok((stamps_removed, entries_removed))
     }
