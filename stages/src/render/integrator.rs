@@ -292,8 +292,60 @@ impl<'s> TracedPixel<'s> {
     }
 
     /// The pixel's mean and the variance of that mean under assignment `a` of `classes`, whose
-    /// materials are `materials`.
+    /// materials are `materials`. Shading is where a render with many representations spends
+    /// its time: it runs compiled for the CPU's widest f64 lanes (the same code and the same
+    /// bits, see `estimate_portable`).
     fn estimate(
+        &self,
+        materials: &[&Representation],
+        classes: &AngularClasses,
+        a: usize,
+        samples: usize,
+    ) -> (Radiance, Radiance) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: this CPU has AVX-512F (checked just above).
+            return unsafe { self.estimate_avx512(materials, classes, a, samples) };
+        }
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: this CPU has AVX2 (checked just above).
+            return unsafe { self.estimate_avx2(materials, classes, a, samples) };
+        }
+        self.estimate_portable(materials, classes, a, samples)
+    }
+
+    /// `estimate_portable` for AVX-512's eight f64 lanes.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn estimate_avx512(
+        &self,
+        materials: &[&Representation],
+        classes: &AngularClasses,
+        a: usize,
+        samples: usize,
+    ) -> (Radiance, Radiance) {
+        self.estimate_portable(materials, classes, a, samples)
+    }
+
+    /// `estimate_portable` for AVX2's four f64 lanes. No FMA: a fused multiply–add rounds once,
+    /// which would change the images' last bits between machines.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn estimate_avx2(
+        &self,
+        materials: &[&Representation],
+        classes: &AngularClasses,
+        a: usize,
+        samples: usize,
+    ) -> (Radiance, Radiance) {
+        self.estimate_portable(materials, classes, a, samples)
+    }
+
+    /// Every loop here runs across the 17 emission bands, each band's sums in sample order, so
+    /// wider lanes change the speed only.
+    #[inline(always)]
+    fn estimate_portable(
         &self,
         materials: &[&Representation],
         classes: &AngularClasses,
@@ -308,7 +360,10 @@ impl<'s> TracedPixel<'s> {
             class_of: &classes.class_of[a],
             stride: classes.stride,
         };
-        for (sample, shaded) in self.samples.iter().zip(&self.shaded) {
+        for (s, (sample, shaded)) in self.samples.iter().zip(&self.shaded).enumerate() {
+            if let Some(next) = self.samples.get(s + 1) {
+                prefetch(next, &lookups, materials);
+            }
             let l = match sample {
                 Sample::Surface { index, .. } if classes.invariant[*index] => *shaded,
                 _ => shade(sample, &lookups, materials),
@@ -344,7 +399,20 @@ struct Lookups<'a, 's> {
     stride: usize,
 }
 
+/// Fetches ahead what `shade` will read for `sample`.
+#[inline(always)]
+fn prefetch(sample: &Sample, lookups: &Lookups, materials: &[&Representation]) {
+    if let Sample::Surface { index, range, .. } = sample {
+        let material = materials[*index];
+        let group = lookups.class_of[*index];
+        for c in range.clone() {
+            material.prefetch_weighted(&lookups.weights[c * lookups.stride + group], &lookups.contributions[c]);
+        }
+    }
+}
+
 /// One traced sample's radiance under an assignment of materials.
+#[inline(always)]
 fn shade(sample: &Sample, lookups: &Lookups, materials: &[&Representation]) -> Radiance {
     match sample {
         Sample::Seen(bands) => bands.map_or([0.0; EMISSION_BANDS], seen),

@@ -662,7 +662,7 @@ impl Representation {
 
     /// `reflect_from` with the angular weights already looked up (by this representation or
     /// one with `same_angular`).
-    #[inline]
+    #[inline(always)]
     pub fn reflect_weighted(
         &self,
         angular: &AngularWeights,
@@ -681,16 +681,17 @@ impl Representation {
                         *o += scale * v;
                     }
                 }
+                // Accumulated in a copy the compiler can keep in registers, then stored once.
+                let mut sum = *out;
                 for &(cell, w) in corners {
                     if w == 0.0 {
                         continue;
                     }
-                    let scale = weight * w;
-                    let row = &table[cell * EMISSION_BANDS..(cell + 1) * EMISSION_BANDS];
-                    for (o, &v) in out.iter_mut().zip(row) {
-                        *o += scale * v as f64;
-                    }
+                    let row: &[f32; EMISSION_BANDS] =
+                        table[cell * EMISSION_BANDS..(cell + 1) * EMISSION_BANDS].try_into().expect("17 bands");
+                    add_scaled_row(&mut sum, weight * w, row);
                 }
+                *out = sum;
             }
             (AngularWeights::Analytic { layer, terms }, Some(Some(Lit::Analytic(contracted)))) => {
                 for (c, &a) in terms.iter().enumerate() {
@@ -703,6 +704,26 @@ impl Representation {
                 }
             }
             _ => self.reflect(surface_point, wi, wo, light, weight, out),
+        }
+    }
+
+    /// Asks the CPU to fetch the table rows `reflect_weighted` will read for `incoming`, so
+    /// that a sample's scattered rows load while the sample before it is shaded (most of a
+    /// grid representation's shading time is waiting for them).
+    #[inline(always)]
+    pub fn prefetch_weighted(&self, angular: &AngularWeights, incoming: &Incoming) {
+        let (AngularWeights::Grid { corners, .. }, Some(Some(Lit::Grid(table, _)))) =
+            (angular, self.lit.get(incoming.slot))
+        else {
+            return;
+        };
+        for &(cell, w) in corners {
+            if w != 0.0 {
+                // A row is 68 bytes: its first and its last value cover both lines it can span.
+                let row = table.as_ptr().wrapping_add(cell * EMISSION_BANDS);
+                prefetch(row);
+                prefetch(row.wrapping_add(EMISSION_BANDS - 1));
+            }
         }
     }
 
@@ -762,6 +783,29 @@ impl Representation {
         self.coefficients_at(surface_point, wi, wo, |layer, c, a| self.maps[layer][c].add_to(a, &mut m));
         m
     }
+}
+
+/// out += scale · row, band by band (16 bands in two runs of eight lanes, then the last).
+#[inline(always)]
+fn add_scaled_row(out: &mut Radiance, scale: f64, row: &[f32; EMISSION_BANDS]) {
+    let (head, last) = out.split_at_mut(16);
+    for (o, &v) in head.iter_mut().zip(&row[..16]) {
+        *o += scale * v as f64;
+    }
+    last[0] += scale * row[16] as f64;
+}
+
+/// A hint to load the cache line holding `address`; it never faults, whatever the address.
+#[inline(always)]
+fn prefetch(address: *const f32) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: a prefetch reads nothing the program sees and cannot fault (SSE is baseline on
+    // x86-64).
+    unsafe {
+        std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(address.cast());
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = address;
 }
 
 /// A grid's coefficients at a direction pair: the trilinear blend of its 8 corner cells.
