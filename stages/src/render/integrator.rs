@@ -293,8 +293,8 @@ impl<'s> TracedPixel<'s> {
 
     /// The pixel's mean and the variance of that mean under assignment `a` of `classes`, whose
     /// materials are `materials`. Shading is where a render with many representations spends
-    /// its time: it runs compiled for the CPU's widest f64 lanes (the same code and the same
-    /// bits, see `estimate_portable`).
+    /// its time: it runs compiled for AVX2 where the CPU has it (the same code and the same bits,
+    /// see `estimate_portable`; AVX-512 measured no faster).
     fn estimate(
         &self,
         materials: &[&Representation],
@@ -303,28 +303,10 @@ impl<'s> TracedPixel<'s> {
         samples: usize,
     ) -> (Radiance, Radiance) {
         #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: this CPU has AVX-512F (checked just above).
-            return unsafe { self.estimate_avx512(materials, classes, a, samples) };
-        }
-        #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: this CPU has AVX2 (checked just above).
             return unsafe { self.estimate_avx2(materials, classes, a, samples) };
         }
-        self.estimate_portable(materials, classes, a, samples)
-    }
-
-    /// `estimate_portable` for AVX-512's eight f64 lanes.
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn estimate_avx512(
-        &self,
-        materials: &[&Representation],
-        classes: &AngularClasses,
-        a: usize,
-        samples: usize,
-    ) -> (Radiance, Radiance) {
         self.estimate_portable(materials, classes, a, samples)
     }
 

@@ -785,7 +785,7 @@ impl Representation {
     }
 }
 
-/// out += scale · row, band by band (16 bands in two runs of eight lanes, then the last).
+/// out += scale · row, band by band (the first 16 as one vector loop, then the last).
 #[inline(always)]
 fn add_scaled_row(out: &mut Radiance, scale: f64, row: &[f32; EMISSION_BANDS]) {
     let (head, last) = out.split_at_mut(16);
