@@ -45,11 +45,28 @@ pub fn decode(bytes: &[u8]) -> Result<FlatExr, String> {
     Ok(FlatExr { width: layer.size.0, height: layer.size.1, channels, attributes })
 }
 
+/// Which lossless compression `encode_with` writes; every OpenEXR reader reads both.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Lossless {
+    /// zlib over 16 scanlines: the smallest files.
+    Zip,
+    /// Run lengths: a sixth of ZIP's time on renders, whose background and unexcited channels
+    /// are runs of zeros (the main job's UV render: 0.42 → 0.07 s for `reradiation.exr`'s 153
+    /// channels, 7.1 → 8.2 MB), for a render's three EXRs 17–22 % larger in all (a noisy
+    /// picture's channels barely shrink under it: `spectral.exr` under daylight 1.8 → 2.6 MB).
+    Rle,
+}
+
+/// `encode_with` ZIP.
+pub fn encode(image: &FlatExr) -> Vec<u8> {
+    encode_with(image, Lossless::Zip)
+}
+
 /// Writes losslessly compressed f32 channels (sorted by name, as EXR requires), byte-identical
 /// for identical input. At most two text attributes: the `exr` crate keeps attributes in hash
 /// maps, whose order changes from process to process, so one goes to the part's map and one to
 /// the image's (each written alone, in a fixed order).
-pub fn encode(image: &FlatExr) -> Vec<u8> {
+pub fn encode_with(image: &FlatExr, lossless: Lossless) -> Vec<u8> {
     use exr::prelude::*;
     assert!(image.attributes.len() <= 2, "exr_file::encode writes at most two text attributes");
     let list: Vec<AnyChannel<FlatSamples>> = image
@@ -66,7 +83,10 @@ pub fn encode(image: &FlatExr) -> Vec<u8> {
     let layer = Layer::new(
         (image.width, image.height),
         layer_attributes,
-        Encoding::SMALL_LOSSLESS,
+        match lossless {
+            Lossless::Zip => Encoding::SMALL_LOSSLESS,
+            Lossless::Rle => Encoding { compression: Compression::RLE, ..Encoding::SMALL_LOSSLESS },
+        },
         AnyChannels::sort(SmallVec::from_vec(list)),
     );
     let mut exr_image = Image::from_layer(layer);

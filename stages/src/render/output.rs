@@ -33,7 +33,8 @@ pub fn linear_srgb(image: &Image) -> Vec<[f64; 3]> {
 }
 
 fn write_exr(width: usize, height: usize, channels: Vec<(String, Vec<f32>)>, attributes: &[(&str, &str)]) -> Vec<u8> {
-    crate::images::exr_file::encode(&crate::images::exr_file::image(width, height, channels, attributes))
+    use crate::images::exr_file;
+    exr_file::encode_with(&exr_file::image(width, height, channels, attributes), exr_file::Lossless::Rle)
 }
 
 fn rgb_channels(rgb: &[[f64; 3]]) -> Vec<(String, Vec<f32>)> {
@@ -136,9 +137,10 @@ pub fn png(image: &Image, exposure: f64) -> Vec<u8> {
 /// Per-pixel ΔE2000 of `image` against `reference` at an exposure (NaN where neither shows an
 /// object).
 pub fn delta_e_map(image: &Image, reference: &Image, exposure: f64) -> Vec<f64> {
+    use rayon::prelude::*;
     image
         .radiance
-        .iter()
+        .par_iter()
         .zip(&reference.radiance)
         .map(|(a, b)| {
             let scale = |l: &Radiance| colour::bands_to_xyz(l).map(|v| v * exposure);
