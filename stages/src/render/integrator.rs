@@ -193,6 +193,18 @@ fn render_row(
     timing
 }
 
+/// Set by a test to shade with the portable code on a machine with AVX2 (renders made meanwhile
+/// must come out the same either way, which is what that test checks).
+#[cfg(test)]
+pub(crate) static PORTABLE_ONLY: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+fn portable_only() -> bool {
+    #[cfg(test)]
+    return PORTABLE_ONLY.load(std::sync::atomic::Ordering::Relaxed);
+    #[cfg(not(test))]
+    false
+}
+
 fn pixel_stream(seed: u64, index: u64) -> ChaCha8Rng {
     // SplitMix64 of (seed, pixel) → an independent ChaCha stream per pixel.
     let mut z = seed ^ index.wrapping_mul(0x9E37_79B9_7F4A_7C15);
@@ -303,7 +315,7 @@ impl<'s> TracedPixel<'s> {
         samples: usize,
     ) -> (Radiance, Radiance) {
         #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") {
+        if std::arch::is_x86_feature_detected!("avx2") && !portable_only() {
             // SAFETY: this CPU has AVX2 (checked just above).
             return unsafe { self.estimate_avx2(materials, classes, a, samples) };
         }

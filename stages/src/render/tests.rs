@@ -390,6 +390,46 @@ fn a_fused_render_gives_each_assignment_the_image_of_its_own_render() {
 }
 
 #[test]
+fn shading_on_vector_lanes_gives_the_portable_codes_bits() {
+    // A binned sphere with its highlight lobe, an analytic one, the ground, point, area and sky
+    // light: every shading path, with the CPU's AVX2 lanes and then without them.
+    let area = LightParams::Area {
+        corner: [-1.0, 4.0, 1.0],
+        edge_u: [2.0, 0.0, 0.0],
+        edge_v: [0.0, 0.0, -2.0],
+        spectrum: "daylight_5600k".into(),
+        radiance: 3.0,
+    };
+    let mut p = params(
+        vec![sphere([0.0, 0.0, 0.0], "measured"), sphere([2.2, 0.0, 0.0], "fluorescent_yellow")],
+        vec![point([4.0, 5.0, 5.0], "uv", 40.0), area, uniform_sky("blue", 0.3)],
+    );
+    p.ground.enabled = true;
+    let inputs = inputs_with_brrdf("fluorescent_yellow", 8);
+    let job = Job::new(&p, &inputs).unwrap();
+    let render = || {
+        let assignments =
+            vec![job.uniform_assignment(Reduction::Bispectral), job.uniform_assignment(Reduction::Pca(2))];
+        job.render_all(assignments, &TestContext, &Progress::new(1)).unwrap().renders
+    };
+    let vector = render();
+    integrator::PORTABLE_ONLY.store(true, std::sync::atomic::Ordering::Relaxed);
+    let portable = render();
+    integrator::PORTABLE_ONLY.store(false, std::sync::atomic::Ordering::Relaxed);
+    #[cfg(target_arch = "x86_64")]
+    if !std::arch::is_x86_feature_detected!("avx2") {
+        eprintln!("this CPU has no AVX2: both renders took the portable code");
+    }
+    for (v, p) in vector.iter().zip(&portable) {
+        assert!(v.image.radiance.iter().flatten().any(|&x| x > 0.0));
+        let bits = |image: &Image| -> Vec<u64> {
+            image.radiance.iter().chain(&image.variance).flatten().map(|x| x.to_bits()).collect()
+        };
+        assert_eq!(bits(&v.image), bits(&p.image));
+    }
+}
+
+#[test]
 fn assignments_sampled_differently_are_rendered_in_passes_of_their_own() {
     let p = params(vec![sphere([0.0, 0.0, 0.0], "measured")], vec![uniform_sky("daylight_5600k", 1.0)]);
     let inputs = inputs_with_brrdf("fluorescent_yellow", 8);
