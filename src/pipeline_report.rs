@@ -279,9 +279,9 @@ fn html(summary: &Summary, layout: &str, stages: &[&StageRecord], pictures: &[Ve
         skipped = summary.skipped,
         seconds = summary.seconds,
     );
-    let _ = write!(
+    let _ = writeln!(
         page,
-        "<section id=\"dag\"><h2>Pipeline</h2><img src=\"dag.svg\" alt=\"the pipeline's stages and their inputs\"><p class=\"caption\">Stages and the artifacts between them ({layout}); colour: green ran, blue cached, red failed, grey skipped.</p></section>\n"
+        "<section id=\"dag\"><h2>Pipeline</h2><img src=\"dag.svg\" alt=\"the pipeline's stages and their inputs\"><p class=\"caption\">Stages and the artifacts between them ({layout}); colour: green ran, blue cached, red failed, grey skipped.</p></section>"
     );
     page.push_str("<section id=\"stages\"><h2>Stages</h2><table><tr><th>stage</th><th>kind</th><th>status</th><th>wall s</th><th>CPU s</th><th>metrics</th><th>pictures</th></tr>\n");
     for (s, found) in stages.iter().zip(pictures) {

@@ -4,6 +4,10 @@
 //! between stages — the JSON records beside the arrays — is defined in `schema`, which neither
 //! producer nor consumer owns. Each stage kind is one module; `registry` lists them, one line each.
 
+// Tests written `!(x > 0.0)` are meant to reject NaN with the values they name; clippy's
+// suggested `partial_cmp` form says the same less plainly.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 pub mod accuracy;
 pub mod acquisition;
 pub mod images;

@@ -156,10 +156,10 @@ impl System {
             mean[l] = self.known_cells.iter().map(|&i| grid[i]).sum::<f64>() / self.known_cells.len() as f64;
         }
         let mut b = vec![[0.0; L]; count];
-        for k in 0..count {
-            for &cell in self.known_neighbours[k].iter().take_while(|&&c| c != u32::MAX) {
+        for (bk, known) in b.iter_mut().zip(&self.known_neighbours) {
+            for &cell in known.iter().take_while(|&&c| c != u32::MAX) {
                 for (l, grid) in grids.iter().enumerate() {
-                    b[k][l] += grid[cell as usize];
+                    bk[l] += grid[cell as usize];
                 }
             }
         }

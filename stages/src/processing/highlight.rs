@@ -460,10 +460,12 @@ fn solve3(a: [[f64; 3]; 3], b: [f64; 3]) -> [f64; 3] {
         if m[col][col].abs() < f64::MIN_POSITIVE {
             continue;
         }
-        for r in col + 1..3 {
-            let f = m[r][col] / m[col][col];
-            for c in col..4 {
-                m[r][c] -= f * m[col][c];
+        let (upper, lower) = m.split_at_mut(col + 1);
+        let pivot_row = &upper[col];
+        for row in lower {
+            let f = row[col] / pivot_row[col];
+            for (x, &p) in row[col..].iter_mut().zip(&pivot_row[col..]) {
+                *x -= f * p;
             }
         }
     }

@@ -377,6 +377,9 @@ pub struct PairRows<'a> {
 /// runs through every pair, so each input is read from memory once, not once per pair.
 const PIXEL_CHUNK: usize = 1024;
 
+/// One pair's value, variance and validity over one chunk of pixels, borrowed from the output.
+type PairPieces<'a> = (&'a mut [f32], &'a mut [f32], &'a mut [u8]);
+
 /// Eq. 8 of the linear case over many pixels: value = offset + G·m and variance = (G∘G)·σ².
 /// Parallel over chunks of pixels; within a chunk, pair by pair, with the inner loop over pixels
 /// (no reduction to reorder, so it vectorises), in the order `solve_pixel` uses: the results are
@@ -388,7 +391,7 @@ pub fn eq8_over_pixels(gain: &Mat<f64>, offset: &[f64], input: &PixelMeasurement
         return vec![];
     }
     let gains: Vec<Vec<f64>> = (0..pairs).map(|c| (0..m).map(|j| gain[(c, j)]).collect()).collect();
-    let mut chunks: Vec<Vec<(&mut [f32], &mut [f32], &mut [u8])>> =
+    let mut chunks: Vec<Vec<PairPieces>> =
         (0..pixels.div_ceil(PIXEL_CHUNK)).map(|_| Vec::with_capacity(pairs)).collect();
     let rows = out.value.chunks_mut(pixels).zip(out.variance.chunks_mut(pixels)).zip(out.valid.chunks_mut(pixels));
     for ((values, variances), valid) in rows {
