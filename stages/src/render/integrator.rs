@@ -181,7 +181,7 @@ fn render_row(
         timing.tracing += start.elapsed().as_secs_f64();
         for (a, materials) in assignments.iter().enumerate() {
             let start = Instant::now();
-            let (mean, variance) = traced.estimate(materials, classes, a, settings.samples);
+            let (mean, variance) = traced.estimate(Assignment { materials, classes, a, samples: settings.samples });
             out.estimates[a].0[x] = mean;
             out.estimates[a].1[x] = variance;
             timing.shading[a] += start.elapsed().as_secs_f64();
@@ -226,7 +226,8 @@ pub fn pixel(
     let mut traced = TracedPixel::default();
     traced.trace(scene, &lobes, settings, x, y);
     traced.look_up(&[materials], &classes);
-    let (mean, variance) = traced.estimate(materials, &classes, 0, settings.samples);
+    let (mean, variance) =
+        traced.estimate(Assignment { materials, classes: &classes, a: 0, samples: settings.samples });
     (mean, variance, traced.surface)
 }
 
@@ -303,49 +304,32 @@ impl<'s> TracedPixel<'s> {
         }
     }
 
-    /// The pixel's mean and the variance of that mean under assignment `a` of `classes`, whose
-    /// materials are `materials`. Shading is where a render with many representations spends
+    /// The pixel's mean and the variance of that mean under an assignment. Shading is where a
+    /// render with many representations spends
     /// its time: it runs compiled for AVX2 where the CPU has it (the same code and the same bits,
     /// see `estimate_portable`; AVX-512 measured no faster).
-    fn estimate(
-        &self,
-        materials: &[&Representation],
-        classes: &AngularClasses,
-        a: usize,
-        samples: usize,
-    ) -> (Radiance, Radiance) {
+    fn estimate(&self, assignment: Assignment) -> (Radiance, Radiance) {
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") && !portable_only() {
             // SAFETY: this CPU has AVX2 (checked just above).
-            return unsafe { self.estimate_avx2(materials, classes, a, samples) };
+            return unsafe { self.estimate_avx2(assignment) };
         }
-        self.estimate_portable(materials, classes, a, samples)
+        self.estimate_portable(assignment)
     }
 
     /// `estimate_portable` for AVX2's four f64 lanes. No FMA: a fused multiply–add rounds once,
     /// which would change the images' last bits between machines.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    unsafe fn estimate_avx2(
-        &self,
-        materials: &[&Representation],
-        classes: &AngularClasses,
-        a: usize,
-        samples: usize,
-    ) -> (Radiance, Radiance) {
-        self.estimate_portable(materials, classes, a, samples)
+    unsafe fn estimate_avx2(&self, assignment: Assignment) -> (Radiance, Radiance) {
+        self.estimate_portable(assignment)
     }
 
     /// Every loop here runs across the 17 emission bands, each band's sums in sample order, so
     /// wider lanes change the speed only.
     #[inline(always)]
-    fn estimate_portable(
-        &self,
-        materials: &[&Representation],
-        classes: &AngularClasses,
-        a: usize,
-        samples: usize,
-    ) -> (Radiance, Radiance) {
+    fn estimate_portable(&self, assignment: Assignment) -> (Radiance, Radiance) {
+        let Assignment { materials, classes, a, samples } = assignment;
         let mut sum = [0.0; EMISSION_BANDS];
         let mut squares = [0.0; EMISSION_BANDS];
         let lookups = Lookups {
@@ -378,6 +362,16 @@ impl<'s> TracedPixel<'s> {
         });
         (mean, variance)
     }
+}
+
+/// Assignment `a` of `classes`, whose materials are `materials`, as a pixel of `samples`
+/// camera samples is shaded with it.
+#[derive(Clone, Copy)]
+struct Assignment<'a, 'r> {
+    materials: &'a [&'r Representation],
+    classes: &'a AngularClasses,
+    a: usize,
+    samples: usize,
 }
 
 /// What the camera sees of a light spectrum (its emission bands).

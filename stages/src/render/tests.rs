@@ -350,11 +350,9 @@ fn images_do_not_depend_on_the_thread_count() {
     assert_eq!(one.variance, two.variance);
 }
 
-#[test]
-fn a_fused_render_gives_each_assignment_the_image_of_its_own_render() {
-    // Measured and speckled spheres (two analytic layers), the ground (the same in every
-    // assignment), a point light, an area light the lobe samples can hit and a sky; the
-    // analytic original replaces the measured sphere in one assignment (its own angular group).
+/// Measured and speckled spheres (two analytic layers), the ground, a point light, an area light
+/// the lobe samples can hit and a sky: every path a sample can be shaded by.
+fn scene_of_every_shading_path() -> RenderParams {
     let area = LightParams::Area {
         corner: [-1.0, 4.0, 1.0],
         edge_u: [2.0, 0.0, 0.0],
@@ -367,6 +365,14 @@ fn a_fused_render_gives_each_assignment_the_image_of_its_own_render() {
         vec![point([4.0, 5.0, 5.0], "uv", 40.0), area, uniform_sky("blue", 0.3)],
     );
     p.ground.enabled = true;
+    p
+}
+
+#[test]
+fn a_fused_render_gives_each_assignment_the_image_of_its_own_render() {
+    // The ground is the same in every assignment; the analytic original replaces the measured
+    // sphere in one assignment (its own angular group).
+    let p = scene_of_every_shading_path();
     let inputs = inputs_with_brrdf("fluorescent_yellow", 8);
     let job = Job::new(&p, &inputs).unwrap();
     let mut assignments: Vec<Vec<Representation>> =
@@ -391,20 +397,8 @@ fn a_fused_render_gives_each_assignment_the_image_of_its_own_render() {
 
 #[test]
 fn shading_on_vector_lanes_gives_the_portable_codes_bits() {
-    // A binned sphere with its highlight lobe, an analytic one, the ground, point, area and sky
-    // light: every shading path, with the CPU's AVX2 lanes and then without them.
-    let area = LightParams::Area {
-        corner: [-1.0, 4.0, 1.0],
-        edge_u: [2.0, 0.0, 0.0],
-        edge_v: [0.0, 0.0, -2.0],
-        spectrum: "daylight_5600k".into(),
-        radiance: 3.0,
-    };
-    let mut p = params(
-        vec![sphere([0.0, 0.0, 0.0], "measured"), sphere([2.2, 0.0, 0.0], "fluorescent_yellow")],
-        vec![point([4.0, 5.0, 5.0], "uv", 40.0), area, uniform_sky("blue", 0.3)],
-    );
-    p.ground.enabled = true;
+    // Every shading path, with the CPU's AVX2 lanes and then without them.
+    let p = scene_of_every_shading_path();
     let inputs = inputs_with_brrdf("fluorescent_yellow", 8);
     let job = Job::new(&p, &inputs).unwrap();
     let render = || {
