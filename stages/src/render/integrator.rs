@@ -305,9 +305,9 @@ impl<'s> TracedPixel<'s> {
     }
 
     /// The pixel's mean and the variance of that mean under an assignment. Shading is where a
-    /// render with many representations spends
-    /// its time: it runs compiled for AVX2 where the CPU has it (the same code and the same bits,
-    /// see `estimate_portable`; AVX-512 measured no faster).
+    /// render with many representations spends its time: it runs compiled for AVX2 where the
+    /// CPU has it (the same code and the same bits, see `estimate_portable`; AVX-512 measured
+    /// no faster).
     fn estimate(&self, assignment: Assignment) -> (Radiance, Radiance) {
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") && !portable_only() {

@@ -785,14 +785,16 @@ impl Representation {
     }
 }
 
-/// out += scale · row, band by band (the first 16 as one vector loop, then the last).
+/// out += scale · row, band by band (all but the last band as one vector loop of 16, then the
+/// last).
 #[inline(always)]
 fn add_scaled_row(out: &mut Radiance, scale: f64, row: &[f32; EMISSION_BANDS]) {
-    let (head, last) = out.split_at_mut(16);
-    for (o, &v) in head.iter_mut().zip(&row[..16]) {
+    const HEAD: usize = EMISSION_BANDS - 1;
+    let (head, last) = out.split_at_mut(HEAD);
+    for (o, &v) in head.iter_mut().zip(&row[..HEAD]) {
         *o += scale * v as f64;
     }
-    last[0] += scale * row[16] as f64;
+    last[0] += scale * row[HEAD] as f64;
 }
 
 /// A hint to load the cache line holding `address`; it never faults, whatever the address.
