@@ -202,31 +202,46 @@ impl StageKind for Resample {
         // Per pair: Σ v/σ², Σ 1/σ² per bin. Pairs own disjoint cells, so they are summed in
         // parallel, each in setting order (the result does not depend on the thread count).
         let mut sums = vec![(0.0f64, 0.0f64); pairs.len() * cells];
-        sums.par_chunks_mut(cells).zip(&settings_of_pair).zip(&lobe_scale).for_each(|((grid, settings), &scale)| {
-            for &s in settings {
-                let a = info.angle_index[s];
-                let (values, variances, valids) = (value.rows(s..s + 1), variance.rows(s..s + 1), valid.rows(s..s + 1));
-                for p in 0..pixels {
-                    let bin = bin_of[a * pixels + p];
-                    if valids[p] == 0 || bin == u32::MAX {
-                        continue;
-                    }
-                    let (v, var) = (values[p] as f64, variances[p] as f64);
-                    if !(v.is_finite() && var.is_finite()) {
-                        continue;
-                    }
-                    let weight = sample_weight(v, var);
-                    let v = if scale != 0.0 { v - scale * lobe_shape[a * pixels + p] as f64 } else { v };
-                    let cell = &mut grid[bin as usize];
-                    cell.0 += weight * v;
-                    cell.1 += weight;
+        let add_setting = |grid: &mut [(f64, f64)], s: usize, scale: f64| {
+            let a = info.angle_index[s];
+            let (values, variances, valids) = (value.rows(s..s + 1), variance.rows(s..s + 1), valid.rows(s..s + 1));
+            for p in 0..pixels {
+                let bin = bin_of[a * pixels + p];
+                if valids[p] == 0 || bin == u32::MAX {
+                    continue;
                 }
-                // Done with this setting: its pages of the mapped input can go.
-                value.release_rows(s..s + 1);
-                variance.release_rows(s..s + 1);
-                valid.release_rows(s..s + 1);
+                let (v, var) = (values[p] as f64, variances[p] as f64);
+                if !(v.is_finite() && var.is_finite()) {
+                    continue;
+                }
+                let weight = sample_weight(v, var);
+                let v = if scale != 0.0 { v - scale * lobe_shape[a * pixels + p] as f64 } else { v };
+                let cell = &mut grid[bin as usize];
+                cell.0 += weight * v;
+                cell.1 += weight;
             }
-        });
+        };
+        // Block by block of settings: every pair adds its settings in the block, then the
+        // block's pages of the mapped input go at once. Giving back each setting's pages as
+        // its pair finished with it took 15,810 `madvise` calls on the main job, each a TLB
+        // shootdown on the other core (without them `brrdf` took 2.01–2.08 s, with them
+        // 2.19–2.27, 3 rounds); by blocks of 32 MiB it takes 72.
+        let row_bytes = pixels * (2 * std::mem::size_of::<f32>() + 1);
+        let block = (RELEASE_BLOCK_BYTES / row_bytes.max(1)).max(1);
+        let mut next = vec![0usize; pairs.len()];
+        for start in (0..settings).step_by(block) {
+            let end = (start + block).min(settings);
+            let pair_sums = sums.par_chunks_mut(cells).zip(&settings_of_pair).zip(&lobe_scale).zip(&mut next);
+            pair_sums.for_each(|(((grid, list), &scale), at)| {
+                while let Some(&s) = list.get(*at).filter(|&&s| s < end) {
+                    add_setting(grid, s, scale);
+                    *at += 1;
+                }
+            });
+            value.release_rows(start..end);
+            variance.release_rows(start..end);
+            valid.release_rows(start..end);
+        }
         let mask: Vec<u8> = sums.iter().map(|&(_, w)| u8::from(w > 0.0)).collect();
         let mut tensor: Vec<f64> = sums.iter().map(|&(s, w)| if w > 0.0 { s / w } else { 0.0 }).collect();
         let reports = fill_holes(&mut tensor, &mask, cells, params);
@@ -385,6 +400,10 @@ fn max_theta_d(wi: &[f32], wo: &[f32], range: std::ops::Range<usize>) -> f64 {
 
 /// The highlight half-angle inside which the representations are compared and errors reported.
 const HIGHLIGHT_DEG: f64 = 10.0;
+
+/// How much of the mapped samples (values, variances, validity) the binning holds before it
+/// gives the pages back.
+const RELEASE_BLOCK_BYTES: usize = 32 << 20;
 
 /// What the lobe fit found and chose.
 #[derive(Debug, Default)]
