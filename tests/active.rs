@@ -121,7 +121,12 @@ fn a_replayed_dense_dataset_drives_the_choice_of_angles() {
          [stage.plan1]\nkind = \"choose_angles\"\ninputs = {{ dense = \"calibrated\", pairs = \"select\" }}\n\
          step_deg = 25.0\nmin_gap_deg = 25.0\nper_round = 3\n\n\
          [stage.sparse1]\nkind = \"capture\"\ndevice = \"replay\"\ndataset = \"recorded\"\n\
-         inputs = {{ pairs = \"select\", angles = \"plan1\" }}\n"
+         inputs = {{ pairs = \"select\", angles = \"plan1\" }}\n\n\
+         [stage.plan_pairs]\nkind = \"choose_angles\"\n\
+         inputs = {{ dense = \"calibrated\", pairs = \"select\", basis = \"basis\" }}\n\
+         step_deg = 25.0\nmin_gap_deg = 25.0\nper_round = 3\npairs_per_angle = 2\nmin_pairs = 1\n\n\
+         [stage.sparse_pairs]\nkind = \"capture\"\ndevice = \"replay\"\ndataset = \"recorded\"\n\
+         inputs = {{ pairs = \"select\", angles = \"plan_pairs\" }}\n"
     );
     ws.write("replay.toml", &replay);
     let out = common::pipeline(&ws, &["run", "replay.toml", "--json"]);
@@ -132,6 +137,12 @@ fn a_replayed_dense_dataset_drives_the_choice_of_angles() {
     let (angles, pairs) = (metric(&e, "sparse1", "angles"), metric(&e, "sparse1", "pairs"));
     assert_eq!((angles, pairs), (3.0, 3.0), "the replay plays the 3 chosen angles × 3 selected pairs");
     assert!(metric(&e, "sparse1", "frames") > 0.0);
+    // With pairs chosen per angle the replay plays each angle's own pairs: 2 per angle on
+    // average, at least 1, of the 3 selected.
+    let spent = metric(&e, "plan_pairs", "pair_angles_chosen");
+    assert!((3.0..=6.0).contains(&spent), "{}", e["plan_pairs"]);
+    assert_eq!(metric(&e, "sparse_pairs", "pair_angles"), spent);
+    assert_eq!(metric(&e, "sparse_pairs", "angles"), 3.0);
 }
 
 #[test]
@@ -146,4 +157,113 @@ fn a_basis_without_theta_d_bins_is_refused_naming_what_to_change() {
     assert!(!out.status.success(), "a basis with theta_d_bins = 0 was accepted");
     let text = stderr(&out);
     assert!(text.contains("theta_d_bins") && text.contains("basis") && text.contains("plan1"), "{text}");
+}
+
+/// `pairs_per_angle`: select_pairs ranks 8 pairs, each round spends 5 per chosen angle on
+/// average among them, and every capture measures at each angle the leading pairs its plan
+/// names; the uneven rounds join and reach the reconstruction.
+#[test]
+fn each_chosen_angle_measures_the_pairs_its_plan_spends_there() {
+    let ws = Workspace::new();
+    let mut extra = vec!["--set".to_string(), "select.pairs=8".to_string()];
+    for r in 1..=7 {
+        extra.extend(["--set".to_string(), format!("plan{r}.pairs_per_angle=5")]);
+    }
+    let extra: Vec<&str> = extra.iter().map(String::as_str).collect();
+    let e = run(&ws, &extra);
+    // Export takes the same overrides as the run, or it would name other keys.
+    let sets: Vec<String> = {
+        let mut all = active_job_args("store");
+        all.extend(extra.iter().map(|s| s.to_string()));
+        all.windows(2).filter(|w| w[0] == "--set").flat_map(|w| w.to_vec()).collect()
+    };
+    let export = |stage: &str| {
+        let mut args = vec!["export", "--store", "store", active_file(), stage, stage];
+        args.extend(sets.iter().map(String::as_str));
+        let out = common::pipeline(&ws, &args);
+        assert!(out.status.success(), "{}", stderr(&out));
+    };
+    let selected: serde_json::Value = {
+        export("select");
+        serde_json::from_str(&std::fs::read_to_string(ws.path().join("select/pairs.json")).unwrap()).unwrap()
+    };
+    let selected = selected["pairs"].as_array().unwrap().clone();
+    assert_eq!(selected.len(), 8);
+    let mut uneven = false;
+    for r in 1..=7 {
+        let (plan, sparse) = (format!("plan{r}"), format!("sparse{r}"));
+        let angles = metric(&e, &plan, "angles_chosen");
+        if angles == 0.0 {
+            continue;
+        }
+        export(&plan);
+        let angles_json: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(ws.path().join(&plan).join("angles.json")).unwrap()).unwrap();
+        let counts: Vec<usize> = angles_json["steps"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|step| {
+                let pairs = step["pairs"].as_array().unwrap();
+                // Each angle measures a leading part of the ranked pairs, at least the basis's k.
+                assert_eq!(pairs[..], selected[..pairs.len()], "{plan}: {step}");
+                pairs.len()
+            })
+            .collect();
+        let k = metric(&e, "basis", "components") as usize;
+        assert!(counts.iter().all(|&c| (k..=8).contains(&c)), "{plan}: {counts:?} (k = {k})");
+        let total: usize = counts.iter().sum();
+        assert!(total as f64 <= 5.0 * angles, "{plan} spent {total} pairs on {angles} angles");
+        assert_eq!(metric(&e, &plan, "pair_angles_chosen"), total as f64);
+        // The capture measures exactly what the plan spent.
+        assert_eq!(metric(&e, &sparse, "pair_angles"), total as f64, "{sparse}");
+        uneven |= counts.iter().any(|&c| c != counts[0]);
+    }
+    assert!(uneven, "no round spent its pairs unevenly: nothing was chosen");
+    assert!(metric(&e, "reconstructed", "acquisition_speedup") > 15.0);
+    assert!(metric(&e, "brrdf", "rel_rmse_nonhighlight").is_finite());
+}
+
+fn active_file() -> &'static str {
+    concat!(env!("CARGO_MANIFEST_DIR"), "/pipelines/active.toml")
+}
+
+#[test]
+fn pairs_per_angle_that_cannot_be_honoured_is_refused_naming_what_to_change() {
+    let ws = Workspace::new();
+    // plan1 without its basis input, in a copy of the file.
+    let text = std::fs::read_to_string(active_file()).unwrap();
+    let with_basis = r#"inputs = { dense = "calibrated", pairs = "select", basis = "basis" }"#;
+    assert!(text.contains(with_basis));
+    ws.write("no_basis.toml", &text.replacen(with_basis, r#"inputs = { dense = "calibrated", pairs = "select" }"#, 1));
+    let refused_in = |file: Option<&str>, sets: &[&str]| {
+        let mut args = active_job_args("store");
+        if let Some(file) = file {
+            args[1] = ws.path().join(file).to_string_lossy().into_owned();
+        }
+        args.extend(["--only", "plan1"].map(String::from));
+        for set in sets {
+            args.extend(["--set".to_string(), set.to_string()]);
+        }
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_pipeline"))
+            .args(&args)
+            .current_dir(ws.path())
+            .output()
+            .unwrap();
+        assert!(!out.status.success(), "{sets:?} was accepted");
+        stderr(&out)
+    };
+    let refused = |sets: &[&str]| refused_in(None, sets);
+    // Five selected pairs and five per angle: nothing to choose among.
+    let text = refused(&["plan1.pairs_per_angle=5"]);
+    assert!(text.contains("plan1") && text.contains("holds 5 pairs") && text.contains("select_pairs"), "{text}");
+    // `min_pairs` alone would be ignored.
+    let text = refused(&["plan1.min_pairs=3"]);
+    assert!(text.contains("min_pairs") && text.contains("pairs_per_angle"), "{text}");
+    // Spent by the basis's noise: without the basis there is nothing to spend them by.
+    let text = refused_in(Some("no_basis.toml"), &["select.pairs=8", "plan1.pairs_per_angle=5"]);
+    assert!(text.contains("connect `basis`") && text.contains("plan1"), "{text}");
+    // Every angle needs the basis's k pairs at least.
+    let text = refused(&["select.pairs=8", "plan1.pairs_per_angle=1"]);
+    assert!(text.contains("raise `pairs_per_angle`"), "{text}");
 }

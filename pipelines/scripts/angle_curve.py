@@ -270,6 +270,12 @@ def main():
         action="store_true",
         help="also capture the dense 31-angle reference (dense.toml) and compare each BRRDF with it",
     )
+    parser.add_argument(
+        "--select-pairs",
+        type=int,
+        default=5,
+        help="pairs select_pairs ranks (with --plan 'pairs_per_angle = 5' the plans spend 5 per angle among them)",
+    )
     parser.add_argument("--fixed", action=argparse.BooleanOptionalAction, default=True, help="also the fixed grids")
     parser.add_argument(
         "--bin-centres", action="store_true", help="also one angle per θ_d bin of 32, at its centre, in one session"
@@ -280,6 +286,8 @@ def main():
         PLAN_SETTINGS[key] = value
     if not args.noise:
         PLAN_BASIS[0] = ""
+    global COMMON
+    COMMON = COMMON.replace("pairs = 5\n", "pairs = %d\n" % args.select_pairs)
     VS_DENSE[0] = args.vs_dense
     if args.write_pipeline:
         with open(os.path.join(ROOT, "pipelines", "active.toml"), "w") as f:

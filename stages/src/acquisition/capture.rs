@@ -152,6 +152,36 @@ impl CaptureParams {
         Ok(Some(plan.angles_deg))
     }
 
+    /// The pairs measured at each of `angles`: those the `angles` plan names for that angle
+    /// (a part of `pairs`, kept in `pairs`' order), else every one of `pairs`. A plan naming a
+    /// pair `pairs` does not hold is an error naming it.
+    fn pairs_at(&self, inputs: &Inputs, angles: &[f64], pairs: &[Pair]) -> Result<Vec<Vec<Pair>>, StageError> {
+        let steps = match inputs.optional("angles") {
+            Some(artifact) => artifact.json::<AnglePlan>("angles.json")?.steps,
+            None => vec![],
+        };
+        angles
+            .iter()
+            .map(|&angle| {
+                let Some(step) = steps.iter().find(|s| s.angle_deg == angle && !s.pairs.is_empty()) else {
+                    return Ok(pairs.to_vec());
+                };
+                if let Some(missing) = step.pairs.iter().find(|p| !pairs.contains(p)) {
+                    return Err(StageError::Input {
+                        port: "angles".into(),
+                        message: format!(
+                            "angles.json asks for pair {} at {angle}°, which is not among the {} pairs this \
+                             capture measures: connect the `pairs` the plan was made with",
+                            missing.label(),
+                            pairs.len()
+                        ),
+                    });
+                }
+                Ok(pairs.iter().filter(|p| step.pairs.contains(p)).copied().collect())
+            })
+            .collect()
+    }
+
     /// The angles the virtual device measures.
     fn virtual_angles(&self, inputs: &Inputs) -> Result<Vec<f64>, StageError> {
         Ok(self.asked_angles(inputs)?.unwrap_or_else(|| vec![20.0, 75.0, 130.0]))
@@ -347,9 +377,16 @@ impl StageKind for Capture {
     fn preview(params: &CaptureParams, inputs: &Inputs) -> Option<String> {
         let plan: AnglePlan = inputs.optional("angles")?.json("angles.json").ok()?;
         let pairs = params.plan_pairs(inputs).map(|p| p.len()).unwrap_or(0);
+        let per_angle: Vec<usize> =
+            plan.steps.iter().map(|s| if s.pairs.is_empty() { pairs } else { s.pairs.len() }).collect();
+        let (fewest, most) = (per_angle.iter().min().copied(), per_angle.iter().max().copied());
+        let pairs = match (fewest, most) {
+            (Some(a), Some(b)) if a < b => format!("{a}–{b} pairs ({} in all)", per_angle.iter().sum::<usize>()),
+            _ => format!("{pairs} pairs"),
+        };
         Some(match plan.angles_deg.len() {
             0 => format!("captures {}", plan.summary()),
-            n => format!("captures {pairs} pairs at {n} angles: {}", plan.summary()),
+            n => format!("captures {pairs} at {n} angles: {}", plan.summary()),
         })
     }
     fn role(params: &CaptureParams) -> Role {
@@ -447,38 +484,52 @@ impl Recorder {
     }
 
     /// A contact sheet: one row per angle, up to 12 pairs across, log-scaled signal (DN/s) of the
-    /// shortest exposure of each series, labelled with its angle and pair.
-    fn preview(&self, angles: usize) -> Option<Result<crate::images::figure::Drawn, String>> {
+    /// shortest exposure of each series, labelled with its angle and pair. An angle that did not
+    /// measure a pair shown (a plan's pairs per angle) leaves its panel empty.
+    fn preview(&self) -> Option<Result<crate::images::figure::Drawn, String>> {
         use crate::images::figure::{self, Grid, Row};
-        let per_angle = self.thumbnails.len() / angles.max(1);
-        if per_angle == 0 || self.width == 0 {
+        let mut angles: Vec<f64> = vec![];
+        let mut pairs: Vec<&str> = vec![];
+        for t in &self.thumbnails {
+            if !angles.contains(&t.angle_deg) {
+                angles.push(t.angle_deg);
+            }
+            if !pairs.contains(&t.pair.as_str()) {
+                pairs.push(&t.pair);
+            }
+        }
+        if pairs.is_empty() || self.width == 0 {
             return None;
         }
-        let columns = per_angle.min(12);
-        let chosen: Vec<&Thumbnail> = (0..angles)
-            .flat_map(|a| (0..columns).map(move |c| a * per_angle + c * per_angle / columns))
-            .map(|i| &self.thumbnails[i])
-            .collect();
+        let columns: Vec<&str> = {
+            let shown = pairs.len().min(12);
+            (0..shown).map(|c| pairs[c * pairs.len() / shown]).collect()
+        };
+        let at = |angle: f64, pair: &str| self.thumbnails.iter().find(|t| t.angle_deg == angle && t.pair == pair);
+        let chosen: Vec<&Thumbnail> =
+            angles.iter().flat_map(|&a| columns.iter().filter_map(move |&p| at(a, p))).collect();
         let height = chosen[0].signal.len() / self.width;
         let images: Vec<&[f32]> = chosen.iter().map(|t| t.signal.as_slice()).collect();
         let quantity = "signal of the shortest exposure (DN/s above bias), log scale";
-        let (mut tiles, bar) = figure::log_tiles(&images, self.width, height, 5.0, quantity);
-        let rows = chosen
-            .chunks(columns)
-            .map(|row| Row {
-                label: vec![format!("θ = {}°", row[0].angle_deg)],
-                panels: tiles.drain(..row.len()).map(Some).collect(),
+        let (tiles, bar) = figure::log_tiles(&images, self.width, height, 5.0, quantity);
+        let mut tiles = tiles.into_iter();
+        let rows = angles
+            .iter()
+            .map(|&a| Row {
+                label: vec![format!("θ = {a}°")],
+                panels: columns.iter().map(|&p| at(a, p).and_then(|_| tiles.next())).collect(),
             })
             .collect();
-        let shown = if columns < per_angle {
-            format!("{columns} of {per_angle} pairs shown")
+        let shown = if columns.len() < pairs.len() {
+            format!("{} of {} pairs shown", columns.len(), pairs.len())
         } else {
-            format!("{per_angle} pairs")
+            format!("{} pairs", pairs.len())
         };
+        let angles = angles.len();
         Some(figure::grid(&Grid {
             title: "Capture: one frame per exposure series".into(),
             notes: vec![format!("{angles} turntable angles (rows) × {shown} (columns: excitation → emission)")],
-            columns: chosen[..columns].iter().map(|t| t.pair.clone()).collect(),
+            columns: columns.iter().map(|p| p.to_string()).collect(),
             rows,
             cell: (self.width, height),
             zoom: (96.0 / self.width as f64).ceil().max(1.0),
@@ -604,9 +655,10 @@ fn capture_virtual(params: &CaptureParams, inputs: &Inputs, ctx: &dyn Context) -
         }),
         ExposureParam::Named(_) => ExposurePolicy::Auto,
     };
+    let pairs_at = params.pairs_at(inputs, &angles, &pairs)?;
     let plan = SessionPlan {
         angles_deg: angles.clone(),
-        pairs: pairs.clone(),
+        pairs_at: pairs_at.clone(),
         exposure,
         max_retries: params.max_retries,
         darks: params.dark_frames,
@@ -636,11 +688,11 @@ fn capture_virtual(params: &CaptureParams, inputs: &Inputs, ctx: &dyn Context) -
     // The encoded frames move into the output; they are not copied.
     let mut files = std::mem::take(&mut session.recorder.files);
     if params.truth {
-        let (truth, rates) = truth_rates(&rig.simulator, &angles, &pairs, &identity, ctx);
+        let (truth, rates) = truth_rates(&rig.simulator, &angles, &pairs_at, &identity, ctx);
         files.push((truth.rates_file.clone(), rates));
         manifest.truth = Some(truth);
     }
-    Ok(finish(manifest, files, &session.recorder, pairs.len(), angles.len()))
+    Ok(finish(manifest, files, &session.recorder, &pairs_at))
 }
 
 /// The sample's material and how records name it (see `material_spec::identity`): a library
@@ -670,13 +722,14 @@ fn sample_material(params: &CaptureParams, inputs: &Inputs) -> Result<(Material,
 fn truth_rates(
     simulator: &Simulator,
     angles: &[f64],
-    pairs: &[Pair],
+    pairs_at: &[Vec<Pair>],
     material: &str,
     ctx: &dyn Context,
 ) -> (Truth, FileData) {
-    let shape = [angles.len() * pairs.len(), simulator.setup.height, simulator.setup.width];
+    let measured = pairs_at.iter().map(Vec::len).sum::<usize>();
+    let shape = [measured, simulator.setup.height, simulator.setup.width];
     let mut settings = vec![];
-    for &angle in angles {
+    for (&angle, pairs) in angles.iter().zip(pairs_at) {
         for pair in pairs {
             settings.push(TruthSetting { angle_deg: angle, excitation: pair.excitation, emission_nm: pair.emission });
         }
@@ -702,9 +755,16 @@ fn finish(
     manifest: Manifest,
     mut files: Vec<(String, FileData)>,
     recorder: &Recorder,
-    pairs: usize,
-    angles: usize,
+    pairs_at: &[Vec<Pair>],
 ) -> Outputs {
+    let angles = pairs_at.len();
+    let mut distinct: Vec<Pair> = vec![];
+    for pair in pairs_at.iter().flatten() {
+        if !distinct.contains(pair) {
+            distinct.push(*pair);
+        }
+    }
+    let pair_angles = pairs_at.iter().map(Vec::len).sum::<usize>();
     let frames = manifest.frames.len();
     let dark = manifest.frames.iter().filter(|f| f.record.kind == FrameKind::Dark).count();
     let hours = manifest.acquisition.hours;
@@ -712,7 +772,7 @@ fn finish(
     let manifest_metering_s: f64 = manifest.frames.iter().map(|f| f.record.metering_s).sum();
     let manifest_bytes = serde_json::to_vec_pretty(&manifest).expect("manifest serializes");
     files.push((dataset::MANIFEST.into(), manifest_bytes.into()));
-    match recorder.preview(angles) {
+    match recorder.preview() {
         Some(Ok(preview)) => {
             files.push(("preview.png".into(), preview.png.into()));
             files.push(("preview.svg".into(), preview.svg.into_bytes().into()));
@@ -734,9 +794,10 @@ fn finish(
         .metric("acquisition_hours", hours)
         .metric("exposure_hours", exposure_hours)
         .metric("saturated_fraction", saturated_fraction)
-        .metric("pairs", pairs as f64)
+        .metric("pairs", distinct.len() as f64)
         .metric("angles", angles as f64)
-        .metric("exposures_per_pair", (frames - dark) as f64 / (pairs * angles).max(1) as f64);
+        .metric("pair_angles", pair_angles as f64)
+        .metric("exposures_per_pair", (frames - dark) as f64 / pair_angles.max(1) as f64);
     // Only a capture metered by test shots spent time metering.
     if metering_hours > 0.0 {
         outputs.metric("metering_hours", metering_hours)
@@ -787,13 +848,16 @@ fn replay(params: &CaptureParams, inputs: &Inputs, ctx: &dyn Context) -> Result<
         Some((wanted, port)) => subset(&wanted, &recorded_pairs, Pair::label)
             .map_err(|message| StageError::Input { port: port.into(), message })?,
     };
-    series.retain(|key, _| angles.iter().any(|&a| pairs.iter().any(|p| devices::series_key(a, p) == *key)));
+    let pairs_at = params.pairs_at(inputs, &angles, &pairs)?;
+    series.retain(|key, _| {
+        angles.iter().zip(&pairs_at).any(|(&a, pairs)| pairs.iter().any(|p| devices::series_key(a, p) == *key))
+    });
     let (mut camera, mut excitation, mut emission, mut turntable) = rig.devices();
     let mut handles =
         Rig { camera: &mut camera, excitation: &mut excitation, emission: &mut emission, turntable: &mut turntable };
     let plan = SessionPlan {
         angles_deg: angles.clone(),
-        pairs: pairs.clone(),
+        pairs_at: pairs_at.clone(),
         exposure: ExposurePolicy::Recorded(series),
         max_retries: 0,
         darks,
@@ -815,7 +879,7 @@ fn replay(params: &CaptureParams, inputs: &Inputs, ctx: &dyn Context) -> Result<
     if let (Some(truth), Some(path)) = (&recorded.truth, &loaded.truth_path) {
         files.push((truth.rates_file.clone(), copy_out(ctx, path)?));
     }
-    let outputs = finish(manifest, files, &session.recorder, pairs.len(), angles.len());
+    let outputs = finish(manifest, files, &session.recorder, &pairs_at);
     Ok(match crate::accuracy::truth_material(recorded.truth.as_ref().map(|t| t.material.as_str())) {
         Err(warning) => outputs.warning(warning),
         Ok(_) => outputs,
@@ -941,6 +1005,7 @@ mod tests {
                 range_deg: [0.0, 150.0],
                 predicted_rel_rmse_before: None,
                 target_rel_rmse: 0.01,
+                predicted_rel_rmse_with_pairs: None,
                 steps: vec![],
                 stopped: false,
                 why: String::new(),
@@ -957,6 +1022,68 @@ mod tests {
         let message = both.virtual_angles(&plan(vec![95.0])).unwrap_err().to_string();
         assert!(message.contains("`angles_deg`") && message.contains("remove one"), "{message}");
         assert_eq!(params.virtual_angles(&Inputs::default()).unwrap(), vec![20.0, 75.0, 130.0]);
+    }
+
+    #[test]
+    fn each_angle_measures_the_pairs_its_plan_step_names() {
+        let pair = |e: f64, o: f64| Pair { excitation: Excitation::Band(e), emission: o };
+        let selected = vec![pair(440.0, 540.0), pair(480.0, 480.0), pair(600.0, 600.0)];
+        use crate::schema::angles::AngleStep;
+        let step = |angle_deg: f64, pairs: Vec<Pair>| AngleStep {
+            angle_deg,
+            gap_deg: [0.0, 150.0],
+            reason: "largest_predicted_error".into(),
+            predicted_rel_rmse_after: None,
+            pairs,
+        };
+        let inputs = |steps: Vec<AngleStep>| {
+            let plan = AnglePlan {
+                angles_deg: steps.iter().map(|s| s.angle_deg).collect(),
+                measured_deg: vec![],
+                range_deg: [0.0, 150.0],
+                predicted_rel_rmse_before: None,
+                target_rel_rmse: 0.01,
+                predicted_rel_rmse_with_pairs: None,
+                steps,
+                stopped: false,
+                why: String::new(),
+            };
+            let mut inputs = Inputs::default();
+            inputs.artifacts.insert("angles".into(), Artifact::new("angles").with_json("angles.json", &plan));
+            inputs.artifacts.insert(
+                "pairs".into(),
+                Artifact::new("pairs").with_json("pairs.json", &PairList { pairs: selected.clone() }),
+            );
+            inputs
+        };
+        let params = CaptureParams { width: 12, height: 12, ..Default::default() };
+        // 30° names two of the three pairs (in another order: the capture keeps its own), 90°
+        // none, so it measures all three.
+        let chosen = inputs(vec![step(30.0, vec![selected[2], selected[0]]), step(90.0, vec![])]);
+        let outputs = Capture::run(&params, &chosen, &stage_api::TestContext).unwrap();
+        assert_eq!(
+            (outputs.metrics["angles"], outputs.metrics["pairs"], outputs.metrics["pair_angles"]),
+            (2.0, 3.0, 5.0)
+        );
+        let manifest: Manifest = outputs.artifacts["capture"].json(dataset::MANIFEST).unwrap();
+        let measured = |angle: f64| -> Vec<f64> {
+            let mut pairs: Vec<f64> = manifest
+                .frames
+                .iter()
+                .filter(|f| f.record.kind == FrameKind::Light && f.record.angle_deg == angle)
+                .map(|f| f.record.emission_nm)
+                .collect();
+            pairs.dedup();
+            pairs
+        };
+        assert_eq!(measured(30.0), vec![540.0, 600.0]);
+        assert_eq!(measured(90.0), vec![540.0, 480.0, 600.0]);
+        let truth = manifest.truth.unwrap();
+        assert_eq!(truth.settings.len(), 5, "the true rates follow the pairs measured");
+        // A pair the capture does not measure is an error naming it.
+        let stray = inputs(vec![step(30.0, vec![pair(380.0, 400.0)])]);
+        let message = Capture::run(&params, &stray, &stage_api::TestContext).unwrap_err().to_string();
+        assert!(message.contains("380→400") && message.contains("30°") && message.contains("`pairs`"), "{message}");
     }
 
     #[test]

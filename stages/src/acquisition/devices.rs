@@ -177,11 +177,12 @@ pub enum DarkSchedule {
     PerSession,
 }
 
-/// What a session measures: every pair at every angle, each with an exposure series, and dark
+/// What a session measures: at each angle its pairs, each with an exposure series, and dark
 /// frames for every distinct exposure time, as `darks` schedules them.
 pub struct SessionPlan {
     pub angles_deg: Vec<f64>,
-    pub pairs: Vec<Pair>,
+    /// The pairs measured at each angle of `angles_deg`, in that order.
+    pub pairs_at: Vec<Vec<Pair>>,
     pub exposure: ExposurePolicy,
     pub max_retries: u32,
     pub darks: DarkSchedule,
@@ -219,18 +220,18 @@ pub fn run_session(
         metering_s: 0.0,
         last_test_shot: None,
     };
-    let total = (plan.angles_deg.len() * plan.pairs.len()) as u64;
+    let total = plan.pairs_at.iter().map(Vec::len).sum::<usize>() as u64;
     let mut done = 0;
     let mut last_excitation: Option<Excitation> = None;
     let mut dark_exposures: Vec<f64> = vec![];
-    for &angle in &plan.angles_deg {
+    for (&angle, pairs) in plan.angles_deg.iter().zip(&plan.pairs_at) {
         session.retry(|| rig.turntable.rotate_to(angle))?;
         session.clock.seconds += overheads.turntable_move_s;
         let lit = match &plan.exposure {
             ExposurePolicy::TestShot(meter) => meter.lit_pixels(angle),
             _ => vec![],
         };
-        for pair in &plan.pairs {
+        for pair in pairs {
             if last_excitation != Some(pair.excitation) {
                 session.retry(|| rig.excitation.select(pair.excitation))?;
                 let led_change = matches!(pair.excitation, Excitation::Led(_))

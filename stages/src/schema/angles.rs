@@ -1,6 +1,7 @@
 //! `angles.json`: the turntable angles a planning stage (`choose_angles`) hands to a capture,
 //! with why each was chosen and the error it predicts, read by `capture` (input `angles`).
 
+use crate::acquisition::spectra::Pair;
 use serde::{Deserialize, Serialize};
 
 /// What `angles.json` records.
@@ -17,6 +18,10 @@ pub struct AnglePlan {
     pub predicted_rel_rmse_before: Option<f64>,
     /// The target the plan stops at.
     pub target_rel_rmse: f64,
+    /// The predicted relative RMSE once every chosen angle is measured with its own pairs
+    /// (`AngleStep::pairs`); left out when every angle measures every pair.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub predicted_rel_rmse_with_pairs: Option<f64>,
     /// One entry per angle chosen.
     pub steps: Vec<AngleStep>,
     /// The plan met its target, or nothing was left worth measuring: no further round is needed.
@@ -37,6 +42,10 @@ pub struct AngleStep {
     /// The predicted relative RMSE once this angle (and those before it) is measured, assuming
     /// the curvature estimated so far; null while it cannot be estimated.
     pub predicted_rel_rmse_after: Option<f64>,
+    /// The pairs to measure at this angle, a leading part of the `pairs` the plan was given
+    /// (`pairs_per_angle`); empty: every one of them (and the field is left out).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub pairs: Vec<Pair>,
 }
 
 impl AnglePlan {
@@ -51,7 +60,11 @@ impl AnglePlan {
             .iter()
             .map(|s| {
                 let why = s.reason.replace('_', " ");
-                format!("{}° ({why}, between {}° and {}°)", s.angle_deg, s.gap_deg[0], s.gap_deg[1])
+                let pairs = match s.pairs.len() {
+                    0 => String::new(),
+                    n => format!(", {n} pairs"),
+                };
+                format!("{}° ({why}, between {}° and {}°{pairs})", s.angle_deg, s.gap_deg[0], s.gap_deg[1])
             })
             .collect();
         let predicted =
@@ -59,6 +72,10 @@ impl AnglePlan {
                 (Some(before), Some(after)) => format!("; predicted relative RMSE {before:.4} → {after:.4}"),
                 _ => String::new(),
             };
-        format!("{}{predicted}; {}", steps.join(", "), self.why)
+        let with_pairs = match self.predicted_rel_rmse_with_pairs {
+            Some(e) => format!(" ({e:.4} with each angle's pairs)"),
+            None => String::new(),
+        };
+        format!("{}{predicted}{with_pairs}; {}", steps.join(", "), self.why)
     }
 }

@@ -52,8 +52,10 @@
 //! cached, and a rerun re-acquires nothing.
 
 mod noise;
+mod pairs;
 
 pub use noise::{Propagation, SliceNoise};
+pub use pairs::PairNoise;
 
 use crate::acquisition::capture::PairList;
 use crate::acquisition::geometry::Setup;
@@ -99,6 +101,14 @@ pub struct ChooseAnglesParams {
     /// bins that hold no slice: so a gap whose bins are all measured leaves no interpolation
     /// error, and an angle is chosen only in a bin no measured angle holds.
     pub theta_d_bins: usize,
+    /// Pairs per chosen angle, on average over the round (0: every angle measures every pair of
+    /// `pairs`). With a basis, each chosen angle then measures a leading part of `pairs`
+    /// (select_pairs' order, e.g. `pairs = 8` there), at least `min_pairs`, the round's
+    /// `pairs_per_angle` × angles spent where each pair lowers the predicted noise most.
+    pub pairs_per_angle: usize,
+    /// The fewest pairs a chosen angle measures with `pairs_per_angle` (0: the basis's k, so
+    /// that Eq. 8 stays determined). The angles are compared on these leading pairs.
+    pub min_pairs: usize,
 }
 
 impl Default for ChooseAnglesParams {
@@ -111,6 +121,8 @@ impl Default for ChooseAnglesParams {
             target_rel_rmse: 0.005,
             highlight_deg: 20.0,
             theta_d_bins: 32,
+            pairs_per_angle: 0,
+            min_pairs: 0,
         }
     }
 }
@@ -140,6 +152,21 @@ impl Params for ChooseAnglesParams {
             // One bin would hold every angle: nothing could ever be chosen.
             return Err(ParamError::new("theta_d_bins", "resample's `bins` (2 to 1024), or 0 for no bins"));
         }
+        if self.pairs_per_angle == 0 && self.min_pairs > 0 {
+            return Err(ParamError::new(
+                "min_pairs",
+                "applies only with `pairs_per_angle` (pairs chosen per angle): set it, or remove `min_pairs`",
+            ));
+        }
+        if self.pairs_per_angle > 0 && self.min_pairs > self.pairs_per_angle {
+            return Err(ParamError::new("min_pairs", "at most `pairs_per_angle`, the round's mean"));
+        }
+        if self.pairs_per_angle > 0 && self.theta_d_bins == 0 {
+            return Err(ParamError::new(
+                "pairs_per_angle",
+                "pairs are spent by the noise of the table's θ_d bins, and `theta_d_bins = 0` has none",
+            ));
+        }
         Ok(())
     }
 }
@@ -156,9 +183,24 @@ pub struct Slice {
     /// are weighed so, as light reaches the camera; grazing cells, where wide angles put most
     /// of their pixels, count for little.
     pub weight: Vec<f64>,
+    /// How many of the leading pairs (of those the slice holds) this angle measured.
+    pub pairs_measured: usize,
 }
 
 impl Slice {
+    /// The slice of its first `pairs` pairs only.
+    fn leading(&self, pairs: usize) -> Slice {
+        let n = pairs * CELLS;
+        Slice {
+            angle_deg: self.angle_deg,
+            mean: self.mean[..n].to_vec(),
+            variance: self.variance[..n].to_vec(),
+            pixels: self.pixels[..n].to_vec(),
+            weight: self.weight.clone(),
+            pairs_measured: self.pairs_measured.min(pairs),
+        }
+    }
+
     fn usable(&self, c: usize) -> bool {
         self.pixels[c] >= MIN_PIXELS && self.mean[c].is_finite() && self.variance[c].is_finite()
     }
@@ -733,6 +775,17 @@ pub fn plan(
     noise: Option<&[SliceNoise]>,
     params: &ChooseAnglesParams,
 ) -> AnglePlan {
+    plan_with_pairs(slices, coverage, noise, None, params)
+}
+
+/// `plan`, and with `pair_noise` (`pairs_per_angle`) the pairs each chosen angle measures.
+pub fn plan_with_pairs(
+    slices: &[Slice],
+    coverage: &Coverage,
+    noise: Option<&[SliceNoise]>,
+    pair_noise: Option<(&PairNoise, &[Pair])>,
+    params: &ChooseAnglesParams,
+) -> AnglePlan {
     let measured: Vec<f64> = slices.iter().map(|s| s.angle_deg).collect();
     let coverage = &coverage.for_bins(params.theta_d_bins);
     let density = Density::new(slices, coverage);
@@ -784,10 +837,22 @@ pub fn plan(
             };
         };
         let predicted_rel_rmse_after = model.as_ref().map(ErrorModel::predicted_rel_rmse);
-        steps.push(AngleStep { angle_deg: angle, gap_deg: gap, reason: reason.into(), predicted_rel_rmse_after });
+        steps.push(AngleStep {
+            angle_deg: angle,
+            gap_deg: gap,
+            reason: reason.into(),
+            predicted_rel_rmse_after,
+            pairs: vec![],
+        });
     };
     let after = steps.last().and_then(|s| s.predicted_rel_rmse_after).or(before);
     let met = after.is_some_and(|e| e <= params.target_rel_rmse);
+    let predicted_rel_rmse_with_pairs = match (pair_noise, noise) {
+        (Some((pair_noise, pairs)), Some(noise)) if !steps.is_empty() => {
+            spend_pairs(&mut steps, slices, noise, pair_noise, pairs, &density, model.as_ref())
+        }
+        _ => None,
+    };
     let exhausted = steps.len() < params.per_round && !met;
     AnglePlan {
         angles_deg: steps.iter().map(|s| s.angle_deg).collect(),
@@ -795,10 +860,43 @@ pub fn plan(
         range_deg: params.range_deg,
         predicted_rel_rmse_before: before,
         target_rel_rmse: params.target_rel_rmse,
+        predicted_rel_rmse_with_pairs,
         steps,
         stopped: met || exhausted,
         why,
     }
+}
+
+/// Gives each chosen step its pairs (`pairs::allocate`) and returns the predicted relative RMSE
+/// once they are measured so (None while the interpolation cannot be estimated).
+fn spend_pairs(
+    steps: &mut [AngleStep],
+    slices: &[Slice],
+    noise: &[SliceNoise],
+    pair_noise: &PairNoise,
+    pairs: &[Pair],
+    density: &Density,
+    model: Option<&ErrorModel>,
+) -> Option<f64> {
+    let coverage = &density.coverage;
+    let chosen: Vec<f64> = steps.iter().map(|s| s.angle_deg).collect();
+    // A bin's share of the squared error, as `BinNoise::contribution` weighs it.
+    let weight = |b: usize| match coverage.span_of(b) {
+        Some((_, [lo, hi])) if hi > lo => density.mean_over(lo, hi) * (hi - lo),
+        _ => 0.0,
+    };
+    let measured_in = |b: usize| slices.iter().filter(|s| coverage.bin_of(s.angle_deg) == b).count();
+    let allocation = pairs::allocate(&chosen, pair_noise, coverage, weight, measured_in);
+    for (step, &(j, _)) in steps.iter_mut().zip(&allocation) {
+        step.pairs = pairs[..j].to_vec();
+    }
+    let mut model = model?.clone();
+    let mut bins = BinNoise::new(slices, noise, coverage);
+    for (&angle, &(_, rho)) in chosen.iter().zip(&allocation) {
+        bins.add_with(angle, rho, coverage);
+    }
+    model.noise = Some(bins);
+    Some(model.predicted_rel_rmse())
 }
 
 /// The slices of the given pairs in one calibrated samples artifact, one per angle, and the rig's
@@ -807,6 +905,7 @@ fn slices_of(
     artifact: &Artifact,
     port: &str,
     pairs: &[Pair],
+    required: usize,
     highlight_deg: f64,
 ) -> Result<(Vec<Slice>, Setup), StageError> {
     let info: CalibrationInfo = artifact.json("calibration.json")?;
@@ -828,6 +927,7 @@ fn slices_of(
             variance: vec![0.0; pairs.len() * CELLS],
             pixels: vec![0; pairs.len() * CELLS],
             weight: vec![0.0; CELLS],
+            pairs_measured: 0,
         })
         .collect();
     let mut measured = vec![vec![false; pairs.len()]; info.angles_deg.len()];
@@ -877,7 +977,8 @@ fn slices_of(
         variance.release_rows(s..s + 1);
         valid.release_rows(s..s + 1);
     }
-    if let Some((a, p)) = measured.iter().enumerate().find_map(|(a, m)| m.iter().position(|x| !x).map(|p| (a, p))) {
+    let missing = |m: &Vec<bool>| m[..required].iter().position(|x| !x);
+    if let Some((a, p)) = measured.iter().enumerate().find_map(|(a, m)| missing(m).map(|p| (a, p))) {
         return Err(StageError::Input {
             port: port.into(),
             message: format!(
@@ -888,7 +989,8 @@ fn slices_of(
             ),
         });
     }
-    for slice in &mut slices {
+    for (slice, measured) in slices.iter_mut().zip(&measured) {
+        slice.pairs_measured = measured.iter().position(|x| !x).unwrap_or(pairs.len());
         for i in 0..slice.mean.len() {
             let n = slice.pixels[i] as f64;
             if n > 0.0 {
@@ -898,6 +1000,77 @@ fn slices_of(
         }
     }
     Ok((slices, info.setup))
+}
+
+/// How many leading pairs of `pairs` every angle measures: all of them, or with
+/// `pairs_per_angle` `min_pairs` (0: the basis's k). Errors name what to change.
+fn leading_pairs_compared(
+    params: &ChooseAnglesParams,
+    basis: Option<&Basis>,
+    pairs: usize,
+) -> Result<usize, StageError> {
+    if params.pairs_per_angle == 0 {
+        return Ok(pairs);
+    }
+    let Some(basis) = basis else {
+        return Err(StageError::Input {
+            port: "basis".into(),
+            message: "`pairs_per_angle` spends pairs by the reconstruction's noise, which the basis gives: \
+                      connect `basis`, or remove `pairs_per_angle`"
+                .into(),
+        });
+    };
+    let pairs_error = |message: String| Err(StageError::Input { port: "pairs".into(), message });
+    if pairs <= params.pairs_per_angle {
+        return pairs_error(format!(
+            "`pairs` holds {pairs} pairs, no more than `pairs_per_angle` = {}: there is nothing to choose; \
+             select more (select_pairs' `pairs`), or remove `pairs_per_angle`",
+            params.pairs_per_angle
+        ));
+    }
+    let min = if params.min_pairs == 0 { basis.k.max(1) } else { params.min_pairs };
+    if min > params.pairs_per_angle {
+        return Err(StageError::Input {
+            port: "basis".into(),
+            message: format!(
+                "every angle needs at least {min} pairs (the basis's k = {}, or `min_pairs`), more than \
+                 `pairs_per_angle` = {}: raise `pairs_per_angle` or lower `min_pairs`",
+                basis.k, params.pairs_per_angle
+            ),
+        });
+    }
+    Ok(min)
+}
+
+/// Each slice's noise with `pairs_per_angle`: a dense slice holds its measured pairs' own noise
+/// and brings, for a new angle near it, ρ at the round's mean pairs; a measured slice holds ρ at
+/// the pairs it measured. And every slice's ρ_j for j = `min_pairs` … its measured pairs.
+fn noise_by_pairs(
+    slices: &[Slice],
+    dense_angles: &[f64],
+    basis: &Basis,
+    pairs: &[Pair],
+    min_pairs: usize,
+    params: &ChooseAnglesParams,
+) -> Result<(Vec<SliceNoise>, PairNoise), StageError> {
+    let propagations: Vec<Propagation> =
+        (min_pairs..=pairs.len()).map(|j| Propagation::new(basis.clone(), &pairs[..j])).collect::<Result<_, _>>()?;
+    let bins = params.theta_d_bins;
+    let mut noise = vec![];
+    let mut by_count = vec![];
+    for slice in slices {
+        let dense = dense_angles.contains(&slice.angle_deg);
+        let rho: Vec<f64> = propagations[..=slice.pairs_measured - min_pairs]
+            .iter()
+            .map(|p| p.noise(slice, bins, dense).reconstructed)
+            .collect();
+        let held = if dense { params.pairs_per_angle } else { slice.pairs_measured };
+        let direct = propagations[slice.pairs_measured - min_pairs].noise(slice, bins, dense).direct;
+        noise.push(SliceNoise { direct, reconstructed: rho[held - min_pairs], dense });
+        by_count.push((slice.angle_deg, rho));
+    }
+    let pair_noise = PairNoise { min: min_pairs, max: pairs.len(), per_angle: params.pairs_per_angle, by_count };
+    Ok((noise, pair_noise))
 }
 
 pub struct ChooseAngles;
@@ -930,13 +1103,8 @@ impl StageKind for ChooseAngles {
 
     fn run(params: &ChooseAnglesParams, inputs: &Inputs, _ctx: &dyn Context) -> Result<Outputs, StageError> {
         let pairs: PairList = inputs.get("pairs")?.json("pairs.json")?;
-        let (mut slices, setup) = slices_of(inputs.get("dense")?, "dense", &pairs.pairs, params.highlight_deg)?;
-        let dense_angles: Vec<f64> = slices.iter().map(|s| s.angle_deg).collect();
-        if let Some(measured) = inputs.optional("measured") {
-            slices.extend(slices_of(measured, "measured", &pairs.pairs, params.highlight_deg)?.0);
-        }
-        slices.sort_by(|a, b| a.angle_deg.total_cmp(&b.angle_deg));
-        let propagation = match inputs.optional("basis") {
+        let pairs = pairs.pairs;
+        let basis = match inputs.optional("basis") {
             Some(_) if params.theta_d_bins == 0 => {
                 return Err(StageError::Input {
                     port: "basis".into(),
@@ -945,19 +1113,44 @@ impl StageKind for ChooseAngles {
                         .into(),
                 })
             }
-            Some(basis) => Some(Propagation::new(Basis::read(basis)?, &pairs.pairs)?),
+            Some(basis) => Some(Basis::read(basis)?),
             None => None,
         };
-        let noise: Option<Vec<SliceNoise>> = propagation.as_ref().map(|p| {
-            slices.iter().map(|s| p.noise(s, params.theta_d_bins, dense_angles.contains(&s.angle_deg))).collect()
-        });
+        let min_pairs = leading_pairs_compared(params, basis.as_ref(), pairs.len())?;
+        let (mut slices, setup) = slices_of(inputs.get("dense")?, "dense", &pairs, pairs.len(), params.highlight_deg)?;
+        let dense_angles: Vec<f64> = slices.iter().map(|s| s.angle_deg).collect();
+        if let Some(measured) = inputs.optional("measured") {
+            slices.extend(slices_of(measured, "measured", &pairs, min_pairs, params.highlight_deg)?.0);
+        }
+        slices.sort_by(|a, b| a.angle_deg.total_cmp(&b.angle_deg));
         if let Some(twice) = slices.windows(2).find(|w| w[0].angle_deg == w[1].angle_deg) {
             return Err(StageError::Input {
                 port: "measured".into(),
                 message: format!("angle {}° is measured twice: connect each angle's samples once", twice[0].angle_deg),
             });
         }
-        let plan = plan(&slices, &Coverage::of_rig(&setup, params), noise.as_deref(), params);
+        let (noise, pair_noise) = match basis {
+            None => (None, None),
+            Some(basis) if params.pairs_per_angle == 0 => {
+                let propagation = Propagation::new(basis, &pairs)?;
+                let noise = slices
+                    .iter()
+                    .map(|s| propagation.noise(s, params.theta_d_bins, dense_angles.contains(&s.angle_deg)))
+                    .collect();
+                (Some(noise), None)
+            }
+            Some(basis) => {
+                let (noise, pair_noise) = noise_by_pairs(&slices, &dense_angles, &basis, &pairs, min_pairs, params)?;
+                (Some(noise), Some(pair_noise))
+            }
+        };
+        // The angles are compared on the pairs every one of them measures.
+        if min_pairs < pairs.len() {
+            slices = slices.iter().map(|s| s.leading(min_pairs)).collect();
+        }
+        let coverage = Coverage::of_rig(&setup, params);
+        let plan =
+            plan_with_pairs(&slices, &coverage, noise.as_deref(), pair_noise.as_ref().map(|p| (p, &pairs[..])), params);
         let mut outputs = Outputs::default()
             .with("angles", Artifact::new("angles").with_json("angles.json", &plan))
             .metric("angles_chosen", plan.angles_deg.len() as f64)
@@ -967,6 +1160,13 @@ impl StageKind for ChooseAngles {
                 "repeats_chosen",
                 plan.steps.iter().filter(|s| s.reason == "repeat_in_measured_bin").count() as f64,
             );
+        if pair_noise.is_some() {
+            let measures: usize = plan.steps.iter().map(|s| s.pairs.len()).sum();
+            outputs = outputs.metric("pair_angles_chosen", measures as f64);
+            if let Some(e) = plan.predicted_rel_rmse_with_pairs {
+                outputs = outputs.metric("predicted_rel_rmse_with_pairs", e);
+            }
+        }
         if let Some(noise) = &noise {
             // The median sparse slice's reconstructed noise (relative RMS in one bin).
             let mut rho: Vec<f64> = noise.iter().map(|n| n.reconstructed).collect();
@@ -997,6 +1197,7 @@ mod tests {
                 variance: vec![0.0; CELLS],
                 pixels: vec![100; CELLS],
                 weight: vec![1.0; CELLS],
+                pairs_measured: 1,
             })
             .collect()
     }
@@ -1036,6 +1237,7 @@ mod tests {
                 variance: vec![sigma * sigma; cells],
                 pixels: vec![100; cells],
                 weight: vec![1.0; CELLS],
+                pairs_measured: 20,
             })
             .collect();
         let kappa = curvatures(&s)[1].unwrap();
@@ -1193,6 +1395,7 @@ mod tests {
             variance: vec![v; 2 * CELLS],
             pixels: vec![100; 2 * CELLS],
             weight: vec![0.5; CELLS],
+            pairs_measured: 2,
         };
         let noise = propagation.noise(&slice, 32, false);
         assert!((noise.direct - 8.0 * v).abs() < 1e-12 * v, "{noise:?}");

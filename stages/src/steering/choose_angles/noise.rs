@@ -138,6 +138,11 @@ impl BinNoise {
             .iter()
             .min_by(|a, b| (a.0 - angle_deg).abs().total_cmp(&(b.0 - angle_deg).abs()))
             .map_or(0.0, |k| k.1);
+        self.add_with(angle_deg, rho, coverage);
+    }
+
+    /// A slice measured at `angle_deg` that brings `rho`.
+    pub fn add_with(&mut self, angle_deg: f64, rho: f64, coverage: &Coverage) {
         let b = coverage.bin_of(angle_deg);
         self.held[b].0 += rho;
         self.held[b].1 += 1;

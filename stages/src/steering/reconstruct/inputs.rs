@@ -10,6 +10,7 @@ use faer::Mat;
 use stage_api::{ArrayView, Artifact, StageError};
 
 /// The PCA basis: mean and B (pairs × k), in the (possibly saturated) space of the decomposition.
+#[derive(Clone)]
 pub(crate) struct Basis {
     pub pairs: Vec<Pair>,
     pub mean: Vec<f64>,
