@@ -143,6 +143,15 @@ fn a_replayed_dense_dataset_drives_the_choice_of_angles() {
     assert!((3.0..=6.0).contains(&spent), "{}", e["plan_pairs"]);
     assert_eq!(metric(&e, "sparse_pairs", "pair_angles"), spent);
     assert_eq!(metric(&e, "sparse_pairs", "angles"), 3.0);
+    // What it measured, exported as a dataset, replays whole and byte for byte, each angle its
+    // own pairs.
+    let exported = common::pipeline(&ws, &["export", "replay.toml", "sparse_pairs", "uneven"]);
+    assert!(exported.status.success(), "{}", stderr(&exported));
+    ws.write("again.toml", "[stage.again]\nkind = \"capture\"\ndevice = \"replay\"\ndataset = \"uneven\"\n");
+    let out = common::pipeline(&ws, &["run", "again.toml", "--json"]);
+    assert!(out.status.success(), "{}", stderr(&out));
+    let again = events(&String::from_utf8_lossy(&out.stdout));
+    assert_eq!(again["again"]["outputs"], e["sparse_pairs"]["outputs"], "the replay of the uneven dataset differs");
 }
 
 #[test]

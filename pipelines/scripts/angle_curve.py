@@ -321,7 +321,7 @@ def main():
 def print_row(material, strategy, sparse, m):
     rec, brrdf = m["reconstructed"], m["brrdf"]
     print(
-        "| %s | %s | %d | %.2f | %.1f× | %.2f %% | %.3f %% | %.2f / %.1f %% | %.2f %% | %s |"
+        "| %s | %s | %d | %.3f | %.2f× | %.3f %% | %.3f %% | %.2f / %.1f %% | %.3f %% | %s |"
         % (
             material,
             strategy,

@@ -843,12 +843,20 @@ fn replay(params: &CaptureParams, inputs: &Inputs, ctx: &dyn Context) -> Result<
         Some(wanted) => subset(&wanted, &recorded_angles, |a| format!("{a}°"))
             .map_err(|message| StageError::Failed(format!("angles_deg: {message}")))?,
     };
-    let pairs = match replay_pairs(params, inputs)? {
+    let asked = replay_pairs(params, inputs)?;
+    let pairs = match &asked {
         None => recorded_pairs,
-        Some((wanted, port)) => subset(&wanted, &recorded_pairs, Pair::label)
-            .map_err(|message| StageError::Input { port: port.into(), message })?,
+        Some((wanted, port)) => subset(wanted, &recorded_pairs, Pair::label)
+            .map_err(|message| StageError::Input { port: (*port).into(), message })?,
     };
-    let pairs_at = params.pairs_at(inputs, &angles, &pairs)?;
+    let mut pairs_at = params.pairs_at(inputs, &angles, &pairs)?;
+    if asked.is_none() {
+        // Nothing asked for: each angle plays the pairs recorded there (a dataset whose angles
+        // measured different pairs, as a plan's pairs per angle capture them, replays whole).
+        for (&angle, pairs) in angles.iter().zip(&mut pairs_at) {
+            pairs.retain(|p| series.contains_key(&devices::series_key(angle, p)));
+        }
+    }
     series.retain(|key, _| {
         angles.iter().zip(&pairs_at).any(|(&a, pairs)| pairs.iter().any(|p| devices::series_key(a, p) == *key))
     });

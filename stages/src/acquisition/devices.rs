@@ -252,7 +252,9 @@ pub fn run_session(
                         error: DeviceError::Failed {
                             device: "dataset".into(),
                             message: format!(
-                                "no frames for {pair:?} at {angle}°: a dataset must hold every pair at every angle"
+                                "the dataset did not record pair {} at {angle}°: ask only for pairs recorded at \
+                                 every angle played (`pairs`, `angles_deg`)",
+                                pair.label()
                             ),
                         },
                         frames_kept: session.frames,
