@@ -168,26 +168,21 @@ fn a_basis_without_theta_d_bins_is_refused_naming_what_to_change() {
     assert!(text.contains("theta_d_bins") && text.contains("basis") && text.contains("plan1"), "{text}");
 }
 
-/// `pairs_per_angle`: select_pairs ranks 8 pairs, each round spends 5 per chosen angle on
-/// average among them, and every capture measures at each angle the leading pairs its plan
-/// names; the uneven rounds join and reach the reconstruction.
+/// `pipelines/active_pairs.toml`: select_pairs ranks 8 pairs, each round spends 4 per chosen
+/// angle on average among them, and every capture measures at each angle the leading pairs its
+/// plan names; the uneven rounds join and reach the reconstruction.
 #[test]
 fn each_chosen_angle_measures_the_pairs_its_plan_spends_there() {
     let ws = Workspace::new();
-    let mut extra = vec!["--set".to_string(), "select.pairs=8".to_string()];
-    for r in 1..=7 {
-        extra.extend(["--set".to_string(), format!("plan{r}.pairs_per_angle=5")]);
-    }
-    let extra: Vec<&str> = extra.iter().map(String::as_str).collect();
-    let e = run(&ws, &extra);
+    let args = common::pipeline_job_args("active_pairs.toml", "store");
+    let out =
+        std::process::Command::new(env!("CARGO_BIN_EXE_pipeline")).args(&args).current_dir(ws.path()).output().unwrap();
+    assert!(out.status.success(), "{}", stderr(&out));
+    let e = events(&String::from_utf8_lossy(&out.stdout));
     // Export takes the same overrides as the run, or it would name other keys.
-    let sets: Vec<String> = {
-        let mut all = active_job_args("store");
-        all.extend(extra.iter().map(|s| s.to_string()));
-        all.windows(2).filter(|w| w[0] == "--set").flat_map(|w| w.to_vec()).collect()
-    };
+    let sets: Vec<String> = args.windows(2).filter(|w| w[0] == "--set").flat_map(|w| w.to_vec()).collect();
     let export = |stage: &str| {
-        let mut args = vec!["export", "--store", "store", active_file(), stage, stage];
+        let mut args = vec!["export", "--store", "store", &args[1], stage, stage];
         args.extend(sets.iter().map(String::as_str));
         let out = common::pipeline(&ws, &args);
         assert!(out.status.success(), "{}", stderr(&out));
@@ -198,6 +193,9 @@ fn each_chosen_angle_measures_the_pairs_its_plan_spends_there() {
     };
     let selected = selected["pairs"].as_array().unwrap().clone();
     assert_eq!(selected.len(), 8);
+    let file: toml::Table = std::fs::read_to_string(&args[1]).unwrap().parse().unwrap();
+    let per_angle = file["stage"]["plan1"]["pairs_per_angle"].as_integer().unwrap() as f64;
+    assert_eq!(per_angle, 4.0);
     let mut uneven = false;
     for r in 1..=7 {
         let (plan, sparse) = (format!("plan{r}"), format!("sparse{r}"));
@@ -222,7 +220,7 @@ fn each_chosen_angle_measures_the_pairs_its_plan_spends_there() {
         let k = metric(&e, "basis", "components") as usize;
         assert!(counts.iter().all(|&c| (k..=8).contains(&c)), "{plan}: {counts:?} (k = {k})");
         let total: usize = counts.iter().sum();
-        assert!(total as f64 <= 5.0 * angles, "{plan} spent {total} pairs on {angles} angles");
+        assert!(total as f64 <= per_angle * angles, "{plan} spent {total} pairs on {angles} angles");
         assert_eq!(metric(&e, &plan, "pair_angles_chosen"), total as f64);
         // The capture measures exactly what the plan spent.
         assert_eq!(metric(&e, &sparse, "pair_angles"), total as f64, "{sparse}");

@@ -39,6 +39,14 @@ description = "Actively steered acquisition of {material}: 170 pairs at 1 angle,
 
 # Every pair at some angles, merged and calibrated as `pipelines/dense.toml` does: the one dense
 # angle of every pipeline here, and the dense 31-angle reference of `--vs-dense`.
+# How pipelines/active_pairs.toml's header differs from active.toml's.
+HEADER_PAIRS = (
+    "# where to measure the selected pairs next from what has been measured so far, and stop when the\n",
+    "# where to measure next, and which of the %d ranked pairs at each angle (%s per angle on average,\n"
+    "# spent where the reconstruction's predicted noise falls most; README \"Pairs per angle\"),\n"
+    "# from what has been measured so far, and stop when the\n",
+)
+
 DENSE_CAPTURE = """
 [stage.{name}]
 kind = "capture"
@@ -290,8 +298,20 @@ def main():
     COMMON = COMMON.replace("pairs = 5\n", "pairs = %d\n" % args.select_pairs)
     VS_DENSE[0] = args.vs_dense
     if args.write_pipeline:
-        with open(os.path.join(ROOT, "pipelines", "active.toml"), "w") as f:
-            f.write(active("fluorescent_yellow", 7))
+        text = active("fluorescent_yellow", 7)
+        name = "active.toml"
+        if "pairs_per_angle" in PLAN_SETTINGS:
+            # The pairs chosen per angle too: pipelines/active_pairs.toml.
+            name = "active_pairs.toml"
+            text = text.replace(HEADER_PAIRS[0], HEADER_PAIRS[1] % (args.select_pairs, PLAN_SETTINGS["pairs_per_angle"]))
+            text = text.replace('name = "active"', 'name = "active_pairs"')
+            text = text.replace(
+                "5 pairs at angles chosen round by round",
+                "%s of %d ranked pairs per angle on average, angles and their pairs chosen round by round"
+                % (PLAN_SETTINGS["pairs_per_angle"], args.select_pairs),
+            )
+        with open(os.path.join(ROOT, "pipelines", name), "w") as f:
+            f.write(text)
         return
     if not os.path.exists(args.binary):
         sys.exit("build the CLI first: cargo build --release")

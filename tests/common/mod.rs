@@ -195,7 +195,12 @@ pub fn main_job_args(store: &str, extra: &[&str]) -> Vec<String> {
 
 /// `pipelines/active.toml` (the chosen-angle rounds) at 32².
 pub fn active_job_args(store: &str) -> Vec<String> {
-    let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines/active.toml");
+    pipeline_job_args("active.toml", store)
+}
+
+/// `run pipelines/NAME --json --store STORE` with every capture of the file at 32².
+pub fn pipeline_job_args(name: &str, store: &str) -> Vec<String> {
+    let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("pipelines").join(name);
     let mut args: Vec<String> = ["run", file.to_str().unwrap(), "--json", "--store", store].map(String::from).to_vec();
     // Every capture of the file, however many rounds it has.
     let pipeline: toml::Table = std::fs::read_to_string(&file).unwrap().parse().unwrap();
