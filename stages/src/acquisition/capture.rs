@@ -525,6 +525,9 @@ impl Recorder {
         } else {
             format!("{} pairs", pairs.len())
         };
+        let uneven = angles.iter().any(|&a| pairs.iter().any(|p| at(a, p).is_none()));
+        let shown =
+            if uneven { format!("{shown}; an empty panel: that angle did not measure that pair") } else { shown };
         let angles = angles.len();
         Some(figure::grid(&Grid {
             title: "Capture: one frame per exposure series".into(),
