@@ -16,7 +16,7 @@ use crate::acquisition::replay::ReplayRig;
 use crate::acquisition::sensor::SensorModel;
 use crate::acquisition::spectra::{self, Excitation, Pair};
 use crate::acquisition::virtual_rig::{Faults, Simulator, VirtualRig};
-use crate::schema::angles::AnglePlan;
+use crate::schema::angles::{AnglePlan, AngleStep};
 use crate::schema::dataset::{self, Acquisition, Devices, FrameEntry, Manifest, SpectralData, Truth, TruthSetting};
 use serde::{Deserialize, Serialize};
 use stage_api::{
@@ -133,9 +133,10 @@ impl Default for CaptureParams {
 
 impl CaptureParams {
     /// The angles asked for: the `angles` input's plan (e.g. from choose_angles), else
-    /// `angles_deg`, else (None) the device's default. Both at once is an error.
-    fn asked_angles(&self, inputs: &Inputs) -> Result<Option<Vec<f64>>, StageError> {
-        let Some(artifact) = inputs.optional("angles") else { return Ok(self.angles_deg.clone()) };
+    /// `angles_deg`, else (None) the device's default. Both at once is an error. With them the
+    /// plan's steps (none without a plan), which may name each angle's pairs.
+    fn asked_angles(&self, inputs: &Inputs) -> Result<(Option<Vec<f64>>, Vec<AngleStep>), StageError> {
+        let Some(artifact) = inputs.optional("angles") else { return Ok((self.angles_deg.clone(), vec![])) };
         if self.angles_deg.is_some() {
             return Err(StageError::Input {
                 port: "angles".into(),
@@ -149,42 +150,13 @@ impl CaptureParams {
                 message: format!("angles.json names {twice}° twice: each angle is measured once"),
             });
         }
-        Ok(Some(plan.angles_deg))
+        Ok((Some(plan.angles_deg), plan.steps))
     }
 
-    /// The pairs measured at each of `angles`: those the `angles` plan names for that angle
-    /// (a part of `pairs`, kept in `pairs`' order), else every one of `pairs`. A plan naming a
-    /// pair `pairs` does not hold is an error naming it.
-    fn pairs_at(&self, inputs: &Inputs, angles: &[f64], pairs: &[Pair]) -> Result<Vec<Vec<Pair>>, StageError> {
-        let steps = match inputs.optional("angles") {
-            Some(artifact) => artifact.json::<AnglePlan>("angles.json")?.steps,
-            None => vec![],
-        };
-        angles
-            .iter()
-            .map(|&angle| {
-                let Some(step) = steps.iter().find(|s| s.angle_deg == angle && !s.pairs.is_empty()) else {
-                    return Ok(pairs.to_vec());
-                };
-                if let Some(missing) = step.pairs.iter().find(|p| !pairs.contains(p)) {
-                    return Err(StageError::Input {
-                        port: "angles".into(),
-                        message: format!(
-                            "angles.json asks for pair {} at {angle}°, which is not among the {} pairs this \
-                             capture measures: connect the `pairs` the plan was made with",
-                            missing.label(),
-                            pairs.len()
-                        ),
-                    });
-                }
-                Ok(pairs.iter().filter(|p| step.pairs.contains(p)).copied().collect())
-            })
-            .collect()
-    }
-
-    /// The angles the virtual device measures.
-    fn virtual_angles(&self, inputs: &Inputs) -> Result<Vec<f64>, StageError> {
-        Ok(self.asked_angles(inputs)?.unwrap_or_else(|| vec![20.0, 75.0, 130.0]))
+    /// The angles the virtual device measures, and the plan's steps.
+    fn virtual_angles(&self, inputs: &Inputs) -> Result<(Vec<f64>, Vec<AngleStep>), StageError> {
+        let (angles, steps) = self.asked_angles(inputs)?;
+        Ok((angles.unwrap_or_else(|| vec![20.0, 75.0, 130.0]), steps))
     }
 
     /// The parameters of the virtual device that differ from their defaults: a replay cannot
@@ -648,7 +620,7 @@ fn capture_virtual(params: &CaptureParams, inputs: &Inputs, ctx: &dyn Context) -
         turntable: turntable.id(),
     };
     let pairs = params.plan_pairs(inputs)?;
-    let angles = params.virtual_angles(inputs)?;
+    let (angles, steps) = params.virtual_angles(inputs)?;
     let exposure = match &params.exposure {
         ExposureParam::Series(times) => ExposurePolicy::Explicit(times.clone()),
         ExposureParam::Named(name) if name == "test_shot" => ExposurePolicy::TestShot(TestShotMeter {
@@ -658,7 +630,7 @@ fn capture_virtual(params: &CaptureParams, inputs: &Inputs, ctx: &dyn Context) -
         }),
         ExposureParam::Named(_) => ExposurePolicy::Auto,
     };
-    let pairs_at = params.pairs_at(inputs, &angles, &pairs)?;
+    let pairs_at = pairs_at(&steps, &angles, &pairs)?;
     let plan = SessionPlan {
         angles_deg: angles.clone(),
         pairs_at: pairs_at.clone(),
@@ -809,6 +781,32 @@ fn finish(
     }
 }
 
+/// The pairs measured at each of `angles`: those the plan's step for that angle names (a part
+/// of `pairs`, kept in `pairs`' order), else every one of `pairs`. A step naming a pair `pairs`
+/// does not hold is an error naming it.
+fn pairs_at(steps: &[AngleStep], angles: &[f64], pairs: &[Pair]) -> Result<Vec<Vec<Pair>>, StageError> {
+    angles
+        .iter()
+        .map(|&angle| {
+            let Some(step) = steps.iter().find(|s| s.angle_deg == angle && !s.pairs.is_empty()) else {
+                return Ok(pairs.to_vec());
+            };
+            if let Some(missing) = step.pairs.iter().find(|p| !pairs.contains(p)) {
+                return Err(StageError::Input {
+                    port: "angles".into(),
+                    message: format!(
+                        "angles.json asks for pair {} at {angle}°, which is not among the {} pairs this capture \
+                         measures: connect the `pairs` the plan was made with",
+                        missing.label(),
+                        pairs.len()
+                    ),
+                });
+            }
+            Ok(pairs.iter().filter(|p| step.pairs.contains(p)).copied().collect())
+        })
+        .collect()
+}
+
 /// The smallest value `values` holds more than once (in `order`), if any.
 fn first_repeat<T: Copy + PartialEq>(values: &[T], order: impl Fn(&T, &T) -> std::cmp::Ordering) -> Option<T> {
     let mut sorted = values.to_vec();
@@ -841,7 +839,8 @@ fn replay(params: &CaptureParams, inputs: &Inputs, ctx: &dyn Context) -> Result<
     let loaded = std::sync::Arc::new(loaded);
     let rig = ReplayRig::new(loaded.clone());
     let (recorded_angles, recorded_pairs, mut series, darks) = ReplayRig::plan(&loaded);
-    let angles = match params.asked_angles(inputs)? {
+    let (asked_angles, steps) = params.asked_angles(inputs)?;
+    let angles = match asked_angles {
         None => recorded_angles,
         Some(wanted) => subset(&wanted, &recorded_angles, |a| format!("{a}°"))
             .map_err(|message| StageError::Failed(format!("angles_deg: {message}")))?,
@@ -852,7 +851,7 @@ fn replay(params: &CaptureParams, inputs: &Inputs, ctx: &dyn Context) -> Result<
         Some((wanted, port)) => subset(wanted, &recorded_pairs, Pair::label)
             .map_err(|message| StageError::Input { port: (*port).into(), message })?,
     };
-    let mut pairs_at = params.pairs_at(inputs, &angles, &pairs)?;
+    let mut pairs_at = pairs_at(&steps, &angles, &pairs)?;
     if asked.is_none() {
         // Nothing asked for: each angle plays the pairs recorded there (a dataset whose angles
         // measured different pairs, as a plan's pairs per angle capture them, replays whole).
@@ -1026,20 +1025,19 @@ mod tests {
             inputs
         };
         let params = CaptureParams::default();
-        assert_eq!(params.virtual_angles(&plan(vec![95.0, 20.0])).unwrap(), vec![95.0, 20.0]);
+        assert_eq!(params.virtual_angles(&plan(vec![95.0, 20.0])).unwrap().0, vec![95.0, 20.0]);
         let twice = params.virtual_angles(&plan(vec![20.0, 95.0, 20.0])).unwrap_err().to_string();
         assert!(twice.contains("input `angles`") && twice.contains("20° twice"), "{twice}");
         let both = CaptureParams { angles_deg: Some(vec![45.0]), ..Default::default() };
         let message = both.virtual_angles(&plan(vec![95.0])).unwrap_err().to_string();
         assert!(message.contains("`angles_deg`") && message.contains("remove one"), "{message}");
-        assert_eq!(params.virtual_angles(&Inputs::default()).unwrap(), vec![20.0, 75.0, 130.0]);
+        assert_eq!(params.virtual_angles(&Inputs::default()).unwrap().0, vec![20.0, 75.0, 130.0]);
     }
 
     #[test]
     fn each_angle_measures_the_pairs_its_plan_step_names() {
         let pair = |e: f64, o: f64| Pair { excitation: Excitation::Band(e), emission: o };
         let selected = vec![pair(440.0, 540.0), pair(480.0, 480.0), pair(600.0, 600.0)];
-        use crate::schema::angles::AngleStep;
         let step = |angle_deg: f64, pairs: Vec<Pair>| AngleStep {
             angle_deg,
             gap_deg: [0.0, 150.0],

@@ -1060,12 +1060,12 @@ fn noise_by_pairs(
     let mut by_count = vec![];
     for slice in slices {
         let dense = dense_angles.contains(&slice.angle_deg);
-        let rho: Vec<f64> = propagations[..=slice.pairs_measured - min_pairs]
-            .iter()
-            .map(|p| p.noise(slice, bins, dense).reconstructed)
-            .collect();
+        let by_pairs: Vec<SliceNoise> =
+            propagations[..=slice.pairs_measured - min_pairs].iter().map(|p| p.noise(slice, bins, dense)).collect();
+        let rho: Vec<f64> = by_pairs.iter().map(|n| n.reconstructed).collect();
         let held = if dense { params.pairs_per_angle } else { slice.pairs_measured };
-        let direct = propagations[slice.pairs_measured - min_pairs].noise(slice, bins, dense).direct;
+        // The measured pairs' own noise is that of all the slice measured.
+        let direct = by_pairs.last().map_or(0.0, |n| n.direct);
         noise.push(SliceNoise { direct, reconstructed: rho[held - min_pairs], dense });
         by_count.push((slice.angle_deg, rho));
     }
