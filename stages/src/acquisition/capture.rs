@@ -328,7 +328,8 @@ impl StageKind for Capture {
             Port::new(
                 "angles",
                 "angles",
-                "turntable angles to measure (e.g. from choose_angles); instead of `angles_deg`",
+                "turntable angles to measure (e.g. from choose_angles), and the pairs at each where the plan names them; \
+                 instead of `angles_deg`",
             )
             .optional(),
             Port::new(

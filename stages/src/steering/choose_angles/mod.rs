@@ -1085,7 +1085,12 @@ impl StageKind for ChooseAngles {
     fn inputs() -> Vec<Port> {
         vec![
             Port::new("dense", "samples", "calibrated samples of the dense angles (every pair)"),
-            Port::new("pairs", "pairs", "the pairs every angle measures (from select_pairs)"),
+            Port::new(
+                "pairs",
+                "pairs",
+                "the pairs every angle measures (from select_pairs); with `pairs_per_angle`, the ranked pairs \
+                 of which each chosen angle measures a leading part",
+            ),
             Port::new("measured", "samples", "calibrated samples of the angles measured since (earlier rounds)")
                 .optional(),
             Port::new(
