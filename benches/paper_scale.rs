@@ -1,5 +1,6 @@
 //! Per-stage throughput at paper scale: 170 pairs, 512×512 frames, a Spectralon reference, HDR
-//! merge, calibration and resampling at 32³ and 64³ bins, one angle (`-- angles=N` for more).
+//! merge, calibration and resampling at 32³ and 64³ bins (the fills preconditioned by multigrid,
+//! and by the diagonal as the baseline), one angle (`-- angles=N` for more).
 //! Runs the real `pipeline` binary on a fresh store and reads the stage times from `--json`.
 //! `cargo bench --bench paper_scale`.
 
@@ -47,6 +48,19 @@ bins = 32
 kind = "resample"
 inputs = {{ samples = "calibrated" }}
 bins = 64
+
+# The same fills with the diagonal preconditioner: the baseline, in the same run.
+[stage.binned_32_jacobi]
+kind = "resample"
+inputs = {{ samples = "calibrated" }}
+bins = 32
+preconditioner = "jacobi"
+
+[stage.binned_64_jacobi]
+kind = "resample"
+inputs = {{ samples = "calibrated" }}
+bins = 64
+preconditioner = "jacobi"
 "#,
         angles = list.join(", ")
     );
@@ -69,7 +83,11 @@ bins = 64
             "capture" => format!("{} frames", e["metrics"]["frames"]),
             "hdr_merge" => format!("rel_rmse {:.4}", e["metrics"]["rel_rmse"].as_f64().unwrap()),
             "calibrate" => format!("rel_rmse_diagonal {:.4}", e["metrics"]["rel_rmse_diagonal"].as_f64().unwrap()),
-            _ => format!("{} CG iterations", e["metrics"]["solver_iterations"]),
+            _ => format!(
+                "{} CG iterations, rel_rmse {:.6}",
+                e["metrics"]["solver_iterations"],
+                e["metrics"]["rel_rmse"].as_f64().unwrap()
+            ),
         };
         println!(
             "| {} | {} | {:.1} | {:.0} | {metric} |",

@@ -10,4 +10,5 @@ pub mod diffusion;
 pub mod hdr_merge;
 pub mod highlight;
 pub mod merge_estimator;
+pub mod multigrid;
 pub mod resample;

@@ -23,6 +23,9 @@ pub struct ResampleParams {
     /// Relative residual at which the diffusion solve stops.
     pub tolerance: f64,
     pub max_iterations: usize,
+    /// The diffusion solve's preconditioner: `"multigrid"` (iterations nearly independent of
+    /// `bins`) or `"jacobi"` (the diagonal; iterations grow with `bins`).
+    pub preconditioner: diffusion::Preconditioner,
     /// Bins at which the truth is evaluated for the error metrics.
     pub truth_bins: usize,
     /// Also write `merl.binary`: the wavelength-preserving part in linear sRGB, MERL layout
@@ -51,6 +54,7 @@ impl Default for ResampleParams {
             parameterization: Parameterization::Rusinkiewicz,
             tolerance: 1e-6,
             max_iterations: 20_000,
+            preconditioner: diffusion::Preconditioner::Multigrid,
             truth_bins: 1500,
             merl: false,
             highlight: HighlightMode::Auto,
@@ -67,6 +71,16 @@ impl Params for ResampleParams {
             return Err(ParamError::new("tolerance", "must be in (0, 1)"));
         }
         Ok(())
+    }
+}
+
+impl ResampleParams {
+    fn solver(&self) -> diffusion::Solver {
+        diffusion::Solver {
+            tolerance: self.tolerance,
+            max_iterations: self.max_iterations,
+            preconditioner: self.preconditioner,
+        }
     }
 }
 
@@ -607,10 +621,7 @@ fn fill_holes(tensor: &mut [f64], mask: &[u8], cells: usize, params: &ResamplePa
         .into_par_iter()
         .map(|(known, block, mut block_grids)| {
             let known: Vec<bool> = known.iter().map(|&m| m == 1).collect();
-            (
-                block,
-                diffusion::fill_shared(&mut block_grids, &known, params.bins, params.tolerance, params.max_iterations),
-            )
+            (block, diffusion::fill_shared(&mut block_grids, &known, params.bins, params.solver()))
         })
         .collect();
     let mut reports = vec![diffusion::SolveReport::NOTHING_TO_SOLVE; mask.len() / cells];
