@@ -33,13 +33,45 @@ const OVER_CORRECTION: f64 = 1.3;
 
 const NONE: u32 = u32::MAX;
 
-/// One level: per node, its diagonal and weighted neighbours (`NONE`-terminated), and the
+/// One level: per node, its diagonal, its neighbours (`NONE`-terminated) with their weights
+/// (none on the finest level, where every weight is 1: a third of the bytes to stream), and the
 /// block it belongs to on the next level (none on the coarsest).
 struct Level {
     diagonal: Vec<f64>,
-    neighbours: Vec<[(u32, f64); 6]>,
+    neighbours: Vec<[u32; 6]>,
+    weights: Option<Vec<[f64; 6]>>,
     parent: Vec<u32>,
     coarse_count: usize,
+}
+
+impl Level {
+    /// Node k's neighbours with their weights.
+    fn weighted(&self, k: usize) -> impl Iterator<Item = (u32, f64)> + '_ {
+        let weights = self.weights.as_ref().map_or([1.0; 6], |w| w[k]);
+        self.neighbours[k].iter().take_while(|&&j| j != NONE).zip(weights).map(|(&j, w)| (j, w))
+    }
+
+    /// Σ_j w_kj z_j added to `v` in neighbour order (a weight of 1 adds z_j itself: the same bits).
+    #[inline(always)]
+    fn add_neighbours<const L: usize>(&self, k: usize, z: &[[f64; L]], v: &mut [f64; L]) {
+        let neighbours = self.neighbours[k].iter().take_while(|&&j| j != NONE);
+        match &self.weights {
+            None => {
+                for &j in neighbours {
+                    for l in 0..L {
+                        v[l] += z[j as usize][l];
+                    }
+                }
+            }
+            Some(weights) => {
+                for (&j, &w) in neighbours.zip(&weights[k]) {
+                    for l in 0..L {
+                        v[l] += w * z[j as usize][l];
+                    }
+                }
+            }
+        }
+    }
 }
 
 pub struct Hierarchy {
@@ -54,19 +86,14 @@ impl Hierarchy {
     /// n³ grid), with `degree[k]` in-grid neighbours, of which `neighbours[k]` are unknown; the
     /// grid must have a measured cell.
     pub fn new(cells: &[usize], degree: &[f64], neighbours: &[[u32; 6]], n: usize) -> Hierarchy {
-        let fine_neighbours = neighbours
-            .iter()
-            .map(|list| {
-                let mut weighted = [(NONE, 0.0); 6];
-                for (slot, &j) in weighted.iter_mut().zip(list.iter().take_while(|&&j| j != NONE)) {
-                    *slot = (j, 1.0);
-                }
-                weighted
-            })
-            .collect();
         let mut coords: Vec<[usize; 3]> = cells.iter().map(|&c| [c / (n * n), (c / n) % n, c % n]).collect();
-        let mut level =
-            Level { diagonal: degree.to_vec(), neighbours: fine_neighbours, parent: vec![], coarse_count: 0 };
+        let mut level = Level {
+            diagonal: degree.to_vec(),
+            neighbours: neighbours.to_vec(),
+            weights: None,
+            parent: vec![],
+            coarse_count: 0,
+        };
         let mut levels = vec![];
         let mut side = n;
         while level.diagonal.len() > DENSE_LIMIT && side > 1 {
@@ -181,11 +208,7 @@ fn down<const L: usize>(level: &Level, r: &[[f64; L]], z: &mut [[f64; L]], coars
         for l in 0..L {
             q[l] -= level.diagonal[k] * z[k][l];
         }
-        for &(j, w) in level.neighbours[k].iter().take_while(|(j, _)| *j != NONE) {
-            for l in 0..L {
-                q[l] += w * z[j as usize][l];
-            }
-        }
+        level.add_neighbours(k, z, &mut q);
         let target = &mut coarse_r[level.parent[k] as usize];
         for l in 0..L {
             target[l] += q[l];
@@ -224,11 +247,7 @@ fn sweep<const L: usize>(level: &Level, r: &[[f64; L]], z: &mut [[f64; L]], back
 #[inline(always)]
 fn relax<const L: usize>(level: &Level, r: &[[f64; L]], z: &mut [[f64; L]], k: usize) {
     let mut v = r[k];
-    for &(j, w) in level.neighbours[k].iter().take_while(|(j, _)| *j != NONE) {
-        for l in 0..L {
-            v[l] += w * z[j as usize][l];
-        }
-    }
+    level.add_neighbours(k, z, &mut v);
     for l in 0..L {
         z[k][l] = v[l] / level.diagonal[k];
     }
@@ -260,24 +279,25 @@ fn blocks(coords: &[[usize; 3]], side: usize) -> (Vec<u32>, Vec<[usize; 3]>) {
 fn galerkin(fine: &Level) -> Level {
     let count = fine.coarse_count;
     let mut diagonal = vec![0.0; count];
-    let mut neighbours = vec![[(NONE, 0.0); 6]; count];
+    let mut neighbours = vec![[NONE; 6]; count];
+    let mut weights = vec![[0.0; 6]; count];
     for k in 0..fine.diagonal.len() {
         let block = fine.parent[k];
         let b = block as usize;
         diagonal[b] += fine.diagonal[k];
-        for &(j, w) in fine.neighbours[k].iter().take_while(|(j, _)| *j != NONE) {
+        for (j, w) in fine.weighted(k) {
             let other = fine.parent[j as usize];
             if other == block {
                 diagonal[b] -= w;
                 continue;
             }
             let list = &mut neighbours[b];
-            let slot = list.iter().position(|&(o, _)| o == other || o == NONE).expect("a block has six faces");
-            list[slot].0 = other;
-            list[slot].1 += w;
+            let slot = list.iter().position(|&o| o == other || o == NONE).expect("a block has six faces");
+            list[slot] = other;
+            weights[b][slot] += w;
         }
     }
-    Level { diagonal, neighbours, parent: vec![], coarse_count: 0 }
+    Level { diagonal, neighbours, weights: Some(weights), parent: vec![], coarse_count: 0 }
 }
 
 /// The Cholesky factor of the level's operator.
@@ -286,7 +306,7 @@ fn cholesky(level: &Level) -> (Vec<f64>, usize) {
     let mut a = vec![0.0; n * n];
     for k in 0..n {
         a[k * n + k] = level.diagonal[k];
-        for &(j, w) in level.neighbours[k].iter().take_while(|(j, _)| *j != NONE) {
+        for (j, w) in level.weighted(k) {
             a[k * n + j as usize] -= w;
         }
     }
