@@ -57,6 +57,9 @@ fn sixty_four_cubed_bins_from_two_angles_converge_and_stay_finite() {
     // deterministic; the margin is for code changes that move the noise draws).
     assert!(m("filled_fraction") > 0.99, "{metrics}");
     assert!(m("solver_residual") <= 1e-6, "{metrics}");
+    // The multigrid-preconditioned fill: 15 iterations measured (2026-12-25; the diagonal
+    // preconditioner took 370 here, 52 s against 9 s for the stage); margin a third.
+    assert!(m("solver_iterations") <= 20.0, "{metrics}");
     assert!(m("rel_rmse_nonhighlight") < 0.066 && m("rel_rmse_measured") < 0.012, "{metrics}");
 }
 
