@@ -54,15 +54,33 @@ pub const LANES: usize = 8;
 /// and the grids carried as SIMD lanes through one conjugate-gradient loop: the neighbour
 /// lists are read once for all of them. A grid stops where its own solve would have.
 pub fn fill_shared(grids: &mut [&mut [f64]], known: &[bool], n: usize, solver: Solver) -> Vec<SolveReport> {
-    let system = System::new(known, n);
-    let solvable = !system.unknown.is_empty() && !system.known_cells.is_empty();
-    let hierarchy = (solver.preconditioner == Preconditioner::Multigrid && solvable)
-        .then(|| Hierarchy::new(&system.unknown, &system.degree, &system.neighbours, n));
-    let (tolerance, max_iterations) = (solver.tolerance, solver.max_iterations);
-    let mut reports = vec![];
-    for block in grids.chunks_mut(LANES) {
+    let fill = Fill::new(known, n, solver);
+    grids.chunks_mut(LANES).flat_map(|block| fill.solve_block(block)).collect()
+}
+
+/// One mask's system (and multigrid hierarchy), built once for every block of grids that
+/// shares the mask; blocks may be solved on several threads at once.
+pub struct Fill {
+    system: System,
+    hierarchy: Option<Hierarchy>,
+    solver: Solver,
+}
+
+impl Fill {
+    pub fn new(known: &[bool], n: usize, solver: Solver) -> Fill {
+        let system = System::new(known, n);
+        let solvable = !system.unknown.is_empty() && !system.known_cells.is_empty();
+        let hierarchy = (solver.preconditioner == Preconditioner::Multigrid && solvable)
+            .then(|| Hierarchy::new(&system.unknown, &system.degree, &system.neighbours, n));
+        Fill { system, hierarchy, solver }
+    }
+
+    /// Fills up to [`LANES`] grids of this mask side by side.
+    pub fn solve_block(&self, block: &mut [&mut [f64]]) -> Vec<SolveReport> {
+        assert!(block.len() <= LANES, "a block carries at most {LANES} grids");
+        let (system, tolerance, max_iterations) = (&self.system, self.solver.tolerance, self.solver.max_iterations);
         // As few lanes as the block needs: a lone grid is solved as a plain scalar loop.
-        reports.extend(match (&hierarchy, block.len()) {
+        match (&self.hierarchy, block.len()) {
             (None, 1) => system.solve::<1>(block, tolerance, max_iterations),
             (None, 2) => system.solve::<2>(block, tolerance, max_iterations),
             (None, 3 | 4) => system.solve::<4>(block, tolerance, max_iterations),
@@ -71,9 +89,8 @@ pub fn fill_shared(grids: &mut [&mut [f64]], known: &[bool], n: usize, solver: S
             (Some(h), 2) => system.solve_multigrid::<2>(h, block, tolerance, max_iterations),
             (Some(h), 3 | 4) => system.solve_multigrid::<4>(h, block, tolerance, max_iterations),
             (Some(h), _) => system.solve_multigrid::<LANES>(h, block, tolerance, max_iterations),
-        });
+        }
     }
-    reports
 }
 
 /// The restricted graph Laplacian of one mask: per unknown cell, its degree and its unknown

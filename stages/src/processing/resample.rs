@@ -609,19 +609,27 @@ fn fill_holes(tensor: &mut [f64], mask: &[u8], cells: usize, params: &ResamplePa
         pairs_of_mask[group].1.push(pair);
     }
     let mut grids: Vec<Option<&mut [f64]>> = tensor.chunks_mut(cells).map(Some).collect();
-    let mut tasks = vec![];
-    for (known, pairs) in &pairs_of_mask {
-        for block in pairs.chunks(diffusion::LANES) {
-            let block_grids: Vec<&mut [f64]> =
-                block.iter().map(|&p| grids[p].take().expect("each pair in one block")).collect();
-            tasks.push((*known, block, block_grids));
-        }
-    }
-    let solved: Vec<(&[usize], Vec<diffusion::SolveReport>)> = tasks
+    // Per mask, its blocks of up to 8 pairs; the mask's system and hierarchy are built once
+    // for all its blocks (one each while that mask's blocks are solved, on any thread).
+    let groups: Vec<(&[u8], Vec<(&[usize], Vec<&mut [f64]>)>)> = pairs_of_mask
+        .iter()
+        .map(|(known, pairs)| {
+            let blocks = pairs
+                .chunks(diffusion::LANES)
+                .map(|block| (block, block.iter().map(|&p| grids[p].take().expect("each pair in one block")).collect()))
+                .collect();
+            (*known, blocks)
+        })
+        .collect();
+    let solved: Vec<(&[usize], Vec<diffusion::SolveReport>)> = groups
         .into_par_iter()
-        .map(|(known, block, mut block_grids)| {
+        .flat_map(|(known, blocks)| {
             let known: Vec<bool> = known.iter().map(|&m| m == 1).collect();
-            (block, diffusion::fill_shared(&mut block_grids, &known, params.bins, params.solver()))
+            let fill = diffusion::Fill::new(&known, params.bins, params.solver());
+            blocks
+                .into_par_iter()
+                .map(|(block, mut block_grids)| (block, fill.solve_block(&mut block_grids)))
+                .collect::<Vec<_>>()
         })
         .collect();
     let mut reports = vec![diffusion::SolveReport::NOTHING_TO_SOLVE; mask.len() / cells];
