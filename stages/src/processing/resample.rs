@@ -598,6 +598,9 @@ fn holdout_errors(
 /// Fills every pair's unmeasured bins. Pairs measured in the same bins share a mask (all of
 /// them, once reconstructed), so they are solved together, `LANES` at a time, each exactly as
 /// alone; the blocks run in parallel and the result does not depend on the thread count.
+/// Up to 8 pairs filled side by side: their indices and their grids.
+type PairBlock<'a> = (&'a [usize], Vec<&'a mut [f64]>);
+
 fn fill_holes(tensor: &mut [f64], mask: &[u8], cells: usize, params: &ResampleParams) -> Vec<diffusion::SolveReport> {
     let mut pairs_of_mask: Vec<(&[u8], Vec<usize>)> = vec![];
     let mut group_of: std::collections::HashMap<&[u8], usize> = Default::default();
@@ -611,7 +614,7 @@ fn fill_holes(tensor: &mut [f64], mask: &[u8], cells: usize, params: &ResamplePa
     let mut grids: Vec<Option<&mut [f64]>> = tensor.chunks_mut(cells).map(Some).collect();
     // Per mask, its blocks of up to 8 pairs; the mask's system and hierarchy are built once
     // for all its blocks (one each while that mask's blocks are solved, on any thread).
-    let groups: Vec<(&[u8], Vec<(&[usize], Vec<&mut [f64]>)>)> = pairs_of_mask
+    let groups: Vec<(&[u8], Vec<PairBlock>)> = pairs_of_mask
         .iter()
         .map(|(known, pairs)| {
             let blocks = pairs
