@@ -80,15 +80,12 @@ impl Fill {
         assert!(block.len() <= LANES, "a block carries at most {LANES} grids");
         let (system, tolerance, max_iterations) = (&self.system, self.solver.tolerance, self.solver.max_iterations);
         // As few lanes as the block needs: a lone grid is solved as a plain scalar loop.
-        match (&self.hierarchy, block.len()) {
-            (None, 1) => system.solve::<1>(block, tolerance, max_iterations),
-            (None, 2) => system.solve::<2>(block, tolerance, max_iterations),
-            (None, 3 | 4) => system.solve::<4>(block, tolerance, max_iterations),
-            (None, _) => system.solve::<LANES>(block, tolerance, max_iterations),
-            (Some(h), 1) => system.solve_multigrid::<1>(h, block, tolerance, max_iterations),
-            (Some(h), 2) => system.solve_multigrid::<2>(h, block, tolerance, max_iterations),
-            (Some(h), 3 | 4) => system.solve_multigrid::<4>(h, block, tolerance, max_iterations),
-            (Some(h), _) => system.solve_multigrid::<LANES>(h, block, tolerance, max_iterations),
+        let preconditioning = self.hierarchy.as_ref().map_or(Preconditioning::Jacobi, Preconditioning::Multigrid);
+        match block.len() {
+            1 => system.solve::<1>(preconditioning, block, tolerance, max_iterations),
+            2 => system.solve::<2>(preconditioning, block, tolerance, max_iterations),
+            3 | 4 => system.solve::<4>(preconditioning, block, tolerance, max_iterations),
+            _ => system.solve::<LANES>(preconditioning, block, tolerance, max_iterations),
         }
     }
 }
@@ -153,11 +150,23 @@ impl System {
         }
         dot
     }
+}
 
-    /// Jacobi-preconditioned CG for up to `L` grids at once; a lane stops when its own
-    /// solve converges, runs out of iterations or breaks down.
+/// What z = M⁻¹ r is in each CG iteration.
+#[derive(Clone, Copy)]
+enum Preconditioning<'h> {
+    /// z = r / degree.
+    Jacobi,
+    /// One V-cycle.
+    Multigrid(&'h Hierarchy),
+}
+
+impl System {
+    /// Preconditioned CG for up to `L` grids at once; a lane stops when its own solve converges,
+    /// runs out of iterations or breaks down.
     fn solve<const L: usize>(
         &self,
+        preconditioning: Preconditioning,
         grids: &mut [&mut [f64]],
         tolerance: f64,
         max_iterations: usize,
@@ -165,9 +174,9 @@ impl System {
         #[cfg(target_arch = "x86_64")]
         if std::arch::is_x86_feature_detected!("avx2") {
             // SAFETY: this CPU has AVX2 (checked just above).
-            return unsafe { self.solve_avx2::<L>(grids, tolerance, max_iterations) };
+            return unsafe { self.solve_avx2::<L>(preconditioning, grids, tolerance, max_iterations) };
         }
-        self.solve_portable::<L>(grids, tolerance, max_iterations)
+        self.solve_portable::<L>(preconditioning, grids, tolerance, max_iterations)
     }
 
     /// The same code compiled for AVX2's four f64 lanes. No FMA: a fused multiply–add rounds
@@ -176,165 +185,39 @@ impl System {
     #[target_feature(enable = "avx2")]
     unsafe fn solve_avx2<const L: usize>(
         &self,
+        preconditioning: Preconditioning,
         grids: &mut [&mut [f64]],
         tolerance: f64,
         max_iterations: usize,
     ) -> Vec<SolveReport> {
-        self.solve_portable::<L>(grids, tolerance, max_iterations)
+        self.solve_portable::<L>(preconditioning, grids, tolerance, max_iterations)
+    }
+
+    /// z = M⁻¹ r.
+    #[inline(always)]
+    fn precondition<const L: usize>(
+        &self,
+        preconditioning: Preconditioning,
+        r: &[[f64; L]],
+        z: &mut [[f64; L]],
+        work: &mut Work<L>,
+    ) {
+        match preconditioning {
+            Preconditioning::Jacobi => {
+                for ((zk, rk), d) in z.iter_mut().zip(r).zip(&self.degree) {
+                    for l in 0..L {
+                        zk[l] = rk[l] / d;
+                    }
+                }
+            }
+            Preconditioning::Multigrid(hierarchy) => hierarchy.apply(r, z, work),
+        }
     }
 
     #[inline(always)]
     fn solve_portable<const L: usize>(
         &self,
-        grids: &mut [&mut [f64]],
-        tolerance: f64,
-        max_iterations: usize,
-    ) -> Vec<SolveReport> {
-        let lanes = grids.len();
-        if self.unknown.is_empty() || self.known_cells.is_empty() {
-            return vec![SolveReport::NOTHING_TO_SOLVE; lanes];
-        }
-        let count = self.unknown.len();
-        let mut mean = [0.0; L];
-        for (l, grid) in grids.iter().enumerate() {
-            mean[l] = self.known_cells.iter().map(|&i| grid[i]).sum::<f64>() / self.known_cells.len() as f64;
-        }
-        let mut b = vec![[0.0; L]; count];
-        for (bk, known) in b.iter_mut().zip(&self.known_neighbours) {
-            for &cell in known.iter().take_while(|&&c| c != u32::MAX) {
-                for (l, grid) in grids.iter().enumerate() {
-                    bk[l] += grid[cell as usize];
-                }
-            }
-        }
-        let mut x = vec![mean; count];
-        let mut ax = vec![[0.0; L]; count];
-        self.apply_and_dot(&x, &mut ax); // its dot product is not needed here
-        let mut r = vec![[0.0; L]; count];
-        let mut p = vec![[0.0; L]; count];
-        for k in 0..count {
-            for l in 0..L {
-                r[k][l] = b[k][l] - ax[k][l];
-                p[k][l] = r[k][l] / self.degree[k];
-            }
-        }
-        let mut b_norm = sum_lanes(&b, &b);
-        for v in &mut b_norm {
-            *v = v.sqrt().max(1e-300);
-        }
-        let mut rz = sum_lanes(&r, &p);
-        let mut residual = sum_lanes(&r, &r);
-        for l in 0..L {
-            residual[l] = residual[l].sqrt() / b_norm[l];
-        }
-        let mut iterations = [0usize; L];
-        // Every lane's report is written when the lane finishes.
-        let mut reports = vec![SolveReport::NOTHING_TO_SOLVE; lanes];
-        let mut active = [false; L];
-        let still_going = |l: usize, residual: &[f64; L], iterations: &[usize; L], rz: &[f64; L]| {
-            residual[l] > tolerance && iterations[l] < max_iterations && rz[l] > 0.0
-        };
-        // A lane that stops hands its x to its grid there and then; afterwards it is carried
-        // along without a branch (its numbers no longer matter), so the loops stay vector loops.
-        let unknown = &self.unknown;
-        let mut finish = |l: usize, x: &[[f64; L]], iterations: usize, residual: f64| {
-            for (k, &cell) in unknown.iter().enumerate() {
-                grids[l][cell] = x[k][l];
-            }
-            reports[l] = SolveReport { iterations, relative_residual: residual };
-        };
-        for l in 0..lanes {
-            active[l] = still_going(l, &residual, &iterations, &rz);
-            if !active[l] {
-                finish(l, &x, iterations[l], residual[l]);
-            }
-        }
-        let mut ap = vec![[0.0; L]; count];
-        // Three passes over the vectors per iteration (the sums taken in the passes that make
-        // their terms, in the same k order as separate sums would be; z = r/d recomputed
-        // where it is needed rather than stored: the same division gives the same bits).
-        while active.iter().any(|&a| a) {
-            let pap = self.apply_and_dot(&p, &mut ap);
-            for l in 0..L {
-                if active[l] && pap[l] <= 0.0 {
-                    active[l] = false;
-                    finish(l, &x, iterations[l], residual[l]);
-                }
-            }
-            let mut alpha = [0.0; L];
-            for l in 0..L {
-                alpha[l] = rz[l] / pap[l];
-            }
-            let (mut rz_next, mut squares) = ([-0.0; L], [-0.0; L]);
-            for k in 0..count {
-                let d = self.degree[k];
-                for l in 0..L {
-                    x[k][l] += alpha[l] * p[k][l];
-                    r[k][l] -= alpha[l] * ap[k][l];
-                    rz_next[l] += r[k][l] * (r[k][l] / d);
-                    squares[l] += r[k][l] * r[k][l];
-                }
-            }
-            let mut beta = [0.0; L];
-            for l in 0..L {
-                beta[l] = rz_next[l] / rz[l];
-            }
-            rz = rz_next;
-            for k in 0..count {
-                let d = self.degree[k];
-                for l in 0..L {
-                    p[k][l] = r[k][l] / d + beta[l] * p[k][l];
-                }
-            }
-            for l in 0..L {
-                if active[l] {
-                    iterations[l] += 1;
-                    residual[l] = squares[l].sqrt() / b_norm[l];
-                    if !still_going(l, &residual, &iterations, &rz) {
-                        active[l] = false;
-                        finish(l, &x, iterations[l], residual[l]);
-                    }
-                }
-            }
-        }
-        reports
-    }
-}
-
-impl System {
-    fn solve_multigrid<const L: usize>(
-        &self,
-        hierarchy: &Hierarchy,
-        grids: &mut [&mut [f64]],
-        tolerance: f64,
-        max_iterations: usize,
-    ) -> Vec<SolveReport> {
-        #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: this CPU has AVX2 (checked just above).
-            return unsafe { self.solve_multigrid_avx2::<L>(hierarchy, grids, tolerance, max_iterations) };
-        }
-        self.solve_multigrid_portable::<L>(hierarchy, grids, tolerance, max_iterations)
-    }
-
-    /// AVX2's four f64 lanes, no FMA (as `solve_avx2`).
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    unsafe fn solve_multigrid_avx2<const L: usize>(
-        &self,
-        hierarchy: &Hierarchy,
-        grids: &mut [&mut [f64]],
-        tolerance: f64,
-        max_iterations: usize,
-    ) -> Vec<SolveReport> {
-        self.solve_multigrid_portable::<L>(hierarchy, grids, tolerance, max_iterations)
-    }
-
-    /// CG preconditioned by one multigrid V-cycle per iteration; lanes stop as in `solve`.
-    #[inline(always)]
-    fn solve_multigrid_portable<const L: usize>(
-        &self,
-        hierarchy: &Hierarchy,
+        preconditioning: Preconditioning,
         grids: &mut [&mut [f64]],
         tolerance: f64,
         max_iterations: usize,
@@ -354,7 +237,7 @@ impl System {
         }
         let mut work = Work::<L>::default();
         let mut z = vec![[0.0; L]; count];
-        hierarchy.apply(&r, &mut z, &mut work);
+        self.precondition(preconditioning, &r, &mut z, &mut work);
         let mut p = z.clone();
         let mut b_norm = sum_lanes(&b, &b);
         for v in &mut b_norm {
@@ -405,7 +288,7 @@ impl System {
                     squares[l] += r[k][l] * r[k][l];
                 }
             }
-            hierarchy.apply(&r, &mut z, &mut work);
+            self.precondition(preconditioning, &r, &mut z, &mut work);
             let rz_next = sum_lanes(&r, &z);
             let mut beta = [0.0; L];
             for l in 0..L {
