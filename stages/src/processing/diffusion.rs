@@ -193,7 +193,7 @@ impl System {
         self.solve_portable::<L>(preconditioning, grids, tolerance, max_iterations)
     }
 
-    /// z = M⁻¹ r.
+    /// z = M⁻¹ r, for the first direction (the loop folds Jacobi's into its own passes).
     #[inline(always)]
     fn precondition<const L: usize>(
         &self,
@@ -236,14 +236,18 @@ impl System {
             }
         }
         let mut work = Work::<L>::default();
-        let mut z = vec![[0.0; L]; count];
-        self.precondition(preconditioning, &r, &mut z, &mut work);
-        let mut p = z.clone();
+        let mut p = vec![[0.0; L]; count];
+        self.precondition(preconditioning, &r, &mut p, &mut work);
+        // The multigrid's z lives beside p; Jacobi's is recomputed where it is needed.
+        let mut z = match preconditioning {
+            Preconditioning::Jacobi => vec![],
+            Preconditioning::Multigrid(_) => p.clone(),
+        };
         let mut b_norm = sum_lanes(&b, &b);
         for v in &mut b_norm {
             *v = v.sqrt().max(1e-300);
         }
-        let mut rz = sum_lanes(&r, &z);
+        let mut rz = sum_lanes(&r, &p);
         let mut residual = sum_lanes(&r, &r);
         for l in 0..L {
             residual[l] = residual[l].sqrt() / b_norm[l];
@@ -280,24 +284,53 @@ impl System {
             for l in 0..L {
                 alpha[l] = rz[l] / pap[l];
             }
-            let mut squares = [-0.0; L];
-            for k in 0..count {
-                for l in 0..L {
-                    x[k][l] += alpha[l] * p[k][l];
-                    r[k][l] -= alpha[l] * ap[k][l];
-                    squares[l] += r[k][l] * r[k][l];
+            let (mut rz_next, mut squares) = ([-0.0; L], [-0.0; L]);
+            match preconditioning {
+                // One pass, z = r/d taken where it is needed and never stored (a pass fewer over
+                // memory; the same division gives the same bits as a stored z).
+                Preconditioning::Jacobi => {
+                    for k in 0..count {
+                        let d = self.degree[k];
+                        for l in 0..L {
+                            x[k][l] += alpha[l] * p[k][l];
+                            r[k][l] -= alpha[l] * ap[k][l];
+                            rz_next[l] += r[k][l] * (r[k][l] / d);
+                            squares[l] += r[k][l] * r[k][l];
+                        }
+                    }
+                }
+                Preconditioning::Multigrid(hierarchy) => {
+                    for k in 0..count {
+                        for l in 0..L {
+                            x[k][l] += alpha[l] * p[k][l];
+                            r[k][l] -= alpha[l] * ap[k][l];
+                            squares[l] += r[k][l] * r[k][l];
+                        }
+                    }
+                    hierarchy.apply(&r, &mut z, &mut work);
+                    rz_next = sum_lanes(&r, &z);
                 }
             }
-            self.precondition(preconditioning, &r, &mut z, &mut work);
-            let rz_next = sum_lanes(&r, &z);
             let mut beta = [0.0; L];
             for l in 0..L {
                 beta[l] = rz_next[l] / rz[l];
             }
             rz = rz_next;
-            for k in 0..count {
-                for l in 0..L {
-                    p[k][l] = z[k][l] + beta[l] * p[k][l];
+            match preconditioning {
+                Preconditioning::Jacobi => {
+                    for k in 0..count {
+                        let d = self.degree[k];
+                        for l in 0..L {
+                            p[k][l] = r[k][l] / d + beta[l] * p[k][l];
+                        }
+                    }
+                }
+                Preconditioning::Multigrid(_) => {
+                    for k in 0..count {
+                        for l in 0..L {
+                            p[k][l] = z[k][l] + beta[l] * p[k][l];
+                        }
+                    }
                 }
             }
             for l in 0..L {
