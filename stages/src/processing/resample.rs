@@ -595,12 +595,12 @@ fn holdout_errors(
     (Some((sums[0] / sums[2]).sqrt()), Some((sums[1] / sums[2]).sqrt()))
 }
 
-/// Fills every pair's unmeasured bins. Pairs measured in the same bins share a mask (all of
-/// them, once reconstructed), so they are solved together, `LANES` at a time, each exactly as
-/// alone; the blocks run in parallel and the result does not depend on the thread count.
 /// Up to 8 pairs filled side by side: their indices and their grids.
 type PairBlock<'a> = (&'a [usize], Vec<&'a mut [f64]>);
 
+/// Fills every pair's unmeasured bins. Pairs measured in the same bins share a mask (all of
+/// them, once reconstructed), so they are solved together, `LANES` at a time, each exactly as
+/// alone; the blocks run in parallel and the result does not depend on the thread count.
 fn fill_holes(tensor: &mut [f64], mask: &[u8], cells: usize, params: &ResampleParams) -> Vec<diffusion::SolveReport> {
     let mut pairs_of_mask: Vec<(&[u8], Vec<usize>)> = vec![];
     let mut group_of: std::collections::HashMap<&[u8], usize> = Default::default();
