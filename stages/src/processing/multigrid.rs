@@ -78,7 +78,6 @@ pub struct Hierarchy {
     levels: Vec<Level>,
     /// Lower-triangular Cholesky factor of the coarsest operator, row-major, n × n.
     factor: Vec<f64>,
-    coarsest: usize,
 }
 
 impl Hierarchy {
@@ -106,9 +105,9 @@ impl Hierarchy {
             level = coarse;
             coords = coarse_coords;
         }
-        let (factor, coarsest) = cholesky(&level);
+        let factor = cholesky(&level);
         levels.push(level);
-        Hierarchy { levels, factor, coarsest }
+        Hierarchy { levels, factor }
     }
 
     /// z = M r for up to L grids (lanes); `work` holds the levels' vectors between calls.
@@ -169,7 +168,7 @@ impl Hierarchy {
 
     #[inline(always)]
     fn solve_dense<const L: usize>(&self, r: &[[f64; L]], z: &mut [[f64; L]]) {
-        let n = self.coarsest;
+        let n = self.levels.last().expect("a hierarchy has a level").diagonal.len();
         let f = &self.factor;
         // Forward then back substitution, L Lᵀ z = r.
         for i in 0..n {
@@ -301,7 +300,7 @@ fn galerkin(fine: &Level) -> Level {
 }
 
 /// The Cholesky factor of the level's operator.
-fn cholesky(level: &Level) -> (Vec<f64>, usize) {
+fn cholesky(level: &Level) -> Vec<f64> {
     let n = level.diagonal.len();
     let mut a = vec![0.0; n * n];
     for k in 0..n {
@@ -327,7 +326,7 @@ fn cholesky(level: &Level) -> (Vec<f64>, usize) {
             a[i * n + j] = v / d;
         }
     }
-    (a, n)
+    a
 }
 
 type Vectors<const L: usize> = (Vec<[f64; L]>, Vec<[f64; L]>);
