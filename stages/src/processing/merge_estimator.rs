@@ -55,12 +55,12 @@ pub fn merge_series(
         .par_chunks_mut(CHUNK)
         .zip(merged.variance.par_chunks_mut(CHUNK))
         .zip(merged.valid.par_chunks_mut(CHUNK));
-    outputs.enumerate().for_each(|(c, ((radiance, variance), valid))| {
+    outputs.enumerate().for_each_init(Scratch::default, |scratch, (c, ((radiance, variance), valid))| {
         let start = c * CHUNK;
-        let samples = ChunkSamples::gather(exposures, &darks, &constants, start, radiance.len());
+        scratch.samples.gather(exposures, &darks, &constants, start, radiance.len());
         let out = ChunkOut { radiance, variance, valid };
         let dark_error = DarkError { fitted: fitted.filter(|_| params.dark == DarkModel::Fitted), start, sensor };
-        merge_chunk(&samples, &constants, params.method, &dark_error, out);
+        merge_chunk(scratch, &constants, params.method, &dark_error, out);
     });
     Ok(merged)
 }
@@ -155,7 +155,20 @@ impl SeriesConstants {
     }
 }
 
+/// A worker's buffers, reused from chunk to chunk instead of ten vectors allocated and zeroed
+/// per 1,024 pixels (`perf` showed the `memset`): the peers bench's merge went from 689 to 746
+/// M samples/s (medians of 30 alternated runs, the same bits). Every buffer is written before
+/// it is read, so what a chunk leaves in them never matters.
+#[derive(Default)]
+struct Scratch {
+    samples: ChunkSamples,
+    estimate: Estimate,
+    /// The estimators' per-pixel sums.
+    sums: [Vec<f64>; 4],
+}
+
 /// One chunk's samples, exposure-major: rate estimate s_k/t_k, DN, and whether it is unsaturated.
+#[derive(Default)]
 struct ChunkSamples {
     len: usize,
     rate: Vec<f64>,
@@ -164,20 +177,27 @@ struct ChunkSamples {
 }
 
 impl ChunkSamples {
+    /// Fills the samples of pixels `start..start + len` (every element of the first
+    /// `exposures × len` is written).
     fn gather(
+        &mut self,
         exposures: &[Exposure],
         darks: &[DarkSource],
         constants: &SeriesConstants,
         start: usize,
         len: usize,
-    ) -> ChunkSamples {
+    ) {
         let n = exposures.len() * len;
-        let mut samples = ChunkSamples { len, rate: vec![0.0; n], dn: vec![0.0; n], unsaturated: vec![false; n] };
+        self.len = len;
+        for buffer in [&mut self.rate, &mut self.dn] {
+            buffer.resize(n, 0.0);
+        }
+        self.unsaturated.resize(n, false);
         for (k, (exposure, dark)) in exposures.iter().zip(darks).enumerate() {
             let light = &exposure.light[start..start + len];
             let at = k * len..(k + 1) * len;
             let (rate, dn, unsaturated) =
-                (&mut samples.rate[at.clone()], &mut samples.dn[at.clone()], &mut samples.unsaturated[at]);
+                (&mut self.rate[at.clone()], &mut self.dn[at.clone()], &mut self.unsaturated[at]);
             for i in 0..len {
                 dn[i] = light[i] as f64;
                 unsaturated[i] = dn[i] < constants.saturated_dn;
@@ -203,7 +223,6 @@ impl ChunkSamples {
                 }
             }
         }
-        samples
     }
 
     fn exposure(&self, k: usize) -> (&[f64], &[f64], &[bool]) {
@@ -233,42 +252,47 @@ impl DarkError<'_> {
     }
 }
 
-fn merge_chunk(samples: &ChunkSamples, constants: &SeriesConstants, method: Method, dark: &DarkError, out: ChunkOut) {
+fn merge_chunk(scratch: &mut Scratch, constants: &SeriesConstants, method: Method, dark: &DarkError, out: ChunkOut) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: this CPU has AVX2 (checked just above).
-        return unsafe { merge_chunk_avx2(samples, constants, method, dark, out) };
+        return unsafe { merge_chunk_avx2(scratch, constants, method, dark, out) };
     }
-    merge_chunk_portable(samples, constants, method, dark, out)
+    merge_chunk_portable(scratch, constants, method, dark, out)
 }
 
 /// The same code compiled for AVX2's four f64 lanes (no FMA: the same bits as without).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn merge_chunk_avx2(
-    samples: &ChunkSamples,
+    scratch: &mut Scratch,
     constants: &SeriesConstants,
     method: Method,
     dark: &DarkError,
     out: ChunkOut,
 ) {
-    merge_chunk_portable(samples, constants, method, dark, out)
+    merge_chunk_portable(scratch, constants, method, dark, out)
 }
 
 #[inline(always)]
 fn merge_chunk_portable(
-    samples: &ChunkSamples,
+    scratch: &mut Scratch,
     constants: &SeriesConstants,
     method: Method,
     dark: &DarkError,
     out: ChunkOut,
 ) {
+    let Scratch { samples, estimate, sums } = scratch;
     let len = samples.len;
-    let mut estimate =
-        Estimate { rate: vec![0.0; len], information: vec![0.0; len], mean_inverse_time: vec![0.0; len] };
+    for buffer in [&mut estimate.rate, &mut estimate.information, &mut estimate.mean_inverse_time] {
+        buffer.resize(len, 0.0);
+    }
+    for buffer in sums.iter_mut() {
+        buffer.resize(len, 0.0);
+    }
     match method {
-        Method::NoiseOptimal => noise_optimal(samples, constants, &mut estimate),
-        Method::Hat => hat(samples, constants, &mut estimate),
+        Method::NoiseOptimal => noise_optimal(samples, constants, estimate, sums),
+        Method::Hat => hat(samples, constants, estimate, sums),
     }
     let Estimate { rate, information, mean_inverse_time } = estimate;
     for i in 0..len {
@@ -287,7 +311,8 @@ fn merge_chunk_portable(
     }
 }
 
-/// What an estimator gives per pixel of a chunk.
+/// What an estimator gives per pixel of a chunk (every element written by the estimator).
+#[derive(Default)]
 struct Estimate {
     rate: Vec<f64>,
     /// 1/variance.
@@ -299,10 +324,21 @@ struct Estimate {
 /// Inverse-variance weights w_k = t_k²/v_k(r), iterated from the pooled estimate Σs/Σt; the
 /// information is Σw.
 #[inline(always)]
-fn noise_optimal(samples: &ChunkSamples, constants: &SeriesConstants, estimate: &mut Estimate) {
+fn noise_optimal(
+    samples: &ChunkSamples,
+    constants: &SeriesConstants,
+    estimate: &mut Estimate,
+    sums: &mut [Vec<f64>; 4],
+) {
     let len = samples.len;
     let Estimate { rate, information, mean_inverse_time } = estimate;
-    let (mut electrons, mut total_time) = (vec![0.0; len], vec![0.0; len]);
+    let [electrons, total_time, numerator, per_time] = sums;
+    let (rate, information, mean_inverse_time) =
+        (&mut rate[..len], &mut information[..len], &mut mean_inverse_time[..len]);
+    let (electrons, total_time, numerator, per_time) =
+        (&mut electrons[..len], &mut total_time[..len], &mut numerator[..len], &mut per_time[..len]);
+    electrons.fill(0.0);
+    total_time.fill(0.0);
     for (k, &t) in constants.time.iter().enumerate() {
         let (estimate, _, unsaturated) = samples.exposure(k);
         for i in 0..len {
@@ -314,7 +350,6 @@ fn noise_optimal(samples: &ChunkSamples, constants: &SeriesConstants, estimate: 
     for i in 0..len {
         rate[i] = electrons[i] / total_time[i];
     }
-    let (mut numerator, mut per_time) = (vec![0.0; len], vec![0.0; len]);
     for _ in 0..constants.iterations {
         numerator.fill(0.0);
         information.fill(0.0);
@@ -340,13 +375,19 @@ fn noise_optimal(samples: &ChunkSamples, constants: &SeriesConstants, estimate: 
 
 /// Debevec–Malik: weights from a hat over the DN range, the variance propagated through them.
 #[inline(always)]
-fn hat(samples: &ChunkSamples, constants: &SeriesConstants, estimate: &mut Estimate) {
+fn hat(samples: &ChunkSamples, constants: &SeriesConstants, estimate: &mut Estimate, sums: &mut [Vec<f64>; 4]) {
     let len = samples.len;
     let Estimate { rate, information, mean_inverse_time } = estimate;
+    let (rate, information, mean_inverse_time) =
+        (&mut rate[..len], &mut information[..len], &mut mean_inverse_time[..len]);
     let (low, high) = (constants.bias_dn, constants.saturated_dn);
     let middle = 0.5 * (low + high);
-    let (mut numerator, mut denominator, mut variance, mut per_time) =
-        (vec![0.0; len], vec![0.0; len], vec![0.0; len], vec![0.0; len]);
+    let [numerator, denominator, variance, per_time] = sums;
+    let (numerator, denominator, variance, per_time) =
+        (&mut numerator[..len], &mut denominator[..len], &mut variance[..len], &mut per_time[..len]);
+    for sum in [&mut *numerator, &mut *denominator, &mut *variance, &mut *per_time] {
+        sum.fill(0.0);
+    }
     for k in 0..constants.time.len() {
         let (estimate, dn, unsaturated) = samples.exposure(k);
         let (t, inverse_t2, free) =
@@ -388,12 +429,13 @@ mod tests {
         let merge = |iterations: usize| {
             let mut constants = SeriesConstants::new(&exposures, &sensor, &params);
             constants.iterations = iterations;
-            let samples = ChunkSamples::gather(&exposures, &darks, &constants, 0, CHUNK);
+            let mut scratch = Scratch::default();
+            scratch.samples.gather(&exposures, &darks, &constants, 0, CHUNK);
             let mut merged = Merged { radiance: vec![0.0; CHUNK], variance: vec![0.0; CHUNK], valid: vec![0; CHUNK] };
             let out =
                 ChunkOut { radiance: &mut merged.radiance, variance: &mut merged.variance, valid: &mut merged.valid };
             let dark = DarkError { fitted: None, start: 0, sensor: &sensor };
-            merge_chunk(&samples, &constants, Method::NoiseOptimal, &dark, out);
+            merge_chunk(&mut scratch, &constants, Method::NoiseOptimal, &dark, out);
             merged
         };
         let (default, converged) = (merge(ITERATIONS), merge(20));
