@@ -253,11 +253,14 @@ impl System {
             residual[l] = residual[l].sqrt() / b_norm[l];
         }
         let mut iterations = [0usize; L];
+        // Every lane's report is written when the lane finishes.
         let mut reports = vec![SolveReport::NOTHING_TO_SOLVE; lanes];
         let mut active = [false; L];
         let still_going = |l: usize, residual: &[f64; L], iterations: &[usize; L], rz: &[f64; L]| {
             residual[l] > tolerance && iterations[l] < max_iterations && rz[l] > 0.0
         };
+        // A lane that stops hands its x to its grid there and then; afterwards it is carried
+        // along without a branch (its numbers no longer matter), so the loops stay vector loops.
         let unknown = &self.unknown;
         let mut finish = |l: usize, x: &[[f64; L]], iterations: usize, residual: f64| {
             for (k, &cell) in unknown.iter().enumerate() {
