@@ -1,6 +1,6 @@
 //! Bispectral direct lighting (paper Eq. 1 with one bounce): at each camera hit,
 //! L_o(λ_o) = Σ_i ∫ R[o][i](ω_i, ω_o) E_i(ω_i) cosθ_i dω_i, estimated per camera sample with one
-//! light sample per light and one material-lobe sample, combined by the balance heuristic
+//! light sample per light and one material-lobe sample, combined by the power heuristic
 //! (point lights by light sampling alone). Light carried at λ_i leaves at λ_o through R, so the
 //! estimate is a 17-band vector from an 18-band light spectrum.
 //!
@@ -10,7 +10,7 @@
 //! ground does not light the spheres.
 //!
 //! A sample is traced first — the camera ray, the light and lobe samples, the shadow rays, the
-//! balance-heuristic weights — into a list of contributions, and shaded after. What is traced
+//! power-heuristic weights — into a list of contributions, and shaded after. What is traced
 //! depends on the materials only through each surface's sampling lobe, so one trace serves every
 //! assignment of materials that shares the lobes: `render_fused` shades one traced pixel with
 //! several assignments (the paper's comparison renders the same scene with up to a dozen
@@ -463,8 +463,22 @@ fn trace_along<'s>(
     }
 }
 
+/// The share of a sample drawn from the density `own` when `other`'s strategy could have drawn
+/// it too: Veach's power heuristic (β = 2), as PBRT's and Mitsuba's direct lighting weigh it.
+/// Against the balance heuristic it gives more weight to the strategy that matches the integrand
+/// better: on a diffuse sphere under a uniform sky, a sample's relative standard deviation falls
+/// from 0.347 to 0.253 (the test `power_heuristic_sets_the_noise_of_a_diffuse_sphere_under_a_uniform_sky`).
+/// Written as a ratio of the densities so that neither squares overflow nor zeros divide.
+fn power_heuristic(own: f64, other: f64) -> f64 {
+    if own <= 0.0 {
+        return 0.0;
+    }
+    let ratio = other / own;
+    1.0 / (1.0 + ratio * ratio)
+}
+
 /// The light samples of direct lighting at a surface point seen from direction `to_viewer`,
-/// appended to `contributions`; returns the local ω_o. The balance heuristic needs the
+/// appended to `contributions`; returns the local ω_o. The power heuristic needs the
 /// material's sampling lobe only.
 fn trace_lights<'s>(
     scene: &'s Scene,
@@ -503,7 +517,7 @@ fn trace_lights<'s>(
                 let wi = frame.to_local(w);
                 if cos_light > 0.0 && wi[2] > 0.0 && scene.unoccluded(origin, w, distance) {
                     let light_pdf = distance * distance / (quad.area * cos_light);
-                    let weight = light_pdf / (light_pdf + sampling::pdf(lobe, wo, wi));
+                    let weight = power_heuristic(light_pdf, sampling::pdf(lobe, wo, wi));
                     add(slot, wi, radiance, weight * wi[2] / light_pdf);
                 }
             }
@@ -513,7 +527,7 @@ fn trace_lights<'s>(
         if let Some((w, env_pdf)) = env.sample([rng.random(), rng.random(), rng.random()]) {
             let wi = frame.to_local(w);
             if wi[2] > 0.0 && scene.intersect(origin, w).is_none() {
-                let weight = env_pdf / (env_pdf + sampling::pdf(lobe, wo, wi));
+                let weight = power_heuristic(env_pdf, sampling::pdf(lobe, wo, wi));
                 add(environment_slot, wi, env.radiance(w), weight * wi[2] / env_pdf);
             }
         }
@@ -526,13 +540,13 @@ fn trace_lights<'s>(
                 if let Light::Area { quad, radiance } = &scene.lights[index] {
                     let cos_light = -vector::dot(w, quad.normal);
                     let light_pdf = t * t / (quad.area * cos_light);
-                    let weight = lobe_pdf / (lobe_pdf + light_pdf);
+                    let weight = power_heuristic(lobe_pdf, light_pdf);
                     add(index, wi, radiance, weight * wi[2] / lobe_pdf);
                 }
             }
             None => {
                 if let Some(env) = &scene.environment {
-                    let weight = lobe_pdf / (lobe_pdf + env.pdf(w));
+                    let weight = power_heuristic(lobe_pdf, env.pdf(w));
                     add(environment_slot, wi, env.radiance(w), weight * wi[2] / lobe_pdf);
                 }
             }

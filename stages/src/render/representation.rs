@@ -358,7 +358,7 @@ enum Lit {
 
 /// Light arriving at a surface point from one direction: the light's slot (which picks its
 /// contracted maps), the local direction ω_i, the light's bands, and the estimator's weight
-/// (cosθ_i over the sampling density, times the balance heuristic's share).
+/// (cosθ_i over the sampling density, times the power heuristic's share).
 #[derive(Debug, Clone, Copy)]
 pub struct Incoming<'a> {
     pub slot: usize,

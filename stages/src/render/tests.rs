@@ -586,3 +586,54 @@ fn the_brightest_pixels_noise_is_their_own_not_the_median_of_all() {
     // An empty object has no noise figure, not a panic.
     assert!(relative_noise_of(&image, &[false; 100], 0.02).is_nan());
 }
+
+/// The estimator's own variance, from its formula alone: a grey diffuse sphere of albedo ρ under
+/// a uniform sky sees, per sample, a sky sample uniform over the sphere of directions (cosθ
+/// uniform on [−1, 1], nothing below the horizon) and a cosine-lobe sample (cosθ = √u), each
+/// weighted by the power heuristic against the other's density (1/4π and cosθ/π). The
+/// per-sample relative variance the renderer reports must be that, and well below the balance
+/// heuristic's (0.120 against 0.064).
+#[test]
+fn power_heuristic_sets_the_noise_of_a_diffuse_sphere_under_a_uniform_sky() {
+    let rho = 0.5;
+    let sky = |c: f64| rho * 4.0 * c / (1.0 + 16.0 * c * c);
+    let lobe = |c: f64| rho * 16.0 * c * c / (1.0 + 16.0 * c * c);
+    let nodes = gauss_legendre(64);
+    let moment = |k: i32| -> (f64, f64) {
+        let sky_moment: f64 = nodes.iter().map(|&(c, w)| 0.5 * w * sky(c).powi(k)).sum();
+        let lobe_moment: f64 = nodes.iter().map(|&(c, w)| w * 2.0 * c * lobe(c).powi(k)).sum();
+        (sky_moment, lobe_moment)
+    };
+    let ((sky_mean, lobe_mean), (sky_square, lobe_square)) = (moment(1), moment(2));
+    assert!((sky_mean + lobe_mean - rho).abs() < 1e-12, "the estimator is unbiased: {}", sky_mean + lobe_mean);
+    let expected = (sky_square - sky_mean * sky_mean + lobe_square - lobe_mean * lobe_mean) / (rho * rho);
+
+    let mut p = params(vec![sphere([0.0, 0.0, 0.0], "grey:0.5")], vec![uniform_sky("equal_energy", 1.0)]);
+    (p.width, p.height, p.samples) = (48, 48, 64);
+    p.camera.position = [0.0, 0.0, 3.6];
+    p.camera.fov_deg = 36.0;
+    let job = Job::new(&p, &Inputs::default()).unwrap();
+    let rep = job.representation(0, Reduction::Bispectral).unwrap();
+    let settings = Settings { width: p.width, height: p.height, samples: p.samples, seed: 11 };
+    // Pixels well inside the sphere's outline, where the radiance is ρ·L at every point.
+    let limb = (1.0f64 / 3.6).asin();
+    let (mut sum, mut count) = (0.0, 0);
+    for y in 0..p.height {
+        for x in 0..p.width {
+            let d = job.scene.camera.direction(x as f64 + 0.5, y as f64 + 0.5);
+            if (-d[2]).acos() > 0.8 * limb {
+                continue;
+            }
+            let (mean, variance, _) = integrator::pixel(&job.scene, &[&rep], &settings, x, y);
+            for o in 0..EMISSION_BANDS {
+                sum += variance[o] * p.samples as f64 / (mean[o] * mean[o]);
+                count += 1;
+            }
+        }
+    }
+    let measured = sum / count as f64;
+    // About 560 pixels of 64 samples, the 17 bands sharing their samples: the mean of the
+    // per-pixel variance estimates is within about 1 % (measured 0.6 % low; 3 % allowed).
+    assert!(count > 17 * 400, "{count} band pixels");
+    assert!((measured / expected - 1.0).abs() < 0.03, "per-sample relative variance {measured}, the formula's {expected}");
+}
