@@ -5,6 +5,7 @@
 //! spectral with `S0.<λ>nm` channels).
 
 use super::light_spectra::{self, LightBands};
+use super::sampling;
 use super::vector::{self, Vec3};
 use crate::render::colour::EXCITATION_BANDS;
 use std::f64::consts::PI;
@@ -115,10 +116,7 @@ impl Environment {
             return None;
         }
         let d = if u[2] < DEFENSIVE_FRACTION || self.constant.is_some() {
-            let z = 1.0 - 2.0 * u[0];
-            let r = (1.0 - z * z).max(0.0).sqrt();
-            let (sin, cos) = (2.0 * PI * u[1]).sin_cos();
-            [r * cos, z, r * sin]
+            sampling::uniform_sphere(u[0], u[1])
         } else {
             let target = u[0] * total;
             let index = self.cdf.partition_point(|&c| c <= target).min(self.texels.len() - 1);

@@ -4,8 +4,8 @@
 //! (point lights by light sampling alone). Light carried at λ_i leaves at λ_o through R, so the
 //! estimate is a 17-band vector from an 18-band light spectrum.
 //!
-//! Each pixel has its own random stream (ChaCha8 seeded from the seed and the pixel index), so
-//! the image does not depend on the thread count. Interreflection between surfaces is not
+//! Each pixel has its own random stream (`random`: SplitMix64 started from the seed and the
+//! pixel index), so the image does not depend on the thread count. Interreflection between surfaces is not
 //! traced: a convex object lit by its lights needs none (the white furnace holds exactly); the
 //! ground does not light the spheres.
 //!
@@ -18,12 +18,11 @@
 
 use super::colour::EMISSION_BANDS;
 use super::light_spectra::LightBands;
-use super::representation::{AngularWeights, Incoming, Lobe, Radiance, Representation};
-use super::sampling;
-use super::scene::{Hit, Light, Scene};
-use super::vector::{self, Frame, Vec3};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
+use super::random::PixelStream;
+use super::representation::{AngularWeights, Lobe, Radiance, Representation};
+use super::scene::{Hit, Scene};
+use super::trace::{self, Contribution, Sample};
+use super::vector::{self, Lanes, Vec3, LANES};
 use rayon::prelude::*;
 use std::time::Instant;
 
@@ -205,14 +204,6 @@ fn portable_only() -> bool {
     false
 }
 
-fn pixel_stream(seed: u64, index: u64) -> ChaCha8Rng {
-    // SplitMix64 of (seed, pixel) → an independent ChaCha stream per pixel.
-    let mut z = seed ^ index.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    ChaCha8Rng::seed_from_u64(z ^ (z >> 31))
-}
-
 /// Mean, variance of the mean, and the centre's surface for one pixel.
 pub fn pixel(
     scene: &Scene,
@@ -231,22 +222,14 @@ pub fn pixel(
     (mean, variance, traced.surface)
 }
 
-/// One light's share at a surface point, as `Representation::reflect_from` takes it.
-type Contribution<'s> = Incoming<'s>;
-
-/// What one camera sample reached.
-enum Sample<'s> {
-    /// A light seen directly (the environment or an area light), or nothing: `None`.
-    Seen(Option<&'s LightBands>),
-    /// Surface `index` with normal `n`, lit by `contributions[range]` of its pixel.
-    Surface { index: usize, n: Vec3, wo: Vec3, range: std::ops::Range<usize> },
-}
-
 /// Every camera sample of one pixel, traced and not yet shaded.
 #[derive(Default)]
 struct TracedPixel<'s> {
     samples: Vec<Sample<'s>>,
     contributions: Vec<Contribution<'s>>,
+    /// Scratch of the tracer: its uniform numbers and its lanes' arrivals.
+    uniforms: Vec<Lanes>,
+    arrivals: Vec<trace::Arrival<'s>>,
     /// [contribution × stride + group]: the angular weights of each group of the surface.
     weights: Vec<AngularWeights>,
     /// [sample]: the radiance of samples on an invariant surface, shaded once.
@@ -255,14 +238,46 @@ struct TracedPixel<'s> {
 }
 
 impl<'s> TracedPixel<'s> {
+    /// Traces the pixel's camera samples, four at a time (see `trace`), on AVX2 where the CPU
+    /// has it (the same code and the same bits, as `estimate`).
     fn trace(&mut self, scene: &'s Scene, lobes: &[Lobe], settings: &Settings, x: usize, y: usize) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") && !portable_only() {
+            // SAFETY: this CPU has AVX2 (checked just above).
+            return unsafe { self.trace_avx2(scene, lobes, settings, x, y) };
+        }
+        self.trace_portable(scene, lobes, settings, x, y)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn trace_avx2(&mut self, scene: &'s Scene, lobes: &[Lobe], settings: &Settings, x: usize, y: usize) {
+        self.trace_portable(scene, lobes, settings, x, y)
+    }
+
+    #[inline(always)]
+    fn trace_portable(&mut self, scene: &'s Scene, lobes: &[Lobe], settings: &Settings, x: usize, y: usize) {
         self.samples.clear();
         self.contributions.clear();
-        let mut rng = pixel_stream(settings.seed, (y * settings.width + x) as u64);
-        for _ in 0..settings.samples {
-            let d = scene.camera.direction(x as f64 + rng.random::<f64>(), y as f64 + rng.random::<f64>());
-            let sample = trace_along(scene, lobes, scene.camera.position, d, &mut rng, &mut self.contributions);
-            self.samples.push(sample);
+        let mut stream = PixelStream::new(settings.seed, (y * settings.width + x) as u64);
+        let rows = 2 + trace::draws_per_ray(scene);
+        for first in (0..settings.samples).step_by(LANES) {
+            stream.fill(rows, &mut self.uniforms);
+            let (jitter, u) = self.uniforms.split_at(2);
+            let d = vector::vectors(|l| scene.camera.direction(x as f64 + jitter[0][l], y as f64 + jitter[1][l]));
+            let active = (settings.samples - first).min(LANES);
+            let origin = scene.camera.position;
+            trace::trace(
+                scene,
+                lobes,
+                origin,
+                &d,
+                active,
+                u,
+                &mut self.arrivals,
+                &mut self.samples,
+                &mut self.contributions,
+            );
         }
         let centre = scene.camera.direction(x as f64 + 0.5, y as f64 + 0.5);
         self.surface = match scene.intersect(scene.camera.position, centre) {
@@ -274,24 +289,26 @@ impl<'s> TracedPixel<'s> {
     /// The angular weights of every contribution, once per group of representations.
     fn look_up(&mut self, assignments: &[&[&Representation]], classes: &AngularClasses) {
         self.weights.clear();
+        // Written in place: a 17-band radiance pushed by value is a call to `memcpy`.
         self.shaded.clear();
-        for sample in &self.samples {
+        self.shaded.resize(self.samples.len(), [0.0; EMISSION_BANDS]);
+        // Weights are indexed by contribution; where every surface is shaded here, none are read.
+        let fill_weights = !classes.invariant.iter().all(|&invariant| invariant);
+        for (sample, shaded) in self.samples.iter().zip(&mut self.shaded) {
             let Sample::Surface { index, n, wo, range } = sample else {
-                self.shaded.push([0.0; EMISSION_BANDS]);
                 continue;
             };
             if classes.invariant[*index] {
                 let material = assignments[0][*index];
-                let mut out = [0.0; EMISSION_BANDS];
                 for c in &self.contributions[range.clone()] {
-                    material.reflect_from(c, *n, *wo, &mut out);
+                    material.reflect_from(c, *n, *wo, shaded);
                 }
-                self.shaded.push(out);
                 // Its weights are not looked up again.
-                self.weights.extend((0..range.len() * classes.stride).map(|_| AngularWeights::Below));
+                if fill_weights {
+                    self.weights.extend((0..range.len() * classes.stride).map(|_| AngularWeights::Below));
+                }
                 continue;
             }
-            self.shaded.push([0.0; EMISSION_BANDS]);
             let groups = &classes.representatives[*index];
             for c in &self.contributions[range.clone()] {
                 for j in 0..classes.stride {
@@ -338,13 +355,18 @@ impl<'s> TracedPixel<'s> {
             class_of: &classes.class_of[a],
             stride: classes.stride,
         };
+        let shaded_here =
+            |sample: &Sample| matches!(sample, Sample::Surface { index, .. } if classes.invariant[*index]);
         for (s, (sample, shaded)) in self.samples.iter().zip(&self.shaded).enumerate() {
-            if let Some(next) = self.samples.get(s + 1) {
+            if let Some(next) = self.samples.get(s + 1).filter(|next| !shaded_here(next)) {
                 prefetch(next, &lookups, materials);
             }
-            let l = match sample {
-                Sample::Surface { index, .. } if classes.invariant[*index] => *shaded,
-                _ => shade(sample, &lookups, materials),
+            let fresh;
+            let l = if shaded_here(sample) {
+                shaded
+            } else {
+                fresh = shade(sample, &lookups, materials);
+                &fresh
             };
             for o in 0..EMISSION_BANDS {
                 sum[o] += l[o];
@@ -418,16 +440,22 @@ fn shade(sample: &Sample, lookups: &Lookups, materials: &[&Representation]) -> R
 }
 
 /// One sample of the radiance arriving at `origin` from direction `d`.
-pub fn radiance_along(
-    scene: &Scene,
-    materials: &[&Representation],
-    origin: Vec3,
-    d: Vec3,
-    rng: &mut ChaCha8Rng,
-) -> Radiance {
+pub fn radiance_along(scene: &Scene, materials: &[&Representation], origin: Vec3, d: Vec3, seed: u64) -> Radiance {
     let lobes: Vec<Lobe> = materials.iter().map(|m| m.lobe).collect();
-    let mut contributions = vec![];
-    let sample = trace_along(scene, &lobes, origin, d, rng, &mut contributions);
+    let (mut uniforms, mut arrivals, mut samples, mut contributions) = (vec![], vec![], vec![], vec![]);
+    PixelStream::new(seed, 0).fill(trace::draws_per_ray(scene), &mut uniforms);
+    trace::trace(
+        scene,
+        &lobes,
+        origin,
+        &vector::splat(d),
+        1,
+        &uniforms,
+        &mut arrivals,
+        &mut samples,
+        &mut contributions,
+    );
+    let sample = samples.pop().expect("one traced sample");
     let Sample::Surface { index, n, wo, range } = &sample else {
         let lookups = Lookups { contributions: &[], weights: &[], class_of: &[], stride: 0 };
         return shade(&sample, &lookups, materials);
@@ -437,121 +465,4 @@ pub fn radiance_along(
     let class_of = vec![0; materials.len()];
     let lookups = Lookups { contributions: &contributions, weights: &weights, class_of: &class_of, stride: 1 };
     shade(&sample, &lookups, materials)
-}
-
-/// Traces one sample arriving at `origin` from direction `d`, its contributions appended.
-fn trace_along<'s>(
-    scene: &'s Scene,
-    lobes: &[Lobe],
-    origin: Vec3,
-    d: Vec3,
-    rng: &mut ChaCha8Rng,
-    contributions: &mut Vec<Contribution<'s>>,
-) -> Sample<'s> {
-    match scene.intersect(origin, d) {
-        None => Sample::Seen(scene.environment.as_ref().map(|env| env.radiance(d))),
-        Some(Hit::Emitter { index, .. }) => match &scene.lights[index] {
-            Light::Area { radiance, .. } => Sample::Seen(Some(radiance)),
-            Light::Point { .. } => unreachable!("point lights are not hit"),
-        },
-        Some(Hit::Surface { index, t }) => {
-            let (p, n) = scene.surface_point(index, origin, d, t);
-            let start = contributions.len();
-            let wo = trace_lights(scene, lobes[index], p, n, vector::scale(d, -1.0), rng, contributions);
-            Sample::Surface { index, n, wo, range: start..contributions.len() }
-        }
-    }
-}
-
-/// The share of a sample drawn from the density `own` when `other`'s strategy could have drawn
-/// it too: Veach's power heuristic (β = 2), as PBRT's and Mitsuba's direct lighting weigh it.
-/// Against the balance heuristic it gives more weight to the strategy that matches the integrand
-/// better: on a diffuse sphere under a uniform sky, a sample's relative standard deviation falls
-/// from 0.347 to 0.253 (the test `power_heuristic_sets_the_noise_of_a_diffuse_sphere_under_a_uniform_sky`).
-/// Written as a ratio of the densities so that neither squares overflow nor zeros divide.
-fn power_heuristic(own: f64, other: f64) -> f64 {
-    if own <= 0.0 {
-        return 0.0;
-    }
-    let ratio = other / own;
-    1.0 / (1.0 + ratio * ratio)
-}
-
-/// The light samples of direct lighting at a surface point seen from direction `to_viewer`,
-/// appended to `contributions`; returns the local ω_o. The power heuristic needs the
-/// material's sampling lobe only.
-fn trace_lights<'s>(
-    scene: &'s Scene,
-    lobe: Lobe,
-    p: Vec3,
-    n: Vec3,
-    to_viewer: Vec3,
-    rng: &mut ChaCha8Rng,
-    contributions: &mut Vec<Contribution<'s>>,
-) -> Vec3 {
-    let frame = Frame::around(n);
-    let wo = frame.to_local(to_viewer);
-    if wo[2] <= 0.0 {
-        return wo;
-    }
-    let mut add = |slot, wi: Vec3, light, weight| contributions.push(Incoming { slot, wi, light, weight });
-    let origin = vector::add(p, vector::scale(n, 1e-7 * (1.0 + vector::length(p))));
-    let environment_slot = scene.lights.len();
-    for (slot, light) in scene.lights.iter().enumerate() {
-        match light {
-            Light::Point { position, intensity } => {
-                let to = vector::sub(*position, origin);
-                let distance = vector::length(to);
-                let w = vector::scale(to, 1.0 / distance);
-                let wi = frame.to_local(w);
-                if wi[2] > 0.0 && scene.unoccluded(origin, w, distance) {
-                    add(slot, wi, intensity, wi[2] / (distance * distance));
-                }
-            }
-            Light::Area { quad, radiance } => {
-                let y = quad.point(rng.random(), rng.random());
-                let to = vector::sub(y, origin);
-                let distance = vector::length(to);
-                let w = vector::scale(to, 1.0 / distance);
-                let cos_light = -vector::dot(w, quad.normal);
-                let wi = frame.to_local(w);
-                if cos_light > 0.0 && wi[2] > 0.0 && scene.unoccluded(origin, w, distance) {
-                    let light_pdf = distance * distance / (quad.area * cos_light);
-                    let weight = power_heuristic(light_pdf, sampling::pdf(lobe, wo, wi));
-                    add(slot, wi, radiance, weight * wi[2] / light_pdf);
-                }
-            }
-        }
-    }
-    if let Some(env) = &scene.environment {
-        if let Some((w, env_pdf)) = env.sample([rng.random(), rng.random(), rng.random()]) {
-            let wi = frame.to_local(w);
-            if wi[2] > 0.0 && scene.intersect(origin, w).is_none() {
-                let weight = power_heuristic(env_pdf, sampling::pdf(lobe, wo, wi));
-                add(environment_slot, wi, env.radiance(w), weight * wi[2] / env_pdf);
-            }
-        }
-    }
-    // The material-lobe sample: it may hit an area light or the environment.
-    if let Some((wi, lobe_pdf)) = sampling::sample(lobe, wo, [rng.random(), rng.random(), rng.random()]) {
-        let w = frame.to_world(wi);
-        match scene.intersect(origin, w) {
-            Some(Hit::Emitter { index, t }) => {
-                if let Light::Area { quad, radiance } = &scene.lights[index] {
-                    let cos_light = -vector::dot(w, quad.normal);
-                    let light_pdf = t * t / (quad.area * cos_light);
-                    let weight = power_heuristic(lobe_pdf, light_pdf);
-                    add(index, wi, radiance, weight * wi[2] / lobe_pdf);
-                }
-            }
-            None => {
-                if let Some(env) = &scene.environment {
-                    let weight = power_heuristic(lobe_pdf, env.pdf(w));
-                    add(environment_slot, wi, env.radiance(w), weight * wi[2] / lobe_pdf);
-                }
-            }
-            Some(Hit::Surface { .. }) => {}
-        }
-    }
-    wo
 }

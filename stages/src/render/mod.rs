@@ -13,9 +13,11 @@ pub mod environment;
 pub mod integrator;
 pub mod light_spectra;
 pub mod output;
+pub mod random;
 pub mod representation;
 pub mod sampling;
 pub mod scene;
+pub mod trace;
 pub mod vector;
 
 use crate::acquisition::material_spec;

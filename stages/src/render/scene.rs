@@ -4,7 +4,7 @@
 
 use super::environment::Environment;
 use super::light_spectra::{self, LightBands};
-use super::vector::{self, Vec3};
+use super::vector::{self, lane, lanes, Lanes, Vec3, Vectors, LANES};
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -216,36 +216,50 @@ impl Quad {
         vector::add(self.corner, vector::add(vector::scale(self.u, s), vector::scale(self.v, t)))
     }
 
-    fn intersect(&self, origin: Vec3, d: Vec3) -> Option<f64> {
+    /// The distance along `d` to the rectangle (either side), or infinity.
+    #[inline(always)]
+    pub fn distance(&self, origin: Vec3, d: Vec3) -> f64 {
         let denom = vector::dot(d, self.normal);
-        if denom.abs() < 1e-12 {
-            return None;
-        }
         let t = vector::dot(vector::sub(self.corner, origin), self.normal) / denom;
-        if t <= 0.0 {
-            return None;
-        }
         let rel = vector::sub(vector::add(origin, vector::scale(d, t)), self.corner);
         let (uu, uv, vv) = (vector::dot(self.u, self.u), vector::dot(self.u, self.v), vector::dot(self.v, self.v));
         let (ru, rv) = (vector::dot(rel, self.u), vector::dot(rel, self.v));
         let det = uu * vv - uv * uv;
         let s = (ru * vv - rv * uv) / det;
         let w = (rv * uu - ru * uv) / det;
-        ((0.0..=1.0).contains(&s) && (0.0..=1.0).contains(&w)).then_some(t)
+        let inside = (0.0..=1.0).contains(&s) && (0.0..=1.0).contains(&w);
+        // Computed whatever the ray, then selected: four lanes of it are vector instructions.
+        if denom.abs() < 1e-12 || t <= 0.0 || !inside {
+            f64::INFINITY
+        } else {
+            t
+        }
     }
 }
 
 impl Sphere {
-    fn intersect(&self, origin: Vec3, d: Vec3) -> Option<f64> {
+    /// The distance along `d` (a unit vector) to the sphere's nearer crossing ahead, or
+    /// infinity. Selected, not branched on, as `Quad::distance`.
+    #[inline(always)]
+    pub fn distance(&self, origin: Vec3, d: Vec3) -> f64 {
         let oc = vector::sub(origin, self.centre);
         let b = vector::dot(oc, d);
         let c = vector::dot(oc, oc) - self.radius * self.radius;
         let disc = b * b - c;
+        let root = disc.max(0.0).sqrt();
+        let (near, far) = (-b - root, -b + root);
+        let ahead = if near > 1e-9 {
+            near
+        } else if far > 1e-9 {
+            far
+        } else {
+            f64::INFINITY
+        };
         if disc < 0.0 {
-            return None;
+            f64::INFINITY
+        } else {
+            ahead
         }
-        let root = disc.sqrt();
-        [-b - root, -b + root].into_iter().find(|&t| t > 1e-9)
     }
 }
 
@@ -281,41 +295,90 @@ impl Scene {
     pub fn intersect(&self, origin: Vec3, d: Vec3) -> Option<Hit> {
         let mut best: Option<Hit> = None;
         let mut nearest = f64::INFINITY;
-        let mut consider = |hit: Hit, t: f64| {
-            if t < nearest {
-                nearest = t;
-                best = Some(hit);
-            }
-        };
         for (index, s) in self.spheres.iter().enumerate() {
-            if let Some(t) = s.intersect(origin, d) {
-                consider(Hit::Surface { index, t }, t);
+            let t = s.distance(origin, d);
+            if t < nearest {
+                (nearest, best) = (t, Some(Hit::Surface { index, t }));
             }
         }
-        if let Some(t) = self.ground.as_ref().and_then(|g| g.intersect(origin, d)) {
-            consider(Hit::Surface { index: self.spheres.len(), t }, t);
+        if let Some(ground) = &self.ground {
+            let t = ground.distance(origin, d);
+            if t < nearest {
+                (nearest, best) = (t, Some(Hit::Surface { index: self.spheres.len(), t }));
+            }
         }
         for (index, light) in self.lights.iter().enumerate() {
             if let Light::Area { quad, .. } = light {
-                if let Some(t) = quad.intersect(origin, d).filter(|_| vector::dot(d, quad.normal) < 0.0) {
-                    consider(Hit::Emitter { index, t }, t);
+                let t = quad.distance(origin, d);
+                if t < nearest && vector::dot(d, quad.normal) < 0.0 {
+                    (nearest, best) = (t, Some(Hit::Emitter { index, t }));
                 }
             }
         }
         best
     }
 
-    /// True when nothing blocks the segment from `origin` along `d` up to `distance`.
-    pub fn unoccluded(&self, origin: Vec3, d: Vec3, distance: f64) -> bool {
-        let limit = distance * (1.0 - 1e-7) - 1e-7;
-        let blocks = |t: Option<f64>| t.is_some_and(|t| t < limit);
-        if self.spheres.iter().any(|s| blocks(s.intersect(origin, d))) {
-            return false;
+    /// `intersect` of four rays from `origins` along `d`: each object's distances are computed
+    /// across the lanes at once, then the nearest kept lane by lane.
+    #[inline(always)]
+    pub fn intersect_lanes(&self, origins: &Vectors, d: &Vectors) -> [Option<Hit>; LANES] {
+        let mut best = [None; LANES];
+        let mut nearest = [f64::INFINITY; LANES];
+        #[inline(always)]
+        fn keep(
+            t: Lanes,
+            facing: [bool; LANES],
+            nearest: &mut Lanes,
+            best: &mut [Option<Hit>; LANES],
+            hit: impl Fn(f64) -> Hit,
+        ) {
+            for l in 0..LANES {
+                if t[l] < nearest[l] && facing[l] {
+                    (nearest[l], best[l]) = (t[l], Some(hit(t[l])));
+                }
+            }
         }
-        if blocks(self.ground.as_ref().and_then(|g| g.intersect(origin, d))) {
-            return false;
+        for (index, s) in self.spheres.iter().enumerate() {
+            let t = lanes(|l| s.distance(lane(origins, l), lane(d, l)));
+            keep(t, [true; LANES], &mut nearest, &mut best, |t| Hit::Surface { index, t });
         }
-        !self.lights.iter().any(|l| matches!(l, Light::Area { quad, .. } if blocks(quad.intersect(origin, d))))
+        if let Some(ground) = &self.ground {
+            let t = lanes(|l| ground.distance(lane(origins, l), lane(d, l)));
+            let index = self.spheres.len();
+            keep(t, [true; LANES], &mut nearest, &mut best, |t| Hit::Surface { index, t });
+        }
+        for (index, light) in self.lights.iter().enumerate() {
+            if let Light::Area { quad, .. } = light {
+                let t = lanes(|l| quad.distance(lane(origins, l), lane(d, l)));
+                let facing = vector::mask(|l| vector::dot(lane(d, l), quad.normal) < 0.0);
+                keep(t, facing, &mut nearest, &mut best, |t| Hit::Emitter { index, t });
+            }
+        }
+        best
+    }
+
+    /// Per lane, true when nothing blocks the segment from `origins` along `d` up to `distance`.
+    #[inline(always)]
+    pub fn unoccluded_lanes(&self, origins: &Vectors, d: &Vectors, distance: &Lanes) -> [bool; LANES] {
+        let limit = lanes(|l| distance[l] * (1.0 - 1e-7) - 1e-7);
+        let mut open = [true; LANES];
+        let mut block = |t: Lanes| {
+            for l in 0..LANES {
+                open[l] &= t[l] >= limit[l];
+            }
+        };
+        for s in &self.spheres {
+            block(lanes(|l| s.distance(lane(origins, l), lane(d, l))));
+        }
+        if let Some(ground) = &self.ground {
+            block(lanes(|l| ground.distance(lane(origins, l), lane(d, l))));
+        }
+        for light in &self.lights {
+            if let Light::Area { quad, .. } = light {
+                block(lanes(|l| quad.distance(lane(origins, l), lane(d, l))));
+            }
+        }
+        open
     }
 
     /// Position and outward normal of surface `index` at a ray distance.
@@ -454,8 +517,14 @@ mod tests {
         let hit = scene.intersect([3.0, 0.0, 0.0], vector::normalize([0.0, -1.0, 0.0])).unwrap();
         assert!(matches!(hit, Hit::Surface { index: 1, t } if (t - 1.0).abs() < 1e-12));
         // Below the sphere, the ground is in its shadow from straight above.
-        assert!(!scene.unoccluded([0.0, -0.999, 0.0], [0.0, 1.0, 0.0], 10.0));
-        assert!(scene.unoccluded([3.0, -0.999, 0.0], [0.0, 1.0, 0.0], 10.0));
+        let origins = vector::vectors(|l| [3.0 * l as f64, -0.999, 0.0]);
+        let open = scene.unoccluded_lanes(&origins, &vector::splat([0.0, 1.0, 0.0]), &[10.0; vector::LANES]);
+        assert_eq!(open, [false, true, true, true]);
+        // Lane by lane, the same as one ray at a time.
+        let hits = scene.intersect_lanes(&origins, &vector::splat([0.0, -1.0, 0.0]));
+        for (l, hit) in hits.into_iter().enumerate() {
+            assert_eq!(hit, scene.intersect(vector::lane(&origins, l), [0.0, -1.0, 0.0]), "lane {l}");
+        }
         let centre = scene.camera.direction(32.0, 24.0);
         assert!(vector::dot(centre, vector::normalize([0.0, -0.8, -4.6])) > 0.999_999);
     }

@@ -10,7 +10,6 @@ use super::scene::{LightParams, SphereParams};
 use super::vector::{self, Vec3};
 use super::*;
 use crate::processing::binning::Parameterization;
-use rand::SeedableRng;
 use stage_api::{Inputs, TestContext};
 use std::f64::consts::PI;
 
@@ -45,15 +44,11 @@ fn inputs_with_brrdf(material: &str, bins: usize) -> Inputs {
     inputs
 }
 
-fn rng() -> rand_chacha::ChaCha8Rng {
-    rand_chacha::ChaCha8Rng::seed_from_u64(5)
-}
-
 #[test]
 fn white_furnace_renders_the_light_radiance() {
     for material in ["grey:1", "measured"] {
         let mut p = params(vec![sphere([0.0, 0.0, 0.0], material)], vec![uniform_sky("equal_energy", 1.0)]);
-        p.samples = 64;
+        p.samples = 1024;
         let inputs = inputs_with_brrdf("spectralon", 8);
         let job = Job::new(&p, &inputs).unwrap();
         // `spectralon` is 99 % white; the grey sphere is 100 %.
@@ -61,6 +56,7 @@ fn white_furnace_renders_the_light_radiance() {
         let r = job.render(job.uniform_assignment(Reduction::Bispectral), &TestContext, &Progress::new(1)).unwrap();
         let mut worst_z: f64 = 0.0;
         let mut sum = [0.0; EMISSION_BANDS];
+        let mut variance_sum = [0.0; EMISSION_BANDS];
         let mut count = 0;
         let (w, h) = (p.width, p.height);
         // Pixels whose neighbours all see the sphere: the silhouette mixes in the sky.
@@ -79,6 +75,7 @@ fn white_furnace_renders_the_light_radiance() {
             count += 1;
             for o in 0..EMISSION_BANDS {
                 sum[o] += l[o];
+                variance_sum[o] += v[o];
                 if v[o] > 0.0 {
                     worst_z = worst_z.max((l[o] - albedo).abs() / v[o].sqrt());
                 }
@@ -86,7 +83,15 @@ fn white_furnace_renders_the_light_radiance() {
         }
         for o in 0..EMISSION_BANDS {
             let mean = sum[o] / count as f64;
-            assert!((mean - albedo).abs() < 2e-3, "{material} band {o}: {mean}");
+            // The mean over the pixels has its standard error from the pixels' own variances:
+            // measured 0.034 % for the grey sphere and 0.10 % for the measured one.
+            let standard_error = variance_sum[o].sqrt() / count as f64;
+            assert!(standard_error < 1.5e-3, "{material} band {o}: standard error {standard_error}");
+            assert!(
+                (mean - albedo).abs() < 4.0 * standard_error,
+                "{material} band {o}: {mean}, {:.1} standard errors from {albedo}",
+                (mean - albedo).abs() / standard_error
+            );
         }
         assert!(worst_z < 6.0, "{material}: a pixel is {worst_z} standard errors from the furnace value");
     }
@@ -116,7 +121,7 @@ fn lambertian_sphere_under_a_point_light_matches_its_closed_form() {
         let cos = vector::dot(hit, vector::normalize(to_light)).max(0.0);
         let expected = 0.5 / PI * 7.0 * cos / distance2;
         lit += usize::from(expected > 0.0);
-        let got = integrator::radiance_along(&job.scene, &[&rep], eye, d, &mut rng());
+        let got = integrator::radiance_along(&job.scene, &[&rep], eye, d, 5);
         for o in 0..EMISSION_BANDS {
             // 1e-6: the shading point is lifted 1e-7 off the surface against self-shadowing.
             assert!((got[o] - expected).abs() <= 1e-6 * expected, "({x}, {y}) band {o}: {} vs {expected}", got[o]);
@@ -141,7 +146,7 @@ fn swapping_camera_and_light_gives_the_same_reflection() {
             let mut scene = job.scene.clone();
             scene.lights = vec![scene::Light::Point { position: light, intensity: [1.0; EXCITATION_BANDS] }];
             let d = vector::normalize(vector::sub(x, from));
-            let l = integrator::radiance_along(&scene, &[&rep], from, d, &mut rng());
+            let l = integrator::radiance_along(&scene, &[&rep], from, d, 5);
             let to_light = vector::sub(light, x);
             let scale = vector::dot(to_light, to_light) / vector::dot(x, vector::normalize(to_light));
             l.map(|v| v * scale)
@@ -635,5 +640,8 @@ fn power_heuristic_sets_the_noise_of_a_diffuse_sphere_under_a_uniform_sky() {
     // About 560 pixels of 64 samples, the 17 bands sharing their samples: the mean of the
     // per-pixel variance estimates is within about 1 % (measured 0.6 % low; 3 % allowed).
     assert!(count > 17 * 400, "{count} band pixels");
-    assert!((measured / expected - 1.0).abs() < 0.03, "per-sample relative variance {measured}, the formula's {expected}");
+    assert!(
+        (measured / expected - 1.0).abs() < 0.03,
+        "per-sample relative variance {measured}, the formula's {expected}"
+    );
 }
