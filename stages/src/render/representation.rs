@@ -577,18 +577,11 @@ impl Representation {
             Angular::Grid { coefficients, values, lobe, .. } => {
                 // Each band's sum over the light depends on the coefficient alone: taken once,
                 // then weighted per cell as `Contraction::apply` weights it (the same result).
-                let sums = self.contraction.band_sums(light);
+                let runs = BandRuns::of(&self.contraction.band_sums(light), *coefficients);
                 let mut table = vec![0.0f32; values.len() / coefficients * EMISSION_BANDS];
                 table.par_chunks_mut(EMISSION_BANDS).zip(values.par_chunks(*coefficients)).for_each(|(cell, row)| {
                     let mut out = [0.0; EMISSION_BANDS];
-                    for &(c, o, sum) in &sums {
-                        let Some(&coefficient) = row.get(c as usize) else { break };
-                        let coefficient = coefficient as f64;
-                        if coefficient == 0.0 {
-                            continue;
-                        }
-                        out[o as usize] += 1.0 * coefficient * sum;
-                    }
+                    runs.add(row, &mut out);
                     cell.iter_mut().zip(out).for_each(|(t, v)| *t = v as f32);
                 });
                 let lobe = lobe.as_ref().map(|_| {
@@ -833,6 +826,49 @@ fn grid_coefficients<'a>(
     a
 }
 
+/// A grid's contraction with one light, per coefficient: the sums of its output bands, in runs
+/// of consecutive bands. A principal component or an RGB map reaches all 17 emission bands from
+/// each coefficient, so a cell's contraction becomes a few loops over contiguous bands instead
+/// of an indexed update per band (the UV render's contractions: 10 % → 6 % of its samples in
+/// `perf`). Per output band the additions come in `Contraction::apply`'s order, so the sums
+/// are its bits (unit test `band_runs_give_the_contractions_bits`).
+struct BandRuns {
+    /// (coefficient, first output band, bands, start in `sums`).
+    runs: Vec<(usize, usize, usize, usize)>,
+    sums: Vec<f64>,
+}
+
+impl BandRuns {
+    /// From `Contraction::band_sums` (ordered by coefficient), the coefficients a cell has.
+    fn of(band_sums: &[(u16, u8, f64)], coefficients: usize) -> BandRuns {
+        let mut table = BandRuns { runs: vec![], sums: vec![] };
+        for &(c, o, sum) in band_sums.iter().filter(|(c, ..)| (*c as usize) < coefficients) {
+            let (c, o) = (c as usize, o as usize);
+            match table.runs.last_mut() {
+                Some(run) if run.0 == c && run.1 + run.2 == o => run.2 += 1,
+                _ => table.runs.push((c, o, 1, table.sums.len())),
+            }
+            table.sums.push(sum);
+        }
+        table
+    }
+
+    /// out += Σ_c row_c · sums_c (coefficients that are exactly 0 skipped, as `apply` skips them).
+    #[inline]
+    fn add(&self, row: &[f32], out: &mut Radiance) {
+        for &(c, first, bands, start) in &self.runs {
+            let coefficient = row[c] as f64;
+            if coefficient == 0.0 {
+                continue;
+            }
+            let sums = &self.sums[start..start + bands];
+            for (value, sum) in out[first..first + bands].iter_mut().zip(sums) {
+                *value += coefficient * sum;
+            }
+        }
+    }
+}
+
 /// Every map of a grid in one table, so that its coefficients (170 for the bispectral grid)
 /// contract with a light in one loop rather than one call each: per coefficient and output band
 /// a run of (input band, value) entries. The operations are `SpectralMap::apply`'s, in its order.
@@ -923,11 +959,17 @@ impl RowBlocks for CentredCells<'_> {
         self.mean.len()
     }
     fn fill(&self, start: usize, mut block: faer::MatMut<'_, f64>) {
+        // The cells are rows of pairs and the block is column-major: a tile of rows at a time,
+        // column by column, so that both sides stay in cache (row by row, each write strode a
+        // column's length and the fill took 6 % of the UV render).
+        const TILE: usize = 64;
         let n = self.mean.len();
-        for i in 0..block.nrows() {
-            let row = &self.values[(start + i) * n..(start + i + 1) * n];
-            for (p, &v) in row.iter().enumerate() {
-                block[(i, p)] = v as f64 - self.mean[p];
+        for first in (0..block.nrows()).step_by(TILE) {
+            let rows = first..(first + TILE).min(block.nrows());
+            for (p, &mean) in self.mean.iter().enumerate() {
+                for i in rows.clone() {
+                    block[(i, p)] = self.values[(start + i) * n + p] as f64 - mean;
+                }
             }
         }
     }
@@ -995,6 +1037,37 @@ mod tests {
     }
 
     const ALL: [bool; EXCITATION_BANDS] = [true; EXCITATION_BANDS];
+
+    #[test]
+    fn band_runs_give_the_contractions_bits() {
+        // Maps of every shape a grid has: dense (a principal component), one band (a bispectral
+        // pair), bands with gaps and repeats, an empty one, and one past the cell's coefficients
+        // (a highlight lobe's), which must be left out.
+        let mut dense = [[0.0; EXCITATION_BANDS]; EMISSION_BANDS];
+        let mut gappy = [[0.0; EXCITATION_BANDS]; EMISSION_BANDS];
+        for o in 0..EMISSION_BANDS {
+            for i in 0..EXCITATION_BANDS {
+                dense[o][i] = ((o * 7 + i * 3) % 11) as f64 / 7.0 - 0.6;
+                if o % 3 != 1 && i <= o + 1 {
+                    gappy[o][i] = 0.1 + (o * i) as f64 / 97.0;
+                }
+            }
+        }
+        let maps =
+            [dense, unit_matrix(4, 2), gappy, [[0.0; EXCITATION_BANDS]; EMISSION_BANDS], unit_matrix(16, 17), dense]
+                .map(|m| SpectralMap::from_dense(&m));
+        let contraction = Contraction::new(&maps);
+        let light: LightBands = std::array::from_fn(|i| 0.3 + (i as f64 * 0.77).sin().abs());
+        let runs = BandRuns::of(&contraction.band_sums(&light), 5);
+        for row in [[0.7f32, -1.3, 2.5e-3, 4.0, 0.0], [0.0, 1.0, 0.0, 0.0, 3.3e7], [1.1, 0.2, -0.9, 0.0, -2.2]] {
+            let (mut expected, mut got) = ([0.0; EMISSION_BANDS], [0.0; EMISSION_BANDS]);
+            let a: Vec<f64> = row.iter().map(|&v| v as f64).collect();
+            contraction.apply(&a, 1.0, &light, &mut expected);
+            runs.add(&row, &mut got);
+            assert_eq!(got.map(f64::to_bits), expected.map(f64::to_bits), "{row:?}");
+            assert!(expected.iter().any(|&v| v != 0.0));
+        }
+    }
 
     #[test]
     fn analytic_factorisation_equals_the_band_matrix() {
