@@ -10,6 +10,7 @@
 
 pub mod accuracy;
 pub mod acquisition;
+pub mod fresh_memory;
 pub mod images;
 pub mod linalg;
 pub mod processing;

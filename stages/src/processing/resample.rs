@@ -215,7 +215,7 @@ impl StageKind for Resample {
         };
         // Per pair: Σ v/σ², Σ 1/σ² per bin. Pairs own disjoint cells, so they are summed in
         // parallel, each in setting order (the result does not depend on the thread count).
-        let mut sums = vec![(0.0f64, 0.0f64); pairs.len() * cells];
+        let mut sums = crate::fresh_memory::written(pairs.len() * cells, (0.0f64, 0.0f64));
         let add_setting = |grid: &mut [(f64, f64)], s: usize, scale: f64| {
             let a = info.angle_index[s];
             let (values, variances, valids) = (value.rows(s..s + 1), variance.rows(s..s + 1), valid.rows(s..s + 1));
