@@ -292,30 +292,11 @@ impl Scene {
         self.spheres.len() + usize::from(self.ground.is_some())
     }
 
+    /// The nearest surface or emitter a ray from `origin` along `d` reaches: `intersect_lanes`
+    /// with the ray in every lane (one rule for the nearest hit; this is called once per pixel,
+    /// not per sample).
     pub fn intersect(&self, origin: Vec3, d: Vec3) -> Option<Hit> {
-        let mut best: Option<Hit> = None;
-        let mut nearest = f64::INFINITY;
-        for (index, s) in self.spheres.iter().enumerate() {
-            let t = s.distance(origin, d);
-            if t < nearest {
-                (nearest, best) = (t, Some(Hit::Surface { index, t }));
-            }
-        }
-        if let Some(ground) = &self.ground {
-            let t = ground.distance(origin, d);
-            if t < nearest {
-                (nearest, best) = (t, Some(Hit::Surface { index: self.spheres.len(), t }));
-            }
-        }
-        for (index, light) in self.lights.iter().enumerate() {
-            if let Light::Area { quad, .. } = light {
-                let t = quad.distance(origin, d);
-                if t < nearest && vector::dot(d, quad.normal) < 0.0 {
-                    (nearest, best) = (t, Some(Hit::Emitter { index, t }));
-                }
-            }
-        }
-        best
+        self.intersect_lanes(&vector::splat(origin), &vector::splat(d))[0]
     }
 
     /// `intersect` of four rays from `origins` along `d`: each object's distances are computed
