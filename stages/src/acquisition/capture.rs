@@ -417,8 +417,8 @@ struct Thumbnail {
 
 /// Collects frames as the session delivers them.
 struct Recorder {
-    /// Frames as taken: each is written to the store as it arrives (kept in memory only if that
-    /// write fails, so that nothing measured is lost).
+    /// Frames as taken: each is written to the store as the encoder takes it (kept in memory only
+    /// if that write fails, so that nothing measured is lost); filled in when the session ends.
     files: Vec<(String, FileData)>,
     entries: Vec<FrameEntry>,
     /// Per exposure series: (shortest exposure, saturated pixels in it, pixels).
@@ -513,7 +513,8 @@ impl Recorder {
         }))
     }
 
-    fn record(&mut self, record: FrameRecord, frame: RawFrame, ctx: &dyn Context) {
+    /// Notes a frame as taken and returns the file it is stored as (the encoder stores it).
+    fn record(&mut self, record: FrameRecord, frame: &RawFrame) -> String {
         if let (FrameKind::Light, Some(excitation)) = (record.kind, record.excitation) {
             let series = devices::series_key(record.angle_deg, &Pair { excitation, emission: record.emission_nm });
             let entry = self.shortest.entry(series).or_insert((f64::INFINITY, 0, 0));
@@ -532,9 +533,8 @@ impl Recorder {
             }
         }
         let file = dataset::frame_file(record.index);
-        let encoded = dataset::encode_frame(frame.width, frame.height, &frame.pixels);
-        self.files.push((file.clone(), write_out(ctx, encoded)));
-        self.entries.push(FrameEntry { file, record });
+        self.entries.push(FrameEntry { file: file.clone(), record });
+        file
     }
 }
 
@@ -562,6 +562,9 @@ fn thumbnail(frame: &RawFrame, bias_dn: f64, exposure_s: f64) -> (Vec<f32>, usiz
     (pixels, width)
 }
 
+/// Frames taken but not yet encoded, at most (each is one frame's pixels).
+const FRAMES_IN_FLIGHT: usize = 2;
+
 struct SessionResult {
     recorder: Recorder,
     clock: devices::Clock,
@@ -576,17 +579,38 @@ fn run_rig(
     on_failure: &dyn Fn(&Recorder) -> String,
 ) -> Result<SessionResult, StageError> {
     let mut recorder = Recorder::new(sensor);
-    let outcome = devices::run_session(
-        rig,
-        plan,
-        params_overheads,
-        sensor.usable_dn(),
-        &mut |record, frame| recorder.record(record, frame, ctx),
-        &mut |done, total| {
-            ctx.progress(done, total);
-            !ctx.cancelled()
-        },
-    );
+    // Frames are encoded (PNG) and stored on a thread of their own, in the order taken, while the
+    // session takes the next exposure: in line, encoding was a tenth of a capture's CPU and ran
+    // with the other core idle. A bounded channel keeps at most FRAMES_IN_FLIGHT frames waiting.
+    let outcome = std::thread::scope(|scope| {
+        let (frames, taken) = std::sync::mpsc::sync_channel::<(String, RawFrame)>(FRAMES_IN_FLIGHT);
+        let encoder = scope.spawn(move || {
+            let store = |(file, frame): (String, RawFrame)| {
+                let encoded = dataset::encode_frame(frame.width, frame.height, &frame.pixels);
+                (file, write_out(ctx, encoded))
+            };
+            taken.into_iter().map(store).collect::<Vec<_>>()
+        });
+        let outcome = devices::run_session(
+            rig,
+            plan,
+            params_overheads,
+            sensor.usable_dn(),
+            &mut |record, frame| {
+                let file = recorder.record(record, &frame);
+                // The encoder takes frames until this sender is dropped; only its panic closes
+                // the channel early, and the join below passes that panic on.
+                let _ = frames.send((file, frame));
+            },
+            &mut |done, total| {
+                ctx.progress(done, total);
+                !ctx.cancelled()
+            },
+        );
+        drop(frames);
+        recorder.files = encoder.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic));
+        outcome
+    });
     match outcome {
         Ok(clock) => Ok(SessionResult { recorder, clock }),
         Err(_) if ctx.cancelled() => Err(StageError::Cancelled),
