@@ -67,7 +67,10 @@ impl ShapeFactors {
             self.fresnel = sites.par_iter().map(|s| fresnel_dielectric(s.cos_d, coat.ior)).collect();
             self.ior = coat.ior;
         }
-        sites.iter().zip(self.microfacet.iter().zip(&self.fresnel)).map(|(s, (&m, &f))| s.shape(m, f)).collect()
+        // In parallel too: run once per evaluation over every site, this product alone was a
+        // twelfth of `resample`'s time with the other core idle.
+        let factors = self.microfacet.par_iter().zip(&self.fresnel);
+        sites.par_iter().zip(factors).map(|(s, (&m, &f))| s.shape(m, f)).collect()
     }
 }
 
@@ -120,13 +123,14 @@ pub fn fit(sites: &[Site], settings: &[SettingSamples], pairs: usize) -> Option<
         return None;
     }
     let prepared = prepare(sites, settings);
+    let terms = base_terms_of(sites);
     let mut factors = ShapeFactors::new();
     let mut evaluations = 0;
     let mut objective = |log_alpha: f64, ior: f64| {
         evaluations += 1;
         let coat = Coat { ior, alpha: log_alpha.exp() };
         let shape = factors.shape(sites, coat);
-        evaluate(sites, settings, &prepared, pairs, &shape).0
+        evaluate(&terms, settings, &prepared, pairs, &shape).0
     };
     let (lo, hi) = (ALPHA_RANGE.0.ln(), ALPHA_RANGE.1.ln());
     // A coarse grid first: the objective has one basin in α for a single lobe, but its floor is
@@ -150,7 +154,7 @@ pub fn fit(sites: &[Site], settings: &[SettingSamples], pairs: usize) -> Option<
     }
     let coat = Coat { ior, alpha: log_alpha.exp() };
     let shape = factors.shape(sites, coat);
-    let (value, scale) = evaluate(sites, settings, &prepared, pairs, &shape);
+    let (value, scale) = evaluate(&terms, settings, &prepared, pairs, &shape);
     let objective_without_lobe = prepared.iter().map(|p| p.vv).sum();
     let fit = LobeFit {
         alpha: coat.alpha,
@@ -194,8 +198,9 @@ fn refine_distribution(
     let coat = Coat { ior: fit.ior, alpha: fit.alpha };
     let max = DISTRIBUTION_MAX_DEG.to_radians();
     // Per site: the node below, the weight of the one above, and G₁G₁/(4 cosθ_i cosθ_o).
+    let terms = base_terms_of(sites);
     let hats: Vec<(usize, f64, f64)> = sites
-        .iter()
+        .par_iter()
         .map(|s| {
             let x = (s.theta_h.min(max) / max).sqrt() * (nodes - 1) as f64;
             let k = (x as usize).min(nodes - 2);
@@ -206,7 +211,7 @@ fn refine_distribution(
         (0..nodes).map(|k| coat.ggx_d((max * (k as f64 / (nodes - 1) as f64).powi(2)).cos())).collect();
     let shape_of = |table: &[f64], ior: f64| -> Vec<f64> {
         sites
-            .iter()
+            .par_iter()
             .zip(&hats)
             .map(|(s, &(k, t, rest))| {
                 ((1.0 - t) * table[k] + t * table[k + 1]) * rest * fresnel_dielectric(s.cos_d, ior)
@@ -216,20 +221,20 @@ fn refine_distribution(
     let mut best = (fit.objective, fit.scale.clone(), vec![], fit.ior);
     let (mut scale, mut ior) = (fit.scale.clone(), fit.ior);
     for _ in 0..3 {
-        let fresnel: Vec<f64> = sites.iter().map(|s| fresnel_dielectric(s.cos_d, ior)).collect();
+        let fresnel: Vec<f64> = sites.par_iter().map(|s| fresnel_dielectric(s.cos_d, ior)).collect();
         let regressors: Vec<(usize, f64, f64)> =
             hats.iter().zip(&fresnel).map(|(&(k, t, rest), f)| (k, t, rest * f)).collect();
         let Some(table) = solve_distribution(sites, settings, prepared, &regressors, &scale, &prior) else { break };
         ior = golden_section(
             |n| {
                 fit.evaluations += 1;
-                evaluate(sites, settings, prepared, pairs, &shape_of(&table, n)).0
+                evaluate(&terms, settings, prepared, pairs, &shape_of(&table, n)).0
             },
             IOR_RANGE.0,
             IOR_RANGE.1,
             1e-3,
         );
-        let (objective, new_scale) = evaluate(sites, settings, prepared, pairs, &shape_of(&table, ior));
+        let (objective, new_scale) = evaluate(&terms, settings, prepared, pairs, &shape_of(&table, ior));
         if !(objective < best.0) {
             break;
         }
@@ -348,13 +353,13 @@ fn solve_dense(mut a: Vec<f64>, mut b: Vec<f64>, n: usize) -> Vec<f64> {
 /// The weighted residual sum of squares of the best weights and bases for one lobe shape, and
 /// those weights per pair.
 fn evaluate(
-    sites: &[Site],
+    terms: &[[f64; 3]],
     settings: &[SettingSamples],
     prepared: &[Prepared],
     pairs: usize,
     shape: &[f64],
 ) -> (f64, Vec<f64>) {
-    let reduced = reduce(sites, settings, prepared, shape);
+    let reduced = reduce(terms, settings, prepared, shape);
     let mut per_pair = vec![Reduced::default(); pairs];
     for (setting, r) in settings.iter().zip(&reduced) {
         let p = &mut per_pair[setting.pair];
@@ -389,6 +394,12 @@ fn base_terms(site: &Site) -> [f64; 3] {
     [1.0, t2, t2 * site.cos_2phi_d]
 }
 
+/// Every site's base regressors, for the loops run once per evaluation: gathered from this
+/// table (24 bytes a site) rather than from the sites (80 bytes), they cost less.
+fn base_terms_of(sites: &[Site]) -> Vec<[f64; 3]> {
+    sites.par_iter().map(base_terms).collect()
+}
+
 fn dot3(a: [f64; 3], b: [f64; 3]) -> f64 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
@@ -417,15 +428,14 @@ fn prepare(sites: &[Site], settings: &[SettingSamples]) -> Vec<Prepared> {
 
 /// Every setting's normal-equation terms for the lobe after its local base is eliminated (the
 /// Schur complement of the base in the normal equations of [L, base] against v).
-fn reduce(sites: &[Site], settings: &[SettingSamples], prepared: &[Prepared], shape: &[f64]) -> Vec<Reduced> {
+fn reduce(terms: &[[f64; 3]], settings: &[SettingSamples], prepared: &[Prepared], shape: &[f64]) -> Vec<Reduced> {
     settings
         .par_iter()
         .zip(prepared)
         .map(|(setting, prepared)| {
             let (mut ll, mut lv, mut cross) = (0.0, 0.0, [0.0f64; 3]);
             for &(site, v, w) in &setting.samples {
-                let l = shape[site as usize];
-                let x = base_terms(&sites[site as usize]);
+                let (l, x) = (shape[site as usize], terms[site as usize]);
                 ll += w * l * l;
                 lv += w * l * v;
                 for a in 0..3 {
