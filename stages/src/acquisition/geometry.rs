@@ -66,10 +66,13 @@ impl Setup {
     }
 
     /// Every pixel's sample, row-major.
+    /// Every pixel's sample, row by row; computed in parallel (calibration asks for one angle's
+    /// pixels many times over, and each is a few trigonometric calls).
     pub fn pixels(&self, angle_deg: f64) -> Vec<Option<PixelSample>> {
-        (0..self.height)
-            .flat_map(|v| (0..self.width).map(move |u| (u, v)))
-            .map(|(u, v)| self.pixel(u, v, angle_deg))
+        use rayon::prelude::*;
+        (0..self.width * self.height)
+            .into_par_iter()
+            .map(|p| self.pixel(p % self.width, p / self.width, angle_deg))
             .collect()
     }
 }

@@ -204,25 +204,34 @@ pub fn forward_operator(passbands: &Passbands, leak: &[f64]) -> Mat<f64> {
     let pairs = pair_indices();
     let (excitation, emission) = (spectra::excitation_bands(), spectra::emission_bands());
     let (emission_basis, excitation_basis) = (reflectance_basis(), excitation_basis());
-    let mut f = Mat::<f64>::zeros(pairs.len(), unknowns());
-    for (row, &(i, o)) in pairs.iter().enumerate() {
-        let (source, response) = (&passbands.excitation[i], &passbands.response[o]);
-        let diagonal = excitation[i] == emission[o];
-        let overlap = source.times(response);
-        let scale = if diagonal { 1.0 } else { leak[row] };
-        for (j, share) in basis_fractions(&overlap, &emission_basis).into_iter().enumerate() {
-            f[(row, j)] += scale * share;
-        }
-        let normalisation =
-            if diagonal { spectra::BAND_WIDTH * overlap.integral() } else { source.integral() * response.integral() };
-        if normalisation <= 0.0 {
-            continue;
-        }
-        for (unknown, total) in below_cut_integrals(source, response, &emission_basis, &excitation_basis) {
-            f[(row, unknown)] += total / normalisation;
-        }
-    }
-    f
+    // Rows are independent (each a few thousand integrals on the 1 nm grid): computed in
+    // parallel, each in its own fixed order.
+    let rows: Vec<Vec<f64>> = pairs
+        .par_iter()
+        .enumerate()
+        .map(|(row, &(i, o))| {
+            let mut f = vec![0.0; unknowns()];
+            let (source, response) = (&passbands.excitation[i], &passbands.response[o]);
+            let diagonal = excitation[i] == emission[o];
+            let overlap = source.times(response);
+            let scale = if diagonal { 1.0 } else { leak[row] };
+            for (j, share) in basis_fractions(&overlap, &emission_basis).into_iter().enumerate() {
+                f[j] += scale * share;
+            }
+            let normalisation = if diagonal {
+                spectra::BAND_WIDTH * overlap.integral()
+            } else {
+                source.integral() * response.integral()
+            };
+            if normalisation > 0.0 {
+                for (unknown, total) in below_cut_integrals(source, response, &emission_basis, &excitation_basis) {
+                    f[unknown] += total / normalisation;
+                }
+            }
+            f
+        })
+        .collect();
+    Mat::<f64>::from_fn(pairs.len(), unknowns(), |r, c| rows[r][c])
 }
 
 /// ∫∫_{λ_o > λ_i} R_o(λ_o)·e_j(λ_o)·E_i(λ_i)·e′_k(λ_i) for every fluorescence unknown (j, k), on the

@@ -236,23 +236,30 @@ impl<'a> Merged<'a> {
         let mut levels = BTreeMap::new();
         let angles = distinct_angles(&self.info.settings);
         let geometries: Vec<Vec<Option<PixelSample>>> = angles.iter().map(|&a| self.info.setup.pixels(a)).collect();
-        for (s, setting) in self.info.settings.iter().enumerate() {
-            let geometry = &geometries[angles.iter().position(|&a| a == setting.angle_deg).expect("angle listed")];
-            let mut ratios: Vec<f64> = geometry
-                .iter()
-                .enumerate()
-                .filter_map(|(p, g)| {
-                    let g = g.as_ref()?;
-                    let i = s * self.pixels + p;
-                    (self.valid[i] == 1 && g.wi[2] > min_cosine.max(0.3) && g.wo[2] > 0.3)
-                        .then(|| self.radiance[i] as f64 / g.wi[2])
-                })
-                .collect();
-            if ratios.is_empty() {
-                continue;
+        // Each setting's median in parallel; the first setting of a pair gives its level.
+        let medians: Vec<Option<f64>> = (0..self.info.settings.len())
+            .into_par_iter()
+            .map(|s| {
+                let angle = self.info.settings[s].angle_deg;
+                let geometry = &geometries[angles.iter().position(|&a| a == angle).expect("angle listed")];
+                let mut ratios: Vec<f64> = geometry
+                    .iter()
+                    .enumerate()
+                    .filter_map(|(p, g)| {
+                        let g = g.as_ref()?;
+                        let i = s * self.pixels + p;
+                        (self.valid[i] == 1 && g.wi[2] > min_cosine.max(0.3) && g.wo[2] > 0.3)
+                            .then(|| self.radiance[i] as f64 / g.wi[2])
+                    })
+                    .collect();
+                let middle = ratios.len() / 2;
+                (!ratios.is_empty()).then(|| *ratios.select_nth_unstable_by(middle, f64::total_cmp).1)
+            })
+            .collect();
+        for (setting, median) in self.info.settings.iter().zip(medians) {
+            if let Some(median) = median {
+                levels.entry(pair_key(setting)).or_insert(median);
             }
-            ratios.sort_by(f64::total_cmp);
-            levels.entry(pair_key(setting)).or_insert(ratios[ratios.len() / 2]);
         }
         Ok(levels)
     }
