@@ -356,6 +356,21 @@ pub fn crlb(rate: f64, exposures: &[(f64, bool)], sensor: &SensorModel) -> f64 {
     1.0 / information
 }
 
+/// What one pixel of a series adds to the accuracy sums.
+enum PixelTerm {
+    Unlit,
+    Invalid,
+    /// Squared error, squared true rate, and the bound with its brightness bin where finite.
+    Valid {
+        error2: f64,
+        truth2: f64,
+        bound: Option<(f64, i32)>,
+    },
+}
+
+/// Pixels whose terms are held at once (32 bytes each).
+const PIXELS_PER_BATCH: usize = 1 << 16;
+
 /// The merge's accuracy against the truth (when the capture has one), series by series.
 struct Accuracy<'m> {
     manifest: &'m Manifest,
@@ -382,8 +397,11 @@ struct BrightnessBins(BTreeMap<i32, (usize, f64, f64)>);
 impl BrightnessBins {
     const PER_DECADE: f64 = 32.0;
 
-    fn add(&mut self, rate: f64, error2: f64, bound: f64) {
-        let bin = (rate.log10() * Self::PER_DECADE).floor() as i32;
+    fn bin(rate: f64) -> i32 {
+        (rate.log10() * Self::PER_DECADE).floor() as i32
+    }
+
+    fn add(&mut self, bin: i32, error2: f64, bound: f64) {
         let entry = self.0.entry(bin).or_default();
         *entry = (entry.0 + 1, entry.1 + error2, entry.2 + bound);
     }
@@ -427,28 +445,46 @@ impl<'m> Accuracy<'m> {
             self.invalid += merged.valid.iter().filter(|&&v| v == 0).count();
             return;
         };
-        let sensor = &self.manifest.sensor;
+        let (sensor, saturated) = (&self.manifest.sensor, self.saturated);
         let exposures: Vec<f64> = serie.frames.iter().map(|&f| self.manifest.frames[f].record.exposure_s).collect();
-        for (p, &rate) in truth.iter().enumerate() {
-            let true_rate = rate as f64;
+        let term = |p: usize| -> PixelTerm {
+            let true_rate = truth[p] as f64;
             if true_rate <= 0.0 {
-                continue;
+                return PixelTerm::Unlit;
             }
-            self.lit += 1;
             if merged.valid[p] == 0 {
-                self.invalid += 1;
-                continue;
+                return PixelTerm::Invalid;
             }
             let e = merged.radiance[p] as f64 - true_rate;
-            self.error2 += e * e;
-            self.truth2 += true_rate * true_rate;
             let unsaturated: Vec<(f64, bool)> =
-                exposures.iter().map(|&t| (t, sensor.mean_dn(true_rate, t) >= self.saturated)).collect();
-            let pixel_bound = crlb(true_rate, &unsaturated, sensor);
-            if pixel_bound.is_finite() {
-                self.bound += pixel_bound;
-                self.bounded_error2 += e * e;
-                self.by_brightness.add(true_rate, e * e, pixel_bound);
+                exposures.iter().map(|&t| (t, sensor.mean_dn(true_rate, t) >= saturated)).collect();
+            let bound = crlb(true_rate, &unsaturated, sensor);
+            let bound = bound.is_finite().then(|| (bound, BrightnessBins::bin(true_rate)));
+            PixelTerm::Valid { error2: e * e, truth2: true_rate * true_rate, bound }
+        };
+        // Each pixel's terms in parallel (its bound is most of the work), summed here in pixel
+        // order, so the sums are those of a plain loop on any thread count.
+        for start in (0..truth.len()).step_by(PIXELS_PER_BATCH) {
+            let end = (start + PIXELS_PER_BATCH).min(truth.len());
+            let terms: Vec<PixelTerm> = (start..end).into_par_iter().map(term).collect();
+            for term in terms {
+                match term {
+                    PixelTerm::Unlit => {}
+                    PixelTerm::Invalid => {
+                        self.lit += 1;
+                        self.invalid += 1;
+                    }
+                    PixelTerm::Valid { error2, truth2, bound } => {
+                        self.lit += 1;
+                        self.error2 += error2;
+                        self.truth2 += truth2;
+                        if let Some((bound, bin)) = bound {
+                            self.bound += bound;
+                            self.bounded_error2 += error2;
+                            self.by_brightness.add(bin, error2, bound);
+                        }
+                    }
+                }
             }
         }
     }
@@ -540,7 +576,7 @@ mod tests {
             let rate = 10f64.powf(4.0 * (i as f64 + 0.5) / 1280.0);
             let b = rate + 64.0;
             let e2 = if rate < 10.0 { 2.0 * b } else { b };
-            bins.add(rate, e2, b);
+            bins.add(BrightnessBins::bin(rate), e2, b);
             (error2, bound) = (error2 + e2, bound + b);
         }
         let [q1, q2, q3, q4] = bins.quartile_ratios();
