@@ -521,7 +521,7 @@ impl Recorder {
             if record.exposure_s < entry.0 {
                 let saturated = frame.pixels.iter().filter(|&&v| v >= self.saturation_dn).count() as u64;
                 *entry = (record.exposure_s, saturated, frame.pixels.len() as u64);
-                let (signal, width) = thumbnail(&frame, self.bias_dn, record.exposure_s);
+                let (signal, width) = thumbnail(frame, self.bias_dn, record.exposure_s);
                 let key = devices::series_key(record.angle_deg, &Pair { excitation, emission: record.emission_nm });
                 self.width = width;
                 let pair = Pair { excitation, emission: record.emission_nm }.label();
