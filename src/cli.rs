@@ -328,8 +328,10 @@ fn finish_run(name: &str, summary: &Summary, reporter: &Reporter, json: bool) {
     if json {
         println!("{}", summary.json(seconds));
     }
-    eprintln!(
-        "{name}: {} ran, {} cached, {} failed, {} skipped in {:.2} s",
+    // Formatted first: stderr is unbuffered, and `eprintln!` writes each piece with a call.
+    let line = format!(
+        "{name}: {} ran, {} cached, {} failed, {} skipped in {:.2} s\n",
         summary.ran, summary.cached, summary.failed, summary.skipped, seconds
     );
+    eprint!("{line}");
 }

@@ -9,6 +9,7 @@ mod commands;
 pub mod config;
 pub mod diagnostics;
 pub mod executor;
+pub mod exit;
 pub mod file_source;
 pub mod graph;
 pub mod html_report;

@@ -3,6 +3,7 @@
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
-fn main() -> std::process::ExitCode {
-    pipeline::cli::main_with(fluoro_stages::registry(), std::env::args_os())
+fn main() {
+    let code = pipeline::cli::main_with(fluoro_stages::registry(), std::env::args_os());
+    pipeline::exit::now(code)
 }

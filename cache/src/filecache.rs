@@ -134,7 +134,7 @@ pub fn hash_file(path: &Path) -> std::io::Result<String> {
 impl FileCache {
     /// Loads the cache; an unreadable cache is treated as empty (it only saves work).
     pub fn load(path: PathBuf) -> FileCache {
-        let entries = std::fs::read(&path).ok().and_then(|b| serde_json::from_slice(&b).ok()).unwrap_or_default();
+        let entries = crate::mapped::parse_json(&path).unwrap_or_default();
         FileCache { path, entries: RwLock::new(entries), dirty: false.into() }
     }
 

@@ -22,6 +22,7 @@ mod action_index;
 mod atomic;
 mod filecache;
 mod maintenance;
+mod mapped;
 mod records;
 mod stat_at;
 mod verified;

@@ -36,7 +36,7 @@ fn unpack(s: Stamped) -> (FileStamp, i128) {
 impl VerifiedStamps {
     /// Loads the stamps; an unreadable file is treated as empty (it only saves rehashing).
     pub fn load(path: PathBuf) -> VerifiedStamps {
-        let entries = std::fs::read(&path).ok().and_then(|b| serde_json::from_slice(&b).ok()).unwrap_or_default();
+        let entries = crate::mapped::parse_json(&path).unwrap_or_default();
         VerifiedStamps { path, entries: RwLock::new(entries), dirty: false.into() }
     }
 
