@@ -9,9 +9,10 @@
 use std::io::Write;
 use std::process::ExitCode;
 
-/// Set (by `cargo llvm-cov` and other LLVM coverage runs), the profile is written by an exit
-/// handler, so the ordinary exit is kept.
-const COVERAGE_VARIABLE: &str = "LLVM_PROFILE_FILE";
+/// Variables that ask for something an exit handler does, so that with any of them set the
+/// ordinary exit is kept: LLVM coverage runs (`cargo llvm-cov`) write their profile there, and
+/// mimalloc prints its statistics there.
+const EXIT_HANDLER_VARIABLES: [&str; 3] = ["LLVM_PROFILE_FILE", "MIMALLOC_SHOW_STATS", "MIMALLOC_VERBOSE"];
 
 /// Flushes stdout and stderr and ends the process with `code`, without exit handlers.
 pub fn now(code: ExitCode) -> ! {
@@ -19,7 +20,7 @@ pub fn now(code: ExitCode) -> ! {
     let _ = std::io::stderr().flush();
     // ExitCode keeps its number private; it compares by value.
     let status = i32::from((0..=u8::MAX).find(|&n| ExitCode::from(n) == code).unwrap_or(1));
-    if std::env::var_os(COVERAGE_VARIABLE).is_some() {
+    if EXIT_HANDLER_VARIABLES.iter().any(|name| std::env::var_os(name).is_some()) {
         std::process::exit(status)
     }
     // SAFETY: _exit ends the process at once; nothing after main relies on running.

@@ -2,7 +2,7 @@
 //!
 //! They are parsed once per run straight from the page cache: reading them into a buffer first
 //! took fresh pages for it (a page fault and, where the kernel zeroes pages on allocation, a
-//! zeroing each) and a copy, a tenth of a 2,000-stage no-op check's page faults. They are only
+//! zeroing each) and a copy: about 175 of a 2,000-stage no-op check's 3,190 page faults. They are only
 //! ever replaced whole (`write_atomic` renames a new file over them), so a mapping always
 //! shows one complete version.
 
