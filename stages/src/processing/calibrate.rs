@@ -323,6 +323,11 @@ struct SpectralModel {
     /// dataset recorded them; otherwise the datasheet's shape.
     measured_filters: Option<BTreeMap<u64, Spectrum>>,
     data: SpectralData,
+    /// `integrals` already computed, by (LED?, excitation nm bits, emission nm bits): each
+    /// setting asks for its own pair and its diagonal's, settings without a diagonal for every
+    /// band's, and each answer costs a thousand `exp`s of filter shapes (most of a dense
+    /// calibration's serial time before).
+    integrals_known: std::sync::Mutex<std::collections::HashMap<(bool, u64, u64), (f64, f64)>>,
 }
 
 impl SpectralModel {
@@ -366,6 +371,7 @@ impl SpectralModel {
             quantum_efficiency: resample(&data.camera_quantum_efficiency),
             measured_filters,
             data: data.clone(),
+            integrals_known: Default::default(),
         })
     }
 
@@ -393,9 +399,17 @@ impl SpectralModel {
     }
 
     /// ∫R_o E_i (reflection through both filters) and ∫R_o·∫E_i/w (fluorescence), per pair.
+    /// (A pure function of its arguments: remembered, so each pair is integrated once.)
     fn integrals(&self, e: Excitation, emission: f64) -> (f64, f64) {
+        let key = (matches!(e, Excitation::Led(_)), e.wavelength().to_bits(), emission.to_bits());
+        if let Some(&known) = self.integrals_known.lock().unwrap_or_else(|e| e.into_inner()).get(&key) {
+            return known;
+        }
         let (excitation, response) = (self.excitation(e), self.response(emission));
-        (excitation.times(&response).integral(), excitation.integral() * response.integral() / spectra::BAND_WIDTH)
+        let integrals =
+            (excitation.times(&response).integral(), excitation.integral() * response.integral() / spectra::BAND_WIDTH);
+        self.integrals_known.lock().unwrap_or_else(|e| e.into_inner()).insert(key, integrals);
+        integrals
     }
 }
 
@@ -826,32 +840,25 @@ fn reciprocity_residual(
         }
         let angle = angles[c.angle_index[s]];
         let light = Setup::light_direction(angle);
-        for (p, g) in geometry.angle(c.angle_index[s]).iter().enumerate() {
-            let Some(g) = g else { continue };
+        let row = s * sample.pixels..(s + 1) * sample.pixels;
+        let term = |(p, g): (usize, &Option<PixelSample>)| -> Option<f64> {
+            let g = g.as_ref()?;
             // Within 15° of the mirror direction a highlight changes faster than a pixel can
             // resolve; the check uses the rest of the sphere.
             let half = normalize([light[0] + g.wo_world[0], light[1] + g.wo_world[1], light[2] + g.wo_world[2]]);
-            if dot(half, g.normal) > 15f64.to_radians().cos() {
-                continue;
-            }
-            let i = s * sample.pixels + p;
-            if valids[i] == 0 {
-                continue;
+            if dot(half, g.normal) > 15f64.to_radians().cos() || valids[row.start + p] == 0 {
+                return None;
             }
             let target = mirror(g.normal, light, g.wo_world);
-            let Some(b) = interpolate_at_normal(
-                setup,
-                target,
-                &values[s * sample.pixels..(s + 1) * sample.pixels],
-                &valids[s * sample.pixels..(s + 1) * sample.pixels],
-            ) else {
-                continue;
-            };
-            let a = values[i] as f64;
-            if a + b > 0.0 {
-                sum += ((a - b) / (0.5 * (a + b))).powi(2);
-                count += 1;
-            }
+            let b = interpolate_at_normal(setup, target, &values[row.clone()], &valids[row.clone()])?;
+            let a = values[row.start + p] as f64;
+            (a + b > 0.0).then(|| ((a - b) / (0.5 * (a + b))).powi(2))
+        };
+        // Each pixel's term in parallel, summed in pixel order (the same sum on any thread count).
+        let terms: Vec<Option<f64>> = geometry.angle(c.angle_index[s]).par_iter().enumerate().map(term).collect();
+        for t in terms.into_iter().flatten() {
+            sum += t;
+            count += 1;
         }
         setting_done(s);
     }

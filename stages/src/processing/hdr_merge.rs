@@ -116,7 +116,7 @@ impl StageKind for HdrMerge {
         // per exposure), then dropped: kept for every angle they grew memory with the angles.
         let mut dark_cache: BTreeMap<usize, Vec<u16>> = BTreeMap::new();
         let mut cached_angle: Option<u64> = None;
-        let mut fitted: Option<FittedDark> = None;
+        let mut fitted: Option<(Vec<usize>, FittedDark)> = None;
         let (mut fitted_frames, mut hot_pixels) = (usize::MAX, 0usize);
         let mut preview: Vec<Vec<f32>> = vec![];
         for (done, serie) in series.iter().enumerate() {
@@ -130,9 +130,15 @@ impl StageKind for HdrMerge {
                 dark_cache.retain(|d, _| dark_of.contains(&Some(*d)));
                 cached_angle = Some(angle);
                 if params.dark == DarkModel::Fitted {
-                    let fit = fit_dark(capture, &manifest, &darks, serie.setting.angle_deg)?;
+                    // Angles without dark frames of their own share the session's: one fit
+                    // serves them all (it was decoded and fitted again at each angle).
+                    let frames = darks.of_angle(serie.setting.angle_deg);
+                    if fitted.as_ref().is_none_or(|(of, _)| *of != frames) {
+                        let fit = fit_dark(capture, &manifest, &frames, serie.setting.angle_deg)?;
+                        fitted = Some((frames, fit));
+                    }
+                    let fit = &fitted.as_ref().expect("fitted just above").1;
                     (fitted_frames, hot_pixels) = (fitted_frames.min(fit.frames), hot_pixels.max(fit.hot_pixels));
-                    fitted = Some(fit);
                 }
             }
             for &d in dark_of.iter().flatten().filter(|_| params.dark != DarkModel::Fitted) {
@@ -152,7 +158,8 @@ impl StageKind for HdrMerge {
                     dark: dark.and_then(|d| dark_cache.get(&d)).map(Vec::as_slice),
                 })
                 .collect();
-            let merged = merge_series(&exposures, fitted.as_ref(), &manifest.sensor, params, pixels)?;
+            let merged =
+                merge_series(&exposures, fitted.as_ref().map(|(_, fit)| fit), &manifest.sensor, params, pixels)?;
             accuracy.add(serie, &merged, truth.as_ref().map(|t| t.row(done)));
             if let Some(truth) = &truth {
                 truth.release(done);
@@ -216,16 +223,15 @@ fn decode_frame(capture: &Artifact, manifest: &Manifest, frame: usize) -> Result
     decoded
 }
 
-/// The dark level of one angle, fitted to its dark frames (the session's where the angle has
-/// none), decoded one at a time.
+/// The dark level of one angle, fitted to its dark `frames` (`DarkFrames::of_angle`: the
+/// session's where the angle has none), decoded side by side.
 fn fit_dark(
     capture: &Artifact,
     manifest: &Manifest,
-    darks: &DarkFrames,
+    frames: &[usize],
     angle_deg: f64,
 ) -> Result<FittedDark, StageError> {
-    let frames = darks.of_angle(angle_deg);
-    let decoded = frames.iter().map(|&f| decode_frame(capture, manifest, f)).collect::<Result<Vec<_>, _>>()?;
+    let decoded = frames.par_iter().map(|&f| decode_frame(capture, manifest, f)).collect::<Result<Vec<_>, _>>()?;
     let input: Vec<(f64, &[u16])> =
         frames.iter().zip(&decoded).map(|(&f, d)| (manifest.frames[f].record.exposure_s, d.as_slice())).collect();
     if input.is_empty() {
