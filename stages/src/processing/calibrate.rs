@@ -327,8 +327,11 @@ struct SpectralModel {
     /// setting asks for its own pair and its diagonal's, settings without a diagonal for every
     /// band's, and each answer costs a thousand `exp`s of filter shapes (most of a dense
     /// calibration's serial time before).
-    integrals_known: std::sync::Mutex<std::collections::HashMap<(bool, u64, u64), (f64, f64)>>,
+    integrals_known: std::sync::Mutex<std::collections::HashMap<IntegralsOf, (f64, f64)>>,
 }
+
+/// Which pair `SpectralModel::integrals` was asked for: (LED?, excitation nm, emission nm) as bits.
+type IntegralsOf = (bool, u64, u64);
 
 impl SpectralModel {
     /// The model of a dataset's spectra; with measured filters, every excitation band (the 20 nm
