@@ -65,7 +65,6 @@ impl Setup {
         Some(PixelSample { normal, wi: local(wi), wo: local(wo), wi_world: wi, wo_world: wo })
     }
 
-    /// Every pixel's sample, row-major.
     /// Every pixel's sample, row by row; computed in parallel (calibration asks for one angle's
     /// pixels many times over, and each is a few trigonometric calls).
     pub fn pixels(&self, angle_deg: f64) -> Vec<Option<PixelSample>> {
